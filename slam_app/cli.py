@@ -1,0 +1,148 @@
+"""``slam-app`` command line. Thin: parses, builds the config, calls pipeline / loaders."""
+
+from __future__ import annotations
+
+import logging
+import sys
+from pathlib import Path
+from typing import Optional
+
+import typer
+from rich.console import Console
+from rich.logging import RichHandler
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, ProgressColumn, TextColumn, TimeElapsedColumn
+from rich.table import Table
+from rich.text import Text
+
+from slam_app.config import dump_config, list_presets, load_config
+from slam_app.errors import InputError
+
+app = typer.Typer(add_completion=False, no_args_is_help=True, help="Lidar and multi-sensor SLAM.")
+config_app = typer.Typer(no_args_is_help=True, help="Show configuration.")
+app.add_typer(config_app, name="config")
+
+err_console = Console(stderr=True)
+log = logging.getLogger("slam_app")
+
+
+def _setup_logging(verbose: bool) -> None:
+    root = logging.getLogger("slam_app")
+    root.setLevel(logging.DEBUG)
+    if not any(isinstance(h, RichHandler) for h in root.handlers):
+        handler = RichHandler(console=err_console, show_path=False, show_time=False)
+        handler.setLevel(logging.DEBUG if verbose else logging.WARNING)
+        root.addHandler(handler)
+
+
+def _fail(error: InputError) -> None:
+    err_console.print(Text(f"error: {error.one_line()}", style="bold red"), soft_wrap=True)
+    raise typer.Exit(code=2)
+
+
+class _RateColumn(ProgressColumn):
+    def render(self, task) -> Text:
+        speed = task.finished_speed or task.speed
+        return Text("   -- scans/s" if speed is None else f"{speed:6.1f} scans/s", style="cyan")
+
+
+@app.command("map")
+def map_command(
+    data: Path = typer.Argument(..., help="KITTI sequence, folder of scans, EuRoC folder or rosbag"),
+    out: Path = typer.Option(..., "--out", "-o", help="run directory to create"),
+    config: Optional[Path] = typer.Option(None, "--config", "-c", help="YAML config (see `config dump`)"),
+    preset: Optional[str] = typer.Option(None, help=f"config preset: {', '.join(list_presets())}"),
+    dataset: Optional[str] = typer.Option(None, "--dataset", "-d", help="loader name (see `datasets`)"),
+    gt: Optional[Path] = typer.Option(None, "--gt", help="ground truth file (KITTI or TUM)"),
+    start: int = typer.Option(0, help="first scan index"),
+    max_frames: Optional[int] = typer.Option(None, "--max-frames", help="number of scans to map"),
+    lidar_topic: Optional[str] = typer.Option(None, help="rosbag PointCloud2 topic"),
+    imu_topic: Optional[str] = typer.Option(None, help="rosbag Imu topic"),
+    overwrite: bool = typer.Option(False, help="replace an existing run directory"),
+    verbose: bool = typer.Option(False, "--verbose", "-v", help="log details to the terminal"),
+) -> None:
+    """Map a recording into a run directory (trajectory, keyframes, map.ply, metrics.json)."""
+    from slam_app.datasets import open_dataset
+    from slam_app.pipeline import run_mapping
+    from slam_app.session import RunDirectory
+
+    _setup_logging(verbose)
+    try:
+        cfg = load_config(config, preset)
+        overrides = {"name": dataset, "gt_path": str(gt) if gt else None, "lidar_topic": lidar_topic,
+                     "imu_topic": imu_topic}
+        cfg.dataset = cfg.dataset.model_copy(update={k: v for k, v in overrides.items() if v is not None})
+        if max_frames is not None and max_frames <= 0:
+            raise InputError(None, f"--max-frames must be positive, got {max_frames}")
+        source = open_dataset(data, cfg.dataset)
+        if not source.has_lidar:
+            reason = getattr(source, "no_lidar_reason", lambda: f"no lidar scans ({source.name} loader); "
+                             "camera / IMU pipelines are not available yet")()
+            raise InputError(source.path, reason)
+        total = source.lidar_count()
+        total = max(0, min(total - start, max_frames if max_frames is not None else total - start))
+        run = RunDirectory.create(out, overwrite=overwrite)
+    except InputError as error:
+        _fail(error)
+    run.start_log()
+    try:
+        with Progress(TextColumn("[bold]mapping"), BarColumn(), MofNCompleteColumn(), _RateColumn(),
+                      TimeElapsedColumn(), console=err_console, transient=False) as progress:
+            task = progress.add_task("scans", total=total)
+            metrics = run_mapping(source, cfg, run, start, max_frames,
+                                  on_scan=lambda n: progress.update(task, completed=n))
+    except InputError as error:
+        err_console.print(f"partial outputs kept in {out} (marked INCOMPLETE)")
+        _fail(error)
+    except KeyboardInterrupt:
+        err_console.print(f"interrupted: partial outputs kept in {out} (marked INCOMPLETE)")
+        raise typer.Exit(code=130) from None
+    finally:
+        run.stop_log()
+    _print_summary(out, metrics)
+
+
+def _print_summary(out: Path, metrics: dict) -> None:
+    console = Console()
+    table = Table(title=f"run {out}", show_header=False)
+    frames = metrics["frames"]
+    table.add_row("scans registered", f"{frames['registered']} (skipped {frames['skipped']})")
+    table.add_row("keyframes", str(frames["keyframes"]))
+    rate = metrics.get("scans_per_s")
+    table.add_row("throughput", f"{rate:.1f} scans/s" if rate else "-")
+    table.add_row("map points", str(metrics.get("map_points", "-")))
+    evaluation = metrics.get("evaluation", {})
+    if "ate" in evaluation:
+        table.add_row("ATE rmse (SE3)", f"{evaluation['ate']['rmse']:.4f} m")
+        table.add_row("RPE rmse (1 frame)", f"{evaluation['rpe']['translation_m']['rmse']:.4f} m")
+    console.print(table)
+
+
+@app.command("datasets")
+def datasets_command() -> None:
+    """List the data set loaders and what each reads."""
+    from slam_app.datasets import LOADERS
+
+    table = Table("name", "reads")
+    for name, cls in LOADERS.items():
+        table.add_row(name, cls.description)
+    Console().print(table)
+
+
+@config_app.command("dump")
+def config_dump(
+    preset: Optional[str] = typer.Option(None, help=f"start from a preset: {', '.join(list_presets())}"),
+    config: Optional[Path] = typer.Option(None, "--config", "-c", help="YAML to merge on top"),
+) -> None:
+    """Print the full configuration (defaults, preset, file) as YAML."""
+    try:
+        sys.stdout.write(dump_config(load_config(config, preset)))
+    except InputError as error:
+        _fail(error)
+
+
+def main() -> None:
+    app()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,122 @@
+"""Run configuration: pydantic models, YAML load / dump, presets in ``slam_app/presets``."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from slam_app.errors import InputError
+
+PRESET_DIR = Path(__file__).parent / "presets"
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class DatasetConfig(_Strict):
+    name: str | None = Field(None, description="loader name; None guesses it from the path")
+    nominal_period_s: float = Field(
+        0.1, gt=0, description="scan period used when a folder has no times.txt (s)"
+    )
+    lidar_topic: str | None = Field(None, description="rosbag PointCloud2 topic (auto if None)")
+    imu_topic: str | None = Field(None, description="rosbag Imu topic (auto if None)")
+    gt_path: str | None = Field(None, description="ground truth file (KITTI or TUM)")
+
+
+class LidarConfig(_Strict):
+    """KISS-ICP registration settings (passed to kiss_icp.config.KISSConfig)."""
+
+    max_range: float = Field(100.0, gt=0, description="m")
+    min_range: float = Field(0.0, ge=0, description="m")
+    deskew: bool = True
+    voxel_size: float | None = Field(None, gt=0, description="m; None = max_range / 100")
+    max_points_per_voxel: int = Field(20, gt=0)
+    initial_threshold: float = Field(2.0, gt=0, description="m")
+    min_motion_th: float = Field(0.1, ge=0, description="m")
+    max_num_iterations: int = Field(500, gt=0)
+    convergence_criterion: float = Field(1e-4, gt=0)
+    max_num_threads: int = Field(0, ge=0, description="0 = all cores")
+
+    def effective_voxel_size(self) -> float:
+        return self.voxel_size if self.voxel_size is not None else self.max_range / 100.0
+
+
+class KeyframeConfig(_Strict):
+    distance_m: float = Field(1.0, ge=0, description="new keyframe after this translation (m)")
+    angle_deg: float = Field(10.0, ge=0, description="or after this rotation (deg)")
+    voxel_size: float | None = Field(
+        None, gt=0, description="downsampling of stored keyframe scans (m); None reuses KISS-ICP's "
+        "map-resolution downsample (lidar voxel / 2) at no extra cost")
+
+
+class MapConfig(_Strict):
+    voxel_size: float = Field(0.2, gt=0, description="voxel of the global map.ply (m)")
+
+
+class RunConfig(_Strict):
+    max_bad_scan_fraction: float = Field(
+        0.2, ge=0, le=1, description="fail the run when more scans than this are unusable"
+    )
+    flush_every: int = Field(25, gt=0, description="write partial trajectories every N scans")
+
+
+class SlamConfig(_Strict):
+    dataset: DatasetConfig = DatasetConfig()
+    lidar: LidarConfig = LidarConfig()
+    keyframes: KeyframeConfig = KeyframeConfig()
+    map: MapConfig = MapConfig()
+    run: RunConfig = RunConfig()
+
+
+def list_presets() -> list[str]:
+    return sorted(p.stem for p in PRESET_DIR.glob("*.yaml"))
+
+
+def _read_yaml(path: Path) -> dict[str, Any]:
+    if not path.is_file():
+        raise InputError(path, "config file not found")
+    try:
+        data = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as exc:
+        raise InputError(path, f"not valid YAML: {str(exc).splitlines()[0]}") from None
+    if data is None:
+        return {}
+    if not isinstance(data, dict):
+        raise InputError(path, "config must be a YAML mapping")
+    return data
+
+
+def _merge(base: dict[str, Any], override: dict[str, Any]) -> dict[str, Any]:
+    merged = dict(base)
+    for key, value in override.items():
+        if isinstance(value, dict) and isinstance(merged.get(key), dict):
+            merged[key] = _merge(merged[key], value)
+        else:
+            merged[key] = value
+    return merged
+
+
+def load_config(path: str | Path | None = None, preset: str | None = None) -> SlamConfig:
+    """Defaults, then the preset (if any), then the YAML file (if any)."""
+    data: dict[str, Any] = {}
+    if preset is not None:
+        preset_path = PRESET_DIR / f"{preset}.yaml"
+        if not preset_path.is_file():
+            raise InputError(None, f"unknown preset {preset!r}; presets: {', '.join(list_presets())}")
+        data = _merge(data, _read_yaml(preset_path))
+    if path is not None:
+        data = _merge(data, _read_yaml(Path(path)))
+    try:
+        return SlamConfig.model_validate(data)
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        where = ".".join(str(p) for p in first["loc"])
+        raise InputError(path or preset, f"invalid config at {where}: {first['msg']}") from None
+
+
+def dump_config(config: SlamConfig) -> str:
+    return yaml.safe_dump(config.model_dump(mode="json"), sort_keys=False)

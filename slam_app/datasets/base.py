@@ -1,0 +1,104 @@
+"""The interface every loader implements."""
+
+from __future__ import annotations
+
+import logging
+import re
+from abc import ABC, abstractmethod
+from collections.abc import Iterator
+from pathlib import Path
+from typing import ClassVar, Union
+
+import numpy as np
+
+from slam_app.config import DatasetConfig
+from slam_app.errors import InputError, ScanError
+from slam_app.trajectory import Trajectory
+from slam_app.types import Calibration, CameraFrame, ImuBatch, LidarScan
+
+log = logging.getLogger(__name__)
+
+StreamItem = Union[LidarScan, ImuBatch, CameraFrame, ScanError]
+
+
+class Dataset(ABC):
+    """A recording: a time-ordered stream of sensor records, calibration and optional GT.
+
+    ``ground_truth`` holds ``T_world_lidar`` for lidar data sets and ``T_world_base``
+    (base = IMU) for visual-inertial ones; ``ground_truth_frame`` says which.
+    A scan that cannot be read comes out of :meth:`stream` as a ScanError record, so that
+    the caller decides whether to skip it.
+    """
+
+    name: ClassVar[str]
+    description: ClassVar[str]
+
+    def __init__(self, path: Path, config: DatasetConfig) -> None:
+        self.path = Path(path)
+        self.config = config
+        self.calibration = Calibration()
+        self.ground_truth: Trajectory | None = None
+        self.ground_truth_frame = "lidar"
+
+    @classmethod
+    @abstractmethod
+    def accepts(cls, path: Path) -> bool:
+        """True when ``path`` looks like this kind of recording."""
+
+    @property
+    def has_lidar(self) -> bool:
+        return self.lidar_count() > 0
+
+    @abstractmethod
+    def lidar_count(self) -> int:
+        """Number of lidar scans in the recording (0 when there is no lidar)."""
+
+    @abstractmethod
+    def stream(self, start: int = 0, max_frames: int | None = None) -> Iterator[StreamItem]:
+        """Records in time order; ``start`` / ``max_frames`` select lidar scans (or camera
+        frames when there is no lidar)."""
+
+    def summary(self) -> dict:
+        return {"loader": self.name, "path": str(self.path), "lidar_scans": self.lidar_count()}
+
+
+def natural_key(path: Path) -> list:
+    return [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", path.name)]
+
+
+def frame_range(total: int, start: int, max_frames: int | None) -> range:
+    if start < 0:
+        raise InputError(None, f"--start must be >= 0, got {start}")
+    if total and start >= total:
+        raise InputError(None, f"--start {start} is past the last of {total} frames")
+    stop = total if max_frames is None else min(total, start + max_frames)
+    return range(start, stop)
+
+
+def check_increasing(stamps: np.ndarray, path: Path, what: str = "timestamps") -> None:
+    """Raise InputError naming the first place where ``stamps`` do not increase."""
+    if stamps.size < 2:
+        return
+    steps = np.diff(stamps)
+    bad = np.flatnonzero(steps <= 0)
+    if bad.size:
+        i = int(bad[0])
+        raise InputError(
+            path, f"{what} go backwards or repeat at entry {i + 1}: {stamps[i]!r} then {stamps[i + 1]!r}"
+        )
+
+
+def read_times_file(path: Path, expected: int) -> np.ndarray:
+    """One stamp per line (s); must match the number of scans and increase."""
+    try:
+        stamps = np.loadtxt(path, dtype=np.float64, ndmin=1, comments="#")
+    except ValueError as exc:
+        raise InputError(path, f"not a list of numbers: {exc}".splitlines()[0]) from None
+    if stamps.ndim != 1:
+        stamps = stamps[:, 0]
+    if not np.isfinite(stamps).all():
+        raise InputError(path, "contains NaN or inf")
+    if stamps.shape[0] != expected:
+        raise InputError(path, f"{stamps.shape[0]} stamps for {expected} scans")
+    check_increasing(stamps, path)
+    return stamps

@@ -1,0 +1,88 @@
+"""A folder of scan files (``.bin``, ``.pcd``, ``.ply``, ``.las``, ``.laz``), directly or
+under ``scans/``, with optional ``times.txt``, ``poses.txt`` and KITTI ``calib.txt``."""
+
+from __future__ import annotations
+
+import logging
+from collections import Counter
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+
+from slam_app.config import DatasetConfig
+from slam_app.datasets.base import Dataset, StreamItem, frame_range, natural_key, read_times_file
+from slam_app.datasets.kitti_calib import load_ground_truth
+from slam_app.datasets.pointcloud_io import SCAN_SUFFIXES, read_cloud
+from slam_app.errors import InputError, ScanError
+from slam_app.lidar.preprocess import make_scan
+
+log = logging.getLogger(__name__)
+
+
+def find_scan_files(folder: Path) -> list[Path]:
+    """Scan files of the most common supported suffix in ``folder``, naturally sorted."""
+    files = [p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in SCAN_SUFFIXES]
+    if not files:
+        return []
+    suffix, _ = Counter(p.suffix.lower() for p in files).most_common(1)[0]
+    return sorted((p for p in files if p.suffix.lower() == suffix), key=natural_key)
+
+
+def _scan_dir(path: Path) -> Path | None:
+    for candidate in (path, path / "scans"):
+        if candidate.is_dir() and find_scan_files(candidate):
+            return candidate
+    return None
+
+
+class ScanFolderDataset(Dataset):
+    name = "scans"
+    description = "folder of .bin/.pcd/.ply/.las/.laz scans (or its scans/ subfolder) + times.txt, poses.txt"
+
+    @classmethod
+    def accepts(cls, path: Path) -> bool:
+        return path.is_dir() and _scan_dir(path) is not None
+
+    def __init__(self, path: Path, config: DatasetConfig) -> None:
+        super().__init__(path, config)
+        scan_dir = _scan_dir(self.path)
+        if scan_dir is None:
+            raise InputError(self.path, f"no scan files ({', '.join(SCAN_SUFFIXES)}) here or under scans/")
+        self.scan_dir = scan_dir
+        self.files = find_scan_files(scan_dir)
+        times_path = next((p for p in (scan_dir / "times.txt", self.path / "times.txt") if p.is_file()), None)
+        if times_path is not None:
+            self.stamps = read_times_file(times_path, len(self.files))
+            self.stamp_source = str(times_path)
+        else:
+            self.stamps = np.arange(len(self.files), dtype=np.float64) * config.nominal_period_s
+            self.stamp_source = f"nominal: frame index x {config.nominal_period_s} s (no times.txt)"
+            log.warning("%s: no times.txt; scan stamps are frame index x %.3f s", self.path,
+                        config.nominal_period_s)
+        gt_path = Path(config.gt_path) if config.gt_path else next(
+            (p for p in (self.path / "poses.txt", scan_dir / "poses.txt") if p.is_file()), None)
+        if gt_path is not None:
+            calib = next((p for p in (gt_path.parent / "calib.txt", self.path / "calib.txt") if p.is_file()), None)
+            self.ground_truth, note = load_ground_truth(gt_path, self.stamps, calib)
+            self.ground_truth_source = f"{gt_path} ({note})"
+            log.info("ground truth: %s", self.ground_truth_source)
+
+    def lidar_count(self) -> int:
+        return len(self.files)
+
+    def stream(self, start: int = 0, max_frames: int | None = None) -> Iterator[StreamItem]:
+        for index in frame_range(len(self.files), start, max_frames):
+            path = self.files[index]
+            try:
+                raw = read_cloud(path)
+                yield make_scan(raw, index, float(self.stamps[index]), str(path))
+            except ScanError as error:
+                yield error
+
+    def summary(self) -> dict:
+        info = super().summary()
+        info.update(scan_dir=str(self.scan_dir), stamps=self.stamp_source)
+        if self.ground_truth is not None:
+            info["ground_truth"] = self.ground_truth_source
+        return info

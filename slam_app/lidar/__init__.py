@@ -1,0 +1,1 @@
+"""Lidar front-end: scan checks and preprocessing, registration, keyframe selection."""

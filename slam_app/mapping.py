@@ -1,0 +1,42 @@
+"""The global map: rebuilt from keyframe scans and their poses, never stored as truth."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+
+from slam_app.lidar.preprocess import voxel_downsample
+
+
+def build_map(T_world_lidar: Sequence[np.ndarray], scans_lidar: Sequence[np.ndarray], voxel_size: float) -> np.ndarray:
+    """Transform each keyframe scan (lidar frame) by its pose and voxel-downsample the union.
+    Returns (N, 3) float64 points in the world frame."""
+    if not scans_lidar:
+        return np.empty((0, 3))
+    world = [pts @ T[:3, :3].T + T[:3, 3] for T, pts in zip(T_world_lidar, scans_lidar)]
+    return voxel_downsample(np.vstack(world), voxel_size)
+
+
+def write_cloud(path: str | Path, points: np.ndarray) -> None:
+    """Write points (float64) as .ply / .pcd (open3d) or .las / .laz (laspy, 1 mm scale)."""
+    path = Path(path)
+    suffix = path.suffix.lower()
+    if suffix in (".ply", ".pcd"):
+        import open3d as o3d
+
+        cloud = o3d.t.geometry.PointCloud(o3d.core.Tensor(np.ascontiguousarray(points, dtype=np.float64)))
+        if not o3d.t.io.write_point_cloud(str(path), cloud, write_ascii=False):
+            raise OSError(f"{path}: open3d could not write the point cloud")
+    elif suffix in (".las", ".laz"):
+        import laspy
+
+        header = laspy.LasHeader(point_format=0, version="1.4")
+        header.scales = np.array([0.001, 0.001, 0.001])
+        header.offsets = np.floor(points.min(axis=0)) if len(points) else np.zeros(3)
+        las = laspy.LasData(header)
+        las.x, las.y, las.z = points[:, 0], points[:, 1], points[:, 2]
+        las.write(str(path))
+    else:
+        raise ValueError(f"{path}: unsupported point-cloud format {suffix!r} (ply, pcd, las, laz)")

@@ -1,0 +1,232 @@
+"""Feeds a data set's stream to the subsystems in time order and writes the run directory.
+
+Owns no math: registration is in ``lidar/``, the map in ``mapping.py``, metrics in
+``evaluation.py``, the on-disk layout in ``session.py``.
+"""
+
+from __future__ import annotations
+
+import logging
+import resource
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from slam_app import __version__
+from slam_app.config import SlamConfig, dump_config
+from slam_app.datasets.base import Dataset
+from slam_app.errors import InputError, ScanError
+from slam_app.evaluation import evaluate
+from slam_app.lidar.keyframes import KeyframeSelector
+from slam_app.lidar.kiss import KissOdometry
+from slam_app.lidar.preprocess import voxel_downsample
+from slam_app.mapping import build_map, write_cloud
+from slam_app.session import RunDirectory
+from slam_app.trajectory import Trajectory
+from slam_app.types import Keyframe, LidarScan
+
+log = logging.getLogger(__name__)
+
+ProgressCallback = Callable[[int], None]
+
+
+def peak_rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+@dataclass
+class _StageTimer:
+    total_s: dict[str, float] = field(default_factory=dict)
+
+    def add(self, stage: str, seconds: float) -> None:
+        self.total_s[stage] = self.total_s.get(stage, 0.0) + seconds
+
+    def as_ms(self, scans: int) -> dict:
+        return {stage: {"total_ms": 1e3 * t, "per_scan_ms": 1e3 * t / max(scans, 1)}
+                for stage, t in self.total_s.items()}
+
+
+class LidarMapper:
+    """State of one lidar mapping run: odometry, keyframes, partial outputs."""
+
+    def __init__(self, dataset: Dataset, config: SlamConfig, run: RunDirectory) -> None:
+        self.dataset = dataset
+        self.config = config
+        self.run = run
+        self.odometry = KissOdometry(config.lidar)
+        self.selector = KeyframeSelector(config.keyframes.distance_m, config.keyframes.angle_deg)
+        self.stamps: list[float] = []
+        self.poses: list[np.ndarray] = []
+        self.scan_indices: list[int] = []
+        self.keyframes: list[Keyframe] = []
+        self.skipped: list[dict] = []
+        self.deskewed_scans = 0
+        self.other_records = 0
+        self.timer = _StageTimer()
+        self.started = time.perf_counter()
+        self.scans_seen = 0
+
+    def trajectory(self) -> Trajectory:
+        if not self.poses:
+            return Trajectory(np.empty(0), np.empty((0, 4, 4)))
+        return Trajectory(np.asarray(self.stamps), np.stack(self.poses))
+
+    def _skip(self, error: ScanError) -> None:
+        log.warning("skipping scan: %s", error.one_line())
+        self.skipped.append({"source": str(error.path), "reason": error.message})
+
+    def process(self, scan: LidarScan) -> None:
+        if self.stamps and scan.stamp <= self.stamps[-1]:
+            raise InputError(scan.source, f"scan stamp {scan.stamp!r} is not after the previous "
+                                          f"scan's {self.stamps[-1]!r} (timestamps go backwards)")
+        t0 = time.perf_counter()
+        try:
+            step = self.odometry.register(scan)
+        except ScanError as error:
+            self._skip(error)
+            return
+        t1 = time.perf_counter()
+        self.timer.add("register", t1 - t0)
+        self.deskewed_scans += int(step.deskewed)
+        self.stamps.append(step.stamp)
+        self.poses.append(step.T_world_lidar)
+        self.scan_indices.append(scan.index)
+        if self.selector.is_keyframe(step.T_world_lidar):
+            voxel = self.config.keyframes.voxel_size
+            points = step.points_downsampled if voxel is None else voxel_downsample(step.points, voxel)
+            keyframe = Keyframe(len(self.keyframes), scan.index, step.stamp, step.T_world_lidar, points)
+            self.keyframes.append(keyframe)
+            self.run.add_keyframe(keyframe)
+        self.timer.add("keyframe", time.perf_counter() - t1)
+
+    def flush(self) -> None:
+        """Write what has been computed so far (trajectory, keyframe index)."""
+        t0 = time.perf_counter()
+        if self.poses:
+            self.run.write_trajectory(self.trajectory())
+        self.run.write_keyframe_index()
+        self.timer.add("write", time.perf_counter() - t0)
+
+    def metrics(self, status: str, error: str | None = None) -> dict:
+        processed = len(self.poses)
+        wall = time.perf_counter() - self.started
+        loop_time = sum(self.timer.total_s.get(k, 0.0) for k in ("load", "register", "keyframe", "write"))
+        data = {
+            "status": status,
+            "slam_app_version": __version__,
+            "dataset": self.dataset.summary(),
+            "frames": {
+                "scans_seen": self.scans_seen,
+                "registered": processed,
+                "skipped": len(self.skipped),
+                "deskewed": self.deskewed_scans,
+                "keyframes": len(self.keyframes),
+                "non_lidar_records_ignored": self.other_records,
+            },
+            "skipped_scans": self.skipped,
+            "wall_time_s": wall,
+            "scans_per_s": processed / loop_time if loop_time > 0 else None,
+            "stages": self.timer.as_ms(processed),
+            "peak_rss_mb": peak_rss_mb(),
+        }
+        if error is not None:
+            data["error"] = error
+        return data
+
+
+def _check_bad_scans(mapper: LidarMapper, config: SlamConfig) -> None:
+    seen = mapper.scans_seen
+    bad = len(mapper.skipped)
+    if seen and len(mapper.poses) == 0:
+        first = mapper.skipped[0]
+        raise InputError(first["source"], f"{first['reason']} (no usable scan: {bad} of {seen} bad)")
+    if seen and bad / seen > config.run.max_bad_scan_fraction:
+        first = mapper.skipped[0]
+        raise InputError(first["source"], f"{first['reason']} ({bad} of {seen} scans unusable, more than "
+                                          f"run.max_bad_scan_fraction = {config.run.max_bad_scan_fraction})")
+
+
+def run_mapping(
+    dataset: Dataset,
+    config: SlamConfig,
+    run: RunDirectory,
+    start: int = 0,
+    max_frames: int | None = None,
+    on_scan: ProgressCallback | None = None,
+) -> dict:
+    """Map the lidar scans of ``dataset`` into ``run``; returns metrics.json's content.
+
+    On any exception (bad input, Ctrl-C, a bug) the partial outputs and a metrics.json
+    with ``status`` failed / interrupted are written, the INCOMPLETE marker stays, and the
+    exception propagates.
+    """
+    if not dataset.has_lidar:
+        reason = getattr(dataset, "no_lidar_reason", lambda: f"no lidar scans ({dataset.name} loader); "
+                         "camera / IMU pipelines are not available yet")()
+        raise InputError(dataset.path, reason)
+    run.write_config(dump_config(config))
+    mapper = LidarMapper(dataset, config, run)
+    log.info("mapping %s with %s loader: %s", dataset.path, dataset.name, dataset.summary())
+    try:
+        stream = iter(dataset.stream(start, max_frames))
+        while True:
+            t0 = time.perf_counter()
+            item = next(stream, None)
+            mapper.timer.add("load", time.perf_counter() - t0)
+            if item is None:
+                break
+            if isinstance(item, ScanError):
+                mapper.scans_seen += 1
+                mapper._skip(item)
+            elif isinstance(item, LidarScan):
+                mapper.scans_seen += 1
+                mapper.process(item)
+            else:
+                mapper.other_records += 1
+                continue
+            if on_scan is not None:
+                on_scan(mapper.scans_seen)
+            if mapper.scans_seen % config.run.flush_every == 0:
+                mapper.flush()
+        _check_bad_scans(mapper, config)
+        mapper.flush()
+        t0 = time.perf_counter()
+        world_map = build_map([k.T_world_lidar for k in mapper.keyframes], [k.points for k in mapper.keyframes],
+                              config.map.voxel_size)
+        write_cloud(run.path / ".map.tmp.ply", world_map)
+        (run.path / ".map.tmp.ply").replace(run.path / "map.ply")
+        mapper.timer.add("map", time.perf_counter() - t0)
+        metrics = mapper.metrics("complete")
+        metrics["map_points"] = int(world_map.shape[0])
+        if dataset.ground_truth is not None:
+            metrics.update(_evaluate(mapper.trajectory(), dataset, config))
+        run.write_metrics(metrics)
+        run.mark_complete()
+        return metrics
+    except BaseException as exc:
+        status = "interrupted" if isinstance(exc, KeyboardInterrupt) else "failed"
+        message = exc.one_line() if isinstance(exc, InputError) else f"{type(exc).__name__}: {exc}"
+        try:
+            mapper.flush()
+            run.write_metrics(mapper.metrics(status, message))
+        except Exception:  # never mask the original error
+            log.exception("could not write partial outputs")
+        raise
+
+
+def _evaluate(trajectory: Trajectory, dataset: Dataset, config: SlamConfig) -> dict:
+    """ATE / RPE against the data set's ground truth (same lidar frame, same clock)."""
+    reference = dataset.ground_truth
+    if dataset.ground_truth_frame != "lidar":
+        return {"evaluation": {"skipped": f"ground truth is in the {dataset.ground_truth_frame} frame"}}
+    max_diff = 0.5 * config.dataset.nominal_period_s
+    try:
+        result = evaluate(trajectory, reference, max_diff=max_diff)
+    except ValueError as exc:
+        log.warning("evaluation skipped: %s", exc)
+        return {"evaluation": {"skipped": str(exc)}}
+    result["reference"] = getattr(dataset, "ground_truth_source", "dataset ground truth")
+    result["max_time_diff_s"] = max_diff
+    return {"evaluation": result}

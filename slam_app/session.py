@@ -1,0 +1,151 @@
+"""The on-disk run directory.
+
+While a run is in progress (or after it crashed / was interrupted) the directory holds the
+marker file ``INCOMPLETE``; it is removed only after every output has been written, as the
+very last step. Files are written to a temporary name and renamed, so none is half-written.
+
+Layout::
+
+    config.yaml  log.txt  metrics.json  trajectory_tum.txt  trajectory_kitti.txt
+    keyframes/index.json  keyframes/NNNNNN.npy (float32 scans in the lidar frame)  map.ply
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from slam_app.errors import InputError
+from slam_app.trajectory import Trajectory, format_kitti, format_tum, read_tum
+from slam_app.types import Keyframe
+
+INCOMPLETE = "INCOMPLETE"
+RUN_FILES = ("config.yaml", "metrics.json", "trajectory_tum.txt", "trajectory_kitti.txt", "map.ply")
+
+
+def write_atomic(path: Path, data: str | bytes) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    with open(tmp, "wb") as handle:
+        handle.write(data.encode() if isinstance(data, str) else data)
+        handle.flush()
+        os.fsync(handle.fileno())
+    os.replace(tmp, path)
+
+
+def _json_default(value):
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    if isinstance(value, (np.floating, np.integer)):
+        return value.item()
+    raise TypeError(f"not JSON serialisable: {type(value)}")
+
+
+def to_json(data: dict) -> str:
+    return json.dumps(data, indent=2, default=_json_default) + "\n"
+
+
+def _looks_like_run(path: Path) -> bool:
+    return (path / INCOMPLETE).exists() or (path / "metrics.json").exists()
+
+
+class RunDirectory:
+    """Writer for one run; see the module docstring for the layout."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = Path(path)
+        self.keyframe_dir = self.path / "keyframes"
+        self._keyframe_index: list[dict] = []
+        self._log_handler: logging.Handler | None = None
+
+    @classmethod
+    def create(cls, path: str | Path, overwrite: bool = False) -> RunDirectory:
+        """Make a fresh run directory. An existing non-empty one is an error unless
+        ``overwrite`` and it is a slam_app run (never deletes foreign files)."""
+        path = Path(path)
+        if path.exists() and not path.is_dir():
+            raise InputError(path, "output path exists and is not a directory")
+        if path.is_dir() and any(path.iterdir()):
+            if not overwrite:
+                raise InputError(path, "output directory is not empty (pass --overwrite to replace a previous run)")
+            if not _looks_like_run(path):
+                raise InputError(path, "output directory is not empty and is not a slam_app run: refusing to delete it")
+            shutil.rmtree(path)
+        path.mkdir(parents=True, exist_ok=True)
+        run = cls(path)
+        (path / INCOMPLETE).write_text("run in progress or aborted: outputs may be partial; see metrics.json\n")
+        run.keyframe_dir.mkdir()
+        return run
+
+    def start_log(self, level: int = logging.DEBUG) -> None:
+        handler = logging.FileHandler(self.path / "log.txt")
+        handler.setLevel(level)
+        handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
+        logging.getLogger("slam_app").addHandler(handler)
+        self._log_handler = handler
+
+    def stop_log(self) -> None:
+        if self._log_handler is not None:
+            logging.getLogger("slam_app").removeHandler(self._log_handler)
+            self._log_handler.close()
+            self._log_handler = None
+
+    def write_text(self, name: str, text: str) -> None:
+        write_atomic(self.path / name, text)
+
+    def write_config(self, config_yaml: str) -> None:
+        self.write_text("config.yaml", config_yaml)
+
+    def add_keyframe(self, keyframe: Keyframe) -> None:
+        name = f"{keyframe.id:06d}.npy"
+        tmp = self.keyframe_dir / f".{name}.tmp.npy"
+        np.save(tmp, keyframe.points.astype(np.float32))
+        os.replace(tmp, self.keyframe_dir / name)
+        self._keyframe_index.append({
+            "id": keyframe.id, "scan_index": keyframe.scan_index, "stamp": keyframe.stamp,
+            "file": name, "points": int(keyframe.points.shape[0]),
+            "T_world_lidar": keyframe.T_world_lidar.tolist(),
+        })
+
+    def write_keyframe_index(self) -> None:
+        write_atomic(self.keyframe_dir / "index.json", to_json({"frame": "lidar", "keyframes": self._keyframe_index}))
+
+    def write_trajectory(self, trajectory: Trajectory, prefix: str = "trajectory") -> None:
+        self.write_text(f"{prefix}_tum.txt", format_tum(trajectory))
+        self.write_text(f"{prefix}_kitti.txt", format_kitti(trajectory))
+
+    def write_metrics(self, metrics: dict) -> None:
+        self.write_text("metrics.json", to_json(metrics))
+
+    def mark_complete(self) -> None:
+        """Last step of a successful run."""
+        (self.path / INCOMPLETE).unlink(missing_ok=True)
+
+
+@dataclass(frozen=True, eq=False)
+class Run:
+    """A run directory read back (for viewer, export, eval)."""
+
+    path: Path
+    trajectory: Trajectory
+    keyframes: list[dict]
+    metrics: dict
+    complete: bool
+
+    def keyframe_points(self, entry: dict) -> np.ndarray:
+        return np.load(self.path / "keyframes" / entry["file"]).astype(np.float64)
+
+
+def load_run(path: str | Path) -> Run:
+    path = Path(path)
+    if not (path / "trajectory_tum.txt").is_file():
+        raise InputError(path, "not a slam_app run directory (no trajectory_tum.txt)")
+    index_path = path / "keyframes" / "index.json"
+    keyframes = json.loads(index_path.read_text())["keyframes"] if index_path.is_file() else []
+    metrics = json.loads((path / "metrics.json").read_text()) if (path / "metrics.json").is_file() else {}
+    return Run(path, read_tum(path / "trajectory_tum.txt"), keyframes, metrics, not (path / INCOMPLETE).exists())

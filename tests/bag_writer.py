@@ -1,0 +1,85 @@
+"""Write real scans into rosbag1 / rosbag2 (sqlite3 or mcap) files with the rosbags library."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+from rosbags.typesys import Stores, get_typestore
+
+FLOAT32, FLOAT64 = 7, 8
+
+
+def _pointcloud2(types, ros1: bool, stamp: float, points: np.ndarray, times: np.ndarray | None, seq: int):
+    fields = [("x", FLOAT32), ("y", FLOAT32), ("z", FLOAT32), ("intensity", FLOAT32)]
+    if times is not None:
+        fields.append(("time", FLOAT32))
+    table = np.zeros(len(points), dtype=[(n, "<f4") for n, _ in fields])
+    table["x"], table["y"], table["z"] = points[:, 0], points[:, 1], points[:, 2]
+    table["intensity"] = 0.5
+    if times is not None:
+        table["time"] = times
+    PointField = types["sensor_msgs/msg/PointField"]
+    sec = int(np.floor(stamp))
+    nanosec = int(round((stamp - sec) * 1e9))
+    time = types["builtin_interfaces/msg/Time"](sec=sec, nanosec=nanosec)
+    header_type = types["std_msgs/msg/Header"]
+    ids = {"seq": seq} if ros1 else {}
+    header = header_type(stamp=time, frame_id="velodyne", **ids)
+    return types["sensor_msgs/msg/PointCloud2"](
+        header=header, height=1, width=len(points),
+        fields=[PointField(name=n, offset=4 * i, datatype=t, count=1) for i, (n, t) in enumerate(fields)],
+        is_bigendian=False, point_step=4 * len(fields), row_step=4 * len(fields) * len(points),
+        data=np.frombuffer(table.tobytes(), dtype=np.uint8), is_dense=True)
+
+
+def _imu(types, ros1: bool, stamp: float, seq: int):
+    sec = int(np.floor(stamp))
+    time = types["builtin_interfaces/msg/Time"](sec=sec, nanosec=int(round((stamp - sec) * 1e9)))
+    header_type = types["std_msgs/msg/Header"]
+    header = header_type(seq=seq, stamp=time, frame_id="imu") if ros1 else header_type(stamp=time, frame_id="imu")
+    vec = types["geometry_msgs/msg/Vector3"]
+    quat = types["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.0, w=1.0)
+    return types["sensor_msgs/msg/Imu"](
+        header=header, orientation=quat, orientation_covariance=np.zeros(9),
+        angular_velocity=vec(x=0.0, y=0.0, z=0.01), angular_velocity_covariance=np.zeros(9),
+        linear_acceleration=vec(x=0.0, y=0.0, z=9.81), linear_acceleration_covariance=np.zeros(9))
+
+
+def write_bag(path: Path, kind: str, scans: list[tuple[float, np.ndarray, np.ndarray | None]],
+              lidar_topic: str | None = "/velodyne_points", imu_rate_hz: float = 0.0) -> Path:
+    """kind: 'ros1' (path.bag), 'sqlite3' or 'mcap' (rosbag2 folder). Receive time = header
+    stamp + 5 ms, so that a loader using receive time would be caught."""
+    ros1 = kind == "ros1"
+    typestore = get_typestore(Stores.ROS1_NOETIC if ros1 else Stores.ROS2_HUMBLE)
+    types = typestore.types
+    messages = []
+    for seq, (stamp, points, times) in enumerate(scans):
+        if lidar_topic is not None:
+            messages.append((stamp, lidar_topic, "sensor_msgs/msg/PointCloud2",
+                             _pointcloud2(types, ros1, stamp, points, times, seq)))
+    if imu_rate_hz > 0:
+        t0, t1 = scans[0][0], scans[-1][0]
+        for seq, stamp in enumerate(np.arange(t0, t1, 1.0 / imu_rate_hz)):
+            messages.append((float(stamp), "/imu", "sensor_msgs/msg/Imu", _imu(types, ros1, float(stamp), seq)))
+    messages.sort(key=lambda m: m[0])
+    if ros1:
+        from rosbags.rosbag1 import Writer
+
+        writer = Writer(path)
+        serialize = typestore.serialize_ros1
+    else:
+        from rosbags.rosbag2 import StoragePlugin, Writer
+
+        plugin = StoragePlugin.MCAP if kind == "mcap" else StoragePlugin.SQLITE3
+        writer = Writer(path, version=9, storage_plugin=plugin)
+        serialize = typestore.serialize_cdr
+    with writer:
+        connections = {}
+        for _, topic, msgtype, _ in messages:
+            if topic not in connections:
+                connections[topic] = writer.add_connection(topic, msgtype, typestore=typestore)
+        for stamp, topic, msgtype, msg in messages:
+            receive_ns = int(round((stamp + 0.005) * 1e9))
+            writer.write(connections[topic], receive_ns, serialize(msg, msgtype))
+    return path

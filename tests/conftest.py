@@ -1,0 +1,49 @@
+"""Shared fixtures. Real data comes from ../shared/data (or $SLAM_APP_DATA) through
+``shared_data``; under CI=true a missing folder fails the test instead of skipping it."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _data_root() -> Path:
+    env = os.environ.get("SLAM_APP_DATA")
+    return Path(env) if env else REPO.parent / "shared" / "data"
+
+
+@pytest.fixture(scope="session")
+def shared_data() -> Path:
+    root = _data_root()
+    if not (root / "README.md").is_file():
+        message = f"real test data not found at {root} (set SLAM_APP_DATA)"
+        if os.environ.get("CI", "").lower() == "true":
+            pytest.fail(message)
+        pytest.skip(message)
+    return root
+
+
+@pytest.fixture(scope="session")
+def kitti_scans(shared_data: Path) -> Path:
+    return shared_data / "kitti_hdl64_101"
+
+
+def run_cli(*args: str, timeout: float = 600) -> subprocess.CompletedProcess:
+    """Run ``slam-app`` in a fresh interpreter (exit codes, aborts and tracebacks are real)."""
+    return subprocess.run([sys.executable, "-m", "slam_app.cli", *map(str, args)], capture_output=True,
+                          text=True, timeout=timeout, env={**os.environ, "COLUMNS": "200"})
+
+
+@pytest.fixture(scope="session")
+def kitti_run(kitti_scans: Path, tmp_path_factory) -> Path:
+    """`slam-app map` over all 101 real KITTI scans, once per test session."""
+    out = tmp_path_factory.mktemp("runs") / "kitti"
+    result = run_cli("map", kitti_scans, "--out", out)
+    assert result.returncode == 0, result.stderr
+    return out

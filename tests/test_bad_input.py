@@ -1,0 +1,122 @@
+"""Every bad-input case: one line naming the file and the problem, exit code 2, no traceback;
+a few bad scans in a long sequence are skipped and counted."""
+
+import json
+from pathlib import Path
+
+import laspy
+import numpy as np
+import pytest
+
+from tests.conftest import run_cli
+from tests.test_pointcloud_io import _write_pcd
+
+
+@pytest.fixture(scope="module")
+def real_points(kitti_scans):
+    las = laspy.read(kitti_scans / "scans" / "000000.laz")
+    return np.c_[las.x, las.y, las.z]
+
+
+def _assert_clean_error(result, *needles: str) -> None:
+    assert result.returncode == 2, (result.returncode, result.stderr)
+    assert "Traceback" not in result.stderr and "Traceback" not in result.stdout
+    error_lines = [line for line in result.stderr.splitlines() if line.startswith("error:")]
+    assert len(error_lines) == 1, result.stderr
+    for needle in needles:
+        assert needle in error_lines[0], error_lines[0]
+
+
+def _pcd(path: Path, points: np.ndarray, times: np.ndarray | None = None) -> Path:
+    fields = [("x", "<f4", points[:, 0]), ("y", "<f4", points[:, 1]), ("z", "<f4", points[:, 2])]
+    if times is not None:
+        fields.append(("t", "<f4", times))
+    _write_pcd(path, fields, "binary")
+    return path
+
+
+def test_missing_path(tmp_path):
+    _assert_clean_error(run_cli("map", tmp_path / "nope", "--out", tmp_path / "o"), "nope", "no such file")
+
+
+def test_unreadable_scan(tmp_path):
+    (tmp_path / "scans").mkdir()
+    (tmp_path / "scans" / "000000.pcd").write_bytes(b"\x89PNG\r\n not a point cloud")
+    _assert_clean_error(run_cli("map", tmp_path, "--out", tmp_path / "o"), "000000.pcd", "no DATA line")
+    assert (tmp_path / "o" / "INCOMPLETE").exists()
+    assert json.loads((tmp_path / "o" / "metrics.json").read_text())["status"] == "failed"
+
+
+def test_truncated_scan(tmp_path, kitti_scans):
+    data = (kitti_scans / "scans" / "000000.laz").read_bytes()
+    (tmp_path / "000000.laz").write_bytes(data[: len(data) // 3])
+    _assert_clean_error(run_cli("map", tmp_path, "--out", tmp_path / "o"), "000000.laz", "unreadable LAS/LAZ")
+
+
+def test_truncated_bin(tmp_path, real_points):
+    raw = np.c_[real_points, np.zeros(len(real_points))].astype(np.float32).tobytes()
+    (tmp_path / "0.bin").write_bytes(raw[:-3])
+    _assert_clean_error(run_cli("map", tmp_path, "--out", tmp_path / "o"), "0.bin", "truncated")
+
+
+def test_empty_scan(tmp_path):
+    _pcd(tmp_path / "0.pcd", np.empty((0, 3)))
+    _assert_clean_error(run_cli("map", tmp_path, "--out", tmp_path / "o"), "0.pcd", "empty scan")
+
+
+def test_all_nan_scan(tmp_path, real_points):
+    _pcd(tmp_path / "0.pcd", np.full_like(real_points[:1000], np.nan))
+    _assert_clean_error(run_cli("map", tmp_path, "--out", tmp_path / "o"), "0.pcd", "NaN")
+
+
+def test_timestamps_going_backwards(tmp_path, kitti_scans):
+    for i in range(3):
+        (tmp_path / f"{i}.laz").write_bytes((kitti_scans / "scans" / f"{i:06d}.laz").read_bytes())
+    (tmp_path / "times.txt").write_text("0.0\n0.2\n0.1\n")
+    _assert_clean_error(run_cli("map", tmp_path, "--out", tmp_path / "o"), "times.txt", "backwards")
+    assert not (tmp_path / "o").exists()
+
+
+def test_all_point_times_equal_does_not_abort(tmp_path, real_points):
+    """KISS-ICP would abort the process (SIGABRT in Sophus) on these; we stop with a message."""
+    for i in range(2):
+        _pcd(tmp_path / f"{i}.pcd", real_points[::4] + [0.5 * i, 0, 0], np.full(len(real_points[::4]), 0.05))
+    _assert_clean_error(run_cli("map", tmp_path, "--out", tmp_path / "o"), "0.pcd", "per-point times are equal")
+    config = tmp_path / "nodeskew.yaml"
+    config.write_text("lidar:\n  deskew: false\n")
+    result = run_cli("map", tmp_path, "--out", tmp_path / "o2", "--config", config)
+    assert result.returncode == 0, result.stderr
+
+
+def test_bad_config(tmp_path, kitti_scans):
+    config = tmp_path / "c.yaml"
+    config.write_text("lidar:\n  max_rnage: 50\n")
+    _assert_clean_error(run_cli("map", kitti_scans, "--out", tmp_path / "o", "--config", config),
+                        "c.yaml", "lidar.max_rnage")
+
+
+def test_existing_output_is_not_overwritten(tmp_path, kitti_scans):
+    out = tmp_path / "o"
+    out.mkdir()
+    (out / "precious.txt").write_text("keep me")
+    _assert_clean_error(run_cli("map", kitti_scans, "--out", out, "--max-frames", 2), "not empty")
+    _assert_clean_error(run_cli("map", kitti_scans, "--out", out, "--max-frames", 2, "--overwrite"),
+                        "not a slam_app run")
+    assert (out / "precious.txt").read_text() == "keep me"
+
+
+def test_few_bad_scans_are_skipped_and_counted(tmp_path, kitti_scans):
+    for i in range(20):
+        data = (kitti_scans / "scans" / f"{i:06d}.laz").read_bytes()
+        if i in (7, 13):
+            data = data[:5000]
+        (tmp_path / f"{i:06d}.laz").write_bytes(data)
+    result = run_cli("map", tmp_path, "--out", tmp_path / "o")
+    assert result.returncode == 0, result.stderr
+    metrics = json.loads((tmp_path / "o" / "metrics.json").read_text())
+    assert metrics["frames"]["skipped"] == 2 and metrics["frames"]["registered"] == 18
+    assert [Path(s["source"]).name for s in metrics["skipped_scans"]] == ["000007.laz", "000013.laz"]
+    assert "skipping scan" in result.stderr
+    # the skipped scans leave a gap in the trajectory, not a wrong pose
+    tum = np.loadtxt(tmp_path / "o" / "trajectory_tum.txt")
+    assert 0.7 not in np.round(tum[:, 0], 6) and len(tum) == 18

@@ -1,0 +1,70 @@
+"""`slam-app map` end to end on real lidar data."""
+
+import json
+
+import numpy as np
+import open3d as o3d
+
+from slam_app.config import DatasetConfig, load_config
+from slam_app.datasets import open_dataset
+from slam_app.lidar.keyframes import rotation_angle_deg
+from slam_app.pipeline import run_mapping
+from slam_app.session import INCOMPLETE, RunDirectory, load_run
+from slam_app.trajectory import read_trajectory
+
+
+def test_kitti_ate_and_run_directory(kitti_run, kitti_scans):
+    metrics = json.loads((kitti_run / "metrics.json").read_text())
+    assert metrics["status"] == "complete" and not (kitti_run / INCOMPLETE).exists()
+    assert metrics["frames"]["registered"] == 101 and metrics["frames"]["skipped"] == 0
+    # ATE against the reference poses moved to the lidar frame; plain kiss-icp: ~0.12 m
+    assert metrics["evaluation"]["ate"]["rmse"] <= 0.15
+    assert metrics["evaluation"]["ate"]["pairs"] == 101
+    for stage in ("load", "register", "keyframe", "map"):
+        assert metrics["stages"][stage]["total_ms"] > 0
+    assert metrics["peak_rss_mb"] > 50 and metrics["scans_per_s"] > 0
+    tum = read_trajectory(kitti_run / "trajectory_tum.txt")
+    kitti = read_trajectory(kitti_run / "trajectory_kitti.txt", stamps=tum.stamps)
+    assert len(tum) == 101
+    np.testing.assert_allclose(tum.poses, kitti.poses, atol=1e-12)
+    np.testing.assert_allclose(tum.stamps, np.arange(101) * 0.1, atol=1e-12)
+    assert (kitti_run / "config.yaml").is_file() and (kitti_run / "log.txt").stat().st_size > 0
+
+
+def test_keyframes_follow_thresholds_and_rebuild_the_map(kitti_run):
+    run = load_run(kitti_run)
+    keyframes = run.keyframes
+    assert 30 < len(keyframes) < 101
+    poses = [np.array(k["T_world_lidar"]) for k in keyframes]
+    for a, b in zip(poses, poses[1:]):
+        rel = np.linalg.inv(a) @ b
+        assert np.linalg.norm(rel[:3, 3]) >= 1.0 or rotation_angle_deg(rel[:3, :3]) >= 10.0
+    # keyframe scans are in the lidar frame: centred on the sensor, not on the world path
+    far = run.keyframe_points(keyframes[-1])
+    assert np.linalg.norm(np.median(far, axis=0)) < 20
+    cloud = o3d.t.io.read_point_cloud(str(kitti_run / "map.ply"))
+    points = cloud.point["positions"].numpy()
+    assert points.dtype == np.float64 and len(points) == run.metrics["map_points"]
+    # the map spans the 83 m drive along +x
+    assert points[:, 0].max() - points[:, 0].min() > 100
+
+
+def test_livox_maps_without_error(shared_data, tmp_path):
+    folder = shared_data / "livox_avia_hku_loop"
+    config = load_config(preset="livox")
+    config.dataset = DatasetConfig(gt_path=str(folder / "optimized_poses.txt"))
+    run = RunDirectory.create(tmp_path / "livox")
+    metrics = run_mapping(open_dataset(folder, config.dataset), config, run)
+    assert metrics["status"] == "complete"
+    assert metrics["frames"]["registered"] == 314 and metrics["frames"]["skipped"] == 0
+    assert np.isfinite(metrics["evaluation"]["ate"]["rmse"])
+
+
+def test_start_and_max_frames(kitti_scans, tmp_path):
+    from tests.conftest import run_cli
+
+    result = run_cli("map", kitti_scans, "--out", tmp_path / "slice", "--start", 20, "--max-frames", 10)
+    assert result.returncode == 0, result.stderr
+    run = load_run(tmp_path / "slice")
+    np.testing.assert_allclose(run.trajectory.stamps, 2.0 + 0.1 * np.arange(10), atol=1e-9)
+    np.testing.assert_allclose(run.trajectory.poses[0], np.eye(4))
