@@ -117,6 +117,47 @@ def _print_summary(out: Path, metrics: dict) -> None:
     console.print(table)
 
 
+@app.command("export")
+def export_command(
+    run: Path = typer.Argument(..., help="run directory"),
+    fmt: str = typer.Option(..., "--format", "-f", help="g2o | tum | kitti | ply | pcd | laz"),
+    out: Optional[Path] = typer.Option(None, "--out", "-o", help="output file (default RUN/export_<format>.<ext>)"),
+    odometry: bool = typer.Option(False, help="odometry-only poses instead of the optimised ones"),
+    voxel: Optional[float] = typer.Option(None, help="map voxel size for ply / pcd / laz (m)"),
+) -> None:
+    """Export a run's pose graph, trajectory or map."""
+    from slam_app.export import export_run
+
+    try:
+        path = export_run(run, fmt, out, odometry, voxel)
+    except InputError as error:
+        _fail(error)
+    Console().print(f"wrote {path}")
+
+
+@app.command("optimize")
+def optimize_command(
+    graph: Path = typer.Argument(..., help="g2o file (3D VERTEX_SE3:QUAT / EDGE_SE3:QUAT, or 2D SE2)"),
+    out: Path = typer.Option(..., "--out", "-o", help="optimised g2o file"),
+    method: str = typer.Option("lm", help="lm | dogleg | gn"),
+    max_iterations: int = typer.Option(100, help="optimizer iterations"),
+) -> None:
+    """Optimise a g2o pose graph (first pose anchored) and write the result."""
+    from slam_app.graph.optimize import optimize_g2o
+
+    try:
+        result = optimize_g2o(graph, out, method, max_iterations)
+    except InputError as error:
+        _fail(error)
+    table = Table(title=f"{graph.name} ({'3D' if result.is3d else '2D'})", show_header=False)
+    table.add_row("poses / factors", f"{result.vertices} / {result.factors}")
+    table.add_row("error", f"{result.initial_error:.6g} -> {result.final_error:.10g}")
+    table.add_row("iterations", str(result.iterations))
+    table.add_row("time", f"{result.seconds:.3f} s")
+    Console().print(table)
+    Console().print(f"wrote {out}")
+
+
 @app.command("datasets")
 def datasets_command() -> None:
     """List the data set loaders and what each reads."""

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
@@ -37,6 +37,8 @@ class LidarConfig(_Strict):
     max_points_per_voxel: int = Field(20, gt=0)
     initial_threshold: float = Field(2.0, gt=0, description="m")
     min_motion_th: float = Field(0.1, ge=0, description="m")
+    fixed_threshold: float | None = Field(
+        None, gt=0, description="m; fixed ICP correspondence threshold instead of KISS-ICP's adaptive one")
     max_num_iterations: int = Field(500, gt=0)
     convergence_criterion: float = Field(1e-4, gt=0)
     max_num_threads: int = Field(0, ge=0, description="0 = all cores")
@@ -51,6 +53,30 @@ class KeyframeConfig(_Strict):
     voxel_size: float | None = Field(
         None, gt=0, description="downsampling of stored keyframe scans (m); None reuses KISS-ICP's "
         "map-resolution downsample (lidar voxel / 2) at no extra cost")
+
+
+class LoopConfig(_Strict):
+    """Pose graph and lidar loop closure (Scan Context + point-to-plane ICP verification)."""
+
+    enabled: bool = Field(True, description="search and add loop closures")
+    optimize: bool = Field(True, description="keep a pose graph and optimise it (iSAM2 + final LM)")
+    effective_points: float = Field(100.0, gt=0, description="scale of registration information (see docs)")
+    submap_keyframes: int = Field(1, ge=1, description="keyframes accumulated per place descriptor")
+    min_path_gap_m: float = Field(20.0, ge=0, description="skip keyframes less than this much path back")
+    ring_key_candidates: int = Field(10, ge=1)
+    max_descriptor_distance: float = Field(0.25, gt=0, le=1, description="Scan Context distance threshold")
+    radius_m: float = Field(5.0, ge=0, description="radius search in the current estimate (m)")
+    sc_rings: int = Field(20, ge=2)
+    sc_sectors: int = Field(60, ge=4)
+    sc_max_radius_m: float = Field(80.0, gt=0)
+    sc_height_offset_m: float = Field(2.0, description="added to z before taking bin maxima (sensor height)")
+    icp_correspondence_schedule_m: list[float] = Field([3.0, 1.5, 0.75], min_length=1)
+    min_fitness: float = Field(0.5, gt=0, le=1, description="inlier fraction at the last ICP stage")
+    max_rmse_m: float = Field(0.3, gt=0, description="inlier RMSE at the last ICP stage (m)")
+    icp_voxel_m: float = Field(0.4, gt=0, description="submap downsampling before verification ICP (m)")
+    cooldown_keyframes: int = Field(3, ge=0, description="keyframes without loop search after an accepted loop")
+    robust_kernel: Literal["cauchy", "dcs"] = "cauchy"
+    robust_param: float = Field(1.0, gt=0)
 
 
 class MapConfig(_Strict):
@@ -68,6 +94,7 @@ class SlamConfig(_Strict):
     dataset: DatasetConfig = DatasetConfig()
     lidar: LidarConfig = LidarConfig()
     keyframes: KeyframeConfig = KeyframeConfig()
+    loop: LoopConfig = LoopConfig()
     map: MapConfig = MapConfig()
     run: RunConfig = RunConfig()
 

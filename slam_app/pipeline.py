@@ -19,6 +19,9 @@ from slam_app.config import SlamConfig, dump_config
 from slam_app.datasets.base import Dataset
 from slam_app.errors import InputError, ScanError
 from slam_app.evaluation import evaluate
+from slam_app.graph.backend import KeyframeBackend
+from slam_app.graph.io import format_g2o, graph_json
+from slam_app.graph.pose_graph import Edge
 from slam_app.lidar.keyframes import KeyframeSelector
 from slam_app.lidar.kiss import KissOdometry
 from slam_app.lidar.preprocess import voxel_downsample
@@ -61,6 +64,9 @@ class LidarMapper:
         self.poses: list[np.ndarray] = []
         self.scan_indices: list[int] = []
         self.keyframes: list[Keyframe] = []
+        self.keyframe_of_scan: list[int] = []
+        self.backend = (KeyframeBackend(config.loop, config.lidar.effective_voxel_size())
+                        if config.loop.optimize else None)
         self.skipped: list[dict] = []
         self.deskewed_scans = 0
         self.other_records = 0
@@ -96,10 +102,24 @@ class LidarMapper:
         if self.selector.is_keyframe(step.T_world_lidar):
             voxel = self.config.keyframes.voxel_size
             points = step.points_downsampled if voxel is None else voxel_downsample(step.points, voxel)
+            points = points.astype(np.float32).astype(np.float64)  # as stored: map == rebuilt map
             keyframe = Keyframe(len(self.keyframes), scan.index, step.stamp, step.T_world_lidar, points)
             self.keyframes.append(keyframe)
             self.run.add_keyframe(keyframe)
+            if self.backend is not None:
+                t2 = time.perf_counter()
+                self.backend.add_keyframe(keyframe)
+                self.timer.add("backend", time.perf_counter() - t2)
+        self.keyframe_of_scan.append(len(self.keyframes) - 1)
         self.timer.add("keyframe", time.perf_counter() - t1)
+
+    def corrected_trajectory(self, optimized: dict[int, np.ndarray]) -> Trajectory:
+        """Every scan pose moved with the correction of its keyframe:
+        ``T_opt(kf) @ inv(T_odom(kf)) @ T_odom(scan)``."""
+        odometry = self.trajectory()
+        corrections = {k.id: optimized[k.id] @ np.linalg.inv(k.T_world_lidar) for k in self.keyframes}
+        poses = np.stack([corrections[kf] @ T for kf, T in zip(self.keyframe_of_scan, odometry.poses)])
+        return Trajectory(odometry.stamps, poses)
 
     def flush(self) -> None:
         """Write what has been computed so far (trajectory, keyframe index)."""
@@ -113,6 +133,7 @@ class LidarMapper:
         processed = len(self.poses)
         wall = time.perf_counter() - self.started
         loop_time = sum(self.timer.total_s.get(k, 0.0) for k in ("load", "register", "keyframe", "write"))
+        # "keyframe" includes the back-end's per-keyframe work (also listed on its own as "backend")
         data = {
             "status": status,
             "slam_app_version": __version__,
@@ -131,6 +152,13 @@ class LidarMapper:
             "stages": self.timer.as_ms(processed),
             "peak_rss_mb": peak_rss_mb(),
         }
+        if self.backend is not None:
+            graph = self.backend.graph
+            edges_by_kind: dict[str, int] = {}
+            for edge in graph.edges:
+                edges_by_kind[edge.kind] = edges_by_kind.get(edge.kind, 0) + 1
+            data["loops"] = self.backend.stats.as_dict()
+            data["graph"] = {"nodes": len(graph.nodes), "edges": edges_by_kind, "solver_failures": graph.failures}
         if error is not None:
             data["error"] = error
         return data
@@ -155,12 +183,14 @@ def run_mapping(
     start: int = 0,
     max_frames: int | None = None,
     on_scan: ProgressCallback | None = None,
+    inject_edges: list[Edge] | None = None,
 ) -> dict:
     """Map the lidar scans of ``dataset`` into ``run``; returns metrics.json's content.
 
     On any exception (bad input, Ctrl-C, a bug) the partial outputs and a metrics.json
     with ``status`` failed / interrupted are written, the INCOMPLETE marker stays, and the
-    exception propagates.
+    exception propagates. ``inject_edges`` are added to the pose graph before the final
+    optimisation (for tests: a deliberately false loop).
     """
     if not dataset.has_lidar:
         reason = getattr(dataset, "no_lidar_reason", lambda: f"no lidar scans ({dataset.name} loader); "
@@ -192,8 +222,27 @@ def run_mapping(
                 mapper.flush()
         _check_bad_scans(mapper, config)
         mapper.flush()
+        odometry = mapper.trajectory()
+        run.write_trajectory(odometry, prefix="trajectory_odometry")
+        keyframe_poses = {k.id: k.T_world_lidar for k in mapper.keyframes}
+        trajectory = odometry
+        if mapper.backend is not None:
+            t0 = time.perf_counter()
+            for edge in inject_edges or []:
+                mapper.backend.add_loop_edge(edge)
+            keyframe_poses = mapper.backend.finish()
+            trajectory = mapper.corrected_trajectory(keyframe_poses)
+            graph = mapper.backend.graph
+            stamps = {k.id: k.stamp for k in mapper.keyframes}
+            run.write_text("graph.g2o", format_g2o(keyframe_poses, graph.edges))
+            from slam_app.session import to_json
+
+            run.write_text("graph.json", to_json(graph_json(keyframe_poses, stamps, graph.edges, graph.rejected)))
+            run.write_trajectory(trajectory)
+            run.rewrite_keyframe_poses(keyframe_poses)
+            mapper.timer.add("optimize", time.perf_counter() - t0)
         t0 = time.perf_counter()
-        world_map = build_map([k.T_world_lidar for k in mapper.keyframes], [k.points for k in mapper.keyframes],
+        world_map = build_map([keyframe_poses[k.id] for k in mapper.keyframes], [k.points for k in mapper.keyframes],
                               config.map.voxel_size)
         write_cloud(run.path / ".map.tmp.ply", world_map)
         (run.path / ".map.tmp.ply").replace(run.path / "map.ply")
@@ -201,7 +250,9 @@ def run_mapping(
         metrics = mapper.metrics("complete")
         metrics["map_points"] = int(world_map.shape[0])
         if dataset.ground_truth is not None:
-            metrics.update(_evaluate(mapper.trajectory(), dataset, config))
+            metrics.update(_evaluate(trajectory, dataset, config))
+            if mapper.backend is not None:
+                metrics["evaluation_odometry"] = _evaluate(odometry, dataset, config)["evaluation"]
         run.write_metrics(metrics)
         run.mark_complete()
         return metrics

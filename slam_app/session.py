@@ -112,6 +112,13 @@ class RunDirectory:
             "T_world_lidar": keyframe.T_world_lidar.tolist(),
         })
 
+    def rewrite_keyframe_poses(self, T_world_lidar: dict[int, np.ndarray]) -> None:
+        """Optimised poses into the index; the odometry poses stay as ``T_world_lidar_odometry``."""
+        for entry in self._keyframe_index:
+            entry.setdefault("T_world_lidar_odometry", entry["T_world_lidar"])
+            entry["T_world_lidar"] = T_world_lidar[entry["id"]].tolist()
+        self.write_keyframe_index()
+
     def write_keyframe_index(self) -> None:
         write_atomic(self.keyframe_dir / "index.json", to_json({"frame": "lidar", "keyframes": self._keyframe_index}))
 

@@ -67,4 +67,4 @@ def test_start_and_max_frames(kitti_scans, tmp_path):
     assert result.returncode == 0, result.stderr
     run = load_run(tmp_path / "slice")
     np.testing.assert_allclose(run.trajectory.stamps, 2.0 + 0.1 * np.arange(10), atol=1e-9)
-    np.testing.assert_allclose(run.trajectory.poses[0], np.eye(4))
+    np.testing.assert_allclose(run.trajectory.poses[0], np.eye(4), atol=1e-9)

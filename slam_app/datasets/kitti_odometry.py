@@ -13,8 +13,8 @@ from slam_app.config import DatasetConfig
 from slam_app.datasets.base import Dataset, StreamItem, frame_range, natural_key, read_times_file
 from slam_app.datasets.kitti_calib import load_ground_truth
 from slam_app.datasets.pointcloud_io import read_bin
+from slam_app.datasets.scan_checks import make_scan
 from slam_app.errors import InputError, ScanError
-from slam_app.lidar.preprocess import make_scan
 
 log = logging.getLogger(__name__)
 

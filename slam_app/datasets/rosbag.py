@@ -12,8 +12,8 @@ import numpy as np
 from slam_app.config import DatasetConfig
 from slam_app.datasets.base import Dataset, StreamItem
 from slam_app.datasets.pointcloud_io import INTENSITY_FIELDS, TIME_FIELDS, RawCloud
+from slam_app.datasets.scan_checks import make_scan
 from slam_app.errors import InputError, ScanError
-from slam_app.lidar.preprocess import make_scan
 from slam_app.types import CameraFrame, ImuBatch
 
 log = logging.getLogger(__name__)

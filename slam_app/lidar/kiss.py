@@ -28,7 +28,8 @@ def kiss_config(config: LidarConfig) -> KISSConfig:
                                         convergence_criterion=config.convergence_criterion,
                                         max_num_threads=config.max_num_threads),
         adaptive_threshold=AdaptiveThresholdConfig(initial_threshold=config.initial_threshold,
-                                                   min_motion_th=config.min_motion_th),
+                                                   min_motion_th=config.min_motion_th,
+                                                   fixed_threshold=config.fixed_threshold),
     )
 
 

@@ -1,40 +1,11 @@
-"""Turn a raw cloud into a checked :class:`~slam_app.types.LidarScan`."""
+"""Scan preprocessing for registration: per-point time checks, voxel downsampling."""
 
 from __future__ import annotations
 
 import numpy as np
 
-from slam_app.datasets.pointcloud_io import RawCloud, point_times_seconds
 from slam_app.errors import ScanError
 from slam_app.types import LidarScan
-
-
-def make_scan(raw: RawCloud, index: int, stamp: float, source: str) -> LidarScan:
-    """Check a raw cloud and build a scan: drops non-finite points, converts per-point
-    times to seconds relative to ``stamp``. Raises ScanError for an empty or all-NaN scan."""
-    points = np.asarray(raw.points, dtype=np.float64)  # no copy when already float64
-    if points.ndim != 2 or points.shape[1] != 3:
-        raise ScanError(source, f"points must be (N, 3), got {points.shape}")
-    if points.shape[0] == 0:
-        raise ScanError(source, "empty scan: 0 points")
-    finite = np.isfinite(points).all(axis=1)
-    times = None
-    if raw.time_values is not None:
-        times = point_times_seconds(raw.time_values, stamp)
-        if times.shape[0] != points.shape[0]:
-            raise ScanError(source, f"{times.shape[0]} point times for {points.shape[0]} points")
-        finite &= np.isfinite(times)
-    n_finite = int(finite.sum())
-    if n_finite == 0:
-        raise ScanError(source, f"all {points.shape[0]} points are NaN or inf")
-    intensity = raw.intensity
-    if n_finite < points.shape[0]:
-        points = points[finite]
-        intensity = None if intensity is None else np.asarray(intensity)[finite]
-        times = None if times is None else times[finite]
-    return LidarScan(index=index, stamp=float(stamp), points=points,
-                     intensity=None if intensity is None else np.asarray(intensity, dtype=np.float64),
-                     times=times, source=source)
 
 
 def check_point_times(scan: LidarScan) -> None:

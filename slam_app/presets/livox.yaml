@@ -1,9 +1,12 @@
-# Livox Avia style solid-state lidar: small FoV, sparse scans, hand-held or slow platform.
+# Livox Avia style solid-state lidar: 70 deg FoV, sparse scans, hand-held.
 lidar:
   max_range: 100.0
   voxel_size: 0.5
 keyframes:
   distance_m: 0.5
   angle_deg: 10.0
+loop:
+  submap_keyframes: 10   # a 70 deg FoV needs several keyframes for a place descriptor
+  sc_max_radius_m: 40.0
 map:
   voxel_size: 0.1

@@ -1,0 +1,1 @@
+"""Back-end: one full-smoothing pose graph (gtsam) and its file formats."""

@@ -1,0 +1,128 @@
+"""Keyframe back-end: the pose graph fed with lidar odometry edges and verified loops."""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from slam_app.config import LoopConfig
+from slam_app.graph.pose_graph import Edge, PoseGraph
+from slam_app.lidar.information import registration_information
+from slam_app.loop.descriptors import ScanContextParams
+from slam_app.loop.search import Candidate, PlaceDatabase
+from slam_app.loop.verify import VerifyParams, verify_loop
+from slam_app.types import Keyframe
+
+log = logging.getLogger(__name__)
+
+
+@dataclass
+class LoopStats:
+    candidates: int = 0
+    verified: int = 0
+    accepted: int = 0
+    rejected: int = 0
+    by_source: dict = field(default_factory=lambda: {"descriptor": 0, "radius": 0})
+
+    def as_dict(self) -> dict:
+        return {"candidates": self.candidates, "verified": self.verified, "accepted": self.accepted,
+                "rejected": self.rejected, "candidates_by_source": dict(self.by_source)}
+
+
+class KeyframeBackend:
+    """Owns the pose graph and the place database; called once per keyframe."""
+
+    def __init__(self, config: LoopConfig, odometry_correspondence_m: float) -> None:
+        self.config = config
+        self.graph = PoseGraph()
+        self.odometry_correspondence_m = odometry_correspondence_m
+        self.keyframes: list[Keyframe] = []  # T_world_lidar = odometry pose
+        self.places = PlaceDatabase(
+            ScanContextParams(config.sc_rings, config.sc_sectors, config.sc_max_radius_m, config.sc_height_offset_m),
+            config.min_path_gap_m, config.ring_key_candidates, config.max_descriptor_distance, config.radius_m)
+        self.verify_params = VerifyParams(tuple(config.icp_correspondence_schedule_m), config.min_fitness,
+                                          config.max_rmse_m, effective_points=config.effective_points,
+                                          voxel_size=config.icp_voxel_m)
+        self._last_loop_keyframe = -10**9
+        self.stats = LoopStats()
+        self.path_length = 0.0
+        self._trees: dict[int, cKDTree] = {}
+
+    def _submap(self, center: int, before: int, after: int) -> np.ndarray:
+        """Keyframe scans around ``center`` in its lidar frame (odometry poses: locally consistent)."""
+        T_center_world = np.linalg.inv(self.keyframes[center].T_world_lidar)
+        parts = []
+        for k in range(max(0, center - before), min(len(self.keyframes), center + after + 1)):
+            T = T_center_world @ self.keyframes[k].T_world_lidar
+            parts.append(self.keyframes[k].points @ T[:3, :3].T + T[:3, 3])
+        return np.vstack(parts)
+
+    def add_keyframe(self, keyframe: Keyframe) -> None:
+        k = keyframe.id
+        self.keyframes.append(keyframe)
+        if k == 0:
+            self.graph.add_node(0, keyframe.stamp, keyframe.T_world_lidar)
+        else:
+            previous = self.keyframes[k - 1]
+            T_prev_k = np.linalg.inv(previous.T_world_lidar) @ keyframe.T_world_lidar
+            quality = registration_information(keyframe.points, previous.points, T_prev_k,
+                                               self.odometry_correspondence_m, self.config.effective_points)
+            self.path_length += float(np.linalg.norm(T_prev_k[:3, 3]))
+            self.graph.add_node(k, keyframe.stamp, self.graph.predict(k, T_prev_k, k - 1))
+            self.graph.add_edge(Edge(k - 1, k, "odometry", T_prev_k, quality.information,
+                                     info={"fitness": quality.fitness, "inlier_rmse": quality.inlier_rmse}))
+        if self.config.enabled:
+            self.places.add(self._submap(k, self.config.submap_keyframes - 1, 0), self.path_length)
+            if k - self._last_loop_keyframe > self.config.cooldown_keyframes:
+                for candidate in self._candidates(k):
+                    if self._try_loop(candidate):
+                        self._last_loop_keyframe = k
+                        break
+        self.graph.update()
+
+    def _candidates(self, k: int) -> list[Candidate]:
+        estimate = self.graph.estimate()
+        for node_id in range(len(self.keyframes)):  # new node not solved yet: use its prediction
+            estimate.setdefault(node_id, self.graph.initial[node_id])
+        positions = np.stack([estimate[i][:3, 3] for i in range(len(self.keyframes))])
+        return self.places.candidates(k, positions, estimate)
+
+    def _try_loop(self, candidate: Candidate) -> bool:
+        self.stats.candidates += 1
+        self.stats.by_source[candidate.source] += 1
+        half = self.config.submap_keyframes // 2
+        source = self._submap(candidate.new, self.config.submap_keyframes - 1, 0)
+        target = self._submap(candidate.old, half, half)
+        result = verify_loop(source, target, candidate.T_old_new_guess, self.verify_params)
+        self.stats.verified += 1
+        details = {"source": candidate.source, "fitness": result.quality.fitness,
+                   "inlier_rmse": result.quality.inlier_rmse, "reason": result.reason,
+                   "descriptor_distance": candidate.descriptor_distance}
+        edge = Edge(candidate.old, candidate.new, "loop", result.T_target_source, result.quality.information,
+                    robust=self.config.robust_kernel, robust_param=self.config.robust_param,
+                    accepted=result.accepted, info=details)
+        if result.accepted:
+            self.stats.accepted += 1
+            self.graph.add_edge(edge)
+            log.info("loop %d -> %d accepted (%s, fitness %.2f, rmse %.3f m)", candidate.old, candidate.new,
+                     candidate.source, result.quality.fitness, result.quality.inlier_rmse)
+            return True
+        else:
+            self.stats.rejected += 1
+            self.graph.rejected.append(edge)
+            log.debug("loop %d -> %d rejected: %s", candidate.old, candidate.new, result.reason)
+            return False
+
+    def add_loop_edge(self, edge: Edge) -> None:
+        """An externally made loop edge (tests inject false loops this way)."""
+        self.graph.add_edge(edge)
+        self.graph.update()
+
+    def finish(self) -> dict[int, np.ndarray]:
+        """Batch LM over the whole graph; optimised ``T_world_lidar`` per keyframe id."""
+        if not self.keyframes:
+            return {}
+        return self.graph.optimize_batch()

@@ -1,0 +1,220 @@
+"""One full-smoothing factor graph over every keyframe of a run (no marginalisation).
+
+Updated incrementally with iSAM2 while mapping; a batch Levenberg-Marquardt pass at the end.
+Poses are 4x4 arrays at the boundary, ``gtsam.Pose3`` inside. Information matrices are in
+gtsam order (rotation, translation). Nodes use the key ``X(id)``; other factor kinds (IMU,
+VIO) add their own keys to the same graph.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+
+import gtsam
+import numpy as np
+from gtsam.symbol_shorthand import X
+
+log = logging.getLogger(__name__)
+
+EDGE_KINDS = ("odometry", "loop", "imu", "vio")
+
+
+@dataclass
+class Edge:
+    """A relative-pose measurement ``T_i_j`` between nodes i and j (pose of j in i's frame)."""
+
+    i: int
+    j: int
+    kind: str
+    T_i_j: np.ndarray
+    information: np.ndarray  # 6x6, rotation first
+    robust: str | None = None  # "cauchy" | "dcs" | None
+    robust_param: float = 1.0
+    accepted: bool = True
+    info: dict = field(default_factory=dict)
+
+
+def noise_model(edge: Edge) -> gtsam.noiseModel.Base:
+    gaussian = gtsam.noiseModel.Gaussian.Information(edge.information)
+    if edge.robust is None:
+        return gaussian
+    if edge.robust == "cauchy":
+        kernel = gtsam.noiseModel.mEstimator.Cauchy.Create(edge.robust_param)
+    elif edge.robust == "dcs":
+        kernel = gtsam.noiseModel.mEstimator.DCS.Create(edge.robust_param)
+    else:
+        raise ValueError(f"unknown robust kernel {edge.robust!r}")
+    return gtsam.noiseModel.Robust.Create(kernel, gaussian)
+
+
+def between_factor(edge: Edge) -> gtsam.BetweenFactorPose3:
+    return gtsam.BetweenFactorPose3(X(edge.i), X(edge.j), gtsam.Pose3(edge.T_i_j), noise_model(edge))
+
+
+class PoseGraph:
+    """Keyframe pose graph: nodes, a prior on the first, odometry / loop / ... edges."""
+
+    def __init__(self, prior_sigma_rot: float = 1e-4, prior_sigma_trans: float = 1e-4,
+                 relinearize_threshold: float = 0.01) -> None:
+        self.prior_sigmas = np.array([prior_sigma_rot] * 3 + [prior_sigma_trans] * 3)
+        self.nodes: dict[int, float] = {}  # id -> stamp
+        self.initial: dict[int, np.ndarray] = {}
+        self.edges: list[Edge] = []
+        self.rejected: list[Edge] = []
+        self._prior: tuple[int, np.ndarray] | None = None
+        params = gtsam.ISAM2Params()
+        params.setRelinearizeThreshold(relinearize_threshold)
+        self._isam_params = params
+        self.isam = gtsam.ISAM2(params)
+        self._pending_factors = gtsam.NonlinearFactorGraph()
+        self._pending_values = gtsam.Values()
+        self._estimate: dict[int, np.ndarray] = {}
+        self.failures: list[str] = []
+        self.gnc_inlier_probability = 0.99
+
+    # building -------------------------------------------------------------------------
+    def add_node(self, node_id: int, stamp: float, T_world_node: np.ndarray) -> None:
+        """A new node with its initial guess (world frame)."""
+        self.nodes[node_id] = stamp
+        self.initial[node_id] = T_world_node.copy()
+        self._estimate[node_id] = T_world_node.copy()
+        self._pending_values.insert(X(node_id), gtsam.Pose3(T_world_node))
+        if self._prior is None:
+            self._prior = (node_id, T_world_node.copy())
+            self._pending_factors.add(self._prior_factor())
+
+    def _prior_factor(self) -> gtsam.PriorFactorPose3:
+        node_id, T = self._prior
+        return gtsam.PriorFactorPose3(X(node_id), gtsam.Pose3(T), gtsam.noiseModel.Diagonal.Sigmas(self.prior_sigmas))
+
+    def add_edge(self, edge: Edge) -> None:
+        if edge.kind not in EDGE_KINDS:
+            raise ValueError(f"edge kind {edge.kind!r} not in {EDGE_KINDS}")
+        self.edges.append(edge)
+        self._pending_factors.add(between_factor(edge))
+
+    def predict(self, node_id: int, T_prev_node: np.ndarray, prev_id: int) -> np.ndarray:
+        """Initial guess for a new node: the current estimate of ``prev_id`` composed with
+        the odometry step."""
+        return self._estimate[prev_id] @ T_prev_node
+
+    # solving --------------------------------------------------------------------------
+    def full_graph(self, edges: list[Edge] | None = None) -> gtsam.NonlinearFactorGraph:
+        graph = gtsam.NonlinearFactorGraph()
+        if self._prior is not None:
+            graph.add(self._prior_factor())
+        for edge in self.edges if edges is None else edges:
+            graph.add(between_factor(edge))
+        return graph
+
+    def _values(self, poses: dict[int, np.ndarray]) -> gtsam.Values:
+        values = gtsam.Values()
+        for node_id, T in poses.items():
+            values.insert(X(node_id), gtsam.Pose3(T))
+        return values
+
+    def _read(self, values: gtsam.Values) -> dict[int, np.ndarray]:
+        return {node_id: values.atPose3(X(node_id)).matrix() for node_id in self.nodes}
+
+    def update(self) -> None:
+        """Feed new nodes and edges to iSAM2. A failure (e.g. IndeterminantLinearSystem) drops
+        the newest loop edges and rebuilds the solver from the remaining graph; never raises."""
+        try:
+            self.isam.update(self._pending_factors, self._pending_values)
+            self._estimate = self._read(self.isam.calculateEstimate())
+        except RuntimeError as exc:
+            self._recover(f"iSAM2 update failed: {exc}".splitlines()[0])
+        self._pending_factors = gtsam.NonlinearFactorGraph()
+        self._pending_values = gtsam.Values()
+
+    def _drop_newest_loop(self) -> bool:
+        for index in range(len(self.edges) - 1, -1, -1):
+            if self.edges[index].kind == "loop":
+                edge = self.edges.pop(index)
+                edge.accepted = False
+                edge.info["dropped"] = "solver failure"
+                self.rejected.append(edge)
+                log.warning("dropped loop edge %d-%d after a solver failure", edge.i, edge.j)
+                return True
+        return False
+
+    def _recover(self, message: str) -> None:
+        log.warning("%s; falling back", message)
+        self.failures.append(message)
+        guess = {**self._estimate}
+        while True:
+            self.isam = gtsam.ISAM2(self._isam_params)
+            try:
+                self.isam.update(self.full_graph(), self._values(guess))
+                self._estimate = self._read(self.isam.calculateEstimate())
+                return
+            except RuntimeError as exc:
+                self.failures.append(f"rebuild failed: {exc}".splitlines()[0])
+                if not self._drop_newest_loop():
+                    log.error("pose graph unsolvable without loops; keeping the odometry estimate")
+                    self._estimate = guess
+                    return
+
+    def estimate(self) -> dict[int, np.ndarray]:
+        return {k: v.copy() for k, v in self._estimate.items()}
+
+    def error(self, poses: dict[int, np.ndarray] | None = None) -> float:
+        return float(self.full_graph().error(self._values(poses or self._estimate)))
+
+    def optimize_batch(self, max_iterations: int = 100) -> dict[int, np.ndarray]:
+        """Batch optimisation of the whole graph from the iSAM2 estimate.
+
+        Without loops: Levenberg-Marquardt. With loops: graduated non-convexity (GNC, truncated
+        least squares) over the Gaussian versions of all factors, prior and odometry known
+        inliers, so that a large but true loop is not down-weighted the way a fixed robust
+        kernel would, while a false one is switched off. Loops GNC rejects move to
+        ``rejected``. A solver failure drops the newest loop and retries.
+        """
+        while True:
+            try:
+                if any(e.kind == "loop" for e in self.edges):
+                    self._estimate = self._read(self._gnc(max_iterations))
+                else:
+                    params = gtsam.LevenbergMarquardtParams()
+                    params.setMaxIterations(max_iterations)
+                    self._estimate = self._read(gtsam.LevenbergMarquardtOptimizer(
+                        self.full_graph(), self._values(self._estimate), params).optimize())
+                return self.estimate()
+            except RuntimeError as exc:
+                message = f"batch optimisation failed: {exc}".splitlines()[0]
+                log.warning("%s", message)
+                self.failures.append(message)
+                if not self._drop_newest_loop():
+                    return self.estimate()
+
+    def _gnc(self, max_iterations: int) -> gtsam.Values:
+        graph = gtsam.NonlinearFactorGraph()
+        graph.add(self._prior_factor())
+        known_inliers = [0]
+        loop_edges = []
+        for edge in self.edges:
+            gaussian = Edge(edge.i, edge.j, edge.kind, edge.T_i_j, edge.information)
+            if edge.kind == "loop":
+                loop_edges.append((graph.size(), edge))
+            else:
+                known_inliers.append(graph.size())
+            graph.add(between_factor(gaussian))
+        base = gtsam.LevenbergMarquardtParams()
+        base.setMaxIterations(max_iterations)
+        params = gtsam.GncLMParams(base)
+        params.setLossType(gtsam.GncLossType.TLS)
+        params.setKnownInliers(known_inliers)
+        optimizer = gtsam.GncLMOptimizer(graph, self._values(self._estimate), params)
+        optimizer.setInlierCostThresholdsAtProbability(self.gnc_inlier_probability)
+        result = optimizer.optimize()
+        weights = np.asarray(optimizer.getWeights())
+        for index, edge in loop_edges:
+            edge.info["gnc_weight"] = float(weights[index])
+            if weights[index] < 0.5:
+                self.edges.remove(edge)
+                edge.accepted = False
+                edge.info["rejected_by"] = "gnc"
+                self.rejected.append(edge)
+                log.info("GNC rejected loop %d-%d", edge.i, edge.j)
+        return result

@@ -1,0 +1,60 @@
+"""Information (inverse covariance) of a registration from its point-to-point Gauss-Newton
+Hessian at convergence."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+
+@dataclass(frozen=True)
+class RegistrationQuality:
+    """``information`` (6x6, rotation first, in the tangent space of ``T_target_source`` on
+    the right, as gtsam's BetweenFactorPose3 expects), inlier fraction and inlier RMSE (m)."""
+
+    information: np.ndarray
+    fitness: float
+    inlier_rmse: float
+    inliers: int
+
+
+def skew(v: np.ndarray) -> np.ndarray:
+    """(N, 3) -> (N, 3, 3) cross-product matrices."""
+    out = np.zeros((v.shape[0], 3, 3))
+    out[:, 0, 1], out[:, 0, 2] = -v[:, 2], v[:, 1]
+    out[:, 1, 0], out[:, 1, 2] = v[:, 2], -v[:, 0]
+    out[:, 2, 0], out[:, 2, 1] = -v[:, 1], v[:, 0]
+    return out
+
+
+def registration_information(
+    source: np.ndarray,
+    target: np.ndarray | cKDTree,
+    T_target_source: np.ndarray,
+    max_correspondence: float,
+    effective_points: float = 100.0,
+    min_sigma: float = 0.05,
+) -> RegistrationQuality:
+    """Hessian ``H = sum J^T J`` with ``J = [-[p]x, I]`` for every source point p (source
+    frame) whose transformed position has a target neighbour within ``max_correspondence``.
+
+    Scaled as ``H / N * effective_points / sigma^2`` with sigma the inlier RMSE (at least
+    ``min_sigma``): the shape (degenerate directions) comes from the geometry, the scale from
+    the residuals, and neighbouring points are not counted as independent measurements.
+    """
+    tree = target if isinstance(target, cKDTree) else cKDTree(target)
+    moved = source @ T_target_source[:3, :3].T + T_target_source[:3, 3]
+    distances, _ = tree.query(moved, distance_upper_bound=max_correspondence)
+    inlier = np.isfinite(distances)
+    n = int(inlier.sum())
+    if n < 6:
+        return RegistrationQuality(np.eye(6) * 1e-6, n / max(len(source), 1), float("inf"), n)
+    p = source[inlier]
+    J = np.concatenate([-skew(p), np.broadcast_to(np.eye(3), (n, 3, 3))], axis=2)  # (n, 3, 6)
+    H = np.einsum("nki,nkj->ij", J, J)
+    rmse = float(np.sqrt(np.mean(distances[inlier] ** 2)))
+    sigma = max(rmse, min_sigma)
+    information = H / n * effective_points / sigma**2
+    return RegistrationQuality(0.5 * (information + information.T), n / len(source), rmse, n)

@@ -1,0 +1,1 @@
+"""Loop closure for lidar keyframes: place descriptors, candidate search, ICP verification."""

@@ -1,0 +1,36 @@
+"""`slam-app export` writes files other tools read back."""
+
+import laspy
+import numpy as np
+import open3d as o3d
+import pytest
+
+from slam_app.graph.optimize import load_g2o
+from slam_app.session import load_run
+from slam_app.trajectory import read_trajectory
+from tests.conftest import run_cli
+
+
+@pytest.mark.parametrize("fmt", ["g2o", "tum", "kitti", "ply", "pcd", "laz"])
+def test_export_each_format(kitti_run, tmp_path, fmt):
+    out = tmp_path / f"out.{fmt}"
+    result = run_cli("export", kitti_run, "--format", fmt, "--out", out)
+    assert result.returncode == 0, result.stderr
+    run = load_run(kitti_run)
+    if fmt == "g2o":
+        graph, values, is3d = load_g2o(out)
+        assert is3d and values.size() == len(run.keyframes) and graph.size() == len(run.keyframes) - 1
+    elif fmt in ("tum", "kitti"):
+        back = read_trajectory(out, stamps=run.trajectory.stamps)
+        np.testing.assert_allclose(back.poses, run.trajectory.poses, atol=1e-12)
+    elif fmt == "laz":
+        las = laspy.read(out)
+        assert len(las.x) == run.metrics["map_points"]
+    else:
+        points = o3d.t.io.read_point_cloud(str(out)).point["positions"].numpy()
+        assert len(points) == run.metrics["map_points"]
+
+
+def test_export_unknown_format_is_exit_2(kitti_run, tmp_path):
+    result = run_cli("export", kitti_run, "--format", "xyz")
+    assert result.returncode == 2 and "unknown format" in result.stderr

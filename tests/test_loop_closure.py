@@ -1,0 +1,107 @@
+"""Loop closure on real data: descriptors, verification, and what the pose graph does with
+true, missing and false loops."""
+
+import json
+
+import laspy
+import numpy as np
+import pytest
+
+from slam_app.config import DatasetConfig, load_config
+from slam_app.datasets import open_dataset
+from slam_app.evaluation import ate
+from slam_app.graph.pose_graph import Edge
+from slam_app.loop.descriptors import ScanContextParams, scan_context, scan_context_distance, shift_to_yaw
+from slam_app.loop.search import yaw_transform
+from slam_app.loop.verify import VerifyParams, verify_loop
+from slam_app.pipeline import run_mapping
+from slam_app.session import RunDirectory, load_run
+from slam_app.trajectory import read_tum
+
+
+@pytest.fixture(scope="module")
+def kitti_scan(kitti_scans):
+    las = laspy.read(kitti_scans / "scans" / "000030.laz")
+    return np.c_[las.x, las.y, las.z]
+
+
+@pytest.mark.parametrize("yaw_deg", [30.0, -95.0, 180.0])
+def test_scan_context_recovers_yaw_of_a_rotated_real_scan(kitti_scan, yaw_deg):
+    params = ScanContextParams()
+    old = scan_context(kitti_scan, params)
+    R_new_old = yaw_transform(np.radians(yaw_deg))
+    new_points = kitti_scan @ R_new_old[:3, :3].T  # the same place seen from a turned sensor
+    distance, shift = scan_context_distance(scan_context(new_points, params), old)
+    assert distance < 0.1
+    sector = 360.0 / params.sectors
+    error = (np.degrees(shift_to_yaw(shift, params.sectors)) - yaw_deg + 180) % 360 - 180
+    assert abs(error) <= sector
+
+
+def test_verification_recovers_a_known_offset_and_rejects_a_wrong_place(kitti_scans, kitti_scan):
+    T_true = yaw_transform(np.radians(12.0))
+    T_true[:3, 3] = [1.5, -0.8, 0.1]
+    source = (kitti_scan - T_true[:3, 3]) @ T_true[:3, :3]  # = inv(T_true) applied
+    result = verify_loop(source, kitti_scan, np.eye(4), VerifyParams())
+    assert result.accepted
+    np.testing.assert_allclose(result.T_target_source[:3, 3], T_true[:3, 3], atol=0.02)
+    las = laspy.read(kitti_scans / "scans" / "000095.laz")  # 60 m further down the road
+    other = verify_loop(np.c_[las.x, las.y, las.z], kitti_scan, np.eye(4), VerifyParams())
+    assert not other.accepted
+
+
+def test_kitti_no_revisit_no_loop_and_graph_keeps_odometry(kitti_run):
+    metrics = json.loads((kitti_run / "metrics.json").read_text())
+    assert metrics["loops"]["accepted"] == 0
+    assert metrics["graph"]["edges"] == {"odometry": metrics["frames"]["keyframes"] - 1}
+    optimized = read_tum(kitti_run / "trajectory_tum.txt")
+    odometry = read_tum(kitti_run / "trajectory_odometry_tum.txt")
+    assert np.abs(optimized.positions - odometry.positions).max() < 0.01
+    graph = json.loads((kitti_run / "graph.json").read_text())
+    assert len(graph["nodes"]) == metrics["frames"]["keyframes"]
+    assert {e["kind"] for e in graph["edges"] if e["accepted"]} == {"odometry"}
+    info = np.array(graph["edges"][0]["information_rot_trans"])
+    assert not np.allclose(info, np.eye(6)) and np.all(np.linalg.eigvalsh(info) > 0)
+    assert (kitti_run / "graph.g2o").read_text().count("EDGE_SE3:QUAT") == len(graph["nodes"]) - 1
+
+
+@pytest.fixture(scope="module")
+def livox_runs(shared_data, tmp_path_factory):
+    """The real Livox loop mapped twice: as is, and with a false loop (5 m off) injected."""
+    folder = shared_data / "livox_avia_hku_loop"
+    dataset_config = DatasetConfig(gt_path=str(folder / "optimized_poses.txt"))
+    runs = {}
+    for name in ("plain", "false_loop"):
+        config = load_config(preset="livox")
+        config.dataset = dataset_config
+        run = RunDirectory.create(tmp_path_factory.mktemp("livox") / name)
+        inject = None
+        if name == "false_loop":
+            previous = load_run(runs["plain"])
+            kf = previous.keyframes
+            a, b = kf[10], kf[len(kf) // 2]
+            T = np.linalg.inv(np.array(a["T_world_lidar_odometry"])) @ np.array(b["T_world_lidar_odometry"])
+            T[:3, 3] += [5.0, 0.0, 0.0]
+            inject = [Edge(a["id"], b["id"], "loop", T, np.diag([1e4] * 3 + [1e3] * 3), robust="cauchy")]
+        run_mapping(open_dataset(folder, config.dataset), config, run, inject_edges=inject)
+        runs[name] = run.path
+    return runs
+
+
+def test_false_loop_does_not_bend_the_livox_map(livox_runs, shared_data):
+    reference = open_dataset(shared_data / "livox_avia_hku_loop",
+                             DatasetConfig(gt_path=str(shared_data / "livox_avia_hku_loop" / "optimized_poses.txt")))
+    reference = reference.ground_truth
+    plain = ate(read_tum(livox_runs["plain"] / "trajectory_tum.txt"), reference, max_diff=0.05).stats.rmse
+    injected = ate(read_tum(livox_runs["false_loop"] / "trajectory_tum.txt"), reference, max_diff=0.05).stats.rmse
+    assert injected <= 1.1 * plain
+    graph = json.loads((livox_runs["false_loop"] / "graph.json").read_text())
+    rejected = [e for e in graph["edges"] if e["kind"] == "loop" and not e["accepted"]]
+    assert any(e.get("details", {}).get("rejected_by") == "gnc" for e in rejected)
+
+
+def test_livox_loop_counts_are_recorded(livox_runs):
+    metrics = json.loads((livox_runs["plain"] / "metrics.json").read_text())
+    loops = metrics["loops"]
+    assert loops["candidates"] == loops["verified"] == loops["accepted"] + loops["rejected"]
+    assert "evaluation_odometry" in metrics and "evaluation" in metrics

@@ -1,0 +1,135 @@
+"""Pose-graph optimisation and g2o I/O on the SE-Sync benchmark graphs, and the graph's
+robustness to a false loop."""
+
+import gtsam
+import numpy as np
+import pytest
+from gtsam.symbol_shorthand import X
+
+from slam_app.graph.io import graph_to_edges, info_g2o_to_gtsam, info_gtsam_to_g2o, values_to_poses, write_g2o
+from slam_app.graph.optimize import PRIOR_SIGMA, load_g2o, optimize_g2o
+from slam_app.graph.pose_graph import Edge, PoseGraph
+from tests.conftest import run_cli
+
+GRAPHS = ["tinyGrid3D", "smallGrid3D", "parking-garage", "sphere2500"]
+
+
+def _direct_gtsam_lm(path):
+    """Independent reference: gtsam's own reader, a prior on node 0, default LM."""
+    graph, initial = gtsam.readG2o(str(path), True)
+    first = min(initial.keys())
+    graph.add(gtsam.PriorFactorPose3(first, initial.atPose3(first), gtsam.noiseModel.Isotropic.Sigma(6, PRIOR_SIGMA)))
+    params = gtsam.LevenbergMarquardtParams()
+    params.setMaxIterations(100)
+    result = gtsam.LevenbergMarquardtOptimizer(graph, initial, params).optimize()
+    return graph.error(result)
+
+
+@pytest.mark.parametrize("name", GRAPHS)
+def test_optimize_matches_direct_gtsam(shared_data, tmp_path, name):
+    path = shared_data / "pose_graphs" / f"{name}.g2o"
+    result = optimize_g2o(path, tmp_path / "out.g2o")
+    reference = _direct_gtsam_lm(path)
+    assert abs(result.final_error - reference) / reference < 1e-6
+    assert result.final_error < result.initial_error
+
+
+def test_optimize_cli_and_published_optimum(shared_data, tmp_path):
+    out = tmp_path / "garage_opt.g2o"
+    result = run_cli("optimize", shared_data / "pose_graphs" / "parking-garage.g2o", "--out", out)
+    assert result.returncode == 0, result.stderr
+    graph, optimum, _ = load_g2o(out)
+    # the data README's regression value for gtsam LM on this file: 0.6342
+    original, _ = gtsam.readG2o(str(shared_data / "pose_graphs" / "parking-garage.g2o"), True)
+    assert original.error(optimum) == pytest.approx(0.6342, abs=1e-3)
+
+
+def test_optimize_2d_kitti(shared_data, tmp_path):
+    result = optimize_g2o(shared_data / "pose_graphs" / "kitti_00.g2o", tmp_path / "k.g2o")
+    assert not result.is3d and result.vertices == 4541 and result.factors == 4677
+    assert result.final_error == pytest.approx(49.16, abs=0.01)
+
+
+@pytest.mark.parametrize("name", GRAPHS)
+def test_g2o_round_trip(shared_data, tmp_path, name):
+    graph, initial = gtsam.readG2o(str(shared_data / "pose_graphs" / f"{name}.g2o"), True)
+    edges, skipped = graph_to_edges(graph)
+    assert not skipped
+    write_g2o(tmp_path / "rt.g2o", values_to_poses(initial), edges)
+    graph2, initial2 = gtsam.readG2o(str(tmp_path / "rt.g2o"), True)
+    assert initial2.size() == initial.size() and graph2.size() == graph.size()
+    for key in initial.keys():
+        np.testing.assert_allclose(initial2.atPose3(key).matrix(), initial.atPose3(key).matrix(), atol=1e-9)
+    edges2, _ = graph_to_edges(graph2)
+    for a, b in zip(edges, edges2):
+        assert (a.i, a.j) == (b.i, b.j)
+        np.testing.assert_allclose(b.T_i_j, a.T_i_j, atol=1e-9)
+        np.testing.assert_allclose(b.information, a.information, rtol=1e-9, atol=1e-9)
+
+
+def test_information_order_conversion():
+    info = np.diag([1.0, 2.0, 3.0, 10.0, 20.0, 30.0])  # rotation first
+    info[0, 3] = info[3, 0] = 0.5
+    g2o = info_gtsam_to_g2o(info)
+    np.testing.assert_array_equal(np.diag(g2o), [10.0, 20.0, 30.0, 1.0, 2.0, 3.0])
+    assert g2o[3, 0] == 0.5
+    np.testing.assert_array_equal(info_g2o_to_gtsam(g2o), info)
+
+
+def _chain_graph(n: int = 20) -> tuple[PoseGraph, list[np.ndarray]]:
+    """A square-ish loop with exact odometry; node 0 and node n-1 coincide."""
+    truth = []
+    for k in range(n):
+        T = np.eye(4)
+        angle = 2 * np.pi * k / (n - 1)
+        T[:3, 3] = [10 * np.cos(angle), 10 * np.sin(angle), 0.0]
+        c, s = np.cos(angle + np.pi / 2), np.sin(angle + np.pi / 2)
+        T[:2, :2] = [[c, -s], [s, c]]
+        truth.append(T)
+    graph = PoseGraph()
+    info = np.diag([1e4] * 3 + [1e2] * 3)
+    for k, T in enumerate(truth):
+        if k == 0:
+            graph.add_node(0, 0.0, T)
+        else:
+            rel = np.linalg.inv(truth[k - 1]) @ T
+            drift = np.eye(4)  # odometry error per step: 5 cm and 0.5 deg of yaw
+            drift[0, 3] = 0.05
+            c, s = np.cos(np.radians(0.5)), np.sin(np.radians(0.5))
+            drift[:2, :2] = [[c, -s], [s, c]]
+            graph.add_node(k, float(k), graph.predict(k, rel @ drift, k - 1))
+            graph.add_edge(Edge(k - 1, k, "odometry", rel @ drift, info))
+        graph.update()
+    return graph, truth
+
+
+def test_true_loop_corrects_drift_and_false_loop_is_downweighted():
+    graph, truth = _chain_graph()
+    n = len(truth)
+    before = np.linalg.norm(graph.estimate()[n - 1][:3, 3] - truth[n - 1][:3, 3])
+    graph.add_edge(Edge(0, n - 1, "loop", np.linalg.inv(truth[0]) @ truth[n - 1], np.diag([1e4] * 3 + [1e3] * 3),
+                        robust="cauchy"))
+    graph.update()
+    after = np.linalg.norm(graph.optimize_batch()[n - 1][:3, 3] - truth[n - 1][:3, 3])
+    assert before > 0.5 and after < 0.2 * before
+    good = graph.estimate()
+    wrong = np.linalg.inv(truth[5]) @ truth[14]
+    wrong[:3, 3] += [5.0, 0.0, 0.0]  # 5 m off
+    graph.add_edge(Edge(5, 14, "loop", wrong, np.diag([1e4] * 3 + [1e3] * 3), robust="cauchy"))
+    graph.update()
+    with_false = graph.optimize_batch()
+    shift = max(np.linalg.norm(with_false[k][:3, 3] - good[k][:3, 3]) for k in range(n))
+    assert shift < 0.1
+
+
+def test_solver_failure_drops_the_offending_loop():
+    graph, _ = _chain_graph(6)
+    graph.add_edge(Edge(0, 99, "loop", np.eye(4), np.eye(6), robust="cauchy"))  # node 99 does not exist
+    graph.update()
+    assert graph.failures and not any(e.kind == "loop" for e in graph.edges)
+    assert len(graph.estimate()) == 6
+    assert np.isfinite(graph.error())
+
+
+def test_key_naming():
+    assert gtsam.Symbol(X(7)).index() == 7
