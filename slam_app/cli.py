@@ -158,6 +158,62 @@ def optimize_command(
     Console().print(f"wrote {out}")
 
 
+@app.command("eval")
+def eval_command(
+    run: Path = typer.Argument(..., help="run directory"),
+    gt: Optional[Path] = typer.Option(None, "--gt", help="reference (TUM, or KITTI with the run's stamps); "
+                                      "default RUN/groundtruth_tum.txt"),
+    align: str = typer.Option("se3", help="se3 | sim3 (monocular) | none | origin"),
+    n_align: Optional[int] = typer.Option(None, help="fit the alignment to the first N poses only"),
+    max_diff: float = typer.Option(0.01, help="max stamp difference for association (s)"),
+    delta: float = typer.Option(1.0, help="RPE step"),
+    delta_unit: str = typer.Option("frames", help="RPE step unit: frames | m | s"),
+    odometry: bool = typer.Option(False, help="evaluate the odometry-only trajectory"),
+    plots: bool = typer.Option(True, help="write PNG plots"),
+) -> None:
+    """ATE / RPE / KITTI segment metric of a run: table, RUN/eval.json, PNG plots."""
+    from slam_app.evaluation import aligned_errors, evaluate
+    from slam_app.plots import plot_error_over_distance, plot_top_view
+    from slam_app.session import load_run, to_json, write_atomic
+    from slam_app.trajectory import read_trajectory
+
+    try:
+        loaded = load_run(run)
+        estimate = loaded.trajectory
+        if odometry:
+            estimate = read_trajectory(loaded.path / "trajectory_odometry_tum.txt")
+        gt_path = gt or loaded.path / "groundtruth_tum.txt"
+        if not gt_path.is_file():
+            raise InputError(gt_path, "no ground truth: pass --gt FILE")
+        reference = read_trajectory(gt_path, stamps=estimate.stamps)
+        try:
+            result = evaluate(estimate, reference, max_diff, align, n_align, delta, delta_unit)
+        except ValueError as exc:
+            raise InputError(gt_path, str(exc)) from None
+    except InputError as error:
+        _fail(error)
+    result["reference"] = str(gt_path)
+    result["estimate"] = "odometry" if odometry else "optimised"
+    suffix = "_odometry" if odometry else ""
+    write_atomic(loaded.path / f"eval{suffix}.json", to_json(result))
+    if plots:
+        est, ref, errors = aligned_errors(estimate, reference, max_diff, align, n_align)
+        title = f"{loaded.path.name}: ATE rmse {result['ate']['rmse']:.3f} m ({align})"
+        plot_top_view(loaded.path / f"eval{suffix}_top_view.png", est, ref, errors, title)
+        plot_error_over_distance(loaded.path / f"eval{suffix}_error_over_distance.png", ref, errors, title)
+    table = Table(title=f"{run} vs {gt_path.name}", show_header=False)
+    a = result["ate"]
+    table.add_row(f"ATE ({align})", f"rmse {a['rmse']:.4f}  mean {a['mean']:.4f}  max {a['max']:.4f} m  "
+                                    f"({a['pairs']} poses)")
+    r = result["rpe"]
+    table.add_row(f"RPE ({delta:g} {delta_unit})", f"{r['translation_m']['rmse']:.4f} m  "
+                                                 f"{r['rotation_deg']['rmse']:.4f} deg (rmse)")
+    k = result["kitti"]
+    table.add_row("KITTI segments", f"{k['translation_pct']:.3f} %  {k['rotation_deg_per_100m']:.4f} deg/100m "
+                                    f"({k['segments']} segments)" if k["segments"] else k["note"])
+    Console().print(table)
+
+
 @app.command("datasets")
 def datasets_command() -> None:
     """List the data set loaders and what each reads."""

@@ -67,44 +67,131 @@ class AteResult:
     pairs: int
 
 
-def ate(estimate: Trajectory, reference: Trajectory, alignment: str = "se3", max_diff: float = 0.01) -> AteResult:
+def ate(estimate: Trajectory, reference: Trajectory, alignment: str = "se3", max_diff: float = 0.01,
+        n_align: int | None = None) -> AteResult:
     """Absolute trajectory error (position, metres) of ``estimate`` against ``reference``
-    after ``alignment`` in {se3, sim3, none}; stamps associated within ``max_diff`` s."""
+    after ``alignment`` in {se3, sim3, none, origin}; stamps associated within ``max_diff`` s.
+    ``n_align`` fits the alignment to the first n associated poses only; ``origin`` maps
+    the first estimated pose onto the first reference pose."""
     i, j = associate(estimate.stamps, reference.stamps, max_diff)
     if i.size < 3:
         raise ValueError(f"only {i.size} poses could be associated by stamp (max diff {max_diff} s)")
     est, ref = estimate.positions[i], reference.positions[j]
+    fit = slice(0, n_align) if n_align else slice(None)
     if alignment == "none":
         T, scale = np.eye(4), 1.0
+    elif alignment == "origin":
+        T, scale = reference.poses[j[0]] @ np.linalg.inv(estimate.poses[i[0]]), 1.0
     elif alignment in ("se3", "sim3"):
-        T, scale = align_umeyama(est, ref, with_scale=alignment == "sim3")
+        T, scale = align_umeyama(est[fit], ref[fit], with_scale=alignment == "sim3")
     else:
         raise ValueError(f"unknown alignment {alignment!r}")
     aligned = scale * est @ T[:3, :3].T + T[:3, 3]
     return AteResult(ErrorStats.of(np.linalg.norm(aligned - ref, axis=1)), alignment, T, scale, int(i.size))
 
 
-def rpe(estimate: Trajectory, reference: Trajectory, delta: int = 1, max_diff: float = 0.01) -> dict:
-    """Relative pose error over ``delta`` associated frames: translation (m), rotation (deg)."""
+def _rpe_pairs(trajectory: Trajectory, delta: float, unit: str) -> tuple[np.ndarray, np.ndarray]:
+    """Index pairs (a, b): b the first pose ``delta`` frames / metres (of path) / seconds after a."""
+    n = len(trajectory)
+    if unit == "frames":
+        step = int(delta)
+        first = np.arange(max(n - step, 0))
+        return first, first + step
+    if unit == "m":
+        along = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(trajectory.positions, axis=0), axis=1))])
+    elif unit == "s":
+        along = trajectory.stamps - trajectory.stamps[0]
+    else:
+        raise ValueError(f"unknown RPE unit {unit!r} (frames, m, s)")
+    second = np.searchsorted(along, along + delta - 1e-9, side="left")  # tolerate float rounding
+    keep = second < n
+    return np.flatnonzero(keep), second[keep]
+
+
+def rpe(estimate: Trajectory, reference: Trajectory, delta: float = 1, max_diff: float = 0.01,
+        unit: str = "frames") -> dict:
+    """Relative pose error over ``delta`` frames, metres of reference path, or seconds:
+    translation (m) and rotation (deg) of ``inv(G_a^-1 G_b) (E_a^-1 E_b)``."""
     i, j = associate(estimate.stamps, reference.stamps, max_diff)
-    if i.size <= delta:
-        raise ValueError(f"only {i.size} associated poses for RPE with delta {delta}")
     E, G = estimate.poses[i], reference.poses[j]
-    est_rel = np.linalg.inv(E[:-delta]) @ E[delta:]
-    ref_rel = np.linalg.inv(G[:-delta]) @ G[delta:]
+    a, b = _rpe_pairs(Trajectory(reference.stamps[j], G), delta, unit)
+    if a.size == 0:
+        raise ValueError(f"no pose pairs {delta} {unit} apart among {i.size} associated poses")
+    est_rel = np.linalg.inv(E[a]) @ E[b]
+    ref_rel = np.linalg.inv(G[a]) @ G[b]
     err = np.linalg.inv(ref_rel) @ est_rel
     trans = np.linalg.norm(err[:, :3, 3], axis=1)
     cos = np.clip((np.trace(err[:, :3, :3], axis1=1, axis2=2) - 1.0) / 2.0, -1.0, 1.0)
     rot = np.degrees(np.arccos(cos))
-    return {"delta_frames": delta, "translation_m": ErrorStats.of(trans).as_dict(),
-            "rotation_deg": ErrorStats.of(rot).as_dict()}
+    return {"delta": delta, "unit": unit, "delta_frames": delta if unit == "frames" else None,
+            "translation_m": ErrorStats.of(trans).as_dict(), "rotation_deg": ErrorStats.of(rot).as_dict()}
 
 
-def evaluate(estimate: Trajectory, reference: Trajectory, max_diff: float = 0.01) -> dict:
-    """ATE (SE3) and RPE (1 frame) as a JSON-ready dict."""
-    result = ate(estimate, reference, "se3", max_diff)
+KITTI_LENGTHS = (100, 200, 300, 400, 500, 600, 700, 800)
+
+
+def kitti_segment_errors(estimate: np.ndarray, reference: np.ndarray, step: int = 10,
+                         lengths: tuple[int, ...] = KITTI_LENGTHS) -> list[tuple[int, int, float, float]]:
+    """The KITTI odometry devkit's segment errors for poses of equal count (frame i = frame i):
+    (first frame, length m, rotation error rad/m, translation error m/m) for every start
+    ``step`` frames apart and every length the reference path covers."""
+    steps = np.linalg.norm(np.diff(reference[:, :3, 3], axis=0), axis=1)
+    dist = np.concatenate([[0.0], np.cumsum(steps)])
+    errors = []
+    for first in range(0, len(reference), step):
+        for length in lengths:
+            beyond = np.flatnonzero(dist[first:] > dist[first] + length)
+            if beyond.size == 0:
+                continue
+            last = first + int(beyond[0])
+            pose_delta_gt = np.linalg.inv(reference[first]) @ reference[last]
+            pose_delta_est = np.linalg.inv(estimate[first]) @ estimate[last]
+            err = np.linalg.inv(pose_delta_est) @ pose_delta_gt
+            d = 0.5 * (err[0, 0] + err[1, 1] + err[2, 2] - 1.0)
+            r_err = float(np.arccos(max(min(d, 1.0), -1.0)))
+            t_err = float(np.linalg.norm(err[:3, 3]))
+            errors.append((first, length, r_err / length, t_err / length))
+    return errors
+
+
+def kitti_metric(estimate: Trajectory, reference: Trajectory, max_diff: float = 0.01) -> dict:
+    """KITTI segment metric on associated poses: translation % and rotation deg / 100 m,
+    overall and per length (exact devkit math, true pi)."""
+    i, j = associate(estimate.stamps, reference.stamps, max_diff)
+    errors = kitti_segment_errors(estimate.poses[i], reference.poses[j])
+    if not errors:
+        return {"segments": 0, "note": "reference path shorter than 100 m: no KITTI segments"}
+    table = np.array([(length, r, t) for _, length, r, t in errors])
+    per_length = {}
+    for length in KITTI_LENGTHS:
+        rows = table[table[:, 0] == length]
+        if len(rows):
+            per_length[str(length)] = {"translation_pct": 100 * rows[:, 2].mean(),
+                                       "rotation_deg_per_100m": 100 * np.degrees(rows[:, 1].mean()),
+                                       "segments": int(len(rows))}
+    return {"translation_pct": float(100 * table[:, 2].mean()),
+            "rotation_deg_per_100m": float(100 * np.degrees(table[:, 1].mean())),
+            "segments": int(len(table)), "per_length": per_length}
+
+
+def evaluate(estimate: Trajectory, reference: Trajectory, max_diff: float = 0.01, alignment: str = "se3",
+             n_align: int | None = None, rpe_delta: float = 1, rpe_unit: str = "frames") -> dict:
+    """ATE, RPE and the KITTI segment metric as a JSON-ready dict (metres, degrees)."""
+    result = ate(estimate, reference, alignment, max_diff, n_align)
     return {
-        "ate": {**result.stats.as_dict(), "alignment": "se3", "pairs": result.pairs},
-        "rpe": rpe(estimate, reference, 1, max_diff),
+        "ate": {**result.stats.as_dict(), "alignment": alignment, "pairs": result.pairs,
+                "scale": result.scale, "T_reference_estimate": result.T_gt_est.tolist()},
+        "rpe": rpe(estimate, reference, rpe_delta, max_diff, rpe_unit),
+        "kitti": kitti_metric(estimate, reference, max_diff),
         "path_length_m": {"estimate": estimate.path_length(), "reference": reference.path_length()},
     }
+
+
+def aligned_errors(estimate: Trajectory, reference: Trajectory, max_diff: float, alignment: str = "se3",
+                   n_align: int | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(aligned estimate positions, reference positions, per-pose error) for plots."""
+    result = ate(estimate, reference, alignment, max_diff, n_align)
+    i, j = associate(estimate.stamps, reference.stamps, max_diff)
+    est = result.scale * estimate.positions[i] @ result.T_gt_est[:3, :3].T + result.T_gt_est[:3, 3]
+    ref = reference.positions[j]
+    return est, ref, np.linalg.norm(est - ref, axis=1)

@@ -249,6 +249,8 @@ def run_mapping(
         mapper.timer.add("map", time.perf_counter() - t0)
         metrics = mapper.metrics("complete")
         metrics["map_points"] = int(world_map.shape[0])
+        if dataset.ground_truth is not None and dataset.ground_truth_frame == "lidar":
+            run.write_trajectory(dataset.ground_truth, prefix="groundtruth")
         if dataset.ground_truth is not None:
             metrics.update(_evaluate(trajectory, dataset, config))
             if mapper.backend is not None:

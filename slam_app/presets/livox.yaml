@@ -1,7 +1,6 @@
 # Livox Avia style solid-state lidar: 70 deg FoV, sparse scans, hand-held.
-lidar:
-  max_range: 100.0
-  voxel_size: 0.5
+# Odometry keeps KISS-ICP's defaults: on the one Livox recording here every voxel /
+# threshold variant tried was as bad or worse (see the closing note of the loop-closure work).
 keyframes:
   distance_m: 0.5
   angle_deg: 10.0
