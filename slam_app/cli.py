@@ -117,6 +117,58 @@ def _print_summary(out: Path, metrics: dict) -> None:
     console.print(table)
 
 
+@app.command("demo")
+def demo_command(
+    out: Path = typer.Option(Path("runs/demo"), "--out", "-o", help="run directory (replaced if it is a run)"),
+    no_view: bool = typer.Option(False, "--no-view", help="do not start the browser viewer"),
+    seed: int = typer.Option(0, help="simulator seed"),
+    duration: float = typer.Option(95.0, help="simulated seconds (one lap is 80 s)"),
+    beams: int = typer.Option(64, help="lidar beams: 16, 32 or 64"),
+    cache_dir: Optional[Path] = typer.Option(None, help="where simulated sequences are cached"),
+    verbose: bool = typer.Option(False, "--verbose", "-v"),
+) -> None:
+    """Simulate the built-in town loop (once, cached), map it, print ATE and loops."""
+    from slam_app.config import load_config
+    from slam_app.datasets import open_dataset
+    from slam_app.pipeline import run_mapping
+    from slam_app.session import RunDirectory
+    from slam_app.sim.sensors import LidarModel
+    from slam_app.sim.sequence import SimConfig, cached_sequence
+
+    _setup_logging(verbose)
+    if beams not in (16, 32, 64):
+        _fail(InputError(None, f"--beams must be 16, 32 or 64, got {beams}"))
+    sim_config = SimConfig(seed=seed, duration_s=duration, lidar=LidarModel(beams=beams))
+    with Progress(TextColumn("[bold]simulating"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                  console=err_console) as progress:
+        task = progress.add_task("scans", total=None)
+        sequence = cached_sequence(sim_config, cache_dir,
+                                   on_scan=lambda n, total: progress.update(task, completed=n, total=total))
+    err_console.print(f"sequence: {sequence}")
+    try:
+        cfg = load_config()
+        source = open_dataset(sequence / "lidar", cfg.dataset)
+        run = RunDirectory.create(out, overwrite=True)
+    except InputError as error:
+        _fail(error)
+    run.start_log()
+    try:
+        with Progress(TextColumn("[bold]mapping"), BarColumn(), MofNCompleteColumn(), _RateColumn(),
+                      TimeElapsedColumn(), console=err_console) as progress:
+            task = progress.add_task("scans", total=source.lidar_count())
+            metrics = run_mapping(source, cfg, run, on_scan=lambda n: progress.update(task, completed=n))
+    finally:
+        run.stop_log()
+    _print_summary(out, metrics)
+    loops = metrics.get("loops", {})
+    Console().print(f"loops: {loops.get('accepted', 0)} accepted of {loops.get('candidates', 0)} candidates; "
+                    f"ATE {metrics['evaluation']['ate']['rmse']:.3f} m against the simulator's ground truth "
+                    f"(odometry only: {metrics['evaluation_odometry']['ate']['rmse']:.3f} m)")
+    if not no_view:
+        Console().print("the browser viewer is not built yet: inspect the run directory, "
+                        "or `slam-app eval` / `slam-app export` it")
+
+
 @app.command("export")
 def export_command(
     run: Path = typer.Argument(..., help="run directory"),

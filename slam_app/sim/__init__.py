@@ -1,0 +1,1 @@
+"""The built-in simulated world and sensors: the demo's data and exact ground truth for tests."""

@@ -1,0 +1,85 @@
+"""Simulated sensors on the road loop: a spinning multi-beam lidar (ray cast, per-point times,
+so motion distortion is real) and a 200 Hz IMU consistent with the trajectory."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import open3d as o3d
+
+from slam_app.sim.world import RoadLoop, World
+
+GRAVITY = 9.81
+
+
+@dataclass(frozen=True)
+class LidarModel:
+    beams: int = 64
+    elevation_min_deg: float = -22.0
+    elevation_max_deg: float = 10.0
+    azimuth_steps: int = 1024
+    rate_hz: float = 10.0
+    max_range_m: float = 100.0
+    range_noise_m: float = 0.02
+    dropout: float = 0.05
+
+
+@dataclass(frozen=True)
+class ImuModel:
+    rate_hz: float = 200.0
+    gyro_noise_density: float = 1.7e-4  # rad/s/sqrt(Hz)
+    gyro_random_walk: float = 2.0e-5  # rad/s^2/sqrt(Hz)
+    accel_noise_density: float = 2.0e-3  # m/s^2/sqrt(Hz)
+    accel_random_walk: float = 3.0e-3  # m/s^3/sqrt(Hz)
+
+
+def lidar_directions(model: LidarModel) -> tuple[np.ndarray, np.ndarray]:
+    """Unit ray directions in the lidar frame, (azimuth_steps, beams, 3), and column angles."""
+    elevation = np.radians(np.linspace(model.elevation_min_deg, model.elevation_max_deg, model.beams))
+    azimuth = 2 * np.pi * np.arange(model.azimuth_steps) / model.azimuth_steps
+    ce = np.cos(elevation)[None, :]
+    dirs = np.stack([ce * np.cos(azimuth)[:, None], ce * np.sin(azimuth)[:, None],
+                     np.broadcast_to(np.sin(elevation)[None, :], (azimuth.size, elevation.size))], axis=-1)
+    return dirs, azimuth
+
+
+def simulate_scan(world: World, road: RoadLoop, T_body_lidar: np.ndarray, stamp: float, model: LidarModel,
+                  rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """One sweep starting at ``stamp``: points in the lidar frame at each point's firing time
+    (as a real spinning lidar reports them) and per-point times relative to ``stamp`` (s)."""
+    dirs, _ = lidar_directions(model)
+    column_times = np.arange(model.azimuth_steps) / model.azimuth_steps / model.rate_hz
+    T_world_lidar = road.T_world_body(stamp + column_times) @ T_body_lidar  # (A, 4, 4)
+    world_dirs = np.einsum("aij,abj->abi", T_world_lidar[:, :3, :3], dirs)
+    origins = np.broadcast_to(T_world_lidar[:, None, :3, 3], world_dirs.shape)
+    rays = np.concatenate([origins, world_dirs], axis=-1).reshape(-1, 6).astype(np.float32)
+    hit = world.scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy().reshape(dirs.shape[:2])
+    valid = np.isfinite(hit) & (hit < model.max_range_m) & (rng.random(hit.shape) >= model.dropout)
+    ranges = hit + rng.normal(scale=model.range_noise_m, size=hit.shape)
+    points = dirs[valid] * ranges[valid][:, None]
+    times = np.broadcast_to(column_times[:, None], hit.shape)[valid]
+    return points, times.astype(np.float64)
+
+
+def simulate_imu(road: RoadLoop, T_body_imu_rotation: np.ndarray, duration_s: float, model: ImuModel,
+                 rng: np.random.Generator, noise: bool = True) -> dict[str, np.ndarray]:
+    """Gyro (rad/s) and specific force (m/s^2, gravity included: +9.81 up at rest) in the IMU
+    frame at ``rate_hz``, with white noise and a random-walk bias; also the true biases."""
+    dt = 1.0 / model.rate_hz
+    t = np.arange(0.0, duration_s + 1e-9, dt)
+    T = road.T_world_body(t)
+    R_world_imu = T[:, :3, :3] @ T_body_imu_rotation
+    omega_body = np.zeros((t.size, 3))
+    omega_body[:, 2] = road.yaw_rate(t)
+    gyro = omega_body @ T_body_imu_rotation  # R_imu_body @ w, rows
+    accel_world = road.acceleration(t) + np.array([0.0, 0.0, GRAVITY])
+    accel = np.einsum("nji,nj->ni", R_world_imu, accel_world)
+    bias_gyro = np.zeros((t.size, 3))
+    bias_accel = np.zeros((t.size, 3))
+    if noise:
+        bias_gyro = np.cumsum(rng.normal(scale=model.gyro_random_walk * np.sqrt(dt), size=(t.size, 3)), axis=0)
+        bias_accel = np.cumsum(rng.normal(scale=model.accel_random_walk * np.sqrt(dt), size=(t.size, 3)), axis=0)
+        gyro = gyro + bias_gyro + rng.normal(scale=model.gyro_noise_density / np.sqrt(dt), size=gyro.shape)
+        accel = accel + bias_accel + rng.normal(scale=model.accel_noise_density / np.sqrt(dt), size=accel.shape)
+    return {"stamps": t, "gyro": gyro, "accel": accel, "bias_gyro": bias_gyro, "bias_accel": bias_accel}

@@ -1,0 +1,136 @@
+"""Write a simulated sequence to disk in formats the real loaders read, cached by its
+parameters: ``lidar/`` (a scan folder: binary PCD with x y z intensity t, times.txt, poses.txt
+as TUM in the first lidar frame) and ``mav0/`` (EuRoC IMU + ground truth)."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import logging
+import os
+import shutil
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from slam_app.sim.sensors import ImuModel, LidarModel, simulate_imu, simulate_scan
+from slam_app.sim.world import RoadLoop, build_world
+from slam_app.trajectory import Trajectory, format_tum
+
+log = logging.getLogger(__name__)
+FORMAT_VERSION = 1
+
+
+@dataclass(frozen=True)
+class SimConfig:
+    seed: int = 0
+    duration_s: float = 95.0  # one lap of the road loop (80 s) and 15 s more over the start
+    road: RoadLoop = field(default_factory=RoadLoop)
+    lidar: LidarModel = field(default_factory=LidarModel)
+    imu: ImuModel = field(default_factory=ImuModel)
+    lidar_offset_m: tuple[float, float, float] = (0.3, 0.0, 0.4)  # lidar in the body (= IMU) frame
+
+    def key(self) -> str:
+        text = json.dumps({"v": FORMAT_VERSION, **asdict(self)}, sort_keys=True)
+        return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+    def T_body_lidar(self) -> np.ndarray:
+        T = np.eye(4)
+        T[:3, 3] = self.lidar_offset_m
+        return T
+
+
+def default_cache_dir() -> Path:
+    base = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(base) / "slam_app" / "sim"
+
+
+def write_pcd(path: Path, points: np.ndarray, intensity: np.ndarray, times: np.ndarray) -> None:
+    table = np.empty(len(points), dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("intensity", "<f4"), ("t", "<f4")])
+    table["x"], table["y"], table["z"] = points[:, 0], points[:, 1], points[:, 2]
+    table["intensity"], table["t"] = intensity, times
+    header = (f"# .PCD v0.7 - slam_app simulator\nVERSION 0.7\nFIELDS x y z intensity t\nSIZE 4 4 4 4 4\n"
+              f"TYPE F F F F F\nCOUNT 1 1 1 1 1\nWIDTH {len(points)}\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\n"
+              f"POINTS {len(points)}\nDATA binary\n")
+    with open(path, "wb") as handle:
+        handle.write(header.encode("ascii"))
+        handle.write(table.tobytes())
+
+
+def _euroc_yaml(imu: ImuModel) -> str:
+    return ("%YAML:1.0\nsensor_type: imu\ncomment: slam_app simulated IMU\nT_BS:\n  cols: 4\n  rows: 4\n"
+            "  data: [1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0]\n"
+            f"rate_hz: {imu.rate_hz}\ngyroscope_noise_density: {imu.gyro_noise_density}\n"
+            f"gyroscope_random_walk: {imu.gyro_random_walk}\naccelerometer_noise_density: {imu.accel_noise_density}\n"
+            f"accelerometer_random_walk: {imu.accel_random_walk}\n")
+
+
+def generate(config: SimConfig, out: Path, on_scan: Callable[[int, int], None] | None = None) -> Path:
+    """Simulate and write the sequence into ``out`` (written beside it, then renamed)."""
+    rng = np.random.default_rng(config.seed)
+    world = build_world(config.road, config.seed)
+    tmp = out.with_name(f".{out.name}.tmp{os.getpid()}")
+    shutil.rmtree(tmp, ignore_errors=True)
+    (tmp / "lidar" / "scans").mkdir(parents=True)
+    T_body_lidar = config.T_body_lidar()
+    stamps = np.arange(0.0, config.duration_s, 1.0 / config.lidar.rate_hz)
+    for index, stamp in enumerate(stamps):
+        points, times = simulate_scan(world, config.road, T_body_lidar, float(stamp), config.lidar, rng)
+        intensity = np.clip(20 + 5 * points[:, 2], 0, 255)
+        write_pcd(tmp / "lidar" / "scans" / f"{index:06d}.pcd", points, intensity, times)
+        if on_scan is not None:
+            on_scan(index + 1, len(stamps))
+    (tmp / "lidar" / "times.txt").write_text("".join(f"{s:.9f}\n" for s in stamps))
+    T_world_lidar = config.road.T_world_body(stamps) @ T_body_lidar
+    T_lidar0_world = np.linalg.inv(T_world_lidar[0])
+    (tmp / "lidar" / "poses.txt").write_text(format_tum(Trajectory(stamps, T_lidar0_world @ T_world_lidar)))
+    imu = simulate_imu(config.road, np.eye(3), config.duration_s, config.imu, rng)
+    imu_dir = tmp / "mav0" / "imu0"
+    imu_dir.mkdir(parents=True)
+    ns = np.round(imu["stamps"] * 1e9).astype(np.int64) + 1_000_000_000  # EuRoC-style positive ns
+    rows = np.column_stack([imu["gyro"], imu["accel"]])
+    with open(imu_dir / "data.csv", "w") as handle:
+        handle.write("#timestamp [ns],w_RS_S_x [rad s^-1],w_RS_S_y [rad s^-1],w_RS_S_z [rad s^-1],"
+                     "a_RS_S_x [m s^-2],a_RS_S_y [m s^-2],a_RS_S_z [m s^-2]\n")
+        for stamp_ns, row in zip(ns, rows):
+            handle.write(f"{stamp_ns}," + ",".join(f"{v:.12g}" for v in row) + "\n")
+    (imu_dir / "sensor.yaml").write_text(_euroc_yaml(config.imu))
+    gt_dir = tmp / "mav0" / "state_groundtruth_estimate0"
+    gt_dir.mkdir(parents=True)
+    T_body = config.road.T_world_body(imu["stamps"])
+    quat = Rotation.from_matrix(T_body[:, :3, :3]).as_quat()  # x y z w
+    velocity = config.road.velocity(imu["stamps"])
+    with open(gt_dir / "data.csv", "w") as handle:
+        handle.write("#timestamp, p_RS_R_x [m], p_RS_R_y [m], p_RS_R_z [m], q_RS_w [], q_RS_x [], q_RS_y [], "
+                     "q_RS_z [], v_RS_R_x [m s^-1], v_RS_R_y [m s^-1], v_RS_R_z [m s^-1], b_w_RS_S_x [rad s^-1], "
+                     "b_w_RS_S_y [rad s^-1], b_w_RS_S_z [rad s^-1], b_a_RS_S_x [m s^-2], b_a_RS_S_y [m s^-2], "
+                     "b_a_RS_S_z [m s^-2]\n")
+        for k, stamp_ns in enumerate(ns):
+            values = [*T_body[k, :3, 3], quat[k, 3], *quat[k, :3], *velocity[k], *imu["bias_gyro"][k],
+                      *imu["bias_accel"][k]]
+            handle.write(f"{stamp_ns}," + ",".join(f"{v:.12g}" for v in values) + "\n")
+    meta = {"format_version": FORMAT_VERSION, "key": config.key(), "config": asdict(config),
+            "T_body_lidar": T_body_lidar.tolist(), "imu_time_offset_ns": 1_000_000_000,
+            "scans": int(len(stamps)), "landmarks": int(len(world.landmarks)),
+            "path_length_m": float(np.linalg.norm(np.diff(T_world_lidar[:, :3, 3], axis=0), axis=1).sum()),
+            "frames": {"lidar/poses.txt": "T_lidar0_lidar (TUM, scan stamps)",
+                       "mav0/state_groundtruth_estimate0": "T_world_body, world gravity-aligned z up"}}
+    (tmp / "sim.json").write_text(json.dumps(meta, indent=2))
+    if out.exists():
+        shutil.rmtree(out)
+    os.replace(tmp, out)
+    return out
+
+
+def cached_sequence(config: SimConfig, cache_dir: Path | None = None,
+                    on_scan: Callable[[int, int], None] | None = None) -> Path:
+    """The sequence for ``config``, generated once per parameter set."""
+    folder = (cache_dir or default_cache_dir()) / config.key()
+    if (folder / "sim.json").is_file():
+        return folder
+    folder.parent.mkdir(parents=True, exist_ok=True)
+    log.info("simulating sequence %s into %s", config.key(), folder)
+    return generate(config, folder, on_scan)

@@ -1,0 +1,93 @@
+"""The built-in simulator: deterministic, IMU consistent with the trajectory, and the demo
+maps it end to end (loop closed, ATE < 0.10 m)."""
+
+import hashlib
+import json
+
+import gtsam
+import numpy as np
+import pytest
+
+from slam_app.datasets import open_dataset
+from slam_app.sim.sensors import ImuModel, simulate_imu
+from slam_app.sim.sequence import SimConfig, generate
+from slam_app.sim.world import RoadLoop
+from tests.conftest import run_cli
+
+
+def _digest(folder):
+    h = hashlib.sha256()
+    for path in sorted(p for p in folder.rglob("*") if p.is_file()):
+        h.update(path.relative_to(folder).as_posix().encode())
+        h.update(path.read_bytes())
+    return h.hexdigest()
+
+
+def test_same_seed_same_data_other_seed_other_data(tmp_path):
+    a = generate(SimConfig(seed=3, duration_s=1.0), tmp_path / "a")
+    b = generate(SimConfig(seed=3, duration_s=1.0), tmp_path / "b")
+    c = generate(SimConfig(seed=4, duration_s=1.0), tmp_path / "c")
+    assert _digest(a) == _digest(b) != _digest(c)
+
+
+def test_simulated_scans_load_with_point_times_and_ground_truth(tmp_path):
+    folder = generate(SimConfig(duration_s=1.0), tmp_path / "s")
+    dataset = open_dataset(folder / "lidar")
+    assert dataset.name == "scans" and dataset.lidar_count() == 10
+    scan = next(dataset.stream())
+    assert scan.times is not None and 0 <= scan.times.min() and scan.times.max() < 0.1
+    assert len(scan.points) > 20000
+    np.testing.assert_allclose(dataset.ground_truth.poses[0], np.eye(4), atol=1e-12)
+    euroc = open_dataset(folder)
+    assert euroc.name == "euroc" and len(euroc.imu) == 201
+    meta = json.loads((folder / "sim.json").read_text())
+    assert meta["scans"] == 10
+
+
+def _integrate_windows(imu: dict, road: RoadLoop, with_bias: bool) -> np.ndarray:
+    """gtsam preintegration over 1 s windows from the true state; position error (m)."""
+    params = gtsam.PreintegrationParams.MakeSharedU(9.81)
+    params.setAccelerometerCovariance(np.eye(3) * 1e-6)
+    params.setGyroscopeCovariance(np.eye(3) * 1e-8)
+    params.setIntegrationCovariance(np.eye(3) * 1e-8)
+    errors = []
+    dt = imu["stamps"][1] - imu["stamps"][0]
+    for start in range(0, len(imu["stamps"]) - 201, 400):
+        k0 = start
+        bias = gtsam.imuBias.ConstantBias(imu["bias_accel"][k0], imu["bias_gyro"][k0]) if with_bias else \
+            gtsam.imuBias.ConstantBias()
+        pim = gtsam.PreintegratedImuMeasurements(params, bias)
+        for k in range(k0, k0 + 200):
+            pim.integrateMeasurement(imu["accel"][k], imu["gyro"][k], dt)
+        t0, t1 = imu["stamps"][k0], imu["stamps"][k0 + 200]
+        state = gtsam.NavState(gtsam.Pose3(road.T_world_body(t0)[0]), road.velocity(t0))
+        predicted = pim.predict(state, bias)
+        errors.append(np.linalg.norm(predicted.pose().translation() - road.position(t1)))
+    return np.asarray(errors)
+
+
+def test_imu_integrates_to_the_true_trajectory():
+    road = RoadLoop()
+    model = ImuModel()
+    clean = simulate_imu(road, np.eye(3), 40.0, model, np.random.default_rng(0), noise=False)
+    assert np.max(_integrate_windows(clean, road, with_bias=False)) < 5e-3  # only discretisation error
+    noisy = simulate_imu(road, np.eye(3), 40.0, model, np.random.default_rng(0), noise=True)
+    errors = _integrate_windows(noisy, road, with_bias=True)
+    # white accel noise over 1 s: sigma_p = density * T^1.5 / sqrt(3) ~ 1.2 mm; gyro noise adds tilt
+    assert np.median(errors) < 0.01
+    # at rest the accelerometer reads +g up (specific force)
+    np.testing.assert_allclose(np.mean(clean["accel"][:, 2]), 9.81, atol=0.05)
+
+
+@pytest.mark.slow
+def test_demo_closes_the_loop_under_ten_centimetres(tmp_path):
+    out = tmp_path / "demo"
+    result = run_cli("demo", "--no-view", "--out", out, "--cache-dir", tmp_path / "cache", timeout=900)
+    assert result.returncode == 0, result.stderr
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["status"] == "complete"
+    assert metrics["loops"]["accepted"] >= 1
+    assert metrics["evaluation"]["ate"]["rmse"] < 0.10
+    assert metrics["evaluation"]["ate"]["rmse"] < metrics["evaluation_odometry"]["ate"]["rmse"]
+    assert (out / "groundtruth_tum.txt").is_file() and (out / "trajectory_tum.txt").is_file()
+    assert "loops:" in result.stdout and "ATE" in result.stdout
