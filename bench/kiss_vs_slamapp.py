@@ -43,8 +43,9 @@ def plain_kiss(files: list[Path], stamps: np.ndarray) -> tuple[Trajectory, float
     return Trajectory(stamps.copy(), np.stack(poses)), len(files) / elapsed
 
 
-def slam_app_run(data: Path, workdir: Path, name: str) -> tuple[Trajectory, float, float]:
+def slam_app_run(data: Path, workdir: Path, name: str, backend: bool = True) -> tuple[Trajectory, float, float]:
     config = load_config()
+    config.loop.optimize = backend
     dataset = open_dataset(data, config.dataset)
     run = RunDirectory.create(workdir / name)
     start = time.perf_counter()
@@ -63,13 +64,15 @@ def main() -> None:
     dataset = open_dataset(args.data)
     reference = dataset.ground_truth
     files = dataset.files
-    rows = {"plain kiss-icp": [], "slam-app map": []}
+    rows = {"plain kiss-icp": [], "slam-app map": [], "slam-app map, no pose graph": []}
     with tempfile.TemporaryDirectory() as tmp:
         for repeat in range(args.repeats):  # interleaved, so that machine noise hits both alike
             trajectory, rate = plain_kiss(files, dataset.stamps)
             rows["plain kiss-icp"].append((evaluate(trajectory, reference, 0.05), rate, rate))
             trajectory, rate, e2e = slam_app_run(args.data, Path(tmp), f"run{repeat}")
             rows["slam-app map"].append((evaluate(trajectory, reference, 0.05), rate, e2e))
+            trajectory, rate, e2e = slam_app_run(args.data, Path(tmp), f"run{repeat}_nograph", backend=False)
+            rows["slam-app map, no pose graph"].append((evaluate(trajectory, reference, 0.05), rate, e2e))
 
     table = Table(title=f"{args.data.name}: {len(files)} scans, best of {args.repeats}")
     for column in ("pipeline", "ATE rmse m", "RPE rmse m", "scans/s (loop)", "scans/s (end to end)"):
@@ -85,15 +88,18 @@ def main() -> None:
                       f"{best[1]:.1f}", f"{best[2]:.1f}")
     ratio = results["slam-app map"]["scans_per_s_loop"] / results["plain kiss-icp"]["scans_per_s_loop"]
     ratio_e2e = results["slam-app map"]["scans_per_s_end_to_end"] / results["plain kiss-icp"]["scans_per_s_loop"]
+    bare = results["slam-app map, no pose graph"]["scans_per_s_loop"] / results["plain kiss-icp"]["scans_per_s_loop"]
     console = Console()
     console.print(table)
+    console.print(f"throughput ratio without the pose graph / loop search: {bare:.3f} (loop)")
     console.print(f"throughput ratio slam-app / plain kiss-icp: {ratio:.3f} (loop), {ratio_e2e:.3f} (end to end, "
                   "incl. map.ply and evaluation)")
     args.out.mkdir(parents=True, exist_ok=True)
     out = args.out / f"kiss_vs_slamapp_{datetime.now(timezone.utc):%Y%m%dT%H%M%S}.json"
     out.write_text(json.dumps({"data": str(args.data), "scans": len(files), "repeats": args.repeats,
                                "results": results, "throughput_ratio_loop": ratio,
-                               "throughput_ratio_end_to_end": ratio_e2e}, indent=2))
+                               "throughput_ratio_end_to_end": ratio_e2e,
+                               "throughput_ratio_loop_no_pose_graph": bare}, indent=2))
     console.print(f"wrote {out}")
 
 

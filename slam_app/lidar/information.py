@@ -36,6 +36,7 @@ def registration_information(
     max_correspondence: float,
     effective_points: float = 100.0,
     min_sigma: float = 0.05,
+    max_points: int = 4000,
 ) -> RegistrationQuality:
     """Hessian ``H = sum J^T J`` with ``J = [-[p]x, I]`` for every source point p (source
     frame) whose transformed position has a target neighbour within ``max_correspondence``.
@@ -44,6 +45,8 @@ def registration_information(
     ``min_sigma``): the shape (degenerate directions) comes from the geometry, the scale from
     the residuals, and neighbouring points are not counted as independent measurements.
     """
+    if len(source) > max_points:  # the Hessian is normalised by N: a regular subsample keeps its shape
+        source = source[:: int(np.ceil(len(source) / max_points))]
     tree = target if isinstance(target, cKDTree) else cKDTree(target)
     moved = source @ T_target_source[:3, :3].T + T_target_source[:3, 3]
     distances, _ = tree.query(moved, distance_upper_bound=max_correspondence)

@@ -40,7 +40,8 @@ def scan_context_distance(query: np.ndarray, candidate: np.ndarray, min_columns:
     shift. Columns empty in either descriptor are left out; a shift with fewer than
     ``min_columns`` shared columns counts as distance 1 (no evidence)."""
     sectors = query.shape[1]
-    shifted = np.stack([np.roll(candidate, s, axis=1) for s in range(sectors)])  # (S, rings, sectors)
+    columns = (np.arange(sectors)[None, :] - np.arange(sectors)[:, None]) % sectors  # roll by s, per row s
+    shifted = candidate[:, columns].transpose(1, 0, 2)  # (S, rings, sectors)
     dots = np.einsum("rc,src->sc", query, shifted)
     norms = np.linalg.norm(query, axis=0)[None, :] * np.linalg.norm(shifted, axis=1)
     valid = norms > 0
