@@ -58,6 +58,9 @@ def map_command(
     lidar_topic: Optional[str] = typer.Option(None, help="rosbag PointCloud2 topic"),
     imu_topic: Optional[str] = typer.Option(None, help="rosbag Imu topic"),
     overwrite: bool = typer.Option(False, help="replace an existing run directory"),
+    view: bool = typer.Option(False, "--view", help="show the run live in the browser viewer"),
+    host: str = typer.Option("127.0.0.1", help="viewer address (with --view)"),
+    port: int = typer.Option(8080, help="viewer port (with --view)"),
     verbose: bool = typer.Option(False, "--verbose", "-v", help="log details to the terminal"),
 ) -> None:
     """Map a recording into a run directory (trajectory, keyframes, map.ply, metrics.json)."""
@@ -84,12 +87,18 @@ def map_command(
     except InputError as error:
         _fail(error)
     run.start_log()
+    live = None
+    if view:
+        from slam_app.viewer.live import LiveViewer
+
+        live = LiveViewer(host, port)
+        err_console.print(f"live viewer on http://{host}:{port}")
     try:
         with Progress(TextColumn("[bold]mapping"), BarColumn(), MofNCompleteColumn(), _RateColumn(),
                       TimeElapsedColumn(), console=err_console, transient=False) as progress:
             task = progress.add_task("scans", total=total)
             metrics = run_mapping(source, cfg, run, start, max_frames,
-                                  on_scan=lambda n: progress.update(task, completed=n))
+                                  on_scan=lambda n: progress.update(task, completed=n), on_update=live)
     except InputError as error:
         err_console.print(f"partial outputs kept in {out} (marked INCOMPLETE)")
         _fail(error)
@@ -99,6 +108,9 @@ def map_command(
     finally:
         run.stop_log()
     _print_summary(out, metrics)
+    if live is not None:
+        live.stop()
+        err_console.print(f"inspect the finished run with: slam-app view {out}")
 
 
 def _print_summary(out: Path, metrics: dict) -> None:
@@ -165,8 +177,41 @@ def demo_command(
                     f"ATE {metrics['evaluation']['ate']['rmse']:.3f} m against the simulator's ground truth "
                     f"(odometry only: {metrics['evaluation_odometry']['ate']['rmse']:.3f} m)")
     if not no_view:
-        Console().print("the browser viewer is not built yet: inspect the run directory, "
-                        "or `slam-app eval` / `slam-app export` it")
+        import time
+
+        from slam_app.viewer.app import RunViewer
+
+        viewer = RunViewer(out, "127.0.0.1", 8080)
+        err_console.print("viewer on http://127.0.0.1:8080 (Ctrl-C to stop)")
+        try:
+            while True:
+                time.sleep(3600)
+        except KeyboardInterrupt:
+            viewer.stop()
+
+
+@app.command("view")
+def view_command(
+    run: Path = typer.Argument(..., help="run directory"),
+    host: str = typer.Option("127.0.0.1", help="address to serve on (0.0.0.0 for all)"),
+    port: int = typer.Option(8080, help="port"),
+    point_budget: int = typer.Option(1_000_000, help="most map points sent to the browser"),
+) -> None:
+    """Serve the browser viewer for a run (Ctrl-C to stop)."""
+    import time
+
+    from slam_app.viewer.app import RunViewer
+
+    try:
+        viewer = RunViewer(run, host, port, point_budget)
+    except InputError as error:
+        _fail(error)
+    err_console.print(f"viewer on http://{host}:{port} (Ctrl-C to stop)")
+    try:
+        while True:
+            time.sleep(3600)
+    except KeyboardInterrupt:
+        viewer.stop()
 
 
 @app.command("export")

@@ -65,6 +65,7 @@ class LidarMapper:
         self.scan_indices: list[int] = []
         self.keyframes: list[Keyframe] = []
         self.keyframe_of_scan: list[int] = []
+        self.register_ms: list[float] = []
         self.backend = (KeyframeBackend(config.loop, config.lidar.effective_voxel_size())
                         if config.loop.optimize else None)
         self.skipped: list[dict] = []
@@ -95,6 +96,7 @@ class LidarMapper:
             return
         t1 = time.perf_counter()
         self.timer.add("register", t1 - t0)
+        self.register_ms.append(1e3 * (t1 - t0))
         self.deskewed_scans += int(step.deskewed)
         self.stamps.append(step.stamp)
         self.poses.append(step.T_world_lidar)
@@ -184,13 +186,15 @@ def run_mapping(
     max_frames: int | None = None,
     on_scan: ProgressCallback | None = None,
     inject_edges: list[Edge] | None = None,
+    on_update: Callable[[LidarMapper], None] | None = None,
 ) -> dict:
     """Map the lidar scans of ``dataset`` into ``run``; returns metrics.json's content.
 
     On any exception (bad input, Ctrl-C, a bug) the partial outputs and a metrics.json
     with ``status`` failed / interrupted are written, the INCOMPLETE marker stays, and the
     exception propagates. ``inject_edges`` are added to the pose graph before the final
-    optimisation (for tests: a deliberately false loop).
+    optimisation (for tests: a deliberately false loop). ``on_update(mapper)`` runs after
+    every scan (the live viewer).
     """
     if not dataset.has_lidar:
         reason = getattr(dataset, "no_lidar_reason", lambda: f"no lidar scans ({dataset.name} loader); "
@@ -218,12 +222,16 @@ def run_mapping(
                 continue
             if on_scan is not None:
                 on_scan(mapper.scans_seen)
+            if on_update is not None:
+                on_update(mapper)
             if mapper.scans_seen % config.run.flush_every == 0:
                 mapper.flush()
         _check_bad_scans(mapper, config)
         mapper.flush()
         odometry = mapper.trajectory()
         run.write_trajectory(odometry, prefix="trajectory_odometry")
+        run.write_text("scan_timing.csv", "scan_index,stamp,register_ms\n" + "".join(
+            f"{i},{s!r},{ms:.3f}\n" for i, s, ms in zip(mapper.scan_indices, mapper.stamps, mapper.register_ms)))
         keyframe_poses = {k.id: k.T_world_lidar for k in mapper.keyframes}
         trajectory = odometry
         if mapper.backend is not None:

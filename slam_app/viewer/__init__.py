@@ -1,0 +1,1 @@
+"""Browser viewer (viser): map, trajectories, pose graph, keyframes, metrics."""

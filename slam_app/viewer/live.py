@@ -1,0 +1,61 @@
+"""Live view while mapping (`slam-app map ... --view`): current scan, trajectory and a growing
+map, pushed at most every ``min_interval_s`` so that viewing costs mapping little."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import viser
+
+from slam_app.lidar.preprocess import voxel_downsample
+from slam_app.viewer.scene import TRAJECTORY_COLORS, height_colors, polyline_segments
+
+
+class LiveViewer:
+    def __init__(self, host: str = "127.0.0.1", port: int = 8080, min_interval_s: float = 1.0,
+                 map_voxel: float = 0.4, point_budget: int = 1_000_000) -> None:
+        self.server = viser.ViserServer(host=host, port=port, verbose=False)
+        self.min_interval_s = min_interval_s
+        self.map_voxel = map_voxel
+        self.point_budget = point_budget
+        self._last = 0.0
+        self._keyframes_shown = 0
+        self._map_parts: list[np.ndarray] = []
+        self._origin: np.ndarray | None = None
+        self.updates = 0
+        self.status = self.server.gui.add_text("status", "waiting for scans", disabled=True)
+
+    def __call__(self, mapper) -> None:
+        """Called after every scan; does work only when ``min_interval_s`` has passed."""
+        now = time.perf_counter()
+        if now - self._last < self.min_interval_s or not mapper.poses:
+            return
+        self._last = now
+        self.updates += 1
+        poses = np.stack(mapper.poses)
+        if self._origin is None:
+            self._origin = poses[0, :3, 3].copy()
+        scene = self.server.scene
+        segments = polyline_segments(poses[:, :3, 3] - self._origin)
+        if len(segments):
+            color = np.broadcast_to(np.array(TRAJECTORY_COLORS["odometry"], np.uint8), segments.shape).copy()
+            scene.add_line_segments("/live/trajectory", segments.astype(np.float32), color, thickness=0.15)
+        for keyframe in mapper.keyframes[self._keyframes_shown:]:
+            T = keyframe.T_world_lidar
+            world = voxel_downsample(keyframe.points @ T[:3, :3].T + T[:3, 3], self.map_voxel)
+            self._map_parts.append(world)
+        if len(mapper.keyframes) > self._keyframes_shown:
+            latest = mapper.keyframes[-1]
+            self._keyframes_shown = len(mapper.keyframes)
+            world_map = np.vstack(self._map_parts)[-self.point_budget:]
+            scene.add_point_cloud("/live/map", (world_map - self._origin).astype(np.float32), height_colors(world_map),
+                                  point_size=0.08, precision="float32")
+            T = latest.T_world_lidar
+            scan = latest.points @ T[:3, :3].T + T[:3, 3] - self._origin
+            scene.add_point_cloud("/live/current_scan", scan.astype(np.float32), (255, 0, 200), point_size=0.1,
+                                  precision="float32")
+        self.status.value = f"{len(mapper.poses)} scans, {len(mapper.keyframes)} keyframes"
+
+    def stop(self) -> None:
+        self.server.stop()
