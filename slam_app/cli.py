@@ -177,27 +177,11 @@ def demo_command(
                     f"ATE {metrics['evaluation']['ate']['rmse']:.3f} m against the simulator's ground truth "
                     f"(odometry only: {metrics['evaluation_odometry']['ate']['rmse']:.3f} m)")
     if not no_view:
-        import time
-
-        from slam_app.viewer.app import RunViewer
-
-        viewer = RunViewer(out, "127.0.0.1", 8080)
-        err_console.print("viewer on http://127.0.0.1:8080 (Ctrl-C to stop)")
-        try:
-            while True:
-                time.sleep(3600)
-        except KeyboardInterrupt:
-            viewer.stop()
+        _serve(out, "127.0.0.1", 8080, 1_000_000)
 
 
-@app.command("view")
-def view_command(
-    run: Path = typer.Argument(..., help="run directory"),
-    host: str = typer.Option("127.0.0.1", help="address to serve on (0.0.0.0 for all)"),
-    port: int = typer.Option(8080, help="port"),
-    point_budget: int = typer.Option(1_000_000, help="most map points sent to the browser"),
-) -> None:
-    """Serve the browser viewer for a run (Ctrl-C to stop)."""
+def _serve(run: Path, host: str, port: int, point_budget: int) -> None:
+    """Serve the viewer for ``run`` until Ctrl-C."""
     import time
 
     from slam_app.viewer.app import RunViewer
@@ -212,6 +196,17 @@ def view_command(
             time.sleep(3600)
     except KeyboardInterrupt:
         viewer.stop()
+
+
+@app.command("view")
+def view_command(
+    run: Path = typer.Argument(..., help="run directory"),
+    host: str = typer.Option("127.0.0.1", help="address to serve on (0.0.0.0 for all)"),
+    port: int = typer.Option(8080, help="port"),
+    point_budget: int = typer.Option(1_000_000, help="most map points sent to the browser"),
+) -> None:
+    """Serve the browser viewer for a run (Ctrl-C to stop)."""
+    _serve(run, host, port, point_budget)
 
 
 @app.command("export")

@@ -91,3 +91,29 @@ def test_demo_closes_the_loop_under_ten_centimetres(tmp_path):
     assert metrics["evaluation"]["ate"]["rmse"] < metrics["evaluation_odometry"]["ate"]["rmse"]
     assert (out / "groundtruth_tum.txt").is_file() and (out / "trajectory_tum.txt").is_file()
     assert "loops:" in result.stdout and "ATE" in result.stdout
+
+
+def test_stereo_observations_triangulate_to_the_landmarks(tmp_path):
+    """Noise-free projections, triangulated with the true pose and the written calibration,
+    give back the true landmark positions."""
+    import yaml
+
+    from slam_app.sim.sensors import StereoModel
+
+    config = SimConfig(duration_s=2.0, stereo=StereoModel(pixel_noise=0.0))
+    folder = generate(config, tmp_path / "s")
+    calib = yaml.safe_load((folder / "cam" / "calibration.yaml").read_text())
+    fx, fy, cx, cy = calib["intrinsics"]
+    T_body_cam0 = np.array(calib["T_body_cam0"])
+    obs = np.loadtxt(folder / "cam" / "observations.csv", delimiter=",", comments="#", ndmin=2)
+    landmarks = np.loadtxt(folder / "cam" / "landmarks.csv", delimiter=",", comments="#", ndmin=2)
+    assert len(obs) > 100 and len(np.unique(obs[:, 0])) == 20
+    road = config.road
+    errors = []
+    for _frame, stamp, lid, u0, v0, u1, v1 in obs:
+        depth = fx * calib["baseline_m"] / (u0 - u1)
+        p_cam = np.array([(u0 - cx) / fx * depth, (v0 - cy) / fy * depth, depth])
+        T = road.T_world_body(stamp)[0] @ T_body_cam0
+        errors.append(np.linalg.norm(T[:3, :3] @ p_cam + T[:3, 3] - landmarks[int(lid), 1:]))
+        assert abs(v0 - v1) < 1e-6  # rectified: same row
+    assert np.max(errors) < 1e-3

@@ -83,3 +83,63 @@ def simulate_imu(road: RoadLoop, T_body_imu_rotation: np.ndarray, duration_s: fl
         gyro = gyro + bias_gyro + rng.normal(scale=model.gyro_noise_density / np.sqrt(dt), size=gyro.shape)
         accel = accel + bias_accel + rng.normal(scale=model.accel_noise_density / np.sqrt(dt), size=accel.shape)
     return {"stamps": t, "gyro": gyro, "accel": accel, "bias_gyro": bias_gyro, "bias_accel": bias_accel}
+
+
+@dataclass(frozen=True)
+class StereoModel:
+    """Rectified stereo pair looking forward along the body x axis (camera: x right, y down,
+    z forward); observations are projected landmarks, not rendered images."""
+
+    width: int = 752
+    height: int = 480
+    fx: float = 458.0
+    fy: float = 458.0
+    cx: float = 376.0
+    cy: float = 240.0
+    baseline_m: float = 0.11
+    rate_hz: float = 10.0
+    max_range_m: float = 60.0
+    pixel_noise: float = 0.5
+    offset_m: tuple[float, float, float] = (0.5, 0.0, 0.2)  # cam0 in the body frame
+
+    def T_body_cam(self, cam: int) -> np.ndarray:
+        """cam0 / cam1 poses in the body frame; cam1 is ``baseline_m`` to the right of cam0."""
+        T = np.eye(4)
+        T[:3, :3] = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])  # columns: cam x, y, z in body
+        T[:3, 3] = self.offset_m
+        if cam == 1:
+            T[:3, 3] += T[:3, :3] @ np.array([self.baseline_m, 0.0, 0.0])
+        return T
+
+
+def observe_landmarks(world: World, T_world_body: np.ndarray, model: StereoModel,
+                      rng: np.random.Generator | None) -> np.ndarray:
+    """Visible landmarks (in front, in both images, in range, not occluded) as rows
+    ``id, u0, v0, u1, v1`` (pixels; Gaussian pixel noise when ``rng`` is given)."""
+    rows = []
+    T_world_cam0 = T_world_body @ model.T_body_cam(0)
+    T_world_cam1 = T_world_body @ model.T_body_cam(1)
+    uv = []
+    for T in (T_world_cam0, T_world_cam1):
+        p = (world.landmarks - T[:3, 3]) @ T[:3, :3]  # landmarks in the camera frame
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u = model.fx * p[:, 0] / p[:, 2] + model.cx
+            v = model.fy * p[:, 1] / p[:, 2] + model.cy
+        ok = (p[:, 2] > 0.5) & (np.linalg.norm(p, axis=1) < model.max_range_m)
+        ok &= (u >= 0) & (u < model.width) & (v >= 0) & (v < model.height)
+        uv.append((u, v, ok))
+    visible = uv[0][2] & uv[1][2]
+    ids = np.flatnonzero(visible)
+    if ids.size == 0:
+        return np.zeros((0, 5))
+    origin = T_world_cam0[:3, 3]
+    direction = world.landmarks[ids] - origin
+    distance = np.linalg.norm(direction, axis=1)
+    rays = np.hstack([np.broadcast_to(origin, direction.shape), direction / distance[:, None]]).astype(np.float32)
+    hit = world.scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
+    unoccluded = hit > distance - 0.05
+    ids = ids[unoccluded]
+    rows = np.column_stack([ids, uv[0][0][ids], uv[0][1][ids], uv[1][0][ids], uv[1][1][ids]])
+    if rng is not None and len(rows):
+        rows[:, 1:] += rng.normal(scale=model.pixel_noise, size=(len(rows), 4))
+    return rows

@@ -14,14 +14,22 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
+import yaml
 from scipy.spatial.transform import Rotation
 
-from slam_app.sim.sensors import ImuModel, LidarModel, simulate_imu, simulate_scan
+from slam_app.sim.sensors import (
+    ImuModel,
+    LidarModel,
+    StereoModel,
+    observe_landmarks,
+    simulate_imu,
+    simulate_scan,
+)
 from slam_app.sim.world import RoadLoop, build_world
 from slam_app.trajectory import Trajectory, format_tum
 
 log = logging.getLogger(__name__)
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
 
 
 @dataclass(frozen=True)
@@ -31,6 +39,7 @@ class SimConfig:
     road: RoadLoop = field(default_factory=RoadLoop)
     lidar: LidarModel = field(default_factory=LidarModel)
     imu: ImuModel = field(default_factory=ImuModel)
+    stereo: StereoModel = field(default_factory=StereoModel)
     lidar_offset_m: tuple[float, float, float] = (0.3, 0.0, 0.4)  # lidar in the body (= IMU) frame
 
     def key(self) -> str:
@@ -112,6 +121,7 @@ def generate(config: SimConfig, out: Path, on_scan: Callable[[int, int], None] |
             values = [*T_body[k, :3, 3], quat[k, 3], *quat[k, :3], *velocity[k], *imu["bias_gyro"][k],
                       *imu["bias_accel"][k]]
             handle.write(f"{stamp_ns}," + ",".join(f"{v:.12g}" for v in values) + "\n")
+    _write_stereo(tmp, world, config, rng)
     meta = {"format_version": FORMAT_VERSION, "key": config.key(), "config": asdict(config),
             "T_body_lidar": T_body_lidar.tolist(), "imu_time_offset_ns": 1_000_000_000,
             "scans": int(len(stamps)), "landmarks": int(len(world.landmarks)),
@@ -123,6 +133,28 @@ def generate(config: SimConfig, out: Path, on_scan: Callable[[int, int], None] |
         shutil.rmtree(out)
     os.replace(tmp, out)
     return out
+
+
+def _write_stereo(out: Path, world, config: SimConfig, rng: np.random.Generator) -> None:
+    """cam/observations.csv (frame, stamp, landmark id, u0, v0, u1, v1 px), cam/landmarks.csv
+    (true world positions) and cam/calibration.yaml (intrinsics, T_body_cam0/1)."""
+    model = config.stereo
+    cam_dir = out / "cam"
+    cam_dir.mkdir()
+    stamps = np.arange(0.0, config.duration_s, 1.0 / model.rate_hz)
+    with open(cam_dir / "observations.csv", "w") as handle:
+        handle.write("#frame,stamp [s],landmark,u0 [px],v0 [px],u1 [px],v1 [px]\n")
+        for frame, stamp in enumerate(stamps):
+            rows = observe_landmarks(world, config.road.T_world_body(stamp)[0], model, rng)
+            for row in rows:
+                handle.write(f"{frame},{stamp:.9f},{int(row[0])}," + ",".join(f"{v:.6f}" for v in row[1:]) + "\n")
+    np.savetxt(cam_dir / "landmarks.csv", np.column_stack([np.arange(len(world.landmarks)), world.landmarks]),
+               delimiter=",", fmt=["%d", "%.9f", "%.9f", "%.9f"], header="landmark,x,y,z (world, m)")
+    calib = {"model": "pinhole, rectified stereo, no distortion", "width": model.width, "height": model.height,
+             "intrinsics": [model.fx, model.fy, model.cx, model.cy], "baseline_m": model.baseline_m,
+             "rate_hz": model.rate_hz, "pixel_noise": model.pixel_noise,
+             "T_body_cam0": model.T_body_cam(0).tolist(), "T_body_cam1": model.T_body_cam(1).tolist()}
+    (cam_dir / "calibration.yaml").write_text(yaml.safe_dump(calib, sort_keys=False))
 
 
 def cached_sequence(config: SimConfig, cache_dir: Path | None = None,

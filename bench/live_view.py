@@ -1,0 +1,96 @@
+"""What live viewing costs mapping: `slam-app map` on the same scans without and with
+`--view`, a headless chromium connected to the live viewer for the whole run.
+
+    python bench/live_view.py [--data ../shared/data/kitti_hdl64_101] [--repeats 2] [--out bench/results]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import socket
+import tempfile
+import threading
+import time
+from datetime import datetime, timezone
+from pathlib import Path
+
+from rich.console import Console
+
+from slam_app.config import load_config
+from slam_app.datasets import open_dataset
+from slam_app.pipeline import run_mapping
+from slam_app.session import RunDirectory
+
+REPO = Path(__file__).resolve().parents[1]
+CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader",
+                 "--disable-background-networking", "--disable-component-update", "--no-first-run"]
+
+
+def _free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _browser(url: str, stop: threading.Event, connected: threading.Event) -> None:
+    from playwright.sync_api import sync_playwright
+
+    with sync_playwright() as p:
+        browser = p.chromium.launch(executable_path="/usr/bin/chromium", args=CHROMIUM_ARGS)
+        page = browser.new_page()
+        page.goto(url)
+        page.get_by_text("status").first.wait_for(timeout=60_000)
+        connected.set()
+        while not stop.is_set():
+            time.sleep(0.2)
+        browser.close()
+
+
+def one_run(data: Path, workdir: Path, name: str, view: bool) -> float:
+    config = load_config()
+    dataset = open_dataset(data, config.dataset)
+    run = RunDirectory.create(workdir / name)
+    live = stop = thread = None
+    if view:
+        from slam_app.viewer.live import LiveViewer
+
+        port = _free_port()
+        live = LiveViewer("127.0.0.1", port)
+        stop, connected = threading.Event(), threading.Event()
+        thread = threading.Thread(target=_browser, args=(f"http://127.0.0.1:{port}", stop, connected), daemon=True)
+        thread.start()
+        connected.wait(90)
+    metrics = run_mapping(dataset, config, run, on_update=live)
+    if view:
+        stop.set()
+        thread.join(30)
+        live.stop()
+    return metrics["scans_per_s"]
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--data", type=Path, default=REPO.parent / "shared" / "data" / "kitti_hdl64_101")
+    parser.add_argument("--repeats", type=int, default=2)
+    parser.add_argument("--out", type=Path, default=REPO / "bench" / "results")
+    args = parser.parse_args()
+    rates = {"no view": [], "live view + chromium": []}
+    with tempfile.TemporaryDirectory() as tmp:
+        for repeat in range(args.repeats):
+            rates["no view"].append(one_run(args.data, Path(tmp), f"plain{repeat}", False))
+            rates["live view + chromium"].append(one_run(args.data, Path(tmp), f"view{repeat}", True))
+    best = {k: max(v) for k, v in rates.items()}
+    ratio = best["live view + chromium"] / best["no view"]
+    console = Console()
+    for name, rate in best.items():
+        console.print(f"{name:22s} {rate:6.1f} scans/s (best of {args.repeats}: {rates[name]})")
+    console.print(f"throughput ratio live / no view: {ratio:.3f}")
+    args.out.mkdir(parents=True, exist_ok=True)
+    out = args.out / f"live_view_{datetime.now(timezone.utc):%Y%m%dT%H%M%S}.json"
+    out.write_text(json.dumps({"data": str(args.data), "rates": rates, "ratio": ratio}, indent=2))
+    console.print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main()
