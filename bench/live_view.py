@@ -47,24 +47,29 @@ def _browser(url: str, stop: threading.Event, connected: threading.Event) -> Non
         browser.close()
 
 
-def one_run(data: Path, workdir: Path, name: str, view: bool) -> float:
+def one_run(data: Path, workdir: Path, name: str, view: bool, browser_only: bool = False,
+            browser: bool = True) -> float:
+    """``browser_only``: chromium renders a live viewer that mapping does not feed, which
+    isolates what the browser itself costs on this (shared, 2-core) machine."""
     config = load_config()
     dataset = open_dataset(data, config.dataset)
     run = RunDirectory.create(workdir / name)
     live = stop = thread = None
-    if view:
+    if view or browser_only:
         from slam_app.viewer.live import LiveViewer
 
         port = _free_port()
         live = LiveViewer("127.0.0.1", port)
         stop, connected = threading.Event(), threading.Event()
         thread = threading.Thread(target=_browser, args=(f"http://127.0.0.1:{port}", stop, connected), daemon=True)
-        thread.start()
-        connected.wait(90)
-    metrics = run_mapping(dataset, config, run, on_update=live)
-    if view:
+        if browser:
+            thread.start()
+            connected.wait(90)
+    metrics = run_mapping(dataset, config, run, on_update=live if view else None)
+    if view or browser_only:
         stop.set()
-        thread.join(30)
+        if browser:
+            thread.join(30)
         live.stop()
     return metrics["scans_per_s"]
 
@@ -75,20 +80,29 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=2)
     parser.add_argument("--out", type=Path, default=REPO / "bench" / "results")
     args = parser.parse_args()
-    rates = {"no view": [], "live view + chromium": []}
+    rates = {"no view": [], "live view + chromium": [], "chromium only (viewer not fed)": [],
+             "live view, no browser": []}
     with tempfile.TemporaryDirectory() as tmp:
         for repeat in range(args.repeats):
             rates["no view"].append(one_run(args.data, Path(tmp), f"plain{repeat}", False))
             rates["live view + chromium"].append(one_run(args.data, Path(tmp), f"view{repeat}", True))
+            rates["chromium only (viewer not fed)"].append(
+                one_run(args.data, Path(tmp), f"browser{repeat}", False, browser_only=True))
+            rates["live view, no browser"].append(one_run(args.data, Path(tmp), f"server{repeat}", True, browser=False))
     best = {k: max(v) for k, v in rates.items()}
     ratio = best["live view + chromium"] / best["no view"]
+    ratio_updates = best["live view + chromium"] / best["chromium only (viewer not fed)"]
+    ratio_server = best["live view, no browser"] / best["no view"]
     console = Console()
     for name, rate in best.items():
         console.print(f"{name:22s} {rate:6.1f} scans/s (best of {args.repeats}: {rates[name]})")
-    console.print(f"throughput ratio live / no view: {ratio:.3f}")
+    console.print(f"throughput ratio live / no view: {ratio:.3f}; live / chromium-only: {ratio_updates:.3f} "
+                  "(what the updates themselves cost)")
+    console.print(f"server side only (no browser on this machine): {ratio_server:.3f}")
     args.out.mkdir(parents=True, exist_ok=True)
     out = args.out / f"live_view_{datetime.now(timezone.utc):%Y%m%dT%H%M%S}.json"
-    out.write_text(json.dumps({"data": str(args.data), "rates": rates, "ratio": ratio}, indent=2))
+    out.write_text(json.dumps({"data": str(args.data), "rates": rates, "ratio": ratio,
+                               "ratio_vs_browser_only": ratio_updates, "ratio_server_only": ratio_server}, indent=2))
     console.print(f"wrote {out}")
 
 

@@ -13,7 +13,7 @@ from slam_app.viewer.scene import TRAJECTORY_COLORS, height_colors, polyline_seg
 
 
 class LiveViewer:
-    def __init__(self, host: str = "127.0.0.1", port: int = 8080, min_interval_s: float = 1.0,
+    def __init__(self, host: str = "127.0.0.1", port: int = 8080, min_interval_s: float = 2.0,
                  map_voxel: float = 0.4, point_budget: int = 1_000_000) -> None:
         self.server = viser.ViserServer(host=host, port=port, verbose=False)
         self.min_interval_s = min_interval_s
@@ -21,7 +21,8 @@ class LiveViewer:
         self.point_budget = point_budget
         self._last = 0.0
         self._keyframes_shown = 0
-        self._map_parts: list[np.ndarray] = []
+        self._map_parts: list[int] = []
+        self._points_sent = 0
         self._origin: np.ndarray | None = None
         self.updates = 0
         self.status = self.server.gui.add_text("status", "waiting for scans", disabled=True)
@@ -41,16 +42,18 @@ class LiveViewer:
         if len(segments):
             color = np.broadcast_to(np.array(TRAJECTORY_COLORS["odometry"], np.uint8), segments.shape).copy()
             scene.add_line_segments("/live/trajectory", segments.astype(np.float32), color, thickness=0.15)
-        for keyframe in mapper.keyframes[self._keyframes_shown:]:
-            T = keyframe.T_world_lidar
-            world = voxel_downsample(keyframe.points @ T[:3, :3].T + T[:3, 3], self.map_voxel)
-            self._map_parts.append(world)
-        if len(mapper.keyframes) > self._keyframes_shown:
+        new = mapper.keyframes[self._keyframes_shown:]
+        if new and self._points_sent < self.point_budget:
+            # only the new keyframes go out, as one more chunk: the map is never re-sent
+            chunk = np.vstack([k.points @ k.T_world_lidar[:3, :3].T + k.T_world_lidar[:3, 3] for k in new])
+            chunk = voxel_downsample(chunk, self.map_voxel)
+            self._points_sent += len(chunk)
+            scene.add_point_cloud(f"/live/map/{len(self._map_parts)}", (chunk - self._origin).astype(np.float32),
+                                  height_colors(chunk), point_size=0.08, precision="float32")
+            self._map_parts.append(len(chunk))
+        if new:
             latest = mapper.keyframes[-1]
             self._keyframes_shown = len(mapper.keyframes)
-            world_map = np.vstack(self._map_parts)[-self.point_budget:]
-            scene.add_point_cloud("/live/map", (world_map - self._origin).astype(np.float32), height_colors(world_map),
-                                  point_size=0.08, precision="float32")
             T = latest.T_world_lidar
             scan = latest.points @ T[:3, :3].T + T[:3, 3] - self._origin
             scene.add_point_cloud("/live/current_scan", scan.astype(np.float32), (255, 0, 200), point_size=0.1,
