@@ -1,0 +1,2 @@
+"""Visual-inertial subsystem: IMU preintegration and initialisation (the estimator and the
+camera front-end are not built yet)."""

@@ -1,0 +1,122 @@
+"""IMU preintegration (gtsam CombinedImuFactor) and static initialisation.
+
+Frames: the IMU frame is ``base``; ``world`` is gravity-aligned with z up. Specific force
+reads about +9.81 m/s^2 along the up axis at rest.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import gtsam
+import numpy as np
+
+from slam_app.errors import InputError
+from slam_app.types import ImuBatch, ImuNoise
+
+log = logging.getLogger(__name__)
+GRAVITY = 9.81
+
+
+def combined_params(noise: ImuNoise, gravity: float = GRAVITY, integration_sigma: float = 1e-4
+                    ) -> gtsam.PreintegrationCombinedParams:
+    """gtsam parameters from continuous-time noise densities (z-up world)."""
+    params = gtsam.PreintegrationCombinedParams.MakeSharedU(gravity)
+    params.setGyroscopeCovariance(np.eye(3) * noise.gyro_noise_density**2)
+    params.setAccelerometerCovariance(np.eye(3) * noise.accel_noise_density**2)
+    params.setIntegrationCovariance(np.eye(3) * integration_sigma**2)
+    params.setBiasOmegaCovariance(np.eye(3) * noise.gyro_random_walk**2)
+    params.setBiasAccCovariance(np.eye(3) * noise.accel_random_walk**2)
+    return params
+
+
+def bias_prior_noise(gyro_sigma: float = 2e-3, accel_sigma: float = 0.1) -> gtsam.noiseModel.Diagonal:
+    """Prior on the first bias (accel first, as gtsam's ConstantBias orders it): the combined
+    factor no longer carries an initial bias covariance."""
+    return gtsam.noiseModel.Diagonal.Sigmas(np.array([accel_sigma] * 3 + [gyro_sigma] * 3))
+
+
+def check_imu(imu: ImuBatch, source: str, max_gap_s: float = 0.1) -> list[tuple[float, float]]:
+    """Raise InputError on samples out of order or repeated; return the gaps longer than
+    ``max_gap_s`` as (start stamp, length s), each logged (preintegration bridges them, but
+    the uncertainty it reports there is optimistic)."""
+    steps = np.diff(imu.stamps)
+    bad = np.flatnonzero(steps <= 0)
+    if bad.size:
+        i = int(bad[0])
+        raise InputError(source, f"IMU samples out of order at {i + 1}: {imu.stamps[i]!r} then {imu.stamps[i + 1]!r}")
+    gaps = [(float(imu.stamps[i]), float(steps[i])) for i in np.flatnonzero(steps > max_gap_s)]
+    for start, length in gaps:
+        log.warning("%s: IMU gap of %.3f s at %.3f s", source, length, start)
+    return gaps
+
+
+@dataclass(frozen=True)
+class StaticInit:
+    """Initial attitude (roll / pitch from gravity, yaw 0) and gyro bias from a still window."""
+
+    R_world_imu: np.ndarray
+    gyro_bias: np.ndarray
+    start: int
+    end: int
+
+    def gravity_in_imu(self) -> np.ndarray:
+        return self.R_world_imu.T @ np.array([0.0, 0.0, 1.0])
+
+
+def find_static_window(imu: ImuBatch, window_s: float = 1.0, max_gyro_std: float = 0.01,
+                       max_accel_std: float = 0.1, chunk_s: float = 0.1) -> tuple[int, int] | None:
+    """First window of ``window_s`` in which the platform does not move: the means of its
+    ``chunk_s`` chunks vary little (so rotor or engine vibration, which averages out within a
+    chunk, does not count as motion) and the specific force is about g."""
+    if len(imu) < 2:
+        return None
+    rate = 1.0 / float(np.median(np.diff(imu.stamps)))
+    n = max(int(window_s * rate), 10)
+    chunk = max(int(chunk_s * rate), 1)
+    for start in range(0, len(imu) - n + 1, max(n // 4, 1)):
+        stop = start + (n // chunk) * chunk
+        gyro = imu.gyro[start:stop].reshape(-1, chunk, 3).mean(axis=1)
+        accel = imu.accel[start:stop].reshape(-1, chunk, 3).mean(axis=1)
+        still = gyro.std(axis=0).max() < max_gyro_std and accel.std(axis=0).max() < max_accel_std
+        if still and abs(np.linalg.norm(accel.mean(axis=0)) - GRAVITY) < 0.3:
+            return start, stop
+    return None
+
+
+def rotation_aligning(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Smallest rotation R with R @ a/|a| = b/|b|."""
+    a, b = a / np.linalg.norm(a), b / np.linalg.norm(b)
+    v, c = np.cross(a, b), float(a @ b)
+    if np.linalg.norm(v) < 1e-12:
+        return np.eye(3) if c > 0 else np.diag([1.0, -1.0, -1.0])
+    vx = np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
+    return np.eye(3) + vx + vx @ vx * (1.0 / (1.0 + c))
+
+
+def static_init(imu: ImuBatch, source: str = "IMU", window_s: float = 1.0) -> StaticInit:
+    """Gravity direction and gyro bias from the first still window (InputError without one)."""
+    window = find_static_window(imu, window_s)
+    if window is None:
+        raise InputError(source, f"no static window of {window_s} s: initialise from motion instead")
+    start, end = window
+    mean_accel = imu.accel[start:end].mean(axis=0)
+    R_world_imu = rotation_aligning(mean_accel, np.array([0.0, 0.0, 1.0]))
+    return StaticInit(R_world_imu, imu.gyro[start:end].mean(axis=0), start, end)
+
+
+def preintegrate(imu: ImuBatch, t0: float, t1: float, bias: gtsam.imuBias.ConstantBias,
+                 params: gtsam.PreintegrationCombinedParams) -> gtsam.PreintegratedCombinedMeasurements:
+    """Preintegrate the samples between ``t0`` and ``t1`` (zero-order hold, the first sample
+    holds from ``t0``; the interval is clipped exactly at ``t1``)."""
+    pim = gtsam.PreintegratedCombinedMeasurements(params, bias)
+    i = max(int(np.searchsorted(imu.stamps, t0, side="right")) - 1, 0)
+    t = t0
+    while t < t1 - 1e-12 and i < len(imu):
+        t_next = min(imu.stamps[i + 1], t1) if i + 1 < len(imu) else t1
+        if t_next > t:
+            pim.integrateMeasurement(imu.accel[i], imu.gyro[i], t_next - t)
+        t = t_next
+        i += 1
+    return pim

@@ -1,0 +1,61 @@
+"""IMU preintegration and static initialisation on real EuRoC data."""
+
+import gtsam
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from slam_app.datasets import open_dataset
+from slam_app.datasets.euroc import _read_csv
+from slam_app.errors import InputError
+from slam_app.types import ImuBatch
+from slam_app.vio.imu import check_imu, combined_params, preintegrate, static_init
+
+
+def test_static_init_on_the_euroc_v101_start(shared_data):
+    dataset = open_dataset(shared_data / "euroc_v101_micro")
+    init = static_init(dataset.imu, "imu0")
+    assert init.start < 200  # the MAV stands on the ground in its first seconds (rotors vibrate)
+    gt = _read_csv(shared_data / "euroc_v101_micro" / "groundtruth_vicon2gt.csv", 17)
+    gt_bias = gt[0, 11:14]
+    assert np.abs(init.gyro_bias - gt_bias).max() < 2e-3
+    # gravity direction in the IMU frame against the ground truth attitude
+    R_world_imu = Rotation.from_quat(gt[0, [5, 6, 7, 4]]).as_matrix()
+    up_gt = R_world_imu.T @ [0.0, 0.0, 1.0]
+    angle = np.degrees(np.arccos(np.clip(up_gt @ init.gravity_in_imu(), -1, 1)))
+    assert angle < 0.5
+
+
+def test_one_second_preintegration_from_ground_truth_states(shared_data):
+    """EuRoC V1_02 (aggressive motion): 1 s windows from the official GT state (pose,
+    velocity, bias) land within 5 cm (median) of the GT position."""
+    folder = shared_data / "euroc_v102_imu_gt"
+    dataset = open_dataset(folder)
+    imu = dataset.imu
+    gt = _read_csv(folder / "mav0" / "state_groundtruth_estimate0" / "data.csv", 17)
+    gt_t = gt[:, 0] * 1e-9
+    params = combined_params(dataset.calibration.imu_noise)
+    errors = []
+    for t0 in np.arange(imu.stamps[0] + 1.0, imu.stamps[-1] - 1.5, 1.0):
+        k0 = int(np.searchsorted(gt_t, t0))
+        k1 = int(np.searchsorted(gt_t, gt_t[k0] + 1.0))
+        if k1 >= len(gt_t) or abs(gt_t[k1] - gt_t[k0] - 1.0) > 0.01:
+            continue
+        R0 = Rotation.from_quat(gt[k0, [5, 6, 7, 4]]).as_matrix()
+        state = gtsam.NavState(gtsam.Rot3(R0), gt[k0, 1:4], gt[k0, 8:11])
+        bias = gtsam.imuBias.ConstantBias(gt[k0, 14:17], gt[k0, 11:14])
+        pim = preintegrate(imu, gt_t[k0], gt_t[k1], bias, params)
+        predicted = pim.predict(state, bias)
+        errors.append(np.linalg.norm(predicted.position() - gt[k1, 1:4]))
+    assert len(errors) > 30
+    assert np.median(errors) < 0.05
+
+
+def test_out_of_order_samples_are_an_error_and_gaps_are_reported():
+    stamps = np.array([0.0, 0.005, 0.01, 0.3, 0.305])
+    imu = ImuBatch(stamps, np.zeros((5, 3)), np.tile([0, 0, 9.81], (5, 1)))
+    gaps = check_imu(imu, "imu0")
+    assert gaps == [(0.01, pytest.approx(0.29))]
+    bad = ImuBatch(stamps[[0, 2, 1, 3, 4]], np.zeros((5, 3)), np.zeros((5, 3)))
+    with pytest.raises(InputError, match="out of order"):
+        check_imu(bad, "imu0")
