@@ -26,7 +26,7 @@ from slam_app.lidar.keyframes import KeyframeSelector
 from slam_app.lidar.kiss import KissOdometry
 from slam_app.lidar.preprocess import voxel_downsample
 from slam_app.mapping import build_map, write_cloud
-from slam_app.session import RunDirectory
+from slam_app.session import RunDirectory, to_json
 from slam_app.trajectory import Trajectory
 from slam_app.types import Keyframe, LidarScan
 
@@ -243,8 +243,6 @@ def run_mapping(
             graph = mapper.backend.graph
             stamps = {k.id: k.stamp for k in mapper.keyframes}
             run.write_text("graph.g2o", format_g2o(keyframe_poses, graph.edges))
-            from slam_app.session import to_json
-
             run.write_text("graph.json", to_json(graph_json(keyframe_poses, stamps, graph.edges, graph.rejected)))
             run.write_trajectory(trajectory)
             run.rewrite_keyframe_poses(keyframe_poses)

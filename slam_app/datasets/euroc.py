@@ -14,7 +14,7 @@ from slam_app.config import DatasetConfig
 from slam_app.datasets.base import Dataset, StreamItem, check_increasing, frame_range
 from slam_app.errors import InputError
 from slam_app.trajectory import Trajectory
-from slam_app.types import CameraCalibration, CameraFrame, ImuBatch, ImuNoise
+from slam_app.types import Calibration, CameraCalibration, CameraFrame, ImuBatch, ImuNoise
 
 log = logging.getLogger(__name__)
 
@@ -121,8 +121,6 @@ class EurocDataset(Dataset):
             self.imu = ImuBatch(stamps=stamps, gyro=data[:, 1:4].copy(), accel=data[:, 4:7].copy())
         if not self.cameras and self.imu is None:
             raise InputError(self.root, "neither cam0 nor imu0 found")
-        from slam_app.types import Calibration
-
         self.calibration = Calibration(T_base_imu=T_base_imu, cameras=cameras, imu_noise=imu_noise,
                                        source=str(self.root))
         gt_path = Path(config.gt_path) if config.gt_path else self.root / "state_groundtruth_estimate0" / "data.csv"
