@@ -1,2 +1,2 @@
-"""Visual-inertial subsystem: IMU preintegration and initialisation (the estimator and the
-camera front-end are not built yet)."""
+"""Visual-inertial subsystem: IMU preintegration and initialisation, the keyframe smoother
+(IMU + smart factors) on feature tracks; the camera front-end is not built yet."""
