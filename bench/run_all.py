@@ -23,9 +23,8 @@ LIDAR_SETS = {
     "kitti_hdl64_101": {"preset": None, "gt": None},
     "livox_avia_hku_loop": {"preset": "livox", "gt": "optimized_poses.txt"},
 }
-PIPELINES = ("plain-kiss", "kiss", "kiss+loops", "pgo")
-NOT_BUILT = {"loam": "LOAM feature registration (issue: LOAM backend)", "hybrid": "LOAM + ICP hybrid",
-             "vio": "visual-inertial estimator"}
+PIPELINES = ("plain-kiss", "kiss", "kiss+loops", "pgo", "vio")
+NOT_BUILT = {"loam": "LOAM feature registration (issue: LOAM backend)", "hybrid": "LOAM + ICP hybrid"}
 QUICK_GRAPHS = ["tinyGrid3D", "smallGrid3D", "parking-garage", "sphere2500", "kitti_00"]
 ALL_GRAPHS = QUICK_GRAPHS + ["torus3D", "cubicle"]
 
@@ -98,6 +97,35 @@ def _pgo_job(args: tuple[str, str]) -> dict:
             "wall_s": result.seconds, "peak_rss_mb": _peak_rss_mb()}
 
 
+def _vio_rows() -> list[dict]:
+    """The VIO smoother and its ablations on gtsam's real EuRoC V1_01 tracks (bench/vio_eqvio.py)."""
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    import gtsam
+    import vio_eqvio
+
+    from slam_app.config import DatasetConfig
+    from slam_app.datasets import open_dataset
+    from slam_app.evaluation import ate
+    from slam_app.vio.estimator import VioOptions
+    from slam_app.vio.tracks import read_eqvio_csv
+
+    recording = read_eqvio_csv(Path(gtsam.__file__).parent / "Data" / "eqvio_processed_30s.csv")
+    euroc = open_dataset(DATA / "euroc_v101_micro",
+                         DatasetConfig(gt_path=str(DATA / "euroc_v101_micro" / "groundtruth_vicon2gt.csv")))
+    rows = []
+    for name, options in (("vio", VioOptions()), ("vio vision-only", VioOptions(use_imu=False)),
+                          ("vio imu-only", VioOptions(use_vision=False))):
+        start = time.perf_counter()
+        trajectory, _ = vio_eqvio.run(recording, euroc.calibration.imu_noise, options)
+        result = ate(trajectory, euroc.ground_truth, "se3", max_diff=0.005)
+        rows.append({"dataset": "eqvio_processed_30s (EuRoC V1_01)", "pipeline": name, "ate_rmse_m": result.stats.rmse,
+                     "rpe_rmse_m": None, "scans_per_s": None, "peak_rss_mb": _peak_rss_mb(), "loops_accepted": None,
+                     "wall_s": time.perf_counter() - start})
+    return rows
+
+
 def _fmt(value, spec: str) -> str:
     return "-" if value is None else format(value, spec)
 
@@ -113,7 +141,8 @@ def markdown(rows: list[dict]) -> str:
                          f"{r['final_error']:.6g} | | | {r['peak_rss_mb']:.0f} | | {r['wall_s']:.2f} |")
         else:
             loops = "-" if r.get("loops_accepted") is None else f"{r['loops_accepted']}/{r['loops_candidates']}"
-            lines.append(f"| {r['dataset']} | {r['pipeline']} | {r['ate_rmse_m']:.4f} | {r['rpe_rmse_m']:.4f} | "
+            rpe = _fmt(r["rpe_rmse_m"], ".4f")
+            lines.append(f"| {r['dataset']} | {r['pipeline']} | {r['ate_rmse_m']:.4f} | {rpe} | "
                          f"{_fmt(r['scans_per_s'], '.1f')} | {r['peak_rss_mb']:.0f} | {loops} | {r['wall_s']:.1f} |")
     return "\n".join(lines) + "\n"
 
@@ -141,8 +170,10 @@ def main() -> None:
             elif name == "pose_graphs" and "pgo" in args.pipelines:
                 for graph in QUICK_GRAPHS if args.quick else ALL_GRAPHS:
                     rows.append(pool.apply(_pgo_job, ((graph, tmp),)))
-    rows.append({"dataset": "euroc_v101_micro / euroc_v102_imu_gt / kitti00_imu_gps_gt", "pipeline": "vio",
-                 "status": "not built", "note": NOT_BUILT["vio"]})
+    if "vio" in args.pipelines:
+        rows.extend(_vio_rows())
+        rows.append({"dataset": "gtsam VO_stereo_factors00 + kitti00_imu_gps_gt", "pipeline": "vio (stereo)",
+                     "status": "not built", "note": "stereo smart factors on KITTI 00"})
     table = markdown(rows)
     print(table)
     args.out.mkdir(parents=True, exist_ok=True)

@@ -15,7 +15,7 @@ def test_run_all_quick_lists_every_pipeline(shared_data, tmp_path):
     assert result.returncode == 0, result.stderr
     report = json.loads(next(tmp_path.glob("*.json")).read_text())
     pipelines = {r["pipeline"] for r in report["rows"]}
-    assert {"plain-kiss", "kiss", "kiss+loops", "pgo", "loam", "hybrid", "vio"} <= pipelines
+    assert {"plain-kiss", "kiss", "kiss+loops", "pgo", "loam", "hybrid", "vio", "vio imu-only"} <= pipelines
     rows = {r["pipeline"]: r for r in report["rows"] if r["dataset"] == "kitti_hdl64_101"}
     assert rows["kiss"]["ate_rmse_m"] <= 0.15 and rows["plain-kiss"]["ate_rmse_m"] <= 0.15
     table = next(tmp_path.glob("*.md")).read_text()
