@@ -78,9 +78,7 @@ def map_command(
             raise InputError(None, f"--max-frames must be positive, got {max_frames}")
         source = open_dataset(data, cfg.dataset)
         if not source.has_lidar:
-            reason = getattr(source, "no_lidar_reason", lambda: f"no lidar scans ({source.name} loader); "
-                             "camera / IMU pipelines are not available yet")()
-            raise InputError(source.path, reason)
+            raise InputError(source.path, source.no_lidar_reason())
         total = source.lidar_count()
         total = max(0, min(total - start, max_frames if max_frames is not None else total - start))
         run = RunDirectory.create(out, overwrite=overwrite)
@@ -264,7 +262,7 @@ def eval_command(
     plots: bool = typer.Option(True, help="write PNG plots"),
 ) -> None:
     """ATE / RPE / KITTI segment metric of a run: table, RUN/eval.json, PNG plots."""
-    from slam_app.evaluation import aligned_errors, evaluate
+    from slam_app.evaluation import evaluate_with_ate
     from slam_app.plots import plot_error_over_distance, plot_top_view
     from slam_app.session import load_run, to_json, write_atomic
     from slam_app.trajectory import read_trajectory
@@ -279,7 +277,7 @@ def eval_command(
             raise InputError(gt_path, "no ground truth: pass --gt FILE")
         reference = read_trajectory(gt_path, stamps=estimate.stamps)
         try:
-            result = evaluate(estimate, reference, max_diff, align, n_align, delta, delta_unit)
+            result, ate_result = evaluate_with_ate(estimate, reference, max_diff, align, n_align, delta, delta_unit)
         except ValueError as exc:
             raise InputError(gt_path, str(exc)) from None
     except InputError as error:
@@ -289,7 +287,7 @@ def eval_command(
     suffix = "_odometry" if odometry else ""
     write_atomic(loaded.path / f"eval{suffix}.json", to_json(result))
     if plots:
-        est, ref, errors = aligned_errors(estimate, reference, max_diff, align, n_align)
+        est, ref, errors = ate_result.estimate_aligned, ate_result.reference_positions, ate_result.errors
         title = f"{loaded.path.name}: ATE rmse {result['ate']['rmse']:.3f} m ({align})"
         plot_top_view(loaded.path / f"eval{suffix}_top_view.png", est, ref, errors, title)
         plot_error_over_distance(loaded.path / f"eval{suffix}_error_over_distance.png", ref, errors, title)

@@ -87,7 +87,8 @@ class RunConfig(_Strict):
     max_bad_scan_fraction: float = Field(
         0.2, ge=0, le=1, description="fail the run when more scans than this are unusable"
     )
-    flush_every: int = Field(25, gt=0, description="write partial trajectories every N scans")
+    flush_interval_s: float = Field(
+        10.0, ge=0, description="write partial trajectories at most this often (s); every flush rewrites them")
 
 
 class SlamConfig(_Strict):

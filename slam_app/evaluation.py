@@ -58,13 +58,19 @@ def align_umeyama(source: np.ndarray, target: np.ndarray, with_scale: bool = Fal
     return T, scale
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)
 class AteResult:
+    """Statistics plus the per-pose data behind them (for plots): aligned estimate and
+    reference positions of the associated poses, and each pose's error (m)."""
+
     stats: ErrorStats
     alignment: str
     T_gt_est: np.ndarray
     scale: float
     pairs: int
+    estimate_aligned: np.ndarray
+    reference_positions: np.ndarray
+    errors: np.ndarray
 
 
 def ate(estimate: Trajectory, reference: Trajectory, alignment: str = "se3", max_diff: float = 0.01,
@@ -87,7 +93,8 @@ def ate(estimate: Trajectory, reference: Trajectory, alignment: str = "se3", max
     else:
         raise ValueError(f"unknown alignment {alignment!r}")
     aligned = scale * est @ T[:3, :3].T + T[:3, 3]
-    return AteResult(ErrorStats.of(np.linalg.norm(aligned - ref, axis=1)), alignment, T, scale, int(i.size))
+    errors = np.linalg.norm(aligned - ref, axis=1)
+    return AteResult(ErrorStats.of(errors), alignment, T, scale, int(i.size), aligned, ref, errors)
 
 
 def _rpe_pairs(trajectory: Trajectory, delta: float, unit: str) -> tuple[np.ndarray, np.ndarray]:
@@ -177,6 +184,13 @@ def kitti_metric(estimate: Trajectory, reference: Trajectory, max_diff: float = 
 def evaluate(estimate: Trajectory, reference: Trajectory, max_diff: float = 0.01, alignment: str = "se3",
              n_align: int | None = None, rpe_delta: float = 1, rpe_unit: str = "frames") -> dict:
     """ATE, RPE and the KITTI segment metric as a JSON-ready dict (metres, degrees)."""
+    return evaluate_with_ate(estimate, reference, max_diff, alignment, n_align, rpe_delta, rpe_unit)[0]
+
+
+def evaluate_with_ate(estimate: Trajectory, reference: Trajectory, max_diff: float = 0.01, alignment: str = "se3",
+                      n_align: int | None = None, rpe_delta: float = 1, rpe_unit: str = "frames"
+                      ) -> tuple[dict, AteResult]:
+    """:func:`evaluate`, and the :class:`AteResult` it computed (for plots)."""
     result = ate(estimate, reference, alignment, max_diff, n_align)
     return {
         "ate": {**result.stats.as_dict(), "alignment": alignment, "pairs": result.pairs,
@@ -184,14 +198,4 @@ def evaluate(estimate: Trajectory, reference: Trajectory, max_diff: float = 0.01
         "rpe": rpe(estimate, reference, rpe_delta, max_diff, rpe_unit),
         "kitti": kitti_metric(estimate, reference, max_diff),
         "path_length_m": {"estimate": estimate.path_length(), "reference": reference.path_length()},
-    }
-
-
-def aligned_errors(estimate: Trajectory, reference: Trajectory, max_diff: float, alignment: str = "se3",
-                   n_align: int | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(aligned estimate positions, reference positions, per-pose error) for plots."""
-    result = ate(estimate, reference, alignment, max_diff, n_align)
-    i, j = associate(estimate.stamps, reference.stamps, max_diff)
-    est = result.scale * estimate.positions[i] @ result.T_gt_est[:3, :3].T + result.T_gt_est[:3, 3]
-    ref = reference.positions[j]
-    return est, ref, np.linalg.norm(est - ref, axis=1)
+    }, result

@@ -197,14 +197,13 @@ def run_mapping(
     every scan (the live viewer).
     """
     if not dataset.has_lidar:
-        reason = getattr(dataset, "no_lidar_reason", lambda: f"no lidar scans ({dataset.name} loader); "
-                         "camera / IMU pipelines are not available yet")()
-        raise InputError(dataset.path, reason)
+        raise InputError(dataset.path, dataset.no_lidar_reason())
     run.write_config(dump_config(config))
     mapper = LidarMapper(dataset, config, run)
     log.info("mapping %s with %s loader: %s", dataset.path, dataset.name, dataset.summary())
     try:
         stream = iter(dataset.stream(start, max_frames))
+        last_flush = time.perf_counter()
         while True:
             t0 = time.perf_counter()
             item = next(stream, None)
@@ -224,8 +223,9 @@ def run_mapping(
                 on_scan(mapper.scans_seen)
             if on_update is not None:
                 on_update(mapper)
-            if mapper.scans_seen % config.run.flush_every == 0:
+            if time.perf_counter() - last_flush >= config.run.flush_interval_s:
                 mapper.flush()
+                last_flush = time.perf_counter()
         _check_bad_scans(mapper, config)
         mapper.flush()
         odometry = mapper.trajectory()

@@ -97,7 +97,7 @@ def _chain_graph(n: int = 20) -> tuple[PoseGraph, list[np.ndarray]]:
             drift[0, 3] = 0.05
             c, s = np.cos(np.radians(0.5)), np.sin(np.radians(0.5))
             drift[:2, :2] = [[c, -s], [s, c]]
-            graph.add_node(k, float(k), graph.predict(k, rel @ drift, k - 1))
+            graph.add_node(k, float(k), graph.predict(rel @ drift, k - 1))
             graph.add_edge(Edge(k - 1, k, "odometry", rel @ drift, info))
         graph.update()
     return graph, truth

@@ -29,7 +29,7 @@ class _InterruptAfter:
 
 def test_interrupted_run_keeps_partial_outputs(kitti_scans, tmp_path):
     config = load_config()
-    config.run.flush_every = 5
+    config.run.flush_interval_s = 0.0  # flush after every scan
     run = RunDirectory.create(tmp_path / "run")
     with pytest.raises(KeyboardInterrupt):
         run_mapping(_InterruptAfter(open_dataset(kitti_scans), 12), config, run)

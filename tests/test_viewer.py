@@ -65,8 +65,10 @@ def _coloured_fraction(png_path, width: int) -> float:
 
 def test_viewer_in_headless_chromium(kitti_scans, tmp_path):
     if not shutil.which(CHROMIUM):
-        pytest.skip("chromium not installed (.ci/run installs Debian's chromium)") if not _ci() else pytest.fail(
-            "chromium missing in CI")
+        message = f"{CHROMIUM} not installed (.ci/run installs Debian's chromium)"
+        if _ci():
+            pytest.fail(message)  # under CI=true a missing browser is a failure, never a skip
+        pytest.skip(message)
     from playwright.sync_api import sync_playwright
 
     from slam_app.config import load_config

@@ -58,6 +58,10 @@ class Dataset(ABC):
         """Records in time order; ``start`` / ``max_frames`` select lidar scans (or camera
         frames when there is no lidar)."""
 
+    def no_lidar_reason(self) -> str:
+        """Why ``slam-app map`` cannot run on this recording (when it has no lidar)."""
+        return f"no lidar scans ({self.name} loader); camera / IMU pipelines are not available yet"
+
     def summary(self) -> dict:
         return {"loader": self.name, "path": str(self.path), "lidar_scans": self.lidar_count()}
 
@@ -86,6 +90,16 @@ def check_increasing(stamps: np.ndarray, path: Path, what: str = "timestamps") -
         raise InputError(
             path, f"{what} go backwards or repeat at entry {i + 1}: {stamps[i]!r} then {stamps[i + 1]!r}"
         )
+
+
+def scan_stamps(times_path: Path | None, count: int, nominal_period_s: float, where: Path) -> tuple[np.ndarray, str]:
+    """Scan stamps from a times.txt, else frame index x the nominal period (logged); returns the
+    stamps and where they came from."""
+    if times_path is not None and times_path.is_file():
+        return read_times_file(times_path, count), str(times_path)
+    log.warning("%s: no times.txt; scan stamps are frame index x %.3f s", where, nominal_period_s)
+    return (np.arange(count, dtype=np.float64) * nominal_period_s,
+            f"nominal: frame index x {nominal_period_s} s (no times.txt)")
 
 
 def read_times_file(path: Path, expected: int) -> np.ndarray:

@@ -45,15 +45,7 @@ def load_ground_truth(
     """GT as ``T_world_lidar``. A KITTI file (one pose per scan, no stamps) takes the scan
     stamps; with a ``calib.txt`` holding ``Tr`` beside it the camera poses ``P_i`` are moved
     to the lidar frame as ``inv(Tr) @ P_i @ Tr``. Returns the trajectory and a note."""
-    first_line = next((ln for ln in gt_path.read_text().splitlines() if ln.strip() and not ln.startswith("#")), "")
-    is_kitti = len(first_line.replace(",", " ").split()) == 12
-    if is_kitti:
-        trajectory = read_trajectory(gt_path, stamps=None)
-        if len(trajectory) != len(scan_stamps):
-            raise InputError(gt_path, f"{len(trajectory)} KITTI poses for {len(scan_stamps)} scans")
-        trajectory = Trajectory(scan_stamps.copy(), trajectory.poses)
-    else:
-        trajectory = read_trajectory(gt_path)
+    trajectory = read_trajectory(gt_path, stamps=scan_stamps)  # KITTI takes the scan stamps, TUM has its own
     if calib_path is not None and calib_path.is_file():
         T_cam_lidar = T_cam0_lidar_from_calib(calib_path)
         if T_cam_lidar is not None:

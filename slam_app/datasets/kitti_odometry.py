@@ -7,10 +7,8 @@ import logging
 from collections.abc import Iterator
 from pathlib import Path
 
-import numpy as np
-
 from slam_app.config import DatasetConfig
-from slam_app.datasets.base import Dataset, StreamItem, frame_range, natural_key, read_times_file
+from slam_app.datasets.base import Dataset, StreamItem, frame_range, natural_key, scan_stamps
 from slam_app.datasets.kitti_calib import load_ground_truth
 from slam_app.datasets.pointcloud_io import read_bin
 from slam_app.datasets.scan_checks import make_scan
@@ -48,15 +46,8 @@ class KittiOdometryDataset(Dataset):
         self.files = sorted((seq_dir / "velodyne").glob("*.bin"), key=natural_key)
         if not self.files:
             raise InputError(seq_dir / "velodyne", "no .bin scans")
-        times_path = seq_dir / "times.txt"
-        if times_path.is_file():
-            self.stamps = read_times_file(times_path, len(self.files))
-            self.stamp_source = str(times_path)
-        else:
-            self.stamps = np.arange(len(self.files), dtype=np.float64) * config.nominal_period_s
-            self.stamp_source = f"nominal: frame index x {config.nominal_period_s} s (no times.txt)"
-            log.warning("%s: no times.txt; scan stamps are frame index x %.3f s", seq_dir,
-                        config.nominal_period_s)
+        self.stamps, self.stamp_source = scan_stamps(seq_dir / "times.txt", len(self.files),
+                                                     config.nominal_period_s, seq_dir)
         calib_path = seq_dir / "calib.txt"
         default_gt = seq_dir.parent.parent / "poses" / f"{self.sequence_id}.txt"
         gt_path = Path(config.gt_path) if config.gt_path else default_gt

@@ -8,10 +8,8 @@ from collections import Counter
 from collections.abc import Iterator
 from pathlib import Path
 
-import numpy as np
-
 from slam_app.config import DatasetConfig
-from slam_app.datasets.base import Dataset, StreamItem, frame_range, natural_key, read_times_file
+from slam_app.datasets.base import Dataset, StreamItem, frame_range, natural_key, scan_stamps
 from slam_app.datasets.kitti_calib import load_ground_truth
 from slam_app.datasets.pointcloud_io import SCAN_SUFFIXES, read_cloud
 from slam_app.datasets.scan_checks import make_scan
@@ -52,14 +50,7 @@ class ScanFolderDataset(Dataset):
         self.scan_dir = scan_dir
         self.files = find_scan_files(scan_dir)
         times_path = next((p for p in (scan_dir / "times.txt", self.path / "times.txt") if p.is_file()), None)
-        if times_path is not None:
-            self.stamps = read_times_file(times_path, len(self.files))
-            self.stamp_source = str(times_path)
-        else:
-            self.stamps = np.arange(len(self.files), dtype=np.float64) * config.nominal_period_s
-            self.stamp_source = f"nominal: frame index x {config.nominal_period_s} s (no times.txt)"
-            log.warning("%s: no times.txt; scan stamps are frame index x %.3f s", self.path,
-                        config.nominal_period_s)
+        self.stamps, self.stamp_source = scan_stamps(times_path, len(self.files), config.nominal_period_s, self.path)
         gt_path = Path(config.gt_path) if config.gt_path else next(
             (p for p in (self.path / "poses.txt", scan_dir / "poses.txt") if p.is_file()), None)
         if gt_path is not None:

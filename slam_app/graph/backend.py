@@ -71,7 +71,7 @@ class KeyframeBackend:
             quality = registration_information(keyframe.points, previous.points, T_prev_k,
                                                self.odometry_correspondence_m, self.config.effective_points)
             self.path_length += float(np.linalg.norm(T_prev_k[:3, 3]))
-            self.graph.add_node(k, keyframe.stamp, self.graph.predict(k, T_prev_k, k - 1))
+            self.graph.add_node(k, keyframe.stamp, self.graph.predict(T_prev_k, k - 1))
             self.graph.add_edge(Edge(k - 1, k, "odometry", T_prev_k, quality.information,
                                      info={"fitness": quality.fitness, "inlier_rmse": quality.inlier_rmse}))
         if self.config.enabled:

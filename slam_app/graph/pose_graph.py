@@ -94,7 +94,7 @@ class PoseGraph:
         self.edges.append(edge)
         self._pending_factors.add(between_factor(edge))
 
-    def predict(self, node_id: int, T_prev_node: np.ndarray, prev_id: int) -> np.ndarray:
+    def predict(self, T_prev_node: np.ndarray, prev_id: int) -> np.ndarray:
         """Initial guess for a new node: the current estimate of ``prev_id`` composed with
         the odometry step."""
         return self._estimate[prev_id] @ T_prev_node

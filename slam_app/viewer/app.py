@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import io
 import json
 import logging
 from pathlib import Path
@@ -173,12 +172,13 @@ class RunViewer:
                               title="registration ms per scan", aspect=1.6)
         gt = self.run.path / "groundtruth_tum.txt"
         if gt.is_file() and len(self.run.trajectory) > 3:
-            from slam_app.evaluation import aligned_errors
+            from slam_app.evaluation import ate
 
             try:
-                _, ref, errors = aligned_errors(self.run.trajectory, read_tum(gt), 0.01)
+                result = ate(self.run.trajectory, read_tum(gt), "se3", 0.01)
             except ValueError:
                 return
+            ref, errors = result.reference_positions, result.errors
             along = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(ref, axis=0), axis=1))])
             gui.add_uplot((along, errors), (uplot.Series(label="distance m"),
                           uplot.Series(label="ATE m", stroke="red", width=1)),
@@ -186,13 +186,14 @@ class RunViewer:
 
     def map_ply_bytes(self) -> bytes:
         """The map as shown (budgeted), binary PLY in the run's world frame (no shift)."""
-        points = self.map_points
-        header = (f"ply\nformat binary_little_endian 1.0\nelement vertex {len(points)}\n"
-                  "property double x\nproperty double y\nproperty double z\nend_header\n").encode()
-        buffer = io.BytesIO()
-        buffer.write(header)
-        buffer.write(np.ascontiguousarray(points, dtype="<f8").tobytes())
-        return buffer.getvalue()
+        import tempfile
+
+        from slam_app.mapping import write_cloud
+
+        with tempfile.TemporaryDirectory() as tmp:
+            path = Path(tmp) / "map.ply"
+            write_cloud(path, self.map_points)
+            return path.read_bytes()
 
     def stop(self) -> None:
         self.server.stop()
