@@ -24,7 +24,7 @@ from slam_app.config import DatasetConfig
 from slam_app.datasets import open_dataset
 from slam_app.evaluation import ate
 from slam_app.trajectory import Trajectory, format_tum
-from slam_app.vio.estimator import VioEstimator, VioOptions
+from slam_app.vio.estimator import CameraRig, VioEstimator, VioOptions
 from slam_app.vio.imu import combined_params, static_init
 from slam_app.vio.tracks import read_eqvio_csv
 
@@ -38,8 +38,8 @@ def run(recording, noise, options: VioOptions) -> tuple[Trajectory, float]:
     T0 = np.eye(4)
     T0[:3, :3] = init.R_world_imu
     bias = gtsam.imuBias.ConstantBias(np.zeros(3), init.gyro_bias)
-    estimator = VioEstimator(combined_params(noise), gtsam.Cal3_S2(1.0, 1.0, 0.0, 0.0, 0.0), recording.T_imu_cam,
-                             recording.measurement_sigma, options)
+    rig = CameraRig.mono(gtsam.Cal3_S2(1.0, 1.0, 0.0, 0.0, 0.0), recording.T_imu_cam, recording.measurement_sigma)
+    estimator = VioEstimator(combined_params(noise), rig, options)
     first_stamp = recording.frames[0][0]
     estimator.initialize(first_stamp, T0, np.zeros(3), bias)
     started = time.perf_counter()

@@ -11,6 +11,7 @@ from scipy.spatial.transform import Rotation
 
 from slam_app.errors import InputError
 from slam_app.types import ImuBatch
+from slam_app.vio.stereo import StereoCalibration
 
 
 @dataclass(frozen=True, eq=False)
@@ -61,3 +62,37 @@ def read_eqvio_csv(path: str | Path) -> TrackRecording:
     sigma = float(np.sqrt(float(meta.get("eqf.measurement_noise_variance_norm", 1e-4))))
     ordered = [frames[k] for k in sorted(frames)]
     return TrackRecording(ImuBatch(imu[:, 0], imu[:, 1:4], imu[:, 4:7]), ordered, T, sigma, meta)
+
+
+@dataclass(frozen=True, eq=False)
+class StereoTrackRecording:
+    """Rectified stereo tracks: frames as (frame index, {landmark id: (u_left, u_right, v) px})."""
+
+    calibration: StereoCalibration
+    frames: list[tuple[int, dict[int, tuple[float, float, float]]]]
+
+
+def read_gtsam_stereo_factors(factors_path: str | Path, calibration_path: str | Path) -> StereoTrackRecording:
+    """gtsam's stereo VO files (``VO_stereo_factors00.txt``: ``frame landmark uL uR v X Y Z`` per
+    row, the trailing camera-frame point unused here; ``VO_calibration00.txt``: ``fx fy s cx cy
+    baseline``)."""
+    factors_path, calibration_path = Path(factors_path), Path(calibration_path)
+    for path in (factors_path, calibration_path):
+        if not path.is_file():
+            raise InputError(path, "file not found")
+    try:
+        values = np.loadtxt(calibration_path, dtype=np.float64).ravel()
+        rows = np.loadtxt(factors_path, dtype=np.float64, ndmin=2)
+    except ValueError as exc:
+        raise InputError(factors_path, f"not a numeric table: {str(exc).splitlines()[0]}") from None
+    if values.size != 6:
+        raise InputError(calibration_path, f"expected 6 numbers (fx fy s cx cy baseline), got {values.size}")
+    if rows.shape[0] == 0 or rows.shape[1] < 5:
+        raise InputError(factors_path, "expected rows 'frame landmark uL uR v [X Y Z]'")
+    if not np.isfinite(rows[:, :5]).all():
+        raise InputError(factors_path, "non-finite measurement")
+    frames: dict[int, dict[int, tuple[float, float, float]]] = {}
+    for frame, landmark, u_left, u_right, v in rows[:, :5]:
+        frames.setdefault(int(frame), {})[int(landmark)] = (float(u_left), float(u_right), float(v))
+    calibration = StereoCalibration(*(float(v) for v in values))
+    return StereoTrackRecording(calibration, [(k, frames[k]) for k in sorted(frames)])

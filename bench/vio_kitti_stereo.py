@@ -1,0 +1,87 @@
+"""Stereo VO and stereo VIO on real KITTI 00 stereo tracks (gtsam's VO_stereo_factors00.txt,
+frames 0-153) with the real KITTI IMU, against the official KITTI 00 ground truth.
+
+    python bench/vio_kitti_stereo.py --out DIR
+
+Structureless stereo factors (gtsam SmartProjectionRigFactor over the rectified pair) in the
+iSAM2 smoother of slam_app.vio; the initial guess per frame is a RANSAC 3D-3D fit of the
+stereo points (no ground truth is used). The IMU (100 Hz, clock offset from the data README:
+IMU time = 46534.47837579 + 0.51 + t_gt) has a 1.9 s gap at the start, so the VIO starts at the
+first frame with IMU coverage; VO is evaluated over all frames and over the VIO's frames.
+Writes vo_tum.txt, vio_tum.txt (cam0 poses, seconds of KITTI 00 times.txt) and
+vio_kitti_stereo.json into DIR.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import re
+from pathlib import Path
+
+import gtsam
+import numpy as np
+from rich.console import Console
+from rich.table import Table
+
+from slam_app.evaluation import ate
+from slam_app.trajectory import Trajectory, format_tum, read_kitti_poses
+from slam_app.vio.imu import combined_params
+from slam_app.vio.kitti_raw import T_camrect_imu, read_imu_noise, read_imu_table
+from slam_app.vio.stereo_smoother import first_covered_frame, smooth_stereo
+from slam_app.vio.tracks import read_gtsam_stereo_factors
+
+REPO = Path(__file__).resolve().parents[1]
+DATA = REPO.parent / "shared" / "data" / "kitti00_imu_gps_gt"
+GTSAM_DATA = Path(gtsam.__file__).parent / "Data"
+
+
+def clock_offset(raw_calib: Path) -> float:
+    """IMU clock minus KITTI 00 time, from the calibration file's time-alignment line."""
+    match = re.search(r"Time\s*=\s*([0-9.]+)\s*\+\s*([0-9.]+)\s*\+\s*t", raw_calib.read_text())
+    if match is None:
+        raise SystemExit(f"{raw_calib}: no 'Time = A + B + t' time-alignment line")
+    return float(match.group(1)) + float(match.group(2))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", type=Path, required=True)
+    args = parser.parse_args()
+    recording = read_gtsam_stereo_factors(GTSAM_DATA / "VO_stereo_factors00.txt", GTSAM_DATA / "VO_calibration00.txt")
+    stamps = np.loadtxt(DATA / "KITTI_00_gt_times.txt")
+    reference = Trajectory(stamps, read_kitti_poses(DATA / "KITTI_00_gt.txt"))
+    raw_calib = DATA / "calib_2011_10_03_imu_velo_cam.txt"
+    imu = read_imu_table(DATA / "KittiEquivBiasedImu.txt", time_offset_s=clock_offset(raw_calib))
+    noise = read_imu_noise(DATA / "KittiEquivBiasedImu_metadata.txt")
+    T_imu_cam = np.linalg.inv(T_camrect_imu(raw_calib, DATA / "calib_odometry_seq00.txt"))
+    params = combined_params(noise)
+    k0 = first_covered_frame(recording, stamps, imu)
+    all_frames = list(range(len(recording.frames)))
+    covered = all_frames[k0:]
+    vo_all, vo_all_time = smooth_stereo(recording, stamps, all_frames, None, None, None)
+    vo, vo_time = smooth_stereo(recording, stamps, covered, None, None, None)
+    vio, vio_time = smooth_stereo(recording, stamps, covered, imu, T_imu_cam, params)
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "vo_tum.txt").write_text(format_tum(vo_all))
+    (args.out / "vio_tum.txt").write_text(format_tum(vio))
+    first_frame = recording.frames[k0][0]
+    rows = {"vo_frames_0_153": (vo_all, vo_all_time), f"vo_frames_{first_frame}_153": (vo, vo_time),
+            f"vio_frames_{first_frame}_153": (vio, vio_time)}
+    table = Table(title="KITTI 00 real stereo tracks (+ real IMU), ATE against the KITTI GT (SE3)")
+    for column in ("estimator", "ATE rmse m", "ATE max m", "keyframes", "path m", "ms / keyframe"):
+        table.add_column(column)
+    results = {"vio_first_frame": int(first_frame)}
+    for name, (trajectory, seconds) in rows.items():
+        result = ate(trajectory, reference, "se3", max_diff=0.005)
+        results[name] = {"ate_rmse_m": result.stats.rmse, "ate_max_m": result.stats.max, "keyframes": len(trajectory),
+                         "path_m": trajectory.path_length(), "ms_per_keyframe": 1e3 * seconds}
+        table.add_row(name, f"{result.stats.rmse:.3f}", f"{result.stats.max:.3f}", str(len(trajectory)),
+                      f"{trajectory.path_length():.1f}", f"{1e3 * seconds:.1f}")
+    Console().print(table)
+    (args.out / "vio_kitti_stereo.json").write_text(json.dumps(results, indent=2))
+    Console().print(f"wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()

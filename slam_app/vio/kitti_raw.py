@@ -1,0 +1,79 @@
+"""KITTI raw-data IMU inputs as gtsam's examples ship them (``KittiEquivBiasedImu.txt`` and its
+metadata) and the raw IMU -> velodyne -> camera calibration."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from slam_app.datasets.kitti_calib import read_kitti_calib
+from slam_app.errors import InputError
+from slam_app.types import ImuBatch, ImuNoise
+
+
+def read_imu_table(path: str | Path, time_offset_s: float = 0.0) -> ImuBatch:
+    """``Time dt accelX accelY accelZ omegaX omegaY omegaZ`` (header line, space separated;
+    specific force m/s^2 and rad/s in the vehicle IMU frame, z up). Stamps become
+    ``Time - time_offset_s`` so that they can share the camera clock."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(path, "IMU file not found")
+    try:
+        table = np.loadtxt(path, skiprows=1, dtype=np.float64, ndmin=2)
+    except ValueError as exc:
+        raise InputError(path, f"not a numeric table: {str(exc).splitlines()[0]}") from None
+    if table.shape[0] == 0 or table.shape[1] != 8:
+        raise InputError(path, "expected rows 'Time dt accelX accelY accelZ omegaX omegaY omegaZ'")
+    if not np.isfinite(table).all():
+        raise InputError(path, "non-finite IMU value")
+    return ImuBatch(table[:, 0] - time_offset_s, table[:, 5:8].copy(), table[:, 2:5].copy())
+
+
+def read_imu_noise(path: str | Path) -> ImuNoise:
+    """gtsam's ``KittiEquivBiasedImu_metadata.txt`` (header + one row: body pose, accelerometer,
+    gyroscope, integration, accel-bias and gyro-bias sigmas, average dt); the sigmas are used as
+    continuous-time densities, as gtsam's IMUKittiExampleGPS does."""
+    path = Path(path)
+    if not path.is_file():
+        raise InputError(path, "IMU metadata file not found")
+    try:
+        row = np.loadtxt(path, skiprows=1, dtype=np.float64).ravel()
+    except ValueError as exc:
+        raise InputError(path, f"not a numeric table: {str(exc).splitlines()[0]}") from None
+    if row.size != 12:
+        raise InputError(path, f"expected 12 values, got {row.size}")
+    accel, gyro, _, accel_bias, gyro_bias, dt = row[6:12]
+    return ImuNoise(gyro_noise_density=float(gyro), gyro_random_walk=float(gyro_bias),
+                    accel_noise_density=float(accel), accel_random_walk=float(accel_bias), rate_hz=float(1.0 / dt))
+
+
+def _raw_transform(values: dict[str, np.ndarray], name: str, path: Path) -> np.ndarray:
+    try:
+        T = np.eye(4)
+        T[:3, :3] = values[f"{name}_R"].reshape(3, 3)
+        T[:3, 3] = values[f"{name}_T"].reshape(3)
+    except (KeyError, ValueError):
+        raise InputError(path, f"missing or malformed {name}_R / {name}_T") from None
+    return T
+
+
+def T_camrect_imu(raw_calib_path: str | Path, odometry_calib_path: str | Path) -> np.ndarray:
+    """IMU pose in the rectified cam0 frame of the odometry benchmark: ``Tr @ T_velo_imu``
+    (``Tr`` = R_rect_00 @ velo_to_cam; raw file lines ``imu_to_velo_R: ...``, ``..._T: ...``)."""
+    raw_calib_path, odometry_calib_path = Path(raw_calib_path), Path(odometry_calib_path)
+    if not raw_calib_path.is_file():
+        raise InputError(raw_calib_path, "calibration file not found")
+    values: dict[str, np.ndarray] = {}
+    for line in raw_calib_path.read_text().splitlines():
+        if ":" in line and not line.lstrip().startswith("#"):
+            key, rest = line.split(":", 1)
+            try:
+                values[key.strip()] = np.array([float(v) for v in rest.split()])
+            except ValueError:
+                continue
+    T_velo_imu = _raw_transform(values, "imu_to_velo", raw_calib_path)
+    calib = read_kitti_calib(odometry_calib_path)
+    if "Tr" not in calib:
+        raise InputError(odometry_calib_path, "no Tr (velodyne -> cam0) line")
+    return calib["Tr"] @ T_velo_imu

@@ -1,0 +1,65 @@
+"""Rectified stereo geometry: triangulation of (u_left, u_right, v) pixel triples and a
+PnP-RANSAC motion guess between two frames' common landmarks."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import cv2
+import numpy as np
+
+
+@dataclass(frozen=True)
+class StereoCalibration:
+    """Rectified pinhole pair: fx, fy, skew, cx, cy (px) and the baseline (m) along the left
+    camera's x axis (the right camera sits at +baseline)."""
+
+    fx: float
+    fy: float
+    skew: float
+    cx: float
+    cy: float
+    baseline: float
+
+
+def triangulate(calib: StereoCalibration, measurements: np.ndarray) -> np.ndarray:
+    """(N, 3) ``u_left, u_right, v`` px -> (N, 3) points in the left camera frame, metres
+    (z forward). Rows with disparity <= 0 come back as NaN."""
+    m = np.asarray(measurements, float).reshape(-1, 3)
+    disparity = m[:, 0] - m[:, 1]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        z = np.where(disparity > 0, calib.fx * calib.baseline / disparity, np.nan)
+    y = (m[:, 2] - calib.cy) * z / calib.fy
+    x = ((m[:, 0] - calib.cx) * z - calib.skew * y) / calib.fx
+    return np.column_stack([x, y, z])
+
+
+def motion_guess(calib: StereoCalibration, previous: dict[int, tuple[float, float, float]],
+                 current: dict[int, tuple[float, float, float]], max_depth_m: float = 60.0,
+                 reprojection_px: float = 2.0, min_inliers: int = 12) -> np.ndarray | None:
+    """``T_previous_current`` (left camera frames) from the landmarks both frames see: the
+    previous frame's stereo points against the current left-image pixels, PnP in RANSAC
+    (OpenCV, seeded: deterministic) and a Levenberg-Marquardt refit on the inliers. None with
+    too few inliers."""
+    common = [landmark for landmark in current if landmark in previous]
+    if len(common) < min_inliers:
+        return None
+    points = triangulate(calib, np.array([previous[landmark] for landmark in common]))
+    pixels = np.array([current[landmark][0::2] for landmark in common])  # (u_left, v)
+    ok = np.isfinite(points).all(axis=1) & (points[:, 2] < max_depth_m)
+    points, pixels = points[ok], pixels[ok]
+    if len(points) < min_inliers:
+        return None
+    K = np.array([[calib.fx, calib.skew, calib.cx], [0.0, calib.fy, calib.cy], [0.0, 0.0, 1.0]])
+    cv2.setRNGSeed(0)
+    found, rvec, tvec, inliers = cv2.solvePnPRansac(points, pixels, K, None, iterationsCount=200,
+                                                    reprojectionError=reprojection_px, confidence=0.999,
+                                                    flags=cv2.SOLVEPNP_EPNP)
+    if not found or inliers is None or len(inliers) < min_inliers:
+        return None
+    inliers = inliers.ravel()
+    rvec, tvec = cv2.solvePnPRefineLM(points[inliers], pixels[inliers], K, None, rvec, tvec)
+    T_current_previous = np.eye(4)
+    T_current_previous[:3, :3] = cv2.Rodrigues(rvec)[0]
+    T_current_previous[:3, 3] = tvec.ravel()
+    return np.linalg.inv(T_current_previous)

@@ -1,0 +1,114 @@
+"""Stereo geometry (exact math), the KITTI raw IMU / calibration readers, and stereo VO / VIO on
+real KITTI 00 stereo tracks (gtsam's VO_stereo_factors00.txt) with the real KITTI IMU."""
+
+from pathlib import Path
+
+import gtsam
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from slam_app.errors import InputError
+from slam_app.evaluation import ate
+from slam_app.trajectory import Trajectory, read_kitti_poses
+from slam_app.vio.imu import combined_params
+from slam_app.vio.kitti_raw import T_camrect_imu, read_imu_noise, read_imu_table
+from slam_app.vio.stereo import StereoCalibration, motion_guess, triangulate
+from slam_app.vio.stereo_smoother import first_covered_frame, smooth_stereo
+from slam_app.vio.tracks import read_gtsam_stereo_factors
+
+GTSAM_DATA = Path(gtsam.__file__).parent / "Data"
+CALIB = StereoCalibration(718.856, 718.856, 0.0, 607.1928, 185.2157, 0.5371657189)
+
+
+def project(calib: StereoCalibration, points: np.ndarray) -> np.ndarray:
+    x, y, z = points.T
+    u_left = calib.fx * x / z + calib.cx
+    u_right = calib.fx * (x - calib.baseline) / z + calib.cx
+    return np.column_stack([u_left, u_right, calib.fy * y / z + calib.cy])
+
+
+def test_triangulate_inverts_projection():
+    rng = np.random.default_rng(1)
+    points = np.column_stack([rng.uniform(-10, 10, 50), rng.uniform(-3, 3, 50), rng.uniform(2, 60, 50)])
+    assert triangulate(CALIB, project(CALIB, points)) == pytest.approx(points, abs=1e-9)
+    assert np.isnan(triangulate(CALIB, np.array([[100.0, 100.0, 50.0]]))).all()  # zero disparity
+
+
+def test_motion_guess_recovers_a_known_motion_with_outliers():
+    rng = np.random.default_rng(2)
+    points_prev = np.column_stack([rng.uniform(-10, 10, 200), rng.uniform(-3, 3, 200), rng.uniform(4, 40, 200)])
+    T_prev_cur = np.eye(4)
+    T_prev_cur[:3, :3] = Rotation.from_euler("xyz", [0.5, 3.0, -1.0], degrees=True).as_matrix()
+    T_prev_cur[:3, 3] = [0.1, -0.05, 0.9]
+    T_cur_prev = np.linalg.inv(T_prev_cur)
+    points_cur = points_prev @ T_cur_prev[:3, :3].T + T_cur_prev[:3, 3]
+    previous = dict(enumerate(map(tuple, project(CALIB, points_prev))))
+    measured = project(CALIB, points_cur)
+    measured[:40] += rng.uniform(-30, 30, (40, 3))  # 20 % gross outliers
+    current = dict(enumerate(map(tuple, measured)))
+    estimate = motion_guess(CALIB, previous, current)
+    assert estimate is not None
+    assert np.linalg.norm(estimate[:3, 3] - T_prev_cur[:3, 3]) < 1e-3
+    angle = Rotation.from_matrix(estimate[:3, :3].T @ T_prev_cur[:3, :3]).magnitude()
+    assert np.degrees(angle) < 1e-3
+    assert motion_guess(CALIB, previous, {k: current[k] for k in range(5)}) is None
+
+
+def test_stereo_reader_errors(tmp_path):
+    with pytest.raises(InputError, match="not found"):
+        read_gtsam_stereo_factors(tmp_path / "f.txt", tmp_path / "c.txt")
+    (tmp_path / "f.txt").write_text("0 1 300 290 100\n")
+    (tmp_path / "c.txt").write_text("718 718 0 607\n")
+    with pytest.raises(InputError, match="6 numbers"):
+        read_gtsam_stereo_factors(tmp_path / "f.txt", tmp_path / "c.txt")
+    (tmp_path / "c.txt").write_text("718 718 0 607 185 0.5\n")
+    (tmp_path / "f.txt").write_text("0 1 300 nan 100\n")
+    with pytest.raises(InputError, match="non-finite"):
+        read_gtsam_stereo_factors(tmp_path / "f.txt", tmp_path / "c.txt")
+
+
+def test_kitti_imu_readers(shared_data, tmp_path):
+    folder = shared_data / "kitti00_imu_gps_gt"
+    imu = read_imu_table(folder / "KittiEquivBiasedImu.txt")
+    assert len(imu) == 46968 and imu.stamps[0] == pytest.approx(46534.478, abs=1e-3)
+    assert np.median(imu.accel[:, 2]) == pytest.approx(9.8, abs=0.3)  # z up: gravity on +z
+    noise = read_imu_noise(folder / "KittiEquivBiasedImu_metadata.txt")
+    assert noise.accel_noise_density == 0.01 and noise.gyro_noise_density == 0.000175
+    T = T_camrect_imu(folder / "calib_2011_10_03_imu_velo_cam.txt", folder / "calib_odometry_seq00.txt")
+    # vehicle axes: IMU x forward = camera z, IMU z up = camera -y; the camera sits ~1.1 m ahead
+    assert T[:3, :3] @ [1, 0, 0] == pytest.approx([0, 0, 1], abs=0.02)
+    assert T[:3, :3] @ [0, 0, 1] == pytest.approx([0, -1, 0], abs=0.02)
+    assert np.linalg.inv(T)[0, 3] == pytest.approx(1.1, abs=0.1)
+    (tmp_path / "imu.txt").write_text("Time dt a b c\n1 2 3 4 5\n")
+    with pytest.raises(InputError, match="expected rows"):
+        read_imu_table(tmp_path / "imu.txt")
+
+
+def test_stereo_vo_and_vio_on_real_kitti00(shared_data):
+    """The first 60 IMU-covered frames (56 m): stereo VO and VIO both track the ground truth.
+    Measured: ATE 0.21 m (VO) and 0.20 m (VIO), both ~1 % short in scale (the tracks' stereo
+    depth, the same with and without the IMU); Sim3-aligned 0.065 m."""
+    folder = shared_data / "kitti00_imu_gps_gt"
+    recording = read_gtsam_stereo_factors(GTSAM_DATA / "VO_stereo_factors00.txt", GTSAM_DATA / "VO_calibration00.txt")
+    stamps = np.loadtxt(folder / "KITTI_00_gt_times.txt")
+    reference = Trajectory(stamps, read_kitti_poses(folder / "KITTI_00_gt.txt"))
+    imu = read_imu_table(folder / "KittiEquivBiasedImu.txt", time_offset_s=46534.47837579 + 0.51)
+    k0 = first_covered_frame(recording, stamps, imu)
+    assert recording.frames[k0][0] == 17  # the IMU's 1.9 s gap ends 1.41 s into the sequence
+    frames = list(range(k0, k0 + 60))
+    vo, _ = smooth_stereo(recording, stamps, frames, None, None, None)
+    T_imu_cam = np.linalg.inv(T_camrect_imu(folder / "calib_2011_10_03_imu_velo_cam.txt",
+                                            folder / "calib_odometry_seq00.txt"))
+    params = combined_params(read_imu_noise(folder / "KittiEquivBiasedImu_metadata.txt"))
+    vio, _ = smooth_stereo(recording, stamps, frames, imu, T_imu_cam, params)
+    for trajectory in (vo, vio):
+        assert len(trajectory) == 60
+        assert trajectory.path_length() == pytest.approx(_gt_path(reference, stamps, trajectory), rel=0.02)
+        assert ate(trajectory, reference, "se3", max_diff=0.005).stats.rmse < 0.25
+        assert ate(trajectory, reference, "sim3", max_diff=0.005).stats.rmse < 0.10
+
+
+def _gt_path(reference: Trajectory, stamps: np.ndarray, trajectory: Trajectory) -> float:
+    index = np.searchsorted(stamps, trajectory.stamps)
+    return Trajectory(stamps[index], reference.poses[index]).path_length()
