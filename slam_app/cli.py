@@ -57,6 +57,8 @@ def map_command(
     max_frames: Optional[int] = typer.Option(None, "--max-frames", help="number of scans to map"),
     lidar_topic: Optional[str] = typer.Option(None, help="rosbag PointCloud2 topic"),
     imu_topic: Optional[str] = typer.Option(None, help="rosbag Imu topic"),
+    lidar_odometry: Optional[str] = typer.Option(
+        None, "--lidar-odometry", help="kiss (KISS-ICP, default) | loam (edge/plane features) | hybrid"),
     overwrite: bool = typer.Option(False, help="replace an existing run directory"),
     view: bool = typer.Option(False, "--view", help="show the run live in the browser viewer"),
     host: str = typer.Option("127.0.0.1", help="viewer address (with --view)"),
@@ -74,6 +76,10 @@ def map_command(
         overrides = {"name": dataset, "gt_path": str(gt) if gt else None, "lidar_topic": lidar_topic,
                      "imu_topic": imu_topic}
         cfg.dataset = cfg.dataset.model_copy(update={k: v for k, v in overrides.items() if v is not None})
+        if lidar_odometry is not None:
+            if lidar_odometry not in ("kiss", "loam", "hybrid"):
+                raise InputError(None, f"--lidar-odometry must be kiss, loam or hybrid, got {lidar_odometry!r}")
+            cfg.lidar = cfg.lidar.model_copy(update={"odometry": lidar_odometry})
         if max_frames is not None and max_frames <= 0:
             raise InputError(None, f"--max-frames must be positive, got {max_frames}")
         source = open_dataset(data, cfg.dataset)

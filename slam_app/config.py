@@ -27,8 +27,38 @@ class DatasetConfig(_Strict):
     gt_path: str | None = Field(None, description="ground truth file (KITTI or TUM)")
 
 
+class LoamConfig(_Strict):
+    """LOAM-style edge / plane feature registration (``lidar.odometry: loam | hybrid``)."""
+
+    sensor: Literal["auto", "hdl64", "hdl32", "vlp16", "vlp32", "os1-64", "os1-128", "livox"] = Field(
+        "auto", description="ring model: auto = the data's ring field if any, else hdl64 for elevations "
+        "spanning >= 20 deg below the horizon, else the kNN curvature (non-repetitive sensors)")
+    curvature_half_window: int = Field(5, ge=2, description="points each side along a ring")
+    sectors_per_ring: int = Field(6, ge=1)
+    edges_per_sector: int = Field(20, ge=1, description="sharpest points kept per ring sector")
+    edge_threshold: float = Field(0.1, gt=0, description="curvature above which a point may be an edge")
+    plane_threshold: float = Field(0.05, gt=0, description="curvature below which a point may be planar")
+    occlusion_ratio: float = Field(0.1, gt=0, description="depth jump (relative) that marks an occlusion")
+    edge_voxel: float = Field(0.4, gt=0, description="m, scan and map downsampling of edge features")
+    plane_voxel: float = Field(0.8, gt=0, description="m, scan and map downsampling of planar features")
+    map_radius: float = Field(80.0, gt=0, description="m kept around the sensor in the local feature map")
+    neighbours: int = Field(5, ge=3)
+    max_neighbour_distance: float = Field(1.0, gt=0, description="m")
+    outer_iterations: int = Field(3, ge=1, description="re-associations per scan")
+    inner_iterations: int = Field(4, ge=1, description="Gauss-Newton steps per association")
+    robust_scale: float = Field(0.1, gt=0, description="m, Cauchy kernel scale on the residuals")
+    hybrid_order: Literal["kiss_then_loam", "loam_then_kiss"] = Field(
+        "kiss_then_loam", description="hybrid: which registration gives the coarse pose (measured: "
+        "see bench/loam_vs_kiss.py)")
+
+
 class LidarConfig(_Strict):
-    """KISS-ICP registration settings (passed to kiss_icp.config.KISSConfig)."""
+    """Lidar odometry: KISS-ICP registration settings (passed to kiss_icp.config.KISSConfig), or
+    the LOAM feature backend, or both."""
+
+    odometry: Literal["kiss", "loam", "hybrid"] = Field(
+        "kiss", description="kiss = KISS-ICP; loam = edge/plane features; hybrid = one after the other")
+    loam: LoamConfig = LoamConfig()
 
     max_range: float = Field(100.0, gt=0, description="m")
     min_range: float = Field(0.0, ge=0, description="m")

@@ -23,7 +23,7 @@ from slam_app.graph.backend import KeyframeBackend
 from slam_app.graph.io import format_g2o, graph_json
 from slam_app.graph.pose_graph import Edge
 from slam_app.lidar.keyframes import KeyframeSelector
-from slam_app.lidar.kiss import KissOdometry
+from slam_app.lidar.odometry import make_odometry
 from slam_app.lidar.preprocess import voxel_downsample
 from slam_app.mapping import build_map, write_cloud
 from slam_app.session import RunDirectory, to_json
@@ -58,7 +58,7 @@ class LidarMapper:
         self.dataset = dataset
         self.config = config
         self.run = run
-        self.odometry = KissOdometry(config.lidar)
+        self.odometry = make_odometry(config.lidar)
         self.selector = KeyframeSelector(config.keyframes.distance_m, config.keyframes.angle_deg)
         self.stamps: list[float] = []
         self.poses: list[np.ndarray] = []
@@ -103,7 +103,10 @@ class LidarMapper:
         self.scan_indices.append(scan.index)
         if self.selector.is_keyframe(step.T_world_lidar):
             voxel = self.config.keyframes.voxel_size
-            points = step.points_downsampled if voxel is None else voxel_downsample(step.points, voxel)
+            if voxel is None and step.points_downsampled is not None:
+                points = step.points_downsampled
+            else:
+                points = voxel_downsample(step.points, voxel or self.config.lidar.effective_voxel_size() / 2)
             points = points.astype(np.float32).astype(np.float64)  # as stored: map == rebuilt map
             keyframe = Keyframe(len(self.keyframes), scan.index, step.stamp, step.T_world_lidar, points)
             self.keyframes.append(keyframe)

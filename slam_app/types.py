@@ -18,7 +18,8 @@ class LidarScan:
     """One lidar sweep in the sensor (``lidar``) frame.
 
     ``stamp`` is the scan time in seconds; ``times`` (optional, (N,)) are per-point times in
-    seconds relative to ``stamp``. ``source`` names the file or bag message it came from.
+    seconds relative to ``stamp``. ``rings`` (optional, (N,) int) is the laser index of a
+    spinning lidar when the data has one. ``source`` names the file or bag message it came from.
     """
 
     index: int
@@ -27,6 +28,7 @@ class LidarScan:
     intensity: np.ndarray | None = None
     times: np.ndarray | None = None
     source: str = ""
+    rings: np.ndarray | None = None
 
 
 @dataclass(frozen=True, eq=False)

@@ -17,16 +17,19 @@ from slam_app.errors import ScanError
 SCAN_SUFFIXES = (".bin", ".pcd", ".ply", ".las", ".laz")
 TIME_FIELDS = ("t", "time", "timestamp", "timestamps", "offset_time", "time_stamp")
 INTENSITY_FIELDS = ("intensity", "reflectivity", "i")
+RING_FIELDS = ("ring", "line", "channel")
 
 
 @dataclass(frozen=True, eq=False)
 class RawCloud:
-    """Points (N, 3) float64 plus optional per-point intensity and raw time field values."""
+    """Points (N, 3) float64 plus optional per-point intensity, raw time field values and the
+    laser index (``ring``) of spinning lidars."""
 
     points: np.ndarray
     intensity: np.ndarray | None = None
     time_values: np.ndarray | None = None
     time_field: str | None = None
+    rings: np.ndarray | None = None
 
 
 def read_cloud(path: str | Path) -> RawCloud:
@@ -131,7 +134,8 @@ def read_pcd(path: Path) -> RawCloud:
     intensity = next((np.asarray(table[f], dtype=np.float64) for f in INTENSITY_FIELDS if f in fields), None)
     time_field = next((f for f in TIME_FIELDS if f in fields), None)
     time_values = None if time_field is None else np.array(table[time_field])
-    return RawCloud(points, intensity, time_values, time_field)
+    rings = next((np.asarray(table[f]).astype(np.int64) for f in RING_FIELDS if f in fields), None)
+    return RawCloud(points, intensity, time_values, time_field, rings)
 
 
 def _read_with_open3d(path: Path) -> RawCloud:

@@ -11,7 +11,7 @@ import numpy as np
 
 from slam_app.config import DatasetConfig
 from slam_app.datasets.base import Dataset, StreamItem
-from slam_app.datasets.pointcloud_io import INTENSITY_FIELDS, TIME_FIELDS, RawCloud
+from slam_app.datasets.pointcloud_io import INTENSITY_FIELDS, RING_FIELDS, TIME_FIELDS, RawCloud
 from slam_app.datasets.scan_checks import make_scan
 from slam_app.errors import InputError, ScanError
 from slam_app.types import CameraFrame, ImuBatch
@@ -68,7 +68,8 @@ def pointcloud2_to_raw(msg, source: str) -> RawCloud:
     intensity = next((table[f].astype(np.float64) for f in INTENSITY_FIELDS if f in names), None)
     time_field = next((f for f in TIME_FIELDS if f in names), None)
     time_values = None if time_field is None else np.array(table[time_field])
-    return RawCloud(points, intensity, time_values, time_field)
+    rings = next((table[f].astype(np.int64) for f in RING_FIELDS if f in names), None)
+    return RawCloud(points, intensity, time_values, time_field, rings)
 
 
 def image_to_array(msg) -> np.ndarray:

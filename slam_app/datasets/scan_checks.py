@@ -28,10 +28,14 @@ def make_scan(raw: RawCloud, index: int, stamp: float, source: str) -> LidarScan
     if n_finite == 0:
         raise ScanError(source, f"all {points.shape[0]} points are NaN or inf")
     intensity = raw.intensity
+    rings = raw.rings
+    if rings is not None and rings.shape[0] != points.shape[0]:
+        raise ScanError(source, f"{rings.shape[0]} ring values for {points.shape[0]} points")
     if n_finite < points.shape[0]:
         points = points[finite]
         intensity = None if intensity is None else np.asarray(intensity)[finite]
         times = None if times is None else times[finite]
+        rings = None if rings is None else rings[finite]
     return LidarScan(index=index, stamp=float(stamp), points=points,
                      intensity=None if intensity is None else np.asarray(intensity, dtype=np.float64),
-                     times=times, source=source)
+                     times=times, source=source, rings=rings)

@@ -39,14 +39,18 @@ class OdometryStep:
 
     ``T_world_lidar`` is the lidar pose at the scan ``stamp``; ``points`` is the deskewed,
     range-cropped scan in that lidar frame and ``points_downsampled`` the same at KISS-ICP's map
-    resolution (voxel / 2); ``deskewed`` says whether per-point times were used.
+    resolution (voxel / 2), or None when the backend does not compute it (the keyframe code
+    then downsamples the keyframes only); ``deskewed`` says whether per-point times were used. ``information``
+    (6x6, rotation first, body-frame tangent) is the registration's information when the backend
+    computes one (LOAM); the pose graph derives its own keyframe-to-keyframe information.
     """
 
     stamp: float
     T_world_lidar: np.ndarray
     points: np.ndarray
-    points_downsampled: np.ndarray
+    points_downsampled: np.ndarray | None
     deskewed: bool
+    information: np.ndarray | None = None
 
 
 def interpolate_in_sweep(T_end: np.ndarray, delta: np.ndarray, fraction: float) -> np.ndarray:
@@ -74,6 +78,9 @@ class KissOdometry:
     def __init__(self, config: LidarConfig) -> None:
         self.config = config
         self.kiss = _KissICP(kiss_config(config))
+        # KISS-ICP's internal pose is at the sweep's last point time; this maps the scan-stamp
+        # pose to it (identity without point times)
+        self.T_stamp_end = np.eye(4)
 
     def register(self, scan: LidarScan) -> OdometryStep:
         """Register a scan; raises ScanError (state unchanged) when it cannot be used."""
@@ -93,12 +100,14 @@ class KissOdometry:
         T_end = self.kiss.last_pose.copy()
         downsampled = np.asarray(self.kiss.last_frame_downsample)
         if not use_times:
+            self.T_stamp_end = np.eye(4)
             return OdometryStep(scan.stamp, T_end, np.asarray(frame), downsampled, False)
         # KISS-ICP deskews to the latest point time; move pose and points to the scan stamp.
         t_min, t_max = float(timestamps.min()), float(timestamps.max())
         fraction = (0.0 - t_min) / (t_max - t_min)
         T_stamp = interpolate_in_sweep(T_end, delta_before, fraction)
         T_stamp_end = np.linalg.inv(T_stamp) @ T_end
+        self.T_stamp_end = T_stamp_end
         R, t = T_stamp_end[:3, :3], T_stamp_end[:3, 3]
         points = np.asarray(frame) @ R.T + t
         return OdometryStep(scan.stamp, T_stamp, points, downsampled @ R.T + t, True)

@@ -1,0 +1,1 @@
+"""LOAM-style feature registration: ring features, scan-to-map edge / plane residuals."""

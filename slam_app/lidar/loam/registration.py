@@ -1,0 +1,160 @@
+"""Scan-to-map registration of LOAM features: point-to-line residuals for edges, point-to-plane
+for planar points, against a local feature map (k nearest neighbours, PCA line / plane fit),
+robust (Cauchy) Gauss-Newton on SE(3).
+
+Perturbation: ``T <- Exp(delta) T`` on the left (world frame), ``delta = [omega, v]``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import gtsam
+import numpy as np
+from scipy.spatial import cKDTree
+
+from slam_app.config import LoamConfig
+from slam_app.lidar.information import skew
+from slam_app.lidar.loam.features import Features
+from slam_app.lidar.preprocess import voxel_downsample
+
+
+@dataclass(frozen=True, eq=False)
+class Correspondences:
+    """Per source point: a point on the map line / plane and its direction / normal."""
+
+    source: np.ndarray  # (n, 3) lidar frame
+    anchor: np.ndarray  # (n, 3) world
+    axis: np.ndarray  # (n, 3) unit: line direction (edges) or plane normal (planes)
+
+
+def _neighbourhoods(tree: cKDTree, map_points: np.ndarray, query: np.ndarray, k: int, max_distance: float
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Mask of queries with k neighbours within ``max_distance``, neighbourhood means and
+    ascending eigen-decompositions of their covariances."""
+    distance, index = tree.query(query, k=k, distance_upper_bound=max_distance, workers=-1)
+    ok = np.isfinite(distance[:, -1])
+    neighbours = map_points[index[ok]]  # (m, k, 3)
+    mean = neighbours.mean(axis=1)
+    centred = neighbours - mean[:, None, :]
+    covariance = np.einsum("mki,mkj->mij", centred, centred) / k
+    eigenvalues, eigenvectors = np.linalg.eigh(covariance)
+    return ok, mean, (eigenvalues, eigenvectors)
+
+
+class FeatureMap:
+    """Edge and plane points in the world frame, voxel-downsampled, cropped to a radius."""
+
+    def __init__(self, config: LoamConfig) -> None:
+        self.config = config
+        self.edges = np.empty((0, 3))
+        self.planes = np.empty((0, 3))
+        self._edge_tree: cKDTree | None = None
+        self._plane_tree: cKDTree | None = None
+
+    def __len__(self) -> int:
+        return len(self.edges) + len(self.planes)
+
+    def add(self, features: Features, T_world_lidar: np.ndarray) -> None:
+        R, t = T_world_lidar[:3, :3], T_world_lidar[:3, 3]
+        radius_sq = self.config.map_radius**2
+        edges = np.vstack([self.edges, features.edges @ R.T + t])
+        planes = np.vstack([self.planes, features.planes @ R.T + t])
+        edges = edges[np.einsum("ij,ij->i", edges - t, edges - t) < radius_sq]
+        planes = planes[np.einsum("ij,ij->i", planes - t, planes - t) < radius_sq]
+        # the map keeps half the scan's feature spacing: more detail than one scan, bounded size
+        self.edges = voxel_downsample(edges, self.config.edge_voxel / 2)
+        self.planes = voxel_downsample(planes, self.config.plane_voxel / 2)
+        self._edge_tree = cKDTree(self.edges) if len(self.edges) >= self.config.neighbours else None
+        self._plane_tree = cKDTree(self.planes) if len(self.planes) >= self.config.neighbours else None
+
+    def edge_correspondences(self, edges: np.ndarray, T: np.ndarray) -> Correspondences:
+        if self._edge_tree is None or len(edges) == 0:
+            return Correspondences(np.empty((0, 3)), np.empty((0, 3)), np.empty((0, 3)))
+        world = edges @ T[:3, :3].T + T[:3, 3]
+        ok, mean, (values, vectors) = _neighbourhoods(self._edge_tree, self.edges, world, self.config.neighbours,
+                                                      self.config.max_neighbour_distance)
+        line = values[:, 2] > 3.0 * values[:, 1]  # one dominant direction
+        return Correspondences(edges[ok][line], mean[line], vectors[line, :, 2])
+
+    def plane_correspondences(self, planes: np.ndarray, T: np.ndarray) -> Correspondences:
+        if self._plane_tree is None or len(planes) == 0:
+            return Correspondences(np.empty((0, 3)), np.empty((0, 3)), np.empty((0, 3)))
+        world = planes @ T[:3, :3].T + T[:3, 3]
+        ok, mean, (values, vectors) = _neighbourhoods(self._plane_tree, self.planes, world, self.config.neighbours,
+                                                      self.config.max_neighbour_distance)
+        flat = values[:, 0] < 0.01 * np.maximum(values.sum(axis=1), 1e-12)  # thin neighbourhood
+        return Correspondences(planes[ok][flat], mean[flat], vectors[flat, :, 0])
+
+
+@dataclass(frozen=True, eq=False)
+class RegistrationResult:
+    """``T_world_lidar``; ``hessian`` (6x6, left world-frame perturbation, rotation first, robust
+    weights, unscaled); residual RMSE (m) of the inliers and the numbers of correspondences."""
+
+    T_world_lidar: np.ndarray
+    hessian: np.ndarray
+    rmse: float
+    edge_matches: int
+    plane_matches: int
+
+
+def _linear_system(edges: Correspondences, planes: Correspondences, T: np.ndarray, scale: float
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Gauss-Newton H, g and the residual magnitudes (edges then planes)."""
+    R, t = T[:3, :3], T[:3, 3]
+    H, g = np.zeros((6, 6)), np.zeros(6)
+    magnitudes = []
+    if len(edges.source):
+        p = edges.source @ R.T + t
+        d = edges.axis
+        projector = np.eye(3) - d[:, :, None] * d[:, None, :]  # (n, 3, 3)
+        r = np.einsum("nij,nj->ni", projector, p - edges.anchor)  # (n, 3), distance to the line
+        J = np.concatenate([np.einsum("nij,njk->nik", projector, -skew(p)), projector], axis=2)  # (n, 3, 6)
+        e = np.linalg.norm(r, axis=1)
+        w = 1.0 / (1.0 + (e / scale) ** 2)  # Cauchy
+        H += np.einsum("n,nki,nkj->ij", w, J, J)
+        g += np.einsum("n,nki,nk->i", w, J, r)
+        magnitudes.append(e)
+    if len(planes.source):
+        p = planes.source @ R.T + t
+        n = planes.axis
+        r = np.einsum("ij,ij->i", n, p - planes.anchor)
+        J = np.concatenate([np.cross(p, n), n], axis=1)  # (m, 6)
+        w = 1.0 / (1.0 + (r / scale) ** 2)
+        H += (J * w[:, None]).T @ J
+        g += (J * w[:, None]).T @ r
+        magnitudes.append(np.abs(r))
+    return H, g, np.concatenate(magnitudes) if magnitudes else np.empty(0)
+
+
+def register(features: Features, feature_map: FeatureMap, T_guess: np.ndarray, config: LoamConfig
+             ) -> RegistrationResult:
+    """Scan-to-map: ``outer_iterations`` associations, each followed by ``inner_iterations``
+    robust Gauss-Newton steps on the fixed lines / planes."""
+    T = T_guess.copy()
+    H = np.zeros((6, 6))
+    edges = planes = Correspondences(np.empty((0, 3)), np.empty((0, 3)), np.empty((0, 3)))
+    for _ in range(config.outer_iterations):
+        edges = feature_map.edge_correspondences(features.edges, T)
+        planes = feature_map.plane_correspondences(features.planes, T)
+        if len(edges.source) + len(planes.source) < 10:
+            break
+        settled = False  # the first step after a new association is tiny: nothing left to gain
+        for step in range(config.inner_iterations):
+            H, g, _ = _linear_system(edges, planes, T, config.robust_scale)
+            try:
+                delta = -np.linalg.solve(H + 1e-9 * np.eye(6), g)
+            except np.linalg.LinAlgError:
+                settled = True
+                break
+            T = gtsam.Pose3.Expmap(delta).matrix() @ T
+            if np.linalg.norm(delta[:3]) < 1e-5 and np.linalg.norm(delta[3:]) < 1e-4:
+                settled = step == 0
+                break
+        if settled:
+            break
+    H, _, magnitudes = _linear_system(edges, planes, T, config.robust_scale)
+    inliers = magnitudes[magnitudes < 3 * config.robust_scale]
+    rmse = float(np.sqrt(np.mean(inliers**2))) if inliers.size else float("inf")
+    return RegistrationResult(T, H, rmse, len(edges.source), len(planes.source))
