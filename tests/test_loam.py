@@ -1,0 +1,139 @@
+"""LOAM feature backend: exact geometry (a synthetic room, a known rigid motion of a real KITTI
+scan) and the real KITTI / Livox runs."""
+
+import json
+
+import laspy
+import numpy as np
+import pytest
+from conftest import run_cli
+from scipy.spatial.transform import Rotation
+
+from slam_app.config import LoamConfig, SlamConfig
+from slam_app.lidar.loam.features import assign_rings, extract_features, resolve_sensor
+from slam_app.lidar.loam.registration import FeatureMap, register
+from slam_app.types import LidarScan
+
+ROOM = np.array([5.0, 4.0, 1.5])  # half extents (m) of a box room around the sensor
+
+
+def scan_room(beams: int = 32, columns: int = 1800) -> tuple[np.ndarray, np.ndarray]:
+    """Exact ray casting from the centre of the box room: points and their ring."""
+    elevation = np.radians(np.linspace(-25.0, 15.0, beams))
+    azimuth = np.linspace(-np.pi, np.pi, columns, endpoint=False)
+    el, az = np.meshgrid(elevation, azimuth, indexing="ij")
+    d = np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], axis=-1).reshape(-1, 3)
+    with np.errstate(divide="ignore"):
+        t = np.min(np.where(np.abs(d) > 1e-12, ROOM / np.abs(d), np.inf), axis=1)
+    rings = np.repeat(np.arange(beams), columns)
+    return d * t[:, None], rings
+
+
+def distance_to_room_edges(points: np.ndarray) -> np.ndarray:
+    """Distance to the nearest of the box's 12 edges."""
+    best = np.full(len(points), np.inf)
+    for free in range(3):  # edges parallel to axis `free`
+        others = [a for a in range(3) if a != free]
+        for sa in (-1, 1):
+            for sb in (-1, 1):
+                corner = np.array([sa * ROOM[others[0]], sb * ROOM[others[1]]])
+                best = np.minimum(best, np.linalg.norm(points[:, others] - corner, axis=1))
+    return best
+
+
+def test_room_features_lie_on_its_edges_and_faces():
+    points, rings = scan_room()
+    # the curvature is |sum of the 2w neighbour offsets| / (2w range): a noise-free 90 deg corner
+    # at 0.2 deg azimuth steps scores ~2 * 0.0035 rad; the defaults (0.1 / 0.05) are for noisy
+    # real scans, where the sharpest points are what matters
+    config = LoamConfig(edge_threshold=0.004, plane_threshold=0.001)
+    features = extract_features(points, config, rings=rings, sensor="ring-field")
+    assert len(features.edges) >= 20 and len(features.planes) >= 100
+    edge_distance = distance_to_room_edges(features.edges)
+    assert np.mean(edge_distance < 0.15) >= 0.9, np.percentile(edge_distance, [50, 90])
+    # each of the four vertical corners gets edge features
+    corners = [(sx * ROOM[0], sy * ROOM[1]) for sx in (-1, 1) for sy in (-1, 1)]
+    for corner in corners:
+        assert np.any(np.linalg.norm(features.edges[:, :2] - corner, axis=1) < 0.15), corner
+    # planar features are on a face (every point is) and away from the corners a ring crosses
+    # (a ring runs along a wall-floor crease, so only the vertical corners are visible to it)
+    on_face = np.min(np.abs(np.abs(features.planes) - ROOM), axis=1)
+    assert np.max(on_face) < 1e-9
+    to_vertical_corner = np.min([np.linalg.norm(features.planes[:, :2] - c, axis=1) for c in corners], axis=0)
+    assert np.mean(to_vertical_corner > 0.1) >= 0.99
+
+
+@pytest.fixture(scope="module")
+def kitti_scan(kitti_scans) -> np.ndarray:
+    las = laspy.read(kitti_scans / "scans" / "000000.laz")
+    return np.c_[las.x, las.y, las.z].astype(np.float64)
+
+
+def test_kitti_rings_from_elevation(kitti_scan):
+    config = LoamConfig()
+    assert resolve_sensor(config, kitti_scan, None) == "hdl64"
+    rings = assign_rings(kitti_scan, "hdl64")
+    assert len(np.unique(rings[rings >= 0])) == 64
+    assert np.mean(rings >= 0) > 0.95
+    assert assign_rings(kitti_scan, "ring-field", rings) is not None
+    assert assign_rings(kitti_scan, "livox") is None
+
+
+def test_known_motion_of_a_real_kitti_scan_is_recovered(kitti_scan):
+    config = LoamConfig()
+    T_true = np.eye(4)  # the sensor moved by T_true: the new scan sees the points at inv(T_true)
+    T_true[:3, :3] = Rotation.from_euler("xyz", [0.3, -0.2, 2.0], degrees=True).as_matrix()
+    T_true[:3, 3] = [0.6, -0.25, 0.05]
+    moved = (kitti_scan - T_true[:3, 3]) @ T_true[:3, :3]
+    feature_map = FeatureMap(config)
+    feature_map.add(extract_features(kitti_scan, config, sensor="hdl64"), np.eye(4))
+    result = register(extract_features(moved, config, sensor="hdl64"), feature_map, np.eye(4), config)
+    error = np.linalg.inv(T_true) @ result.T_world_lidar
+    assert np.linalg.norm(error[:3, 3]) < 0.01
+    assert np.degrees(Rotation.from_matrix(error[:3, :3]).magnitude()) < 0.1
+    assert result.edge_matches > 50 and result.plane_matches > 500
+
+
+def test_livox_features_without_rings(shared_data):
+    from slam_app.datasets.pointcloud_io import read_pcd
+
+    points = read_pcd(shared_data / "livox_avia_hku_loop" / "scans" / "000010.pcd").points
+    config = LoamConfig()
+    assert resolve_sensor(config, points, None) == "livox"
+    features = extract_features(points, config)
+    assert len(features.edges) > 10 and len(features.planes) > 100
+
+
+def test_map_with_loam_on_real_kitti(kitti_scans, tmp_path):
+    out = tmp_path / "loam"
+    result = run_cli("map", kitti_scans, "--out", out, "--lidar-odometry", "loam")
+    assert result.returncode == 0, result.stderr
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["frames"]["registered"] == 101
+    assert metrics["evaluation"]["ate"]["rmse"] <= 0.15  # measured 0.058 m (KISS-ICP: 0.122 m)
+    config = (out / "config.yaml").read_text()
+    assert "odometry: loam" in config
+    # the pose graph and loop search run unchanged on the LOAM poses: no revisit, no loop
+    assert metrics["loops"]["accepted"] == 0
+    assert (out / "graph.g2o").is_file()
+
+
+def test_lidar_odometry_option_is_checked(kitti_scans, tmp_path):
+    result = run_cli("map", kitti_scans, "--out", tmp_path / "x", "--lidar-odometry", "gicp")
+    assert result.returncode == 2
+    assert "--lidar-odometry must be kiss, loam or hybrid" in result.stderr
+
+
+def test_loam_and_hybrid_run_on_real_livox(shared_data):
+    """The Livox loop (no rings: kNN features) runs through both backends that use LOAM."""
+    from slam_app.datasets import open_dataset
+    from slam_app.lidar.odometry import make_odometry
+
+    dataset = open_dataset(shared_data / "livox_avia_hku_loop")
+    for odometry, order in (("loam", "kiss_then_loam"), ("hybrid", "loam_then_kiss")):
+        config = SlamConfig()
+        config.lidar.odometry = odometry
+        config.lidar.loam.hybrid_order = order
+        backend = make_odometry(config.lidar)
+        poses = [backend.register(item).T_world_lidar for item in dataset.stream() if isinstance(item, LidarScan)]
+        assert len(poses) == 314 and np.isfinite(np.stack(poses)).all()
