@@ -6,13 +6,13 @@ import json
 import laspy
 import numpy as np
 import pytest
-from conftest import run_cli
 from scipy.spatial.transform import Rotation
 
 from slam_app.config import LoamConfig, SlamConfig
 from slam_app.lidar.loam.features import assign_rings, extract_features, resolve_sensor
 from slam_app.lidar.loam.registration import FeatureMap, register
 from slam_app.types import LidarScan
+from tests.conftest import run_cli
 
 ROOM = np.array([5.0, 4.0, 1.5])  # half extents (m) of a box room around the sensor
 
