@@ -1,6 +1,11 @@
 # Livox Avia style solid-state lidar: 70 deg FoV, sparse scans, hand-held.
-# Odometry keeps KISS-ICP's defaults: on the one Livox recording here every voxel /
-# threshold variant tried was as bad or worse (see the closing note of the loop-closure work).
+# Odometry: LOAM features (kNN neighbourhoods: no rings) seed KISS-ICP. On the one Livox
+# recording here (livox_avia_hku_loop) this gives ATE 1.16 m against the reference where
+# KISS-ICP alone gives 3.89 m and LOAM alone 6.76 m (python bench/loam_vs_kiss.py --data livox).
+lidar:
+  odometry: hybrid
+  loam:
+    hybrid_order: loam_then_kiss
 keyframes:
   distance_m: 0.5
   angle_deg: 10.0
