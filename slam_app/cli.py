@@ -83,13 +83,21 @@ def map_command(
         if max_frames is not None and max_frames <= 0:
             raise InputError(None, f"--max-frames must be positive, got {max_frames}")
         source = open_dataset(data, cfg.dataset)
-        if not source.has_lidar:
+        visual = not source.has_lidar and source.camera_count() > 0
+        if not source.has_lidar and not visual:
             raise InputError(source.path, source.no_lidar_reason())
-        total = source.lidar_count()
+        total = source.camera_count() if visual else source.lidar_count()
         total = max(0, min(total - start, max_frames if max_frames is not None else total - start))
+        if visual:
+            from slam_app.vio.visual_pipeline import choose_mode
+
+            mode = choose_mode(source, cfg)
         run = RunDirectory.create(out, overwrite=overwrite)
     except InputError as error:
         _fail(error)
+    if visual:
+        _map_visual(source, cfg, run, out, start, max_frames, total, mode)
+        return
     run.start_log()
     live = None
     if view:
@@ -115,6 +123,34 @@ def map_command(
     if live is not None:
         live.stop()
         err_console.print(f"inspect the finished run with: slam-app view {out}")
+
+
+def _map_visual(source, cfg, run, out: Path, start: int, max_frames: Optional[int], total: int, mode: str) -> None:
+    from slam_app.vio.visual_pipeline import run_visual
+
+    run.start_log()
+    try:
+        with Progress(TextColumn(f"[bold]{mode}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+                      console=err_console, transient=False) as progress:
+            task = progress.add_task("frames", total=total)
+            metrics = run_visual(source, cfg, run, start, max_frames,
+                                 on_frame=lambda n: progress.update(task, completed=n))
+    except InputError as error:
+        err_console.print(f"partial outputs kept in {out} (marked INCOMPLETE)")
+        _fail(error)
+    except KeyboardInterrupt:
+        err_console.print(f"interrupted: partial outputs kept in {out} (marked INCOMPLETE)")
+        raise typer.Exit(code=130) from None
+    finally:
+        run.stop_log()
+    console = Console()
+    table = Table(title=f"run {out} ({mode})", show_header=False)
+    table.add_row("camera frames", str(metrics["frames"]["camera_frames"]))
+    table.add_row("tracks per frame", f"{metrics['tracks']['mean_per_frame']:.0f}")
+    evaluation = metrics.get("evaluation", {})
+    if "ate" in evaluation:
+        table.add_row(f"ATE rmse ({evaluation['ate']['alignment']})", f"{evaluation['ate']['rmse']:.4f} m")
+    console.print(table)
 
 
 def _print_summary(out: Path, metrics: dict) -> None:

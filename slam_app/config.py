@@ -109,6 +109,22 @@ class LoopConfig(_Strict):
     robust_param: float = Field(1.0, gt=0)
 
 
+class CameraConfig(_Strict):
+    """Camera front-end and visual (inertial) odometry for recordings without lidar."""
+
+    tracker: Literal["klt", "orb"] = Field("klt", description="KLT optical flow, or ORB descriptors matched")
+    max_features: int = Field(400, gt=8)
+    clahe: bool = Field(True, description="CLAHE contrast equalisation (else global histogram equalisation)")
+    fb_threshold_px: float = Field(1.0, gt=0, description="forward-backward KLT check")
+    ransac_threshold_px: float = Field(1.0, gt=0, description="essential-matrix RANSAC")
+    use_imu: bool = Field(True, description="visual-inertial when the recording has an IMU")
+    stereo: bool = Field(True, description="use a rectified right camera when there is one")
+    measurement_sigma_px: float = Field(1.0, gt=0)
+    stereo_disparity_offset_px: float | None = Field(
+        None, description="px added to every stereo disparity (a principal-point mismatch of the rectified pair); "
+        "None = estimate it from the tracks (PnP consistency of near and far points, no reference needed)")
+
+
 class MapConfig(_Strict):
     voxel_size: float = Field(0.2, gt=0, description="voxel of the global map.ply (m)")
 
@@ -126,6 +142,7 @@ class SlamConfig(_Strict):
     lidar: LidarConfig = LidarConfig()
     keyframes: KeyframeConfig = KeyframeConfig()
     loop: LoopConfig = LoopConfig()
+    camera: CameraConfig = CameraConfig()
     map: MapConfig = MapConfig()
     run: RunConfig = RunConfig()
 

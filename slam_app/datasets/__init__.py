@@ -7,6 +7,7 @@ from pathlib import Path
 from slam_app.config import DatasetConfig
 from slam_app.datasets.base import Dataset
 from slam_app.datasets.euroc import EurocDataset
+from slam_app.datasets.kitti_images import KittiImagesDataset
 from slam_app.datasets.kitti_odometry import KittiOdometryDataset
 from slam_app.datasets.rosbag import RosbagDataset
 from slam_app.datasets.scan_folder import ScanFolderDataset
@@ -14,7 +15,7 @@ from slam_app.errors import InputError
 
 #: Tried in this order when guessing: the most specific layouts first.
 LOADERS: dict[str, type[Dataset]] = {
-    cls.name: cls for cls in (KittiOdometryDataset, EurocDataset, RosbagDataset, ScanFolderDataset)
+    cls.name: cls for cls in (KittiOdometryDataset, KittiImagesDataset, EurocDataset, RosbagDataset, ScanFolderDataset)
 }
 
 

@@ -58,6 +58,10 @@ class Dataset(ABC):
         """Records in time order; ``start`` / ``max_frames`` select lidar scans (or camera
         frames when there is no lidar)."""
 
+    def camera_count(self) -> int:
+        """Number of cam0 images (0 when there is no camera)."""
+        return 0
+
     def no_lidar_reason(self) -> str:
         """Why ``slam-app map`` cannot run on this recording (when it has no lidar)."""
         return f"no lidar scans ({self.name} loader); camera / IMU pipelines are not available yet"

@@ -1,0 +1,134 @@
+"""Camera front-end and camera-only / camera+IMU mapping on real images (KITTI 07 mono, KITTI 01
+stereo, EuRoC V1_01)."""
+
+import json
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from slam_app.datasets import open_dataset
+from slam_app.errors import InputError
+from slam_app.evaluation import ate
+from slam_app.types import CameraFrame
+from slam_app.vio.mono_vo import mono_vo
+from slam_app.vio.tracking import (
+    FeatureTracker,
+    TrackerOptions,
+    camera_matrix,
+    detect_grid,
+    equalize,
+    essential_ransac,
+    klt_track,
+    stereo_match_calibrated,
+)
+from tests.conftest import run_cli
+
+
+@pytest.fixture(scope="module")
+def kitti07(shared_data):
+    dataset = open_dataset(shared_data / "kitti07_mono_160")
+    K = camera_matrix(dataset.calibration.cameras["cam0"])
+    tracker = FeatureTracker(K, TrackerOptions())
+    observations = [tracker.step(frame.image()) for frame in dataset.stream()]
+    return dataset, K, observations
+
+
+def test_kitti07_frame_to_frame_rotation(kitti07):
+    """KLT + essential-matrix RANSAC + Sampson refinement against the GT rotation of every step
+    (the data README's bare KLT + essential matrix: median 0.057 deg). Measured: median 0.025."""
+    dataset, K, observations = kitti07
+    poses = dataset.ground_truth.poses
+    errors = []
+    for k in range(1, len(observations)):
+        common = [i for i in observations[k] if i in observations[k - 1]]
+        a = np.array([observations[k - 1][i] for i in common])
+        b = np.array([observations[k][i] for i in common])
+        relative = essential_ransac(a, b, K, 1.0, seed=k)
+        R_gt = (np.linalg.inv(poses[k]) @ poses[k - 1])[:3, :3]
+        errors.append(np.degrees(Rotation.from_matrix(relative.R_b_a.T @ R_gt).magnitude()))
+    assert len(errors) == 159
+    assert np.median(errors) <= 0.04 and np.max(errors) < 0.5
+
+
+def test_kitti07_monocular_trajectory_sim3(kitti07):
+    dataset, K, observations = kitti07
+    trajectory = mono_vo(observations, dataset.stamps, K)
+    result = ate(trajectory, dataset.ground_truth, "sim3", max_diff=0.01)
+    assert result.pairs == 160
+    assert result.stats.rmse < 1.5  # measured 0.78 m over 90 m, up to scale
+
+
+def test_kitti01_stereo_map_from_the_cli(shared_data, tmp_path):
+    out = tmp_path / "k01"
+    result = run_cli("map", shared_data / "kitti01_stereo_51", "--out", out)
+    assert result.returncode == 0, result.stderr
+    assert "no times.txt" in result.stderr  # nominal 10 Hz, said in the log
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["pipeline"] == "stereo_vo" and metrics["frames"]["camera_frames"] == 51
+    # the pair's disparities are ~1.3 px short of what calib.txt predicts (found from the tracks,
+    # no reference): without the offset the VO is 11 % long and its ATE 1.5 m
+    assert metrics["stereo_disparity_offset_px"] == pytest.approx(1.3, abs=0.3)
+    assert metrics["evaluation"]["ate"]["rmse"] <= 0.5  # measured 0.285 m over 52 m
+    assert len((out / "trajectory_kitti.txt").read_text().splitlines()) == 51
+    assert not (out / "INCOMPLETE").exists()
+
+
+def test_euroc_images_stereo_depths_and_static_tracks(shared_data):
+    dataset = open_dataset(shared_data / "euroc_v101_micro")
+    frames = [f for f in dataset.stream() if isinstance(f, CameraFrame)]
+    left = [equalize(f.image()) for f in frames if f.cam_id == "cam0"]
+    right = [equalize(f.image()) for f in frames if f.cam_id == "cam1"]
+    assert len(left) == len(right) == 40
+    options = TrackerOptions()
+    points = detect_grid(left[0], options)
+    cam0, cam1 = dataset.calibration.cameras["cam0"], dataset.calibration.cameras["cam1"]
+    xyz, ok = stereo_match_calibrated(left[0], right[0], points, cam0, cam1, options)
+    assert ok.sum() > 100
+    depth = xyz[ok, 2]
+    assert 1.0 < np.median(depth) < 6.0 and np.percentile(depth, 95) < 15.0  # a room
+    # the start is static: tracks over the 40 frames hardly move
+    tracker = FeatureTracker(camera_matrix(cam0), options)
+    observations = [tracker.step(image) for image in left]
+    moved = [np.hypot(*np.subtract(observations[-1][i], observations[0][i])) for i in observations[-1]
+             if i in observations[0]]
+    assert len(moved) > 100 and np.median(moved) < 0.5
+
+
+def test_forward_backward_check_rejects_corrupted_tracks(shared_data):
+    dataset = open_dataset(shared_data / "euroc_v101_micro")
+    frames = [equalize(f.image()) for f in dataset.stream() if isinstance(f, CameraFrame) and f.cam_id == "cam0"]
+    options = TrackerOptions()
+    points = detect_grid(frames[0], options)
+    corrupted = frames[1].copy()
+    rng = np.random.default_rng(3)
+    corrupted[:, :376] = rng.integers(0, 255, corrupted[:, :376].shape, dtype=np.uint8)  # left half: noise
+    _, ok = klt_track(frames[0], corrupted, points, options)
+    in_noise = points[:, 0] < 376 - options.klt_window
+    assert in_noise.sum() > 50 and (~in_noise).sum() > 50
+    assert np.mean(~ok[in_noise]) > 0.9  # injected bad tracks rejected
+    assert np.mean(ok[~in_noise & (points[:, 0] > 376 + options.klt_window)]) > 0.8  # good ones kept
+
+
+def test_euroc_map_runs_vio_from_the_cli(shared_data, tmp_path):
+    out = tmp_path / "euroc"
+    result = run_cli("map", shared_data / "euroc_v101_micro", "--out", out)
+    assert result.returncode == 0, result.stderr
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["pipeline"] == "mono_vio" and metrics["frames"]["camera_frames"] == 40
+    assert metrics["evaluation"]["ate"]["rmse"] < 0.05  # measured 0.011 m (2 s, nearly static)
+
+
+def test_orb_mode_tracks(kitti07):
+    dataset, K, _ = kitti07
+    tracker = FeatureTracker(K, TrackerOptions(mode="orb"))
+    frames = [frame.image() for _, frame in zip(range(5), dataset.stream())]
+    observations = [tracker.step(image) for image in frames]
+    carried = [len(set(a) & set(b)) for a, b in zip(observations[:-1], observations[1:])]
+    assert min(carried) > 200
+
+
+def test_kitti_images_loader_errors(tmp_path):
+    (tmp_path / "sequences" / "05" / "image_0").mkdir(parents=True)
+    with pytest.raises(InputError, match="no .png"):
+        open_dataset(tmp_path)
