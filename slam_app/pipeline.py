@@ -20,6 +20,7 @@ from slam_app.datasets.base import Dataset
 from slam_app.errors import InputError, ScanError
 from slam_app.evaluation import evaluate
 from slam_app.graph.backend import KeyframeBackend
+from slam_app.graph.imu_factors import LidarImu
 from slam_app.graph.io import format_g2o, graph_json
 from slam_app.graph.pose_graph import Edge
 from slam_app.lidar.keyframes import KeyframeSelector
@@ -29,6 +30,7 @@ from slam_app.mapping import build_map, write_cloud
 from slam_app.session import RunDirectory, to_json
 from slam_app.trajectory import Trajectory
 from slam_app.types import Keyframe, LidarScan
+from slam_app.vio.imu import integrate_rotation
 
 log = logging.getLogger(__name__)
 
@@ -51,6 +53,16 @@ class _StageTimer:
                 for stage, t in self.total_s.items()}
 
 
+def lidar_imu_link(dataset: Dataset) -> LidarImu | None:
+    """The recording's IMU with what lidar-inertial needs (noise, T_base_lidar), else None."""
+    imu = getattr(dataset, "imu", None)
+    calibration = dataset.calibration
+    if imu is None or calibration.imu_noise is None or calibration.T_base_lidar is None:
+        return None
+    T_base_imu = calibration.T_base_imu if calibration.T_base_imu is not None else np.eye(4)
+    return LidarImu(imu, calibration.imu_noise, np.linalg.inv(calibration.T_base_lidar) @ T_base_imu)
+
+
 class LidarMapper:
     """State of one lidar mapping run: odometry, keyframes, partial outputs."""
 
@@ -66,7 +78,9 @@ class LidarMapper:
         self.keyframes: list[Keyframe] = []
         self.keyframe_of_scan: list[int] = []
         self.register_ms: list[float] = []
-        self.backend = (KeyframeBackend(config.loop, config.lidar.effective_voxel_size())
+        self.lidar_imu = lidar_imu_link(dataset) if (config.lidar.imu_factors or config.lidar.imu_prediction) else None
+        self.backend = (KeyframeBackend(config.loop, config.lidar.effective_voxel_size(),
+                                        self.lidar_imu if config.lidar.imu_factors else None)
                         if config.loop.optimize else None)
         self.skipped: list[dict] = []
         self.deskewed_scans = 0
@@ -80,6 +94,23 @@ class LidarMapper:
             return Trajectory(np.empty(0), np.empty((0, 4, 4)))
         return Trajectory(np.asarray(self.stamps), np.stack(self.poses))
 
+    def _seed_rotation_from_imu(self, t0: float, t1: float) -> None:
+        """KISS-ICP predicts with its last motion; replace its rotation by the gyro's (bias from
+        the pose graph when it has one), which also drives its deskewing."""
+        kiss = getattr(self.odometry, "kiss", None)
+        link = self.lidar_imu
+        if kiss is None or not hasattr(kiss, "last_delta") or link.imu.stamps[0] > t0 or link.imu.stamps[-1] < t1:
+            return
+        bias = None
+        chain = self.backend.imu_chain if self.backend is not None else None
+        if chain is not None and chain.params is not None and self.keyframes:
+            from gtsam.symbol_shorthand import B
+
+            bias = self.backend.graph.extra_value(B(len(self.keyframes) - 1)).gyroscope()
+        R_imu = integrate_rotation(link.imu, t0, t1, bias)
+        R_li = link.T_lidar_imu[:3, :3]
+        kiss.last_delta[:3, :3] = R_li @ R_imu @ R_li.T
+
     def _skip(self, error: ScanError) -> None:
         log.warning("skipping scan: %s", error.one_line())
         self.skipped.append({"source": str(error.path), "reason": error.message})
@@ -89,6 +120,8 @@ class LidarMapper:
             raise InputError(scan.source, f"scan stamp {scan.stamp!r} is not after the previous "
                                           f"scan's {self.stamps[-1]!r} (timestamps go backwards)")
         t0 = time.perf_counter()
+        if self.lidar_imu is not None and self.config.lidar.imu_prediction and self.stamps:
+            self._seed_rotation_from_imu(self.stamps[-1], scan.stamp)
         try:
             step = self.odometry.register(scan)
         except ScanError as error:
@@ -164,6 +197,10 @@ class LidarMapper:
                 edges_by_kind[edge.kind] = edges_by_kind.get(edge.kind, 0) + 1
             data["loops"] = self.backend.stats.as_dict()
             data["graph"] = {"nodes": len(graph.nodes), "edges": edges_by_kind, "solver_failures": graph.failures}
+            chain = self.backend.imu_chain
+            if chain is not None:
+                data["graph"]["imu_factors"] = chain.factors
+                data["graph"]["imu_steps_without_imu"] = chain.skipped
         if error is not None:
             data["error"] = error
         return data

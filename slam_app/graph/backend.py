@@ -9,6 +9,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from slam_app.config import LoopConfig
+from slam_app.graph.imu_factors import ImuChain, LidarImu
 from slam_app.graph.pose_graph import Edge, PoseGraph
 from slam_app.lidar.information import registration_information
 from slam_app.loop.descriptors import ScanContextParams
@@ -35,9 +36,10 @@ class LoopStats:
 class KeyframeBackend:
     """Owns the pose graph and the place database; called once per keyframe."""
 
-    def __init__(self, config: LoopConfig, odometry_correspondence_m: float) -> None:
+    def __init__(self, config: LoopConfig, odometry_correspondence_m: float, imu: LidarImu | None = None) -> None:
         self.config = config
-        self.graph = PoseGraph()
+        self.graph = PoseGraph(qr=imu is not None)
+        self.imu_chain = ImuChain(imu, self.graph) if imu is not None else None
         self.odometry_correspondence_m = odometry_correspondence_m
         self.keyframes: list[Keyframe] = []  # T_world_lidar = odometry pose
         self.places = PlaceDatabase(
@@ -74,6 +76,8 @@ class KeyframeBackend:
             self.graph.add_node(k, keyframe.stamp, self.graph.predict(T_prev_k, k - 1))
             self.graph.add_edge(Edge(k - 1, k, "odometry", T_prev_k, quality.information,
                                      info={"fitness": quality.fitness, "inlier_rmse": quality.inlier_rmse}))
+        if self.imu_chain is not None:
+            self.imu_chain.add(self.keyframes, self.graph.estimate())
         if self.config.enabled:
             self.places.add(self._submap(k, self.config.submap_keyframes - 1, 0), self.path_length)
             if k - self._last_loop_keyframe > self.config.cooldown_keyframes:

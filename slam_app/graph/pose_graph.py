@@ -56,7 +56,9 @@ class PoseGraph:
     """Keyframe pose graph: nodes, a prior on the first, odometry / loop / ... edges."""
 
     def __init__(self, prior_sigma_rot: float = 1e-4, prior_sigma_trans: float = 1e-4,
-                 relinearize_threshold: float = 0.01) -> None:
+                 relinearize_threshold: float = 0.01, qr: bool = False) -> None:
+        """``qr``: QR factorisation in iSAM2 and in the batch solver, for graphs with IMU
+        factors, whose bias random-walk information (~1e10) Cholesky calls indeterminate."""
         self.prior_sigmas = np.array([prior_sigma_rot] * 3 + [prior_sigma_trans] * 3)
         self.nodes: dict[int, float] = {}  # id -> stamp
         self.initial: dict[int, np.ndarray] = {}
@@ -65,6 +67,9 @@ class PoseGraph:
         self._prior: tuple[int, np.ndarray] | None = None
         params = gtsam.ISAM2Params()
         params.setRelinearizeThreshold(relinearize_threshold)
+        if qr:
+            params.setFactorization("QR")
+        self.qr = qr
         self._isam_params = params
         self.isam = gtsam.ISAM2(params)
         self._pending_factors = gtsam.NonlinearFactorGraph()
@@ -72,6 +77,10 @@ class PoseGraph:
         self._estimate: dict[int, np.ndarray] = {}
         self.failures: list[str] = []
         self.gnc_inlier_probability = 0.99
+        # factors that are not pose-to-pose edges (IMU preintegration), with the extra variables
+        # (velocities, biases) they bring: always inliers, kept whole like the edges
+        self.extra_factors: list[tuple[str, gtsam.NonlinearFactor]] = []
+        self._extra_estimate: dict[int, object] = {}
 
     # building -------------------------------------------------------------------------
     def add_node(self, node_id: int, stamp: float, T_world_node: np.ndarray) -> None:
@@ -94,6 +103,18 @@ class PoseGraph:
         self.edges.append(edge)
         self._pending_factors.add(between_factor(edge))
 
+    def add_factor(self, kind: str, factor: gtsam.NonlinearFactor, new_values: dict[int, object]) -> None:
+        """A non-edge factor (``kind`` e.g. ``imu``) and initial values of the variables it adds
+        (gtsam keys -> numpy vectors or imuBias.ConstantBias)."""
+        self.extra_factors.append((kind, factor))
+        self._pending_factors.add(factor)
+        for key, value in new_values.items():
+            self._extra_estimate[key] = value
+            _insert(self._pending_values, key, value)
+
+    def extra_value(self, key: int) -> object:
+        return self._extra_estimate[key]
+
     def predict(self, T_prev_node: np.ndarray, prev_id: int) -> np.ndarray:
         """Initial guess for a new node: the current estimate of ``prev_id`` composed with
         the odometry step."""
@@ -106,15 +127,23 @@ class PoseGraph:
             graph.add(self._prior_factor())
         for edge in self.edges if edges is None else edges:
             graph.add(between_factor(edge))
+        for _, factor in self.extra_factors:
+            graph.add(factor)
         return graph
 
     def _values(self, poses: dict[int, np.ndarray]) -> gtsam.Values:
         values = gtsam.Values()
         for node_id, T in poses.items():
             values.insert(X(node_id), gtsam.Pose3(T))
+        for key, value in self._extra_estimate.items():
+            _insert(values, key, value)
         return values
 
     def _read(self, values: gtsam.Values) -> dict[int, np.ndarray]:
+        for key, value in list(self._extra_estimate.items()):
+            if values.exists(key):
+                self._extra_estimate[key] = (values.atConstantBias(key) if isinstance(value, gtsam.imuBias.ConstantBias)
+                                             else values.atVector(key))
         return {node_id: values.atPose3(X(node_id)).matrix() for node_id in self.nodes}
 
     def update(self) -> None:
@@ -178,6 +207,8 @@ class PoseGraph:
                 else:
                     params = gtsam.LevenbergMarquardtParams()
                     params.setMaxIterations(max_iterations)
+                    if self.qr:
+                        params.setLinearSolverType("MULTIFRONTAL_QR")
                     self._estimate = self._read(gtsam.LevenbergMarquardtOptimizer(
                         self.full_graph(), self._values(self._estimate), params).optimize())
                 return self.estimate()
@@ -200,8 +231,13 @@ class PoseGraph:
             else:
                 known_inliers.append(graph.size())
             graph.add(between_factor(gaussian))
+        for _, factor in self.extra_factors:
+            known_inliers.append(graph.size())
+            graph.add(factor)
         base = gtsam.LevenbergMarquardtParams()
         base.setMaxIterations(max_iterations)
+        if self.qr:
+            base.setLinearSolverType("MULTIFRONTAL_QR")
         params = gtsam.GncLMParams(base)
         params.setLossType(gtsam.GncLossType.TLS)
         params.setKnownInliers(known_inliers)
@@ -218,3 +254,10 @@ class PoseGraph:
                 self.rejected.append(edge)
                 log.info("GNC rejected loop %d-%d", edge.i, edge.j)
         return result
+
+
+def _insert(values: gtsam.Values, key: int, value: object) -> None:
+    if isinstance(value, gtsam.imuBias.ConstantBias):
+        values.insert(key, value)
+    else:
+        values.insert(key, np.asarray(value, dtype=np.float64))

@@ -120,3 +120,18 @@ def preintegrate(imu: ImuBatch, t0: float, t1: float, bias: gtsam.imuBias.Consta
         t = t_next
         i += 1
     return pim
+
+
+def integrate_rotation(imu: ImuBatch, t0: float, t1: float, gyro_bias: np.ndarray | None = None) -> np.ndarray:
+    """``R_imu(t0)_imu(t1)`` from the gyro (zero-order hold, as :func:`preintegrate`)."""
+    R = np.eye(3)
+    bias = np.zeros(3) if gyro_bias is None else np.asarray(gyro_bias, float)
+    i = max(int(np.searchsorted(imu.stamps, t0, side="right")) - 1, 0)
+    t = t0
+    while t < t1 - 1e-12 and i < len(imu):
+        t_next = min(imu.stamps[i + 1], t1) if i + 1 < len(imu) else t1
+        if t_next > t:
+            R = R @ gtsam.Rot3.Expmap((imu.gyro[i] - bias) * (t_next - t)).matrix()
+        t = t_next
+        i += 1
+    return R

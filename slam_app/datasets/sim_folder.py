@@ -1,0 +1,58 @@
+"""The simulator's sequence folder (``slam_app.sim``): ``lidar/`` (scan folder with per-point
+times and ``poses.txt``), ``mav0/imu0`` (EuRoC-style IMU, its clock 1 s ahead as ``sim.json``
+says) and ``sim.json`` (``T_body_lidar``; the IMU is the body). Lidar + IMU on one clock."""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+
+from slam_app.config import DatasetConfig
+from slam_app.datasets.base import Dataset, StreamItem
+from slam_app.datasets.euroc import EurocDataset
+from slam_app.datasets.scan_folder import ScanFolderDataset
+from slam_app.errors import InputError
+from slam_app.types import Calibration, ImuBatch
+
+
+class SimDataset(Dataset):
+    name = "sim"
+    description = "slam_app simulator sequence: lidar/ scans + mav0/imu0 IMU + sim.json"
+
+    @classmethod
+    def accepts(cls, path: Path) -> bool:
+        return path.is_dir() and (path / "sim.json").is_file() and (path / "lidar").is_dir()
+
+    def __init__(self, path: Path, config: DatasetConfig) -> None:
+        super().__init__(path, config)
+        meta_path = self.path / "sim.json"
+        try:
+            meta = json.loads(meta_path.read_text())
+            T_body_lidar = np.asarray(meta["T_body_lidar"], dtype=np.float64).reshape(4, 4)
+            offset_s = float(meta["imu_time_offset_ns"]) * 1e-9
+        except (OSError, ValueError, KeyError) as exc:
+            raise InputError(meta_path, f"not a simulator sequence description: {exc}") from None
+        self.lidar = ScanFolderDataset(self.path / "lidar", config)
+        imu_source = EurocDataset(self.path, DatasetConfig())
+        if imu_source.imu is None:
+            raise InputError(self.path / "mav0" / "imu0", "no IMU samples")
+        raw = imu_source.imu
+        self.imu = ImuBatch(raw.stamps - offset_s, raw.gyro, raw.accel)
+        self.calibration = Calibration(T_base_lidar=T_body_lidar, T_base_imu=np.eye(4),
+                                       imu_noise=imu_source.calibration.imu_noise, source=str(meta_path))
+        self.ground_truth = self.lidar.ground_truth
+        self.ground_truth_source = getattr(self.lidar, "ground_truth_source", str(self.path / "lidar" / "poses.txt"))
+
+    def lidar_count(self) -> int:
+        return self.lidar.lidar_count()
+
+    def stream(self, start: int = 0, max_frames: int | None = None) -> Iterator[StreamItem]:
+        return self.lidar.stream(start, max_frames)
+
+    def summary(self) -> dict:
+        info = super().summary()
+        info.update(imu_samples=len(self.imu), lidar=self.lidar.summary())
+        return info

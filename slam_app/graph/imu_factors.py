@@ -1,0 +1,139 @@
+"""IMU preintegration factors between lidar keyframes (lidar-inertial): one
+``CombinedImuFactor`` per keyframe step in the keyframe pose graph, with a velocity and a bias
+per keyframe.
+
+Frames: the graph's poses are ``T_world_lidar`` in the odometry world (the first lidar frame,
+not gravity-aligned). gtsam's preintegration takes the IMU's pose in the body (= lidar) frame
+(``body_P_sensor``) and the gravity vector in that world, estimated from the specific force of
+the first half second.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import gtsam
+import numpy as np
+from gtsam.symbol_shorthand import B, V, X
+
+from slam_app.graph.pose_graph import PoseGraph
+from slam_app.types import ImuBatch, ImuNoise, Keyframe
+from slam_app.vio.imu import GRAVITY, bias_prior_noise, preintegrate
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True, eq=False)
+class LidarImu:
+    """IMU samples on the lidar clock, their noise and the IMU pose in the lidar frame."""
+
+    imu: ImuBatch
+    noise: ImuNoise
+    T_lidar_imu: np.ndarray
+
+
+class ImuChain:
+    """Adds V(k), B(k) and the IMU factor k-1 -> k as keyframes arrive.
+
+    The chain starts once the keyframes span ``init_window_s``: gravity in the odometry world is
+    then ``mean a - mean R f`` over that window (``a`` from the odometry velocities at its ends,
+    ``R f`` the specific force rotated by gyro-integrated attitude), which holds while the
+    platform turns or accelerates; the keyframes of the window get their factors then."""
+
+    def __init__(self, link: LidarImu, graph: PoseGraph, velocity_prior_sigma: float = 1.0,
+                 init_window_s: float = 2.0) -> None:
+        self.link = link
+        self.graph = graph
+        self.velocity_prior_sigma = velocity_prior_sigma
+        self.init_window_s = init_window_s
+        self.params: gtsam.PreintegrationCombinedParams | None = None
+        self.gravity_world: np.ndarray | None = None
+        self.factors = 0
+        self.skipped = 0
+        self._linked = 0  # keyframes already in the IMU chain
+
+    def _gravity(self, keyframes: list[Keyframe], poses: dict[int, np.ndarray]) -> np.ndarray | None:
+        imu = self.link.imu
+        t0, t1 = keyframes[0].stamp, keyframes[-1].stamp
+        if t1 - t0 < self.init_window_s or len(keyframes) < 4:
+            return None
+        if imu.stamps[0] > t0 or imu.stamps[-1] < t1:
+            raise ValueError(f"IMU ({imu.stamps[0]:.3f}-{imu.stamps[-1]:.3f} s) does not cover the first "
+                             f"{self.init_window_s} s of keyframes ({t0:.3f}-{t1:.3f} s)")
+
+        def velocity(a: int, b: int) -> np.ndarray:
+            displacement = poses[keyframes[b].id][:3, 3] - poses[keyframes[a].id][:3, 3]
+            return displacement / (keyframes[b].stamp - keyframes[a].stamp)
+
+        # velocities at the window ends (mid-points of the first / last two steps)
+        v_start, v_end = velocity(0, 2), velocity(-3, -1)
+        ts, te = keyframes[1].stamp, keyframes[-2].stamp
+        R_world_imu = poses[keyframes[1].id][:3, :3] @ self.link.T_lidar_imu[:3, :3]
+        inside = np.flatnonzero((imu.stamps >= ts) & (imu.stamps < te))
+        rotated = np.zeros(3)
+        for i in inside:
+            step = (min(imu.stamps[i + 1], te) if i + 1 < len(imu) else te) - max(imu.stamps[i], ts)
+            rotated += R_world_imu @ imu.accel[i] * step
+            R_world_imu = R_world_imu @ gtsam.Rot3.Expmap(imu.gyro[i] * step).matrix()
+        duration = te - ts
+        gravity = (v_end - v_start) / duration - rotated / duration
+        return gravity * (GRAVITY / np.linalg.norm(gravity))
+
+    def _make_params(self, gravity: np.ndarray) -> gtsam.PreintegrationCombinedParams:
+        params = gtsam.PreintegrationCombinedParams(gravity)
+        noise = self.link.noise
+        params.setGyroscopeCovariance(np.eye(3) * noise.gyro_noise_density**2)
+        params.setAccelerometerCovariance(np.eye(3) * noise.accel_noise_density**2)
+        params.setIntegrationCovariance(np.eye(3) * 1e-8)
+        params.setBiasOmegaCovariance(np.eye(3) * noise.gyro_random_walk**2)
+        params.setBiasAccCovariance(np.eye(3) * noise.accel_random_walk**2)
+        params.setBodyPSensor(gtsam.Pose3(self.link.T_lidar_imu))
+        log.info("lidar-inertial: gravity in the odometry world %s", np.round(gravity, 3).tolist())
+        return params
+
+    def add(self, keyframes: list[Keyframe], poses: dict[int, np.ndarray]) -> None:
+        """Call after the graph got node ``keyframes[-1]`` (current pose estimates ``poses``)."""
+        if self.params is None:
+            gravity = self._gravity(keyframes, poses)
+            if gravity is None:
+                return
+            self.gravity_world = gravity
+            self.params = self._make_params(gravity)
+        while self._linked < len(keyframes):
+            self._link(keyframes, self._linked, poses)
+            self._linked += 1
+
+    def _link(self, keyframes: list[Keyframe], k: int, poses: dict[int, np.ndarray]) -> None:
+        if k == 0:
+            velocity = (poses[keyframes[1].id][:3, 3] - poses[keyframes[0].id][:3, 3]) / (
+                keyframes[1].stamp - keyframes[0].stamp)
+            self.graph.add_factor("imu_prior", gtsam.PriorFactorVector(
+                V(0), velocity, gtsam.noiseModel.Isotropic.Sigma(3, self.velocity_prior_sigma)), {V(0): velocity})
+            bias = gtsam.imuBias.ConstantBias()
+            self.graph.add_factor("imu_prior", gtsam.PriorFactorConstantBias(B(0), bias, bias_prior_noise(0.01, 0.1)),
+                                  {B(0): bias})
+            return
+        previous, current = keyframes[k - 1], keyframes[k]
+        imu = self.link.imu
+        dt = current.stamp - previous.stamp
+        covered = imu.stamps[0] <= previous.stamp and imu.stamps[-1] >= current.stamp
+        inside = imu.stamps[(imu.stamps > previous.stamp) & (imu.stamps < current.stamp)]
+        gaps = np.diff(np.concatenate([[previous.stamp], inside, [current.stamp]]))
+        bias = self.graph.extra_value(B(k - 1))
+        velocity = (poses[k][:3, 3] - poses[k - 1][:3, 3]) / dt
+        if not covered or gaps.max() > 0.1:
+            # no IMU over the step: keep the chain (velocity and bias random walk) without it
+            self.skipped += 1
+            log.warning("keyframes %d-%d: IMU does not cover %.3f-%.3f s; no IMU factor", k - 1, k,
+                        previous.stamp, current.stamp)
+            self.graph.add_factor("imu_gap", gtsam.BetweenFactorConstantBias(
+                B(k - 1), B(k), gtsam.imuBias.ConstantBias(), gtsam.noiseModel.Isotropic.Sigma(6, 0.01)),
+                {B(k): bias, V(k): velocity})
+            self.graph.add_factor("imu_gap", gtsam.PriorFactorVector(
+                V(k), velocity, gtsam.noiseModel.Isotropic.Sigma(3, self.velocity_prior_sigma)), {})
+            return
+        pim = preintegrate(imu, previous.stamp, current.stamp, bias, self.params)
+        factor = gtsam.CombinedImuFactor(X(k - 1), V(k - 1), X(k), V(k), B(k - 1), B(k), pim)
+        self.graph.add_factor("imu", factor, {V(k): velocity, B(k): bias})
+        self.factors += 1
