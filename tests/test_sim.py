@@ -8,6 +8,7 @@ import gtsam
 import numpy as np
 import pytest
 
+from slam_app.config import DatasetConfig
 from slam_app.datasets import open_dataset
 from slam_app.sim.sensors import ImuModel, simulate_imu
 from slam_app.sim.sequence import SimConfig, generate
@@ -38,7 +39,8 @@ def test_simulated_scans_load_with_point_times_and_ground_truth(tmp_path):
     assert scan.times is not None and 0 <= scan.times.min() and scan.times.max() < 0.1
     assert len(scan.points) > 20000
     np.testing.assert_allclose(dataset.ground_truth.poses[0], np.eye(4), atol=1e-12)
-    euroc = open_dataset(folder)
+    assert open_dataset(folder).name == "sim"  # lidar + IMU together
+    euroc = open_dataset(folder, DatasetConfig(name="euroc"))
     assert euroc.name == "euroc" and len(euroc.imu) == 201
     meta = json.loads((folder / "sim.json").read_text())
     assert meta["scans"] == 10
