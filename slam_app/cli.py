@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import logging
 import sys
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Optional
 
@@ -105,36 +107,23 @@ def map_command(
 
         live = LiveViewer(host, port)
         err_console.print(f"live viewer on http://{host}:{port}")
-    try:
-        with Progress(TextColumn("[bold]mapping"), BarColumn(), MofNCompleteColumn(), _RateColumn(),
-                      TimeElapsedColumn(), console=err_console, transient=False) as progress:
-            task = progress.add_task("scans", total=total)
-            metrics = run_mapping(source, cfg, run, start, max_frames,
-                                  on_scan=lambda n: progress.update(task, completed=n), on_update=live)
-    except InputError as error:
-        err_console.print(f"partial outputs kept in {out} (marked INCOMPLETE)")
-        _fail(error)
-    except KeyboardInterrupt:
-        err_console.print(f"interrupted: partial outputs kept in {out} (marked INCOMPLETE)")
-        raise typer.Exit(code=130) from None
-    finally:
-        run.stop_log()
+    with _guarded(run, out), Progress(TextColumn("[bold]mapping"), BarColumn(), MofNCompleteColumn(),
+                                      _RateColumn(), TimeElapsedColumn(), console=err_console,
+                                      transient=False) as progress:
+        task = progress.add_task("scans", total=total)
+        metrics = run_mapping(source, cfg, run, start, max_frames,
+                              on_scan=lambda n: progress.update(task, completed=n), on_update=live)
     _print_summary(out, metrics)
     if live is not None:
         live.stop()
         err_console.print(f"inspect the finished run with: slam-app view {out}")
 
 
-def _map_visual(source, cfg, run, out: Path, start: int, max_frames: Optional[int], total: int, mode: str) -> None:
-    from slam_app.vio.visual_pipeline import run_visual
-
-    run.start_log()
+@contextmanager
+def _guarded(run, out: Path) -> Iterator[None]:
+    """Bad input: one-line error, exit 2; Ctrl-C: exit 130; both keep the partial run (INCOMPLETE)."""
     try:
-        with Progress(TextColumn(f"[bold]{mode}"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
-                      console=err_console, transient=False) as progress:
-            task = progress.add_task("frames", total=total)
-            metrics = run_visual(source, cfg, run, start, max_frames,
-                                 on_frame=lambda n: progress.update(task, completed=n))
+        yield
     except InputError as error:
         err_console.print(f"partial outputs kept in {out} (marked INCOMPLETE)")
         _fail(error)
@@ -143,6 +132,17 @@ def _map_visual(source, cfg, run, out: Path, start: int, max_frames: Optional[in
         raise typer.Exit(code=130) from None
     finally:
         run.stop_log()
+
+
+def _map_visual(source, cfg, run, out: Path, start: int, max_frames: Optional[int], total: int, mode: str) -> None:
+    from slam_app.vio.visual_pipeline import run_visual
+
+    run.start_log()
+    with _guarded(run, out), Progress(TextColumn(f"[bold]{mode}"), BarColumn(), MofNCompleteColumn(),
+                                      TimeElapsedColumn(), console=err_console, transient=False) as progress:
+        task = progress.add_task("frames", total=total)
+        metrics = run_visual(source, cfg, run, start, max_frames,
+                             on_frame=lambda n: progress.update(task, completed=n))
     console = Console()
     table = Table(title=f"run {out} ({mode})", show_header=False)
     table.add_row("camera frames", str(metrics["frames"]["camera_frames"]))

@@ -69,22 +69,27 @@ class FeatureMap:
         self._plane_tree = cKDTree(self.planes) if len(self.planes) >= self.config.neighbours else None
 
     def edge_correspondences(self, edges: np.ndarray, T: np.ndarray) -> Correspondences:
-        if self._edge_tree is None or len(edges) == 0:
-            return Correspondences(np.empty((0, 3)), np.empty((0, 3)), np.empty((0, 3)))
-        world = edges @ T[:3, :3].T + T[:3, 3]
-        ok, mean, (values, vectors) = _neighbourhoods(self._edge_tree, self.edges, world, self.config.neighbours,
-                                                      self.config.max_neighbour_distance)
-        line = values[:, 2] > 3.0 * values[:, 1]  # one dominant direction
-        return Correspondences(edges[ok][line], mean[line], vectors[line, :, 2])
+        """Edges against lines: neighbourhoods with one dominant direction (largest eigenvalue
+        > 3x the middle one); the axis is that direction."""
+        return self._correspond(edges, T, self._edge_tree, self.edges, "line")
 
     def plane_correspondences(self, planes: np.ndarray, T: np.ndarray) -> Correspondences:
-        if self._plane_tree is None or len(planes) == 0:
+        """Planar points against planes: thin neighbourhoods (smallest eigenvalue < 1 % of the
+        sum); the axis is the normal."""
+        return self._correspond(planes, T, self._plane_tree, self.planes, "plane")
+
+    def _correspond(self, source: np.ndarray, T: np.ndarray, tree: cKDTree | None, map_points: np.ndarray,
+                    shape: str) -> Correspondences:
+        if tree is None or len(source) == 0:
             return Correspondences(np.empty((0, 3)), np.empty((0, 3)), np.empty((0, 3)))
-        world = planes @ T[:3, :3].T + T[:3, 3]
-        ok, mean, (values, vectors) = _neighbourhoods(self._plane_tree, self.planes, world, self.config.neighbours,
+        world = source @ T[:3, :3].T + T[:3, 3]
+        ok, mean, (values, vectors) = _neighbourhoods(tree, map_points, world, self.config.neighbours,
                                                       self.config.max_neighbour_distance)
-        flat = values[:, 0] < 0.01 * np.maximum(values.sum(axis=1), 1e-12)  # thin neighbourhood
-        return Correspondences(planes[ok][flat], mean[flat], vectors[flat, :, 0])
+        if shape == "line":
+            good, axis = values[:, 2] > 3.0 * values[:, 1], vectors[:, :, 2]
+        else:
+            good, axis = values[:, 0] < 0.01 * np.maximum(values.sum(axis=1), 1e-12), vectors[:, :, 0]
+        return Correspondences(source[ok][good], mean[good], axis[good])
 
 
 @dataclass(frozen=True, eq=False)
