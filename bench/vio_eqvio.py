@@ -35,13 +35,10 @@ DATA = REPO.parent / "shared" / "data"
 def run(recording, noise, options: VioOptions) -> tuple[Trajectory, float]:
     imu = recording.imu
     init = static_init(imu, "eqvio imu")
-    T0 = np.eye(4)
-    T0[:3, :3] = init.R_world_imu
-    bias = gtsam.imuBias.ConstantBias(np.zeros(3), init.gyro_bias)
     rig = CameraRig.mono(gtsam.Cal3_S2(1.0, 1.0, 0.0, 0.0, 0.0), recording.T_imu_cam, recording.measurement_sigma)
     estimator = VioEstimator(combined_params(noise), rig, options)
     first_stamp = recording.frames[0][0]
-    estimator.initialize(first_stamp, T0, np.zeros(3), bias)
+    estimator.initialize(first_stamp, init.T_world_imu(), np.zeros(3), init.bias())
     started = time.perf_counter()
     for stamp, observations in recording.frames[1:]:
         estimator.add_frame(stamp, observations, imu)

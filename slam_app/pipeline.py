@@ -104,9 +104,7 @@ class LidarMapper:
         bias = None
         chain = self.backend.imu_chain if self.backend is not None else None
         if chain is not None and chain.params is not None and self.keyframes:
-            from gtsam.symbol_shorthand import B
-
-            bias = self.backend.graph.extra_value(B(len(self.keyframes) - 1)).gyroscope()
+            bias = chain.latest_bias(len(self.keyframes) - 1).gyroscope()
         R_imu = integrate_rotation(link.imu, t0, t1, bias)
         R_li = link.T_lidar_imu[:3, :3]
         kiss.last_delta[:3, :3] = R_li @ R_imu @ R_li.T

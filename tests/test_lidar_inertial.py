@@ -41,7 +41,7 @@ def test_imu_factors_agree_with_the_exact_trajectory(sim):
         keyframe = Keyframe(n, index, float(reference.stamps[index]), reference.poses[index], np.zeros((1, 3)))
         keyframes.append(keyframe)
         graph.add_node(n, keyframe.stamp, keyframe.T_world_lidar)
-        chain.add(keyframes, {k.id: k.T_world_lidar for k in keyframes})
+        chain.add(keyframes)
     # gravity in the lidar0 frame from odometry + specific force while the car drives a curve
     R_world_lidar0 = (config.road.T_world_body(np.array([0.0]))[0] @ config.T_body_lidar())[:3, :3]
     assert chain.gravity_world == pytest.approx(R_world_lidar0.T @ [0, 0, -9.81], abs=0.02)

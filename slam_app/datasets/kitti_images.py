@@ -16,7 +16,7 @@ from slam_app.datasets.base import Dataset, StreamItem, frame_range, natural_key
 from slam_app.datasets.kitti_calib import read_kitti_calib
 from slam_app.errors import InputError
 from slam_app.trajectory import read_trajectory
-from slam_app.types import CameraCalibration, CameraFrame
+from slam_app.types import Calibration, CameraCalibration, CameraFrame
 
 log = logging.getLogger(__name__)
 
@@ -80,8 +80,6 @@ class KittiImagesDataset(Dataset):
             T_cam0_cam1 = np.eye(4)
             T_cam0_cam1[0, 3] = self.baseline
             cameras["cam1"] = CameraCalibration((fx, fy, cx, cy), "none", (), resolution, T_cam0_cam1)
-        from slam_app.types import Calibration
-
         self.calibration = Calibration(cameras=cameras, source=str(calib_path))
         self.ground_truth_frame = "cam0"
         default_gt = seq_dir.parent.parent / "poses" / f"{seq_dir.name}.txt"

@@ -77,7 +77,7 @@ class KeyframeBackend:
             self.graph.add_edge(Edge(k - 1, k, "odometry", T_prev_k, quality.information,
                                      info={"fitness": quality.fitness, "inlier_rmse": quality.inlier_rmse}))
         if self.imu_chain is not None:
-            self.imu_chain.add(self.keyframes, self.graph.estimate())
+            self.imu_chain.add(self.keyframes)
         if self.config.enabled:
             self.places.add(self._submap(k, self.config.submap_keyframes - 1, 0), self.path_length)
             if k - self._last_loop_keyframe > self.config.cooldown_keyframes:

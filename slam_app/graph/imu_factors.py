@@ -19,7 +19,7 @@ from gtsam.symbol_shorthand import B, V, X
 
 from slam_app.graph.pose_graph import PoseGraph
 from slam_app.types import ImuBatch, ImuNoise, Keyframe
-from slam_app.vio.imu import GRAVITY, bias_prior_noise, preintegrate
+from slam_app.vio.imu import GRAVITY, bias_prior_noise, combined_params, preintegrate
 
 log = logging.getLogger(__name__)
 
@@ -53,7 +53,7 @@ class ImuChain:
         self.skipped = 0
         self._linked = 0  # keyframes already in the IMU chain
 
-    def _gravity(self, keyframes: list[Keyframe], poses: dict[int, np.ndarray]) -> np.ndarray | None:
+    def _gravity(self, keyframes: list[Keyframe]) -> np.ndarray | None:
         imu = self.link.imu
         t0, t1 = keyframes[0].stamp, keyframes[-1].stamp
         if t1 - t0 < self.init_window_s or len(keyframes) < 4:
@@ -63,13 +63,13 @@ class ImuChain:
                              f"{self.init_window_s} s of keyframes ({t0:.3f}-{t1:.3f} s)")
 
         def velocity(a: int, b: int) -> np.ndarray:
-            displacement = poses[keyframes[b].id][:3, 3] - poses[keyframes[a].id][:3, 3]
+            displacement = self.graph.pose(keyframes[b].id)[:3, 3] - self.graph.pose(keyframes[a].id)[:3, 3]
             return displacement / (keyframes[b].stamp - keyframes[a].stamp)
 
         # velocities at the window ends (mid-points of the first / last two steps)
         v_start, v_end = velocity(0, 2), velocity(-3, -1)
         ts, te = keyframes[1].stamp, keyframes[-2].stamp
-        R_world_imu = poses[keyframes[1].id][:3, :3] @ self.link.T_lidar_imu[:3, :3]
+        R_world_imu = self.graph.pose(keyframes[1].id)[:3, :3] @ self.link.T_lidar_imu[:3, :3]
         inside = np.flatnonzero((imu.stamps >= ts) & (imu.stamps < te))
         rotated = np.zeros(3)
         for i in inside:
@@ -80,33 +80,31 @@ class ImuChain:
         gravity = (v_end - v_start) / duration - rotated / duration
         return gravity * (GRAVITY / np.linalg.norm(gravity))
 
+    def latest_bias(self, k: int) -> gtsam.imuBias.ConstantBias:
+        """The bias estimate of keyframe ``k`` (the chain must have started)."""
+        return self.graph.extra_value(B(k))
+
     def _make_params(self, gravity: np.ndarray) -> gtsam.PreintegrationCombinedParams:
-        params = gtsam.PreintegrationCombinedParams(gravity)
-        noise = self.link.noise
-        params.setGyroscopeCovariance(np.eye(3) * noise.gyro_noise_density**2)
-        params.setAccelerometerCovariance(np.eye(3) * noise.accel_noise_density**2)
-        params.setIntegrationCovariance(np.eye(3) * 1e-8)
-        params.setBiasOmegaCovariance(np.eye(3) * noise.gyro_random_walk**2)
-        params.setBiasAccCovariance(np.eye(3) * noise.accel_random_walk**2)
+        params = combined_params(self.link.noise, gravity_vector=gravity)
         params.setBodyPSensor(gtsam.Pose3(self.link.T_lidar_imu))
         log.info("lidar-inertial: gravity in the odometry world %s", np.round(gravity, 3).tolist())
         return params
 
-    def add(self, keyframes: list[Keyframe], poses: dict[int, np.ndarray]) -> None:
-        """Call after the graph got node ``keyframes[-1]`` (current pose estimates ``poses``)."""
+    def add(self, keyframes: list[Keyframe]) -> None:
+        """Call after the graph got node ``keyframes[-1]`` (its current estimates are used)."""
         if self.params is None:
-            gravity = self._gravity(keyframes, poses)
+            gravity = self._gravity(keyframes)
             if gravity is None:
                 return
             self.gravity_world = gravity
             self.params = self._make_params(gravity)
         while self._linked < len(keyframes):
-            self._link(keyframes, self._linked, poses)
+            self._link(keyframes, self._linked)
             self._linked += 1
 
-    def _link(self, keyframes: list[Keyframe], k: int, poses: dict[int, np.ndarray]) -> None:
+    def _link(self, keyframes: list[Keyframe], k: int) -> None:
         if k == 0:
-            velocity = (poses[keyframes[1].id][:3, 3] - poses[keyframes[0].id][:3, 3]) / (
+            velocity = (self.graph.pose(keyframes[1].id)[:3, 3] - self.graph.pose(keyframes[0].id)[:3, 3]) / (
                 keyframes[1].stamp - keyframes[0].stamp)
             self.graph.add_factor("imu_prior", gtsam.PriorFactorVector(
                 V(0), velocity, gtsam.noiseModel.Isotropic.Sigma(3, self.velocity_prior_sigma)), {V(0): velocity})
@@ -121,7 +119,7 @@ class ImuChain:
         inside = imu.stamps[(imu.stamps > previous.stamp) & (imu.stamps < current.stamp)]
         gaps = np.diff(np.concatenate([[previous.stamp], inside, [current.stamp]]))
         bias = self.graph.extra_value(B(k - 1))
-        velocity = (poses[k][:3, 3] - poses[k - 1][:3, 3]) / dt
+        velocity = (self.graph.pose(k)[:3, 3] - self.graph.pose(k - 1)[:3, 3]) / dt
         if not covered or gaps.max() > 0.1:
             # no IMU over the step: keep the chain (velocity and bias random walk) without it
             self.skipped += 1

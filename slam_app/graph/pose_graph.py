@@ -185,6 +185,10 @@ class PoseGraph:
                     self._estimate = guess
                     return
 
+    def pose(self, node_id: int) -> np.ndarray:
+        """Current estimate of one node (not a copy: do not modify)."""
+        return self._estimate[node_id]
+
     def estimate(self) -> dict[int, np.ndarray]:
         return {k: v.copy() for k, v in self._estimate.items()}
 

@@ -19,10 +19,14 @@ log = logging.getLogger(__name__)
 GRAVITY = 9.81
 
 
-def combined_params(noise: ImuNoise, gravity: float = GRAVITY, integration_sigma: float = 1e-4
-                    ) -> gtsam.PreintegrationCombinedParams:
-    """gtsam parameters from continuous-time noise densities (z-up world)."""
-    params = gtsam.PreintegrationCombinedParams.MakeSharedU(gravity)
+def combined_params(noise: ImuNoise, gravity: float = GRAVITY, integration_sigma: float = 1e-4,
+                    gravity_vector: np.ndarray | None = None) -> gtsam.PreintegrationCombinedParams:
+    """gtsam parameters from continuous-time noise densities; the world is z-up, or has gravity
+    ``gravity_vector`` (m/s^2, world frame) when one is given."""
+    if gravity_vector is None:
+        params = gtsam.PreintegrationCombinedParams.MakeSharedU(gravity)
+    else:
+        params = gtsam.PreintegrationCombinedParams(np.asarray(gravity_vector, dtype=np.float64))
     params.setGyroscopeCovariance(np.eye(3) * noise.gyro_noise_density**2)
     params.setAccelerometerCovariance(np.eye(3) * noise.accel_noise_density**2)
     params.setIntegrationCovariance(np.eye(3) * integration_sigma**2)
@@ -63,6 +67,16 @@ class StaticInit:
 
     def gravity_in_imu(self) -> np.ndarray:
         return self.R_world_imu.T @ np.array([0.0, 0.0, 1.0])
+
+    def T_world_imu(self) -> np.ndarray:
+        """The initial pose: this attitude at the world origin."""
+        T = np.eye(4)
+        T[:3, :3] = self.R_world_imu
+        return T
+
+    def bias(self) -> gtsam.imuBias.ConstantBias:
+        """The initial bias: this gyro bias, zero accelerometer bias."""
+        return gtsam.imuBias.ConstantBias(np.zeros(3), self.gyro_bias)
 
 
 def find_static_window(imu: ImuBatch, window_s: float = 1.0, max_gyro_std: float = 0.01,

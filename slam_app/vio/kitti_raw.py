@@ -62,16 +62,10 @@ def T_camrect_imu(raw_calib_path: str | Path, odometry_calib_path: str | Path) -
     """IMU pose in the rectified cam0 frame of the odometry benchmark: ``Tr @ T_velo_imu``
     (``Tr`` = R_rect_00 @ velo_to_cam; raw file lines ``imu_to_velo_R: ...``, ``..._T: ...``)."""
     raw_calib_path, odometry_calib_path = Path(raw_calib_path), Path(odometry_calib_path)
-    if not raw_calib_path.is_file():
-        raise InputError(raw_calib_path, "calibration file not found")
-    values: dict[str, np.ndarray] = {}
-    for line in raw_calib_path.read_text().splitlines():
-        if ":" in line and not line.lstrip().startswith("#"):
-            key, rest = line.split(":", 1)
-            try:
-                values[key.strip()] = np.array([float(v) for v in rest.split()])
-            except ValueError:
-                continue
+    for path in (raw_calib_path, odometry_calib_path):
+        if not path.is_file():
+            raise InputError(path, "calibration file not found")
+    values = read_kitti_calib(raw_calib_path)  # the same ``KEY: numbers`` lines
     T_velo_imu = _raw_transform(values, "imu_to_velo", raw_calib_path)
     calib = read_kitti_calib(odometry_calib_path)
     if "Tr" not in calib:

@@ -10,7 +10,7 @@ Random choices (RANSAC) are seeded: the same images give the same tracks.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import cv2
 import numpy as np
@@ -200,8 +200,6 @@ def stereo_match(left: np.ndarray, right: np.ndarray, points_left: np.ndarray, o
     """Rectified pair: each left point's match in the right image by KLT (started at the same
     pixel, forward-backward checked), kept when the rows agree within ``stereo_max_dv_px``
     and the disparity is positive. Returns (right points, ok)."""
-    from dataclasses import replace
-
     right_points, ok = klt_track(left, right, points_left, replace(options, klt_window=options.stereo_window))
     if len(points_left) == 0:
         return right_points, ok

@@ -150,15 +150,12 @@ def _mono_vio(dataset: Dataset, observations: list[dict], stamps: np.ndarray, ca
     imu: ImuBatch = dataset.imu
     check_imu(imu, str(dataset.path))
     init = static_init(imu, str(dataset.path))
-    T0 = np.eye(4)
-    T0[:3, :3] = init.R_world_imu
-    bias = gtsam.imuBias.ConstantBias(np.zeros(3), init.gyro_bias)
     fx = calibration.intrinsics[0]
     T_base_imu = dataset.calibration.T_base_imu if dataset.calibration.T_base_imu is not None else np.eye(4)
     T_imu_cam = np.linalg.inv(T_base_imu) @ calibration.T_base_cam
     rig = CameraRig.mono(gtsam.Cal3_S2(1.0, 1.0, 0.0, 0.0, 0.0), T_imu_cam, sigma=1.0 / fx)
     estimator = VioEstimator(combined_params(dataset.calibration.imu_noise), rig, VioOptions(keyframe_every=1))
-    estimator.initialize(float(stamps[0]), T0, np.zeros(3), bias)
+    estimator.initialize(float(stamps[0]), init.T_world_imu(), np.zeros(3), init.bias())
     for stamp, frame in zip(stamps[1:], observations[1:]):
         if not frame:
             continue
