@@ -3,7 +3,7 @@ plain kiss-icp baseline: ATE, RPE, scans/s, peak RSS, loops. Writes
 bench/results/<date>.json and .md and prints the table.
 
     python bench/run_all.py [--quick] [--datasets kitti_hdl64_101 livox_avia_hku_loop pose_graphs]
-                            [--pipelines plain-kiss kiss kiss+loops pgo]
+                            [--pipelines plain-kiss kiss kiss+loops loam hybrid pgo vio]
 """
 
 from __future__ import annotations
@@ -23,8 +23,8 @@ LIDAR_SETS = {
     "kitti_hdl64_101": {"preset": None, "gt": None},
     "livox_avia_hku_loop": {"preset": "livox", "gt": "optimized_poses.txt"},
 }
-PIPELINES = ("plain-kiss", "kiss", "kiss+loops", "pgo", "vio")
-NOT_BUILT = {"loam": "LOAM feature registration (issue: LOAM backend)", "hybrid": "LOAM + ICP hybrid"}
+PIPELINES = ("plain-kiss", "kiss", "kiss+loops", "loam", "hybrid", "pgo", "vio")
+LIDAR_PIPELINES = ("plain-kiss", "kiss", "kiss+loops", "loam", "hybrid")
 QUICK_GRAPHS = ["tinyGrid3D", "smallGrid3D", "parking-garage", "sphere2500", "kitti_00"]
 ALL_GRAPHS = QUICK_GRAPHS + ["torus3D", "cubicle"]
 
@@ -73,6 +73,8 @@ def _lidar_job(args: tuple[str, str, str]) -> dict:
         config = load_config(preset=spec["preset"])
         config.dataset = dataset_config
         config.loop.enabled = pipeline == "kiss+loops"
+        # the odometry each row names (a preset may choose another one): hybrid in the preset's order
+        config.lidar.odometry = pipeline if pipeline in ("loam", "hybrid") else "kiss"
         run = RunDirectory.create(Path(workdir) / f"{name}_{pipeline}")
         metrics = run_mapping(dataset, config, run)
         trajectory = load_run(run.path).trajectory
@@ -95,6 +97,23 @@ def _pgo_job(args: tuple[str, str]) -> dict:
     return {"dataset": f"pose_graphs/{name}", "pipeline": "pgo", "poses": result.vertices,
             "initial_error": result.initial_error, "final_error": result.final_error,
             "wall_s": result.seconds, "peak_rss_mb": _peak_rss_mb()}
+
+
+def _stereo_vio_rows() -> list[dict]:
+    """Stereo VO and VIO on gtsam's real KITTI 00 tracks (bench/vio_kitti_stereo.py, its JSON)."""
+    import subprocess
+    import sys
+
+    with tempfile.TemporaryDirectory() as out:
+        start = time.perf_counter()
+        subprocess.run([sys.executable, str(Path(__file__).parent / "vio_kitti_stereo.py"), "--out", out],
+                       check=True, capture_output=True)
+        numbers = json.loads((Path(out) / "vio_kitti_stereo.json").read_text())
+    wall = time.perf_counter() - start
+    return [{"dataset": "VO_stereo_factors00 + kitti00_imu_gps_gt", "pipeline": name.replace("_", " "),
+             "ate_rmse_m": value["ate_rmse_m"], "rpe_rmse_m": None, "scans_per_s": None, "peak_rss_mb": None,
+             "loops_accepted": None, "wall_s": wall}
+            for name, value in numbers.items() if isinstance(value, dict)]
 
 
 def _vio_rows() -> list[dict]:
@@ -149,7 +168,8 @@ def markdown(rows: list[dict]) -> str:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true", help="skip the slow pose graphs (under 5 minutes)")
+    parser.add_argument("--quick", action="store_true",
+                        help="skip the slow pose graphs and the KITTI stereo VIO (under 5 minutes)")
     parser.add_argument("--datasets", nargs="*", default=[*LIDAR_SETS, "pose_graphs"])
     parser.add_argument("--pipelines", nargs="*", default=list(PIPELINES))
     parser.add_argument("--out", type=Path, default=REPO / "bench" / "results")
@@ -160,20 +180,17 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as tmp, context.Pool(1, maxtasksperchild=1) as pool:
         for name in args.datasets:
             if name in LIDAR_SETS:
-                for pipeline in ("plain-kiss", "kiss", "kiss+loops"):
+                for pipeline in LIDAR_PIPELINES:
                     if pipeline in args.pipelines:
                         rows.append(pool.apply(_lidar_job, ((name, pipeline, tmp),)))
                         print(f"{name} {pipeline}: done", flush=True)
-                for pipeline, note in NOT_BUILT.items():
-                    if pipeline != "vio":
-                        rows.append({"dataset": name, "pipeline": pipeline, "status": "not built", "note": note})
             elif name == "pose_graphs" and "pgo" in args.pipelines:
                 for graph in QUICK_GRAPHS if args.quick else ALL_GRAPHS:
                     rows.append(pool.apply(_pgo_job, ((graph, tmp),)))
     if "vio" in args.pipelines:
         rows.extend(_vio_rows())
-        rows.append({"dataset": "gtsam VO_stereo_factors00 + kitti00_imu_gps_gt", "pipeline": "vio (stereo)",
-                     "status": "not built", "note": "stereo smart factors on KITTI 00"})
+        if not args.quick:  # about 2.5 min: VO over all 135 frames twice, then VIO
+            rows.extend(_stereo_vio_rows())
     table = markdown(rows)
     print(table)
     args.out.mkdir(parents=True, exist_ok=True)

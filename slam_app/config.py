@@ -60,7 +60,8 @@ class LidarConfig(_Strict):
         "kiss", description="kiss = KISS-ICP; loam = edge/plane features; hybrid = one after the other")
     imu_factors: bool = Field(False, description="EXPERIMENTAL, off: with an IMU (and T_base_lidar), IMU "
                               "preintegration factors between keyframes in the pose graph. On the simulated sequence "
-                              "they raise the ATE (0.26 -> 0.52 m, vertical drift): not ready")
+                              "they raise the ATE (0.26 -> 1.87 m, vertical drift; bench/lidar_inertial_sim.py): "
+                              "not ready")
     imu_prediction: bool = Field(False, description="with an IMU: its rotation seeds KISS-ICP's motion guess "
                                  "(and so its deskewing)")
     loam: LoamConfig = LoamConfig()

@@ -116,7 +116,7 @@ def test_euroc_map_runs_vio_from_the_cli(shared_data, tmp_path):
     assert result.returncode == 0, result.stderr
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["pipeline"] == "mono_vio" and metrics["frames"]["camera_frames"] == 40
-    assert metrics["evaluation"]["ate"]["rmse"] < 0.05  # measured 0.011 m (2 s, nearly static)
+    assert metrics["evaluation"]["ate"]["rmse"] < 0.05  # measured 0.0007 m (2 s, nearly static)
 
 
 def test_orb_mode_tracks(kitti07):

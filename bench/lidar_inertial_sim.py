@@ -1,0 +1,61 @@
+"""Lidar-inertial on the simulated sequence (exact ground truth): lidar only, + IMU factors in
+the pose graph, + gyro rotation seeding KISS-ICP, both; loop closure off so that only the IMU
+differs. Prints a table, writes JSON.
+
+    python bench/lidar_inertial_sim.py [--out bench/results]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+from datetime import datetime, timezone
+from pathlib import Path
+
+from rich.console import Console
+from rich.table import Table
+
+from slam_app.config import load_config
+from slam_app.datasets import open_dataset
+from slam_app.pipeline import run_mapping
+from slam_app.session import RunDirectory
+from slam_app.sim.sequence import SimConfig, cached_sequence
+
+REPO = Path(__file__).resolve().parents[1]
+VARIANTS = {"lidar only": (False, False), "+ IMU factors": (True, False), "+ IMU rotation seed": (False, True),
+            "+ both": (True, True)}
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", type=Path, default=REPO / "bench" / "results")
+    args = parser.parse_args()
+    sequence = cached_sequence(SimConfig())
+    results = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        for name, (factors, seed) in VARIANTS.items():
+            config = load_config()
+            config.loop.enabled = False
+            config.lidar.imu_factors, config.lidar.imu_prediction = factors, seed
+            metrics = run_mapping(open_dataset(sequence, config.dataset), config,
+                                  RunDirectory.create(Path(tmp) / name.replace(" ", "_").replace("+", "")))
+            results[name] = {"ate_rmse_m": metrics["evaluation"]["ate"]["rmse"],
+                             "imu_factors": metrics["graph"].get("imu_factors", 0),
+                             "solver_failures": len(metrics["graph"]["solver_failures"]),
+                             "scans_per_s": metrics["scans_per_s"]}
+    table = Table(title=f"simulated sequence {sequence.name}: lidar vs lidar-inertial (loops off)")
+    for column in ("variant", "ATE rmse m", "IMU factors", "solver failures", "scans/s"):
+        table.add_column(column)
+    for name, r in results.items():
+        table.add_row(name, f"{r['ate_rmse_m']:.4f}", str(r["imu_factors"]), str(r["solver_failures"]),
+                      f"{r['scans_per_s']:.1f}")
+    Console().print(table)
+    args.out.mkdir(parents=True, exist_ok=True)
+    out = args.out / f"lidar_inertial_sim_{datetime.now(timezone.utc):%Y%m%dT%H%M%S}.json"
+    out.write_text(json.dumps({"sequence": str(sequence), "results": results}, indent=2))
+    Console().print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main()
