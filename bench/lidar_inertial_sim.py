@@ -1,6 +1,7 @@
 """Lidar-inertial on the simulated sequence (exact ground truth): lidar only, + IMU factors in
-the pose graph, + gyro rotation seeding KISS-ICP, both; loop closure off so that only the IMU
-differs. Prints a table, writes JSON.
+the pose graph, + gyro rotation seeding KISS-ICP, both, with loop closure off so that only the IMU
+differs; then lidar only and both with loop closure on (the default mapping). Prints a table,
+writes JSON.
 
     python bench/lidar_inertial_sim.py [--out bench/results]
 """
@@ -23,8 +24,9 @@ from slam_app.session import RunDirectory
 from slam_app.sim.sequence import SimConfig, cached_sequence
 
 REPO = Path(__file__).resolve().parents[1]
-VARIANTS = {"lidar only": (False, False), "+ IMU factors": (True, False), "+ IMU rotation seed": (False, True),
-            "+ both": (True, True)}
+VARIANTS = {"lidar only": (False, False, False), "+ IMU factors": (True, False, False),
+            "+ IMU rotation seed": (False, True, False), "+ both": (True, True, False),
+            "loops on, lidar only": (False, False, True), "loops on, + both": (True, True, True)}
 
 
 def main() -> None:
@@ -34,21 +36,23 @@ def main() -> None:
     sequence = cached_sequence(SimConfig())
     results = {}
     with tempfile.TemporaryDirectory() as tmp:
-        for name, (factors, seed) in VARIANTS.items():
+        for name, (factors, seed, loops) in VARIANTS.items():
             config = load_config()
-            config.loop.enabled = False
+            config.loop.enabled = loops
             config.lidar.imu_factors, config.lidar.imu_prediction = factors, seed
-            metrics = run_mapping(open_dataset(sequence, config.dataset), config,
-                                  RunDirectory.create(Path(tmp) / name.replace(" ", "_").replace("+", "")))
+            folder = Path(tmp) / "".join(c if c.isalnum() else "_" for c in name)
+            metrics = run_mapping(open_dataset(sequence, config.dataset), config, RunDirectory.create(folder))
             results[name] = {"ate_rmse_m": metrics["evaluation"]["ate"]["rmse"],
                              "imu_factors": metrics["graph"].get("imu_factors", 0),
                              "solver_failures": len(metrics["graph"]["solver_failures"]),
+                             "loops_accepted": metrics["loops"]["accepted"],
                              "scans_per_s": metrics["scans_per_s"]}
-    table = Table(title=f"simulated sequence {sequence.name}: lidar vs lidar-inertial (loops off)")
-    for column in ("variant", "ATE rmse m", "IMU factors", "solver failures", "scans/s"):
+    table = Table(title=f"simulated sequence {sequence.name}: lidar vs lidar-inertial")
+    for column in ("variant", "ATE rmse m", "IMU factors", "loops accepted", "solver failures", "scans/s"):
         table.add_column(column)
     for name, r in results.items():
-        table.add_row(name, f"{r['ate_rmse_m']:.4f}", str(r["imu_factors"]), str(r["solver_failures"]),
+        table.add_row(name, f"{r['ate_rmse_m']:.4f}", str(r["imu_factors"]), str(r["loops_accepted"]),
+                      str(r["solver_failures"]),
                       f"{r['scans_per_s']:.1f}")
     Console().print(table)
     args.out.mkdir(parents=True, exist_ok=True)

@@ -63,6 +63,12 @@ def main() -> None:
                       "fraction_to": (stamps[j] - t0) / (t1 - t0), "vs_reference_m": m_ref,
                       "vs_reference_deg": deg_ref, "vs_odometry_m": m_odo, "vs_odometry_deg": deg_odo,
                       "fitness": edge["details"]["fitness"], "inlier_rmse_m": edge["details"]["inlier_rmse"]})
+    # the odometry's attitude against the reference per keyframe (first poses aligned): where it fails
+    T_align = reference_pose(stamps[0]) @ np.linalg.inv(odometry[0])
+    attitude = np.array([_difference(reference_pose(stamps[k]), T_align @ odometry[k])[1] for k in sorted(odometry)])
+    bad = np.flatnonzero(attitude > 5.0)
+    excursion = {"max_attitude_error_deg": float(attitude.max()), "at_keyframe": int(np.argmax(attitude)),
+                 "keyframes_over_5deg": [int(bad.min()), int(bad.max())] if bad.size else None}
     table = Table(title="livox_avia_hku_loop, livox preset: accepted loops")
     for column in ("loop", "run fraction", "vs reference", "vs odometry", "fitness", "rmse m"):
         table.add_column(column)
@@ -78,10 +84,15 @@ def main() -> None:
                "start_to_end_loops": sum(1 for loop in loops if loop["fraction_from"] <= 0.15
                                          and loop["fraction_to"] >= 0.85),
                "loops_within_0.5m_2deg": sum(1 for loop in loops if loop["vs_reference_m"] <= 0.5
-                                             and loop["vs_reference_deg"] <= 2.0)}
+                                             and loop["vs_reference_deg"] <= 2.0),
+               "odometry_excursion": excursion}
     console.print(f"ATE {summary['ate_rmse_m']:.4f} m (odometry only {summary['ate_rmse_odometry_m']:.4f} m); "
                   f"{len(loops)} accepted, {summary['start_to_end_loops']} join the first and last 15 %, "
                   f"{summary['loops_within_0.5m_2deg']} within 0.5 m / 2 deg of the reference")
+    if bad.size:
+        console.print(f"odometry attitude vs reference: max {excursion['max_attitude_error_deg']:.1f} deg at keyframe "
+                      f"{excursion['at_keyframe']}; over 5 deg from keyframe {bad.min()} to {bad.max()} "
+                      f"({bad.size} keyframes)")
     args.out.mkdir(parents=True, exist_ok=True)
     out = args.out / f"livox_loops_{datetime.now(timezone.utc):%Y%m%dT%H%M%S}.json"
     out.write_text(json.dumps({"summary": summary, "loops": loops}, indent=2))

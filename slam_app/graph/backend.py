@@ -36,8 +36,11 @@ class LoopStats:
 class KeyframeBackend:
     """Owns the pose graph and the place database; called once per keyframe."""
 
-    def __init__(self, config: LoopConfig, odometry_correspondence_m: float, imu: LidarImu | None = None) -> None:
+    def __init__(self, config: LoopConfig, odometry_correspondence_m: float, imu: LidarImu | None = None,
+                 imu_odometry_cauchy: float = 3.0) -> None:
         self.config = config
+        # with IMU factors a second sensor can outvote one bad registration: odometry edges robust
+        self.odometry_kernel = ("cauchy", imu_odometry_cauchy) if imu is not None else (None, 1.0)
         self.graph = PoseGraph(qr=imu is not None)
         self.imu_chain = ImuChain(imu, self.graph) if imu is not None else None
         self.odometry_correspondence_m = odometry_correspondence_m
@@ -74,7 +77,7 @@ class KeyframeBackend:
                                                self.odometry_correspondence_m, self.config.effective_points)
             self.path_length += float(np.linalg.norm(T_prev_k[:3, 3]))
             self.graph.add_node(k, keyframe.stamp, self.graph.predict(T_prev_k, k - 1))
-            self.graph.add_edge(Edge(k - 1, k, "odometry", T_prev_k, quality.information,
+            self.graph.add_edge(Edge(k - 1, k, "odometry", T_prev_k, quality.information, *self.odometry_kernel,
                                      info={"fitness": quality.fitness, "inlier_rmse": quality.inlier_rmse}))
         if self.imu_chain is not None:
             self.imu_chain.add(self.keyframes)
@@ -129,4 +132,4 @@ class KeyframeBackend:
         """Batch LM over the whole graph; optimised ``T_world_lidar`` per keyframe id."""
         if not self.keyframes:
             return {}
-        return self.graph.optimize_batch()
+        return self.graph.optimize_batch(500 if self.imu_chain is not None else 100)  # IMU: LM needs more steps

@@ -33,16 +33,60 @@ class LidarImu:
     T_lidar_imu: np.ndarray
 
 
+def gravity_from_positions(stamps: np.ndarray, T_world_imu: np.ndarray, imu: ImuBatch,
+                           huber_m: float = 0.05, iterations: int = 10) -> np.ndarray:
+    """Gravity (m/s^2, odometry world frame, |g| = 9.81) from keyframe IMU positions over a window.
+
+    Model: ``p_k = p_0 + v_0 t_k + g t_k^2 / 2 + S_k`` with ``S_k`` the specific force double
+    integrated in the world (attitude: the first keyframe's odometry rotation, then the gyro;
+    biases taken as zero). ``p_0, v_0, g`` by Huber-weighted least squares (``huber_m`` on each
+    keyframe's position residual), so that one bad registration in the window (a start-up
+    transient, say) does not tilt gravity; velocities from two odometry poses would take it in full.
+    """
+    t0 = float(stamps[0])
+    tau = stamps - t0
+    S = np.zeros((len(stamps), 3))
+    R = T_world_imu[0, :3, :3].copy()
+    velocity, position, t = np.zeros(3), np.zeros(3), t0
+    inside = np.flatnonzero((imu.stamps < stamps[-1]) & (np.append(imu.stamps[1:], np.inf) > t0))
+    next_key = 1
+    for i in inside:
+        segment_end = min(imu.stamps[i + 1] if i + 1 < len(imu) else stamps[-1], stamps[-1])
+        while t < segment_end:
+            step_end = min(segment_end, stamps[next_key]) if next_key < len(stamps) else segment_end
+            dt = step_end - t
+            a = R @ imu.accel[i]
+            position = position + velocity * dt + 0.5 * a * dt * dt
+            velocity = velocity + a * dt
+            R = R @ gtsam.Rot3.Expmap(imu.gyro[i] * dt).matrix()
+            t = step_end
+            if next_key < len(stamps) and t >= stamps[next_key] - 1e-12:
+                S[next_key] = position
+                next_key += 1
+    A = np.zeros((3 * len(stamps), 9))
+    for k, tk in enumerate(tau):
+        A[3 * k:3 * k + 3] = np.hstack([np.eye(3), tk * np.eye(3), 0.5 * tk * tk * np.eye(3)])
+    b = (T_world_imu[:, :3, 3] - S).reshape(-1)
+    weights = np.ones(len(stamps))
+    for _ in range(iterations):
+        w = np.repeat(np.sqrt(weights), 3)
+        x = np.linalg.lstsq(A * w[:, None], b * w, rcond=None)[0]
+        residual = np.linalg.norm((A @ x - b).reshape(-1, 3), axis=1)
+        weights = np.where(residual <= huber_m, 1.0, huber_m / np.maximum(residual, 1e-12))
+    gravity = x[6:9]
+    return gravity * (GRAVITY / np.linalg.norm(gravity))
+
+
 class ImuChain:
     """Adds V(k), B(k) and the IMU factor k-1 -> k as keyframes arrive.
 
     The chain starts once the keyframes span ``init_window_s``: gravity in the odometry world is
-    then ``mean a - mean R f`` over that window (``a`` from the odometry velocities at its ends,
-    ``R f`` the specific force rotated by gyro-integrated attitude), which holds while the
-    platform turns or accelerates; the keyframes of the window get their factors then."""
+    then fitted to the keyframe positions of that window (``gravity_from_positions``), which
+    holds while the platform turns or accelerates; the keyframes of the window get their
+    factors then."""
 
     def __init__(self, link: LidarImu, graph: PoseGraph, velocity_prior_sigma: float = 1.0,
-                 init_window_s: float = 2.0) -> None:
+                 init_window_s: float = 10.0) -> None:
         self.link = link
         self.graph = graph
         self.velocity_prior_sigma = velocity_prior_sigma
@@ -54,31 +98,15 @@ class ImuChain:
         self._linked = 0  # keyframes already in the IMU chain
 
     def _gravity(self, keyframes: list[Keyframe]) -> np.ndarray | None:
-        imu = self.link.imu
         t0, t1 = keyframes[0].stamp, keyframes[-1].stamp
-        if t1 - t0 < self.init_window_s or len(keyframes) < 4:
+        if t1 - t0 < self.init_window_s or len(keyframes) < 6:
             return None
+        imu = self.link.imu
         if imu.stamps[0] > t0 or imu.stamps[-1] < t1:
             raise ValueError(f"IMU ({imu.stamps[0]:.3f}-{imu.stamps[-1]:.3f} s) does not cover the first "
                              f"{self.init_window_s} s of keyframes ({t0:.3f}-{t1:.3f} s)")
-
-        def velocity(a: int, b: int) -> np.ndarray:
-            displacement = self.graph.pose(keyframes[b].id)[:3, 3] - self.graph.pose(keyframes[a].id)[:3, 3]
-            return displacement / (keyframes[b].stamp - keyframes[a].stamp)
-
-        # velocities at the window ends (mid-points of the first / last two steps)
-        v_start, v_end = velocity(0, 2), velocity(-3, -1)
-        ts, te = keyframes[1].stamp, keyframes[-2].stamp
-        R_world_imu = self.graph.pose(keyframes[1].id)[:3, :3] @ self.link.T_lidar_imu[:3, :3]
-        inside = np.flatnonzero((imu.stamps >= ts) & (imu.stamps < te))
-        rotated = np.zeros(3)
-        for i in inside:
-            step = (min(imu.stamps[i + 1], te) if i + 1 < len(imu) else te) - max(imu.stamps[i], ts)
-            rotated += R_world_imu @ imu.accel[i] * step
-            R_world_imu = R_world_imu @ gtsam.Rot3.Expmap(imu.gyro[i] * step).matrix()
-        duration = te - ts
-        gravity = (v_end - v_start) / duration - rotated / duration
-        return gravity * (GRAVITY / np.linalg.norm(gravity))
+        T_world_imu = [self.graph.pose(k.id) @ self.link.T_lidar_imu for k in keyframes]
+        return gravity_from_positions(np.array([k.stamp for k in keyframes]), np.stack(T_world_imu), imu)
 
     def latest_bias(self, k: int) -> gtsam.imuBias.ConstantBias:
         """The bias estimate of keyframe ``k`` (the chain must have started)."""

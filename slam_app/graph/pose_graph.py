@@ -229,12 +229,12 @@ class PoseGraph:
         known_inliers = [0]
         loop_edges = []
         for edge in self.edges:
-            gaussian = Edge(edge.i, edge.j, edge.kind, edge.T_i_j, edge.information)
-            if edge.kind == "loop":
+            if edge.kind == "loop":  # GNC needs the Gaussian version; other edges keep their kernel
                 loop_edges.append((graph.size(), edge))
+                graph.add(between_factor(Edge(edge.i, edge.j, edge.kind, edge.T_i_j, edge.information)))
             else:
                 known_inliers.append(graph.size())
-            graph.add(between_factor(gaussian))
+                graph.add(between_factor(edge))
         for _, factor in self.extra_factors:
             known_inliers.append(graph.size())
             graph.add(factor)

@@ -129,9 +129,17 @@ def generate(config: SimConfig, out: Path, on_scan: Callable[[int, int], None] |
             "frames": {"lidar/poses.txt": "T_lidar0_lidar (TUM, scan stamps)",
                        "mav0/state_groundtruth_estimate0": "T_world_body, world gravity-aligned z up"}}
     (tmp / "sim.json").write_text(json.dumps(meta, indent=2))
-    if out.exists():
+    if (out / "sim.json").is_file():  # another process finished the same (seeded) sequence first:
+        shutil.rmtree(tmp)           # replacing it would pull files from under its readers
+        return out
+    if out.exists():  # a partial folder without sim.json
         shutil.rmtree(out)
-    os.replace(tmp, out)
+    try:
+        os.replace(tmp, out)
+    except OSError:
+        if not (out / "sim.json").is_file():
+            raise
+        shutil.rmtree(tmp)  # lost the race between the check and the rename
     return out
 
 
