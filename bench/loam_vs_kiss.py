@@ -1,7 +1,7 @@
 """LOAM features vs KISS-ICP vs the two hybrids, as slam-app lidar odometry on the same real
 scans, in one run: ATE, RPE, scans/s, registration ms and peak RSS per variant.
 
-    python bench/loam_vs_kiss.py [--data kitti|livox] [--out bench/results]
+    python bench/loam_vs_kiss.py [--data kitti|livox] [--margin-sweep] [--out bench/results]
 
 Each variant runs `run_mapping` in its own process (so that peak RSS is its own) with the pose
 graph off (`loop.optimize: false`): this compares front-ends. kitti = kitti_hdl64_101 with its
@@ -34,6 +34,14 @@ VARIANTS = {
     "hybrid kiss->loam": {"odometry": "hybrid", "hybrid_order": "kiss_then_loam"},
     "hybrid loam->kiss": {"odometry": "hybrid", "hybrid_order": "loam_then_kiss"},
 }
+SWEEP_MARGINS = (None, 1.0, 1.05, 1.1, 1.15, 1.2, 1.25)  # lidar.loam.still_hypothesis_margin, --margin-sweep
+
+
+def variant_settings(variant: str) -> dict:
+    if variant in VARIANTS:
+        return VARIANTS[variant]
+    margin = variant.rsplit(" ", 1)[-1]  # "hybrid loam->kiss, still margin 1.1" (or "off")
+    return {**VARIANTS["hybrid loam->kiss"], "still_margin": None if margin == "off" else float(margin)}
 
 
 def worker(data_key: str, variant: str, workdir: Path) -> dict:
@@ -50,12 +58,14 @@ def worker(data_key: str, variant: str, workdir: Path) -> dict:
     config.loop.optimize = False
     if gt is not None:
         config.dataset.gt_path = str(gt)
-    settings = VARIANTS[variant]
+    settings = variant_settings(variant)
     config.lidar.odometry = settings["odometry"]
+    if "still_margin" in settings:
+        config.lidar.loam.still_hypothesis_margin = settings["still_margin"]
     if "hybrid_order" in settings:
         config.lidar.loam.hybrid_order = settings["hybrid_order"]
     dataset = open_dataset(folder, config.dataset)
-    run = RunDirectory.create(workdir / variant.replace(" ", "_").replace(">", ""))
+    run = RunDirectory.create(workdir / "".join(c if c.isalnum() or c == "." else "_" for c in variant))
     metrics = run_mapping(dataset, config, run)
     trajectory = load_run(run.path).trajectory
     ev = evaluate(trajectory, dataset.ground_truth, 0.05)
@@ -71,6 +81,8 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--data", choices=sorted(DATASETS), default="kitti")
     parser.add_argument("--out", type=Path, default=REPO / "bench" / "results")
+    parser.add_argument("--margin-sweep", action="store_true",
+                        help="also hybrid loam->kiss at each still-start margin (how sensitive the result is)")
     parser.add_argument("--worker", help=argparse.SUPPRESS)
     parser.add_argument("--workdir", type=Path, help=argparse.SUPPRESS)
     args = parser.parse_args()
@@ -79,7 +91,10 @@ def main() -> None:
         return
     results = {}
     with tempfile.TemporaryDirectory() as tmp:
-        for variant in VARIANTS:
+        variants = list(VARIANTS)
+        if args.margin_sweep:
+            variants += [f"hybrid loam->kiss, still margin {'off' if m is None else m}" for m in SWEEP_MARGINS]
+        for variant in variants:
             done = subprocess.run([sys.executable, __file__, "--data", args.data, "--worker", variant,
                                    "--workdir", tmp], capture_output=True, text=True)
             if done.returncode != 0:

@@ -47,6 +47,10 @@ class LoamConfig(_Strict):
     outer_iterations: int = Field(3, ge=1, description="re-associations per scan")
     inner_iterations: int = Field(4, ge=1, description="Gauss-Newton steps per association")
     robust_scale: float = Field(0.1, gt=0, description="m, Cauchy kernel scale on the residuals")
+    still_hypothesis_margin: float | None = Field(
+        None, gt=0, description="also register from the last pose (no motion) and keep that result when it has this "
+        "factor more correspondences than the constant-velocity one (e.g. 1.1); for hand-held motion, where the "
+        "constant-velocity guess can be far off. None = off (one registration per scan)")
     hybrid_order: Literal["kiss_then_loam", "loam_then_kiss"] = Field(
         "kiss_then_loam", description="hybrid: which registration gives the coarse pose (measured: "
         "see bench/loam_vs_kiss.py)")

@@ -166,6 +166,13 @@ class LidarMapper:
         self.run.write_keyframe_index()
         self.timer.add("write", time.perf_counter() - t0)
 
+    def _odometry_summary(self) -> dict:
+        summary = {"kind": self.config.lidar.odometry}
+        loam = getattr(self.odometry, "loam", self.odometry)
+        if hasattr(loam, "still_chosen"):
+            summary["loam_still_start_chosen"] = loam.still_chosen
+        return summary
+
     def metrics(self, status: str, error: str | None = None) -> dict:
         processed = len(self.poses)
         wall = time.perf_counter() - self.started
@@ -185,6 +192,7 @@ class LidarMapper:
             },
             "skipped_scans": self.skipped,
             "wall_time_s": wall,
+            "odometry": self._odometry_summary(),
             "scans_per_s": processed / loop_time if loop_time > 0 else None,
             "stages": self.timer.as_ms(processed),
             "peak_rss_mb": peak_rss_mb(),

@@ -105,3 +105,37 @@ def test_livox_loop_counts_are_recorded(livox_runs):
     loops = metrics["loops"]
     assert loops["candidates"] == loops["verified"] == loops["accepted"] + loops["rejected"]
     assert "evaluation_odometry" in metrics and "evaluation" in metrics
+
+
+def test_livox_loops_join_start_and_end_and_agree_with_the_reference(livox_runs, shared_data):
+    """Issue 3 on the real Livox loop: a loop joins the last 15 % of the run to its first 15 %;
+    every accepted loop's relative pose is within 0.5 m / 2 deg of the reference's (a FAST-LIO2 +
+    SC-PGO estimate, decimetre-level); the ATE improves on odometry only."""
+    from scipy.spatial.transform import Rotation
+
+    reference = open_dataset(shared_data / "livox_avia_hku_loop",
+                             DatasetConfig(gt_path=str(shared_data / "livox_avia_hku_loop" / "optimized_poses.txt")))
+    reference = reference.ground_truth
+    graph = json.loads((livox_runs["plain"] / "graph.json").read_text())
+    stamps = {n["id"]: n["stamp"] for n in graph["nodes"]}
+    t0, t1 = min(stamps.values()), max(stamps.values())
+
+    def reference_pose(stamp):
+        index = int(np.argmin(np.abs(reference.stamps - stamp)))
+        assert abs(reference.stamps[index] - stamp) < 1e-6
+        return reference.poses[index]
+
+    loops = [e for e in graph["edges"] if e["kind"] == "loop" and e["accepted"]]
+    assert loops
+    start_to_end = 0
+    for edge in loops:
+        i, j = edge["from"], edge["to"]
+        T_ref = np.linalg.inv(reference_pose(stamps[i])) @ reference_pose(stamps[j])
+        error = np.linalg.inv(T_ref) @ np.array(edge["T_from_to"])
+        assert np.linalg.norm(error[:3, 3]) <= 0.5, (i, j)
+        assert np.degrees(Rotation.from_matrix(error[:3, :3]).magnitude()) <= 2.0, (i, j)
+        fractions = sorted(((stamps[i] - t0) / (t1 - t0), (stamps[j] - t0) / (t1 - t0)))
+        start_to_end += fractions[0] <= 0.15 and fractions[1] >= 0.85
+    assert start_to_end >= 1
+    metrics = json.loads((livox_runs["plain"] / "metrics.json").read_text())
+    assert metrics["evaluation"]["ate"]["rmse"] < metrics["evaluation_odometry"]["ate"]["rmse"]

@@ -32,8 +32,10 @@ def read_imu_table(path: str | Path, time_offset_s: float = 0.0) -> ImuBatch:
 
 def read_imu_noise(path: str | Path) -> ImuNoise:
     """gtsam's ``KittiEquivBiasedImu_metadata.txt`` (header + one row: body pose, accelerometer,
-    gyroscope, integration, accel-bias and gyro-bias sigmas, average dt); the sigmas are used as
-    continuous-time densities, as gtsam's IMUKittiExampleGPS does."""
+    gyroscope, integration, accel-bias and gyro-bias sigmas, average dt), read the way gtsam's
+    IMUKittiExampleGPS uses them: the white-noise sigmas are continuous-time densities (it sets
+    them as the accelerometer / gyroscope covariances), the bias sigmas are per IMU sample (its
+    bias between-factor is ``sqrt(samples) * sigma``), so their density is ``sigma / sqrt(dt)``."""
     path = Path(path)
     if not path.is_file():
         raise InputError(path, "IMU metadata file not found")
@@ -44,8 +46,12 @@ def read_imu_noise(path: str | Path) -> ImuNoise:
     if row.size != 12:
         raise InputError(path, f"expected 12 values, got {row.size}")
     accel, gyro, _, accel_bias, gyro_bias, dt = row[6:12]
-    return ImuNoise(gyro_noise_density=float(gyro), gyro_random_walk=float(gyro_bias),
-                    accel_noise_density=float(accel), accel_random_walk=float(accel_bias), rate_hz=float(1.0 / dt))
+    if not dt > 0:
+        raise InputError(path, f"AverageDeltaT must be > 0, got {dt}")
+    per_sample_to_density = 1.0 / np.sqrt(dt)
+    return ImuNoise(gyro_noise_density=float(gyro), gyro_random_walk=float(gyro_bias * per_sample_to_density),
+                    accel_noise_density=float(accel), accel_random_walk=float(accel_bias * per_sample_to_density),
+                    rate_hz=float(1.0 / dt))
 
 
 def _raw_transform(values: dict[str, np.ndarray], name: str, path: Path) -> np.ndarray:

@@ -44,6 +44,7 @@ class LoamOdometry:
         self.scans = 0
         self.sensor: str | None = None
         self.last_result: RegistrationResult | None = None
+        self.still_chosen = 0  # scans where the no-motion start won (still_hypothesis_margin)
 
     def prepare(self, scan: LidarScan) -> tuple[np.ndarray, np.ndarray | None, bool]:
         """Range-cropped (and, with point times, constant-velocity deskewed to the scan stamp)
@@ -80,10 +81,20 @@ class LoamOdometry:
         return self.finish(scan, points, features, self.refine(features, T_guess), deskewed)
 
     def refine(self, features: Features, T_guess: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
-        """Registration from ``T_guess`` (first scan: the guess itself) -> pose, information."""
+        """Registration from ``T_guess`` (first scan: the guess itself) -> pose, information.
+
+        With ``still_hypothesis_margin``, a second registration starts from the last pose, and
+        wins when it matches clearly more features: a wrong constant-velocity guess (a hand-held
+        sensor that stops turning) otherwise converges to a wrong minimum with fewer matches."""
         if len(self.map) == 0:
             return T_guess, None
         result = register(features, self.map, T_guess, self.loam)
+        margin = self.loam.still_hypothesis_margin
+        if margin is not None and self.scans > 1:
+            still = register(features, self.map, self.T_last, self.loam)
+            if still.edge_matches + still.plane_matches > margin * (result.edge_matches + result.plane_matches):
+                result = still
+                self.still_chosen += 1
         self.last_result = result
         information = right_information(result.hessian, result.T_world_lidar, result.rmse,
                                         result.edge_matches + result.plane_matches)
