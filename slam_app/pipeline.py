@@ -290,7 +290,12 @@ def run_mapping(
             graph = mapper.backend.graph
             stamps = {k.id: k.stamp for k in mapper.keyframes}
             run.write_text("graph.g2o", format_g2o(keyframe_poses, graph.edges))
-            run.write_text("graph.json", to_json(graph_json(keyframe_poses, stamps, graph.edges, graph.rejected)))
+            # graph.json also lists the IMU factors as kind "imu" edges (the g2o file keeps the
+            # lidar graph only: it has no field to tell the kinds apart)
+            chain = mapper.backend.imu_chain
+            imu_edges = chain.export_edges() if chain is not None else []
+            run.write_text("graph.json", to_json(graph_json(keyframe_poses, stamps, graph.edges + imu_edges,
+                                                            graph.rejected)))
             run.write_trajectory(trajectory)
             run.rewrite_keyframe_poses(keyframe_poses)
             mapper.timer.add("optimize", time.perf_counter() - t0)

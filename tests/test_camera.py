@@ -117,6 +117,13 @@ def test_euroc_map_runs_vio_from_the_cli(shared_data, tmp_path):
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["pipeline"] == "mono_vio" and metrics["frames"]["camera_frames"] == 40
     assert metrics["evaluation"]["ate"]["rmse"] < 0.05  # measured 0.0007 m (2 s, nearly static)
+    # the smoother's factors in the run's pose graph: imu and vio edges per keyframe step
+    graph = json.loads((out / "graph.json").read_text())
+    kinds = [e["kind"] for e in graph["edges"]]
+    steps = len(graph["nodes"]) - 1
+    assert steps >= 30 and kinds.count("imu") == kinds.count("vio") == steps
+    assert metrics["graph_edges"] == {"imu": steps, "vio": steps}
+    assert (out / "graph.g2o").read_text().count("EDGE_SE3:QUAT") == 2 * steps
 
 
 def test_orb_mode_tracks(kitti07):

@@ -2,6 +2,8 @@
 between lidar keyframes agree with the exact ground truth (gravity, chi-square), the gravity fit
 survives a bad registration, and the factors lower the ATE of KISS-ICP odometry."""
 
+import json
+
 import gtsam
 import numpy as np
 import pytest
@@ -88,7 +90,11 @@ def _ate(sequence, imu_factors: bool, tmp_path) -> float:
     config.loop.enabled = False  # only the IMU differs
     config.lidar.imu_factors = imu_factors
     run = RunDirectory.create(tmp_path / ("imu" if imu_factors else "lidar"))
-    return run_mapping(open_dataset(sequence, config.dataset), config, run)["evaluation"]["ate"]["rmse"]
+    metrics = run_mapping(open_dataset(sequence, config.dataset), config, run)
+    edges = [e for e in json.loads((run.path / "graph.json").read_text())["edges"] if e["kind"] == "imu"]
+    assert len(edges) == (metrics["graph"]["imu_factors"] if imu_factors else 0)
+    assert all(np.all(np.linalg.eigvalsh(np.array(e["information_rot_trans"])) > 0) for e in edges)
+    return metrics["evaluation"]["ate"]["rmse"]
 
 
 def test_imu_factors_lower_the_ate_of_lidar_odometry(tmp_path):

@@ -6,6 +6,7 @@ import sys
 from pathlib import Path
 
 import gtsam
+import numpy as np
 import pytest
 
 from slam_app.errors import InputError
@@ -43,3 +44,25 @@ def test_full_smoother_beats_both_ablations(shared_data, tmp_path):
     for name in ("full_tum.txt", "vision_only_tum.txt", "imu_only_tum.txt"):
         lines = (tmp_path / name).read_text().splitlines()
         assert len(lines) == 301 and float(lines[0].split()[0]) > 1.4e9  # EuRoC time, seconds
+    _check_exported_graph(tmp_path)
+
+
+def _check_exported_graph(folder: Path) -> None:
+    """The full smoother as pose-graph edges: one imu and one vio edge per keyframe step, positive
+    definite information; vio edges carry the estimate's relative pose exactly, imu edges agree
+    with it within their own uncertainty; the g2o file reads back with gtsam."""
+    graph = json.loads((folder / "full_graph.json").read_text())
+    nodes = {n["id"]: np.array(n["T_world_node"]) for n in graph["nodes"]}
+    assert len(nodes) == 301
+    chi2 = {"imu": [], "vio": []}
+    for edge in graph["edges"]:
+        information = np.array(edge["information_rot_trans"])
+        assert edge["to"] == edge["from"] + 1 and np.all(np.linalg.eigvalsh(information) > 0)
+        T_estimate = np.linalg.inv(nodes[edge["from"]]) @ nodes[edge["to"]]
+        error = gtsam.Pose3.Logmap(gtsam.Pose3(np.linalg.inv(np.array(edge["T_from_to"])) @ T_estimate))
+        chi2[edge["kind"]].append(error @ information @ error)
+    assert len(chi2["imu"]) == len(chi2["vio"]) == 300
+    assert max(chi2["vio"]) < 1e-12
+    assert np.median(chi2["imu"]) < 5.3  # chi-square(6) median: the IMU agrees with the smoother
+    factors, values = gtsam.readG2o(str(folder / "full_graph.g2o"), True)
+    assert values.size() == 301 and factors.size() == 600

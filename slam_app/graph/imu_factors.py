@@ -17,7 +17,8 @@ import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import B, V, X
 
-from slam_app.graph.pose_graph import PoseGraph
+from slam_app.graph.factor_edges import imu_edge
+from slam_app.graph.pose_graph import Edge, PoseGraph
 from slam_app.types import ImuBatch, ImuNoise, Keyframe
 from slam_app.vio.imu import GRAVITY, bias_prior_noise, combined_params, preintegrate
 
@@ -96,6 +97,7 @@ class ImuChain:
         self.factors = 0
         self.skipped = 0
         self._linked = 0  # keyframes already in the IMU chain
+        self.steps: list[tuple[int, int, gtsam.PreintegratedCombinedMeasurements]] = []
 
     def _gravity(self, keyframes: list[Keyframe]) -> np.ndarray | None:
         t0, t1 = keyframes[0].stamp, keyframes[-1].stamp
@@ -162,4 +164,40 @@ class ImuChain:
         pim = preintegrate(imu, previous.stamp, current.stamp, bias, self.params)
         factor = gtsam.CombinedImuFactor(X(k - 1), V(k - 1), X(k), V(k), B(k - 1), B(k), pim)
         self.graph.add_factor("imu", factor, {V(k): velocity, B(k): bias})
+        self.steps.append((k - 1, k, pim))
         self.factors += 1
+
+    def export_edges(self) -> list[Edge]:
+        """The IMU factors as ``imu`` relative-pose edges from the graph's current estimate, with
+        each step's velocity and bias uncertainty: from the joint marginals, or (when Cholesky
+        calls this graph indeterminate: it needs QR) from iSAM2's per-variable marginals, or
+        without it (logged)."""
+        values = self.graph.values()
+        source = "joint"
+        marginals = gtsam.Marginals(self.graph.full_graph(), values)
+
+        def covariance(i: int) -> np.ndarray | None:
+            nonlocal source
+            if source == "joint":
+                try:
+                    joint = marginals.jointMarginalCovariance(gtsam.KeyVector([V(i), B(i)]))
+                    return np.block([[joint.at(V(i), V(i)), joint.at(V(i), B(i))],
+                                     [joint.at(B(i), V(i)), joint.at(B(i), B(i))]])
+                except RuntimeError:
+                    log.info("lidar-inertial: joint marginals indeterminate, using iSAM2's per-variable ones")
+                    source = "isam"
+            if source == "isam":
+                blocks = [self.graph.marginal_covariance(V(i)), self.graph.marginal_covariance(B(i))]
+                if all(b is not None for b in blocks):
+                    out = np.zeros((9, 9))
+                    out[:3, :3], out[3:, 3:] = blocks
+                    return out
+                log.warning("lidar-inertial: no marginals; imu edges without state uncertainty")
+                source = "none"
+            return None
+
+        edges = []
+        for i, j, pim in self.steps:
+            state = gtsam.NavState(gtsam.Pose3(self.graph.pose(i)), values.atVector(V(i)))
+            edges.append(imu_edge(i, j, pim, state, values.atConstantBias(B(i)), covariance(i)))
+        return edges

@@ -189,6 +189,17 @@ class PoseGraph:
         """Current estimate of one node (not a copy: do not modify)."""
         return self._estimate[node_id]
 
+    def marginal_covariance(self, key: int) -> np.ndarray | None:
+        """iSAM2's marginal covariance of one variable (its own factorization), None on failure."""
+        try:
+            return np.asarray(self.isam.marginalCovariance(key))
+        except RuntimeError:
+            return None
+
+    def values(self) -> gtsam.Values:
+        """The current estimate as gtsam Values (poses and the extra variables)."""
+        return self._values(self._estimate)
+
     def estimate(self) -> dict[int, np.ndarray]:
         return {k: v.copy() for k, v in self._estimate.items()}
 

@@ -21,6 +21,8 @@ import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import B, V, X
 
+from slam_app.graph.factor_edges import imu_edge, marginal_edges
+from slam_app.graph.pose_graph import Edge
 from slam_app.types import ImuBatch
 from slam_app.vio.imu import bias_prior_noise, preintegrate
 
@@ -120,6 +122,9 @@ class VioEstimator:
         self._state: gtsam.NavState | None = None
         self._previous_pose: gtsam.Pose3 | None = None  # keyframe before the last (constant velocity)
         self._bias = gtsam.imuBias.ConstantBias()
+        self._imu_steps: list[tuple[int, int, gtsam.PreintegratedCombinedMeasurements]] = []
+        self.final_graph: gtsam.NonlinearFactorGraph | None = None  # set by finish()
+        self.final_estimate: gtsam.Values | None = None
 
     def initialize(self, stamp: float, T_world_imu: np.ndarray, velocity: np.ndarray,
                    bias: gtsam.imuBias.ConstantBias) -> None:
@@ -173,6 +178,7 @@ class VioEstimator:
             values.insert(V(k), predicted.velocity())
             values.insert(B(k), self._bias)
             graph.add(gtsam.CombinedImuFactor(X(k - 1), V(k - 1), X(k), V(k), B(k - 1), B(k), pim))
+            self._imu_steps.append((k - 1, k, pim))
         else:
             # vision only (poses only): a very weak pose prior (10 m, 1 rad) at the predicted
             # guess fixes monocular gauge and scale numerically only
@@ -234,12 +240,12 @@ class VioEstimator:
         one Gauss-Newton step per keyframe)."""
         self.isam.update()
         estimate = self.isam.calculateEstimate()
+        factors = self.isam.getFactorsUnsafe()
+        graph = gtsam.NonlinearFactorGraph()
+        for i in range(factors.size()):
+            if factors.exists(i):
+                graph.add(factors.at(i))
         if self.options.final_batch:
-            factors = self.isam.getFactorsUnsafe()
-            graph = gtsam.NonlinearFactorGraph()
-            for i in range(factors.size()):
-                if factors.exists(i):
-                    graph.add(factors.at(i))
             params = gtsam.LevenbergMarquardtParams()
             params.setMaxIterations(50)
             try:
@@ -249,5 +255,32 @@ class VioEstimator:
             except RuntimeError as exc:  # keep the incremental estimate
                 log.warning("VIO batch refinement failed, keeping the iSAM2 estimate: %s",
                             str(exc).strip().splitlines()[0])
+        self.final_graph, self.final_estimate = graph, estimate
         poses = np.stack([estimate.atPose3(X(k)).matrix() for k in range(len(self.stamps))])
         return np.asarray(self.stamps), poses
+
+    def export_edges(self) -> list[Edge]:
+        """After ``finish``: the smoother as pose-graph edges between consecutive keyframes (T_world_imu
+        nodes): kind ``imu`` (each IMU factor's predicted motion from the estimated state, with the
+        preintegration noise) and kind ``vio`` (the estimated motion with the information of the
+        whole smoother's joint marginal; left out, with a warning, when gtsam cannot compute it)."""
+        if self.final_estimate is None:
+            raise RuntimeError("export_edges() needs finish() first")
+        estimate = self.final_estimate
+        pairs = [(k - 1, k) for k in range(1, len(self.stamps))]
+        try:
+            marginals = gtsam.Marginals(self.final_graph, estimate)
+            covariances = {}
+            for i, _, _ in self._imu_steps:
+                joint = marginals.jointMarginalCovariance(gtsam.KeyVector([V(i), B(i)]))
+                covariances[i] = np.block([[joint.at(V(i), V(i)), joint.at(V(i), B(i))],
+                                           [joint.at(B(i), V(i)), joint.at(B(i), B(i))]])
+            vio = marginal_edges(marginals, estimate, pairs, "vio")
+        except RuntimeError as exc:  # Cholesky calls the system indeterminate
+            log.warning("VIO marginals failed: imu edges without state uncertainty, no vio edges: %s",
+                        str(exc).strip().splitlines()[0])
+            covariances, vio = {}, []
+        edges = [imu_edge(i, j, pim, gtsam.NavState(estimate.atPose3(X(i)), estimate.atVector(V(i))),
+                          estimate.atConstantBias(B(i)), covariances.get(i))
+                 for i, j, pim in self._imu_steps]
+        return edges + vio

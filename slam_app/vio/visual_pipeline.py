@@ -3,6 +3,7 @@ pair), monocular VIO (camera + IMU) or monocular VO (up to scale), into a run di
 
 from __future__ import annotations
 
+import json
 import logging
 import time
 from collections.abc import Callable
@@ -15,6 +16,7 @@ from slam_app.config import SlamConfig, dump_config
 from slam_app.datasets.base import Dataset
 from slam_app.errors import InputError
 from slam_app.evaluation import evaluate
+from slam_app.graph.io import format_g2o, graph_json
 from slam_app.session import RunDirectory
 from slam_app.trajectory import Trajectory
 from slam_app.types import CameraFrame, ImuBatch
@@ -108,8 +110,15 @@ def run_visual(dataset: Dataset, config: SlamConfig, run: RunDirectory, start: i
                                           config.camera.measurement_sigma_px)
             alignment = "se3"
         elif mode == "mono_vio":
-            trajectory = _mono_vio(dataset, observations, stamp_array, calibration)
+            trajectory, estimator = _mono_vio(dataset, observations, stamp_array, calibration)
             alignment = "se3"
+            # the smoother as a pose graph (T_world_imu nodes): imu and vio edges per keyframe step
+            edges = estimator.export_edges()
+            poses = dict(enumerate(trajectory.poses))
+            run.write_text("graph.json", json.dumps(graph_json(poses, dict(enumerate(trajectory.stamps.tolist())),
+                                                               edges), indent=1))
+            run.write_text("graph.g2o", format_g2o(poses, edges))
+            extra["graph_edges"] = {kind: sum(e.kind == kind for e in edges) for kind in ("imu", "vio")}
         else:
             trajectory = mono_vo(observations, stamp_array, K, config.camera.ransac_threshold_px)
             alignment = "sim3"
@@ -144,7 +153,8 @@ def run_visual(dataset: Dataset, config: SlamConfig, run: RunDirectory, start: i
             run.write_metrics({"status": status, "pipeline": mode, "frames": {"camera_frames": len(stamps)}})
 
 
-def _mono_vio(dataset: Dataset, observations: list[dict], stamps: np.ndarray, calibration) -> Trajectory:
+def _mono_vio(dataset: Dataset, observations: list[dict], stamps: np.ndarray, calibration
+              ) -> tuple[Trajectory, VioEstimator]:
     """cam0 tracks (undistorted to normalised coordinates) + IMU in the smart-factor smoother;
     attitude and gyro bias from the static start. Returns T_world_imu."""
     imu: ImuBatch = dataset.imu
@@ -163,4 +173,4 @@ def _mono_vio(dataset: Dataset, observations: list[dict], stamps: np.ndarray, ca
         normalised = undistort_normalized(np.array([frame[i] for i in ids]), calibration)
         estimator.add_frame(float(stamp), {i: tuple(p) for i, p in zip(ids, normalised)}, imu)
     keyframe_stamps, poses = estimator.finish()
-    return Trajectory(keyframe_stamps, poses)
+    return Trajectory(keyframe_stamps, poses), estimator
