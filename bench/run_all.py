@@ -137,7 +137,7 @@ def _vio_rows() -> list[dict]:
     for name, options in (("vio", VioOptions()), ("vio vision-only", VioOptions(use_imu=False)),
                           ("vio imu-only", VioOptions(use_vision=False))):
         start = time.perf_counter()
-        trajectory, _ = vio_eqvio.run(recording, euroc.calibration.imu_noise, options)
+        trajectory, _, _ = vio_eqvio.run(recording, euroc.calibration.imu_noise, options)
         result = ate(trajectory, euroc.ground_truth, "se3", max_diff=0.005)
         rows.append({"dataset": "eqvio_processed_30s (EuRoC V1_01)", "pipeline": name, "ate_rmse_m": result.stats.rmse,
                      "rpe_rmse_m": None, "scans_per_s": None, "peak_rss_mb": _peak_rss_mb(), "loops_accepted": None,
