@@ -3,7 +3,7 @@ the pose graph, + gyro rotation seeding KISS-ICP, both, with loop closure off so
 differs; then lidar only and both with loop closure on (the default mapping). Prints a table,
 writes JSON.
 
-    python bench/lidar_inertial_sim.py [--out bench/results]
+    python bench/lidar_inertial_sim.py [--duration 95] [--out bench/results]
 """
 
 from __future__ import annotations
@@ -32,8 +32,9 @@ VARIANTS = {"lidar only": (False, False, False), "+ IMU factors": (True, False, 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, default=REPO / "bench" / "results")
+    parser.add_argument("--duration", type=float, default=SimConfig().duration_s, help="s of simulated drive")
     args = parser.parse_args()
-    sequence = cached_sequence(SimConfig())
+    sequence = cached_sequence(SimConfig(duration_s=args.duration))
     results = {}
     with tempfile.TemporaryDirectory() as tmp:
         for name, (factors, seed, loops) in VARIANTS.items():
@@ -47,7 +48,7 @@ def main() -> None:
                              "solver_failures": len(metrics["graph"]["solver_failures"]),
                              "loops_accepted": metrics["loops"]["accepted"],
                              "scans_per_s": metrics["scans_per_s"]}
-    table = Table(title=f"simulated sequence {sequence.name}: lidar vs lidar-inertial")
+    table = Table(title=f"simulated sequence {sequence.name} ({args.duration:g} s): lidar vs lidar-inertial")
     for column in ("variant", "ATE rmse m", "IMU factors", "loops accepted", "solver failures", "scans/s"):
         table.add_column(column)
     for name, r in results.items():
@@ -57,7 +58,7 @@ def main() -> None:
     Console().print(table)
     args.out.mkdir(parents=True, exist_ok=True)
     out = args.out / f"lidar_inertial_sim_{datetime.now(timezone.utc):%Y%m%dT%H%M%S}.json"
-    out.write_text(json.dumps({"sequence": str(sequence), "results": results}, indent=2))
+    out.write_text(json.dumps({"sequence": str(sequence), "duration_s": args.duration, "results": results}, indent=2))
     Console().print(f"wrote {out}")
 
 

@@ -63,9 +63,9 @@ class LidarConfig(_Strict):
     odometry: Literal["kiss", "loam", "hybrid"] = Field(
         "kiss", description="kiss = KISS-ICP; loam = edge/plane features; hybrid = one after the other")
     imu_factors: bool = Field(False, description="with an IMU (and T_base_lidar): IMU preintegration factors "
-                              "between keyframes in the pose graph. Simulated 95 s (bench/lidar_inertial_sim.py): "
-                              "loops off 0.255 -> 0.148 m ATE; loops on 0.055 -> 0.122 m (with both IMU options), "
-                              "so off by default: for lidar + IMU without revisits")
+                              "between keyframes in the pose graph. EXPERIMENTAL: simulated 95 s, loops off "
+                              "0.255 -> 0.148 m ATE, but 45 s 0.071 -> 0.090 m and 95 s with loops 0.055 -> 0.122 m "
+                              "(bench/lidar_inertial_sim.py [--duration]), so off by default")
     imu_odometry_cauchy: float = Field(3.0, gt=0, description="with IMU factors: Cauchy kernel (whitened units) on "
                                        "the odometry edges, so that the IMU can outvote one bad registration")
     imu_prediction: bool = Field(False, description="with an IMU: its rotation seeds KISS-ICP's motion guess "

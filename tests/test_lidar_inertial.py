@@ -99,7 +99,9 @@ def _ate(sequence, imu_factors: bool, tmp_path) -> float:
 
 def test_imu_factors_lower_the_ate_of_lidar_odometry(tmp_path):
     """30 s of the simulated drive, loop closure off: KISS-ICP's edges alone against the same edges
-    with IMU factors (bench/lidar_inertial_sim.py runs the full 95 s)."""
+    with IMU factors (bench/lidar_inertial_sim.py runs the full 95 s). Not true of every
+    length: at 45 s the IMU factors raise the ATE (bench/lidar_inertial_sim.py --duration 45),
+    which is why they stay off by default; this guards the 30 s case against regressions."""
     sequence = cached_sequence(SimConfig(duration_s=30.0))
     lidar_only = _ate(sequence, False, tmp_path)
     lidar_inertial = _ate(sequence, True, tmp_path)
