@@ -34,14 +34,10 @@ VARIANTS = {
     "hybrid kiss->loam": {"odometry": "hybrid", "hybrid_order": "kiss_then_loam"},
     "hybrid loam->kiss": {"odometry": "hybrid", "hybrid_order": "loam_then_kiss"},
 }
-SWEEP_MARGINS = (None, 1.0, 1.05, 1.1, 1.15, 1.2, 1.25)  # lidar.loam.still_hypothesis_margin, --margin-sweep
-
-
-def variant_settings(variant: str) -> dict:
-    if variant in VARIANTS:
-        return VARIANTS[variant]
-    margin = variant.rsplit(" ", 1)[-1]  # "hybrid loam->kiss, still margin 1.1" (or "off")
-    return {**VARIANTS["hybrid loam->kiss"], "still_margin": None if margin == "off" else float(margin)}
+# --margin-sweep: hybrid loam->kiss at each lidar.loam.still_hypothesis_margin (None = off)
+SWEEP = {f"hybrid loam->kiss, still margin {'off' if m is None else m}": {**VARIANTS["hybrid loam->kiss"],
+                                                                          "still_margin": m}
+         for m in (None, 1.0, 1.05, 1.1, 1.15, 1.2, 1.25)}
 
 
 def worker(data_key: str, variant: str, workdir: Path) -> dict:
@@ -58,7 +54,7 @@ def worker(data_key: str, variant: str, workdir: Path) -> dict:
     config.loop.optimize = False
     if gt is not None:
         config.dataset.gt_path = str(gt)
-    settings = variant_settings(variant)
+    settings = {**VARIANTS, **SWEEP}[variant]
     config.lidar.odometry = settings["odometry"]
     if "still_margin" in settings:
         config.lidar.loam.still_hypothesis_margin = settings["still_margin"]
@@ -91,9 +87,7 @@ def main() -> None:
         return
     results = {}
     with tempfile.TemporaryDirectory() as tmp:
-        variants = list(VARIANTS)
-        if args.margin_sweep:
-            variants += [f"hybrid loam->kiss, still margin {'off' if m is None else m}" for m in SWEEP_MARGINS]
+        variants = list(VARIANTS) + (list(SWEEP) if args.margin_sweep else [])
         for variant in variants:
             done = subprocess.run([sys.executable, __file__, "--data", args.data, "--worker", variant,
                                    "--workdir", tmp], capture_output=True, text=True)

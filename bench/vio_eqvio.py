@@ -24,7 +24,7 @@ from rich.table import Table
 from slam_app.config import DatasetConfig
 from slam_app.datasets import open_dataset
 from slam_app.evaluation import ate
-from slam_app.graph.io import format_g2o, graph_json
+from slam_app.graph.io import trajectory_graph_texts
 from slam_app.trajectory import Trajectory, format_tum
 from slam_app.vio.estimator import CameraRig, VioEstimator, VioOptions
 from slam_app.vio.imu import combined_params, static_init
@@ -93,10 +93,9 @@ def main() -> None:
             (args.out / f"{name}_tum.txt").write_text(format_tum(trajectory))
             if name == "full":  # its factors as imu / vio edges of a pose graph (T_world_imu nodes)
                 edges = estimator.export_edges()
-                poses = dict(enumerate(trajectory.poses))
-                (args.out / "full_graph.json").write_text(json.dumps(graph_json(
-                    poses, dict(enumerate(trajectory.stamps.tolist())), edges)))
-                (args.out / "full_graph.g2o").write_text(format_g2o(poses, edges))
+                graph_json_text, graph_g2o_text = trajectory_graph_texts(trajectory, edges)
+                (args.out / "full_graph.json").write_text(graph_json_text)
+                (args.out / "full_graph.g2o").write_text(graph_g2o_text)
                 results["exported_edges"] = edge_consistency(edges, trajectory, reference)
             result = ate(trajectory, reference, "se3", max_diff=0.005)
             results[name] = {"ate_rmse_m": result.stats.rmse, "ate_max_m": result.stats.max,

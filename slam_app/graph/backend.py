@@ -40,7 +40,8 @@ class KeyframeBackend:
                  imu_odometry_cauchy: float = 3.0) -> None:
         self.config = config
         # with IMU factors a second sensor can outvote one bad registration: odometry edges robust
-        self.odometry_kernel = ("cauchy", imu_odometry_cauchy) if imu is not None else (None, 1.0)
+        self.odometry_robust = "cauchy" if imu is not None else None
+        self.odometry_robust_param = imu_odometry_cauchy
         self.graph = PoseGraph(qr=imu is not None)
         self.imu_chain = ImuChain(imu, self.graph) if imu is not None else None
         self.odometry_correspondence_m = odometry_correspondence_m
@@ -77,7 +78,8 @@ class KeyframeBackend:
                                                self.odometry_correspondence_m, self.config.effective_points)
             self.path_length += float(np.linalg.norm(T_prev_k[:3, 3]))
             self.graph.add_node(k, keyframe.stamp, self.graph.predict(T_prev_k, k - 1))
-            self.graph.add_edge(Edge(k - 1, k, "odometry", T_prev_k, quality.information, *self.odometry_kernel,
+            self.graph.add_edge(Edge(k - 1, k, "odometry", T_prev_k, quality.information,
+                                     robust=self.odometry_robust, robust_param=self.odometry_robust_param,
                                      info={"fitness": quality.fitness, "inlier_rmse": quality.inlier_rmse}))
         if self.imu_chain is not None:
             self.imu_chain.add(self.keyframes)

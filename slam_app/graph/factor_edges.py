@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import gtsam
 import numpy as np
-from gtsam.symbol_shorthand import X
+from gtsam.symbol_shorthand import B, V, X
 
 from slam_app.graph.pose_graph import Edge
 
@@ -49,6 +49,28 @@ def imu_edge(i: int, j: int, pim: gtsam.PreintegratedCombinedMeasurements, state
     return Edge(i, j, "imu", T_i_j, information, info={"dt_s": float(pim.deltaTij())})
 
 
+def imu_edges(steps: list[tuple[int, int, gtsam.PreintegratedCombinedMeasurements]], values: gtsam.Values,
+              velocity_bias_covariances: dict[int, np.ndarray]) -> list[Edge]:
+    """``imu_edge`` per IMU step (i, j, preintegrated measurement), from the X / V / B estimates in
+    ``values``; a step without an entry in ``velocity_bias_covariances`` gets the preintegration
+    noise alone."""
+    return [imu_edge(i, j, pim, gtsam.NavState(values.atPose3(X(i)), values.atVector(V(i))),
+                     values.atConstantBias(B(i)), velocity_bias_covariances.get(i))
+            for i, j, pim in steps]
+
+
+def joint_covariance(marginals: gtsam.Marginals, key_a: int, key_b: int) -> np.ndarray:
+    """The joint marginal covariance of two variables as one matrix (a's block first)."""
+    joint = marginals.jointMarginalCovariance(gtsam.KeyVector([key_a, key_b]))
+    return np.block([[joint.at(key_a, key_a), joint.at(key_a, key_b)],
+                     [joint.at(key_b, key_a), joint.at(key_b, key_b)]])
+
+
+def velocity_bias_covariances(marginals: gtsam.Marginals, keyframes: list[int]) -> dict[int, np.ndarray]:
+    """9x9 joint covariance of (V(k), B(k)) per keyframe k, as ``imu_edge`` takes it."""
+    return {k: joint_covariance(marginals, V(k), B(k)) for k in keyframes}
+
+
 def relative_pose_covariance(T_i: np.ndarray, T_j: np.ndarray, joint: np.ndarray) -> np.ndarray:
     """Covariance of ``T_i^-1 T_j`` from the 12x12 joint covariance of (T_i, T_j) in gtsam's
     right tangents: to first order ``xi_ij = -Ad(T_ij^-1) xi_i + xi_j``."""
@@ -63,10 +85,7 @@ def marginal_edges(marginals: gtsam.Marginals, values: gtsam.Values, pairs: list
     its joint marginal (what the whole smoother, vision and IMU, knows about that motion)."""
     edges = []
     for i, j in pairs:
-        keys = gtsam.KeyVector([X(i), X(j)])
-        joint = marginals.jointMarginalCovariance(keys)
-        covariance = np.block([[joint.at(X(i), X(i)), joint.at(X(i), X(j))],
-                               [joint.at(X(j), X(i)), joint.at(X(j), X(j))]])
+        covariance = joint_covariance(marginals, X(i), X(j))
         T_i, T_j = values.atPose3(X(i)).matrix(), values.atPose3(X(j)).matrix()
         information = _symmetric_inverse(relative_pose_covariance(T_i, T_j, covariance))
         edges.append(Edge(i, j, kind, np.linalg.inv(T_i) @ T_j, information))

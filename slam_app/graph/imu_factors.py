@@ -16,8 +16,9 @@ from dataclasses import dataclass
 import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import B, V, X
+from scipy.linalg import block_diag
 
-from slam_app.graph.factor_edges import imu_edge
+from slam_app.graph.factor_edges import imu_edges, velocity_bias_covariances
 from slam_app.graph.pose_graph import Edge, PoseGraph
 from slam_app.types import ImuBatch, ImuNoise, Keyframe
 from slam_app.vio.imu import GRAVITY, bias_prior_noise, combined_params, preintegrate
@@ -44,26 +45,15 @@ def gravity_from_positions(stamps: np.ndarray, T_world_imu: np.ndarray, imu: Imu
     keyframe's position residual), so that one bad registration in the window (a start-up
     transient, say) does not tilt gravity; velocities from two odometry poses would take it in full.
     """
-    t0 = float(stamps[0])
-    tau = stamps - t0
+    tau = stamps - float(stamps[0])
+    # S_k = R_world_imu0 @ (specific force preintegrated from the first keyframe, zero bias)
+    params = gtsam.PreintegrationCombinedParams.MakeSharedU(GRAVITY)  # gravity and noise unused
+    zero = gtsam.imuBias.ConstantBias()
     S = np.zeros((len(stamps), 3))
-    R = T_world_imu[0, :3, :3].copy()
-    velocity, position, t = np.zeros(3), np.zeros(3), t0
-    inside = np.flatnonzero((imu.stamps < stamps[-1]) & (np.append(imu.stamps[1:], np.inf) > t0))
-    next_key = 1
-    for i in inside:
-        segment_end = min(imu.stamps[i + 1] if i + 1 < len(imu) else stamps[-1], stamps[-1])
-        while t < segment_end:
-            step_end = min(segment_end, stamps[next_key]) if next_key < len(stamps) else segment_end
-            dt = step_end - t
-            a = R @ imu.accel[i]
-            position = position + velocity * dt + 0.5 * a * dt * dt
-            velocity = velocity + a * dt
-            R = R @ gtsam.Rot3.Expmap(imu.gyro[i] * dt).matrix()
-            t = step_end
-            if next_key < len(stamps) and t >= stamps[next_key] - 1e-12:
-                S[next_key] = position
-                next_key += 1
+    pim = None
+    for k in range(1, len(stamps)):
+        pim = preintegrate(imu, stamps[k - 1], stamps[k], zero, params, into=pim)
+        S[k] = T_world_imu[0, :3, :3] @ pim.deltaPij()
     A = np.zeros((3 * len(stamps), 9))
     for k, tk in enumerate(tau):
         A[3 * k:3 * k + 3] = np.hstack([np.eye(3), tk * np.eye(3), 0.5 * tk * tk * np.eye(3)])
@@ -173,31 +163,19 @@ class ImuChain:
         calls this graph indeterminate: it needs QR) from iSAM2's per-variable marginals, or
         without it (logged)."""
         values = self.graph.values()
-        source = "joint"
-        marginals = gtsam.Marginals(self.graph.full_graph(), values)
+        return imu_edges(self.steps, values, self._velocity_bias_covariances(values))
 
-        def covariance(i: int) -> np.ndarray | None:
-            nonlocal source
-            if source == "joint":
-                try:
-                    joint = marginals.jointMarginalCovariance(gtsam.KeyVector([V(i), B(i)]))
-                    return np.block([[joint.at(V(i), V(i)), joint.at(V(i), B(i))],
-                                     [joint.at(B(i), V(i)), joint.at(B(i), B(i))]])
-                except RuntimeError:
-                    log.info("lidar-inertial: joint marginals indeterminate, using iSAM2's per-variable ones")
-                    source = "isam"
-            if source == "isam":
-                blocks = [self.graph.marginal_covariance(V(i)), self.graph.marginal_covariance(B(i))]
-                if all(b is not None for b in blocks):
-                    out = np.zeros((9, 9))
-                    out[:3, :3], out[3:, 3:] = blocks
-                    return out
+    def _velocity_bias_covariances(self, values: gtsam.Values) -> dict[int, np.ndarray]:
+        keyframes = [i for i, _, _ in self.steps]
+        try:
+            return velocity_bias_covariances(gtsam.Marginals(self.graph.full_graph(), values), keyframes)
+        except RuntimeError:
+            log.info("lidar-inertial: joint marginals indeterminate, using iSAM2's per-variable ones")
+        out = {}
+        for k in keyframes:
+            velocity, bias = self.graph.marginal_covariance(V(k)), self.graph.marginal_covariance(B(k))
+            if velocity is None or bias is None:
                 log.warning("lidar-inertial: no marginals; imu edges without state uncertainty")
-                source = "none"
-            return None
-
-        edges = []
-        for i, j, pim in self.steps:
-            state = gtsam.NavState(gtsam.Pose3(self.graph.pose(i)), values.atVector(V(i)))
-            edges.append(imu_edge(i, j, pim, state, values.atConstantBias(B(i)), covariance(i)))
-        return edges
+                return {}
+            out[k] = block_diag(velocity, bias)
+        return out

@@ -13,7 +13,8 @@ import gtsam
 import numpy as np
 
 from slam_app.graph.pose_graph import Edge
-from slam_app.trajectory import tum_rows_from_poses
+from slam_app.session import to_json
+from slam_app.trajectory import Trajectory, tum_rows_from_poses
 
 FMT = "%.17g"
 _SWAP = np.array([3, 4, 5, 0, 1, 2])  # rotation-first <-> translation-first
@@ -87,3 +88,11 @@ def graph_json(poses: dict[int, np.ndarray], stamps: dict[int, float], edges: li
         "nodes": [{"id": i, "stamp": stamps.get(i), "T_world_node": poses[i].tolist()} for i in sorted(poses)],
         "edges": [edge_dict(e) for e in edges] + [edge_dict(e) for e in rejected],
     }
+
+
+def trajectory_graph_texts(trajectory: Trajectory, edges: list[Edge]) -> tuple[str, str]:
+    """graph.json and graph.g2o texts for a graph whose nodes are the trajectory's poses (ids =
+    pose index, e.g. VIO keyframes) and whose edges are ``edges``."""
+    poses = dict(enumerate(trajectory.poses))
+    stamps = dict(enumerate(trajectory.stamps.tolist()))
+    return to_json(graph_json(poses, stamps, edges)), format_g2o(poses, edges)

@@ -21,7 +21,7 @@ import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import B, V, X
 
-from slam_app.graph.factor_edges import imu_edge, marginal_edges
+from slam_app.graph.factor_edges import imu_edges, marginal_edges, velocity_bias_covariances
 from slam_app.graph.pose_graph import Edge
 from slam_app.types import ImuBatch
 from slam_app.vio.imu import bias_prior_noise, preintegrate
@@ -260,27 +260,22 @@ class VioEstimator:
         return np.asarray(self.stamps), poses
 
     def export_edges(self) -> list[Edge]:
-        """After ``finish``: the smoother as pose-graph edges between consecutive keyframes (T_world_imu
-        nodes): kind ``imu`` (each IMU factor's predicted motion from the estimated state, with the
-        preintegration noise) and kind ``vio`` (the estimated motion with the information of the
-        whole smoother's joint marginal; left out, with a warning, when gtsam cannot compute it)."""
+        """After ``finish``: the smoother as pose-graph edges between consecutive keyframes
+        (T_world_imu nodes): kind ``imu`` (each IMU factor's predicted motion from the estimated
+        state, with the preintegration noise and the velocity / bias marginals) and kind ``vio``
+        (the estimated motion with the information of the whole smoother's joint marginal). When
+        gtsam cannot compute the marginals: imu edges with the preintegration noise only, no vio
+        edges, a warning."""
         if self.final_estimate is None:
             raise RuntimeError("export_edges() needs finish() first")
         estimate = self.final_estimate
         pairs = [(k - 1, k) for k in range(1, len(self.stamps))]
         try:
             marginals = gtsam.Marginals(self.final_graph, estimate)
-            covariances = {}
-            for i, _, _ in self._imu_steps:
-                joint = marginals.jointMarginalCovariance(gtsam.KeyVector([V(i), B(i)]))
-                covariances[i] = np.block([[joint.at(V(i), V(i)), joint.at(V(i), B(i))],
-                                           [joint.at(B(i), V(i)), joint.at(B(i), B(i))]])
+            covariances = velocity_bias_covariances(marginals, [i for i, _, _ in self._imu_steps])
             vio = marginal_edges(marginals, estimate, pairs, "vio")
         except RuntimeError as exc:  # Cholesky calls the system indeterminate
             log.warning("VIO marginals failed: imu edges without state uncertainty, no vio edges: %s",
                         str(exc).strip().splitlines()[0])
             covariances, vio = {}, []
-        edges = [imu_edge(i, j, pim, gtsam.NavState(estimate.atPose3(X(i)), estimate.atVector(V(i))),
-                          estimate.atConstantBias(B(i)), covariances.get(i))
-                 for i, j, pim in self._imu_steps]
-        return edges + vio
+        return imu_edges(self._imu_steps, estimate, covariances) + vio

@@ -7,6 +7,7 @@ reads about +9.81 m/s^2 along the up axis at rest.
 from __future__ import annotations
 
 import logging
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 import gtsam
@@ -120,19 +121,29 @@ def static_init(imu: ImuBatch, source: str = "IMU", window_s: float = 1.0) -> St
     return StaticInit(R_world_imu, imu.gyro[start:end].mean(axis=0), start, end)
 
 
-def preintegrate(imu: ImuBatch, t0: float, t1: float, bias: gtsam.imuBias.ConstantBias,
-                 params: gtsam.PreintegrationCombinedParams) -> gtsam.PreintegratedCombinedMeasurements:
-    """Preintegrate the samples between ``t0`` and ``t1`` (zero-order hold, the first sample
-    holds from ``t0``; the interval is clipped exactly at ``t1``)."""
-    pim = gtsam.PreintegratedCombinedMeasurements(params, bias)
+def held_samples(imu: ImuBatch, t0: float, t1: float) -> Iterator[tuple[int, float]]:
+    """(sample index, seconds) pieces covering ``t0``-``t1`` under zero-order hold: each sample
+    holds until the next one, the sample before ``t0`` holds from ``t0``, the last piece is
+    clipped exactly at ``t1``."""
     i = max(int(np.searchsorted(imu.stamps, t0, side="right")) - 1, 0)
     t = t0
     while t < t1 - 1e-12 and i < len(imu):
         t_next = min(imu.stamps[i + 1], t1) if i + 1 < len(imu) else t1
         if t_next > t:
-            pim.integrateMeasurement(imu.accel[i], imu.gyro[i], t_next - t)
+            yield i, t_next - t
         t = t_next
         i += 1
+
+
+def preintegrate(imu: ImuBatch, t0: float, t1: float, bias: gtsam.imuBias.ConstantBias,
+                 params: gtsam.PreintegrationCombinedParams,
+                 into: gtsam.PreintegratedCombinedMeasurements | None = None
+                 ) -> gtsam.PreintegratedCombinedMeasurements:
+    """Preintegrate the samples between ``t0`` and ``t1`` (:func:`held_samples`), into a new
+    measurement or on into ``into`` (which then spans from its own start to ``t1``)."""
+    pim = gtsam.PreintegratedCombinedMeasurements(params, bias) if into is None else into
+    for i, dt in held_samples(imu, t0, t1):
+        pim.integrateMeasurement(imu.accel[i], imu.gyro[i], dt)
     return pim
 
 
@@ -140,12 +151,6 @@ def integrate_rotation(imu: ImuBatch, t0: float, t1: float, gyro_bias: np.ndarra
     """``R_imu(t0)_imu(t1)`` from the gyro (zero-order hold, as :func:`preintegrate`)."""
     R = np.eye(3)
     bias = np.zeros(3) if gyro_bias is None else np.asarray(gyro_bias, float)
-    i = max(int(np.searchsorted(imu.stamps, t0, side="right")) - 1, 0)
-    t = t0
-    while t < t1 - 1e-12 and i < len(imu):
-        t_next = min(imu.stamps[i + 1], t1) if i + 1 < len(imu) else t1
-        if t_next > t:
-            R = R @ gtsam.Rot3.Expmap((imu.gyro[i] - bias) * (t_next - t)).matrix()
-        t = t_next
-        i += 1
+    for i, dt in held_samples(imu, t0, t1):
+        R = R @ gtsam.Rot3.Expmap((imu.gyro[i] - bias) * dt).matrix()
     return R

@@ -3,7 +3,6 @@ pair), monocular VIO (camera + IMU) or monocular VO (up to scale), into a run di
 
 from __future__ import annotations
 
-import json
 import logging
 import time
 from collections.abc import Callable
@@ -16,7 +15,7 @@ from slam_app.config import SlamConfig, dump_config
 from slam_app.datasets.base import Dataset
 from slam_app.errors import InputError
 from slam_app.evaluation import evaluate
-from slam_app.graph.io import format_g2o, graph_json
+from slam_app.graph.io import trajectory_graph_texts
 from slam_app.session import RunDirectory
 from slam_app.trajectory import Trajectory
 from slam_app.types import CameraFrame, ImuBatch
@@ -114,10 +113,9 @@ def run_visual(dataset: Dataset, config: SlamConfig, run: RunDirectory, start: i
             alignment = "se3"
             # the smoother as a pose graph (T_world_imu nodes): imu and vio edges per keyframe step
             edges = estimator.export_edges()
-            poses = dict(enumerate(trajectory.poses))
-            run.write_text("graph.json", json.dumps(graph_json(poses, dict(enumerate(trajectory.stamps.tolist())),
-                                                               edges), indent=1))
-            run.write_text("graph.g2o", format_g2o(poses, edges))
+            graph_json_text, graph_g2o_text = trajectory_graph_texts(trajectory, edges)
+            run.write_text("graph.json", graph_json_text)
+            run.write_text("graph.g2o", graph_g2o_text)
             extra["graph_edges"] = {kind: sum(e.kind == kind for e in edges) for kind in ("imu", "vio")}
         else:
             trajectory = mono_vo(observations, stamp_array, K, config.camera.ransac_threshold_px)

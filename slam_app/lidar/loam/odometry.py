@@ -92,12 +92,11 @@ class LoamOdometry:
         margin = self.loam.still_hypothesis_margin
         if margin is not None and self.scans > 1:
             still = register(features, self.map, self.T_last, self.loam)
-            if still.edge_matches + still.plane_matches > margin * (result.edge_matches + result.plane_matches):
+            if still.matches > margin * result.matches:
                 result = still
                 self.still_chosen += 1
         self.last_result = result
-        information = right_information(result.hessian, result.T_world_lidar, result.rmse,
-                                        result.edge_matches + result.plane_matches)
+        information = right_information(result.hessian, result.T_world_lidar, result.rmse, result.matches)
         return result.T_world_lidar, information
 
     def finish(self, scan: LidarScan, points: np.ndarray, features: Features,

@@ -103,6 +103,10 @@ class RegistrationResult:
     edge_matches: int
     plane_matches: int
 
+    @property
+    def matches(self) -> int:
+        return self.edge_matches + self.plane_matches
+
 
 def _linear_system(edges: Correspondences, planes: Correspondences, T: np.ndarray, scale: float
                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
