@@ -8,8 +8,12 @@ iSAM2 smoother of slam_app.vio; the initial guess per frame is a RANSAC 3D-3D fi
 stereo points (no ground truth is used). The IMU (100 Hz, clock offset from the data README:
 IMU time = 46534.47837579 + 0.51 + t_gt) has a 1.9 s gap at the start, so the VIO starts at the
 first frame with IMU coverage; VO is evaluated over all frames and over the VIO's frames.
-Writes vo_tum.txt, vio_tum.txt (cam0 poses, seconds of KITTI 00 times.txt) and
-vio_kitti_stereo.json into DIR.
+
+Two VIO runs: with the data sheet's noise and the README's clock offset, and "calibrated": the
+camera-IMU offset and the gyro's effective noise measured against the VO's own rotations
+(``slam_app.vio.gyro_alignment``; no ground truth is used).
+Writes vo_tum.txt, vio_tum.txt, vio_calibrated_tum.txt (cam0 poses, seconds of KITTI 00
+times.txt) and vio_kitti_stereo.json into DIR.
 """
 
 from __future__ import annotations
@@ -26,6 +30,7 @@ from rich.table import Table
 
 from slam_app.evaluation import ate
 from slam_app.trajectory import Trajectory, format_tum, read_kitti_poses
+from slam_app.vio.gyro_alignment import align_gyro, with_measured_gyro_noise
 from slam_app.vio.imu import combined_params
 from slam_app.vio.kitti_raw import T_camrect_imu, read_imu_noise, read_imu_table
 from slam_app.vio.stereo_smoother import first_covered_frame, smooth_stereo
@@ -52,7 +57,8 @@ def main() -> None:
     stamps = np.loadtxt(DATA / "KITTI_00_gt_times.txt")
     reference = Trajectory(stamps, read_kitti_poses(DATA / "KITTI_00_gt.txt"))
     raw_calib = DATA / "calib_2011_10_03_imu_velo_cam.txt"
-    imu = read_imu_table(DATA / "KittiEquivBiasedImu.txt", time_offset_s=clock_offset(raw_calib))
+    offset = clock_offset(raw_calib)
+    imu = read_imu_table(DATA / "KittiEquivBiasedImu.txt", time_offset_s=offset)
     noise = read_imu_noise(DATA / "KittiEquivBiasedImu_metadata.txt")
     T_imu_cam = np.linalg.inv(T_camrect_imu(raw_calib, DATA / "calib_odometry_seq00.txt"))
     params = combined_params(noise)
@@ -62,23 +68,41 @@ def main() -> None:
     vo_all, vo_all_time = smooth_stereo(recording, stamps, all_frames, None, None, None)
     vo, vo_time = smooth_stereo(recording, stamps, covered, None, None, None)
     vio, vio_time = smooth_stereo(recording, stamps, covered, imu, T_imu_cam, params)
+    alignment = align_gyro(vo, imu, T_imu_cam[:3, :3])
+    imu_aligned = read_imu_table(DATA / "KittiEquivBiasedImu.txt", time_offset_s=offset + alignment.offset_s)
+    calibrated_noise = with_measured_gyro_noise(noise, alignment)
+    vio_cal, vio_cal_time = smooth_stereo(recording, stamps, covered, imu_aligned, T_imu_cam,
+                                          combined_params(calibrated_noise))
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "vo_tum.txt").write_text(format_tum(vo_all))
     (args.out / "vio_tum.txt").write_text(format_tum(vio))
+    (args.out / "vio_calibrated_tum.txt").write_text(format_tum(vio_cal))
     first_frame = recording.frames[k0][0]
     rows = {"vo_frames_0_153": (vo_all, vo_all_time), f"vo_frames_{first_frame}_153": (vo, vo_time),
-            f"vio_frames_{first_frame}_153": (vio, vio_time)}
+            f"vio_frames_{first_frame}_153": (vio, vio_time),
+            f"vio_calibrated_frames_{first_frame}_153": (vio_cal, vio_cal_time)}
     table = Table(title="KITTI 00 real stereo tracks (+ real IMU), ATE against the KITTI GT (SE3)")
-    for column in ("estimator", "ATE rmse m", "ATE max m", "keyframes", "path m", "ms / keyframe"):
+    for column in ("estimator", "ATE rmse m", "ATE max m", "Sim3 ATE m", "keyframes", "path m", "ms / keyframe"):
         table.add_column(column)
-    results = {"vio_first_frame": int(first_frame)}
+    results = {"vio_first_frame": int(first_frame),
+               "gyro_alignment": {"readme_offset_s": offset, "measured_extra_offset_s": alignment.offset_s,
+                                  "residual_mrad_per_frame": (1e3 * alignment.residual_rad).tolist(),
+                                  "measured_gyro_density": alignment.gyro_noise_density,
+                                  "data_sheet_gyro_density": noise.gyro_noise_density,
+                                  "used_gyro_density": calibrated_noise.gyro_noise_density}}
     for name, (trajectory, seconds) in rows.items():
         result = ate(trajectory, reference, "se3", max_diff=0.005)
-        results[name] = {"ate_rmse_m": result.stats.rmse, "ate_max_m": result.stats.max, "keyframes": len(trajectory),
+        sim3 = ate(trajectory, reference, "sim3", max_diff=0.005)
+        results[name] = {"ate_rmse_m": result.stats.rmse, "ate_max_m": result.stats.max,
+                         "ate_sim3_rmse_m": sim3.stats.rmse, "keyframes": len(trajectory),
                          "path_m": trajectory.path_length(), "ms_per_keyframe": 1e3 * seconds}
-        table.add_row(name, f"{result.stats.rmse:.3f}", f"{result.stats.max:.3f}", str(len(trajectory)),
+        table.add_row(name, f"{result.stats.rmse:.4f}", f"{result.stats.max:.3f}", f"{sim3.stats.rmse:.4f}",
+                      str(len(trajectory)),
                       f"{trajectory.path_length():.1f}", f"{1e3 * seconds:.1f}")
     Console().print(table)
+    Console().print(f"gyro vs VO: clock offset {offset:.5f} {alignment.offset_s:+.4f} s, residual "
+                    f"{np.round(1e3 * alignment.residual_rad, 3).tolist()} mrad per frame, gyro density "
+                    f"{alignment.gyro_noise_density:.2e} (data sheet {noise.gyro_noise_density:.2e}) rad/s/sqrt(Hz)")
     (args.out / "vio_kitti_stereo.json").write_text(json.dumps(results, indent=2))
     Console().print(f"wrote {args.out}")
 

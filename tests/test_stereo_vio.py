@@ -11,6 +11,7 @@ from scipy.spatial.transform import Rotation
 from slam_app.errors import InputError
 from slam_app.evaluation import ate
 from slam_app.trajectory import Trajectory, read_kitti_poses
+from slam_app.types import ImuBatch
 from slam_app.vio.imu import combined_params
 from slam_app.vio.kitti_raw import T_camrect_imu, read_imu_noise, read_imu_table
 from slam_app.vio.stereo import StereoCalibration, motion_guess, triangulate
@@ -112,3 +113,68 @@ def test_stereo_vo_and_vio_on_real_kitti00(shared_data):
 def _gt_path(reference: Trajectory, stamps: np.ndarray, trajectory: Trajectory) -> float:
     index = np.searchsorted(stamps, trajectory.stamps)
     return Trajectory(stamps[index], reference.poses[index]).path_length()
+
+
+def test_gyro_alignment_recovers_a_known_offset_and_noise():
+    """Exact math: a camera turning about a tilted axis at a varying rate, its gyro 0.035 s late
+    and with white noise of a known density: the offset comes back within 3 ms and the density
+    within 25 %; the data sheet's noise is only ever raised."""
+    from slam_app.types import ImuNoise
+    from slam_app.vio.gyro_alignment import align_gyro, rotation_residuals, with_measured_gyro_noise
+
+    rng = np.random.default_rng(3)
+    R_imu_cam = Rotation.from_euler("xyz", [90, 0, 90], degrees=True).as_matrix()
+    rate = 200.0
+    t = np.arange(0.0, 20.0, 1.0 / rate)
+    omega_body = np.column_stack([0.1 * np.sin(0.7 * t), 0.05 * np.cos(1.3 * t), 0.6 * np.sin(1.0 * t)])
+    R_world_imu = [np.eye(3)]
+    for w in omega_body[:-1]:  # held for one sample, as the preintegration holds it
+        R_world_imu.append(R_world_imu[-1] @ Rotation.from_rotvec(w / rate).as_matrix())
+    R_world_imu = np.stack(R_world_imu)
+    density = 1e-3
+    gyro = omega_body + rng.normal(scale=density * np.sqrt(rate), size=omega_body.shape)
+    late = 0.035
+    imu = ImuBatch(t + late, gyro, np.zeros_like(gyro))  # sample i describes time t[i] but is stamped later
+    frames = np.arange(1.0, 18.0, 0.1)
+    index = np.round(frames * rate).astype(int)
+    poses = np.tile(np.eye(4), (len(frames), 1, 1))
+    poses[:, :3, :3] = R_world_imu[index] @ R_imu_cam
+    camera = Trajectory(frames, poses)
+    assert np.abs(rotation_residuals(camera, ImuBatch(t, omega_body, np.zeros_like(gyro)), R_imu_cam)).max() < 1e-9
+    alignment = align_gyro(camera, imu, R_imu_cam)
+    assert alignment.offset_s == pytest.approx(late, abs=0.003)
+    assert alignment.gyro_noise_density == pytest.approx(density, rel=0.25)
+    sheet = ImuNoise(1e-4, 1e-5, 1e-2, 1e-3)
+    assert with_measured_gyro_noise(sheet, alignment).gyro_noise_density == alignment.gyro_noise_density
+    assert with_measured_gyro_noise(ImuNoise(1.0, 1e-5, 1e-2, 1e-3), alignment).gyro_noise_density == 1.0
+
+
+def test_calibrated_stereo_vio_beats_vo_on_real_kitti00(shared_data):
+    """Frames 17-153 of KITTI 00 (97 m, a 90 deg turn), the real IMU: the camera-IMU offset and
+    the gyro's effective noise measured against the VO (no ground truth) put the offset within
+    30 ms of the data README's fit (0.51-0.52 s against the GT) and make the VIO's ATE lower than
+    the VO's (bench/vio_kitti_stereo.py: 0.184 m VO, 0.191 m VIO with the data sheet's noise,
+    0.171 m calibrated)."""
+    from slam_app.vio.gyro_alignment import align_gyro, with_measured_gyro_noise
+
+    folder = shared_data / "kitti00_imu_gps_gt"
+    recording = read_gtsam_stereo_factors(GTSAM_DATA / "VO_stereo_factors00.txt", GTSAM_DATA / "VO_calibration00.txt")
+    stamps = np.loadtxt(folder / "KITTI_00_gt_times.txt")
+    reference = Trajectory(stamps, read_kitti_poses(folder / "KITTI_00_gt.txt"))
+    readme_offset = 46534.47837579 + 0.51
+    imu = read_imu_table(folder / "KittiEquivBiasedImu.txt", time_offset_s=readme_offset)
+    frames = list(range(first_covered_frame(recording, stamps, imu), len(recording.frames)))
+    T_imu_cam = np.linalg.inv(T_camrect_imu(folder / "calib_2011_10_03_imu_velo_cam.txt",
+                                            folder / "calib_odometry_seq00.txt"))
+    vo, _ = smooth_stereo(recording, stamps, frames, None, None, None)
+    alignment = align_gyro(vo, imu, T_imu_cam[:3, :3])
+    assert -0.01 < alignment.offset_s < 0.03
+    noise = read_imu_noise(folder / "KittiEquivBiasedImu_metadata.txt")
+    assert alignment.gyro_noise_density > 3 * noise.gyro_noise_density  # the data sheet is over-confident here
+    imu = read_imu_table(folder / "KittiEquivBiasedImu.txt", time_offset_s=readme_offset + alignment.offset_s)
+    vio, _ = smooth_stereo(recording, stamps, frames, imu, T_imu_cam,
+                           combined_params(with_measured_gyro_noise(noise, alignment)))
+    vo_ate = ate(vo, reference, "se3", max_diff=0.005).stats.rmse
+    vio_ate = ate(vio, reference, "se3", max_diff=0.005).stats.rmse
+    assert len(vio) == len(vo)
+    assert vio_ate < 0.95 * vo_ate

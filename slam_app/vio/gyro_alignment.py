@@ -1,0 +1,97 @@
+"""Camera-IMU time offset and the gyro's effective noise, measured against visual odometry.
+
+The rotation between two camera frames that a stereo VO estimates and the rotation the gyro
+integrates over the same interval differ by the gyro noise, the VO's own rotation error, a
+near-constant gyro bias, and whatever the clock alignment gets wrong. Sliding the IMU clock
+over a grid and keeping the offset with the smallest residual estimates the time offset (as the
+data README's fit of omega_z against the ground truth does, but against the VO: no ground truth
+is used). The residual left at that offset, per interval, bounds the gyro's error over a frame
+interval from above. When it is far larger than the data sheet's white noise, the sheet's
+noise makes the IMU over-confident in the smoother (unmodelled timing jitter, axis
+misalignment, scale factor), and the measured density is the honest one to use.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, replace
+
+import gtsam
+import numpy as np
+
+from slam_app.trajectory import Trajectory
+from slam_app.types import ImuBatch, ImuNoise
+from slam_app.vio.imu import integrate_rotation
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class GyroAlignment:
+    """``offset_s``: add it to the IMU stamps already on the camera clock (the gyro over camera
+    interval [t0, t1] is read over [t0 + offset, t1 + offset] before the shift). ``residual_rad``:
+    robust per-axis std (rad, IMU frame) of the gyro-minus-VO rotation per interval at that
+    offset, constant bias removed. ``gyro_noise_density``: that residual as a white-noise
+    density, rad/s/sqrt(Hz) (rms over axes, divided by the square root of the median interval).
+    ``offsets_s`` / ``costs``: the searched grid and its robust residual (rad^2)."""
+
+    offset_s: float
+    residual_rad: np.ndarray
+    gyro_noise_density: float
+    offsets_s: np.ndarray
+    costs: np.ndarray
+
+
+def rotation_residuals(trajectory: Trajectory, imu: ImuBatch, R_imu_cam: np.ndarray,
+                       offset_s: float = 0.0) -> np.ndarray:
+    """(N-1, 3) rotation vectors ``Log(R_gyro^T R_vo)`` (rad, IMU frame) between consecutive
+    camera poses ``T_world_cam`` of ``trajectory``, the gyro integrated (zero bias) over each
+    interval shifted by ``offset_s``. The IMU must cover every shifted interval."""
+    shifted = ImuBatch(imu.stamps - offset_s, imu.gyro, imu.accel)
+    R = trajectory.poses[:, :3, :3]
+    out = np.zeros((len(trajectory) - 1, 3))
+    for k in range(len(trajectory) - 1):
+        R_vo = R_imu_cam @ (R[k].T @ R[k + 1]) @ R_imu_cam.T
+        R_gyro = integrate_rotation(shifted, float(trajectory.stamps[k]), float(trajectory.stamps[k + 1]), None)
+        out[k] = gtsam.Rot3.Logmap(gtsam.Rot3(R_gyro.T @ R_vo))
+    return out
+
+
+def _robust_std(residuals: np.ndarray) -> np.ndarray:
+    centred = residuals - np.median(residuals, axis=0)  # a constant gyro bias
+    return 1.4826 * np.median(np.abs(centred), axis=0)
+
+
+def align_gyro(trajectory: Trajectory, imu: ImuBatch, R_imu_cam: np.ndarray, search_s: float = 0.1,
+               step_s: float = 0.002) -> GyroAlignment:
+    """Time offset (grid of ``step_s`` over +-``search_s``, refined by a parabola through the best
+    three) and effective gyro noise from VO rotations. The trajectory should turn: on a straight
+    line the residual barely depends on the offset (a flat cost is logged)."""
+    if len(trajectory) < 10:
+        raise ValueError(f"{len(trajectory)} poses: too few to align the gyro with")
+    offsets = np.arange(-search_s, search_s + 0.5 * step_s, step_s)
+    costs = np.array([float(np.sum(_robust_std(rotation_residuals(trajectory, imu, R_imu_cam, d)) ** 2))
+                      for d in offsets])
+    best = int(np.argmin(costs))
+    offset = float(offsets[best])
+    if 0 < best < len(offsets) - 1:
+        c_left, c_mid, c_right = costs[best - 1:best + 2]
+        curvature = c_left - 2 * c_mid + c_right
+        if curvature > 0:
+            offset += 0.5 * step_s * (c_left - c_right) / curvature
+    else:
+        log.warning("gyro alignment: best offset at the edge of the +-%.3f s search", search_s)
+    if costs.max() < 1.1 * costs.min():
+        log.warning("gyro alignment: the residual hardly depends on the offset (no turns?)")
+    residual = _robust_std(rotation_residuals(trajectory, imu, R_imu_cam, offset))
+    interval = float(np.median(np.diff(trajectory.stamps)))
+    density = float(np.sqrt(np.mean(residual**2)) / np.sqrt(interval))
+    log.info("gyro alignment: offset %+.4f s, residual %s mrad per %.3f s interval, density %.2e rad/s/sqrt(Hz)",
+             offset, np.round(1e3 * residual, 3).tolist(), interval, density)
+    return GyroAlignment(offset, residual, density, offsets, costs)
+
+
+def with_measured_gyro_noise(noise: ImuNoise, alignment: GyroAlignment) -> ImuNoise:
+    """The data sheet's noise with the gyro white noise raised to the measured density when
+    that is larger (it never lowers it: the VO's own error is inside the measurement)."""
+    return replace(noise, gyro_noise_density=max(noise.gyro_noise_density, alignment.gyro_noise_density))
