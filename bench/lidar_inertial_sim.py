@@ -26,7 +26,8 @@ from slam_app.sim.sequence import SimConfig, cached_sequence
 REPO = Path(__file__).resolve().parents[1]
 VARIANTS = {"lidar only": (False, False, False), "+ IMU factors": (True, False, False),
             "+ IMU rotation seed": (False, True, False), "+ both": (True, True, False),
-            "loops on, lidar only": (False, False, True), "loops on, + both": (True, True, True)}
+            "loops on, lidar only": (False, False, True), "loops on, + IMU factors": (True, False, True),
+            "loops on, + both": (True, True, True)}
 
 
 def main() -> None:

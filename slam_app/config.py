@@ -68,6 +68,11 @@ class LidarConfig(_Strict):
                               "(bench/lidar_inertial_sim.py [--duration]), so off by default")
     imu_odometry_cauchy: float = Field(3.0, gt=0, description="with IMU factors: Cauchy kernel (whitened units) on "
                                        "the odometry edges, so that the IMU can outvote one bad registration")
+    imu_odometry_effective_points: float = Field(
+        1000.0, gt=0, description="with IMU factors: the odometry edges' information scale (loop.effective_points "
+        "otherwise). At the default 100, KISS-ICP's keyframe edges average chi-square 0.5 against the simulator's "
+        "exact truth instead of 6, which over-weights the IMU; 1000 makes them consistent "
+        "(bench/edge_consistency.py)")
     imu_prediction: bool = Field(False, description="with an IMU: its rotation seeds KISS-ICP's motion guess "
                                  "(and so its deskewing)")
     loam: LoamConfig = LoamConfig()

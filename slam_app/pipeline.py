@@ -81,7 +81,7 @@ class LidarMapper:
         self.lidar_imu = lidar_imu_link(dataset) if (config.lidar.imu_factors or config.lidar.imu_prediction) else None
         self.backend = (KeyframeBackend(config.loop, config.lidar.effective_voxel_size(),
                                         self.lidar_imu if config.lidar.imu_factors else None,
-                                        config.lidar.imu_odometry_cauchy)
+                                        config.lidar.imu_odometry_cauchy, config.lidar.imu_odometry_effective_points)
                         if config.loop.optimize else None)
         self.skipped: list[dict] = []
         self.deskewed_scans = 0

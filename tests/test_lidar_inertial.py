@@ -63,7 +63,8 @@ def test_imu_factors_agree_with_the_exact_trajectory(sim):
 
 def test_gravity_fit_ignores_one_bad_registration(sim):
     """The keyframe-position fit is exact on the true poses and keeps a start-up transient (the
-    first keyframe 0.7 m off, as KISS-ICP's first, undeskewed scan gives) from tilting gravity."""
+    first keyframe 0.7 m off, as KISS-ICP's first, undeskewed scan gives) from tilting gravity
+    or from moving the first velocity (which the IMU chain's velocity prior takes)."""
     config, dataset = sim
     link = lidar_imu_link(dataset)
     reference = dataset.ground_truth
@@ -71,14 +72,19 @@ def test_gravity_fit_ignores_one_bad_registration(sim):
     T_world_imu = reference.poses[index] @ link.T_lidar_imu
     R_world_lidar0 = (config.road.T_world_body(np.array([0.0]))[0] @ config.T_body_lidar())[:3, :3]
     truth = R_world_lidar0.T @ [0, 0, -9.81]
+    v_imu0 = R_world_lidar0.T @ config.road.velocity(np.array([0.0]))[0]  # the IMU is the body origin
 
     def angle_deg(g):
         return np.degrees(np.arccos(np.clip(np.dot(g, truth) / 9.81**2, -1, 1)))
 
-    assert angle_deg(gravity_from_positions(reference.stamps[index], T_world_imu, link.imu)) < 0.05
+    fit = gravity_from_positions(reference.stamps[index], T_world_imu, link.imu)
+    assert angle_deg(fit.gravity) < 0.05
+    assert np.linalg.norm(fit.velocity - v_imu0) < 0.05  # IMU noise and the unmodelled bias
     corrupted = T_world_imu.copy()
     corrupted[0, :3, 3] += [0.7, 0.0, 0.0]
-    assert angle_deg(gravity_from_positions(reference.stamps[index], corrupted, link.imu)) < 0.1
+    fit = gravity_from_positions(reference.stamps[index], corrupted, link.imu)
+    assert angle_deg(fit.gravity) < 0.1
+    assert np.linalg.norm(fit.velocity - v_imu0) < 0.1
 
 
 def _ate(sequence, imu_factors: bool, tmp_path) -> float:
@@ -99,10 +105,56 @@ def _ate(sequence, imu_factors: bool, tmp_path) -> float:
 
 def test_imu_factors_lower_the_ate_of_lidar_odometry(tmp_path):
     """30 s of the simulated drive, loop closure off: KISS-ICP's edges alone against the same edges
-    with IMU factors (bench/lidar_inertial_sim.py runs the full 95 s). Not true of every
-    length: at 45 s the IMU factors raise the ATE (bench/lidar_inertial_sim.py --duration 45),
-    which is why they stay off by default; this guards the 30 s case against regressions."""
+    with IMU factors (odometry information calibrated, lidar.imu_odometry_effective_points).
+    Measured 0.084 -> 0.046 m; bench/lidar_inertial_sim.py runs 45 and 95 s, loops on and off."""
     sequence = cached_sequence(SimConfig(duration_s=30.0))
     lidar_only = _ate(sequence, False, tmp_path)
     lidar_inertial = _ate(sequence, True, tmp_path)
-    assert lidar_inertial < 0.9 * lidar_only
+    assert lidar_inertial < 0.7 * lidar_only
+
+
+def test_batch_with_imu_and_a_loop_reaches_the_optimum(sim):
+    """12 s of keyframes with odometry edges that drift (0.05 deg yaw and 1 % length per edge),
+    the IMU chain and one true loop-like edge from the first to the last keyframe: the batch
+    (GNC decides the loop, then LM) keeps the loop, lowers the graph error far below what GNC
+    alone leaves (its LM stops short with IMU factors in the graph) and brings the keyframes
+    closer to the truth than the drifting odometry."""
+    from scipy.spatial.transform import Rotation
+
+    from slam_app.graph.pose_graph import Edge
+
+    _, dataset = sim
+    link = lidar_imu_link(dataset)
+    reference = dataset.ground_truth
+    index = np.arange(0, 120, 3)
+    truth = reference.poses[index]
+    drift = np.eye(4)
+    drift[:3, :3] = Rotation.from_euler("z", 0.05, degrees=True).as_matrix()
+    information = np.diag([1e4] * 3 + [1e3] * 3)
+    graph = PoseGraph(qr=True)
+    chain = ImuChain(link, graph)
+    keyframes, odometry = [], [truth[0]]
+    for n, i in enumerate(index):
+        if n:
+            T_step = np.linalg.inv(truth[n - 1]) @ truth[n]
+            T_step[:3, 3] *= 1.01
+            odometry.append(odometry[-1] @ T_step @ drift)
+        keyframes.append(Keyframe(n, int(i), float(reference.stamps[i]), odometry[-1], np.zeros((1, 3))))
+        graph.add_node(n, keyframes[-1].stamp, odometry[-1])
+        if n:
+            graph.add_edge(Edge(n - 1, n, "odometry", np.linalg.inv(odometry[-2]) @ odometry[-1], information,
+                                robust="cauchy", robust_param=3.0))
+        chain.add(keyframes)
+        graph.update()
+    last = len(index) - 1
+    graph.add_edge(Edge(0, last, "loop", np.linalg.inv(truth[0]) @ truth[last], information, robust="cauchy"))
+    graph.update()
+    gnc_only = graph._read(graph._gnc(500))
+    result = graph.optimize_batch(500)
+    assert all(e.accepted for e in graph.edges if e.kind == "loop")
+    assert graph.error(result) < 0.5 * graph.error(gnc_only)  # measured: 3.2 against 118.6
+
+    def position_rmse(poses):
+        return np.sqrt(np.mean([np.sum((poses[k][:3, 3] - truth[k][:3, 3]) ** 2) for k in range(len(truth))]))
+
+    assert position_rmse(result) < 0.5 * position_rmse(dict(enumerate(odometry)))

@@ -37,11 +37,14 @@ class KeyframeBackend:
     """Owns the pose graph and the place database; called once per keyframe."""
 
     def __init__(self, config: LoopConfig, odometry_correspondence_m: float, imu: LidarImu | None = None,
-                 imu_odometry_cauchy: float = 3.0) -> None:
+                 imu_odometry_cauchy: float = 3.0, imu_odometry_effective_points: float = 1000.0) -> None:
         self.config = config
         # with IMU factors a second sensor can outvote one bad registration: odometry edges robust
         self.odometry_robust = "cauchy" if imu is not None else None
         self.odometry_robust_param = imu_odometry_cauchy
+        # information scale of odometry edges: against a second sensor it has to be calibrated,
+        # alone (and against loops, which share the scale) only its shape matters
+        self.odometry_effective_points = imu_odometry_effective_points if imu is not None else config.effective_points
         self.graph = PoseGraph(qr=imu is not None)
         self.imu_chain = ImuChain(imu, self.graph) if imu is not None else None
         self.odometry_correspondence_m = odometry_correspondence_m
@@ -75,7 +78,7 @@ class KeyframeBackend:
             previous = self.keyframes[k - 1]
             T_prev_k = np.linalg.inv(previous.T_world_lidar) @ keyframe.T_world_lidar
             quality = registration_information(keyframe.points, previous.points, T_prev_k,
-                                               self.odometry_correspondence_m, self.config.effective_points)
+                                               self.odometry_correspondence_m, self.odometry_effective_points)
             self.path_length += float(np.linalg.norm(T_prev_k[:3, 3]))
             self.graph.add_node(k, keyframe.stamp, self.graph.predict(T_prev_k, k - 1))
             self.graph.add_edge(Edge(k - 1, k, "odometry", T_prev_k, quality.information,

@@ -35,15 +35,25 @@ class LidarImu:
     T_lidar_imu: np.ndarray
 
 
+@dataclass(frozen=True)
+class GravityFit:
+    """``gravity`` (m/s^2, odometry world, |g| = 9.81) and the IMU's ``velocity`` (m/s, same
+    world) at the window's first keyframe."""
+
+    gravity: np.ndarray
+    velocity: np.ndarray
+
+
 def gravity_from_positions(stamps: np.ndarray, T_world_imu: np.ndarray, imu: ImuBatch,
-                           huber_m: float = 0.05, iterations: int = 10) -> np.ndarray:
-    """Gravity (m/s^2, odometry world frame, |g| = 9.81) from keyframe IMU positions over a window.
+                           huber_m: float = 0.05, iterations: int = 10) -> GravityFit:
+    """Gravity and the first velocity from keyframe IMU positions over a window.
 
     Model: ``p_k = p_0 + v_0 t_k + g t_k^2 / 2 + S_k`` with ``S_k`` the specific force double
     integrated in the world (attitude: the first keyframe's odometry rotation, then the gyro;
     biases taken as zero). ``p_0, v_0, g`` by Huber-weighted least squares (``huber_m`` on each
     keyframe's position residual), so that one bad registration in the window (a start-up
     transient, say) does not tilt gravity; velocities from two odometry poses would take it in full.
+    The velocity ``v_0`` comes out of the same fit, as robust to that transient.
     """
     tau = stamps - float(stamps[0])
     # S_k = R_world_imu0 @ (specific force preintegrated from the first keyframe, zero bias)
@@ -65,7 +75,7 @@ def gravity_from_positions(stamps: np.ndarray, T_world_imu: np.ndarray, imu: Imu
         residual = np.linalg.norm((A @ x - b).reshape(-1, 3), axis=1)
         weights = np.where(residual <= huber_m, 1.0, huber_m / np.maximum(residual, 1e-12))
     gravity = x[6:9]
-    return gravity * (GRAVITY / np.linalg.norm(gravity))
+    return GravityFit(gravity * (GRAVITY / np.linalg.norm(gravity)), x[3:6])
 
 
 class ImuChain:
@@ -84,12 +94,13 @@ class ImuChain:
         self.init_window_s = init_window_s
         self.params: gtsam.PreintegrationCombinedParams | None = None
         self.gravity_world: np.ndarray | None = None
+        self._first_velocity: np.ndarray | None = None  # the lidar's, odometry world, from the gravity fit
         self.factors = 0
         self.skipped = 0
         self._linked = 0  # keyframes already in the IMU chain
         self.steps: list[tuple[int, int, gtsam.PreintegratedCombinedMeasurements]] = []
 
-    def _gravity(self, keyframes: list[Keyframe]) -> np.ndarray | None:
+    def _gravity(self, keyframes: list[Keyframe]) -> GravityFit | None:
         t0, t1 = keyframes[0].stamp, keyframes[-1].stamp
         if t1 - t0 < self.init_window_s or len(keyframes) < 6:
             return None
@@ -113,19 +124,30 @@ class ImuChain:
     def add(self, keyframes: list[Keyframe]) -> None:
         """Call after the graph got node ``keyframes[-1]`` (its current estimates are used)."""
         if self.params is None:
-            gravity = self._gravity(keyframes)
-            if gravity is None:
+            fit = self._gravity(keyframes)
+            if fit is None:
                 return
-            self.gravity_world = gravity
-            self.params = self._make_params(gravity)
+            self.gravity_world = fit.gravity
+            self.params = self._make_params(fit.gravity)
+            self._first_velocity = self._lidar_velocity(keyframes[0], fit.velocity)
         while self._linked < len(keyframes):
             self._link(keyframes, self._linked)
             self._linked += 1
 
+    def _lidar_velocity(self, keyframe: Keyframe, v_world_imu: np.ndarray) -> np.ndarray:
+        """The lidar's velocity (the graph's body: gtsam's ``body_P_sensor`` convention) from
+        the IMU's, with the lever arm: ``v_lidar = v_imu + R_world_imu (omega x p_imu_lidar)``."""
+        imu = self.link.imu
+        i = int(np.clip(np.searchsorted(imu.stamps, keyframe.stamp), 0, len(imu) - 1))
+        T_world_imu = self.graph.pose(keyframe.id) @ self.link.T_lidar_imu
+        p_imu_lidar = np.linalg.inv(self.link.T_lidar_imu)[:3, 3]
+        return v_world_imu + T_world_imu[:3, :3] @ np.cross(imu.gyro[i], p_imu_lidar)
+
     def _link(self, keyframes: list[Keyframe], k: int) -> None:
         if k == 0:
-            velocity = (self.graph.pose(keyframes[1].id)[:3, 3] - self.graph.pose(keyframes[0].id)[:3, 3]) / (
-                keyframes[1].stamp - keyframes[0].stamp)
+            # from the gravity fit, not from the first odometry step: that is the registration
+            # most often wrong (the first scan is not deskewed), and the prior would carry it
+            velocity = self._first_velocity
             self.graph.add_factor("imu_prior", gtsam.PriorFactorVector(
                 V(0), velocity, gtsam.noiseModel.Isotropic.Sigma(3, self.velocity_prior_sigma)), {V(0): velocity})
             bias = gtsam.imuBias.ConstantBias()

@@ -219,13 +219,16 @@ class PoseGraph:
             try:
                 if any(e.kind == "loop" for e in self.edges):
                     self._estimate = self._read(self._gnc(max_iterations))
-                else:
-                    params = gtsam.LevenbergMarquardtParams()
-                    params.setMaxIterations(max_iterations)
-                    if self.qr:
-                        params.setLinearSolverType("MULTIFRONTAL_QR")
-                    self._estimate = self._read(gtsam.LevenbergMarquardtOptimizer(
-                        self.full_graph(), self._values(self._estimate), params).optimize())
+                    if not self.extra_factors:
+                        return self.estimate()
+                    # with IMU factors GNC's LM stops short of the optimum (measured on the
+                    # simulator: keyframes left 0.35 m off): GNC decides the loops, LM polishes
+                params = gtsam.LevenbergMarquardtParams()
+                params.setMaxIterations(max_iterations)
+                if self.qr:
+                    params.setLinearSolverType("MULTIFRONTAL_QR")
+                self._estimate = self._read(gtsam.LevenbergMarquardtOptimizer(
+                    self.full_graph(), self._values(self._estimate), params).optimize())
                 return self.estimate()
             except RuntimeError as exc:
                 message = f"batch optimisation failed: {exc}".splitlines()[0]

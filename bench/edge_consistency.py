@@ -1,0 +1,99 @@
+"""Are the lidar pose-graph edges' information matrices consistent with their real errors?
+
+Runs lidar-only mapping (loops on) on the simulated sequence, then for every odometry and loop
+edge takes the residual ``Log(Z^-1 T_i^-1 T_j)`` against the simulator's exact poses and its
+chi-square ``r^T I r`` (6 on average if the information is right). Information scales with
+``effective_points``, so ``effective_points * 6 / mean chi-square`` is the value that makes a
+kind of edge consistent. Mean and a 95 % trimmed mean are both given: KISS-ICP's first
+registration (the first scan is not deskewed) is an outlier on its own. Prints a table, writes
+JSON.
+
+    python bench/edge_consistency.py [--duration 95] [--out bench/results]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+from datetime import datetime, timezone
+from pathlib import Path
+
+import gtsam
+import numpy as np
+from rich.console import Console
+from rich.table import Table
+
+from slam_app.config import load_config
+from slam_app.datasets import open_dataset
+from slam_app.pipeline import run_mapping
+from slam_app.session import RunDirectory
+from slam_app.sim.sequence import SimConfig, cached_sequence
+from slam_app.trajectory import read_tum
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def edge_chi2(graph: dict, reference_stamps: np.ndarray, reference_poses: np.ndarray, kind: str) -> np.ndarray:
+    """Chi-square of each accepted edge of ``kind`` against the reference poses (same stamps)."""
+    stamp = {node["id"]: node["stamp"] for node in graph["nodes"]}
+
+    def pose(node_id: int) -> np.ndarray:
+        i = int(np.argmin(np.abs(reference_stamps - stamp[node_id])))
+        if abs(reference_stamps[i] - stamp[node_id]) > 1e-3:
+            raise ValueError(f"no reference pose at node {node_id}")
+        return reference_poses[i]
+
+    out = []
+    for edge in graph["edges"]:
+        if edge["kind"] != kind or not edge["accepted"]:
+            continue
+        Z, information = np.array(edge["T_from_to"]), np.array(edge["information_rot_trans"])
+        truth = np.linalg.inv(pose(edge["from"])) @ pose(edge["to"])
+        r = gtsam.Pose3.Logmap(gtsam.Pose3(np.linalg.inv(Z) @ truth))
+        out.append(float(r @ information @ r))
+    return np.array(out)
+
+
+def trimmed_mean(values: np.ndarray, keep: float = 0.95) -> float:
+    values = np.sort(values)
+    return float(values[: max(1, int(round(keep * len(values))))].mean())
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--duration", type=float, default=SimConfig().duration_s, help="s of simulated drive")
+    parser.add_argument("--out", type=Path, default=REPO / "bench" / "results")
+    args = parser.parse_args()
+    sequence = cached_sequence(SimConfig(duration_s=args.duration))
+    config = load_config()
+    effective_points = config.loop.effective_points
+    with tempfile.TemporaryDirectory() as tmp:
+        run = RunDirectory.create(Path(tmp) / "run")
+        run_mapping(open_dataset(sequence, config.dataset), config, run)
+        graph = json.loads((run.path / "graph.json").read_text())
+        reference = read_tum(run.path / "groundtruth_tum.txt")
+    results = {}
+    for kind in ("odometry", "loop"):
+        chi2 = edge_chi2(graph, reference.stamps, reference.poses, kind)
+        if chi2.size == 0:
+            continue
+        results[kind] = {"edges": int(chi2.size), "chi2_mean": float(chi2.mean()), "chi2_median": float(np.median(chi2)),
+                         "chi2_trimmed_mean": trimmed_mean(chi2), "effective_points_used": effective_points,
+                         "consistent_effective_points": effective_points * 6.0 / trimmed_mean(chi2)}
+    table = Table(title=f"edge chi-square against the simulator's truth ({args.duration:g} s, "
+                        f"effective_points {effective_points:g}; 6 if consistent)")
+    for column in ("edges", "n", "chi2 mean", "chi2 median", "chi2 95% trimmed mean", "consistent effective_points"):
+        table.add_column(column)
+    for kind, r in results.items():
+        table.add_row(kind, str(r["edges"]), f"{r['chi2_mean']:.2f}", f"{r['chi2_median']:.2f}",
+                      f"{r['chi2_trimmed_mean']:.2f}", f"{r['consistent_effective_points']:.0f}")
+    Console().print(table)
+    args.out.mkdir(parents=True, exist_ok=True)
+    out = args.out / f"edge_consistency_{datetime.now(timezone.utc):%Y%m%dT%H%M%S}.json"
+    out.write_text(json.dumps({"sequence": str(sequence), "duration_s": args.duration, "results": results}, indent=2))
+    Console().print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main()
