@@ -1,6 +1,6 @@
 """Are the lidar pose-graph edges' information matrices consistent with their real errors?
 
-Runs lidar-only mapping (loops on) on the simulated sequence, then for every odometry and loop
+Runs lidar-only mapping (loops on, IMU factors off) on the simulated sequence, then for every odometry and loop
 edge takes the residual ``Log(Z^-1 T_i^-1 T_j)`` against the simulator's exact poses and its
 chi-square ``r^T I r`` (6 on average if the information is right). Information scales with
 ``effective_points``, so ``effective_points * 6 / mean chi-square`` is the value that makes a
@@ -67,6 +67,7 @@ def main() -> None:
     args = parser.parse_args()
     sequence = cached_sequence(SimConfig(duration_s=args.duration))
     config = load_config()
+    config.lidar.imu_factors = False  # the lidar's own edges, at loop.effective_points
     effective_points = config.loop.effective_points
     with tempfile.TemporaryDirectory() as tmp:
         run = RunDirectory.create(Path(tmp) / "run")
@@ -78,7 +79,8 @@ def main() -> None:
         chi2 = edge_chi2(graph, reference.stamps, reference.poses, kind)
         if chi2.size == 0:
             continue
-        results[kind] = {"edges": int(chi2.size), "chi2_mean": float(chi2.mean()), "chi2_median": float(np.median(chi2)),
+        results[kind] = {"edges": int(chi2.size), "chi2_mean": float(chi2.mean()),
+                         "chi2_median": float(np.median(chi2)),
                          "chi2_trimmed_mean": trimmed_mean(chi2), "effective_points_used": effective_points,
                          "consistent_effective_points": effective_points * 6.0 / trimmed_mean(chi2)}
     table = Table(title=f"edge chi-square against the simulator's truth ({args.duration:g} s, "

@@ -113,7 +113,7 @@ def _stereo_vio_rows() -> list[dict]:
     return [{"dataset": "VO_stereo_factors00 + kitti00_imu_gps_gt", "pipeline": name.replace("_", " "),
              "ate_rmse_m": value["ate_rmse_m"], "rpe_rmse_m": None, "scans_per_s": None, "peak_rss_mb": None,
              "loops_accepted": None, "wall_s": wall}
-            for name, value in numbers.items() if isinstance(value, dict)]
+            for name, value in numbers.items() if isinstance(value, dict) and "ate_rmse_m" in value]
 
 
 def _vio_rows() -> list[dict]:

@@ -62,10 +62,10 @@ class LidarConfig(_Strict):
 
     odometry: Literal["kiss", "loam", "hybrid"] = Field(
         "kiss", description="kiss = KISS-ICP; loam = edge/plane features; hybrid = one after the other")
-    imu_factors: bool = Field(False, description="with an IMU (and T_base_lidar): IMU preintegration factors "
-                              "between keyframes in the pose graph. EXPERIMENTAL: simulated 95 s, loops off "
-                              "0.255 -> 0.148 m ATE, but 45 s 0.071 -> 0.090 m and 95 s with loops 0.055 -> 0.122 m "
-                              "(bench/lidar_inertial_sim.py [--duration]), so off by default")
+    imu_factors: bool = Field(True, description="with an IMU (and T_base_lidar, IMU noise): IMU preintegration "
+                              "factors between keyframes in the pose graph. Simulated ATE, lidar only -> with them: "
+                              "45 s 0.071 -> 0.040 m, 95 s 0.255 -> 0.142 m, 95 s with loops 0.055 -> 0.038 m "
+                              "(bench/lidar_inertial_sim.py [--duration])")
     imu_odometry_cauchy: float = Field(3.0, gt=0, description="with IMU factors: Cauchy kernel (whitened units) on "
                                        "the odometry edges, so that the IMU can outvote one bad registration")
     imu_odometry_effective_points: float = Field(
@@ -74,7 +74,8 @@ class LidarConfig(_Strict):
         "exact truth instead of 6, which over-weights the IMU; 1000 makes them consistent "
         "(bench/edge_consistency.py)")
     imu_prediction: bool = Field(False, description="with an IMU: its rotation seeds KISS-ICP's motion guess "
-                                 "(and so its deskewing)")
+                                 "(and so its deskewing). Off: mixed on the simulator (with the factors, 95 s "
+                                 "0.142 -> 0.117 m, 45 s 0.040 -> 0.042 m)")
     loam: LoamConfig = LoamConfig()
 
     max_range: float = Field(100.0, gt=0, description="m")
