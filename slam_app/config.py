@@ -70,9 +70,9 @@ class LidarConfig(_Strict):
                                        "the odometry edges, so that the IMU can outvote one bad registration")
     imu_odometry_effective_points: float = Field(
         1000.0, gt=0, description="with IMU factors: the odometry edges' information scale (loop.effective_points "
-        "otherwise). At the default 100, KISS-ICP's keyframe edges average chi-square 0.5 against the simulator's "
-        "exact truth instead of 6, which over-weights the IMU; 1000 makes them consistent "
-        "(bench/edge_consistency.py)")
+        "otherwise). At the default 100, KISS-ICP's keyframe edges have a chi-square of 0.41 (95 % trimmed mean) "
+        "against the simulator's exact truth instead of 6, which over-weights the IMU; consistency would need "
+        "about 1460 (bench/edge_consistency.py), and 1000 came from a first, rougher estimate")
     imu_prediction: bool = Field(False, description="with an IMU: its rotation seeds KISS-ICP's motion guess "
                                  "(and so its deskewing). Off: mixed on the simulator (with the factors, 95 s "
                                  "0.142 -> 0.117 m, 45 s 0.040 -> 0.042 m)")
