@@ -89,7 +89,9 @@ class LidarConfig(_Strict):
         None, gt=0, description="m; fixed ICP correspondence threshold instead of KISS-ICP's adaptive one")
     max_num_iterations: int = Field(500, gt=0)
     convergence_criterion: float = Field(1e-4, gt=0)
-    max_num_threads: int = Field(0, ge=0, description="0 = all cores")
+    max_num_threads: int = Field(1, ge=0, description="KISS-ICP registration threads. 1 (default): runs are "
+                                 "reproducible; 0 = all cores, whose parallel sums vary in the last bits from run to "
+                                 "run, which loop-closure ICP and the IMU graph amplify to millimetres")
 
     def effective_voxel_size(self) -> float:
         return self.voxel_size if self.voxel_size is not None else self.max_range / 100.0
