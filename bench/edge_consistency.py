@@ -79,10 +79,11 @@ def main() -> None:
         chi2 = edge_chi2(graph, reference.stamps, reference.poses, kind)
         if chi2.size == 0:
             continue
+        trimmed = trimmed_mean(chi2)
         results[kind] = {"edges": int(chi2.size), "chi2_mean": float(chi2.mean()),
-                         "chi2_median": float(np.median(chi2)),
-                         "chi2_trimmed_mean": trimmed_mean(chi2), "effective_points_used": effective_points,
-                         "consistent_effective_points": effective_points * 6.0 / trimmed_mean(chi2)}
+                         "chi2_median": float(np.median(chi2)), "chi2_trimmed_mean": trimmed,
+                         "effective_points_used": effective_points,
+                         "consistent_effective_points": effective_points * 6.0 / trimmed}
     table = Table(title=f"edge chi-square against the simulator's truth ({args.duration:g} s, "
                         f"effective_points {effective_points:g}; 6 if consistent)")
     for column in ("edges", "n", "chi2 mean", "chi2 median", "chi2 95% trimmed mean", "consistent effective_points"):

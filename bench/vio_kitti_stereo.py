@@ -69,7 +69,7 @@ def main() -> None:
     vo, vo_time = smooth_stereo(recording, stamps, covered, None, None, None)
     vio, vio_time = smooth_stereo(recording, stamps, covered, imu, T_imu_cam, params)
     alignment = align_gyro(vo, imu, T_imu_cam[:3, :3])
-    imu_aligned = read_imu_table(DATA / "KittiEquivBiasedImu.txt", time_offset_s=offset + alignment.offset_s)
+    imu_aligned = imu.shifted(alignment.offset_s)
     calibrated_noise = with_measured_gyro_noise(noise, alignment)
     vio_cal, vio_cal_time = smooth_stereo(recording, stamps, covered, imu_aligned, T_imu_cam,
                                           combined_params(calibrated_noise))

@@ -45,6 +45,10 @@ class ImuBatch:
     def __len__(self) -> int:
         return int(self.stamps.shape[0])
 
+    def shifted(self, offset_s: float) -> ImuBatch:
+        """The same samples with ``offset_s`` subtracted from every stamp (another clock)."""
+        return ImuBatch(self.stamps - offset_s, self.gyro, self.accel)
+
 
 @dataclass(frozen=True, eq=False)
 class CameraFrame:

@@ -171,8 +171,7 @@ def test_calibrated_stereo_vio_beats_vo_on_real_kitti00(shared_data):
     assert -0.01 < alignment.offset_s < 0.03
     noise = read_imu_noise(folder / "KittiEquivBiasedImu_metadata.txt")
     assert alignment.gyro_noise_density > 3 * noise.gyro_noise_density  # the data sheet is over-confident here
-    imu = read_imu_table(folder / "KittiEquivBiasedImu.txt", time_offset_s=readme_offset + alignment.offset_s)
-    vio, _ = smooth_stereo(recording, stamps, frames, imu, T_imu_cam,
+    vio, _ = smooth_stereo(recording, stamps, frames, imu.shifted(alignment.offset_s), T_imu_cam,
                            combined_params(with_measured_gyro_noise(noise, alignment)))
     vo_ate = ate(vo, reference, "se3", max_diff=0.005).stats.rmse
     vio_ate = ate(vio, reference, "se3", max_diff=0.005).stats.rmse

@@ -15,7 +15,7 @@ from slam_app.datasets.base import Dataset, StreamItem
 from slam_app.datasets.euroc import EurocDataset
 from slam_app.datasets.scan_folder import ScanFolderDataset
 from slam_app.errors import InputError
-from slam_app.types import Calibration, ImuBatch
+from slam_app.types import Calibration
 
 
 class SimDataset(Dataset):
@@ -40,7 +40,7 @@ class SimDataset(Dataset):
         if imu_source.imu is None:
             raise InputError(self.path / "mav0" / "imu0", "no IMU samples")
         raw = imu_source.imu
-        self.imu = ImuBatch(raw.stamps - offset_s, raw.gyro, raw.accel)
+        self.imu = raw.shifted(offset_s)
         self.calibration = Calibration(T_base_lidar=T_body_lidar, T_base_imu=np.eye(4),
                                        imu_noise=imu_source.calibration.imu_noise, source=str(meta_path))
         self.ground_truth = self.lidar.ground_truth

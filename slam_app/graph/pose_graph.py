@@ -213,7 +213,8 @@ class PoseGraph:
         least squares) over the Gaussian versions of all factors, prior and odometry known
         inliers, so that a large but true loop is not down-weighted the way a fixed robust
         kernel would, while a false one is switched off. Loops GNC rejects move to
-        ``rejected``. A solver failure drops the newest loop and retries.
+        ``rejected``. With extra (IMU) factors an LM pass over the kept loops follows, since
+        GNC's own LM stops short there. A solver failure drops the newest loop and retries.
         """
         while True:
             try:
@@ -223,12 +224,8 @@ class PoseGraph:
                         return self.estimate()
                     # with IMU factors GNC's LM stops short of the optimum (measured on the
                     # simulator: keyframes left 0.35 m off): GNC decides the loops, LM polishes
-                params = gtsam.LevenbergMarquardtParams()
-                params.setMaxIterations(max_iterations)
-                if self.qr:
-                    params.setLinearSolverType("MULTIFRONTAL_QR")
                 self._estimate = self._read(gtsam.LevenbergMarquardtOptimizer(
-                    self.full_graph(), self._values(self._estimate), params).optimize())
+                    self.full_graph(), self._values(self._estimate), self._lm_params(max_iterations)).optimize())
                 return self.estimate()
             except RuntimeError as exc:
                 message = f"batch optimisation failed: {exc}".splitlines()[0]
@@ -236,6 +233,13 @@ class PoseGraph:
                 self.failures.append(message)
                 if not self._drop_newest_loop():
                     return self.estimate()
+
+    def _lm_params(self, max_iterations: int) -> gtsam.LevenbergMarquardtParams:
+        params = gtsam.LevenbergMarquardtParams()
+        params.setMaxIterations(max_iterations)
+        if self.qr:
+            params.setLinearSolverType("MULTIFRONTAL_QR")
+        return params
 
     def _gnc(self, max_iterations: int) -> gtsam.Values:
         graph = gtsam.NonlinearFactorGraph()
@@ -252,11 +256,7 @@ class PoseGraph:
         for _, factor in self.extra_factors:
             known_inliers.append(graph.size())
             graph.add(factor)
-        base = gtsam.LevenbergMarquardtParams()
-        base.setMaxIterations(max_iterations)
-        if self.qr:
-            base.setLinearSolverType("MULTIFRONTAL_QR")
-        params = gtsam.GncLMParams(base)
+        params = gtsam.GncLMParams(self._lm_params(max_iterations))
         params.setLossType(gtsam.GncLossType.TLS)
         params.setKnownInliers(known_inliers)
         optimizer = gtsam.GncLMOptimizer(graph, self._values(self._estimate), params)

@@ -42,19 +42,28 @@ class GyroAlignment:
     costs: np.ndarray
 
 
+def _vo_rotations(trajectory: Trajectory, R_imu_cam: np.ndarray) -> np.ndarray:
+    """(N-1, 3, 3) rotations between consecutive camera poses, in the IMU frame."""
+    R = trajectory.poses[:, :3, :3]
+    R_cam_steps = np.einsum("nji,njk->nik", R[:-1], R[1:])  # R_k^T R_k+1
+    return R_imu_cam @ R_cam_steps @ R_imu_cam.T
+
+
+def _residuals(stamps: np.ndarray, R_vo: np.ndarray, imu: ImuBatch, offset_s: float) -> np.ndarray:
+    shifted = imu.shifted(offset_s)
+    out = np.zeros((len(R_vo), 3))
+    for k in range(len(R_vo)):
+        R_gyro = integrate_rotation(shifted, float(stamps[k]), float(stamps[k + 1]), None)
+        out[k] = gtsam.Rot3.Logmap(gtsam.Rot3(R_gyro.T @ R_vo[k]))
+    return out
+
+
 def rotation_residuals(trajectory: Trajectory, imu: ImuBatch, R_imu_cam: np.ndarray,
                        offset_s: float = 0.0) -> np.ndarray:
     """(N-1, 3) rotation vectors ``Log(R_gyro^T R_vo)`` (rad, IMU frame) between consecutive
     camera poses ``T_world_cam`` of ``trajectory``, the gyro integrated (zero bias) over each
     interval shifted by ``offset_s``. The IMU must cover every shifted interval."""
-    shifted = ImuBatch(imu.stamps - offset_s, imu.gyro, imu.accel)
-    R = trajectory.poses[:, :3, :3]
-    out = np.zeros((len(trajectory) - 1, 3))
-    for k in range(len(trajectory) - 1):
-        R_vo = R_imu_cam @ (R[k].T @ R[k + 1]) @ R_imu_cam.T
-        R_gyro = integrate_rotation(shifted, float(trajectory.stamps[k]), float(trajectory.stamps[k + 1]), None)
-        out[k] = gtsam.Rot3.Logmap(gtsam.Rot3(R_gyro.T @ R_vo))
-    return out
+    return _residuals(trajectory.stamps, _vo_rotations(trajectory, R_imu_cam), imu, offset_s)
 
 
 def _robust_std(residuals: np.ndarray) -> np.ndarray:
@@ -70,7 +79,8 @@ def align_gyro(trajectory: Trajectory, imu: ImuBatch, R_imu_cam: np.ndarray, sea
     if len(trajectory) < 10:
         raise ValueError(f"{len(trajectory)} poses: too few to align the gyro with")
     offsets = np.arange(-search_s, search_s + 0.5 * step_s, step_s)
-    costs = np.array([float(np.sum(_robust_std(rotation_residuals(trajectory, imu, R_imu_cam, d)) ** 2))
+    R_vo = _vo_rotations(trajectory, R_imu_cam)  # the same at every offset
+    costs = np.array([float(np.sum(_robust_std(_residuals(trajectory.stamps, R_vo, imu, d)) ** 2))
                       for d in offsets])
     best = int(np.argmin(costs))
     offset = float(offsets[best])
@@ -83,7 +93,7 @@ def align_gyro(trajectory: Trajectory, imu: ImuBatch, R_imu_cam: np.ndarray, sea
         log.warning("gyro alignment: best offset at the edge of the +-%.3f s search", search_s)
     if costs.max() < 1.1 * costs.min():
         log.warning("gyro alignment: the residual hardly depends on the offset (no turns?)")
-    residual = _robust_std(rotation_residuals(trajectory, imu, R_imu_cam, offset))
+    residual = _robust_std(_residuals(trajectory.stamps, R_vo, imu, offset))
     interval = float(np.median(np.diff(trajectory.stamps)))
     density = float(np.sqrt(np.mean(residual**2)) / np.sqrt(interval))
     log.info("gyro alignment: offset %+.4f s, residual %s mrad per %.3f s interval, density %.2e rad/s/sqrt(Hz)",
