@@ -22,10 +22,10 @@ from scipy.spatial.transform import Rotation
 from slam_app.config import load_config
 from slam_app.datasets import open_dataset
 from slam_app.evaluation import ate
+from slam_app.pipelines.visual import run_visual
 from slam_app.session import RunDirectory
 from slam_app.vio.mono_vo import mono_vo
 from slam_app.vio.tracking import FeatureTracker, TrackerOptions, camera_matrix, essential_ransac
-from slam_app.vio.visual_pipeline import run_visual
 
 REPO = Path(__file__).resolve().parents[1]
 DATA = REPO.parent / "shared" / "data"

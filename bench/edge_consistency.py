@@ -26,7 +26,7 @@ from rich.table import Table
 
 from slam_app.config import load_config
 from slam_app.datasets import open_dataset
-from slam_app.pipeline import run_mapping
+from slam_app.pipelines.lidar import run_mapping
 from slam_app.session import RunDirectory
 from slam_app.sim.sequence import SimConfig, cached_sequence
 from slam_app.trajectory import read_tum
@@ -67,7 +67,7 @@ def main() -> None:
     args = parser.parse_args()
     sequence = cached_sequence(SimConfig(duration_s=args.duration))
     config = load_config()
-    config.lidar.imu_factors = False  # the lidar's own edges, at loop.effective_points
+    config.graph.imu_factors = False  # the lidar's own edges, at graph.lidar_only.odometry_effective_points
     effective_points = config.loop.effective_points
     with tempfile.TemporaryDirectory() as tmp:
         run = RunDirectory.create(Path(tmp) / "run")

@@ -23,7 +23,7 @@ from rich.table import Table
 from slam_app.config import load_config
 from slam_app.datasets import open_dataset
 from slam_app.evaluation import evaluate
-from slam_app.pipeline import run_mapping
+from slam_app.pipelines.lidar import run_mapping
 from slam_app.session import RunDirectory, load_run
 from slam_app.trajectory import Trajectory
 
@@ -45,7 +45,7 @@ def plain_kiss(files: list[Path], stamps: np.ndarray) -> tuple[Trajectory, float
 
 def slam_app_run(data: Path, workdir: Path, name: str, backend: bool = True) -> tuple[Trajectory, float, float]:
     config = load_config()
-    config.loop.optimize = backend
+    config.graph.enabled = backend
     dataset = open_dataset(data, config.dataset)
     run = RunDirectory.create(workdir / name)
     start = time.perf_counter()

@@ -19,7 +19,7 @@ from rich.table import Table
 
 from slam_app.config import load_config
 from slam_app.datasets import open_dataset
-from slam_app.pipeline import run_mapping
+from slam_app.pipelines.lidar import run_mapping
 from slam_app.session import RunDirectory
 from slam_app.sim.sequence import SimConfig, cached_sequence
 
@@ -41,7 +41,7 @@ def main() -> None:
         for name, (factors, seed, loops) in VARIANTS.items():
             config = load_config()
             config.loop.enabled = loops
-            config.lidar.imu_factors, config.lidar.imu_prediction = factors, seed
+            config.graph.imu_factors, config.lidar.imu_prediction = factors, seed
             folder = Path(tmp) / "".join(c if c.isalnum() else "_" for c in name)
             metrics = run_mapping(open_dataset(sequence, config.dataset), config, RunDirectory.create(folder))
             results[name] = {"ate_rmse_m": metrics["evaluation"]["ate"]["rmse"],

@@ -20,7 +20,7 @@ from scipy.spatial.transform import Rotation
 
 from slam_app.config import load_config
 from slam_app.datasets import open_dataset
-from slam_app.pipeline import run_mapping
+from slam_app.pipelines.lidar import run_mapping
 from slam_app.session import RunDirectory, load_run
 
 REPO = Path(__file__).resolve().parents[1]

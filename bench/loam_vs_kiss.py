@@ -4,7 +4,7 @@ scans, in one run: ATE, RPE, scans/s, registration ms and peak RSS per variant.
     python bench/loam_vs_kiss.py [--data kitti|livox] [--margin-sweep] [--out bench/results]
 
 Each variant runs `run_mapping` in its own process (so that peak RSS is its own) with the pose
-graph off (`loop.optimize: false`): this compares front-ends. kitti = kitti_hdl64_101 with its
+graph off (`graph.enabled: false`): this compares front-ends. kitti = kitti_hdl64_101 with its
 poses; livox = livox_avia_hku_loop with the livox preset against optimized_poses.txt.
 """
 
@@ -46,12 +46,12 @@ def worker(data_key: str, variant: str, workdir: Path) -> dict:
     from slam_app.config import load_config
     from slam_app.datasets import open_dataset
     from slam_app.evaluation import evaluate
-    from slam_app.pipeline import run_mapping
+    from slam_app.pipelines.lidar import run_mapping
     from slam_app.session import RunDirectory, load_run
 
     folder, preset, gt = DATASETS[data_key]
     config = load_config(preset=preset)
-    config.loop.optimize = False
+    config.graph.enabled = False
     if gt is not None:
         config.dataset.gt_path = str(gt)
     settings = {**VARIANTS, **SWEEP}[variant]

@@ -67,7 +67,7 @@ def _lidar_job(args: tuple[str, str, str]) -> dict:
         row["scans_per_s"] = len(poses) / elapsed
         row["loops_accepted"] = None
     else:
-        from slam_app.pipeline import run_mapping
+        from slam_app.pipelines.lidar import run_mapping
         from slam_app.session import RunDirectory, load_run
 
         config = load_config(preset=spec["preset"])
@@ -126,9 +126,9 @@ def _vio_rows() -> list[dict]:
 
     from slam_app.config import DatasetConfig
     from slam_app.datasets import open_dataset
+    from slam_app.datasets.tracks import read_eqvio_csv
     from slam_app.evaluation import ate
     from slam_app.vio.estimator import VioOptions
-    from slam_app.vio.tracks import read_eqvio_csv
 
     recording = read_eqvio_csv(Path(gtsam.__file__).parent / "Data" / "eqvio_processed_30s.csv")
     euroc = open_dataset(DATA / "euroc_v101_micro",

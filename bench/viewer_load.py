@@ -19,7 +19,7 @@ import numpy as np
 from slam_app.config import load_config
 from slam_app.datasets import open_dataset
 from slam_app.mapping import write_cloud
-from slam_app.pipeline import run_mapping
+from slam_app.pipelines.lidar import run_mapping
 from slam_app.session import RunDirectory
 from slam_app.viewer.app import RunViewer
 

@@ -23,12 +23,12 @@ from rich.table import Table
 
 from slam_app.config import DatasetConfig
 from slam_app.datasets import open_dataset
+from slam_app.datasets.tracks import read_eqvio_csv
 from slam_app.evaluation import ate
 from slam_app.graph.io import trajectory_graph_texts
+from slam_app.imu.preintegration import combined_params, static_init
 from slam_app.trajectory import Trajectory, format_tum
 from slam_app.vio.estimator import CameraRig, VioEstimator, VioOptions
-from slam_app.vio.imu import combined_params, static_init
-from slam_app.vio.tracks import read_eqvio_csv
 
 REPO = Path(__file__).resolve().parents[1]
 DATA = REPO.parent / "shared" / "data"

@@ -11,7 +11,7 @@ first frame with IMU coverage; VO is evaluated over all frames and over the VIO'
 
 Two VIO runs: with the data sheet's noise and the README's clock offset, and "calibrated": the
 camera-IMU offset and the gyro's effective noise measured against the VO's own rotations
-(``slam_app.vio.gyro_alignment``; no ground truth is used).
+(``slam_app.imu.gyro_alignment``; no ground truth is used).
 Writes vo_tum.txt, vio_tum.txt, vio_calibrated_tum.txt (cam0 poses, seconds of KITTI 00
 times.txt) and vio_kitti_stereo.json into DIR.
 """
@@ -28,13 +28,13 @@ import numpy as np
 from rich.console import Console
 from rich.table import Table
 
+from slam_app.datasets.kitti_raw import T_camrect_imu, read_imu_noise, read_imu_table
+from slam_app.datasets.tracks import read_gtsam_stereo_factors
 from slam_app.evaluation import ate
+from slam_app.imu.gyro_alignment import align_gyro, with_measured_gyro_noise
+from slam_app.imu.preintegration import combined_params
 from slam_app.trajectory import Trajectory, format_tum, read_kitti_poses
-from slam_app.vio.gyro_alignment import align_gyro, with_measured_gyro_noise
-from slam_app.vio.imu import combined_params
-from slam_app.vio.kitti_raw import T_camrect_imu, read_imu_noise, read_imu_table
 from slam_app.vio.stereo_smoother import first_covered_frame, smooth_stereo
-from slam_app.vio.tracks import read_gtsam_stereo_factors
 
 REPO = Path(__file__).resolve().parents[1]
 DATA = REPO.parent / "shared" / "data" / "kitti00_imu_gps_gt"

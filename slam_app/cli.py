@@ -16,6 +16,7 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, ProgressColum
 from rich.table import Table
 from rich.text import Text
 
+from slam_app.choices import Alignment, DeltaUnit, ExportFormat, LidarBeams, OdometryKind, OptimizerMethod
 from slam_app.config import dump_config, list_presets, load_config
 from slam_app.errors import InputError
 
@@ -59,7 +60,7 @@ def map_command(
     max_frames: Optional[int] = typer.Option(None, "--max-frames", help="number of scans to map"),
     lidar_topic: Optional[str] = typer.Option(None, help="rosbag PointCloud2 topic"),
     imu_topic: Optional[str] = typer.Option(None, help="rosbag Imu topic"),
-    lidar_odometry: Optional[str] = typer.Option(
+    lidar_odometry: Optional[OdometryKind] = typer.Option(
         None, "--lidar-odometry", help="kiss (KISS-ICP, default) | loam (edge/plane features) | hybrid"),
     overwrite: bool = typer.Option(False, help="replace an existing run directory"),
     view: bool = typer.Option(False, "--view", help="show the run live in the browser viewer"),
@@ -68,10 +69,6 @@ def map_command(
     verbose: bool = typer.Option(False, "--verbose", "-v", help="log details to the terminal"),
 ) -> None:
     """Map a recording into a run directory (trajectory, keyframes, map.ply, metrics.json)."""
-    from slam_app.datasets import open_dataset
-    from slam_app.pipeline import run_mapping
-    from slam_app.session import RunDirectory
-
     _setup_logging(verbose)
     try:
         cfg = load_config(config, preset)
@@ -79,44 +76,46 @@ def map_command(
                      "imu_topic": imu_topic}
         cfg.dataset = cfg.dataset.model_copy(update={k: v for k, v in overrides.items() if v is not None})
         if lidar_odometry is not None:
-            if lidar_odometry not in ("kiss", "loam", "hybrid"):
-                raise InputError(None, f"--lidar-odometry must be kiss, loam or hybrid, got {lidar_odometry!r}")
             cfg.lidar = cfg.lidar.model_copy(update={"odometry": lidar_odometry})
-        if max_frames is not None and max_frames <= 0:
-            raise InputError(None, f"--max-frames must be positive, got {max_frames}")
-        source = open_dataset(data, cfg.dataset)
-        visual = not source.has_lidar and source.camera_count() > 0
-        if not source.has_lidar and not visual:
-            raise InputError(source.path, source.no_lidar_reason())
-        total = source.camera_count() if visual else source.lidar_count()
-        total = max(0, min(total - start, max_frames if max_frames is not None else total - start))
-        if visual:
-            from slam_app.vio.visual_pipeline import choose_mode
+    except InputError as error:
+        _fail(error)
+    _map(data, out, cfg, start, max_frames, overwrite, view, host, port)
 
-            mode = choose_mode(source, cfg)
+
+def _map(data: Path, out: Path, cfg, start: int = 0, max_frames: Optional[int] = None, overwrite: bool = False,
+         view: bool = False, host: str = "127.0.0.1", port: int = 8080) -> dict:
+    """Open the recording, plan, create the run directory and map with progress; prints the summary."""
+    from slam_app.datasets import open_dataset
+    from slam_app.pipelines.plan import plan_mapping, run_plan
+    from slam_app.session import RunDirectory
+
+    try:
+        source = open_dataset(data, cfg.dataset)
+        plan = plan_mapping(source, cfg, start, max_frames)
         run = RunDirectory.create(out, overwrite=overwrite)
     except InputError as error:
         _fail(error)
-    if visual:
-        _map_visual(source, cfg, run, out, start, max_frames, total, mode)
-        return
     run.start_log()
     live = None
-    if view:
+    if view and plan.pipeline == "lidar":
         from slam_app.viewer.live import LiveViewer
 
         live = LiveViewer(host, port)
         err_console.print(f"live viewer on http://{host}:{port}")
-    with _guarded(run, out), Progress(TextColumn("[bold]mapping"), BarColumn(), MofNCompleteColumn(),
-                                      _RateColumn(), TimeElapsedColumn(), console=err_console,
-                                      transient=False) as progress:
-        task = progress.add_task("scans", total=total)
-        metrics = run_mapping(source, cfg, run, start, max_frames,
-                              on_scan=lambda n: progress.update(task, completed=n), on_update=live)
-    _print_summary(out, metrics)
+    columns = [TextColumn(f"[bold]{'mapping' if plan.pipeline == 'lidar' else plan.pipeline}"), BarColumn(),
+               MofNCompleteColumn()] + ([_RateColumn()] if plan.pipeline == "lidar" else []) + [TimeElapsedColumn()]
+    with _guarded(run, out), Progress(*columns, console=err_console, transient=False) as progress:
+        task = progress.add_task(plan.unit, total=plan.frames)
+        metrics = run_plan(plan, source, cfg, run, start, max_frames,
+                           on_progress=lambda n: progress.update(task, completed=n), on_update=live)
+    if plan.pipeline == "lidar":
+        _print_summary(out, metrics)
+    else:
+        _print_visual_summary(out, metrics, plan.pipeline)
     if live is not None:
         live.stop()
         err_console.print(f"inspect the finished run with: slam-app view {out}")
+    return metrics
 
 
 @contextmanager
@@ -134,15 +133,7 @@ def _guarded(run, out: Path) -> Iterator[None]:
         run.stop_log()
 
 
-def _map_visual(source, cfg, run, out: Path, start: int, max_frames: Optional[int], total: int, mode: str) -> None:
-    from slam_app.vio.visual_pipeline import run_visual
-
-    run.start_log()
-    with _guarded(run, out), Progress(TextColumn(f"[bold]{mode}"), BarColumn(), MofNCompleteColumn(),
-                                      TimeElapsedColumn(), console=err_console, transient=False) as progress:
-        task = progress.add_task("frames", total=total)
-        metrics = run_visual(source, cfg, run, start, max_frames,
-                             on_frame=lambda n: progress.update(task, completed=n))
+def _print_visual_summary(out: Path, metrics: dict, mode: str) -> None:
     console = Console()
     table = Table(title=f"run {out} ({mode})", show_header=False)
     table.add_row("camera frames", str(metrics["frames"]["camera_frames"]))
@@ -175,43 +166,23 @@ def demo_command(
     no_view: bool = typer.Option(False, "--no-view", help="do not start the browser viewer"),
     seed: int = typer.Option(0, help="simulator seed"),
     duration: float = typer.Option(95.0, help="simulated seconds (one lap is 80 s)"),
-    beams: int = typer.Option(64, help="lidar beams: 16, 32 or 64"),
+    beams: LidarBeams = typer.Option(LidarBeams.b64, help="lidar beams"),
     cache_dir: Optional[Path] = typer.Option(None, help="where simulated sequences are cached"),
     verbose: bool = typer.Option(False, "--verbose", "-v"),
 ) -> None:
     """Simulate the built-in town loop (once, cached), map it, print ATE and loops."""
-    from slam_app.config import load_config
-    from slam_app.datasets import open_dataset
-    from slam_app.pipeline import run_mapping
-    from slam_app.session import RunDirectory
     from slam_app.sim.sensors import LidarModel
     from slam_app.sim.sequence import SimConfig, cached_sequence
 
     _setup_logging(verbose)
-    if beams not in (16, 32, 64):
-        _fail(InputError(None, f"--beams must be 16, 32 or 64, got {beams}"))
-    sim_config = SimConfig(seed=seed, duration_s=duration, lidar=LidarModel(beams=beams))
+    sim_config = SimConfig(seed=seed, duration_s=duration, lidar=LidarModel(beams=int(beams.value)))
     with Progress(TextColumn("[bold]simulating"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                   console=err_console) as progress:
         task = progress.add_task("scans", total=None)
         sequence = cached_sequence(sim_config, cache_dir,
                                    on_scan=lambda n, total: progress.update(task, completed=n, total=total))
     err_console.print(f"sequence: {sequence}")
-    try:
-        cfg = load_config()
-        source = open_dataset(sequence / "lidar", cfg.dataset)
-        run = RunDirectory.create(out, overwrite=True)
-    except InputError as error:
-        _fail(error)
-    run.start_log()
-    try:
-        with Progress(TextColumn("[bold]mapping"), BarColumn(), MofNCompleteColumn(), _RateColumn(),
-                      TimeElapsedColumn(), console=err_console) as progress:
-            task = progress.add_task("scans", total=source.lidar_count())
-            metrics = run_mapping(source, cfg, run, on_scan=lambda n: progress.update(task, completed=n))
-    finally:
-        run.stop_log()
-    _print_summary(out, metrics)
+    metrics = _map(sequence / "lidar", out, load_config(), overwrite=True)
     loops = metrics.get("loops", {})
     Console().print(f"loops: {loops.get('accepted', 0)} accepted of {loops.get('candidates', 0)} candidates; "
                     f"ATE {metrics['evaluation']['ate']['rmse']:.3f} m against the simulator's ground truth "
@@ -252,7 +223,7 @@ def view_command(
 @app.command("export")
 def export_command(
     run: Path = typer.Argument(..., help="run directory"),
-    fmt: str = typer.Option(..., "--format", "-f", help="g2o | tum | kitti | ply | pcd | laz"),
+    fmt: ExportFormat = typer.Option(..., "--format", "-f", help="what to write"),
     out: Optional[Path] = typer.Option(None, "--out", "-o", help="output file (default RUN/export_<format>.<ext>)"),
     odometry: bool = typer.Option(False, help="odometry-only poses instead of the optimised ones"),
     voxel: Optional[float] = typer.Option(None, help="map voxel size for ply / pcd / laz (m)"),
@@ -261,7 +232,7 @@ def export_command(
     from slam_app.export import export_run
 
     try:
-        path = export_run(run, fmt, out, odometry, voxel)
+        path = export_run(run, fmt.value, out, odometry, voxel)
     except InputError as error:
         _fail(error)
     Console().print(f"wrote {path}")
@@ -271,14 +242,14 @@ def export_command(
 def optimize_command(
     graph: Path = typer.Argument(..., help="g2o file (3D VERTEX_SE3:QUAT / EDGE_SE3:QUAT, or 2D SE2)"),
     out: Path = typer.Option(..., "--out", "-o", help="optimised g2o file"),
-    method: str = typer.Option("lm", help="lm | dogleg | gn"),
+    method: OptimizerMethod = typer.Option(OptimizerMethod.lm, help="optimizer"),
     max_iterations: int = typer.Option(100, help="optimizer iterations"),
 ) -> None:
     """Optimise a g2o pose graph (first pose anchored) and write the result."""
     from slam_app.graph.optimize import optimize_g2o
 
     try:
-        result = optimize_g2o(graph, out, method, max_iterations)
+        result = optimize_g2o(graph, out, method.value, max_iterations)
     except InputError as error:
         _fail(error)
     table = Table(title=f"{graph.name} ({'3D' if result.is3d else '2D'})", show_header=False)
@@ -295,18 +266,20 @@ def eval_command(
     run: Path = typer.Argument(..., help="run directory"),
     gt: Optional[Path] = typer.Option(None, "--gt", help="reference (TUM, or KITTI with the run's stamps); "
                                       "default RUN/groundtruth_tum.txt"),
-    align: str = typer.Option("se3", help="se3 | sim3 (monocular) | none | origin"),
+    align: Alignment = typer.Option(Alignment.se3, help="se3 | sim3 (monocular) | none | origin"),
     n_align: Optional[int] = typer.Option(None, help="fit the alignment to the first N poses only"),
     max_diff: float = typer.Option(0.01, help="max stamp difference for association (s)"),
     delta: float = typer.Option(1.0, help="RPE step"),
-    delta_unit: str = typer.Option("frames", help="RPE step unit: frames | m | s"),
+    delta_unit: DeltaUnit = typer.Option(DeltaUnit.frames, help="RPE step unit"),
     odometry: bool = typer.Option(False, help="evaluate the odometry-only trajectory"),
     plots: bool = typer.Option(True, help="write PNG plots"),
 ) -> None:
     """ATE / RPE / KITTI segment metric of a run: table, RUN/eval.json, PNG plots."""
+    align, delta_unit = align.value, delta_unit.value
     from slam_app.evaluation import evaluate_with_ate
+    from slam_app.jsonio import to_json
     from slam_app.plots import plot_error_over_distance, plot_top_view
-    from slam_app.session import load_run, to_json, write_atomic
+    from slam_app.session import load_run, write_atomic
     from slam_app.trajectory import read_trajectory
 
     try:

@@ -6,8 +6,10 @@ from pathlib import Path
 from typing import Any, Literal
 
 import yaml
+from kiss_icp.config import config as kiss_config
 from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
+from slam_app.choices import Factorization, OdometryKind, RobustKernel
 from slam_app.errors import InputError
 
 PRESET_DIR = Path(__file__).parent / "presets"
@@ -56,45 +58,55 @@ class LoamConfig(_Strict):
         "see bench/loam_vs_kiss.py)")
 
 
-class LidarConfig(_Strict):
-    """Lidar odometry: KISS-ICP registration settings (passed to kiss_icp.config.KISSConfig), or
-    the LOAM feature backend, or both."""
+class KissMappingConfig(kiss_config.MappingConfig):
+    """kiss-icp's ``mapping`` section (its voxel map)."""
 
-    odometry: Literal["kiss", "loam", "hybrid"] = Field(
-        "kiss", description="kiss = KISS-ICP; loam = edge/plane features; hybrid = one after the other")
-    imu_factors: bool = Field(True, description="with an IMU (and T_base_lidar, IMU noise): IMU preintegration "
-                              "factors between keyframes in the pose graph. Simulated ATE, lidar only -> with them: "
-                              "45 s 0.071 -> 0.040 m, 95 s 0.255 -> 0.142 m, 95 s with loops 0.055 -> 0.038 m "
-                              "(bench/lidar_inertial_sim.py [--duration])")
-    imu_odometry_cauchy: float = Field(3.0, gt=0, description="with IMU factors: Cauchy kernel (whitened units) on "
-                                       "the odometry edges, so that the IMU can outvote one bad registration")
-    imu_odometry_effective_points: float = Field(
-        1000.0, gt=0, description="with IMU factors: the odometry edges' information scale (loop.effective_points "
-        "otherwise). At the default 100, KISS-ICP's keyframe edges have a chi-square of 0.41 (95 % trimmed mean) "
-        "against the simulator's exact truth instead of 6, which over-weights the IMU; consistency would need "
-        "about 1460 (bench/edge_consistency.py), and 1000 came from a first, rougher estimate")
-    imu_prediction: bool = Field(False, description="with an IMU: its rotation seeds KISS-ICP's motion guess "
-                                 "(and so its deskewing). Off: mixed on the simulator (with the factors, 95 s "
-                                 "0.142 -> 0.117 m, 45 s 0.040 -> 0.042 m)")
+    model_config = ConfigDict(extra="forbid")
+    voxel_size: float | None = Field(None, gt=0, description="m; None = lidar.max_range / 100, as kiss-icp does")
+
+
+class KissRegistrationConfig(kiss_config.RegistrationConfig):
+    """kiss-icp's ``registration`` section."""
+
+    model_config = ConfigDict(extra="forbid")
+    max_num_threads: int = Field(1, ge=0, description="registration threads; 1 gives bit-identical runs, "
+                                 "0 = all cores (their parallel sums vary in the last bits from run to run)")
+
+
+class KissAdaptiveThresholdConfig(kiss_config.AdaptiveThresholdConfig):
+    """kiss-icp's ``adaptive_threshold`` section (ICP correspondence distance)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+
+class KissConfig(_Strict):
+    """kiss-icp's own configuration sections, passed to ``kiss_icp.config.KISSConfig`` as they are
+    (its ``data`` section comes from ``lidar.max_range`` / ``min_range`` / ``deskew``)."""
+
+    mapping: KissMappingConfig = KissMappingConfig()
+    registration: KissRegistrationConfig = KissRegistrationConfig()
+    adaptive_threshold: KissAdaptiveThresholdConfig = KissAdaptiveThresholdConfig()
+
+
+class LidarConfig(_Strict):
+    """Lidar odometry: the range crop and deskewing every backend shares, the backend choice,
+    KISS-ICP's settings and LOAM's."""
+
+    odometry: OdometryKind = Field(
+        OdometryKind.kiss, description="kiss = KISS-ICP; loam = edge/plane features; hybrid = one after the other "
+        "(lidar.loam.hybrid_order)")
+    max_range: float = Field(100.0, gt=0, description="m; points farther away are dropped")
+    min_range: float = Field(0.0, ge=0, description="m; points closer are dropped")
+    deskew: bool = Field(True, description="correct each point for the motion during the sweep when the scan has "
+                         "per-point times")
+    imu_prediction: bool = Field(False, description="with an IMU: the gyro's rotation over each scan step replaces "
+                                 "the odometry's constant-velocity rotation guess (and so drives its deskewing)")
+    kiss: KissConfig = KissConfig()
     loam: LoamConfig = LoamConfig()
 
-    max_range: float = Field(100.0, gt=0, description="m")
-    min_range: float = Field(0.0, ge=0, description="m")
-    deskew: bool = True
-    voxel_size: float | None = Field(None, gt=0, description="m; None = max_range / 100")
-    max_points_per_voxel: int = Field(20, gt=0)
-    initial_threshold: float = Field(2.0, gt=0, description="m")
-    min_motion_th: float = Field(0.1, ge=0, description="m")
-    fixed_threshold: float | None = Field(
-        None, gt=0, description="m; fixed ICP correspondence threshold instead of KISS-ICP's adaptive one")
-    max_num_iterations: int = Field(500, gt=0)
-    convergence_criterion: float = Field(1e-4, gt=0)
-    max_num_threads: int = Field(1, ge=0, description="KISS-ICP registration threads. 1 (default): runs are "
-                                 "reproducible; 0 = all cores, whose parallel sums vary in the last bits from run to "
-                                 "run, which loop-closure ICP and the IMU graph amplify to millimetres")
-
     def effective_voxel_size(self) -> float:
-        return self.voxel_size if self.voxel_size is not None else self.max_range / 100.0
+        voxel = self.kiss.mapping.voxel_size
+        return voxel if voxel is not None else self.max_range / 100.0
 
 
 class KeyframeConfig(_Strict):
@@ -108,9 +120,9 @@ class KeyframeConfig(_Strict):
 class LoopConfig(_Strict):
     """Pose graph and lidar loop closure (Scan Context + point-to-plane ICP verification)."""
 
-    enabled: bool = Field(True, description="search and add loop closures")
-    optimize: bool = Field(True, description="keep a pose graph and optimise it (iSAM2 + final LM)")
-    effective_points: float = Field(100.0, gt=0, description="scale of registration information (see docs)")
+    enabled: bool = Field(True, description="search for loop closures and add the verified ones to the pose graph")
+    effective_points: float = Field(100.0, gt=0, description="loop edges' information: the ICP Hessian's shape, "
+                                    "scaled as this many independent point residuals at the inlier RMSE")
     submap_keyframes: int = Field(1, ge=1, description="keyframes accumulated per place descriptor")
     min_path_gap_m: float = Field(20.0, ge=0, description="skip keyframes less than this much path back")
     ring_key_candidates: int = Field(10, ge=1)
@@ -125,8 +137,37 @@ class LoopConfig(_Strict):
     max_rmse_m: float = Field(0.3, gt=0, description="inlier RMSE at the last ICP stage (m)")
     icp_voxel_m: float = Field(0.4, gt=0, description="submap downsampling before verification ICP (m)")
     cooldown_keyframes: int = Field(3, ge=0, description="keyframes without loop search after an accepted loop")
-    robust_kernel: Literal["cauchy", "dcs"] = "cauchy"
-    robust_param: float = Field(1.0, gt=0)
+    robust_kernel: Literal["cauchy", "dcs"] = Field("cauchy", description="robust kernel on loop edges in iSAM2")
+    robust_param: float = Field(1.0, gt=0, description="the loop kernel's scale (whitened units)")
+
+
+class GraphSolverConfig(_Strict):
+    """How the pose graph weighs and solves its odometry edges."""
+
+    factorization: Factorization = Field(Factorization.cholesky, description="linear solver of iSAM2 and the final "
+                                         "batch; qr for graphs with IMU factors, whose bias random-walk information "
+                                         "Cholesky calls indeterminate")
+    final_iterations: int = Field(100, ge=1, description="iterations of the final batch optimisation (GNC / LM)")
+    odometry_kernel: RobustKernel = Field(RobustKernel.none, description="robust kernel on odometry edges")
+    odometry_kernel_param: float = Field(3.0, gt=0, description="the odometry kernel's scale (whitened units)")
+    odometry_effective_points: float = Field(
+        100.0, gt=0, description="odometry edges' information: the registration Hessian's shape, scaled as this "
+        "many independent point residuals at the inlier RMSE")
+
+
+class GraphConfig(_Strict):
+    """The keyframe pose graph (iSAM2 while mapping, a batch optimisation at the end)."""
+
+    enabled: bool = Field(True, description="keep a pose graph and optimise it; false = odometry only, no loops")
+    imu_factors: bool = Field(True, description="with an IMU and its calibration: IMU preintegration factors between "
+                              "keyframes")
+    lidar_only: GraphSolverConfig = Field(GraphSolverConfig(), description="solver and odometry edges of a graph "
+                                          "without IMU factors")
+    with_imu: GraphSolverConfig = Field(
+        GraphSolverConfig(factorization=Factorization.qr, final_iterations=500, odometry_kernel=RobustKernel.cauchy,
+                          odometry_effective_points=1000.0),
+        description="solver and odometry edges once IMU factors are in the graph: robust odometry edges so that the "
+        "IMU can outvote one bad registration, and their information calibrated against the IMU's")
 
 
 class CameraConfig(_Strict):
@@ -161,10 +202,36 @@ class SlamConfig(_Strict):
     dataset: DatasetConfig = DatasetConfig()
     lidar: LidarConfig = LidarConfig()
     keyframes: KeyframeConfig = KeyframeConfig()
+    graph: GraphConfig = GraphConfig()
     loop: LoopConfig = LoopConfig()
     camera: CameraConfig = CameraConfig()
     map: MapConfig = MapConfig()
     run: RunConfig = RunConfig()
+
+
+#: Keys of earlier versions and where each lives now.
+MOVED_KEYS: dict[str, str] = {
+    "lidar.voxel_size": "lidar.kiss.mapping.voxel_size",
+    "lidar.max_points_per_voxel": "lidar.kiss.mapping.max_points_per_voxel",
+    "lidar.max_num_iterations": "lidar.kiss.registration.max_num_iterations",
+    "lidar.convergence_criterion": "lidar.kiss.registration.convergence_criterion",
+    "lidar.max_num_threads": "lidar.kiss.registration.max_num_threads",
+    "lidar.initial_threshold": "lidar.kiss.adaptive_threshold.initial_threshold",
+    "lidar.min_motion_th": "lidar.kiss.adaptive_threshold.min_motion_th",
+    "lidar.fixed_threshold": "lidar.kiss.adaptive_threshold.fixed_threshold",
+    "lidar.imu_factors": "graph.imu_factors",
+    "lidar.imu_odometry_cauchy": "graph.with_imu.odometry_kernel_param",
+    "lidar.imu_odometry_effective_points": "graph.with_imu.odometry_effective_points",
+    "loop.optimize": "graph.enabled",
+}
+
+
+def _moved_key(data: dict[str, Any]) -> tuple[str, str] | None:
+    for old, new in MOVED_KEYS.items():
+        section, key = old.split(".")
+        if isinstance(data.get(section), dict) and key in data[section]:
+            return old, new
+    return None
 
 
 def list_presets() -> list[str]:
@@ -205,6 +272,9 @@ def load_config(path: str | Path | None = None, preset: str | None = None) -> Sl
         data = _merge(data, _read_yaml(preset_path))
     if path is not None:
         data = _merge(data, _read_yaml(Path(path)))
+    moved = _moved_key(data)
+    if moved is not None:
+        raise InputError(path or preset, f"config key {moved[0]} has moved to {moved[1]}")
     try:
         return SlamConfig.model_validate(data)
     except ValidationError as exc:

@@ -28,7 +28,7 @@ def export_run(run_path: str | Path, fmt: str, out: str | Path | None = None, od
     if fmt == "g2o":
         source = run.path / "graph.g2o"
         if not source.is_file():
-            raise InputError(source, "run has no pose graph (was loop.optimize off?)")
+            raise InputError(source, "run has no pose graph (was graph.enabled off?)")
         if source.resolve() != out.resolve():
             shutil.copyfile(source, out)
         return out

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
-from slam_app.lidar.preprocess import voxel_downsample
+from slam_app.pointcloud import voxel_downsample
 
 
 def build_map(T_world_lidar: Sequence[np.ndarray], scans_lidar: Sequence[np.ndarray], voxel_size: float) -> np.ndarray:

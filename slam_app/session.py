@@ -22,11 +22,11 @@ from pathlib import Path
 import numpy as np
 
 from slam_app.errors import InputError
+from slam_app.jsonio import to_json
 from slam_app.trajectory import Trajectory, format_kitti, format_tum, read_tum
 from slam_app.types import Keyframe
 
 INCOMPLETE = "INCOMPLETE"
-RUN_FILES = ("config.yaml", "metrics.json", "trajectory_tum.txt", "trajectory_kitti.txt", "map.ply")
 
 
 def write_atomic(path: Path, data: str | bytes) -> None:
@@ -36,18 +36,6 @@ def write_atomic(path: Path, data: str | bytes) -> None:
         handle.flush()
         os.fsync(handle.fileno())
     os.replace(tmp, path)
-
-
-def _json_default(value):
-    if isinstance(value, np.ndarray):
-        return value.tolist()
-    if isinstance(value, (np.floating, np.integer)):
-        return value.item()
-    raise TypeError(f"not JSON serialisable: {type(value)}")
-
-
-def to_json(data: dict) -> str:
-    return json.dumps(data, indent=2, default=_json_default) + "\n"
 
 
 def _looks_like_run(path: Path) -> bool:

@@ -79,6 +79,19 @@ class CameraCalibration:
     rate_hz: float | None = None
 
 
+@dataclass(frozen=True)
+class StereoCalibration:
+    """Rectified pinhole pair: fx, fy, skew, cx, cy (px) and the baseline (m) along the left
+    camera's x axis (the right camera sits at +baseline)."""
+
+    fx: float
+    fy: float
+    skew: float
+    cx: float
+    cy: float
+    baseline: float
+
+
 @dataclass(frozen=True, eq=False)
 class ImuNoise:
     """Continuous-time IMU noise densities from the sensor data sheet / calibration."""

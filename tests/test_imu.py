@@ -8,8 +8,8 @@ from scipy.spatial.transform import Rotation
 from slam_app.datasets import open_dataset
 from slam_app.datasets.euroc import _read_csv
 from slam_app.errors import InputError
+from slam_app.imu.preintegration import check_imu, combined_params, preintegrate, static_init
 from slam_app.types import ImuBatch
-from slam_app.vio.imu import check_imu, combined_params, preintegrate, static_init
 
 
 def test_static_init_on_the_euroc_v101_start(shared_data):

@@ -10,9 +10,10 @@ import pytest
 from gtsam.symbol_shorthand import X
 
 from slam_app.datasets import open_dataset
-from slam_app.graph.imu_factors import ImuChain, gravity_from_positions
+from slam_app.graph.imu_factors import ImuChain
 from slam_app.graph.pose_graph import PoseGraph
-from slam_app.pipeline import lidar_imu_link
+from slam_app.imu.gravity import gravity_from_positions
+from slam_app.pipelines.lidar import lidar_imu_link
 from slam_app.sim.sequence import SimConfig, cached_sequence
 from slam_app.types import Keyframe
 
@@ -55,7 +56,7 @@ def test_imu_factors_agree_with_the_exact_trajectory(sim):
         factors.add(gtsam.PriorFactorPose3(X(k.id), gtsam.Pose3(k.T_world_lidar), held))
     params = gtsam.LevenbergMarquardtParams()
     params.setLinearSolverType("MULTIFRONTAL_QR")
-    values = gtsam.LevenbergMarquardtOptimizer(factors, graph._values({k.id: k.T_world_lidar for k in keyframes}),
+    values = gtsam.LevenbergMarquardtOptimizer(factors, graph.values_at({k.id: k.T_world_lidar for k in keyframes}),
                                               params).optimize()
     errors = [factor.error(values) for kind, factor in graph.extra_factors if kind == "imu"]
     assert np.median(errors) < 15.0  # 0.5 chi-square(15) has mean 7.5
@@ -89,12 +90,12 @@ def test_gravity_fit_ignores_one_bad_registration(sim):
 
 def _ate(sequence, imu_factors: bool, tmp_path) -> float:
     from slam_app.config import load_config
-    from slam_app.pipeline import run_mapping
+    from slam_app.pipelines.lidar import run_mapping
     from slam_app.session import RunDirectory
 
     config = load_config()
     config.loop.enabled = False  # only the IMU differs
-    config.lidar.imu_factors = imu_factors
+    config.graph.imu_factors = imu_factors
     run = RunDirectory.create(tmp_path / ("imu" if imu_factors else "lidar"))
     metrics = run_mapping(open_dataset(sequence, config.dataset), config, run)
     edges = [e for e in json.loads((run.path / "graph.json").read_text())["edges"] if e["kind"] == "imu"]
@@ -105,7 +106,7 @@ def _ate(sequence, imu_factors: bool, tmp_path) -> float:
 
 def test_imu_factors_lower_the_ate_of_lidar_odometry(tmp_path):
     """30 s of the simulated drive, loop closure off: KISS-ICP's edges alone against the same edges
-    with IMU factors (odometry information calibrated, lidar.imu_odometry_effective_points).
+    with IMU factors (odometry information calibrated, graph.with_imu.odometry_effective_points).
     Measured 0.084 -> 0.046 m; bench/lidar_inertial_sim.py runs 45 and 95 s, loops on and off."""
     sequence = cached_sequence(SimConfig(duration_s=30.0))
     lidar_only = _ate(sequence, False, tmp_path)
@@ -149,7 +150,7 @@ def test_batch_with_imu_and_a_loop_reaches_the_optimum(sim):
     last = len(index) - 1
     graph.add_edge(Edge(0, last, "loop", np.linalg.inv(truth[0]) @ truth[last], information, robust="cauchy"))
     graph.update()
-    gnc_only = graph._read(graph._gnc(500))
+    gnc_only = graph.gnc_estimate(500)
     result = graph.optimize_batch(500)
     assert all(e.accepted for e in graph.edges if e.kind == "loop")
     assert graph.error(result) < 0.5 * graph.error(gnc_only)  # measured: 3.2 against 118.6

@@ -14,7 +14,7 @@ from slam_app.graph.pose_graph import Edge
 from slam_app.loop.descriptors import ScanContextParams, scan_context, scan_context_distance, shift_to_yaw
 from slam_app.loop.search import yaw_transform
 from slam_app.loop.verify import VerifyParams, verify_loop
-from slam_app.pipeline import run_mapping
+from slam_app.pipelines.lidar import run_mapping
 from slam_app.session import RunDirectory, load_run
 from slam_app.trajectory import read_tum
 

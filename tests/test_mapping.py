@@ -8,7 +8,7 @@ import open3d as o3d
 from slam_app.config import DatasetConfig, load_config
 from slam_app.datasets import open_dataset
 from slam_app.lidar.keyframes import rotation_angle_deg
-from slam_app.pipeline import run_mapping
+from slam_app.pipelines.lidar import run_mapping
 from slam_app.session import INCOMPLETE, RunDirectory, load_run
 from slam_app.trajectory import read_trajectory
 

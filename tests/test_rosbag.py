@@ -7,7 +7,7 @@ import pytest
 from slam_app.config import DatasetConfig, load_config
 from slam_app.datasets import open_dataset
 from slam_app.errors import InputError
-from slam_app.pipeline import run_mapping
+from slam_app.pipelines.lidar import run_mapping
 from slam_app.session import RunDirectory
 from slam_app.types import ImuBatch, LidarScan
 from tests.bag_writer import write_bag

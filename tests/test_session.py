@@ -7,7 +7,7 @@ import pytest
 
 from slam_app.config import load_config
 from slam_app.datasets import open_dataset
-from slam_app.pipeline import run_mapping
+from slam_app.pipelines.lidar import run_mapping
 from slam_app.session import INCOMPLETE, RunDirectory, load_run
 
 

@@ -8,15 +8,15 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
+from slam_app.datasets.kitti_raw import T_camrect_imu, read_imu_noise, read_imu_table
+from slam_app.datasets.tracks import read_gtsam_stereo_factors
 from slam_app.errors import InputError
 from slam_app.evaluation import ate
+from slam_app.imu.preintegration import combined_params
 from slam_app.trajectory import Trajectory, read_kitti_poses
-from slam_app.types import ImuBatch
-from slam_app.vio.imu import combined_params
-from slam_app.vio.kitti_raw import T_camrect_imu, read_imu_noise, read_imu_table
-from slam_app.vio.stereo import StereoCalibration, motion_guess, triangulate
+from slam_app.types import ImuBatch, StereoCalibration
+from slam_app.vio.stereo import motion_guess, triangulate
 from slam_app.vio.stereo_smoother import first_covered_frame, smooth_stereo
-from slam_app.vio.tracks import read_gtsam_stereo_factors
 
 GTSAM_DATA = Path(gtsam.__file__).parent / "Data"
 CALIB = StereoCalibration(718.856, 718.856, 0.0, 607.1928, 185.2157, 0.5371657189)
@@ -119,8 +119,8 @@ def test_gyro_alignment_recovers_a_known_offset_and_noise():
     """Exact math: a camera turning about a tilted axis at a varying rate, its gyro 0.035 s late
     and with white noise of a known density: the offset comes back within 3 ms and the density
     within 25 %; the data sheet's noise is only ever raised."""
+    from slam_app.imu.gyro_alignment import align_gyro, rotation_residuals, with_measured_gyro_noise
     from slam_app.types import ImuNoise
-    from slam_app.vio.gyro_alignment import align_gyro, rotation_residuals, with_measured_gyro_noise
 
     rng = np.random.default_rng(3)
     R_imu_cam = Rotation.from_euler("xyz", [90, 0, 90], degrees=True).as_matrix()
@@ -155,7 +155,7 @@ def test_calibrated_stereo_vio_beats_vo_on_real_kitti00(shared_data):
     30 ms of the data README's fit (0.51-0.52 s against the GT) and make the VIO's ATE lower than
     the VO's (bench/vio_kitti_stereo.py: 0.184 m VO, 0.191 m VIO with the data sheet's noise,
     0.171 m calibrated)."""
-    from slam_app.vio.gyro_alignment import align_gyro, with_measured_gyro_noise
+    from slam_app.imu.gyro_alignment import align_gyro, with_measured_gyro_noise
 
     folder = shared_data / "kitti00_imu_gps_gt"
     recording = read_gtsam_stereo_factors(GTSAM_DATA / "VO_stereo_factors00.txt", GTSAM_DATA / "VO_calibration00.txt")

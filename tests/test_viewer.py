@@ -73,7 +73,7 @@ def test_viewer_in_headless_chromium(kitti_scans, tmp_path):
 
     from slam_app.config import load_config
     from slam_app.datasets import open_dataset
-    from slam_app.pipeline import run_mapping
+    from slam_app.pipelines.lidar import run_mapping
     from slam_app.session import RunDirectory
     from slam_app.viewer.app import RunViewer
 

@@ -9,8 +9,8 @@ import gtsam
 import numpy as np
 import pytest
 
+from slam_app.datasets.tracks import read_eqvio_csv
 from slam_app.errors import InputError
-from slam_app.vio.tracks import read_eqvio_csv
 
 REPO = Path(__file__).resolve().parents[1]
 EQVIO = Path(gtsam.__file__).parent / "Data" / "eqvio_processed_30s.csv"

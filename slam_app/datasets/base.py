@@ -22,10 +22,13 @@ StreamItem = Union[LidarScan, ImuBatch, CameraFrame, ScanError]
 
 
 class Dataset(ABC):
-    """A recording: a time-ordered stream of sensor records, calibration and optional GT.
+    """A recording: a time-ordered stream of sensor records, and what else it declares.
 
-    ``ground_truth`` holds ``T_world_lidar`` for lidar data sets and ``T_world_base``
-    (base = IMU) for visual-inertial ones; ``ground_truth_frame`` says which.
+    Every optional stream and fact is declared here and is None when the recording lacks it:
+    ``imu`` (all IMU samples, on the recording's clock), ``gps`` (no loader reads GPS yet),
+    ``calibration`` (extrinsics, intrinsics, IMU noise), ``ground_truth`` (``T_world_lidar`` for
+    lidar data sets, ``T_world_base`` (base = IMU) or ``T_world_cam0`` for camera ones;
+    ``ground_truth_frame`` says which) and ``ground_truth_source`` (where it came from).
     A scan that cannot be read comes out of :meth:`stream` as a ScanError record, so that
     the caller decides whether to skip it.
     """
@@ -36,9 +39,12 @@ class Dataset(ABC):
     def __init__(self, path: Path, config: DatasetConfig) -> None:
         self.path = Path(path)
         self.config = config
-        self.calibration = Calibration()
+        self.imu: ImuBatch | None = None
+        self.gps: None = None
+        self.calibration: Calibration | None = None
         self.ground_truth: Trajectory | None = None
         self.ground_truth_frame = "lidar"
+        self.ground_truth_source: str | None = None
 
     @classmethod
     @abstractmethod

@@ -97,7 +97,6 @@ class EurocDataset(Dataset):
                 raise InputError(missing, f"image listed in {cam_dir / 'data.csv'} is missing")
             self.cameras[cam_id] = (stamps_ns, files)
             cameras[cam_id] = self._camera_calibration(cam_dir / "sensor.yaml")
-        self.imu: ImuBatch | None = None
         imu_noise = None
         T_base_imu = None
         imu_dir = self.root / "imu0"

@@ -44,7 +44,7 @@ class SimDataset(Dataset):
         self.calibration = Calibration(T_base_lidar=T_body_lidar, T_base_imu=np.eye(4),
                                        imu_noise=imu_source.calibration.imu_noise, source=str(meta_path))
         self.ground_truth = self.lidar.ground_truth
-        self.ground_truth_source = getattr(self.lidar, "ground_truth_source", str(self.path / "lidar" / "poses.txt"))
+        self.ground_truth_source = self.lidar.ground_truth_source
 
     def lidar_count(self) -> int:
         return self.lidar.lidar_count()

@@ -11,7 +11,7 @@ the first half second.
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import gtsam
 import numpy as np
@@ -20,62 +20,26 @@ from scipy.linalg import block_diag
 
 from slam_app.graph.factor_edges import imu_edges, velocity_bias_covariances
 from slam_app.graph.pose_graph import Edge, PoseGraph
+from slam_app.imu.gravity import GravityFit, gravity_from_positions
+from slam_app.imu.preintegration import bias_prior_noise, combined_params, preintegrate
+from slam_app.imu.samples import ImuSamples
 from slam_app.types import ImuBatch, ImuNoise, Keyframe
-from slam_app.vio.imu import GRAVITY, bias_prior_noise, combined_params, preintegrate
 
 log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True, eq=False)
 class LidarImu:
-    """IMU samples on the lidar clock, their noise and the IMU pose in the lidar frame."""
+    """The IMU's noise and its pose in the lidar frame, and its samples on the lidar clock
+    (more arrive through ``samples.append``)."""
 
-    imu: ImuBatch
     noise: ImuNoise
     T_lidar_imu: np.ndarray
+    samples: ImuSamples = field(default_factory=ImuSamples)
 
-
-@dataclass(frozen=True)
-class GravityFit:
-    """``gravity`` (m/s^2, odometry world, |g| = 9.81) and the IMU's ``velocity`` (m/s, same
-    world) at the window's first keyframe."""
-
-    gravity: np.ndarray
-    velocity: np.ndarray
-
-
-def gravity_from_positions(stamps: np.ndarray, T_world_imu: np.ndarray, imu: ImuBatch,
-                           huber_m: float = 0.05, iterations: int = 10) -> GravityFit:
-    """Gravity and the first velocity from keyframe IMU positions over a window.
-
-    Model: ``p_k = p_0 + v_0 t_k + g t_k^2 / 2 + S_k`` with ``S_k`` the specific force double
-    integrated in the world (attitude: the first keyframe's odometry rotation, then the gyro;
-    biases taken as zero). ``p_0, v_0, g`` by Huber-weighted least squares (``huber_m`` on each
-    keyframe's position residual), so that one bad registration in the window (a start-up
-    transient, say) does not tilt gravity; velocities from two odometry poses would take it in full.
-    The velocity ``v_0`` comes out of the same fit, as robust to that transient.
-    """
-    tau = stamps - float(stamps[0])
-    # S_k = R_world_imu0 @ (specific force preintegrated from the first keyframe, zero bias)
-    params = gtsam.PreintegrationCombinedParams.MakeSharedU(GRAVITY)  # gravity and noise unused
-    zero = gtsam.imuBias.ConstantBias()
-    S = np.zeros((len(stamps), 3))
-    pim = None
-    for k in range(1, len(stamps)):
-        pim = preintegrate(imu, stamps[k - 1], stamps[k], zero, params, into=pim)
-        S[k] = T_world_imu[0, :3, :3] @ pim.deltaPij()
-    A = np.zeros((3 * len(stamps), 9))
-    for k, tk in enumerate(tau):
-        A[3 * k:3 * k + 3] = np.hstack([np.eye(3), tk * np.eye(3), 0.5 * tk * tk * np.eye(3)])
-    b = (T_world_imu[:, :3, 3] - S).reshape(-1)
-    weights = np.ones(len(stamps))
-    for _ in range(iterations):
-        w = np.repeat(np.sqrt(weights), 3)
-        x = np.linalg.lstsq(A * w[:, None], b * w, rcond=None)[0]
-        residual = np.linalg.norm((A @ x - b).reshape(-1, 3), axis=1)
-        weights = np.where(residual <= huber_m, 1.0, huber_m / np.maximum(residual, 1e-12))
-    gravity = x[6:9]
-    return GravityFit(gravity * (GRAVITY / np.linalg.norm(gravity)), x[3:6])
+    @property
+    def imu(self) -> ImuBatch:
+        return self.samples.batch
 
 
 class ImuChain:
@@ -105,9 +69,10 @@ class ImuChain:
         if t1 - t0 < self.init_window_s or len(keyframes) < 6:
             return None
         imu = self.link.imu
-        if imu.stamps[0] > t0 or imu.stamps[-1] < t1:
-            raise ValueError(f"IMU ({imu.stamps[0]:.3f}-{imu.stamps[-1]:.3f} s) does not cover the first "
-                             f"{self.init_window_s} s of keyframes ({t0:.3f}-{t1:.3f} s)")
+        if not self.link.samples.covers(t0, t1):
+            span = f"{imu.stamps[0]:.3f}-{imu.stamps[-1]:.3f} s" if len(imu) else "no samples"
+            raise ValueError(f"IMU ({span}) does not cover the first {self.init_window_s} s of keyframes "
+                             f"({t0:.3f}-{t1:.3f} s)")
         T_world_imu = [self.graph.pose(k.id) @ self.link.T_lidar_imu for k in keyframes]
         return gravity_from_positions(np.array([k.stamp for k in keyframes]), np.stack(T_world_imu), imu)
 
@@ -157,7 +122,7 @@ class ImuChain:
         previous, current = keyframes[k - 1], keyframes[k]
         imu = self.link.imu
         dt = current.stamp - previous.stamp
-        covered = imu.stamps[0] <= previous.stamp and imu.stamps[-1] >= current.stamp
+        covered = self.link.samples.covers(previous.stamp, current.stamp)
         inside = imu.stamps[(imu.stamps > previous.stamp) & (imu.stamps < current.stamp)]
         gaps = np.diff(np.concatenate([[previous.stamp], inside, [current.stamp]]))
         bias = self.graph.extra_value(B(k - 1))

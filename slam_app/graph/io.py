@@ -13,7 +13,7 @@ import gtsam
 import numpy as np
 
 from slam_app.graph.pose_graph import Edge
-from slam_app.session import to_json
+from slam_app.jsonio import to_json
 from slam_app.trajectory import Trajectory, tum_rows_from_poses
 
 FMT = "%.17g"

@@ -131,7 +131,8 @@ class PoseGraph:
             graph.add(factor)
         return graph
 
-    def _values(self, poses: dict[int, np.ndarray]) -> gtsam.Values:
+    def values_at(self, poses: dict[int, np.ndarray]) -> gtsam.Values:
+        """gtsam Values with these node poses and the current estimate of the extra variables."""
         values = gtsam.Values()
         for node_id, T in poses.items():
             values.insert(X(node_id), gtsam.Pose3(T))
@@ -175,7 +176,7 @@ class PoseGraph:
         while True:
             self.isam = gtsam.ISAM2(self._isam_params)
             try:
-                self.isam.update(self.full_graph(), self._values(guess))
+                self.isam.update(self.full_graph(), self.values_at(guess))
                 self._estimate = self._read(self.isam.calculateEstimate())
                 return
             except RuntimeError as exc:
@@ -198,13 +199,13 @@ class PoseGraph:
 
     def values(self) -> gtsam.Values:
         """The current estimate as gtsam Values (poses and the extra variables)."""
-        return self._values(self._estimate)
+        return self.values_at(self._estimate)
 
     def estimate(self) -> dict[int, np.ndarray]:
         return {k: v.copy() for k, v in self._estimate.items()}
 
     def error(self, poses: dict[int, np.ndarray] | None = None) -> float:
-        return float(self.full_graph().error(self._values(poses or self._estimate)))
+        return float(self.full_graph().error(self.values_at(poses or self._estimate)))
 
     def optimize_batch(self, max_iterations: int = 100) -> dict[int, np.ndarray]:
         """Batch optimisation of the whole graph from the iSAM2 estimate.
@@ -219,13 +220,13 @@ class PoseGraph:
         while True:
             try:
                 if any(e.kind == "loop" for e in self.edges):
-                    self._estimate = self._read(self._gnc(max_iterations))
+                    self._estimate = self.gnc_estimate(max_iterations)
                     if not self.extra_factors:
                         return self.estimate()
                     # with IMU factors GNC's LM stops short of the optimum (measured on the
                     # simulator: keyframes left 0.35 m off): GNC decides the loops, LM polishes
                 self._estimate = self._read(gtsam.LevenbergMarquardtOptimizer(
-                    self.full_graph(), self._values(self._estimate), self._lm_params(max_iterations)).optimize())
+                    self.full_graph(), self.values_at(self._estimate), self._lm_params(max_iterations)).optimize())
                 return self.estimate()
             except RuntimeError as exc:
                 message = f"batch optimisation failed: {exc}".splitlines()[0]
@@ -233,6 +234,11 @@ class PoseGraph:
                 self.failures.append(message)
                 if not self._drop_newest_loop():
                     return self.estimate()
+
+    def gnc_estimate(self, max_iterations: int = 100) -> dict[int, np.ndarray]:
+        """GNC alone over the whole graph: loops it rejects move to ``rejected``; returns its
+        estimate of the node poses (the extra variables' estimates are updated)."""
+        return self._read(self._gnc(max_iterations))
 
     def _lm_params(self, max_iterations: int) -> gtsam.LevenbergMarquardtParams:
         params = gtsam.LevenbergMarquardtParams()
@@ -259,7 +265,7 @@ class PoseGraph:
         params = gtsam.GncLMParams(self._lm_params(max_iterations))
         params.setLossType(gtsam.GncLossType.TLS)
         params.setKnownInliers(known_inliers)
-        optimizer = gtsam.GncLMOptimizer(graph, self._values(self._estimate), params)
+        optimizer = gtsam.GncLMOptimizer(graph, self.values_at(self._estimate), params)
         optimizer.setInlierCostThresholdsAtProbability(self.gnc_inlier_probability)
         result = optimizer.optimize()
         weights = np.asarray(optimizer.getWeights())

@@ -2,55 +2,28 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import gtsam
 import numpy as np
 from kiss_icp.config import KISSConfig
-from kiss_icp.config.config import AdaptiveThresholdConfig, DataConfig, MappingConfig, RegistrationConfig
+from kiss_icp.config.config import DataConfig
 from kiss_icp.kiss_icp import KissICP
 
 from slam_app.config import LidarConfig
-from slam_app.errors import ScanError
-from slam_app.lidar.preprocess import check_point_times
+from slam_app.lidar.interface import OdometryStep
+from slam_app.lidar.preprocess import check_point_times, check_points_in_range
 from slam_app.types import LidarScan
-
-MIN_POINTS_IN_RANGE = 20
 
 
 def kiss_config(config: LidarConfig) -> KISSConfig:
-    """Our lidar settings as a KISS-ICP config."""
+    """Our lidar settings as a KISS-ICP config: its own sections as configured, its ``data``
+    section from the range crop and deskewing every backend shares."""
+    kiss = config.kiss
     return KISSConfig(
         data=DataConfig(max_range=config.max_range, min_range=config.min_range, deskew=config.deskew),
-        mapping=MappingConfig(voxel_size=config.effective_voxel_size(),
-                              max_points_per_voxel=config.max_points_per_voxel),
-        registration=RegistrationConfig(max_num_iterations=config.max_num_iterations,
-                                        convergence_criterion=config.convergence_criterion,
-                                        max_num_threads=config.max_num_threads),
-        adaptive_threshold=AdaptiveThresholdConfig(initial_threshold=config.initial_threshold,
-                                                   min_motion_th=config.min_motion_th,
-                                                   fixed_threshold=config.fixed_threshold),
+        mapping=kiss.mapping.model_copy(update={"voxel_size": config.effective_voxel_size()}),
+        registration=kiss.registration,
+        adaptive_threshold=kiss.adaptive_threshold,
     )
-
-
-@dataclass(frozen=True, eq=False)
-class OdometryStep:
-    """Result of registering one scan.
-
-    ``T_world_lidar`` is the lidar pose at the scan ``stamp``; ``points`` is the deskewed,
-    range-cropped scan in that lidar frame and ``points_downsampled`` the same at KISS-ICP's map
-    resolution (voxel / 2), or None when the backend does not compute it (the keyframe code
-    then downsamples the keyframes only); ``deskewed`` says whether per-point times were used. ``information``
-    (6x6, rotation first, body-frame tangent) is the registration's information when the backend
-    computes one (LOAM); the pose graph derives its own keyframe-to-keyframe information.
-    """
-
-    stamp: float
-    T_world_lidar: np.ndarray
-    points: np.ndarray
-    points_downsampled: np.ndarray | None
-    deskewed: bool
-    information: np.ndarray | None = None
 
 
 def interpolate_in_sweep(T_end: np.ndarray, delta: np.ndarray, fraction: float) -> np.ndarray:
@@ -82,13 +55,23 @@ class KissOdometry:
         # pose to it (identity without point times)
         self.T_stamp_end = np.eye(4)
 
+    def motion_guess(self) -> np.ndarray:
+        return self.kiss.last_delta.copy()
+
+    def set_motion_guess(self, T_delta: np.ndarray) -> None:
+        self.kiss.last_delta = np.array(T_delta, dtype=np.float64)
+
+    def set_pose_guess(self, T_world_lidar: np.ndarray) -> None:
+        """Start the next registration at this pose of the next scan's stamp (KISS-ICP predicts
+        ``last_pose @ last_delta`` at the sweep's end)."""
+        self.kiss.last_delta = np.linalg.inv(self.kiss.last_pose) @ T_world_lidar @ self.T_stamp_end
+
+    def summary(self) -> dict:
+        return {"kind": "kiss"}
+
     def register(self, scan: LidarScan) -> OdometryStep:
         """Register a scan; raises ScanError (state unchanged) when it cannot be used."""
-        squared = np.einsum("ij,ij->i", scan.points, scan.points)
-        n_in_range = int(np.count_nonzero((squared > self.config.min_range**2) & (squared < self.config.max_range**2)))
-        if n_in_range < MIN_POINTS_IN_RANGE:
-            raise ScanError(scan.source, f"only {n_in_range} points between {self.config.min_range} and "
-                                         f"{self.config.max_range} m")
+        check_points_in_range(scan, self.config.min_range, self.config.max_range)
         use_times = self.config.deskew and scan.times is not None
         if use_times:
             check_point_times(scan)

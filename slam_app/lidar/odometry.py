@@ -6,18 +6,14 @@ order ``lidar.loam.hybrid_order`` names: the first gives the coarse motion, the 
 
 from __future__ import annotations
 
-from typing import Protocol
-
 import numpy as np
 
+from slam_app.choices import OdometryKind
 from slam_app.config import LidarConfig
-from slam_app.lidar.kiss import KissOdometry, OdometryStep
+from slam_app.lidar.interface import Odometry, OdometryStep
+from slam_app.lidar.kiss import KissOdometry
 from slam_app.lidar.loam.odometry import LoamOdometry
 from slam_app.types import LidarScan
-
-
-class Odometry(Protocol):
-    def register(self, scan: LidarScan) -> OdometryStep: ...
 
 
 class HybridOdometry:
@@ -48,18 +44,27 @@ class HybridOdometry:
             return OdometryStep(step.stamp, step.T_world_lidar, kiss_step.points, kiss_step.points_downsampled,
                                 kiss_step.deskewed, step.information)
         T_loam, information = self.loam.refine(features, self.loam.T_last @ self.loam.delta)
-        kiss = self.kiss.kiss
-        # KISS-ICP's initial guess is last_pose @ last_delta: make it the LOAM pose
-        kiss.last_delta = np.linalg.inv(kiss.last_pose) @ T_loam @ self.kiss.T_stamp_end
+        self.kiss.set_pose_guess(T_loam)
         kiss_step = self.kiss.register(scan)
         self.loam.finish(scan, points, features, (kiss_step.T_world_lidar, information), deskewed)
         return OdometryStep(kiss_step.stamp, kiss_step.T_world_lidar, kiss_step.points,
                             kiss_step.points_downsampled, kiss_step.deskewed, information)
 
 
+    def motion_guess(self) -> np.ndarray:
+        """KISS-ICP's (the IMU's rotation seeds it; in ``loam_then_kiss`` LOAM's pose replaces it)."""
+        return self.kiss.motion_guess()
+
+    def set_motion_guess(self, T_delta: np.ndarray) -> None:
+        self.kiss.set_motion_guess(T_delta)
+
+    def summary(self) -> dict:
+        return {"kind": "hybrid", "order": self.order, "loam_still_start_chosen": self.loam.still_chosen}
+
+
 def make_odometry(config: LidarConfig) -> Odometry:
-    if config.odometry == "loam":
+    if config.odometry == OdometryKind.loam:
         return LoamOdometry(config)
-    if config.odometry == "hybrid":
+    if config.odometry == OdometryKind.hybrid:
         return HybridOdometry(config)
     return KissOdometry(config)

@@ -1,4 +1,4 @@
-"""Scan preprocessing for registration: per-point time checks, voxel downsampling."""
+"""Scan preprocessing for registration: range checks, per-point time checks."""
 
 from __future__ import annotations
 
@@ -21,10 +21,16 @@ def check_point_times(scan: LidarScan) -> None:
         )
 
 
-def voxel_downsample(points: np.ndarray, voxel_size: float) -> np.ndarray:
-    """One point per voxel of ``voxel_size`` metres (KISS-ICP's C++ voxel filter)."""
-    from kiss_icp.voxelization import voxel_down_sample
 
-    if points.shape[0] == 0:
-        return points
-    return np.asarray(voxel_down_sample(np.ascontiguousarray(points, dtype=np.float64), voxel_size))
+MIN_POINTS_IN_RANGE = 20
+
+
+def check_points_in_range(scan: LidarScan, min_range: float, max_range: float) -> np.ndarray:
+    """The mask of points between ``min_range`` and ``max_range`` m; raises ScanError when fewer
+    than ``MIN_POINTS_IN_RANGE`` are."""
+    squared = np.einsum("ij,ij->i", scan.points, scan.points)
+    keep = (squared > min_range**2) & (squared < max_range**2)
+    n_in_range = int(np.count_nonzero(keep))
+    if n_in_range < MIN_POINTS_IN_RANGE:
+        raise ScanError(scan.source, f"only {n_in_range} points between {min_range} and {max_range} m")
+    return keep

@@ -38,7 +38,7 @@ def _cloud(points: np.ndarray) -> o3d.geometry.PointCloud:
 def verify_loop(source: np.ndarray, target: np.ndarray, T_init: np.ndarray, params: VerifyParams) -> Verification:
     """Register ``source`` (current keyframe's submap, its frame) to ``target`` (the old
     keyframe's submap, its frame) from ``T_init`` = initial ``T_target_source``."""
-    from slam_app.lidar.preprocess import voxel_downsample
+    from slam_app.pointcloud import voxel_downsample
 
     source = voxel_downsample(source, params.voxel_size)
     target = voxel_downsample(target, params.voxel_size)

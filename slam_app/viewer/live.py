@@ -8,7 +8,7 @@ import time
 import numpy as np
 import viser
 
-from slam_app.lidar.preprocess import voxel_downsample
+from slam_app.pointcloud import voxel_downsample
 from slam_app.viewer.scene import TRAJECTORY_COLORS, height_colors, polyline_segments
 
 

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from slam_app.lidar.preprocess import voxel_downsample
+from slam_app.pointcloud import voxel_downsample
 
 #: RGB per edge kind; rejected loops get their own colour.
 EDGE_COLORS: dict[str, tuple[int, int, int]] = {

@@ -23,8 +23,8 @@ from gtsam.symbol_shorthand import B, V, X
 
 from slam_app.graph.factor_edges import imu_edges, marginal_edges, velocity_bias_covariances
 from slam_app.graph.pose_graph import Edge
+from slam_app.imu.preintegration import bias_prior_noise, preintegrate
 from slam_app.types import ImuBatch
-from slam_app.vio.imu import bias_prior_noise, preintegrate
 
 log = logging.getLogger(__name__)
 

@@ -3,23 +3,10 @@ PnP-RANSAC motion guess between two frames' common landmarks."""
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import cv2
 import numpy as np
 
-
-@dataclass(frozen=True)
-class StereoCalibration:
-    """Rectified pinhole pair: fx, fy, skew, cx, cy (px) and the baseline (m) along the left
-    camera's x axis (the right camera sits at +baseline)."""
-
-    fx: float
-    fy: float
-    skew: float
-    cx: float
-    cy: float
-    baseline: float
+from slam_app.types import StereoCalibration
 
 
 def triangulate(calib: StereoCalibration, measurements: np.ndarray) -> np.ndarray:

@@ -8,13 +8,13 @@ import time
 import gtsam
 import numpy as np
 
+from slam_app.datasets.tracks import StereoTrackRecording
 from slam_app.errors import InputError
+from slam_app.imu.preintegration import check_imu, rotation_aligning
 from slam_app.trajectory import Trajectory
 from slam_app.types import ImuBatch
 from slam_app.vio.estimator import CameraRig, VioEstimator, VioOptions
-from slam_app.vio.imu import check_imu, rotation_aligning
 from slam_app.vio.stereo import motion_guess
-from slam_app.vio.tracks import StereoTrackRecording
 
 INIT_FRAMES = 5  # frames whose stereo motion gives the initial velocity and acceleration
 

@@ -14,7 +14,7 @@ from scipy.ndimage import maximum_filter1d
 from scipy.spatial import cKDTree
 
 from slam_app.config import LoamConfig
-from slam_app.lidar.preprocess import voxel_downsample
+from slam_app.pointcloud import voxel_downsample
 
 # (beams, lowest elevation deg, highest elevation deg) of uniformly spaced spinning lidars
 UNIFORM_MODELS = {

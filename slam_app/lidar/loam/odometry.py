@@ -10,10 +10,10 @@ import numpy as np
 
 from slam_app.config import LidarConfig
 from slam_app.errors import ScanError
-from slam_app.lidar.kiss import MIN_POINTS_IN_RANGE, OdometryStep
+from slam_app.lidar.interface import OdometryStep
 from slam_app.lidar.loam.features import Features, extract_features, resolve_sensor
-from slam_app.lidar.loam.registration import FeatureMap, RegistrationResult, register
-from slam_app.lidar.preprocess import check_point_times
+from slam_app.lidar.loam.registration import FeatureMap, register
+from slam_app.lidar.preprocess import check_point_times, check_points_in_range
 from slam_app.types import LidarScan
 
 log = logging.getLogger(__name__)
@@ -43,17 +43,21 @@ class LoamOdometry:
         self.last_stamp: float | None = None
         self.scans = 0
         self.sensor: str | None = None
-        self.last_result: RegistrationResult | None = None
         self.still_chosen = 0  # scans where the no-motion start won (still_hypothesis_margin)
+
+    def motion_guess(self) -> np.ndarray:
+        return self.delta.copy()
+
+    def set_motion_guess(self, T_delta: np.ndarray) -> None:
+        self.delta = np.array(T_delta, dtype=np.float64)
+
+    def summary(self) -> dict:
+        return {"kind": "loam", "loam_still_start_chosen": self.still_chosen}
 
     def prepare(self, scan: LidarScan) -> tuple[np.ndarray, np.ndarray | None, bool]:
         """Range-cropped (and, with point times, constant-velocity deskewed to the scan stamp)
         points and their rings."""
-        squared = np.einsum("ij,ij->i", scan.points, scan.points)
-        keep = (squared > self.config.min_range**2) & (squared < self.config.max_range**2)
-        if int(keep.sum()) < MIN_POINTS_IN_RANGE:
-            raise ScanError(scan.source, f"only {int(keep.sum())} points between {self.config.min_range} and "
-                                         f"{self.config.max_range} m")
+        keep = check_points_in_range(scan, self.config.min_range, self.config.max_range)
         points = scan.points[keep]
         rings = None if scan.rings is None else scan.rings[keep]
         deskewed = False
@@ -95,7 +99,6 @@ class LoamOdometry:
             if still.matches > margin * result.matches:
                 result = still
                 self.still_chosen += 1
-        self.last_result = result
         information = right_information(result.hessian, result.T_world_lidar, result.rmse, result.matches)
         return result.T_world_lidar, information
 

@@ -16,7 +16,7 @@ from scipy.spatial import cKDTree
 from slam_app.config import LoamConfig
 from slam_app.lidar.information import skew
 from slam_app.lidar.loam.features import Features
-from slam_app.lidar.preprocess import voxel_downsample
+from slam_app.pointcloud import voxel_downsample
 
 
 @dataclass(frozen=True, eq=False)

@@ -19,9 +19,9 @@ from dataclasses import dataclass, replace
 import gtsam
 import numpy as np
 
+from slam_app.imu.preintegration import integrate_rotation
 from slam_app.trajectory import Trajectory
 from slam_app.types import ImuBatch, ImuNoise
-from slam_app.vio.imu import integrate_rotation
 
 log = logging.getLogger(__name__)
 

@@ -10,8 +10,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from slam_app.errors import InputError
-from slam_app.types import ImuBatch
-from slam_app.vio.stereo import StereoCalibration
+from slam_app.types import ImuBatch, StereoCalibration
 
 
 @dataclass(frozen=True, eq=False)

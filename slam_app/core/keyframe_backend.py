@@ -1,4 +1,5 @@
-"""Keyframe back-end: the pose graph fed with lidar odometry edges and verified loops."""
+"""Keyframe back-end: the pose graph fed with lidar odometry edges, IMU factors and verified
+loops (Scan Context candidates, ICP verification)."""
 
 from __future__ import annotations
 
@@ -6,9 +7,9 @@ import logging
 from dataclasses import dataclass, field
 
 import numpy as np
-from scipy.spatial import cKDTree
 
-from slam_app.config import LoopConfig
+from slam_app.choices import Factorization, RobustKernel
+from slam_app.config import GraphSolverConfig, LoopConfig
 from slam_app.graph.imu_factors import ImuChain, LidarImu
 from slam_app.graph.pose_graph import Edge, PoseGraph
 from slam_app.lidar.information import registration_information
@@ -36,16 +37,16 @@ class LoopStats:
 class KeyframeBackend:
     """Owns the pose graph and the place database; called once per keyframe."""
 
-    def __init__(self, config: LoopConfig, odometry_correspondence_m: float, imu: LidarImu | None = None,
-                 imu_odometry_cauchy: float = 3.0, imu_odometry_effective_points: float = 1000.0) -> None:
+    def __init__(self, config: LoopConfig, solver: GraphSolverConfig, odometry_correspondence_m: float,
+                 imu: LidarImu | None = None) -> None:
+        """``solver``: how odometry edges are weighed and the graph solved (``graph.lidar_only``
+        or ``graph.with_imu``); ``imu``: add IMU factors between keyframes."""
         self.config = config
-        # with IMU factors a second sensor can outvote one bad registration: odometry edges robust
-        self.odometry_robust = "cauchy" if imu is not None else None
-        self.odometry_robust_param = imu_odometry_cauchy
-        # information scale of odometry edges: against a second sensor it has to be calibrated,
-        # alone (and against loops, which share the scale) only its shape matters
-        self.odometry_effective_points = imu_odometry_effective_points if imu is not None else config.effective_points
-        self.graph = PoseGraph(qr=imu is not None)
+        self.solver = solver
+        self.odometry_robust = None if solver.odometry_kernel == RobustKernel.none else solver.odometry_kernel.value
+        self.odometry_robust_param = solver.odometry_kernel_param
+        self.odometry_effective_points = solver.odometry_effective_points
+        self.graph = PoseGraph(qr=solver.factorization == Factorization.qr)
         self.imu_chain = ImuChain(imu, self.graph) if imu is not None else None
         self.odometry_correspondence_m = odometry_correspondence_m
         self.keyframes: list[Keyframe] = []  # T_world_lidar = odometry pose
@@ -58,7 +59,6 @@ class KeyframeBackend:
         self._last_loop_keyframe = -10**9
         self.stats = LoopStats()
         self.path_length = 0.0
-        self._trees: dict[int, cKDTree] = {}
 
     def _submap(self, center: int, before: int, after: int) -> np.ndarray:
         """Keyframe scans around ``center`` in its lidar frame (odometry poses: locally consistent)."""
@@ -69,8 +69,11 @@ class KeyframeBackend:
             parts.append(self.keyframes[k].points @ T[:3, :3].T + T[:3, 3])
         return np.vstack(parts)
 
-    def add_keyframe(self, keyframe: Keyframe) -> None:
+    def add_keyframe(self, keyframe: Keyframe) -> list[Edge]:
+        """Add a keyframe (its odometry edge, IMU factor, loop search); returns the loop edges
+        accepted with it."""
         k = keyframe.id
+        accepted: list[Edge] = []
         self.keyframes.append(keyframe)
         if k == 0:
             self.graph.add_node(0, keyframe.stamp, keyframe.T_world_lidar)
@@ -92,8 +95,10 @@ class KeyframeBackend:
                 for candidate in self._candidates(k):
                     if self._try_loop(candidate):
                         self._last_loop_keyframe = k
+                        accepted.append(self.graph.edges[-1])
                         break
         self.graph.update()
+        return accepted
 
     def _candidates(self, k: int) -> list[Candidate]:
         estimate = self.graph.estimate()
@@ -137,4 +142,4 @@ class KeyframeBackend:
         """Batch LM over the whole graph; optimised ``T_world_lidar`` per keyframe id."""
         if not self.keyframes:
             return {}
-        return self.graph.optimize_batch(500 if self.imu_chain is not None else 100)  # IMU: LM needs more steps
+        return self.graph.optimize_batch(self.solver.final_iterations)

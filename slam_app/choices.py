@@ -1,0 +1,58 @@
+"""Named choices shared by the configuration and the command line (one definition each)."""
+
+from __future__ import annotations
+
+from enum import Enum
+
+
+class OdometryKind(str, Enum):
+    kiss = "kiss"
+    loam = "loam"
+    hybrid = "hybrid"
+
+
+class RobustKernel(str, Enum):
+    none = "none"
+    cauchy = "cauchy"
+    dcs = "dcs"
+
+
+class Factorization(str, Enum):
+    cholesky = "cholesky"
+    qr = "qr"
+
+
+class ExportFormat(str, Enum):
+    g2o = "g2o"
+    tum = "tum"
+    kitti = "kitti"
+    ply = "ply"
+    pcd = "pcd"
+    laz = "laz"
+
+
+class Alignment(str, Enum):
+    se3 = "se3"
+    sim3 = "sim3"
+    none = "none"
+    origin = "origin"
+
+
+class DeltaUnit(str, Enum):
+    frames = "frames"
+    m = "m"
+    s = "s"
+
+
+class OptimizerMethod(str, Enum):
+    lm = "lm"
+    dogleg = "dogleg"
+    gn = "gn"
+
+
+class LidarBeams(str, Enum):
+    """Beam counts of the simulator's spinning lidar models."""
+
+    b16 = "16"
+    b32 = "32"
+    b64 = "64"

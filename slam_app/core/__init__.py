@@ -1,0 +1,1 @@
+"""The SLAM core: records in, estimates out; no files, no clocks, no metrics."""

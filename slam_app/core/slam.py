@@ -1,0 +1,199 @@
+"""The lidar SLAM core: scans and IMU samples in, odometry poses, keyframes, loops and the
+optimised trajectory out. Holds no run directory, reads and writes no files, keeps no clocks or
+metrics: the pipeline in ``slam_app.pipelines.lidar`` does that around it.
+
+A record flows as: ``register(scan)`` (odometry, with the IMU's rotation as the motion guess
+when ``lidar.imu_prediction``) -> ``commit(scan, registration)`` (keyframe decision; a keyframe
+goes to the pose graph: odometry edge, IMU factor, loop search) -> ``SlamStep``. ``process``
+does both; ``finish`` runs the final batch optimisation.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from slam_app.config import SlamConfig
+from slam_app.core.keyframe_backend import KeyframeBackend
+from slam_app.errors import InputError
+from slam_app.graph.imu_factors import LidarImu
+from slam_app.graph.pose_graph import Edge, PoseGraph
+from slam_app.imu.preintegration import integrate_rotation
+from slam_app.lidar.interface import OdometryStep
+from slam_app.lidar.keyframes import KeyframeSelector
+from slam_app.lidar.odometry import make_odometry
+from slam_app.pointcloud import voxel_downsample
+from slam_app.trajectory import Trajectory
+from slam_app.types import ImuBatch, Keyframe, LidarScan
+
+
+@dataclass(frozen=True, eq=False)
+class SlamStep:
+    """What one scan did: its odometry pose at the scan stamp, whether per-point times deskewed
+    it, the keyframe it became (or None) and the loop edges accepted with that keyframe."""
+
+    scan_index: int
+    stamp: float
+    T_world_lidar: np.ndarray
+    deskewed: bool
+    keyframe: Keyframe | None = None
+    loops: list[Edge] = field(default_factory=list)
+
+
+@dataclass(frozen=True, eq=False)
+class SlamResult:
+    """The end of a run: the odometry and the optimised (per scan, corrected with its keyframe)
+    trajectories, the optimised keyframe poses, the pose graph (None when ``graph.enabled`` is
+    off) and the IMU factors as ``imu`` edges."""
+
+    odometry: Trajectory
+    trajectory: Trajectory
+    keyframe_poses: dict[int, np.ndarray]
+    graph: PoseGraph | None
+    imu_edges: list[Edge]
+
+
+class LidarSlam:
+    """One lidar (+ IMU) SLAM estimate, fed scan by scan.
+
+    ``imu``: the IMU's calibration and samples, when the recording has both; its factors go into
+    the graph with ``graph.imu_factors``, its rotation seeds the odometry with
+    ``lidar.imu_prediction``. Samples must arrive (``add_imu``) before the scans they span: a
+    keyframe step they do not cover gets no IMU factor.
+    """
+
+    def __init__(self, config: SlamConfig, imu: LidarImu | None = None) -> None:
+        self.config = config
+        self.imu = imu
+        self.odometry = make_odometry(config.lidar)
+        self.selector = KeyframeSelector(config.keyframes.distance_m, config.keyframes.angle_deg)
+        self.backend: KeyframeBackend | None = None
+        if config.graph.enabled:
+            imu_factors = imu if config.graph.imu_factors else None
+            solver = config.graph.with_imu if imu_factors is not None else config.graph.lidar_only
+            self.backend = KeyframeBackend(config.loop, solver, config.lidar.effective_voxel_size(), imu_factors)
+        self._stamps: list[float] = []
+        self._poses: list[np.ndarray] = []
+        self._keyframes: list[Keyframe] = []
+        self._keyframe_of_scan: list[int] = []
+
+    # what has been estimated so far ------------------------------------------------------
+    @property
+    def stamps(self) -> list[float]:
+        return self._stamps
+
+    @property
+    def poses(self) -> list[np.ndarray]:
+        """Odometry ``T_world_lidar`` of every registered scan (do not modify)."""
+        return self._poses
+
+    @property
+    def keyframes(self) -> list[Keyframe]:
+        return self._keyframes
+
+    def trajectory(self) -> Trajectory:
+        """The odometry trajectory so far."""
+        if not self._poses:
+            return Trajectory(np.empty(0), np.empty((0, 4, 4)))
+        return Trajectory(np.asarray(self._stamps), np.stack(self._poses))
+
+    # records in ---------------------------------------------------------------------------
+    def add_imu(self, batch: ImuBatch) -> None:
+        """IMU samples (on the lidar clock, after every earlier sample); ignored without ``imu``."""
+        if self.imu is not None:
+            self.imu.samples.append(batch)
+
+    def register(self, scan: LidarScan) -> OdometryStep:
+        """The odometry half of ``process``: raises InputError when the stamp does not follow the
+        last scan's, ScanError (state unchanged) when the scan cannot be used."""
+        if self._stamps and scan.stamp <= self._stamps[-1]:
+            raise InputError(scan.source, f"scan stamp {scan.stamp!r} is not after the previous "
+                                          f"scan's {self._stamps[-1]!r} (timestamps go backwards)")
+        if self.imu is not None and self.config.lidar.imu_prediction and self._stamps:
+            self._seed_rotation_from_imu(self._stamps[-1], scan.stamp)
+        return self.odometry.register(scan)
+
+    def commit(self, scan: LidarScan, registration: OdometryStep) -> SlamStep:
+        """The second half of ``process``: the keyframe decision and, for a keyframe, the pose graph."""
+        self._stamps.append(registration.stamp)
+        self._poses.append(registration.T_world_lidar)
+        keyframe = None
+        loops: list[Edge] = []
+        if self.selector.is_keyframe(registration.T_world_lidar):
+            keyframe = Keyframe(len(self._keyframes), scan.index, registration.stamp, registration.T_world_lidar,
+                                self._keyframe_points(registration))
+            self._keyframes.append(keyframe)
+            if self.backend is not None:
+                loops = self.backend.add_keyframe(keyframe)
+        self._keyframe_of_scan.append(len(self._keyframes) - 1)
+        return SlamStep(scan.index, registration.stamp, registration.T_world_lidar, registration.deskewed,
+                        keyframe, loops)
+
+    def process(self, scan: LidarScan) -> SlamStep:
+        return self.commit(scan, self.register(scan))
+
+    def add_loop_edge(self, edge: Edge) -> None:
+        """An externally made loop edge (tests inject false loops this way); needs the graph."""
+        if self.backend is None:
+            raise ValueError("graph.enabled is off: there is no pose graph to add a loop edge to")
+        self.backend.add_loop_edge(edge)
+
+    # estimates out ------------------------------------------------------------------------
+    def finish(self) -> SlamResult:
+        """The final batch optimisation (when there is a graph) and every scan's corrected pose."""
+        odometry = self.trajectory()
+        if self.backend is None:
+            return SlamResult(odometry, odometry, {k.id: k.T_world_lidar for k in self._keyframes}, None, [])
+        keyframe_poses = self.backend.finish()
+        chain = self.backend.imu_chain
+        imu_edges = chain.export_edges() if chain is not None else []
+        return SlamResult(odometry, self._corrected(odometry, keyframe_poses), keyframe_poses, self.backend.graph,
+                          imu_edges)
+
+    def summary(self) -> dict:
+        """The odometry's, the loops' and the graph's counters (for metrics.json)."""
+        data = {"odometry": self.odometry.summary()}
+        if self.backend is not None:
+            graph = self.backend.graph
+            edges_by_kind: dict[str, int] = {}
+            for edge in graph.edges:
+                edges_by_kind[edge.kind] = edges_by_kind.get(edge.kind, 0) + 1
+            data["loops"] = self.backend.stats.as_dict()
+            data["graph"] = {"nodes": len(graph.nodes), "edges": edges_by_kind, "solver_failures": graph.failures}
+            chain = self.backend.imu_chain
+            if chain is not None:
+                data["graph"]["imu_factors"] = chain.factors
+                data["graph"]["imu_steps_without_imu"] = chain.skipped
+        return data
+
+    # inside ------------------------------------------------------------------------------
+    def _keyframe_points(self, registration: OdometryStep) -> np.ndarray:
+        voxel = self.config.keyframes.voxel_size
+        if voxel is None and registration.points_downsampled is not None:
+            points = registration.points_downsampled
+        else:
+            points = voxel_downsample(registration.points, voxel or self.config.lidar.effective_voxel_size() / 2)
+        return points.astype(np.float32).astype(np.float64)  # as stored: map == rebuilt map
+
+    def _seed_rotation_from_imu(self, t0: float, t1: float) -> None:
+        """Replace the odometry's rotation guess over [t0, t1] by the gyro's (bias from the pose
+        graph's IMU chain once it has one)."""
+        if not self.imu.samples.covers(t0, t1):
+            return
+        bias = None
+        chain = self.backend.imu_chain if self.backend is not None else None
+        if chain is not None and chain.params is not None and self._keyframes:
+            bias = chain.latest_bias(len(self._keyframes) - 1).gyroscope()
+        R_imu = integrate_rotation(self.imu.imu, t0, t1, bias)
+        R_li = self.imu.T_lidar_imu[:3, :3]
+        guess = self.odometry.motion_guess()
+        guess[:3, :3] = R_li @ R_imu @ R_li.T
+        self.odometry.set_motion_guess(guess)
+
+    def _corrected(self, odometry: Trajectory, optimized: dict[int, np.ndarray]) -> Trajectory:
+        """Every scan pose moved with the correction of its keyframe:
+        ``T_opt(kf) @ inv(T_odom(kf)) @ T_odom(scan)``."""
+        corrections = {k.id: optimized[k.id] @ np.linalg.inv(k.T_world_lidar) for k in self._keyframes}
+        poses = np.stack([corrections[kf] @ T for kf, T in zip(self._keyframe_of_scan, odometry.poses)])
+        return Trajectory(odometry.stamps, poses)

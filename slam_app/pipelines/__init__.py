@@ -1,0 +1,1 @@
+"""Drivers: stream a recording through the core, own the run directory's lifecycle."""

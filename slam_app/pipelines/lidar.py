@@ -1,0 +1,294 @@
+"""`slam-app map` on a recording with lidar: streams the data set's records through the core
+(``slam_app.core.slam.LidarSlam``) and writes the run directory.
+
+Owns no math: the estimate is the core's, the map is ``mapping.py``'s, metrics are
+``evaluation.py``'s, the on-disk layout is ``session.py``'s and the lifecycle (config first,
+``INCOMPLETE``, partial outputs on failure) is ``lifecycle.py``'s.
+"""
+
+from __future__ import annotations
+
+import logging
+import resource
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from slam_app import __version__
+from slam_app.config import SlamConfig
+from slam_app.core.slam import LidarSlam, SlamResult
+from slam_app.datasets.base import Dataset
+from slam_app.errors import InputError, ScanError
+from slam_app.evaluation import evaluate
+from slam_app.graph.imu_factors import LidarImu
+from slam_app.graph.io import format_g2o, graph_json
+from slam_app.graph.pose_graph import Edge
+from slam_app.imu.samples import ImuSamples
+from slam_app.jsonio import to_json
+from slam_app.mapping import build_map, write_cloud
+from slam_app.pipelines.lifecycle import run_lifecycle
+from slam_app.session import RunDirectory
+from slam_app.trajectory import Trajectory
+from slam_app.types import LidarScan
+
+log = logging.getLogger(__name__)
+
+ProgressCallback = Callable[[int], None]
+
+
+def peak_rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+@dataclass
+class StageTimer:
+    total_s: dict[str, float] = field(default_factory=dict)
+
+    def add(self, stage: str, seconds: float) -> None:
+        self.total_s[stage] = self.total_s.get(stage, 0.0) + seconds
+
+    def as_ms(self, scans: int) -> dict:
+        return {stage: {"total_ms": 1e3 * t, "per_scan_ms": 1e3 * t / max(scans, 1)}
+                for stage, t in self.total_s.items()}
+
+
+def lidar_imu_link(dataset: Dataset) -> LidarImu | None:
+    """The recording's IMU with what lidar-inertial needs (noise, T_base_lidar), else None."""
+    calibration = dataset.calibration
+    if dataset.imu is None or calibration is None or calibration.imu_noise is None or calibration.T_base_lidar is None:
+        return None
+    T_base_imu = calibration.T_base_imu if calibration.T_base_imu is not None else np.eye(4)
+    return LidarImu(calibration.imu_noise, np.linalg.inv(calibration.T_base_lidar) @ T_base_imu,
+                    ImuSamples(dataset.imu))
+
+
+class LidarMappingJob:
+    """One lidar mapping run: the steps of ``execute`` and what the lifecycle needs on failure."""
+
+    def __init__(self, dataset: Dataset, config: SlamConfig, run: RunDirectory, start: int = 0,
+                 max_frames: int | None = None, on_scan: ProgressCallback | None = None,
+                 inject_edges: list[Edge] | None = None, on_update: Callable[[LidarSlam], None] | None = None) -> None:
+        self.dataset = dataset
+        self.config = config
+        self.run = run
+        self.start = start
+        self.max_frames = max_frames
+        self.on_scan = on_scan
+        self.on_update = on_update
+        self.inject_edges = inject_edges or []
+        self.slam = LidarSlam(config, lidar_imu_link(dataset))
+        self.scan_indices: list[int] = []
+        self.register_ms: list[float] = []
+        self.skipped: list[dict] = []
+        self.deskewed_scans = 0
+        self.other_records = 0
+        self.scans_seen = 0
+        self.timer = StageTimer()
+        self.started = time.perf_counter()
+
+    # the steps ----------------------------------------------------------------------------
+    def execute(self) -> dict:
+        self.stream()
+        self.check_bad_scans()
+        self.write_odometry()
+        result = self.optimise()
+        self.write_graph(result)
+        world_map = self.write_map(result)
+        metrics = self.metrics("complete")
+        metrics["map_points"] = int(world_map.shape[0])
+        metrics.update(self.evaluate(result))
+        return metrics
+
+    def stream(self) -> None:
+        """Every record of the data set through the core, in time order; bad scans skipped."""
+        stream = iter(self.dataset.stream(self.start, self.max_frames))
+        last_flush = time.perf_counter()
+        while True:
+            t0 = time.perf_counter()
+            item = next(stream, None)
+            self.timer.add("load", time.perf_counter() - t0)
+            if item is None:
+                break
+            if isinstance(item, ScanError):
+                self.scans_seen += 1
+                self.skip(item)
+            elif isinstance(item, LidarScan):
+                self.scans_seen += 1
+                self.process(item)
+            else:
+                # IMU samples reach the core from ``dataset.imu`` up front; camera frames are unused
+                self.other_records += 1
+                continue
+            if self.on_scan is not None:
+                self.on_scan(self.scans_seen)
+            if self.on_update is not None:
+                self.on_update(self.slam)
+            if time.perf_counter() - last_flush >= self.config.run.flush_interval_s:
+                self.write_partial()
+                last_flush = time.perf_counter()
+
+    def process(self, scan: LidarScan) -> None:
+        t0 = time.perf_counter()
+        try:
+            registration = self.slam.register(scan)
+        except ScanError as error:
+            self.skip(error)
+            return
+        t1 = time.perf_counter()
+        self.timer.add("register", t1 - t0)
+        self.register_ms.append(1e3 * (t1 - t0))
+        step = self.slam.commit(scan, registration)  # keyframe decision and pose graph
+        t2 = time.perf_counter()
+        self.timer.add("keyframe", t2 - t1)
+        self.deskewed_scans += int(step.deskewed)
+        self.scan_indices.append(scan.index)
+        if step.keyframe is not None:
+            self.run.add_keyframe(step.keyframe)
+            self.timer.add("write", time.perf_counter() - t2)
+
+    def skip(self, error: ScanError) -> None:
+        log.warning("skipping scan: %s", error.one_line())
+        self.skipped.append({"source": str(error.path), "reason": error.message})
+
+    def check_bad_scans(self) -> None:
+        """The bad-scan policy: no usable scan, or more bad ones than ``run.max_bad_scan_fraction``."""
+        seen, bad = self.scans_seen, len(self.skipped)
+        if seen and not self.slam.poses:
+            first = self.skipped[0]
+            raise InputError(first["source"], f"{first['reason']} (no usable scan: {bad} of {seen} bad)")
+        limit = self.config.run.max_bad_scan_fraction
+        if seen and bad / seen > limit:
+            first = self.skipped[0]
+            raise InputError(first["source"], f"{first['reason']} ({bad} of {seen} scans unusable, more than "
+                                              f"run.max_bad_scan_fraction = {limit})")
+
+    def write_odometry(self) -> None:
+        self.write_partial()
+        self.run.write_trajectory(self.slam.trajectory(), prefix="trajectory_odometry")
+        self.run.write_text("scan_timing.csv", "scan_index,stamp,register_ms\n" + "".join(
+            f"{i},{s!r},{ms:.3f}\n" for i, s, ms in zip(self.scan_indices, self.slam.stamps, self.register_ms)))
+
+    def optimise(self) -> SlamResult:
+        t0 = time.perf_counter()
+        for edge in self.inject_edges:
+            self.slam.add_loop_edge(edge)
+        result = self.slam.finish()
+        self.timer.add("optimize", time.perf_counter() - t0)
+        return result
+
+    def write_graph(self, result: SlamResult) -> None:
+        """graph.g2o (the lidar graph) and graph.json (also the IMU factors as kind ``imu``
+        edges: the g2o file has no field to tell the kinds apart), the optimised trajectory and
+        keyframe poses."""
+        if result.graph is None:
+            return
+        t0 = time.perf_counter()
+        graph = result.graph
+        stamps = {k.id: k.stamp for k in self.slam.keyframes}
+        self.run.write_text("graph.g2o", format_g2o(result.keyframe_poses, graph.edges))
+        self.run.write_text("graph.json", to_json(graph_json(result.keyframe_poses, stamps,
+                                                             graph.edges + result.imu_edges, graph.rejected)))
+        self.run.write_trajectory(result.trajectory)
+        self.run.rewrite_keyframe_poses(result.keyframe_poses)
+        self.timer.add("optimize", time.perf_counter() - t0)
+
+    def write_map(self, result: SlamResult) -> np.ndarray:
+        t0 = time.perf_counter()
+        keyframes = self.slam.keyframes
+        world_map = build_map([result.keyframe_poses[k.id] for k in keyframes], [k.points for k in keyframes],
+                              self.config.map.voxel_size)
+        write_cloud(self.run.path / ".map.tmp.ply", world_map)
+        (self.run.path / ".map.tmp.ply").replace(self.run.path / "map.ply")
+        self.timer.add("map", time.perf_counter() - t0)
+        return world_map
+
+    def evaluate(self, result: SlamResult) -> dict:
+        """ATE / RPE against the data set's ground truth (same lidar frame, same clock)."""
+        if self.dataset.ground_truth is None:
+            return {}
+        if self.dataset.ground_truth_frame == "lidar":
+            self.run.write_trajectory(self.dataset.ground_truth, prefix="groundtruth")
+        out = {"evaluation": self._evaluate(result.trajectory)}
+        if result.graph is not None:
+            out["evaluation_odometry"] = self._evaluate(result.odometry)
+        return out
+
+    # what the lifecycle needs -------------------------------------------------------------
+    def write_partial(self) -> None:
+        """Write what has been computed so far (trajectory, keyframe index)."""
+        t0 = time.perf_counter()
+        if self.slam.poses:
+            self.run.write_trajectory(self.slam.trajectory())
+        self.run.write_keyframe_index()
+        self.timer.add("write", time.perf_counter() - t0)
+
+    def metrics(self, status: str, error: str | None = None) -> dict:
+        processed = len(self.slam.poses)
+        wall = time.perf_counter() - self.started
+        loop_time = sum(self.timer.total_s.get(k, 0.0) for k in ("load", "register", "keyframe", "write"))
+        summary = self.slam.summary()
+        data = {
+            "status": status,
+            "slam_app_version": __version__,
+            "dataset": self.dataset.summary(),
+            "frames": {
+                "scans_seen": self.scans_seen,
+                "registered": processed,
+                "skipped": len(self.skipped),
+                "deskewed": self.deskewed_scans,
+                "keyframes": len(self.slam.keyframes),
+                "non_lidar_records_ignored": self.other_records,
+            },
+            "skipped_scans": self.skipped,
+            "wall_time_s": wall,
+            "odometry": summary["odometry"],
+            "scans_per_s": processed / loop_time if loop_time > 0 else None,
+            "stages": self.timer.as_ms(processed),
+            "peak_rss_mb": peak_rss_mb(),
+        }
+        for key in ("loops", "graph"):
+            if key in summary:
+                data[key] = summary[key]
+        if error is not None:
+            data["error"] = error
+        return data
+
+    def _evaluate(self, trajectory: Trajectory) -> dict:
+        dataset = self.dataset
+        if dataset.ground_truth_frame != "lidar":
+            return {"skipped": f"ground truth is in the {dataset.ground_truth_frame} frame"}
+        max_diff = 0.5 * self.config.dataset.nominal_period_s
+        try:
+            result = evaluate(trajectory, dataset.ground_truth, max_diff=max_diff)
+        except ValueError as exc:
+            log.warning("evaluation skipped: %s", exc)
+            return {"skipped": str(exc)}
+        result["reference"] = dataset.ground_truth_source or "dataset ground truth"
+        result["max_time_diff_s"] = max_diff
+        return result
+
+
+def run_mapping(
+    dataset: Dataset,
+    config: SlamConfig,
+    run: RunDirectory,
+    start: int = 0,
+    max_frames: int | None = None,
+    on_scan: ProgressCallback | None = None,
+    inject_edges: list[Edge] | None = None,
+    on_update: Callable[[LidarSlam], None] | None = None,
+) -> dict:
+    """Map the lidar scans of ``dataset`` into ``run``; returns metrics.json's content.
+
+    ``inject_edges`` are added to the pose graph before the final optimisation (for tests: a
+    deliberately false loop). ``on_update(slam)`` runs after every scan (the live viewer).
+    Failures follow ``run_lifecycle``.
+    """
+    if not dataset.has_lidar:
+        raise InputError(dataset.path, dataset.no_lidar_reason())
+    job = LidarMappingJob(dataset, config, run, start, max_frames, on_scan, inject_edges, on_update)
+    log.info("mapping %s with %s loader: %s", dataset.path, dataset.name, dataset.summary())
+    return run_lifecycle(job, config, run)
+

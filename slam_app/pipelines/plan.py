@@ -1,0 +1,52 @@
+"""Which pipeline maps a recording: lidar when it has scans, else the camera pipelines (stereo
+VO, mono VIO, mono VO) by what it has and the config allows."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+from slam_app.config import SlamConfig
+from slam_app.core.slam import LidarSlam
+from slam_app.datasets.base import Dataset
+from slam_app.errors import InputError
+from slam_app.pipelines.lidar import run_mapping
+from slam_app.pipelines.visual import choose_mode, run_visual
+from slam_app.session import RunDirectory
+
+
+@dataclass(frozen=True)
+class MappingPlan:
+    """``pipeline``: lidar | stereo_vo | mono_vio | mono_vo; ``frames``: the scans (lidar) or
+    camera frames it will read."""
+
+    pipeline: str
+    frames: int
+
+    @property
+    def unit(self) -> str:
+        return "scans" if self.pipeline == "lidar" else "frames"
+
+
+def plan_mapping(dataset: Dataset, config: SlamConfig, start: int = 0, max_frames: int | None = None) -> MappingPlan:
+    """Choose the pipeline; raises InputError when none can map the recording."""
+    if max_frames is not None and max_frames <= 0:
+        raise InputError(None, f"--max-frames must be positive, got {max_frames}")
+    if dataset.has_lidar:
+        pipeline, total = "lidar", dataset.lidar_count()
+    elif dataset.camera_count() > 0:
+        pipeline, total = choose_mode(dataset, config), dataset.camera_count()
+    else:
+        raise InputError(dataset.path, dataset.no_lidar_reason())
+    remaining = total - start
+    return MappingPlan(pipeline, max(0, min(remaining, max_frames if max_frames is not None else remaining)))
+
+
+def run_plan(plan: MappingPlan, dataset: Dataset, config: SlamConfig, run: RunDirectory, start: int = 0,
+             max_frames: int | None = None, on_progress: Callable[[int], None] | None = None,
+             on_update: Callable[[LidarSlam], None] | None = None) -> dict:
+    """Run the planned pipeline into ``run``; ``on_progress(n)`` after each scan / frame,
+    ``on_update(slam)`` (lidar only) after each scan."""
+    if plan.pipeline == "lidar":
+        return run_mapping(dataset, config, run, start, max_frames, on_scan=on_progress, on_update=on_update)
+    return run_visual(dataset, config, run, start, max_frames, on_frame=on_progress)

@@ -1,0 +1,14 @@
+"""Operations on (N, 3) float64 point arrays shared by every subsystem."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def voxel_downsample(points: np.ndarray, voxel_size: float) -> np.ndarray:
+    """One point per voxel of ``voxel_size`` metres (KISS-ICP's C++ voxel filter)."""
+    from kiss_icp.voxelization import voxel_down_sample
+
+    if points.shape[0] == 0:
+        return points
+    return np.asarray(voxel_down_sample(np.ascontiguousarray(points, dtype=np.float64), voxel_size))
