@@ -1,5 +1,9 @@
 """Shared fixtures. Real data comes from ../shared/data (or $SLAM_APP_DATA) through
-``shared_data``; under CI=true a missing folder fails the test instead of skipping it."""
+``shared_data``; under CI=true a missing folder fails the test instead of skipping it.
+
+Two tiers: every test that takes ``shared_data`` (directly or through another fixture) is
+marked ``data``, every module that simulates a sequence sets ``pytestmark = pytest.mark.sim``; the rest is the fast unit tier,
+``python -m pytest -q -m "not data and not sim"`` (under a minute)."""
 
 from __future__ import annotations
 
@@ -11,6 +15,12 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
+
+
+def pytest_collection_modifyitems(config, items) -> None:
+    for item in items:
+        if "shared_data" in item.fixturenames:
+            item.add_marker(pytest.mark.data)
 
 
 def _data_root() -> Path:

@@ -17,6 +17,8 @@ from slam_app.pipelines.lidar import lidar_imu_link
 from slam_app.sim.sequence import SimConfig, cached_sequence
 from slam_app.types import Keyframe
 
+pytestmark = pytest.mark.sim
+
 
 @pytest.fixture(scope="module")
 def sim():

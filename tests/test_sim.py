@@ -24,6 +24,7 @@ def _digest(folder):
     return h.hexdigest()
 
 
+@pytest.mark.sim
 def test_same_seed_same_data_other_seed_other_data(tmp_path):
     a = generate(SimConfig(seed=3, duration_s=1.0), tmp_path / "a")
     b = generate(SimConfig(seed=3, duration_s=1.0), tmp_path / "b")
@@ -31,6 +32,7 @@ def test_same_seed_same_data_other_seed_other_data(tmp_path):
     assert _digest(a) == _digest(b) != _digest(c)
 
 
+@pytest.mark.sim
 def test_simulated_scans_load_with_point_times_and_ground_truth(tmp_path):
     folder = generate(SimConfig(duration_s=1.0), tmp_path / "s")
     dataset = open_dataset(folder / "lidar")
@@ -82,6 +84,7 @@ def test_imu_integrates_to_the_true_trajectory():
 
 
 @pytest.mark.slow
+@pytest.mark.sim
 def test_demo_closes_the_loop_under_ten_centimetres(tmp_path):
     out = tmp_path / "demo"
     result = run_cli("demo", "--no-view", "--out", out, "--cache-dir", tmp_path / "cache", timeout=900)
@@ -95,6 +98,7 @@ def test_demo_closes_the_loop_under_ten_centimetres(tmp_path):
     assert "loops:" in result.stdout and "ATE" in result.stdout
 
 
+@pytest.mark.sim
 def test_stereo_observations_triangulate_to_the_landmarks(tmp_path):
     """Noise-free projections, triangulated with the true pose and the written calibration,
     give back the true landmark positions."""

@@ -21,8 +21,7 @@ import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import B, V, X
 
-from slam_app.graph.factor_edges import imu_edges, marginal_edges, velocity_bias_covariances
-from slam_app.graph.pose_graph import Edge
+from slam_app.graph import Edge, imu_edges, marginal_edges, velocity_bias_covariances
 from slam_app.imu.preintegration import bias_prior_noise, preintegrate
 from slam_app.types import ImuBatch
 
