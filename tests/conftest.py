@@ -2,17 +2,17 @@
 ``shared_data``; under CI=true a missing folder fails the test instead of skipping it.
 
 Two tiers: every test that takes ``shared_data`` (directly or through another fixture) is
-marked ``data``, every module that simulates a sequence sets ``pytestmark = pytest.mark.sim``; the rest is the fast unit tier,
-``python -m pytest -q -m "not data and not sim"`` (under a minute)."""
+marked ``data``, every test that simulates a sequence ``sim`` (in its module); the rest is the
+fast unit tier, ``python -m pytest -q -m "not data and not sim"`` (under a minute)."""
 
 from __future__ import annotations
 
 import os
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
+
+from tests.helpers import run_cli
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -42,12 +42,6 @@ def shared_data() -> Path:
 @pytest.fixture(scope="session")
 def kitti_scans(shared_data: Path) -> Path:
     return shared_data / "kitti_hdl64_101"
-
-
-def run_cli(*args: str, timeout: float = 600) -> subprocess.CompletedProcess:
-    """Run ``slam-app`` in a fresh interpreter (exit codes, aborts and tracebacks are real)."""
-    return subprocess.run([sys.executable, "-m", "slam_app.cli", *map(str, args)], capture_output=True,
-                          text=True, timeout=timeout, env={**os.environ, "COLUMNS": "200"})
 
 
 @pytest.fixture(scope="session")

@@ -8,7 +8,7 @@ import laspy
 import numpy as np
 import pytest
 
-from tests.conftest import run_cli
+from tests.helpers import run_cli
 from tests.test_pointcloud_io import _write_pcd
 
 

@@ -22,7 +22,7 @@ from slam_app.vio.tracking import (
     klt_track,
     stereo_match_calibrated,
 )
-from tests.conftest import run_cli
+from tests.helpers import run_cli
 
 
 @pytest.fixture(scope="module")

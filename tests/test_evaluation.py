@@ -184,7 +184,7 @@ def test_rpe_by_metres_and_seconds_on_known_drift():
 def test_eval_cli_writes_json_and_plots(kitti_run):
     import json
 
-    from tests.conftest import run_cli
+    from tests.helpers import run_cli
 
     result = run_cli("eval", kitti_run, "--delta", 10, "--delta-unit", "m")
     assert result.returncode == 0, result.stderr

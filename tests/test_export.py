@@ -8,7 +8,7 @@ import pytest
 from slam_app.graph.optimize import load_g2o
 from slam_app.session import load_run
 from slam_app.trajectory import read_trajectory
-from tests.conftest import run_cli
+from tests.helpers import run_cli
 
 
 @pytest.mark.parametrize("fmt", ["g2o", "tum", "kitti", "ply", "pcd", "laz"])

@@ -12,21 +12,7 @@ from slam_app.config import LoamConfig, SlamConfig
 from slam_app.lidar.loam.features import assign_rings, extract_features, resolve_sensor
 from slam_app.lidar.loam.registration import FeatureMap, register
 from slam_app.types import LidarScan
-from tests.conftest import run_cli
-
-ROOM = np.array([5.0, 4.0, 1.5])  # half extents (m) of a box room around the sensor
-
-
-def scan_room(beams: int = 32, columns: int = 1800) -> tuple[np.ndarray, np.ndarray]:
-    """Exact ray casting from the centre of the box room: points and their ring."""
-    elevation = np.radians(np.linspace(-25.0, 15.0, beams))
-    azimuth = np.linspace(-np.pi, np.pi, columns, endpoint=False)
-    el, az = np.meshgrid(elevation, azimuth, indexing="ij")
-    d = np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], axis=-1).reshape(-1, 3)
-    with np.errstate(divide="ignore"):
-        t = np.min(np.where(np.abs(d) > 1e-12, ROOM / np.abs(d), np.inf), axis=1)
-    rings = np.repeat(np.arange(beams), columns)
-    return d * t[:, None], rings
+from tests.helpers import ROOM, run_cli, scan_room
 
 
 def distance_to_room_edges(points: np.ndarray) -> np.ndarray:

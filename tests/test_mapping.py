@@ -61,7 +61,7 @@ def test_livox_maps_without_error(shared_data, tmp_path):
 
 
 def test_start_and_max_frames(kitti_scans, tmp_path):
-    from tests.conftest import run_cli
+    from tests.helpers import run_cli
 
     result = run_cli("map", kitti_scans, "--out", tmp_path / "slice", "--start", 20, "--max-frames", 10)
     assert result.returncode == 0, result.stderr

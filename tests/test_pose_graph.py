@@ -9,7 +9,7 @@ from gtsam.symbol_shorthand import X
 from slam_app.graph.io import graph_to_edges, info_g2o_to_gtsam, info_gtsam_to_g2o, values_to_poses, write_g2o
 from slam_app.graph.optimize import PRIOR_SIGMA, load_g2o, optimize_g2o
 from slam_app.graph.pose_graph import Edge, PoseGraph
-from tests.conftest import run_cli
+from tests.helpers import run_cli
 
 GRAPHS = ["tinyGrid3D", "smallGrid3D", "parking-garage", "sphere2500"]
 

@@ -10,8 +10,7 @@ from slam_app.errors import InputError
 from slam_app.pipelines.lidar import run_mapping
 from slam_app.session import RunDirectory
 from slam_app.types import ImuBatch, LidarScan
-from tests.bag_writer import write_bag
-from tests.conftest import run_cli
+from tests.helpers import run_cli, write_bag
 
 N_SCANS = 12
 STAMP0 = 1317357000.0

@@ -13,7 +13,7 @@ from slam_app.datasets import open_dataset
 from slam_app.sim.sensors import ImuModel, simulate_imu
 from slam_app.sim.sequence import SimConfig, generate
 from slam_app.sim.world import RoadLoop
-from tests.conftest import run_cli
+from tests.helpers import run_cli
 
 
 def _digest(folder):

@@ -1,13 +1,41 @@
-"""Write real scans into rosbag1 / rosbag2 (sqlite3 or mcap) files with the rosbags library."""
+"""Helpers shared by the tests: the CLI in a fresh interpreter, exact synthetic scans, bags
+written with the rosbags library."""
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import numpy as np
 from rosbags.typesys import Stores, get_typestore
 
 FLOAT32, FLOAT64 = 7, 8
+ROOM = np.array([5.0, 4.0, 1.5])  # half extents (m) of a box room around the sensor
+
+
+def run_cli(*args: str, timeout: float = 600) -> subprocess.CompletedProcess:
+    """Run ``slam-app`` in a fresh interpreter (exit codes, aborts and tracebacks are real)."""
+    return subprocess.run([sys.executable, "-m", "slam_app.cli", *map(str, args)], capture_output=True,
+                          text=True, timeout=timeout, env={**os.environ, "COLUMNS": "200"})
+
+
+def scan_room(beams: int = 32, columns: int = 1800, position: np.ndarray | None = None,
+              half_extents: np.ndarray = ROOM) -> tuple[np.ndarray, np.ndarray]:
+    """Exact ray casting from ``position`` (default the centre) inside an axis-aligned box room:
+    points relative to the sensor, and their ring."""
+    centre = np.zeros(3) if position is None else np.asarray(position, dtype=np.float64)
+    elevation = np.radians(np.linspace(-25.0, 15.0, beams))
+    azimuth = np.linspace(-np.pi, np.pi, columns, endpoint=False)
+    el, az = np.meshgrid(elevation, azimuth, indexing="ij")
+    d = np.stack([np.cos(el) * np.cos(az), np.cos(el) * np.sin(az), np.sin(el)], axis=-1).reshape(-1, 3)
+    # distance to the wall each ray meets: per axis, to the face in the ray's direction
+    faces = np.where(d > 0, half_extents - centre, -half_extents - centre)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t = np.min(np.where(np.abs(d) > 1e-12, faces / d, np.inf), axis=1)
+    rings = np.repeat(np.arange(beams), columns)
+    return d * t[:, None], rings
 
 
 def _pointcloud2(types, ros1: bool, stamp: float, points: np.ndarray, times: np.ndarray | None, seq: int):

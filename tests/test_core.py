@@ -1,0 +1,121 @@
+"""The SLAM core and the pieces under it, on exact synthetic input (no data files): the core
+tracks a sensor moving through a box room without touching the file system, keyframes follow
+their thresholds, scans are checked at the boundary, configs name moved keys, stamps associate."""
+
+import os
+
+import numpy as np
+import pytest
+
+from slam_app.config import SlamConfig, dump_config, load_config
+from slam_app.core.slam import LidarSlam
+from slam_app.datasets.pointcloud_io import RawCloud
+from slam_app.datasets.scan_checks import make_scan
+from slam_app.errors import InputError, ScanError
+from slam_app.evaluation import associate
+from slam_app.lidar.keyframes import KeyframeSelector
+from slam_app.types import LidarScan
+
+ROOM = np.array([6.0, 4.0, 1.5])  # half extents (m) of the box room the sensor drives through
+
+
+def _room_surface(n: int = 30000, seed: int = 0) -> np.ndarray:
+    """Points spread over the room's six faces (seeded), in the world frame."""
+    rng = np.random.default_rng(seed)
+    points = rng.uniform(-ROOM, ROOM, size=(n, 3))
+    axis = rng.integers(0, 3, n)
+    points[np.arange(n), axis] = np.where(rng.random(n) < 0.5, -1.0, 1.0) * ROOM[axis]
+    return points
+
+
+WORLD = _room_surface()
+
+
+def _pose(x: float, yaw_deg: float = 0.0) -> np.ndarray:
+    c, s = np.cos(np.radians(yaw_deg)), np.sin(np.radians(yaw_deg))
+    T = np.eye(4)
+    T[:3, :3] = [[c, -s, 0], [s, c, 0], [0, 0, 1]]
+    T[0, 3] = x
+    return T
+
+
+def _room_scan(index: int, T_world_lidar: np.ndarray) -> LidarScan:
+    """The room's surface points seen from ``T_world_lidar``, in the lidar frame (a rigid copy
+    of one fixed point set: registration can be exact)."""
+    points = (WORLD - T_world_lidar[:3, 3]) @ T_world_lidar[:3, :3]
+    return LidarScan(index=index, stamp=0.1 * index, points=points, source=f"room[{index}]")
+
+
+def test_the_core_tracks_a_known_motion_without_touching_files(tmp_path):
+    config = SlamConfig()
+    config.lidar.max_range = 20.0
+    config.keyframes.distance_m = 0.5
+    config.loop.enabled = False
+    truth = [_pose(0.1 * k, 0.5 * k) for k in range(20)]  # 0.1 m and 0.5 deg per scan
+    cwd = os.getcwd()
+    os.chdir(tmp_path)
+    try:
+        slam = LidarSlam(config)
+        steps = [slam.process(_room_scan(k, T)) for k, T in enumerate(truth)]
+        result = slam.finish()
+    finally:
+        os.chdir(cwd)
+    assert list(tmp_path.iterdir()) == []  # no file written, read or created
+    assert [s.scan_index for s in steps] == list(range(20))
+    keyframes = [s.keyframe for s in steps if s.keyframe is not None]
+    assert [k.id for k in keyframes] == list(range(len(keyframes))) and 3 <= len(keyframes) <= 5
+    assert all(s.loops == [] for s in steps)
+    errors = [np.linalg.norm(T[:3, 3] - T_true[:3, 3]) for T, T_true in zip(result.trajectory.poses, truth)]
+    assert max(errors) < 0.005  # a rigid copy of the same points: millimetres over 1.9 m
+    assert len(result.keyframe_poses) == len(keyframes) and result.graph is not None
+    assert slam.summary()["graph"]["edges"] == {"odometry": len(keyframes) - 1}
+
+
+def test_the_core_refuses_stamps_that_go_backwards():
+    slam = LidarSlam(SlamConfig())
+    slam.process(_room_scan(1, _pose(0.0)))
+    with pytest.raises(InputError, match="timestamps go backwards"):
+        slam.process(_room_scan(0, _pose(0.1)))
+
+
+def test_keyframes_follow_distance_and_angle_thresholds():
+    selector = KeyframeSelector(distance_m=1.0, angle_deg=10.0)
+    decisions = [selector.is_keyframe(T) for T in (_pose(0.0), _pose(0.6), _pose(0.99), _pose(1.0),
+                                                    _pose(1.0, 9.9), _pose(1.0, 10.1), _pose(1.5, 10.1))]
+    assert decisions == [True, False, False, True, False, True, False]
+
+
+def test_scan_checks_drop_non_finite_points_and_refuse_empty_scans():
+    points = np.array([[1.0, 2.0, 3.0], [np.nan, 0.0, 0.0], [4.0, 5.0, 6.0]])
+    scan = make_scan(RawCloud(points, time_values=np.array([0.0, 0.05, 0.1], dtype=np.float32)), 7, 100.0, "s.pcd")
+    np.testing.assert_array_equal(scan.points, points[[0, 2]])
+    np.testing.assert_allclose(scan.times, [0.0, 0.1], atol=1e-7)
+    assert (scan.index, scan.stamp, scan.source) == (7, 100.0, "s.pcd")
+    with pytest.raises(ScanError, match="empty scan"):
+        make_scan(RawCloud(np.empty((0, 3))), 0, 0.0, "e.pcd")
+    with pytest.raises(ScanError, match="NaN or inf"):
+        make_scan(RawCloud(np.full((4, 3), np.inf)), 0, 0.0, "n.pcd")
+
+
+def test_config_names_moved_keys_and_round_trips(tmp_path):
+    old = tmp_path / "old.yaml"
+    old.write_text("lidar:\n  voxel_size: 0.5\n")
+    with pytest.raises(InputError, match="lidar.voxel_size has moved to lidar.kiss.mapping.voxel_size"):
+        load_config(old)
+    (tmp_path / "graph_off.yaml").write_text("loop:\n  optimize: false\n")
+    with pytest.raises(InputError, match="loop.optimize has moved to graph.enabled"):
+        load_config(tmp_path / "graph_off.yaml")
+    (tmp_path / "typo.yaml").write_text("graph:\n  enabeld: false\n")
+    with pytest.raises(InputError, match="graph.enabeld"):
+        load_config(tmp_path / "typo.yaml")
+    for preset in (None, "kitti", "livox"):
+        config = load_config(preset=preset)
+        dumped = tmp_path / f"{preset}.yaml"
+        dumped.write_text(dump_config(config))
+        assert load_config(dumped) == config
+    assert load_config(preset="livox").lidar.odometry == "hybrid"
+
+
+def test_association_takes_the_nearest_stamp_within_the_limit():
+    i, j = associate(np.array([0.0, 1.0, 2.04, 3.0]), np.array([0.01, 0.98, 2.0, 2.1, 5.0]), max_diff=0.05)
+    assert i.tolist() == [0, 1, 2] and j.tolist() == [0, 1, 2]
