@@ -52,9 +52,6 @@ class Trajectory:
             poses = poses @ T_right
         return Trajectory(self.stamps.copy(), np.ascontiguousarray(poses))
 
-    def subset(self, indices: np.ndarray) -> Trajectory:
-        return Trajectory(self.stamps[indices], self.poses[indices])
-
 
 def poses_from_tum_rows(rows: np.ndarray) -> np.ndarray:
     """(N, 7) ``tx ty tz qx qy qz qw`` -> (N, 4, 4)."""

@@ -37,12 +37,6 @@ class RoadLoop:
                          -self.b * w**2 * np.sin(th) - 4 * self.c * w**2 * np.sin(2 * th),
                          np.zeros_like(th)], axis=-1)
 
-    def jerk(self, t: np.ndarray) -> np.ndarray:
-        w = 2 * np.pi / self.period_s
-        th = w * np.asarray(t)
-        return np.stack([self.a * w**3 * np.sin(th), -self.b * w**3 * np.cos(th) - 8 * self.c * w**3 * np.cos(2 * th),
-                         np.zeros_like(th)], axis=-1)
-
     def yaw(self, t: np.ndarray) -> np.ndarray:
         v = self.velocity(t)
         return np.unwrap(np.arctan2(v[..., 1], v[..., 0]))

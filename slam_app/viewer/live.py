@@ -24,7 +24,6 @@ class LiveViewer:
         self._map_parts: list[int] = []
         self._points_sent = 0
         self._origin: np.ndarray | None = None
-        self.updates = 0
         self.status = self.server.gui.add_text("status", "waiting for scans", disabled=True)
 
     def __call__(self, mapper) -> None:
@@ -33,7 +32,6 @@ class LiveViewer:
         if now - self._last < self.min_interval_s or not mapper.poses:
             return
         self._last = now
-        self.updates += 1
         poses = np.stack(mapper.poses)
         if self._origin is None:
             self._origin = poses[0, :3, 3].copy()

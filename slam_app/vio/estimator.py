@@ -116,7 +116,6 @@ class VioEstimator:
         self.tracks: dict[int, _Track] = {}
         self.stamps: list[float] = []
         self.frame_count = 0
-        self.smart_factors = 0
         self.update_seconds: list[float] = []
         self._state: gtsam.NavState | None = None
         self._previous_pose: gtsam.Pose3 | None = None  # keyframe before the last (constant velocity)
@@ -231,7 +230,6 @@ class VioEstimator:
             for k, uv in track.observations:
                 factor.add(gtsam.Point2(*uv), X(k))
         graph.add(factor)
-        self.smart_factors += 1
 
     def finish(self) -> tuple[np.ndarray, np.ndarray]:
         """Returns keyframe stamps (N,) and T_world_imu (N, 4, 4); with ``final_batch`` the

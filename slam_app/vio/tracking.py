@@ -161,7 +161,7 @@ def essential_ransac(points_a: np.ndarray, points_b: np.ndarray, K: np.ndarray, 
     E, mask = cv2.findEssentialMat(a, b, K, method=cv2.RANSAC, prob=0.999, threshold=threshold_px)
     if E is None or E.shape != (3, 3):
         return None
-    _, R, t, mask_pose, triangulated = cv2.recoverPose(E, a, b, K, distanceThresh=1e6, mask=mask.copy())
+    _, R, t, mask_pose, _ = cv2.recoverPose(E, a, b, K, distanceThresh=1e6, mask=mask.copy())
     inliers = mask_pose.ravel() > 0
     t = t.ravel()
     if refine and inliers.sum() >= 8:
