@@ -1,12 +1,14 @@
 """Scan file readers on a real KITTI scan written back in every supported format."""
 
+import struct
 from pathlib import Path
 
 import laspy
 import numpy as np
+import open3d as o3d
 import pytest
 
-from slam_app.datasets.pointcloud_io import read_cloud
+from slam_app.datasets.pointcloud_io import raw_cloud_from_fields, read_cloud
 from slam_app.errors import ScanError
 from slam_app.mapping import write_cloud
 
@@ -17,7 +19,15 @@ def real_points(kitti_scans: Path) -> np.ndarray:
     return np.c_[las.x, las.y, las.z]
 
 
-def _write_pcd(path: Path, fields: list[tuple[str, str, np.ndarray]], encoding: str) -> None:
+def lzf_literals(data: bytes) -> bytes:
+    """An LZF stream of literal runs only (control byte = run length - 1, at most 32 bytes):
+    valid LZF that every decoder reads, without compressing."""
+    return b"".join(bytes([len(data[i:i + 32]) - 1]) + data[i:i + 32] for i in range(0, len(data), 32))
+
+
+def write_pcd(path: Path, fields: list[tuple[str, str, np.ndarray]], encoding: str) -> None:
+    """encoding: ascii, binary, or binary_compressed (column-wise data behind the compressed and
+    uncompressed sizes, LZF as literal runs)."""
     names = " ".join(f for f, _, _ in fields)
     sizes = " ".join(str(np.dtype(t).itemsize) for _, t, _ in fields)
     kinds = " ".join({"f": "F", "u": "U", "i": "I"}[np.dtype(t).kind] for _, t, _ in fields)
@@ -32,9 +42,46 @@ def _write_pcd(path: Path, fields: list[tuple[str, str, np.ndarray]], encoding: 
         handle.write(header.encode())
         if encoding == "binary":
             handle.write(table.tobytes())
+        elif encoding == "binary_compressed":
+            columns = b"".join(np.ascontiguousarray(table[f]).tobytes() for f, _, _ in fields)
+            packed = lzf_literals(columns)
+            handle.write(struct.pack("<II", len(packed), len(columns)) + packed)
         else:
             for row in table:
                 handle.write((" ".join(repr(v.item()) for v in row) + "\n").encode())
+
+
+_write_pcd = write_pcd  # the name tests/test_bad_input.py imports
+
+
+@pytest.fixture(scope="module")
+def ouster_like(real_points) -> dict[str, np.ndarray]:
+    """A real scan's points with Ouster-style fields: float32 intensity, uint32 nanosecond
+    times ``t``, uint16 ``ring``."""
+    n = 5000
+    return {"x": real_points[:n, 0].astype(np.float32), "y": real_points[:n, 1].astype(np.float32),
+            "z": real_points[:n, 2].astype(np.float32),
+            "intensity": np.linspace(0, 255, n).astype(np.float32),
+            "t": (np.arange(n) * 19_997).astype(np.uint32),  # 0 .. 0.1 s in ns
+            "ring": ((np.arange(n) * 7) % 64).astype(np.uint16)}
+
+
+def fields_of(columns: dict[str, np.ndarray]) -> list[tuple[str, str, np.ndarray]]:
+    return [(name, values.dtype.str, values) for name, values in columns.items()]
+
+
+def assert_ouster_columns(cloud, columns: dict[str, np.ndarray]) -> None:
+    """The exact written values, with the documented dtypes."""
+    expected_points = np.column_stack([columns[a].astype(np.float64) for a in "xyz"])
+    assert cloud.points.dtype == np.float64 and cloud.points.shape == expected_points.shape
+    np.testing.assert_array_equal(cloud.points, expected_points)
+    assert cloud.intensity.dtype == np.float64
+    np.testing.assert_array_equal(cloud.intensity, columns["intensity"].astype(np.float64))
+    assert cloud.time_field == "t"
+    assert cloud.time_values.dtype == np.dtype(np.uint32)  # native order, integers = nanoseconds
+    np.testing.assert_array_equal(cloud.time_values, columns["t"])
+    assert cloud.rings.dtype == np.int64
+    np.testing.assert_array_equal(cloud.rings, columns["ring"].astype(np.int64))
 
 
 @pytest.mark.parametrize("encoding", ["binary", "ascii"])
@@ -46,7 +93,7 @@ def test_pcd_with_extra_fields(tmp_path, real_points, encoding):
     fields = [("x", "<f4", pts[:, 0]), ("y", "<f4", pts[:, 1]), ("z", "<f4", pts[:, 2]),
               ("intensity", "<f4", intensity), ("ring", "<u2", ring), ("time", "<f4", t)]
     path = tmp_path / f"scan_{encoding}.pcd"
-    _write_pcd(path, fields, encoding)
+    write_pcd(path, fields, encoding)
     cloud = read_cloud(path)
     np.testing.assert_allclose(cloud.points, pts.astype(np.float64), atol=1e-6)
     np.testing.assert_allclose(cloud.intensity, intensity, atol=1e-6)
@@ -57,7 +104,7 @@ def test_pcd_with_extra_fields(tmp_path, real_points, encoding):
 def test_pcd_xyz_only_binary(tmp_path, real_points):
     pts = real_points[:1000]
     path = tmp_path / "xyz.pcd"
-    _write_pcd(path, [("x", "<f8", pts[:, 0]), ("y", "<f8", pts[:, 1]), ("z", "<f8", pts[:, 2])], "binary")
+    write_pcd(path, [("x", "<f8", pts[:, 0]), ("y", "<f8", pts[:, 1]), ("z", "<f8", pts[:, 2])], "binary")
     cloud = read_cloud(path)
     np.testing.assert_array_equal(cloud.points, pts)
     assert cloud.intensity is None and cloud.time_values is None
@@ -92,7 +139,7 @@ def test_truncated_files_name_the_problem(tmp_path, real_points):
     with pytest.raises(ScanError, match="truncated KITTI .bin"):
         read_cloud(tmp_path / "a.bin")
     pcd = tmp_path / "b.pcd"
-    _write_pcd(pcd, [("x", "<f4", data[:, 0]), ("y", "<f4", data[:, 1]), ("z", "<f4", data[:, 2])], "binary")
+    write_pcd(pcd, [("x", "<f4", data[:, 0]), ("y", "<f4", data[:, 1]), ("z", "<f4", data[:, 2])], "binary")
     pcd.write_bytes(pcd.read_bytes()[:-100])
     with pytest.raises(ScanError, match="truncated PCD"):
         read_cloud(pcd)
@@ -104,3 +151,99 @@ def test_truncated_files_name_the_problem(tmp_path, real_points):
     (tmp_path / "d.pcd").write_bytes(b"\x00\x01garbage")
     with pytest.raises(ScanError, match="no DATA line"):
         read_cloud(tmp_path / "d.pcd")
+
+
+@pytest.mark.parametrize("writer", ["open3d", "literal_lzf"])
+def test_binary_compressed_pcd_keeps_ring_time_and_intensity(tmp_path, ouster_like, writer):
+    """binary_compressed PCD (open3d's LZF writer, and a hand-made one) with x y z intensity t ring."""
+    path = tmp_path / f"{writer}.pcd"
+    if writer == "open3d":
+        cloud = o3d.t.geometry.PointCloud(o3d.core.Tensor(np.column_stack([ouster_like[a] for a in "xyz"])))
+        for name in ("intensity", "t", "ring"):
+            cloud.point[name] = o3d.core.Tensor(ouster_like[name].reshape(-1, 1))
+        assert o3d.t.io.write_point_cloud(str(path), cloud, write_ascii=False, compressed=True)
+    else:
+        write_pcd(path, fields_of(ouster_like), "binary_compressed")
+    assert b"DATA binary_compressed" in path.read_bytes()[:400]
+    assert_ouster_columns(read_cloud(path), ouster_like)
+
+
+@pytest.mark.parametrize("encoding", ["pcd ascii", "pcd binary", "pcd binary_compressed"])
+def test_one_cloud_gives_the_same_columns_in_every_encoding(tmp_path, ouster_like, encoding):
+    """The same cloud as ascii / binary / binary_compressed PCD reads back as the exact written
+    arrays (so every encoding gives identical RawCloud columns), the integer time field staying
+    uint32 nanoseconds in the ascii file too."""
+    suffix, data = encoding.split()
+    path = tmp_path / f"cloud.{suffix}"
+    write_pcd(path, fields_of(ouster_like), data)
+    assert_ouster_columns(read_cloud(path), ouster_like)
+
+
+def test_field_names_match_exactly_first_then_ignoring_case(tmp_path, ouster_like):
+    columns = {"X": ouster_like["x"], "Y": ouster_like["y"], "Z": ouster_like["z"],
+               "Intensity": ouster_like["intensity"], "RING": ouster_like["ring"],
+               "Time": ouster_like["t"].astype(np.float64) * 1e-9, "timestamp": np.zeros(len(ouster_like["x"]))}
+    path = tmp_path / "upper.pcd"
+    write_pcd(path, fields_of(columns), "binary")
+    cloud = read_cloud(path)
+    np.testing.assert_array_equal(cloud.points, np.column_stack([ouster_like[a] for a in "xyz"]).astype(np.float64))
+    np.testing.assert_array_equal(cloud.intensity, ouster_like["intensity"].astype(np.float64))
+    np.testing.assert_array_equal(cloud.rings, ouster_like["ring"].astype(np.int64))
+    # "timestamp" is spelled exactly; "Time" would match "time" (earlier in TIME_FIELDS) only ignoring case
+    assert cloud.time_field == "timestamp" and not cloud.time_values.any()
+
+
+def test_las_extra_dimensions_ring_and_time(tmp_path, real_points):
+    """LAS / LAZ extra-bytes dimensions ``ring`` and ``t`` are picked; ``gps_time`` is not a
+    time field (GPS week seconds or adjusted GPS time, another epoch than the scan stamps)."""
+    n = 3000
+    ring = (np.arange(n) % 32).astype(np.uint16)
+    t = (np.arange(n) * 33_000).astype(np.uint32)
+    intensity = (np.arange(n) % 4096).astype(np.uint16)
+    for suffix, extra in ((".laz", True), (".las", False)):
+        header = laspy.LasHeader(point_format=1, version="1.4")
+        if extra:
+            header.add_extra_dims([laspy.ExtraBytesParams("ring", np.uint16), laspy.ExtraBytesParams("t", np.uint32)])
+        header.scales = np.array([0.001, 0.001, 0.001])
+        header.offsets = np.floor(real_points[:n].min(axis=0))
+        las = laspy.LasData(header)
+        las.x, las.y, las.z = real_points[:n, 0], real_points[:n, 1], real_points[:n, 2]
+        las.intensity = intensity
+        las.gps_time = 3.5e8 + np.arange(n) * 1e-5
+        if extra:
+            las.ring, las.t = ring, t
+        path = tmp_path / f"scan{suffix}"
+        las.write(str(path))
+        back = laspy.read(path)
+        cloud = read_cloud(path)
+        np.testing.assert_array_equal(cloud.points, np.c_[back.x, back.y, back.z])
+        np.testing.assert_allclose(cloud.points, real_points[:n], atol=1e-3)
+        np.testing.assert_array_equal(cloud.intensity, intensity.astype(np.float64))
+        if extra:
+            assert cloud.time_field == "t" and cloud.time_values.dtype == np.uint32
+            np.testing.assert_array_equal(cloud.time_values, t)
+            np.testing.assert_array_equal(cloud.rings, ring.astype(np.int64))
+        else:
+            assert cloud.time_values is None and cloud.time_field is None and cloud.rings is None
+
+
+def test_missing_axis_and_ragged_columns_name_the_source(tmp_path, ouster_like):
+    flat = [f for f in fields_of(ouster_like) if f[0] != "z"]
+    write_pcd(tmp_path / "flat.pcd", flat, "binary_compressed")
+    with pytest.raises(ScanError, match=r"flat\.pcd.*PCD has no 'z' field \(fields: x y intensity t ring\)"):
+        read_cloud(tmp_path / "flat.pcd")
+    columns = {a: ouster_like[a] for a in "xyz"}
+    with pytest.raises(ScanError, match=r"scan #3.*'ring' has shape \(4999,\), expected \(5000,\)"):
+        raw_cloud_from_fields({**columns, "ring": ouster_like["ring"][:-1]}, "scan #3")
+    with pytest.raises(ScanError, match=r"scan #4.*'intensity' has shape \(5000, 2\)"):
+        raw_cloud_from_fields({**columns, "intensity": np.zeros((5000, 2))}, "scan #4")
+    cloud = raw_cloud_from_fields({**columns, "intensity": ouster_like["intensity"].reshape(-1, 1)}, "scan #5")
+    np.testing.assert_array_equal(cloud.intensity, ouster_like["intensity"].astype(np.float64))
+
+
+def test_truncated_binary_compressed_pcd_is_a_scan_error(tmp_path, ouster_like):
+    path = tmp_path / "cut.pcd"
+    write_pcd(path, fields_of(ouster_like), "binary_compressed")
+    path.write_bytes(path.read_bytes()[:-500])
+    with pytest.raises(ScanError, match=r"cut\.pcd.*binary_compressed.*truncated or corrupt"):
+        read_cloud(path)

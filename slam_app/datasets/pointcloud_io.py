@@ -2,11 +2,15 @@
 binary_compressed), ``.ply`` and ``.las`` / ``.laz``.
 
 Every reader returns a :class:`RawCloud` in the file's own frame, or raises
-:class:`~slam_app.errors.ScanError` naming the file and what is wrong with it.
+:class:`~slam_app.errors.ScanError` naming the file and what is wrong with it. The readers of
+formats with named fields (PCD, PLY, LAS / LAZ, and sensor_msgs/PointCloud2 in
+:mod:`slam_app.datasets.rosbag`) build a mapping from field name to column and hand it to
+:func:`raw_cloud_from_fields`, which picks x / y / z, intensity, time and ring by the tables below.
 """
 
 from __future__ import annotations
 
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -30,6 +34,62 @@ class RawCloud:
     time_values: np.ndarray | None = None
     time_field: str | None = None
     rings: np.ndarray | None = None
+
+
+def _find_field(fields: Mapping[str, np.ndarray], names: Sequence[str]) -> str | None:
+    """The field for the first of ``names`` (lower case, in order of preference): exact
+    spellings first, then a case-insensitive match (``Intensity``, ``X``)."""
+    for name in names:
+        if name in fields:
+            return name
+    folded: dict[str, str] = {}
+    for key in fields:
+        folded.setdefault(key.lower(), key)
+    return next((folded[name] for name in names if name in folded), None)
+
+
+def _column(fields: Mapping[str, np.ndarray], name: str, n: int | None, source: str | Path, kind: str) -> np.ndarray:
+    """One field as a 1-D array of ``n`` values ((N, 1) is flattened)."""
+    values = np.asarray(fields[name])
+    if values.ndim == 2 and values.shape[1] == 1:
+        values = values[:, 0]
+    if values.ndim != 1 or (n is not None and len(values) != n):
+        expected = "one value per point" if n is None else f"({n},) like x"
+        raise ScanError(source, f"{kind} field {name!r} has shape {values.shape}, expected {expected}")
+    return values
+
+
+def raw_cloud_from_fields(fields: Mapping[str, np.ndarray], source: str | Path, kind: str = "point cloud") -> RawCloud:
+    """Build a :class:`RawCloud` from a reader's columns (field name -> array of N values, or
+    (N, 1)); ``kind`` names the format in errors.
+
+    x / y / z are required; intensity, time and ring are the first present of
+    ``INTENSITY_FIELDS``, ``TIME_FIELDS`` and ``RING_FIELDS``. Points and intensity come out
+    float64, rings int64, and the time values keep the field's own dtype (in native byte order:
+    :func:`point_times_seconds` reads integers as nanoseconds). Columns that are not picked are
+    not looked at. Raises ScanError naming ``source`` for a missing axis or a picked column
+    whose shape is not one value per point.
+    """
+    axes: list[np.ndarray] = []
+    for axis in ("x", "y", "z"):
+        name = _find_field(fields, (axis,))
+        if name is None:
+            raise ScanError(source, f"{kind} has no {axis!r} field (fields: {' '.join(fields)})")
+        axes.append(_column(fields, name, len(axes[0]) if axes else None, source, kind))
+    n = len(axes[0])
+    points = np.column_stack([np.asarray(values, dtype=np.float64) for values in axes])
+
+    name = _find_field(fields, INTENSITY_FIELDS)
+    intensity = None if name is None else np.array(_column(fields, name, n, source, kind), dtype=np.float64)
+    time_field = _find_field(fields, TIME_FIELDS)
+    time_values = None
+    if time_field is not None:
+        time_values = np.array(_column(fields, time_field, n, source, kind))
+        if not time_values.dtype.isnative:
+            time_values = time_values.astype(time_values.dtype.newbyteorder("="))
+    name = _find_field(fields, RING_FIELDS)
+    rings = None if name is None else _column(fields, name, n, source, kind).astype(np.int64)
+    return RawCloud(points, intensity, time_values, time_field, rings)
 
 
 def read_cloud(path: str | Path) -> RawCloud:
@@ -75,6 +135,8 @@ def _parse_pcd_header(path: Path, raw: bytes) -> tuple[dict[str, list[str]], int
 
 
 def read_pcd(path: Path) -> RawCloud:
+    """PCD: ascii and binary parsed here, binary_compressed (LZF) through open3d's tensor
+    reader, which keeps every scalar field with its type."""
     raw = path.read_bytes()
     header, data_offset = _parse_pcd_header(path, raw)
     try:
@@ -89,9 +151,6 @@ def read_pcd(path: Path) -> RawCloud:
         raise ScanError(path, "PCD header lacks FIELDS / SIZE / TYPE / POINTS") from None
     if not (len(fields) == len(sizes) == len(types) == len(counts)):
         raise ScanError(path, "PCD header FIELDS, SIZE, TYPE and COUNT differ in length")
-    for axis in ("x", "y", "z"):
-        if axis not in fields:
-            raise ScanError(path, f"PCD has no {axis!r} field (fields: {' '.join(fields)})")
     dtype_fields = []
     for i, (name, size, kind, count) in enumerate(zip(fields, sizes, types, counts)):
         code = _PCD_TYPES.get((kind.upper(), size))
@@ -100,6 +159,7 @@ def read_pcd(path: Path) -> RawCloud:
         label = name if name != "_" else f"_pad{i}"
         dtype_fields.append((label, "<" + code, (count,)) if count > 1 else (label, "<" + code))
     dtype = np.dtype(dtype_fields)
+    named = [(name, label) for name, label in zip(fields, dtype.names) if name != "_"]
 
     if encoding == "binary":
         needed = n_points * dtype.itemsize
@@ -108,34 +168,81 @@ def read_pcd(path: Path) -> RawCloud:
             raise ScanError(path, f"truncated PCD: header says {n_points} points ({needed} bytes), "
                                   f"file holds {available} bytes of data")
         table = np.frombuffer(raw, dtype=dtype, count=n_points, offset=data_offset)
+        columns = {name: table[label] for name, label in named}
     elif encoding == "ascii":
-        text = raw[data_offset:].decode("ascii", errors="replace").split("\n")
-        rows = [line.split() for line in text if line.strip()]
-        width = sum(counts)
-        if len(rows) < n_points:
-            raise ScanError(path, f"truncated PCD: header says {n_points} points, file holds {len(rows)}")
-        if any(len(r) != width for r in rows[:n_points]):
-            raise ScanError(path, f"PCD ascii rows must have {width} values")
-        try:
-            flat = np.asarray(rows[:n_points], dtype=np.float64)
-        except ValueError:
-            raise ScanError(path, "PCD ascii data is not numeric") from None
-        table = {}
-        column = 0
-        for name, count in zip(fields, counts):
-            table[name] = flat[:, column] if count == 1 else flat[:, column:column + count]
-            column += count
+        columns = _pcd_ascii_columns(path, raw[data_offset:], fields, counts, dtype, n_points)
     elif encoding == "binary_compressed":
-        return _read_with_open3d(path)
+        columns = _pcd_compressed_columns(path, named, dtype, n_points)
     else:
         raise ScanError(path, f"unknown PCD DATA encoding {encoding!r}")
+    return raw_cloud_from_fields(columns, path, "PCD")
 
-    points = np.column_stack([np.asarray(table[a], dtype=np.float64) for a in ("x", "y", "z")])
-    intensity = next((np.asarray(table[f], dtype=np.float64) for f in INTENSITY_FIELDS if f in fields), None)
-    time_field = next((f for f in TIME_FIELDS if f in fields), None)
-    time_values = None if time_field is None else np.array(table[time_field])
-    rings = next((np.asarray(table[f]).astype(np.int64) for f in RING_FIELDS if f in fields), None)
-    return RawCloud(points, intensity, time_values, time_field, rings)
+
+def _pcd_ascii_columns(path: Path, data: bytes, fields: list[str], counts: list[int], dtype: np.dtype,
+                       n_points: int) -> dict[str, np.ndarray]:
+    """Float fields as float64 (the text may hold more digits than the declared SIZE); integer
+    fields parsed exactly in their declared type (nanosecond times), or left float64 where the
+    text does not fit that type."""
+    text = data.decode("ascii", errors="replace").split("\n")
+    rows = [line.split() for line in text if line.strip()]
+    width = sum(counts)
+    if len(rows) < n_points:
+        raise ScanError(path, f"truncated PCD: header says {n_points} points, file holds {len(rows)}")
+    if any(len(r) != width for r in rows[:n_points]):
+        raise ScanError(path, f"PCD ascii rows must have {width} values")
+    try:
+        flat = np.asarray(rows[:n_points], dtype=np.float64)
+    except ValueError:
+        raise ScanError(path, "PCD ascii data is not numeric") from None
+    columns = {}
+    column = 0
+    for name, count, label in zip(fields, counts, dtype.names):
+        if name != "_":
+            values = flat[:, column] if count == 1 else flat[:, column:column + count]
+            base = dtype[label].base
+            if base.kind in "iu":
+                try:
+                    exact = np.array([r[column:column + count] for r in rows[:n_points]], dtype=base)
+                    values = exact[:, 0] if count == 1 else exact
+                except (ValueError, OverflowError):
+                    pass
+            columns[name] = values
+        column += count
+    return columns
+
+
+def _pcd_compressed_columns(path: Path, named: list[tuple[str, str]], dtype: np.dtype,
+                            n_points: int) -> dict[str, np.ndarray]:
+    """binary_compressed through ``open3d.t.io``: x / y / z come back as its ``positions``, the
+    other fields under their own names and types (``rgb`` and ``normal_*`` it turns into colors
+    and normals, which no table names). Fields of COUNT > 1 are left out: open3d keeps only
+    their first value."""
+    import open3d as o3d
+
+    names = [name for name, _ in named]
+    if not {"x", "y", "z"} <= set(names):
+        if {"x", "y", "z"} <= {name.lower() for name in names}:
+            raise ScanError(path, f"open3d reads binary_compressed PCD only with fields named x y z "
+                                  f"(fields: {' '.join(names)})")
+        return {name: np.empty(0) for name in names}  # no data to read: raw_cloud_from_fields names the missing axis
+    cloud = o3d.t.io.read_point_cloud(str(path))
+    attributes = {key: cloud.point[key].numpy() for key in cloud.point}
+    if not attributes:
+        if n_points == 0:  # open3d reads no header-only file; an empty cloud, like the other encodings
+            return {name: np.empty(0, dtype[label].base) for name, label in named if not dtype[label].shape}
+        raise ScanError(path, "open3d read no points from binary_compressed PCD (truncated or corrupt data)")
+    columns: dict[str, np.ndarray] = {}
+    positions = attributes.get("positions")
+    for name, label in named:
+        if name in ("x", "y", "z") and positions is not None:
+            columns[name] = positions[:, "xyz".index(name)]
+        elif name in attributes and not dtype[label].shape:
+            columns[name] = attributes[name].astype(dtype[label].base, copy=False)
+    lengths = {len(values) for values in columns.values()}
+    if lengths and lengths != {n_points}:
+        raise ScanError(path, f"binary_compressed PCD: header says {n_points} points, open3d read "
+                              f"{' / '.join(map(str, sorted(lengths)))}")
+    return columns
 
 
 def _read_with_open3d(path: Path) -> RawCloud:
@@ -163,17 +270,23 @@ def read_ply(path: Path) -> RawCloud:
 
 
 def read_las(path: Path) -> RawCloud:
+    """LAS / LAZ: scaled x / y / z, intensity unless all zero (point formats always carry it),
+    and the extra-bytes dimensions by name (``ring``, ``time``, ... as the tables pick them).
+    ``gps_time`` is not a time field: it is GPS week seconds or adjusted GPS time, not the
+    epoch of the scan stamps."""
     import laspy
 
     try:
         las = laspy.read(path)
-        points = np.column_stack([np.asarray(las.x), np.asarray(las.y), np.asarray(las.z)])
+        columns = {"x": np.asarray(las.x), "y": np.asarray(las.y), "z": np.asarray(las.z)}
+        for name in las.point_format.extra_dimension_names:
+            columns.setdefault(name, np.asarray(las[name]))
     except Exception as exc:  # laspy raises many kinds (LaspyException, ValueError, OSError)
         raise ScanError(path, f"unreadable LAS/LAZ: {exc}".splitlines()[0]) from None
-    intensity = np.asarray(las.intensity, dtype=np.float64)
-    if intensity.size and not intensity.any():
-        intensity = None
-    return RawCloud(points, intensity)
+    intensity = np.asarray(las.intensity)
+    if not (intensity.size and not intensity.any()):
+        columns["intensity"] = intensity
+    return raw_cloud_from_fields(columns, path, "LAS")
 
 
 def point_times_seconds(values: np.ndarray, stamp: float) -> np.ndarray:
