@@ -6,6 +6,7 @@ import pytest
 
 from slam_app.config import DatasetConfig, load_config
 from slam_app.datasets import open_dataset
+from slam_app.datasets.rosbag import pointcloud2_to_raw
 from slam_app.errors import InputError
 from slam_app.pipeline import run_mapping
 from slam_app.session import RunDirectory
@@ -95,3 +96,57 @@ def test_named_topic_must_exist(kitti_folder_slice, tmp_path):
     bag = write_bag(tmp_path / "k.bag", "ros1", scans[:2])
     with pytest.raises(InputError, match="'/points' not in bag"):
         open_dataset(bag, DatasetConfig(lidar_topic="/points"))
+
+
+def test_pointcloud2_ring_time_and_intensity_fields(kitti_folder_slice, tmp_path):
+    """An Ouster-like PointCloud2 (padded 32-byte points: float32 x y z intensity, uint32 ``t``
+    nanoseconds, uint16 ``ring``) in an mcap bag: the scans carry the exact rings, times and
+    intensities written."""
+    from rosbags.rosbag2 import StoragePlugin, Writer
+    from rosbags.typesys import Stores, get_typestore
+
+    _, scans = kitti_folder_slice
+    typestore = get_typestore(Stores.ROS2_HUMBLE)
+    types = typestore.types
+    layout = [("x", 0, 7, "<f4"), ("y", 4, 7, "<f4"), ("z", 8, 7, "<f4"), ("intensity", 16, 7, "<f4"),
+              ("t", 20, 6, "<u4"), ("ring", 24, 4, "<u2")]
+    dtype = np.dtype({"names": [f[0] for f in layout], "formats": [f[3] for f in layout],
+                      "offsets": [f[1] for f in layout], "itemsize": 32})
+    written, messages = [], []
+    for i, (stamp, points, _) in enumerate(scans[:3]):
+        n = len(points)
+        table = np.zeros(n, dtype=dtype)
+        table["x"], table["y"], table["z"] = points[:, 0], points[:, 1], points[:, 2]
+        table["intensity"] = (np.arange(n) % 256).astype(np.float32) + i
+        table["t"] = (np.arange(n) * (100_000_000 // n)).astype(np.uint32)
+        table["ring"] = (np.arange(n) * 3 + i) % 64
+        written.append(table)
+        sec = int(stamp)
+        header = types["std_msgs/msg/Header"](
+            stamp=types["builtin_interfaces/msg/Time"](sec=sec, nanosec=int(round((stamp - sec) * 1e9))), frame_id="os")
+        fields = [types["sensor_msgs/msg/PointField"](name=name, offset=offset, datatype=kind, count=1)
+                  for name, offset, kind, _ in layout]
+        messages.append((stamp, types["sensor_msgs/msg/PointCloud2"](
+            header=header, height=1, width=n, fields=fields, is_bigendian=False, point_step=32, row_step=32 * n,
+            data=np.frombuffer(table.tobytes(), dtype=np.uint8), is_dense=True)))
+    bag = tmp_path / "ouster_mcap"
+    msgtype = "sensor_msgs/msg/PointCloud2"
+    with Writer(bag, version=9, storage_plugin=StoragePlugin.MCAP) as writer:
+        connection = writer.add_connection("/ouster/points", msgtype, typestore=typestore)
+        for stamp, msg in messages:
+            writer.write(connection, int(round(stamp * 1e9)), typestore.serialize_cdr(msg, msgtype))
+
+    raw = pointcloud2_to_raw(messages[0][1], "msg #0")
+    assert raw.time_field == "t" and raw.time_values.dtype == np.uint32
+    np.testing.assert_array_equal(raw.time_values, written[0]["t"])
+    assert raw.rings.dtype == np.int64
+    np.testing.assert_array_equal(raw.rings, written[0]["ring"].astype(np.int64))
+
+    lidar = [item for item in open_dataset(bag).stream() if isinstance(item, LidarScan)]
+    assert len(lidar) == 3
+    for scan, table, (stamp, _, _) in zip(lidar, written, scans):
+        assert scan.stamp == pytest.approx(stamp, abs=1e-6)
+        np.testing.assert_array_equal(scan.points, np.c_[table["x"], table["y"], table["z"]].astype(np.float64))
+        np.testing.assert_array_equal(scan.intensity, table["intensity"].astype(np.float64))
+        np.testing.assert_array_equal(scan.rings, table["ring"].astype(np.int64))
+        np.testing.assert_array_equal(scan.times, table["t"].astype(np.float64) * 1e-9)

@@ -11,7 +11,7 @@ import numpy as np
 
 from slam_app.config import DatasetConfig
 from slam_app.datasets.base import Dataset, StreamItem
-from slam_app.datasets.pointcloud_io import INTENSITY_FIELDS, RING_FIELDS, TIME_FIELDS, RawCloud
+from slam_app.datasets.pointcloud_io import RawCloud, raw_cloud_from_fields
 from slam_app.datasets.scan_checks import make_scan
 from slam_app.errors import InputError, ScanError
 from slam_app.types import CameraFrame, ImuBatch
@@ -42,11 +42,8 @@ def header_stamp(msg) -> float:
 
 
 def pointcloud2_to_raw(msg, source: str) -> RawCloud:
-    """sensor_msgs/PointCloud2 -> RawCloud (x, y, z; intensity and time fields if present)."""
-    names = [f.name for f in msg.fields]
-    for axis in ("x", "y", "z"):
-        if axis not in names:
-            raise ScanError(source, f"PointCloud2 has no {axis!r} field (fields: {' '.join(names)})")
+    """sensor_msgs/PointCloud2 -> RawCloud (x, y, z; intensity, time and ring fields if present,
+    picked by :func:`~slam_app.datasets.pointcloud_io.raw_cloud_from_fields`)."""
     endian = ">" if msg.is_bigendian else "<"
     formats, offsets, labels = [], [], []
     for field in msg.fields:
@@ -64,12 +61,7 @@ def pointcloud2_to_raw(msg, source: str) -> RawCloud:
         raise ScanError(source, f"truncated PointCloud2: {data.size} bytes, header says {expected}")
     rows = data[:expected].reshape(height, int(msg.row_step))[:, : width * int(msg.point_step)]
     table = np.frombuffer(np.ascontiguousarray(rows).tobytes(), dtype=dtype)
-    points = np.column_stack([table[a].astype(np.float64) for a in ("x", "y", "z")])
-    intensity = next((table[f].astype(np.float64) for f in INTENSITY_FIELDS if f in names), None)
-    time_field = next((f for f in TIME_FIELDS if f in names), None)
-    time_values = None if time_field is None else np.array(table[time_field])
-    rings = next((table[f].astype(np.int64) for f in RING_FIELDS if f in names), None)
-    return RawCloud(points, intensity, time_values, time_field, rings)
+    return raw_cloud_from_fields({name: table[name] for name in labels}, source, "PointCloud2")
 
 
 def image_to_array(msg) -> np.ndarray:
