@@ -54,6 +54,28 @@ def write_pcd(path: Path, fields: list[tuple[str, str, np.ndarray]], encoding: s
 _write_pcd = write_pcd  # the name tests/test_bad_input.py imports
 
 
+PLY_TYPES = {"f4": "float", "f8": "double", "u1": "uchar", "u2": "ushort", "u4": "uint", "i1": "char",
+             "i2": "short", "i4": "int"}
+
+
+def write_ply(path: Path, fields: list[tuple[str, str, np.ndarray]], encoding: str) -> None:
+    """A PLY with one vertex element; encoding: ascii, binary_little_endian, binary_big_endian."""
+    order = ">" if encoding == "binary_big_endian" else "<"
+    n = len(fields[0][2])
+    table = np.empty(n, dtype=[(f, np.dtype(t).newbyteorder(order)) for f, t, _ in fields])
+    for f, _, v in fields:
+        table[f] = v
+    header = f"ply\nformat {encoding} 1.0\ncomment slam_app test\nelement vertex {n}\n"
+    header += "".join(f"property {PLY_TYPES[np.dtype(t).str[1:]]} {f}\n" for f, t, _ in fields) + "end_header\n"
+    with open(path, "wb") as handle:
+        handle.write(header.encode())
+        if encoding == "ascii":
+            for row in table:
+                handle.write((" ".join(repr(v.item()) for v in row) + "\n").encode())
+        else:
+            handle.write(table.tobytes())
+
+
 @pytest.fixture(scope="module")
 def ouster_like(real_points) -> dict[str, np.ndarray]:
     """A real scan's points with Ouster-style fields: float32 intensity, uint32 nanosecond
@@ -168,14 +190,15 @@ def test_binary_compressed_pcd_keeps_ring_time_and_intensity(tmp_path, ouster_li
     assert_ouster_columns(read_cloud(path), ouster_like)
 
 
-@pytest.mark.parametrize("encoding", ["pcd ascii", "pcd binary", "pcd binary_compressed"])
+@pytest.mark.parametrize("encoding", ["pcd ascii", "pcd binary", "pcd binary_compressed", "ply ascii",
+                                      "ply binary_little_endian", "ply binary_big_endian"])
 def test_one_cloud_gives_the_same_columns_in_every_encoding(tmp_path, ouster_like, encoding):
-    """The same cloud as ascii / binary / binary_compressed PCD reads back as the exact written
-    arrays (so every encoding gives identical RawCloud columns), the integer time field staying
-    uint32 nanoseconds in the ascii file too."""
+    """The same cloud as ascii / binary / binary_compressed PCD and ascii / binary PLY reads back
+    as the exact written arrays (so every encoding gives identical RawCloud columns), the
+    integer time field staying uint32 nanoseconds in the ascii files too."""
     suffix, data = encoding.split()
     path = tmp_path / f"cloud.{suffix}"
-    write_pcd(path, fields_of(ouster_like), data)
+    (write_pcd if suffix == "pcd" else write_ply)(path, fields_of(ouster_like), data)
     assert_ouster_columns(read_cloud(path), ouster_like)
 
 
@@ -232,6 +255,9 @@ def test_missing_axis_and_ragged_columns_name_the_source(tmp_path, ouster_like):
     write_pcd(tmp_path / "flat.pcd", flat, "binary_compressed")
     with pytest.raises(ScanError, match=r"flat\.pcd.*PCD has no 'z' field \(fields: x y intensity t ring\)"):
         read_cloud(tmp_path / "flat.pcd")
+    write_ply(tmp_path / "flat.ply", flat, "binary_little_endian")
+    with pytest.raises(ScanError, match=r"flat\.ply.*PLY vertex has no 'z' field \(fields: x y intensity t ring\)"):
+        read_cloud(tmp_path / "flat.ply")
     columns = {a: ouster_like[a] for a in "xyz"}
     with pytest.raises(ScanError, match=r"scan #3.*'ring' has shape \(4999,\), expected \(5000,\)"):
         raw_cloud_from_fields({**columns, "ring": ouster_like["ring"][:-1]}, "scan #3")

@@ -245,28 +245,23 @@ def _pcd_compressed_columns(path: Path, named: list[tuple[str, str]], dtype: np.
     return columns
 
 
-def _read_with_open3d(path: Path) -> RawCloud:
-    import open3d as o3d
-
-    cloud = o3d.t.io.read_point_cloud(str(path))
-    if "positions" not in cloud.point or len(cloud.point["positions"]) == 0:
-        raise ScanError(path, "open3d read no points (empty, truncated or unreadable file)")
-    points = cloud.point["positions"].numpy().astype(np.float64)
-    intensity = None
-    for name in INTENSITY_FIELDS:
-        if name in cloud.point:
-            intensity = cloud.point[name].numpy().ravel().astype(np.float64)
-            break
-    time_field = next((f for f in TIME_FIELDS if f in cloud.point), None)
-    time_values = None if time_field is None else cloud.point[time_field].numpy().ravel()
-    return RawCloud(points, intensity, time_values, time_field)
-
-
 def read_ply(path: Path) -> RawCloud:
+    """PLY (ascii or binary): the scalar properties of its ``vertex`` element, read by plyfile
+    with their declared types (open3d's reader skips ushort / uint / short / char properties)."""
+    from plyfile import PlyData, PlyListProperty
+
     with open(path, "rb") as handle:
         if handle.read(3) != b"ply":
             raise ScanError(path, "not a PLY file (no 'ply' magic)")
-    return _read_with_open3d(path)
+    try:
+        ply = PlyData.read(str(path), mmap=False)
+    except Exception as exc:  # plyfile raises PlyHeaderParseError, PlyElementParseError, ValueError...
+        raise ScanError(path, f"unreadable PLY: {exc}".splitlines()[0]) from None
+    if "vertex" not in ply:
+        raise ScanError(path, f"PLY has no 'vertex' element (elements: {' '.join(e.name for e in ply.elements)})")
+    vertex = ply["vertex"]
+    columns = {p.name: vertex.data[p.name] for p in vertex.properties if not isinstance(p, PlyListProperty)}
+    return raw_cloud_from_fields(columns, path, "PLY vertex")
 
 
 def read_las(path: Path) -> RawCloud:
