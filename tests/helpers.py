@@ -4,6 +4,7 @@ written with the rosbags library."""
 from __future__ import annotations
 
 import os
+import struct
 import subprocess
 import sys
 from pathlib import Path
@@ -36,6 +37,38 @@ def scan_room(beams: int = 32, columns: int = 1800, position: np.ndarray | None 
         t = np.min(np.where(np.abs(d) > 1e-12, faces / d, np.inf), axis=1)
     rings = np.repeat(np.arange(beams), columns)
     return d * t[:, None], rings
+
+
+def lzf_literals(data: bytes) -> bytes:
+    """An LZF stream of literal runs only (control byte = run length - 1, at most 32 bytes):
+    valid LZF that every decoder reads, without compressing."""
+    return b"".join(bytes([len(data[i:i + 32]) - 1]) + data[i:i + 32] for i in range(0, len(data), 32))
+
+
+def write_pcd(path: Path, fields: list[tuple[str, str, np.ndarray]], encoding: str) -> None:
+    """encoding: ascii, binary, or binary_compressed (column-wise data behind the compressed and
+    uncompressed sizes, LZF as literal runs)."""
+    names = " ".join(f for f, _, _ in fields)
+    sizes = " ".join(str(np.dtype(t).itemsize) for _, t, _ in fields)
+    kinds = " ".join({"f": "F", "u": "U", "i": "I"}[np.dtype(t).kind] for _, t, _ in fields)
+    n = len(fields[0][2])
+    header = (f"# .PCD v0.7\nVERSION 0.7\nFIELDS {names}\nSIZE {sizes}\nTYPE {kinds}\n"
+              f"COUNT {' '.join('1' for _ in fields)}\nWIDTH {n}\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\n"
+              f"POINTS {n}\nDATA {encoding}\n")
+    table = np.empty(n, dtype=[(f, t) for f, t, _ in fields])
+    for f, _, v in fields:
+        table[f] = v
+    with open(path, "wb") as handle:
+        handle.write(header.encode())
+        if encoding == "binary":
+            handle.write(table.tobytes())
+        elif encoding == "binary_compressed":
+            columns = b"".join(np.ascontiguousarray(table[f]).tobytes() for f, _, _ in fields)
+            packed = lzf_literals(columns)
+            handle.write(struct.pack("<II", len(packed), len(columns)) + packed)
+        else:
+            for row in table:
+                handle.write((" ".join(repr(v.item()) for v in row) + "\n").encode())
 
 
 def _pointcloud2(types, ros1: bool, stamp: float, points: np.ndarray, times: np.ndarray | None, seq: int):

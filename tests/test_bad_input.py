@@ -8,8 +8,7 @@ import laspy
 import numpy as np
 import pytest
 
-from tests.helpers import run_cli
-from tests.test_pointcloud_io import _write_pcd
+from tests.helpers import run_cli, write_pcd
 
 
 @pytest.fixture(scope="module")
@@ -31,7 +30,7 @@ def _pcd(path: Path, points: np.ndarray, times: np.ndarray | None = None) -> Pat
     fields = [("x", "<f4", points[:, 0]), ("y", "<f4", points[:, 1]), ("z", "<f4", points[:, 2])]
     if times is not None:
         fields.append(("t", "<f4", times))
-    _write_pcd(path, fields, "binary")
+    write_pcd(path, fields, "binary")
     return path
 
 

@@ -1,6 +1,5 @@
 """Scan file readers on a real KITTI scan written back in every supported format."""
 
-import struct
 from pathlib import Path
 
 import laspy
@@ -11,47 +10,13 @@ import pytest
 from slam_app.datasets.pointcloud_io import raw_cloud_from_fields, read_cloud
 from slam_app.errors import ScanError
 from slam_app.mapping import write_cloud
+from tests.helpers import write_pcd
 
 
 @pytest.fixture(scope="module")
 def real_points(kitti_scans: Path) -> np.ndarray:
     las = laspy.read(kitti_scans / "scans" / "000000.laz")
     return np.c_[las.x, las.y, las.z]
-
-
-def lzf_literals(data: bytes) -> bytes:
-    """An LZF stream of literal runs only (control byte = run length - 1, at most 32 bytes):
-    valid LZF that every decoder reads, without compressing."""
-    return b"".join(bytes([len(data[i:i + 32]) - 1]) + data[i:i + 32] for i in range(0, len(data), 32))
-
-
-def write_pcd(path: Path, fields: list[tuple[str, str, np.ndarray]], encoding: str) -> None:
-    """encoding: ascii, binary, or binary_compressed (column-wise data behind the compressed and
-    uncompressed sizes, LZF as literal runs)."""
-    names = " ".join(f for f, _, _ in fields)
-    sizes = " ".join(str(np.dtype(t).itemsize) for _, t, _ in fields)
-    kinds = " ".join({"f": "F", "u": "U", "i": "I"}[np.dtype(t).kind] for _, t, _ in fields)
-    n = len(fields[0][2])
-    header = (f"# .PCD v0.7\nVERSION 0.7\nFIELDS {names}\nSIZE {sizes}\nTYPE {kinds}\n"
-              f"COUNT {' '.join('1' for _ in fields)}\nWIDTH {n}\nHEIGHT 1\nVIEWPOINT 0 0 0 1 0 0 0\n"
-              f"POINTS {n}\nDATA {encoding}\n")
-    table = np.empty(n, dtype=[(f, t) for f, t, _ in fields])
-    for f, _, v in fields:
-        table[f] = v
-    with open(path, "wb") as handle:
-        handle.write(header.encode())
-        if encoding == "binary":
-            handle.write(table.tobytes())
-        elif encoding == "binary_compressed":
-            columns = b"".join(np.ascontiguousarray(table[f]).tobytes() for f, _, _ in fields)
-            packed = lzf_literals(columns)
-            handle.write(struct.pack("<II", len(packed), len(columns)) + packed)
-        else:
-            for row in table:
-                handle.write((" ".join(repr(v.item()) for v in row) + "\n").encode())
-
-
-_write_pcd = write_pcd  # the name tests/test_bad_input.py imports
 
 
 PLY_TYPES = {"f4": "float", "f8": "double", "u1": "uchar", "u2": "ushort", "u4": "uint", "i1": "char",
