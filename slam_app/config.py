@@ -16,7 +16,7 @@ PRESET_DIR = Path(__file__).parent / "presets"
 
 
 class _Strict(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", validate_assignment=True)
 
 
 class DatasetConfig(_Strict):
@@ -54,21 +54,21 @@ class LoamConfig(_Strict):
         "factor more correspondences than the constant-velocity one (e.g. 1.1); for hand-held motion, where the "
         "constant-velocity guess can be far off. None = off (one registration per scan)")
     hybrid_order: Literal["kiss_then_loam", "loam_then_kiss"] = Field(
-        "kiss_then_loam", description="hybrid: which registration gives the coarse pose (measured: "
-        "see bench/loam_vs_kiss.py)")
+        "kiss_then_loam", description="hybrid: kiss_then_loam = KISS-ICP's motion seeds LOAM, whose pose is the "
+        "output; loam_then_kiss = LOAM's pose seeds KISS-ICP, whose pose is the output")
 
 
 class KissMappingConfig(kiss_config.MappingConfig):
     """kiss-icp's ``mapping`` section (its voxel map)."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", validate_assignment=True)
     voxel_size: float | None = Field(None, gt=0, description="m; None = lidar.max_range / 100, as kiss-icp does")
 
 
 class KissRegistrationConfig(kiss_config.RegistrationConfig):
     """kiss-icp's ``registration`` section."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", validate_assignment=True)
     max_num_threads: int = Field(1, ge=0, description="registration threads; 1 gives bit-identical runs, "
                                  "0 = all cores (their parallel sums vary in the last bits from run to run)")
 
@@ -76,7 +76,7 @@ class KissRegistrationConfig(kiss_config.RegistrationConfig):
 class KissAdaptiveThresholdConfig(kiss_config.AdaptiveThresholdConfig):
     """kiss-icp's ``adaptive_threshold`` section (ICP correspondence distance)."""
 
-    model_config = ConfigDict(extra="forbid")
+    model_config = ConfigDict(extra="forbid", validate_assignment=True)
 
 
 class KissConfig(_Strict):

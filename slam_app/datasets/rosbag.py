@@ -64,11 +64,11 @@ def pointcloud2_to_raw(msg, source: str) -> RawCloud:
     return raw_cloud_from_fields({name: table[name] for name in labels}, source, "PointCloud2")
 
 
-def image_to_array(msg) -> np.ndarray:
+def image_to_array(msg, msgtype: str) -> np.ndarray:
     """sensor_msgs/Image (mono8, mono16, rgb8, bgr8, rgba8, bgra8) or CompressedImage -> gray."""
     import cv2
 
-    if hasattr(msg, "format") and not hasattr(msg, "encoding"):
+    if msgtype == "sensor_msgs/msg/CompressedImage":
         image = cv2.imdecode(np.asarray(msg.data, dtype=np.uint8), cv2.IMREAD_GRAYSCALE)
         if image is None:
             raise InputError(None, "CompressedImage could not be decoded")
@@ -190,7 +190,7 @@ class RosbagDataset(Dataset):
                     msg = reader.deserialize(rawdata, connection.msgtype)
                     yield from flush_imu()
                     yield CameraFrame(stamp=header_stamp(msg), cam_id=cam_ids[topic], path=None,
-                                      load=lambda m=msg: image_to_array(m))
+                                      load=lambda m=msg, kind=connection.msgtype: image_to_array(m, kind))
             yield from flush_imu()
 
     def summary(self) -> dict:
