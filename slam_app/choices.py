@@ -50,6 +50,19 @@ class OptimizerMethod(str, Enum):
     gn = "gn"
 
 
+class Initialization(str, Enum):
+    """Where a pose-graph optimisation starts: ``auto`` = chordal, or the given guess when that
+    starts lower (then the lower of both ends); ``file`` = the given guess (a g2o file's vertices,
+    the mapping run's iSAM2 estimate); ``chordal`` = chordal rotation averaging, then the
+    translations; ``shonan`` = Shonan averaging's rotations, certified when they are globally
+    optimal, then the translations."""
+
+    auto = "auto"
+    file = "file"
+    chordal = "chordal"
+    shonan = "shonan"
+
+
 class LidarBeams(str, Enum):
     """Beam counts of the simulator's spinning lidar models."""
 

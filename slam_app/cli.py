@@ -16,7 +16,15 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, ProgressColum
 from rich.table import Table
 from rich.text import Text
 
-from slam_app.choices import Alignment, DeltaUnit, ExportFormat, LidarBeams, OdometryKind, OptimizerMethod
+from slam_app.choices import (
+    Alignment,
+    DeltaUnit,
+    ExportFormat,
+    Initialization,
+    LidarBeams,
+    OdometryKind,
+    OptimizerMethod,
+)
 from slam_app.config import dump_config, list_presets, load_config
 from slam_app.errors import InputError
 
@@ -243,17 +251,27 @@ def optimize_command(
     graph: Path = typer.Argument(..., help="g2o file (3D VERTEX_SE3:QUAT / EDGE_SE3:QUAT, or 2D SE2)"),
     out: Path = typer.Option(..., "--out", "-o", help="optimised g2o file"),
     method: OptimizerMethod = typer.Option(OptimizerMethod.lm, help="optimizer"),
+    init: Initialization = typer.Option(
+        Initialization.auto, "--init", help="starting guess: auto (chordal, or the file's when it starts lower), "
+        "file, chordal, shonan (certified rotations)"),
     max_iterations: int = typer.Option(100, help="optimizer iterations"),
 ) -> None:
     """Optimise a g2o pose graph (first pose anchored) and write the result."""
     from slam_app.graph.optimize import optimize_g2o
 
     try:
-        result = optimize_g2o(graph, out, method.value, max_iterations)
+        result = optimize_g2o(graph, out, method.value, max_iterations, init.value)
     except InputError as error:
         _fail(error)
     table = Table(title=f"{graph.name} ({'3D' if result.is3d else '2D'})", show_header=False)
     table.add_row("poses / factors", f"{result.vertices} / {result.factors}")
+    table.add_row("start", f"{result.initialization} guess, error {result.start_error:.6g} "
+                           f"(the file's: {result.initial_error:.6g})")
+    if result.note:
+        table.add_row("note", result.note)
+    if result.certificate is not None:
+        verdict = "certified globally optimal" if result.certificate["certified"] else "NOT certified"
+        table.add_row("rotations", f"{verdict} (min eigenvalue {result.certificate['min_eigenvalue']:.3g})")
     table.add_row("error", f"{result.initial_error:.6g} -> {result.final_error:.10g}")
     table.add_row("iterations", str(result.iterations))
     table.add_row("time", f"{result.seconds:.3f} s")

@@ -1,7 +1,9 @@
-"""Optimise any g2o pose-graph file (3D SE3:QUAT, or 2D SE2) with gtsam."""
+"""Optimise any g2o pose-graph file (3D SE3:QUAT, or 2D SE2) with gtsam, from the file's
+guess or a global one (``graph/initialization.py``)."""
 
 from __future__ import annotations
 
+import logging
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -9,13 +11,20 @@ from pathlib import Path
 import gtsam
 
 from slam_app.errors import InputError
+from slam_app.graph.initialization import InitializationError, chordal, shonan
 from slam_app.graph.io import graph_to_edges, values_to_poses, write_g2o
+
+log = logging.getLogger(__name__)
 
 PRIOR_SIGMA = 1e-6
 
 
 @dataclass(frozen=True)
 class OptimizeResult:
+    """``initial_error``: of the file's guess; ``start_error``: of the guess the optimiser
+    started from (``initialization`` says which); ``note``: why a global guess was not used;
+    ``certificate``: Shonan's (certified, min_eigenvalue); ``seconds``: guess and optimiser."""
+
     is3d: bool
     vertices: int
     factors: int
@@ -23,6 +32,10 @@ class OptimizeResult:
     final_error: float
     iterations: int
     seconds: float
+    initialization: str = "file"
+    start_error: float = float("nan")
+    note: str = ""
+    certificate: dict | None = None
 
 
 def detect_dimension(path: Path) -> bool:
@@ -62,36 +75,77 @@ def anchored(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, is3d: boo
     return out
 
 
-def optimize_g2o(path: str | Path, out: str | Path | None = None, method: str = "lm",
-                 max_iterations: int = 100) -> OptimizeResult:
-    """Read ``path``, anchor the first pose, optimise (lm | dogleg | gn), write ``out``."""
-    graph, initial, is3d = load_g2o(path)
-    problem = anchored(graph, initial, is3d)
-    start = time.perf_counter()
+def _optimizer(problem: gtsam.NonlinearFactorGraph, initial: gtsam.Values, method: str, max_iterations: int):
     if method == "lm":
         params = gtsam.LevenbergMarquardtParams()
         params.setMaxIterations(max_iterations)
-        optimizer = gtsam.LevenbergMarquardtOptimizer(problem, initial, params)
-    elif method == "dogleg":
+        return gtsam.LevenbergMarquardtOptimizer(problem, initial, params)
+    if method == "dogleg":
         params = gtsam.DoglegParams()
         params.setMaxIterations(max_iterations)
-        optimizer = gtsam.DoglegOptimizer(problem, initial, params)
-    elif method == "gn":
+        return gtsam.DoglegOptimizer(problem, initial, params)
+    if method == "gn":
         params = gtsam.GaussNewtonParams()
         params.setMaxIterations(max_iterations)
-        optimizer = gtsam.GaussNewtonOptimizer(problem, initial, params)
-    else:
-        raise InputError(None, f"unknown method {method!r} (lm, dogleg, gn)")
-    try:
-        result = optimizer.optimize()
-    except RuntimeError as exc:
-        raise InputError(path, f"optimisation failed: {exc}".splitlines()[0]) from None
-    seconds = time.perf_counter() - start
+        return gtsam.GaussNewtonOptimizer(problem, initial, params)
+    raise InputError(None, f"unknown method {method!r} (lm, dogleg, gn)")
+
+
+def optimize_graph(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, is3d: bool, method: str = "lm",
+                   max_iterations: int = 100, initialization: str = "auto",
+                   source: Path | None = None) -> tuple[gtsam.Values, OptimizeResult]:
+    """Anchor the first pose, make the starting guess ``initialization`` asks for, optimise.
+
+    ``auto``: the chordal guess; when the given guess starts with a lower error, both are
+    optimised and the lower end is kept (so the result is never worse than from the given
+    guess). A global guess that cannot be made (disconnected graph, a failed solve) falls back
+    to the given guess, and ``note`` says why."""
+    problem = anchored(graph, initial, is3d)
+    start = time.perf_counter()
+    initial_error = float(problem.error(initial))
+    candidates: list[tuple[str, gtsam.Values]] = []
+    note, certificate = "", None
+    if initialization in ("auto", "chordal", "shonan"):
+        try:
+            if initialization == "shonan":
+                if not is3d:
+                    raise InitializationError("Shonan averaging is built for 3D graphs here; 2D uses chordal")
+                guess = shonan(graph, initial)
+                certificate = guess.certificate
+            else:
+                guess = chordal(graph, initial, is3d)
+            candidates.append((guess.method, guess.values))
+        except InitializationError as exc:
+            note = f"{exc}; started from the file's guess"
+            log.warning("%s: %s", source or "graph", note)
+    if not candidates or (initialization == "auto" and initial_error < problem.error(candidates[0][1])):
+        candidates.append(("file", initial))
+    best = None
+    for name, guess in candidates:
+        optimizer = _optimizer(problem, guess, method, max_iterations)
+        try:
+            values = optimizer.optimize()
+        except RuntimeError as exc:
+            raise InputError(source, f"optimisation failed: {exc}".splitlines()[0]) from None
+        error = float(problem.error(values))
+        if best is None or error < best[1]:
+            best = (name, error, values, int(optimizer.iterations()), float(problem.error(guess)))
+    name, final_error, values, iterations, start_error = best
+    result = OptimizeResult(is3d, int(initial.size()), int(graph.size()), initial_error, final_error, iterations,
+                            time.perf_counter() - start, name, start_error, note, certificate)
+    return values, result
+
+
+def optimize_g2o(path: str | Path, out: str | Path | None = None, method: str = "lm",
+                 max_iterations: int = 100, initialization: str = "auto") -> OptimizeResult:
+    """Read ``path``, anchor the first pose, optimise (lm | dogleg | gn) from the guess
+    ``initialization`` asks for (see ``optimize_graph``), write ``out``."""
+    graph, initial, is3d = load_g2o(path)
+    values, result = optimize_graph(graph, initial, is3d, method, max_iterations, initialization, Path(path))
     if out is not None:
         if is3d:
             edges, _ = graph_to_edges(graph)
-            write_g2o(out, values_to_poses(result), edges)
+            write_g2o(out, values_to_poses(values), edges)
         else:
-            gtsam.writeG2o(graph, result, str(out))
-    return OptimizeResult(is3d, int(initial.size()), int(graph.size()), float(problem.error(initial)),
-                          float(problem.error(result)), int(optimizer.iterations()), seconds)
+            gtsam.writeG2o(graph, values, str(out))
+    return result
