@@ -361,7 +361,17 @@ def config_dump(
 
 
 def main() -> None:
-    app()
+    """The console script: a usage error (an unknown option or choice, a missing argument) is
+    one line and exit 2, like every other bad input; Ctrl-C outside a run is exit 130."""
+    try:
+        code = app(standalone_mode=False)
+    except typer.Abort:
+        sys.exit(130)
+    except typer.TyperException as exc:  # typer's usage errors (exit code 2) and the rest of its kind
+        message = " ".join(exc.format_message().replace("Value error, ", "").split())
+        err_console.print(Text(f"error: {message}", style="bold red"), soft_wrap=True)
+        sys.exit(exc.exit_code)
+    sys.exit(code or 0)
 
 
 if __name__ == "__main__":

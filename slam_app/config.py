@@ -7,7 +7,7 @@ from typing import Any, Literal
 
 import yaml
 from kiss_icp.config import config as kiss_config
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from slam_app.choices import Factorization, OdometryKind, RobustKernel
 from slam_app.errors import InputError
@@ -58,25 +58,47 @@ class LoamConfig(_Strict):
         "output; loam_then_kiss = LOAM's pose seeds KISS-ICP, whose pose is the output")
 
 
+def _check_positive(**values: float | None) -> None:
+    for name, value in values.items():
+        if value is not None and value <= 0:
+            raise ValueError(f"{name} must be positive, got {value}")
+
+
 class KissMappingConfig(kiss_config.MappingConfig):
-    """kiss-icp's ``mapping`` section (its voxel map)."""
+    """kiss-icp's ``mapping`` section (its voxel map; fields as kiss-icp documents them)."""
 
     model_config = ConfigDict(extra="forbid", validate_assignment=True)
     voxel_size: float | None = Field(None, gt=0, description="m; None = lidar.max_range / 100, as kiss-icp does")
 
+    @model_validator(mode="after")
+    def _check(self) -> KissMappingConfig:
+        _check_positive(max_points_per_voxel=self.max_points_per_voxel)
+        return self
+
 
 class KissRegistrationConfig(kiss_config.RegistrationConfig):
-    """kiss-icp's ``registration`` section."""
+    """kiss-icp's ``registration`` section (its ICP loop)."""
 
     model_config = ConfigDict(extra="forbid", validate_assignment=True)
     max_num_threads: int = Field(1, ge=0, description="registration threads; 1 gives bit-identical runs, "
                                  "0 = all cores (their parallel sums vary in the last bits from run to run)")
 
+    @model_validator(mode="after")
+    def _check(self) -> KissRegistrationConfig:
+        _check_positive(max_num_iterations=self.max_num_iterations, convergence_criterion=self.convergence_criterion)
+        return self
+
 
 class KissAdaptiveThresholdConfig(kiss_config.AdaptiveThresholdConfig):
-    """kiss-icp's ``adaptive_threshold`` section (ICP correspondence distance)."""
+    """kiss-icp's ``adaptive_threshold`` section: the ICP correspondence distance adapts to the
+    recent motion from ``initial_threshold`` (m) unless ``fixed_threshold`` (m) is set."""
 
     model_config = ConfigDict(extra="forbid", validate_assignment=True)
+
+    @model_validator(mode="after")
+    def _check(self) -> KissAdaptiveThresholdConfig:
+        _check_positive(initial_threshold=self.initial_threshold, fixed_threshold=self.fixed_threshold)
+        return self
 
 
 class KissConfig(_Strict):
@@ -99,8 +121,9 @@ class LidarConfig(_Strict):
     min_range: float = Field(0.0, ge=0, description="m; points closer are dropped")
     deskew: bool = Field(True, description="correct each point for the motion during the sweep when the scan has "
                          "per-point times")
-    imu_prediction: bool = Field(False, description="with an IMU: the gyro's rotation over each scan step replaces "
-                                 "the odometry's constant-velocity rotation guess (and so drives its deskewing)")
+    imu_prediction: bool = Field(False, description="with an IMU and kiss odometry: the gyro's rotation over each "
+                                 "scan step replaces KISS-ICP's constant-velocity rotation guess (and so drives its "
+                                 "deskewing)")
     kiss: KissConfig = KissConfig()
     loam: LoamConfig = LoamConfig()
 
@@ -137,12 +160,12 @@ class LoopConfig(_Strict):
     max_rmse_m: float = Field(0.3, gt=0, description="inlier RMSE at the last ICP stage (m)")
     icp_voxel_m: float = Field(0.4, gt=0, description="submap downsampling before verification ICP (m)")
     cooldown_keyframes: int = Field(3, ge=0, description="keyframes without loop search after an accepted loop")
-    robust_kernel: Literal["cauchy", "dcs"] = Field("cauchy", description="robust kernel on loop edges in iSAM2")
+    robust_kernel: RobustKernel = Field(RobustKernel.cauchy, description="robust kernel on loop edges in iSAM2")
     robust_param: float = Field(1.0, gt=0, description="the loop kernel's scale (whitened units)")
 
 
 class GraphSolverConfig(_Strict):
-    """How the pose graph weighs and solves its odometry edges."""
+    """How the pose graph weighs and solves its odometry edges (a graph without IMU factors)."""
 
     factorization: Factorization = Field(Factorization.cholesky, description="linear solver of iSAM2 and the final "
                                          "batch; qr for graphs with IMU factors, whose bias random-walk information "
@@ -150,9 +173,23 @@ class GraphSolverConfig(_Strict):
     final_iterations: int = Field(100, ge=1, description="iterations of the final batch optimisation (GNC / LM)")
     odometry_kernel: RobustKernel = Field(RobustKernel.none, description="robust kernel on odometry edges")
     odometry_kernel_param: float = Field(3.0, gt=0, description="the odometry kernel's scale (whitened units)")
-    odometry_effective_points: float = Field(
-        100.0, gt=0, description="odometry edges' information: the registration Hessian's shape, scaled as this "
-        "many independent point residuals at the inlier RMSE")
+    odometry_effective_points: float | None = Field(
+        None, gt=0, description="odometry edges' information: the registration Hessian's shape, scaled as this "
+        "many independent point residuals at the inlier RMSE; None = loop.effective_points (one scale for "
+        "odometry and loop edges)")
+
+
+class GraphWithImuConfig(GraphSolverConfig):
+    """The same, once IMU factors are in the graph: robust odometry edges so that the IMU can
+    outvote one bad registration, and their information calibrated against the IMU's."""
+
+    factorization: Factorization = Field(Factorization.qr, description="linear solver of iSAM2 and the final batch "
+                                         "(Cholesky calls the IMU bias random walk indeterminate)")
+    final_iterations: int = Field(500, ge=1, description="iterations of the final batch optimisation (GNC / LM)")
+    odometry_kernel: RobustKernel = Field(RobustKernel.cauchy, description="robust kernel on odometry edges")
+    odometry_effective_points: float | None = Field(
+        1000.0, gt=0, description="odometry edges' information scale against the IMU's (see odometry_effective_points "
+        "of graph.lidar_only; None = loop.effective_points)")
 
 
 class GraphConfig(_Strict):
@@ -161,13 +198,8 @@ class GraphConfig(_Strict):
     enabled: bool = Field(True, description="keep a pose graph and optimise it; false = odometry only, no loops")
     imu_factors: bool = Field(True, description="with an IMU and its calibration: IMU preintegration factors between "
                               "keyframes")
-    lidar_only: GraphSolverConfig = Field(GraphSolverConfig(), description="solver and odometry edges of a graph "
-                                          "without IMU factors")
-    with_imu: GraphSolverConfig = Field(
-        GraphSolverConfig(factorization=Factorization.qr, final_iterations=500, odometry_kernel=RobustKernel.cauchy,
-                          odometry_effective_points=1000.0),
-        description="solver and odometry edges once IMU factors are in the graph: robust odometry edges so that the "
-        "IMU can outvote one bad registration, and their information calibrated against the IMU's")
+    lidar_only: GraphSolverConfig = GraphSolverConfig()
+    with_imu: GraphWithImuConfig = GraphWithImuConfig()
 
 
 class CameraConfig(_Strict):

@@ -13,8 +13,9 @@ from slam_app.datasets.pointcloud_io import RawCloud
 from slam_app.datasets.scan_checks import make_scan
 from slam_app.errors import InputError, ScanError
 from slam_app.evaluation import associate
+from slam_app.imu.samples import ImuSamples
 from slam_app.lidar.keyframes import KeyframeSelector
-from slam_app.types import LidarScan
+from slam_app.types import ImuBatch, LidarScan
 
 ROOM = np.array([6.0, 4.0, 1.5])  # half extents (m) of the box room the sensor drives through
 
@@ -119,3 +120,41 @@ def test_config_names_moved_keys_and_round_trips(tmp_path):
 def test_association_takes_the_nearest_stamp_within_the_limit():
     i, j = associate(np.array([0.0, 1.0, 2.04, 3.0]), np.array([0.01, 0.98, 2.0, 2.1, 5.0]), max_diff=0.05)
     assert i.tolist() == [0, 1, 2] and j.tolist() == [0, 1, 2]
+
+
+def test_without_a_graph_the_trajectory_is_the_odometry():
+    config = SlamConfig()
+    config.lidar.max_range = 20.0
+    config.graph.enabled = False
+    slam = LidarSlam(config)
+    for k in range(5):
+        slam.process(_room_scan(k, _pose(0.1 * k)))
+    result = slam.finish()
+    assert result.graph is None and result.imu_edges == []
+    np.testing.assert_array_equal(result.trajectory.poses, result.odometry.poses)
+    assert "graph" not in slam.summary() and "loops" not in slam.summary()
+
+
+def test_graph_sections_keep_their_own_defaults_when_partly_set():
+    config = SlamConfig.model_validate({"graph": {"with_imu": {"final_iterations": 300}},
+                                        "loop": {"effective_points": 250.0}})
+    with_imu = config.graph.with_imu
+    assert (with_imu.final_iterations, with_imu.factorization, with_imu.odometry_kernel,
+            with_imu.odometry_effective_points) == (300, "qr", "cauchy", 1000.0)
+    # a lidar-only graph scales odometry edges like loop edges unless told otherwise
+    slam = LidarSlam(config)
+    assert slam.backend.odometry_effective_points == 250.0 and slam.backend.graph.qr is False
+
+
+def test_imu_samples_append_in_order_and_cover_their_span():
+    samples = ImuSamples(ImuBatch(np.array([0.0, 0.01]), np.zeros((2, 3)), np.ones((2, 3))))
+    for start in (0.02, 0.05):
+        stamps = start + 0.01 * np.arange(3)
+        samples.append(ImuBatch(stamps, np.full((3, 3), start), np.ones((3, 3))))
+    batch = samples.batch
+    np.testing.assert_allclose(batch.stamps, [0.0, 0.01, 0.02, 0.03, 0.04, 0.05, 0.06, 0.07])
+    assert batch.gyro[3, 0] == 0.02 and batch.gyro[-1, 0] == 0.05 and len(samples) == 8
+    assert samples.covers(0.0, 0.07) and not samples.covers(0.0, 0.08)
+    with pytest.raises(ValueError, match="do not follow"):
+        samples.append(ImuBatch(np.array([0.07]), np.zeros((1, 3)), np.zeros((1, 3))))
+    assert not ImuSamples().covers(0.0, 0.0)

@@ -33,4 +33,5 @@ def test_export_each_format(kitti_run, tmp_path, fmt):
 
 def test_export_unknown_format_is_exit_2(kitti_run, tmp_path):
     result = run_cli("export", kitti_run, "--format", "xyz")
-    assert result.returncode == 2 and "unknown format" in result.stderr
+    assert result.returncode == 2 and "'xyz' is not one of" in result.stderr
+    assert len(result.stderr.strip().splitlines()) == 1 and "Traceback" not in result.stderr

@@ -6,7 +6,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from slam_app.datasets import open_dataset
-from slam_app.datasets.euroc import _read_csv
+from slam_app.datasets.euroc import read_csv_rows
 from slam_app.errors import InputError
 from slam_app.imu.preintegration import check_imu, combined_params, preintegrate, static_init
 from slam_app.types import ImuBatch
@@ -16,7 +16,7 @@ def test_static_init_on_the_euroc_v101_start(shared_data):
     dataset = open_dataset(shared_data / "euroc_v101_micro")
     init = static_init(dataset.imu, "imu0")
     assert init.start < 200  # the MAV stands on the ground in its first seconds (rotors vibrate)
-    gt = _read_csv(shared_data / "euroc_v101_micro" / "groundtruth_vicon2gt.csv", 17)
+    gt = read_csv_rows(shared_data / "euroc_v101_micro" / "groundtruth_vicon2gt.csv", 17)
     gt_bias = gt[0, 11:14]
     assert np.abs(init.gyro_bias - gt_bias).max() < 2e-3
     # gravity direction in the IMU frame against the ground truth attitude
@@ -32,7 +32,7 @@ def test_one_second_preintegration_from_ground_truth_states(shared_data):
     folder = shared_data / "euroc_v102_imu_gt"
     dataset = open_dataset(folder)
     imu = dataset.imu
-    gt = _read_csv(folder / "mav0" / "state_groundtruth_estimate0" / "data.csv", 17)
+    gt = read_csv_rows(folder / "mav0" / "state_groundtruth_estimate0" / "data.csv", 17)
     gt_t = gt[:, 0] * 1e-9
     params = combined_params(dataset.calibration.imu_noise)
     errors = []

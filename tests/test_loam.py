@@ -107,7 +107,8 @@ def test_map_with_loam_on_real_kitti(kitti_scans, tmp_path):
 def test_lidar_odometry_option_is_checked(kitti_scans, tmp_path):
     result = run_cli("map", kitti_scans, "--out", tmp_path / "x", "--lidar-odometry", "gicp")
     assert result.returncode == 2
-    assert "--lidar-odometry must be kiss, loam or hybrid" in result.stderr
+    assert "error: Invalid value for '--lidar-odometry': 'gicp' is not one of 'kiss', 'loam', 'hybrid'" in result.stderr
+    assert len(result.stderr.strip().splitlines()) == 1
 
 
 def test_loam_and_hybrid_run_on_real_livox(shared_data):

@@ -167,18 +167,19 @@ def test_one_cloud_gives_the_same_columns_in_every_encoding(tmp_path, ouster_lik
     assert_ouster_columns(read_cloud(path), ouster_like)
 
 
-def test_field_names_match_exactly_first_then_ignoring_case(tmp_path, ouster_like):
-    columns = {"X": ouster_like["x"], "Y": ouster_like["y"], "Z": ouster_like["z"],
+def test_field_names_match_exactly(tmp_path, ouster_like):
+    """Only the names of the tables, spelled exactly, are picked (as every reader did before the
+    one field table): ``Intensity`` and ``RING`` are not intensity and ring."""
+    columns = {"x": ouster_like["x"], "y": ouster_like["y"], "z": ouster_like["z"],
                "Intensity": ouster_like["intensity"], "RING": ouster_like["ring"],
-               "Time": ouster_like["t"].astype(np.float64) * 1e-9, "timestamp": np.zeros(len(ouster_like["x"]))}
-    path = tmp_path / "upper.pcd"
+               "timestamp": ouster_like["t"].astype(np.float64) * 1e-9}
+    path = tmp_path / "names.pcd"
     write_pcd(path, fields_of(columns), "binary")
     cloud = read_cloud(path)
     np.testing.assert_array_equal(cloud.points, np.column_stack([ouster_like[a] for a in "xyz"]).astype(np.float64))
-    np.testing.assert_array_equal(cloud.intensity, ouster_like["intensity"].astype(np.float64))
-    np.testing.assert_array_equal(cloud.rings, ouster_like["ring"].astype(np.int64))
-    # "timestamp" is spelled exactly; "Time" would match "time" (earlier in TIME_FIELDS) only ignoring case
-    assert cloud.time_field == "timestamp" and not cloud.time_values.any()
+    assert cloud.intensity is None and cloud.rings is None
+    assert cloud.time_field == "timestamp"
+    np.testing.assert_array_equal(cloud.time_values, columns["timestamp"])
 
 
 def test_las_extra_dimensions_ring_and_time(tmp_path, real_points):

@@ -45,7 +45,9 @@ class KeyframeBackend:
         self.solver = solver
         self.odometry_robust = None if solver.odometry_kernel == RobustKernel.none else solver.odometry_kernel.value
         self.odometry_robust_param = solver.odometry_kernel_param
-        self.odometry_effective_points = solver.odometry_effective_points
+        # None: odometry and loop edges share one information scale
+        self.odometry_effective_points = (solver.odometry_effective_points if solver.odometry_effective_points
+                                          is not None else config.effective_points)
         self.graph = PoseGraph(qr=solver.factorization == Factorization.qr)
         self.imu_chain = ImuChain(imu, self.graph) if imu is not None else None
         self.odometry_correspondence_m = odometry_correspondence_m
@@ -93,12 +95,13 @@ class KeyframeBackend:
             self.places.add(self._submap(k, self.config.submap_keyframes - 1, 0), self.path_length)
             if k - self._last_loop_keyframe > self.config.cooldown_keyframes:
                 for candidate in self._candidates(k):
-                    if self._try_loop(candidate):
+                    edge = self._try_loop(candidate)
+                    if edge.accepted:
                         self._last_loop_keyframe = k
-                        accepted.append(self.graph.edges[-1])
+                        accepted.append(edge)
                         break
         self.graph.update()
-        return accepted
+        return [edge for edge in accepted if edge.accepted]  # a solver failure may have dropped it
 
     def _candidates(self, k: int) -> list[Candidate]:
         estimate = self.graph.estimate()
@@ -107,7 +110,8 @@ class KeyframeBackend:
         positions = np.stack([estimate[i][:3, 3] for i in range(len(self.keyframes))])
         return self.places.candidates(k, positions, estimate)
 
-    def _try_loop(self, candidate: Candidate) -> bool:
+    def _try_loop(self, candidate: Candidate) -> Edge:
+        """Verify a candidate; the edge goes into the graph when accepted, else into ``rejected``."""
         self.stats.candidates += 1
         self.stats.by_source[candidate.source] += 1
         half = self.config.submap_keyframes // 2
@@ -119,19 +123,19 @@ class KeyframeBackend:
                    "inlier_rmse": result.quality.inlier_rmse, "reason": result.reason,
                    "descriptor_distance": candidate.descriptor_distance}
         edge = Edge(candidate.old, candidate.new, "loop", result.T_target_source, result.quality.information,
-                    robust=self.config.robust_kernel, robust_param=self.config.robust_param,
+                    robust=None if self.config.robust_kernel == RobustKernel.none else self.config.robust_kernel.value,
+                    robust_param=self.config.robust_param,
                     accepted=result.accepted, info=details)
         if result.accepted:
             self.stats.accepted += 1
             self.graph.add_edge(edge)
             log.info("loop %d -> %d accepted (%s, fitness %.2f, rmse %.3f m)", candidate.old, candidate.new,
                      candidate.source, result.quality.fitness, result.quality.inlier_rmse)
-            return True
         else:
             self.stats.rejected += 1
             self.graph.rejected.append(edge)
             log.debug("loop %d -> %d rejected: %s", candidate.old, candidate.new, result.reason)
-            return False
+        return edge
 
     def add_loop_edge(self, edge: Edge) -> None:
         """An externally made loop edge (tests inject false loops this way)."""

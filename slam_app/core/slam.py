@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from slam_app.choices import OdometryKind
 from slam_app.config import SlamConfig
 from slam_app.core.keyframe_backend import KeyframeBackend
 from slam_app.errors import InputError
@@ -110,7 +111,8 @@ class LidarSlam:
         if self._stamps and scan.stamp <= self._stamps[-1]:
             raise InputError(scan.source, f"scan stamp {scan.stamp!r} is not after the previous "
                                           f"scan's {self._stamps[-1]!r} (timestamps go backwards)")
-        if self.imu is not None and self.config.lidar.imu_prediction and self._stamps:
+        if (self.imu is not None and self.config.lidar.imu_prediction and self._stamps
+                and self.config.lidar.odometry == OdometryKind.kiss):  # LOAM / hybrid keep their own guess
             self._seed_rotation_from_imu(self._stamps[-1], scan.stamp)
         return self.odometry.register(scan)
 

@@ -42,7 +42,7 @@ def _matrix(entry: dict, path: Path, key: str) -> np.ndarray:
         raise InputError(path, f"{key} is not a rows/cols/data matrix") from None
 
 
-def _read_csv(path: Path, min_columns: int) -> np.ndarray:
+def read_csv_rows(path: Path, min_columns: int) -> np.ndarray:
     if not path.is_file():
         raise InputError(path, "file missing")
     try:
@@ -114,7 +114,7 @@ class EurocDataset(Dataset):
                 )
             except KeyError as exc:
                 raise InputError(imu_yaml, f"missing IMU noise parameter {exc.args[0]}") from None
-            data = _read_csv(imu_dir / "data.csv", 7)
+            data = read_csv_rows(imu_dir / "data.csv", 7)
             stamps = data[:, 0] * NS
             check_increasing(data[:, 0], imu_dir / "data.csv", "IMU timestamps")
             self.imu = ImuBatch(stamps=stamps, gyro=data[:, 1:4].copy(), accel=data[:, 4:7].copy())
@@ -198,7 +198,7 @@ def read_asl_groundtruth(path: Path) -> Trajectory:
     """ASL state CSV (ns, p xyz, q wxyz, ...) -> ``T_world_body`` trajectory."""
     from scipy.spatial.transform import Rotation
 
-    data = _read_csv(path, 8)
+    data = read_csv_rows(path, 8)
     check_increasing(data[:, 0], path, "ground-truth timestamps")
     poses = np.tile(np.eye(4), (data.shape[0], 1, 1))
     quat_xyzw = data[:, [5, 6, 7, 4]]

@@ -37,15 +37,8 @@ class RawCloud:
 
 
 def _find_field(fields: Mapping[str, np.ndarray], names: Sequence[str]) -> str | None:
-    """The field for the first of ``names`` (lower case, in order of preference): exact
-    spellings first, then a case-insensitive match (``Intensity``, ``X``)."""
-    for name in names:
-        if name in fields:
-            return name
-    folded: dict[str, str] = {}
-    for key in fields:
-        folded.setdefault(key.lower(), key)
-    return next((folded[name] for name in names if name in folded), None)
+    """The first of ``names`` (in order of preference) that the reader has, spelled exactly."""
+    return next((name for name in names if name in fields), None)
 
 
 def _column(fields: Mapping[str, np.ndarray], name: str, n: int | None, source: str | Path, kind: str) -> np.ndarray:

@@ -6,45 +6,56 @@ import numpy as np
 
 from slam_app.types import ImuBatch
 
-EMPTY = ImuBatch(np.empty(0), np.empty((0, 3)), np.empty((0, 3)))
-
 
 class ImuSamples:
-    """Appendable store of IMU samples (one clock); ``batch`` joins them (cached)."""
+    """Appendable store of IMU samples (one clock). ``batch`` is a view of everything so far;
+    storage grows by doubling, so appending batch by batch stays linear in the samples."""
 
     def __init__(self, first: ImuBatch | None = None) -> None:
-        self._parts: list[ImuBatch] = []
-        self._joined: ImuBatch | None = None
-        if first is not None:
-            self.append(first)
+        self._stamps = np.empty(0)
+        self._gyro = np.empty((0, 3))
+        self._accel = np.empty((0, 3))
+        self._size = 0
+        self._batch = ImuBatch(self._stamps, self._gyro, self._accel)
+        if first is not None and len(first):
+            # the first batch is kept as it is (no copy)
+            self._stamps, self._gyro, self._accel = first.stamps, first.gyro, first.accel
+            self._size = len(first)
+            self._batch = first
 
     def append(self, batch: ImuBatch) -> None:
         """Add samples later than every sample so far; raises ValueError when they are not."""
-        if len(batch) == 0:
+        n = len(batch)
+        if n == 0:
             return
-        if self._parts and batch.stamps[0] <= self._parts[-1].stamps[-1]:
+        if self._size and batch.stamps[0] <= self._stamps[self._size - 1]:
             raise ValueError(f"IMU samples at {batch.stamps[0]!r} s do not follow the last one at "
-                             f"{self._parts[-1].stamps[-1]!r} s")
-        self._parts.append(batch)
-        self._joined = None
+                             f"{self._stamps[self._size - 1]!r} s")
+        needed = self._size + n
+        if needed > self._stamps.shape[0]:  # (a first batch kept as it is always fills its storage)
+            capacity = max(needed, 2 * self._stamps.shape[0], 1024)
+            self._stamps = _grown(self._stamps[:self._size], capacity)
+            self._gyro = _grown(self._gyro[:self._size], capacity)
+            self._accel = _grown(self._accel[:self._size], capacity)
+        self._stamps[self._size:needed] = batch.stamps
+        self._gyro[self._size:needed] = batch.gyro
+        self._accel[self._size:needed] = batch.accel
+        self._size = needed
+        self._batch = ImuBatch(self._stamps[:needed], self._gyro[:needed], self._accel[:needed])
 
     def __len__(self) -> int:
-        return sum(len(part) for part in self._parts)
+        return self._size
 
     @property
     def batch(self) -> ImuBatch:
-        if self._joined is None:
-            if not self._parts:
-                self._joined = EMPTY
-            elif len(self._parts) == 1:
-                self._joined = self._parts[0]
-            else:
-                self._joined = ImuBatch(np.concatenate([p.stamps for p in self._parts]),
-                                        np.concatenate([p.gyro for p in self._parts]),
-                                        np.concatenate([p.accel for p in self._parts]))
-        return self._joined
+        return self._batch
 
     def covers(self, t0: float, t1: float) -> bool:
         """Whether the samples span ``[t0, t1]``."""
-        stamps = self.batch.stamps
-        return bool(stamps.size) and stamps[0] <= t0 and stamps[-1] >= t1
+        return bool(self._size) and self._stamps[0] <= t0 and self._stamps[self._size - 1] >= t1
+
+
+def _grown(values: np.ndarray, capacity: int) -> np.ndarray:
+    out = np.empty((capacity, *values.shape[1:]), dtype=np.float64)
+    out[:values.shape[0]] = values
+    return out

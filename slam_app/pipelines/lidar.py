@@ -55,7 +55,8 @@ class StageTimer:
 
 
 def lidar_imu_link(dataset: Dataset) -> LidarImu | None:
-    """The recording's IMU with what lidar-inertial needs (noise, T_base_lidar), else None."""
+    """The recording's IMU samples with what lidar-inertial needs (noise, T_base_lidar), else
+    None. (A loader that only streams its IMU, a bag, has no IMU calibration to use yet.)"""
     calibration = dataset.calibration
     if dataset.imu is None or calibration is None or calibration.imu_noise is None or calibration.T_base_lidar is None:
         return None
@@ -117,8 +118,7 @@ class LidarMappingJob:
             elif isinstance(item, LidarScan):
                 self.scans_seen += 1
                 self.process(item)
-            else:
-                # IMU samples reach the core from ``dataset.imu`` up front; camera frames are unused
+            else:  # camera frames; IMU records (the core has the declared ``dataset.imu`` already)
                 self.other_records += 1
                 continue
             if self.on_scan is not None:
@@ -288,7 +288,7 @@ def run_mapping(
     """
     if not dataset.has_lidar:
         raise InputError(dataset.path, dataset.no_lidar_reason())
-    job = LidarMappingJob(dataset, config, run, start, max_frames, on_scan, inject_edges, on_update)
     log.info("mapping %s with %s loader: %s", dataset.path, dataset.name, dataset.summary())
-    return run_lifecycle(job, config, run)
+    return run_lifecycle(lambda: LidarMappingJob(dataset, config, run, start, max_frames, on_scan, inject_edges,
+                                                 on_update), config, run)
 

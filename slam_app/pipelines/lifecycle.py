@@ -6,6 +6,7 @@ before the exception goes on."""
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
 from typing import Protocol
 
 from slam_app import __version__
@@ -32,11 +33,14 @@ class RunJob(Protocol):
         ...
 
 
-def run_lifecycle(job: RunJob, config: SlamConfig, run: RunDirectory) -> dict:
-    """Run ``job`` inside ``run``; returns its metrics. Exceptions propagate after the partial
-    outputs and the failed / interrupted status have been written; the marker stays then."""
+def run_lifecycle(make_job: Callable[[], RunJob], config: SlamConfig, run: RunDirectory) -> dict:
+    """Write the config, build the job (``make_job``) and run it inside ``run``; returns its
+    metrics. Exceptions propagate after the partial outputs and the failed / interrupted status
+    have been written; the marker stays then."""
     run.write_config(dump_config(config))
+    job: RunJob | None = None
     try:
+        job = make_job()
         metrics = job.execute()
         metrics.setdefault("slam_app_version", __version__)
         run.write_metrics(metrics)
@@ -46,8 +50,11 @@ def run_lifecycle(job: RunJob, config: SlamConfig, run: RunDirectory) -> dict:
         status = "interrupted" if isinstance(exc, KeyboardInterrupt) else "failed"
         message = exc.one_line() if isinstance(exc, InputError) else f"{type(exc).__name__}: {exc}"
         try:
-            job.write_partial()
-            run.write_metrics(job.metrics(status, message))
+            if job is None:
+                run.write_metrics({"status": status, "slam_app_version": __version__, "error": message})
+            else:
+                job.write_partial()
+                run.write_metrics(job.metrics(status, message))
         except Exception:  # never mask the original error
             log.exception("could not write partial outputs")
         raise

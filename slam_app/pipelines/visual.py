@@ -170,7 +170,7 @@ class VisualMappingJob:
 def run_visual(dataset: Dataset, config: SlamConfig, run: RunDirectory, start: int = 0,
                max_frames: int | None = None, on_frame: Callable[[int], None] | None = None) -> dict:
     """Map a camera (+ IMU) recording into ``run``; returns metrics.json's content."""
-    return run_lifecycle(VisualMappingJob(dataset, config, run, start, max_frames, on_frame), config, run)
+    return run_lifecycle(lambda: VisualMappingJob(dataset, config, run, start, max_frames, on_frame), config, run)
 
 
 def _mono_vio(dataset: Dataset, observations: list[dict], stamps: np.ndarray, calibration
