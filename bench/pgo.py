@@ -1,5 +1,6 @@
 """`slam-app optimize` against a direct gtsam run on the SE-Sync pose graphs, in one run:
-final error, time, and the ratio; plus Dog-Leg and Gauss-Newton at the same optimum.
+gtsam's LM from the file's guess beside ours from each initial guess (file, chordal, Shonan with
+its certificate, auto = the default): final error and time (guess + optimiser).
 
     python bench/pgo.py [--graphs tinyGrid3D smallGrid3D ...] [--out bench/results]
 """
@@ -40,34 +41,50 @@ def direct_gtsam(path: Path, is3d: bool) -> tuple[float, float]:
     return graph.error(result), time.perf_counter() - start
 
 
+METHODS = ("file", "chordal", "shonan", "auto")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--data", type=Path, default=REPO.parent / "shared" / "data" / "pose_graphs")
     parser.add_argument("--graphs", nargs="*", default=DEFAULT)
     parser.add_argument("--out", type=Path, default=REPO / "bench" / "results")
     args = parser.parse_args()
-    table = Table(title="pose-graph optimisation (time: optimiser only)")
-    for column in ("graph", "poses", "gtsam LM error", "ours LM error", "rel diff", "gtsam s", "ours s",
-                   "ratio", "dogleg error", "dogleg s", "GN error", "GN s"):
+    table = Table(title="pose-graph optimisation: error (time: initial guess + optimiser)")
+    for column in ("graph", "poses", "gtsam LM from file", *(f"ours {m}" for m in METHODS), "rotations certified",
+                   "auto vs certified", "auto vs file"):
         table.add_column(column)
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         for name in args.graphs:
             path = args.data / f"{name}.g2o"
-            ours = optimize_g2o(path, Path(tmp) / "out.g2o", "lm")
-            ref_error, ref_time = direct_gtsam(path, ours.is3d)
-            dogleg = optimize_g2o(path, None, "dogleg")
-            gn = optimize_g2o(path, None, "gn")
-            rel = abs(ours.final_error - ref_error) / max(abs(ref_error), 1e-12)
-            row = {"graph": name, "poses": ours.vertices, "gtsam_error": ref_error, "ours_error": ours.final_error,
-                   "relative_difference": rel, "gtsam_s": ref_time, "ours_s": ours.seconds,
-                   "time_ratio": ours.seconds / ref_time, "dogleg_error": dogleg.final_error,
-                   "dogleg_s": dogleg.seconds, "gn_error": gn.final_error, "gn_s": gn.seconds}
+            ref_error, ref_time = direct_gtsam(path, name != "kitti_00")
+            row = {"graph": name, "gtsam_file_error": ref_error, "gtsam_file_s": ref_time}
+            cells = {}
+            for method in METHODS:
+                if method == "shonan" and name == "kitti_00":
+                    cells[method] = "2D: -"
+                    continue
+                result = optimize_g2o(path, Path(tmp) / "out.g2o", "lm", initialization=method)
+                row["poses"] = result.vertices
+                row[method] = {"error": result.final_error, "s": result.seconds, "start": result.initialization,
+                               "start_error": result.start_error, "note": result.note,
+                               "certificate": result.certificate}
+                cells[method] = f"{result.final_error:.10g} ({result.seconds:.2f} s)" + (
+                    "" if result.initialization == method else f" [{result.initialization}]")
+            certificate = row.get("shonan", {}).get("certificate") or {}
+            certified = bool(certificate.get("certified"))
+            auto, file_ = row["auto"]["error"], row["file"]["error"]
+            row["auto_vs_certified"] = (auto - row["shonan"]["error"]) / row["shonan"]["error"] if certified else None
+            row["auto_vs_file"] = (auto - file_) / file_
             rows.append(row)
-            table.add_row(name, str(ours.vertices), f"{ref_error:.6g}", f"{ours.final_error:.6g}", f"{rel:.1e}",
-                          f"{ref_time:.3f}", f"{ours.seconds:.3f}", f"{row['time_ratio']:.2f}",
-                          f"{dogleg.final_error:.6g}", f"{dogleg.seconds:.3f}", f"{gn.final_error:.6g}",
-                          f"{gn.seconds:.3f}")
+            shonan_note = row.get("shonan", {}).get("note", "")
+            verdict = "yes" if certified else ("no" if certificate else (shonan_note[:48] or "-"))
+            table.add_row(name, str(row["poses"]), f"{ref_error:.10g} ({ref_time:.2f} s)",
+                          *(cells[m] for m in METHODS),
+                          verdict,
+                          "-" if row["auto_vs_certified"] is None else f"{row['auto_vs_certified']:+.1e}",
+                          f"{row['auto_vs_file']:+.1e}")
     Console().print(table)
     args.out.mkdir(parents=True, exist_ok=True)
     out = args.out / f"pgo_{datetime.now(timezone.utc):%Y%m%dT%H%M%S}.json"

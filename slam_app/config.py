@@ -9,7 +9,7 @@ import yaml
 from kiss_icp.config import config as kiss_config
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
-from slam_app.choices import Factorization, OdometryKind, RobustKernel
+from slam_app.choices import Factorization, Initialization, OdometryKind, RobustKernel
 from slam_app.errors import InputError
 
 PRESET_DIR = Path(__file__).parent / "presets"
@@ -198,6 +198,9 @@ class GraphConfig(_Strict):
     enabled: bool = Field(True, description="keep a pose graph and optimise it; false = odometry only, no loops")
     imu_factors: bool = Field(True, description="with an IMU and its calibration: IMU preintegration factors between "
                               "keyframes")
+    initialization: Initialization = Field(
+        Initialization.auto, description="where the final batch starts: file = the iSAM2 estimate; chordal / shonan "
+        "= a global guess from the pose edges alone; auto = the chordal guess when its error is lower")
     lidar_only: GraphSolverConfig = GraphSolverConfig()
     with_imu: GraphWithImuConfig = GraphWithImuConfig()
 

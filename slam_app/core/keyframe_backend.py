@@ -8,7 +8,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from slam_app.choices import Factorization, RobustKernel
+from slam_app.choices import Factorization, Initialization, RobustKernel
 from slam_app.config import GraphSolverConfig, LoopConfig
 from slam_app.graph.imu_factors import ImuChain, LidarImu
 from slam_app.graph.pose_graph import Edge, PoseGraph
@@ -38,10 +38,13 @@ class KeyframeBackend:
     """Owns the pose graph and the place database; called once per keyframe."""
 
     def __init__(self, config: LoopConfig, solver: GraphSolverConfig, odometry_correspondence_m: float,
-                 imu: LidarImu | None = None) -> None:
+                 imu: LidarImu | None = None, initialization: Initialization = Initialization.auto) -> None:
         """``solver``: how odometry edges are weighed and the graph solved (``graph.lidar_only``
-        or ``graph.with_imu``); ``imu``: add IMU factors between keyframes."""
+        or ``graph.with_imu``); ``imu``: add IMU factors between keyframes; ``initialization``:
+        where the final batch starts (``PoseGraph.global_guess``)."""
         self.config = config
+        self.initialization_choice = initialization
+        self.initialization: dict = {}
         self.solver = solver
         self.odometry_robust = None if solver.odometry_kernel == RobustKernel.none else solver.odometry_kernel.value
         self.odometry_robust_param = solver.odometry_kernel_param
@@ -146,4 +149,5 @@ class KeyframeBackend:
         """Batch LM over the whole graph; optimised ``T_world_lidar`` per keyframe id."""
         if not self.keyframes:
             return {}
+        self.initialization = self.graph.global_guess(self.initialization_choice.value)
         return self.graph.optimize_batch(self.solver.final_iterations)

@@ -73,7 +73,8 @@ class LidarSlam:
         if config.graph.enabled:
             imu_factors = imu if config.graph.imu_factors else None
             solver = config.graph.with_imu if imu_factors is not None else config.graph.lidar_only
-            self.backend = KeyframeBackend(config.loop, solver, config.lidar.effective_voxel_size(), imu_factors)
+            self.backend = KeyframeBackend(config.loop, solver, config.lidar.effective_voxel_size(), imu_factors,
+                                           config.graph.initialization)
         self._stamps: list[float] = []
         self._poses: list[np.ndarray] = []
         self._keyframes: list[Keyframe] = []
@@ -163,6 +164,8 @@ class LidarSlam:
                 edges_by_kind[edge.kind] = edges_by_kind.get(edge.kind, 0) + 1
             data["loops"] = self.backend.stats.as_dict()
             data["graph"] = {"nodes": len(graph.nodes), "edges": edges_by_kind, "solver_failures": graph.failures}
+            if self.backend.initialization:
+                data["graph"]["final_batch_start"] = self.backend.initialization
             chain = self.backend.imu_chain
             if chain is not None:
                 data["graph"]["imu_factors"] = chain.factors

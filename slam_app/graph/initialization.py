@@ -64,14 +64,48 @@ def chordal(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, is3d: bool
     keys = sorted(initial.keys())
     check_connected(graph, keys, is3d)
     anchor = keys[0]
+    problem = _with_anchor(graph, initial, anchor, is3d)
+    if not is3d:
+        try:
+            guess = gtsam.lago.initialize(problem)
+        except RuntimeError as exc:
+            raise InitializationError(f"chordal initialisation (lago) failed: {_first_line(exc)}") from None
+        return InitialGuess(_moved_to_anchor(guess, initial, keys, anchor, is3d), "chordal")
     try:
-        if is3d:
-            guess = gtsam.InitializePose3.initialize(_with_anchor(graph, initial, anchor, is3d))
-        else:
-            guess = gtsam.lago.initialize(_with_anchor(graph, initial, anchor, is3d))
+        guess = gtsam.InitializePose3.initialize(problem)
+        return InitialGuess(_moved_to_anchor(guess, initial, keys, anchor, is3d), "chordal")
     except RuntimeError as exc:
-        raise InitializationError(f"chordal initialisation failed: {exc}".splitlines()[0]) from None
-    return InitialGuess(_moved_to_anchor(guess, initial, keys, anchor, is3d), "chordal")
+        # its pose step (one Gauss-Newton iteration on full poses) can be indeterminate where the
+        # rotations are not: keep the chordal rotations, solve the translations linearly
+        note = f"InitializePose3's pose step failed ({_first_line(exc)}); translations from a linear solve"
+        log.info("%s", note)
+    try:
+        orientations = gtsam.InitializePose3.initializeOrientations(problem)
+    except RuntimeError as exc:
+        raise InitializationError(f"chordal rotation averaging failed: {_first_line(exc)}") from None
+    R = {key: orientations.atRot3(key).matrix() for key in keys}
+    values = _poses(graph, initial, keys, R)
+    return InitialGuess(values, "chordal", {"note": note})
+
+
+def _first_line(exc: Exception) -> str:
+    lines = [line.strip() for line in str(exc).splitlines() if line.strip()]
+    return " ".join(lines[:2]) if lines else type(exc).__name__
+
+
+def _poses(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, keys: list[int],
+           R: dict[int, np.ndarray]) -> gtsam.Values:
+    """Poses from world rotations (gauge: the anchor keeps its file rotation) and the
+    translations that fit them."""
+    R_fix = initial.atPose3(keys[0]).rotation().matrix() @ R[keys[0]].T
+    R = {key: R_fix @ value for key, value in R.items()}
+    translations = _translations(between_factors(graph, True), R, keys, initial.atPose3(keys[0]).translation())
+    if not all(np.isfinite(t).all() for t in translations.values()):
+        raise InitializationError("the translations are not determined by the edges (a singular linear system)")
+    values = gtsam.Values()
+    for key in keys:
+        values.insert(key, gtsam.Pose3(gtsam.Rot3(R[key]), translations[key]))
+    return values
 
 
 def shonan(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, max_rank: int = 10,
@@ -79,30 +113,30 @@ def shonan(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, max_rank: i
     """Shonan averaging of the rotations (3D only), started from the chordal rotations (no
     random start: runs are deterministic): certified globally optimal for rotation averaging
     when the minimum eigenvalue of the certificate matrix is >= the threshold; then the
-    translations by weighted linear least squares given those rotations."""
+    translations by weighted linear least squares given those rotations. Shonan takes isotropic
+    rotation noise: each edge's is the mean of its rotation information's diagonal, as SE-Sync's
+    kappa (the certificate is for that problem; the optimisation after it uses the full one)."""
     keys = sorted(initial.keys())
     check_connected(graph, keys, True)
     factors = between_factors(graph, True)
     params = gtsam.ShonanAveragingParameters3(gtsam.LevenbergMarquardtParams.CeresDefaults())
     params.setOptimalityThreshold(optimality_threshold)
     try:
-        averaging = gtsam.ShonanAveraging3(factors, params)
+        measurements = []
+        for factor in factors:
+            kappa = float(np.trace(_information(factor)[:3, :3])) / 3.0
+            measurements.append(gtsam.BinaryMeasurementRot3(*factor.keys(), factor.measured().rotation(),
+                                                            gtsam.noiseModel.Isotropic.Sigma(3, kappa ** -0.5)))
+        averaging = gtsam.ShonanAveraging3(measurements, params)
         orientations = gtsam.InitializePose3.initializeOrientations(_with_anchor(graph, initial, keys[0], True))
         start = gtsam.Values()
         for key in keys:
             start.insert(key, orientations.atRot3(key))
         rotations, min_eigenvalue = averaging.run(start, 3, max_rank)
     except RuntimeError as exc:
-        raise InitializationError(f"Shonan averaging failed: {exc}".splitlines()[0]) from None
+        raise InitializationError(f"Shonan averaging failed: {_first_line(exc)}") from None
     certified = bool(min_eigenvalue >= optimality_threshold)
-    R = {key: rotations.atRot3(key).matrix() for key in keys}
-    # gauge: the anchor keeps its file rotation
-    R_fix = initial.atPose3(keys[0]).rotation().matrix() @ R[keys[0]].T
-    R = {key: R_fix @ value for key, value in R.items()}
-    translations = _translations(factors, R, keys, initial.atPose3(keys[0]).translation())
-    values = gtsam.Values()
-    for key in keys:
-        values.insert(key, gtsam.Pose3(gtsam.Rot3(R[key]), translations[key]))
+    values = _poses(graph, initial, keys, {key: rotations.atRot3(key).matrix() for key in keys})
     return InitialGuess(values, "shonan", {"certified": certified, "min_eigenvalue": float(min_eigenvalue),
                                            "threshold": optimality_threshold})
 

@@ -75,20 +75,20 @@ def anchored(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, is3d: boo
     return out
 
 
+RELATIVE_ERROR_TOL = 1e-9  # gtsam's default 1e-5 stops LM a few 1e-6 (relative) above the optimum
+
+
 def _optimizer(problem: gtsam.NonlinearFactorGraph, initial: gtsam.Values, method: str, max_iterations: int):
-    if method == "lm":
-        params = gtsam.LevenbergMarquardtParams()
-        params.setMaxIterations(max_iterations)
-        return gtsam.LevenbergMarquardtOptimizer(problem, initial, params)
-    if method == "dogleg":
-        params = gtsam.DoglegParams()
-        params.setMaxIterations(max_iterations)
-        return gtsam.DoglegOptimizer(problem, initial, params)
-    if method == "gn":
-        params = gtsam.GaussNewtonParams()
-        params.setMaxIterations(max_iterations)
-        return gtsam.GaussNewtonOptimizer(problem, initial, params)
-    raise InputError(None, f"unknown method {method!r} (lm, dogleg, gn)")
+    kinds = {"lm": (gtsam.LevenbergMarquardtParams, gtsam.LevenbergMarquardtOptimizer),
+             "dogleg": (gtsam.DoglegParams, gtsam.DoglegOptimizer),
+             "gn": (gtsam.GaussNewtonParams, gtsam.GaussNewtonOptimizer)}
+    if method not in kinds:
+        raise InputError(None, f"unknown method {method!r} (lm, dogleg, gn)")
+    params_type, optimizer_type = kinds[method]
+    params = params_type()
+    params.setMaxIterations(max_iterations)
+    params.setRelativeErrorTol(RELATIVE_ERROR_TOL)
+    return optimizer_type(problem, initial, params)
 
 
 def optimize_graph(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, is3d: bool, method: str = "lm",

@@ -15,6 +15,8 @@ import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import X
 
+from slam_app.graph.initialization import InitializationError, chordal, shonan
+
 log = logging.getLogger(__name__)
 
 EDGE_KINDS = ("odometry", "loop", "imu", "vio")
@@ -207,8 +209,38 @@ class PoseGraph:
     def error(self, poses: dict[int, np.ndarray] | None = None) -> float:
         return float(self.full_graph().error(self.values_at(poses or self._estimate)))
 
+    def global_guess(self, initialization: str = "auto") -> dict:
+        """Replace the iSAM2 estimate by a global guess of the node poses before the batch:
+        ``chordal`` / ``shonan`` from the pose edges alone (``graph/initialization.py``), ``auto``
+        the chordal guess only when its graph error is lower, ``file`` keeps the estimate. Returns
+        what was done (for metrics.json)."""
+        report: dict = {"requested": initialization, "used": "estimate", "estimate_error": self.error()}
+        if initialization == "file" or len(self.nodes) < 3:
+            return report
+        graph = gtsam.NonlinearFactorGraph()
+        for edge in self.edges:  # Gaussian: the guess must not depend on kernel weights
+            graph.add(between_factor(Edge(edge.i, edge.j, edge.kind, edge.T_i_j, edge.information)))
+        values = gtsam.Values()
+        for node_id, T in self._estimate.items():
+            values.insert(X(node_id), gtsam.Pose3(T))
+        try:
+            guess = shonan(graph, values) if initialization == "shonan" else chordal(graph, values, True)
+        except InitializationError as exc:
+            report["note"] = str(exc)
+            log.warning("global initial guess not used: %s", exc)
+            return report
+        poses = {node_id: guess.values.atPose3(X(node_id)).matrix() for node_id in self.nodes}
+        report["guess_error"] = self.error(poses)
+        report.update({f"certificate_{k}": v for k, v in guess.certificate.items()})
+        if initialization == "auto" and report["guess_error"] >= report["estimate_error"]:
+            return report
+        self._estimate = poses
+        report["used"] = guess.method
+        return report
+
     def optimize_batch(self, max_iterations: int = 100) -> dict[int, np.ndarray]:
-        """Batch optimisation of the whole graph from the iSAM2 estimate.
+        """Batch optimisation of the whole graph from the current estimate (iSAM2's, or the
+        guess ``global_guess`` put there).
 
         Without loops: Levenberg-Marquardt. With loops: graduated non-convexity (GNC, truncated
         least squares) over the Gaussian versions of all factors, prior and odometry known
