@@ -1,14 +1,17 @@
 """Are the lidar pose-graph edges' information matrices consistent with their real errors?
 
-Runs lidar-only mapping (loops on, IMU factors off) on the simulated sequence, then for every odometry and loop
-edge takes the residual ``Log(Z^-1 T_i^-1 T_j)`` against the simulator's exact poses and its
-chi-square ``r^T I r`` (6 on average if the information is right). Information scales with
+Runs lidar-only mapping (loops on, IMU factors off) on the simulated sequence (exact truth), on
+kitti_hdl64_101 (KITTI GT) and on livox_avia_hku_loop (its reference is a SLAM estimate: expect
+higher), then for every odometry and loop edge takes the residual ``Log(Z^-1 T_i^-1 T_j)``
+against the reference poses and its chi-square ``r^T I r`` (6 on average if the information is
+right). Information scales with
 ``effective_points``, so ``effective_points * 6 / mean chi-square`` is the value that makes a
 kind of edge consistent. Mean and a 95 % trimmed mean are both given: KISS-ICP's first
 registration (the first scan is not deskewed) is an outlier on its own. Prints a table, writes
 JSON.
 
-    python bench/edge_consistency.py [--duration 95] [--out bench/results]
+    python bench/edge_consistency.py [--duration 95] [--data sim kitti livox] [--loop-effective-points N]
+                                     [--odometry-effective-points N] [--out bench/results]
 """
 
 from __future__ import annotations
@@ -60,41 +63,72 @@ def trimmed_mean(values: np.ndarray, keep: float = 0.95) -> float:
     return float(values[: max(1, int(round(keep * len(values))))].mean())
 
 
+DATA = REPO.parent / "shared" / "data"
+
+
+def recording(name: str, duration: float):
+    """(dataset path, preset, ground truth file) for a name: sim (the simulator's exact truth),
+    kitti (kitti_hdl64_101 against the KITTI GT), livox (livox_avia_hku_loop against its
+    reference, itself a SLAM estimate)."""
+    if name == "sim":
+        return cached_sequence(SimConfig(duration_s=duration)) / "lidar", None, None
+    if name == "kitti":
+        return DATA / "kitti_hdl64_101", None, None
+    return DATA / "livox_avia_hku_loop", "livox", DATA / "livox_avia_hku_loop" / "optimized_poses.txt"
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--duration", type=float, default=SimConfig().duration_s, help="s of simulated drive")
+    parser.add_argument("--data", nargs="*", default=["sim", "kitti", "livox"], choices=["sim", "kitti", "livox"])
+    parser.add_argument("--loop-effective-points", type=float, default=None, help="loop.effective_points to try")
+    parser.add_argument("--odometry-effective-points", type=float, default=None,
+                        help="graph.lidar_only.odometry_effective_points to try")
     parser.add_argument("--out", type=Path, default=REPO / "bench" / "results")
     args = parser.parse_args()
-    sequence = cached_sequence(SimConfig(duration_s=args.duration))
-    config = load_config()
-    config.graph.imu_factors = False  # the lidar's own edges, at graph.lidar_only.odometry_effective_points
-    effective_points = config.loop.effective_points
-    with tempfile.TemporaryDirectory() as tmp:
-        run = RunDirectory.create(Path(tmp) / "run")
-        run_mapping(open_dataset(sequence, config.dataset), config, run)
-        graph = json.loads((run.path / "graph.json").read_text())
-        reference = read_tum(run.path / "groundtruth_tum.txt")
-    results = {}
-    for kind in ("odometry", "loop"):
-        chi2 = edge_chi2(graph, reference.stamps, reference.poses, kind)
-        if chi2.size == 0:
-            continue
-        trimmed = trimmed_mean(chi2)
-        results[kind] = {"edges": int(chi2.size), "chi2_mean": float(chi2.mean()),
-                         "chi2_median": float(np.median(chi2)), "chi2_trimmed_mean": trimmed,
-                         "effective_points_used": effective_points,
-                         "consistent_effective_points": effective_points * 6.0 / trimmed}
-    table = Table(title=f"edge chi-square against the simulator's truth ({args.duration:g} s, "
-                        f"effective_points {effective_points:g}; 6 if consistent)")
-    for column in ("edges", "n", "chi2 mean", "chi2 median", "chi2 95% trimmed mean", "consistent effective_points"):
+    table = Table(title="edge chi-square against the reference (6 if the information is consistent)")
+    for column in ("data", "edges", "n", "effective_points", "chi2 mean", "chi2 median", "chi2 95% trimmed mean",
+                   "consistent effective_points", "ATE m", "loops verified / kept by GNC"):
         table.add_column(column)
-    for kind, r in results.items():
-        table.add_row(kind, str(r["edges"]), f"{r['chi2_mean']:.2f}", f"{r['chi2_median']:.2f}",
-                      f"{r['chi2_trimmed_mean']:.2f}", f"{r['consistent_effective_points']:.0f}")
+    results = {}
+    for name in args.data:
+        path, preset, gt = recording(name, args.duration)
+        config = load_config(preset=preset)
+        config.graph.imu_factors = False  # the lidar's own edges
+        if args.loop_effective_points is not None:
+            config.loop.effective_points = args.loop_effective_points
+        if args.odometry_effective_points is not None:
+            config.graph.lidar_only.odometry_effective_points = args.odometry_effective_points
+        if gt is not None:
+            config.dataset.gt_path = str(gt)
+        scale = {"odometry": config.graph.lidar_only.odometry_effective_points or config.loop.effective_points,
+                 "loop": config.loop.effective_points}
+        with tempfile.TemporaryDirectory() as tmp:
+            run = RunDirectory.create(Path(tmp) / "run")
+            metrics = run_mapping(open_dataset(path, config.dataset), config, run)
+            graph = json.loads((run.path / "graph.json").read_text())
+            reference = read_tum(run.path / "groundtruth_tum.txt")
+        ate = metrics["evaluation"]["ate"]["rmse"]
+        loop_edges = sum(1 for e in graph["edges"] if e["kind"] == "loop" and e["accepted"])
+        results[name] = {"dataset": str(path), "ate_rmse_m": ate, "loops_verified": metrics["loops"]["accepted"],
+                         "loops_in_graph": loop_edges}
+        for kind in ("odometry", "loop"):
+            chi2 = edge_chi2(graph, reference.stamps, reference.poses, kind)
+            if chi2.size == 0:
+                continue
+            trimmed = trimmed_mean(chi2)
+            r = {"edges": int(chi2.size), "chi2_mean": float(chi2.mean()), "chi2_median": float(np.median(chi2)),
+                 "chi2_trimmed_mean": trimmed, "effective_points_used": scale[kind],
+                 "consistent_effective_points": scale[kind] * 6.0 / trimmed}
+            results[name][kind] = r
+            table.add_row(name, kind, str(r["edges"]), f"{scale[kind]:g}", f"{r['chi2_mean']:.2f}",
+                          f"{r['chi2_median']:.2f}", f"{r['chi2_trimmed_mean']:.2f}",
+                          f"{r['consistent_effective_points']:.0f}", f"{ate:.4f}",
+                          f"{metrics['loops']['accepted']} / {loop_edges}")
     Console().print(table)
     args.out.mkdir(parents=True, exist_ok=True)
     out = args.out / f"edge_consistency_{datetime.now(timezone.utc):%Y%m%dT%H%M%S}.json"
-    out.write_text(json.dumps({"sequence": str(sequence), "duration_s": args.duration, "results": results}, indent=2))
+    out.write_text(json.dumps({"duration_s": args.duration, "results": results}, indent=2))
     Console().print(f"wrote {out}")
 
 

@@ -144,8 +144,10 @@ class LoopConfig(_Strict):
     """Pose graph and lidar loop closure (Scan Context + point-to-plane ICP verification)."""
 
     enabled: bool = Field(True, description="search for loop closures and add the verified ones to the pose graph")
-    effective_points: float = Field(100.0, gt=0, description="loop edges' information: the ICP Hessian's shape, "
-                                    "scaled as this many independent point residuals at the inlier RMSE")
+    effective_points: float = Field(
+        100.0, gt=0, description="loop edges' information, and odometry edges' unless "
+        "graph.*.odometry_effective_points says otherwise: the registration Hessian's shape, scaled as this many "
+        "independent point residuals at the inlier RMSE (how it matches the real errors: bench/edge_consistency.py)")
     submap_keyframes: int = Field(1, ge=1, description="keyframes accumulated per place descriptor")
     min_path_gap_m: float = Field(20.0, ge=0, description="skip keyframes less than this much path back")
     ring_key_candidates: int = Field(10, ge=1)
