@@ -84,6 +84,7 @@ def main() -> None:
     parser.add_argument("--loop-effective-points", type=float, default=None, help="loop.effective_points to try")
     parser.add_argument("--odometry-effective-points", type=float, default=None,
                         help="graph.lidar_only.odometry_effective_points to try")
+    parser.add_argument("--gnc-inlier-probability", type=float, default=None, help="graph.gnc_inlier_probability")
     parser.add_argument("--out", type=Path, default=REPO / "bench" / "results")
     args = parser.parse_args()
     table = Table(title="edge chi-square against the reference (6 if the information is consistent)")
@@ -97,6 +98,8 @@ def main() -> None:
         config.graph.imu_factors = False  # the lidar's own edges
         if args.loop_effective_points is not None:
             config.loop.effective_points = args.loop_effective_points
+        if args.gnc_inlier_probability is not None:
+            config.graph.gnc_inlier_probability = args.gnc_inlier_probability
         if args.odometry_effective_points is not None:
             config.graph.lidar_only.odometry_effective_points = args.odometry_effective_points
         if gt is not None:

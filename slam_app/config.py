@@ -203,6 +203,9 @@ class GraphConfig(_Strict):
     initialization: Initialization = Field(
         Initialization.auto, description="where the final batch starts: file = the iSAM2 estimate; chordal / shonan "
         "= a global guess from the pose edges alone; auto = the chordal guess when its error is lower")
+    gnc_inlier_probability: float = Field(
+        0.99, gt=0, lt=1, description="the final batch's GNC keeps a loop edge whose cost is below this quantile of "
+        "the chi-square distribution: a loop is an outlier where its information says it is improbable")
     lidar_only: GraphSolverConfig = GraphSolverConfig()
     with_imu: GraphWithImuConfig = GraphWithImuConfig()
 

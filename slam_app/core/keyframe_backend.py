@@ -38,7 +38,8 @@ class KeyframeBackend:
     """Owns the pose graph and the place database; called once per keyframe."""
 
     def __init__(self, config: LoopConfig, solver: GraphSolverConfig, odometry_correspondence_m: float,
-                 imu: LidarImu | None = None, initialization: Initialization = Initialization.auto) -> None:
+                 imu: LidarImu | None = None, initialization: Initialization = Initialization.auto,
+                 gnc_inlier_probability: float = 0.99) -> None:
         """``solver``: how odometry edges are weighed and the graph solved (``graph.lidar_only``
         or ``graph.with_imu``); ``imu``: add IMU factors between keyframes; ``initialization``:
         where the final batch starts (``PoseGraph.global_guess``)."""
@@ -51,7 +52,8 @@ class KeyframeBackend:
         # None: odometry and loop edges share one information scale
         self.odometry_effective_points = (solver.odometry_effective_points if solver.odometry_effective_points
                                           is not None else config.effective_points)
-        self.graph = PoseGraph(qr=solver.factorization == Factorization.qr)
+        self.graph = PoseGraph(qr=solver.factorization == Factorization.qr,
+                               gnc_inlier_probability=gnc_inlier_probability)
         self.imu_chain = ImuChain(imu, self.graph) if imu is not None else None
         self.odometry_correspondence_m = odometry_correspondence_m
         self.keyframes: list[Keyframe] = []  # T_world_lidar = odometry pose

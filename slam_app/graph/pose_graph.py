@@ -58,9 +58,11 @@ class PoseGraph:
     """Keyframe pose graph: nodes, a prior on the first, odometry / loop / ... edges."""
 
     def __init__(self, prior_sigma_rot: float = 1e-4, prior_sigma_trans: float = 1e-4,
-                 relinearize_threshold: float = 0.01, qr: bool = False) -> None:
+                 relinearize_threshold: float = 0.01, qr: bool = False, gnc_inlier_probability: float = 0.99) -> None:
         """``qr``: QR factorisation in iSAM2 and in the batch solver, for graphs with IMU
-        factors, whose bias random-walk information (~1e10) Cholesky calls indeterminate."""
+        factors, whose bias random-walk information (~1e10) Cholesky calls indeterminate;
+        ``gnc_inlier_probability``: GNC keeps a loop whose cost is below this quantile of the
+        chi-square distribution (its dimension)."""
         self.prior_sigmas = np.array([prior_sigma_rot] * 3 + [prior_sigma_trans] * 3)
         self.nodes: dict[int, float] = {}  # id -> stamp
         self.initial: dict[int, np.ndarray] = {}
@@ -78,7 +80,7 @@ class PoseGraph:
         self._pending_values = gtsam.Values()
         self._estimate: dict[int, np.ndarray] = {}
         self.failures: list[str] = []
-        self.gnc_inlier_probability = 0.99
+        self.gnc_inlier_probability = gnc_inlier_probability
         # factors that are not pose-to-pose edges (IMU preintegration), with the extra variables
         # (velocities, biases) they bring: always inliers, kept whole like the edges
         self.extra_factors: list[tuple[str, gtsam.NonlinearFactor]] = []
