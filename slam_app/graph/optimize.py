@@ -11,6 +11,7 @@ from pathlib import Path
 import gtsam
 
 from slam_app.errors import InputError
+from slam_app.graph.g2o_check import check_g2o
 from slam_app.graph.initialization import InitializationError, chordal, shonan
 from slam_app.graph.io import graph_to_edges, values_to_poses, write_g2o
 
@@ -38,30 +39,23 @@ class OptimizeResult:
     certificate: dict | None = None
 
 
-def detect_dimension(path: Path) -> bool:
-    """True for a 3D file (SE3 vertices / edges), False for SE2; InputError for neither."""
-    with open(path) as handle:
-        for line in handle:
-            tag = line.split(maxsplit=1)[0] if line.strip() else ""
-            if tag.startswith(("VERTEX_SE3", "EDGE_SE3")):
-                return True
-            if tag.startswith(("VERTEX_SE2", "EDGE_SE2")):
-                return False
-    raise InputError(path, "no VERTEX_SE3/EDGE_SE3 or VERTEX_SE2/EDGE_SE2 lines: not a g2o pose graph")
-
-
 def load_g2o(path: str | Path) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values, bool]:
+    """The whole file or an InputError: checked line by line first (``check_g2o``), then read
+    by gtsam, whose factor and pose counts must match the check's."""
     path = Path(path)
     if not path.is_file():
         raise InputError(path, "g2o file not found")
-    is3d = detect_dimension(path)
+    summary = check_g2o(path)
     try:
-        graph, initial = gtsam.readG2o(str(path), is3d)
+        graph, initial = gtsam.readG2o(str(path), summary.is3d)
     except RuntimeError as exc:
         raise InputError(path, f"gtsam could not read it: {exc}".splitlines()[0]) from None
     if initial.size() == 0:
         raise InputError(path, "no poses in the file")
-    return graph, initial, is3d
+    if graph.size() != summary.edges or initial.size() < summary.vertices:
+        raise InputError(path, f"gtsam read {graph.size()} of {summary.edges} edges and {initial.size()} of "
+                               f"{summary.vertices} poses: refusing a partial graph")
+    return graph, initial, summary.is3d
 
 
 def anchored(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, is3d: bool) -> gtsam.NonlinearFactorGraph:
