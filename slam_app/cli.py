@@ -100,15 +100,16 @@ def _map(data: Path, out: Path, cfg, start: int = 0, max_frames: Optional[int] =
     try:
         source = open_dataset(data, cfg.dataset)
         plan = plan_mapping(source, cfg, start, max_frames)
+        live = None
+        if view and plan.pipeline == "lidar":
+            from slam_app.viewer.live import LiveViewer
+
+            live = LiveViewer(host, port)  # before the run directory: a taken port leaves nothing behind
         run = RunDirectory.create(out, overwrite=overwrite)
     except InputError as error:
         _fail(error)
     run.start_log()
-    live = None
-    if view and plan.pipeline == "lidar":
-        from slam_app.viewer.live import LiveViewer
-
-        live = LiveViewer(host, port)
+    if live is not None:
         err_console.print(f"live viewer on http://{host}:{port}")
     columns = [TextColumn(f"[bold]{'mapping' if plan.pipeline == 'lidar' else plan.pipeline}"), BarColumn(),
                MofNCompleteColumn()] + ([_RateColumn()] if plan.pipeline == "lidar" else []) + [TimeElapsedColumn()]

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from slam_app.viewer.scene import EDGE_COLORS, budget_downsample, edge_segments
+from tests.helpers import run_cli
 
 CHROMIUM = "/usr/bin/chromium"
 CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--use-angle=swiftshader", "--enable-unsafe-swiftshader",
@@ -124,3 +125,21 @@ def _ci() -> bool:
     import os
 
     return os.environ.get("CI", "").lower() == "true"
+
+
+def test_the_viewer_binds_the_port_asked_for_or_says_why(kitti_run):
+    from slam_app.errors import InputError
+    from slam_app.viewer.server import check_address
+
+    with socket.socket() as taken:
+        taken.bind(("127.0.0.1", 0))
+        taken.listen()
+        port = taken.getsockname()[1]
+        with pytest.raises(InputError, match=f"port {port} on 127.0.0.1 is taken"):
+            check_address("127.0.0.1", port)
+        result = run_cli("view", kitti_run, "--port", str(port), timeout=60)
+        assert result.returncode == 2 and f"port {port} on 127.0.0.1 is taken" in result.stderr
+        assert len(result.stderr.strip().splitlines()) == 1
+    for args, message in ((["--port", "70000"], "not a TCP port"), (["--host", "203.0.113.7"], "cannot serve on")):
+        result = run_cli("view", kitti_run, *args, timeout=60)
+        assert result.returncode == 2 and message in result.stderr and "Traceback" not in result.stderr

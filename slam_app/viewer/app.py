@@ -7,7 +7,6 @@ import logging
 from pathlib import Path
 
 import numpy as np
-import viser
 from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 
@@ -23,6 +22,7 @@ from slam_app.viewer.scene import (
     index_colors,
     polyline_segments,
 )
+from slam_app.viewer.server import start_server
 
 log = logging.getLogger(__name__)
 SELECTED_COLOR = (255, 0, 200)
@@ -44,7 +44,7 @@ class RunViewer:
         if not self.run.keyframes:
             raise InputError(self.run.path, "run has no keyframes to show")
         self.point_budget = point_budget
-        self.server = viser.ViserServer(host=host, port=port, verbose=False)
+        self.server = start_server(host, port)
         self.server.gui.configure_theme(show_logo=False)
         self.keyframe_poses = np.stack([np.array(k["T_world_lidar"]) for k in self.run.keyframes])
         self.origin = self.run.trajectory.positions.mean(axis=0) if len(self.run.trajectory) else np.zeros(3)

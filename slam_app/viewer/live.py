@@ -6,16 +6,16 @@ from __future__ import annotations
 import time
 
 import numpy as np
-import viser
 
 from slam_app.pointcloud import voxel_downsample
 from slam_app.viewer.scene import TRAJECTORY_COLORS, height_colors, polyline_segments
+from slam_app.viewer.server import start_server
 
 
 class LiveViewer:
     def __init__(self, host: str = "127.0.0.1", port: int = 8080, min_interval_s: float = 2.0,
                  map_voxel: float = 0.4, point_budget: int = 1_000_000) -> None:
-        self.server = viser.ViserServer(host=host, port=port, verbose=False)
+        self.server = start_server(host, port)
         self.min_interval_s = min_interval_s
         self.map_voxel = map_voxel
         self.point_budget = point_budget
