@@ -105,7 +105,8 @@ def _map(data: Path, out: Path, cfg, start: int = 0, max_frames: Optional[int] =
             from slam_app.viewer.live import LiveViewer
 
             live = LiveViewer(host, port)  # before the run directory: a taken port leaves nothing behind
-        run = RunDirectory.create(out, overwrite=overwrite)
+        inputs = [data] + ([cfg.dataset.gt_path] if cfg.dataset.gt_path else [])
+        run = RunDirectory.create(out, overwrite=overwrite, inputs=inputs)
     except InputError as error:
         _fail(error)
     run.start_log()

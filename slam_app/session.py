@@ -16,6 +16,7 @@ import json
 import logging
 import os
 import shutil
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -52,22 +53,35 @@ class RunDirectory:
         self._log_handler: logging.Handler | None = None
 
     @classmethod
-    def create(cls, path: str | Path, overwrite: bool = False) -> RunDirectory:
+    def create(cls, path: str | Path, overwrite: bool = False, inputs: Sequence[str | Path] = ()) -> RunDirectory:
         """Make a fresh run directory. An existing non-empty one is an error unless
-        ``overwrite`` and it is a slam_app run (never deletes foreign files)."""
+        ``overwrite`` and it is a slam_app run (never deletes foreign files), and a directory
+        that is or holds one of ``inputs`` (the recording, its ground truth) is never replaced."""
         path = Path(path)
+        if path.is_symlink() and not path.exists():
+            raise InputError(path, "output path is a dangling symbolic link")
         if path.exists() and not path.is_dir():
             raise InputError(path, "output path exists and is not a directory")
-        if path.is_dir() and any(path.iterdir()):
-            if not overwrite:
-                raise InputError(path, "output directory is not empty (pass --overwrite to replace a previous run)")
-            if not _looks_like_run(path):
-                raise InputError(path, "output directory is not empty and is not a slam_app run: refusing to delete it")
-            shutil.rmtree(path)
-        path.mkdir(parents=True, exist_ok=True)
-        run = cls(path)
-        (path / INCOMPLETE).write_text("run in progress or aborted: outputs may be partial; see metrics.json\n")
-        run.keyframe_dir.mkdir()
+        target = path.resolve()
+        for source in inputs:
+            source = Path(source).resolve()
+            if target == source or target in source.parents:
+                raise InputError(path, f"output directory is or contains the input {source}: refusing to write there")
+        try:
+            if path.is_dir() and any(path.iterdir()):
+                if not overwrite:
+                    raise InputError(path, "output directory is not empty (pass --overwrite to replace a previous "
+                                           "run)")
+                if not _looks_like_run(path):
+                    raise InputError(path, "output directory is not empty and is not a slam_app run: refusing to "
+                                           "delete it")
+                shutil.rmtree(path)
+            path.mkdir(parents=True, exist_ok=True)
+            run = cls(path)
+            (path / INCOMPLETE).write_text("run in progress or aborted: outputs may be partial; see metrics.json\n")
+            run.keyframe_dir.mkdir()
+        except OSError as exc:
+            raise InputError(path, f"cannot create the run directory: {exc.strerror or exc}") from None
         return run
 
     def start_log(self, level: int = logging.DEBUG) -> None:

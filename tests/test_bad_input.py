@@ -119,3 +119,28 @@ def test_few_bad_scans_are_skipped_and_counted(tmp_path, kitti_scans):
     # the skipped scans leave a gap in the trajectory, not a wrong pose
     tum = np.loadtxt(tmp_path / "o" / "trajectory_tum.txt")
     assert 0.7 not in np.round(tum[:, 0], 6) and len(tum) == 18
+
+
+def test_overwrite_never_deletes_the_input(tmp_path, kitti_scans):
+    """A folder that looks like a run (a metrics.json) and holds the recording, or is the
+    recording: --overwrite refuses both and nothing is deleted."""
+    parent = tmp_path / "p"
+    recording = parent / "scans"
+    recording.mkdir(parents=True)
+    for i in range(3):
+        (recording / f"{i:06d}.laz").write_bytes((kitti_scans / "scans" / f"{i:06d}.laz").read_bytes())
+    (parent / "metrics.json").write_text("{}")
+    (recording / "metrics.json").write_text("{}")
+    for out in (parent, recording):
+        _assert_clean_error(run_cli("map", recording, "--out", out, "--overwrite"), "is or contains the input")
+    assert sorted(p.name for p in recording.iterdir()) == ["000000.laz", "000001.laz", "000002.laz", "metrics.json"]
+
+
+def test_an_output_that_cannot_be_created_is_one_line(tmp_path, kitti_scans):
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    _assert_clean_error(run_cli("map", kitti_scans, "--out", blocker / "run", "--max-frames", 2),
+                        "cannot create the run directory")
+    (tmp_path / "dangling").symlink_to(tmp_path / "nowhere")
+    _assert_clean_error(run_cli("map", kitti_scans, "--out", tmp_path / "dangling", "--max-frames", 2),
+                        "dangling symbolic link")
