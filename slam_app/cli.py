@@ -236,7 +236,7 @@ def export_command(
     fmt: ExportFormat = typer.Option(..., "--format", "-f", help="what to write"),
     out: Optional[Path] = typer.Option(None, "--out", "-o", help="output file (default RUN/export_<format>.<ext>)"),
     odometry: bool = typer.Option(False, help="odometry-only poses instead of the optimised ones"),
-    voxel: Optional[float] = typer.Option(None, help="map voxel size for ply / pcd / laz (m)"),
+    voxel: Optional[float] = typer.Option(None, help="map voxel size for ply / pcd / laz (m, > 0)"),
 ) -> None:
     """Export a run's pose graph, trajectory or map."""
     from slam_app.export import export_run
@@ -289,7 +289,7 @@ def eval_command(
     align: Alignment = typer.Option(Alignment.se3, help="se3 | sim3 (monocular) | none | origin"),
     n_align: Optional[int] = typer.Option(None, help="fit the alignment to the first N poses only"),
     max_diff: float = typer.Option(0.01, help="max stamp difference for association (s)"),
-    delta: float = typer.Option(1.0, help="RPE step"),
+    delta: float = typer.Option(1.0, help="RPE step (> 0)"),
     delta_unit: DeltaUnit = typer.Option(DeltaUnit.frames, help="RPE step unit"),
     odometry: bool = typer.Option(False, help="evaluate the odometry-only trajectory"),
     plots: bool = typer.Option(True, help="write PNG plots"),
@@ -303,6 +303,8 @@ def eval_command(
     from slam_app.trajectory import read_trajectory
 
     try:
+        if not delta > 0:
+            raise InputError(None, f"--delta must be positive, got {delta:g}")
         loaded = load_run(run)
         estimate = loaded.trajectory
         if odometry:

@@ -8,12 +8,26 @@ from pathlib import Path
 import numpy as np
 import yaml
 
+from slam_app.choices import ExportFormat
 from slam_app.errors import InputError
 from slam_app.mapping import build_map, write_cloud
 from slam_app.session import load_run
 from slam_app.trajectory import format_kitti, format_tum
 
-FORMATS = ("g2o", "tum", "kitti", "ply", "pcd", "laz")
+FORMATS = tuple(f.value for f in ExportFormat)
+
+
+def _check_output(out: Path, run_path: Path) -> None:
+    """Refuse a folder, a missing parent folder, or one of the run's own files."""
+    if out.is_dir():
+        raise InputError(out, "is a folder: --out takes a file name")
+    if not out.parent.is_dir():
+        raise InputError(out, f"the folder {out.parent} does not exist")
+    resolved = out.resolve()
+    if resolved.parent == run_path.resolve() and not resolved.name.startswith("export_"):
+        raise InputError(out, "is one of the run's own files: export to a new name (the default is export_<format>)")
+    if run_path.resolve() / "keyframes" in resolved.parents:
+        raise InputError(out, "is inside the run's keyframes folder: export elsewhere")
 
 
 def export_run(run_path: str | Path, fmt: str, out: str | Path | None = None, odometry: bool = False,
@@ -22,9 +36,12 @@ def export_run(run_path: str | Path, fmt: str, out: str | Path | None = None, od
     Trajectories and maps use the optimised poses unless ``odometry``."""
     if fmt not in FORMATS:
         raise InputError(None, f"unknown format {fmt!r} (formats: {', '.join(FORMATS)})")
+    if voxel_size is not None and not voxel_size > 0:
+        raise InputError(None, f"--voxel must be positive, got {voxel_size:g}")
     run = load_run(run_path)
     ext = {"tum": "txt", "kitti": "txt"}.get(fmt, fmt)
     out = Path(out) if out is not None else run.path / f"export_{fmt}{'_odometry' if odometry else ''}.{ext}"
+    _check_output(out, run.path)
     if fmt == "g2o":
         source = run.path / "graph.g2o"
         if not source.is_file():

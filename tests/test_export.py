@@ -35,3 +35,20 @@ def test_export_unknown_format_is_exit_2(kitti_run, tmp_path):
     result = run_cli("export", kitti_run, "--format", "xyz")
     assert result.returncode == 2 and "'xyz' is not one of" in result.stderr
     assert len(result.stderr.strip().splitlines()) == 1 and "Traceback" not in result.stderr
+
+
+def test_export_and_eval_refuse_what_would_be_wrong_or_break_the_run(kitti_run, tmp_path):
+    metrics_before = (kitti_run / "metrics.json").read_bytes()
+    cases = [
+        (["export", kitti_run, "--format", "tum", "--out", kitti_run / "metrics.json"], "one of the run's own files"),
+        (["export", kitti_run, "--format", "ply", "--voxel", "0"], "--voxel must be positive"),
+        (["export", kitti_run, "--format", "tum", "--out", tmp_path / "missing" / "t.txt"], "does not exist"),
+        (["export", kitti_run, "--format", "tum", "--out", tmp_path], "is a folder"),
+        (["eval", kitti_run, "--delta", "0"], "--delta must be positive"),
+        (["eval", kitti_run, "--delta", "-2"], "--delta must be positive"),
+    ]
+    for args, message in cases:
+        result = run_cli(*args)
+        assert result.returncode == 2 and message in result.stderr, (args, result.stderr)
+        assert len(result.stderr.strip().splitlines()) == 1 and "Traceback" not in result.stderr
+    assert (kitti_run / "metrics.json").read_bytes() == metrics_before
