@@ -147,7 +147,13 @@ class Run:
     complete: bool
 
     def keyframe_points(self, entry: dict) -> np.ndarray:
-        return np.load(self.path / "keyframes" / entry["file"]).astype(np.float64)
+        path = self.path / "keyframes" / entry["file"]
+        try:
+            return np.load(path).astype(np.float64)
+        except FileNotFoundError:
+            raise InputError(path, "keyframe scan listed in keyframes/index.json is missing") from None
+        except (OSError, ValueError) as exc:
+            raise InputError(path, f"unreadable keyframe scan: {exc}".splitlines()[0]) from None
 
 
 def load_run(path: str | Path) -> Run:

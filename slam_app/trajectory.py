@@ -78,23 +78,28 @@ def _load_numeric(path: Path, columns: int, what: str) -> np.ndarray:
     if not path.is_file():
         raise InputError(path, f"{what} file not found")
     rows = []
-    with open(path) as handle:
-        for line_no, line in enumerate(handle, start=1):
-            text = line.strip().replace(",", " ")
-            if not text or text.startswith("#"):
+    try:
+        lines = path.read_text().splitlines()
+    except UnicodeDecodeError:
+        raise InputError(path, f"not a text file (a {what} file is text)") from None
+    except OSError as exc:
+        raise InputError(path, f"cannot read: {exc.strerror}") from None
+    for line_no, line in enumerate(lines, start=1):
+        text = line.strip().replace(",", " ")
+        if not text or text.startswith("#"):
+            continue
+        parts = text.split()
+        try:
+            values = [float(v) for v in parts]
+        except ValueError:
+            if not rows:  # a header line
                 continue
-            parts = text.split()
-            try:
-                values = [float(v) for v in parts]
-            except ValueError:
-                if not rows:  # a header line
-                    continue
-                raise InputError(path, f"line {line_no}: not numeric: {text[:60]!r}") from None
-            if len(values) != columns:
-                raise InputError(
-                    path, f"line {line_no}: expected {columns} numbers for {what}, got {len(values)}"
-                )
-            rows.append(values)
+            raise InputError(path, f"line {line_no}: not numeric: {text[:60]!r}") from None
+        if len(values) != columns:
+            raise InputError(
+                path, f"line {line_no}: expected {columns} numbers for {what}, got {len(values)}"
+            )
+        rows.append(values)
     array = np.asarray(rows, dtype=np.float64).reshape(-1, columns)
     if not np.isfinite(array).all():
         raise InputError(path, f"{what} contains NaN or inf")
@@ -108,6 +113,9 @@ def read_kitti_poses(path: str | Path) -> np.ndarray:
 
 def read_tum(path: str | Path) -> Trajectory:
     rows = _load_numeric(Path(path), 8, "TUM trajectory")
+    norms = np.linalg.norm(rows[:, 4:8], axis=1)
+    if rows.shape[0] and norms.min() < 1e-6:
+        raise InputError(path, f"row {int(np.argmin(norms)) + 1} of the poses has a zero quaternion")
     return Trajectory(rows[:, 0].copy(), poses_from_tum_rows(rows[:, 1:]))
 
 
@@ -118,11 +126,16 @@ def read_trajectory(path: str | Path, stamps: np.ndarray | None = None) -> Traje
     if not path.is_file():
         raise InputError(path, "trajectory file not found")
     first = ""
-    with open(path) as handle:
-        for line in handle:
-            if line.strip() and not line.lstrip().startswith("#"):
-                first = line
-                break
+    try:
+        with open(path) as handle:
+            for line in handle:
+                if line.strip() and not line.lstrip().startswith("#"):
+                    first = line
+                    break
+    except UnicodeDecodeError:
+        raise InputError(path, "not a text file (a TUM or KITTI trajectory is text)") from None
+    except OSError as exc:
+        raise InputError(path, f"cannot read: {exc.strerror}") from None
     n_columns = len(first.replace(",", " ").split())
     if n_columns == 8:
         return read_tum(path)

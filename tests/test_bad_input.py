@@ -144,3 +144,80 @@ def test_an_output_that_cannot_be_created_is_one_line(tmp_path, kitti_scans):
     (tmp_path / "dangling").symlink_to(tmp_path / "nowhere")
     _assert_clean_error(run_cli("map", kitti_scans, "--out", tmp_path / "dangling", "--max-frames", 2),
                         "dangling symbolic link")
+
+
+def _pcd_text(path: Path, header_edit, points: int = 30) -> Path:
+    rng = np.random.default_rng(0)
+    xyz = rng.uniform(-10, 10, (points, 3)).astype(np.float32)
+    write_pcd(path, [("x", "<f4", xyz[:, 0]), ("y", "<f4", xyz[:, 1]), ("z", "<f4", xyz[:, 2])], "ascii")
+    path.write_text(header_edit(path.read_text()))
+    return path
+
+
+@pytest.mark.parametrize("edit, message", [
+    (lambda t: t.replace("POINTS 30", "POINTS -1"), "negative or zero count"),
+    (lambda t: t.replace("WIDTH 30", "WIDTH 29"), "POINTS 30 but WIDTH x HEIGHT = 29"),
+    (lambda t: t.replace("FIELDS x y z", "FIELDS x y x"), "lists field 'x' more than once"),
+])
+def test_bad_pcd_headers_are_scan_errors(tmp_path, edit, message):
+    from slam_app.datasets.pointcloud_io import read_cloud
+    from slam_app.errors import ScanError
+
+    with pytest.raises(ScanError, match=message):
+        read_cloud(_pcd_text(tmp_path / "s.pcd", edit))
+
+
+def test_one_bad_header_or_a_one_point_scan_in_a_sequence_is_skipped(tmp_path, kitti_scans):
+    for i in range(20):
+        (tmp_path / f"{i:06d}.laz").write_bytes((kitti_scans / "scans" / f"{i:06d}.laz").read_bytes())
+    folder = tmp_path / "mixed"
+    folder.mkdir()
+    for i in range(20):
+        if i == 5:
+            _pcd_text(folder / f"{i:06d}.pcd", lambda t: t.replace("FIELDS x y z", "FIELDS x y x"))
+        elif i == 9:
+            same = np.tile(np.array([[1.0, 2.0, 3.0]], dtype=np.float32), (500, 1))
+            write_pcd(folder / f"{i:06d}.pcd", [(a, "<f4", same[:, k]) for k, a in enumerate("xyz")], "binary")
+        else:
+            las = laspy.read(tmp_path / f"{i:06d}.laz")
+            xyz = np.c_[las.x, las.y, las.z].astype(np.float32)
+            write_pcd(folder / f"{i:06d}.pcd", [(a, "<f4", xyz[:, k]) for k, a in enumerate("xyz")], "binary")
+    (folder / "extra.laz").write_bytes((tmp_path / "000000.laz").read_bytes())
+    result = run_cli("map", folder, "--out", tmp_path / "o", "--verbose")
+    assert result.returncode == 0, result.stderr
+    metrics = json.loads((tmp_path / "o" / "metrics.json").read_text())
+    assert metrics["frames"]["skipped"] == 2 and metrics["frames"]["registered"] == 18
+    reasons = " ".join(s["reason"] for s in metrics["skipped_scans"])
+    assert "more than once" in reasons and "the same point" in reasons
+    assert metrics["dataset"]["ignored_files"] == {".laz": 1} and "mixes scan formats" in result.stderr
+
+
+def test_bad_calibration_stops_before_the_first_scan(tmp_path, kitti_scans):
+    for i in range(3):
+        (tmp_path / f"{i:06d}.laz").write_bytes((kitti_scans / "scans" / f"{i:06d}.laz").read_bytes())
+    (tmp_path / "poses.txt").write_text("\n".join((kitti_scans / "poses.txt").read_text().splitlines()[:3]) + "\n")
+    lines = (kitti_scans / "calib.txt").read_text().splitlines()
+    for bad, message in (("nan", "Tr holds NaN or Inf"), ("x", "Tr is not a list of numbers")):
+        tr = next(i for i, line in enumerate(lines) if line.startswith("Tr"))
+        edited = lines.copy()
+        edited[tr] = "Tr: " + " ".join([bad] + edited[tr].split()[2:])
+        (tmp_path / "calib.txt").write_text("\n".join(edited) + "\n")
+        _assert_clean_error(run_cli("map", tmp_path, "--out", tmp_path / "o", "--gt", tmp_path / "poses.txt"),
+                            f"calib.txt:{tr + 1}", message)
+        assert not (tmp_path / "o").exists()
+
+
+def test_bad_start_leaves_no_run_directory(tmp_path, kitti_scans):
+    _assert_clean_error(run_cli("map", kitti_scans, "--out", tmp_path / "o", "--start", "500"), "past the last of 101")
+    assert not (tmp_path / "o").exists()
+
+
+def test_eval_refuses_a_binary_or_zero_quaternion_reference(kitti_run, tmp_path):
+    binary = tmp_path / "gt.bin"
+    binary.write_bytes(bytes(range(256)) * 4)
+    _assert_clean_error(run_cli("eval", kitti_run, "--gt", binary), "gt.bin", "not a text file")
+    zero = tmp_path / "zero.txt"
+    rows = (kitti_run / "groundtruth_tum.txt").read_text().splitlines()
+    rows[4] = " ".join(rows[4].split()[:4] + ["0", "0", "0", "0"])
+    zero.write_text("\n".join(rows) + "\n")
+    _assert_clean_error(run_cli("eval", kitti_run, "--gt", zero), "row 5 of the poses has a zero quaternion")

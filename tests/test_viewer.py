@@ -143,3 +143,16 @@ def test_the_viewer_binds_the_port_asked_for_or_says_why(kitti_run):
     for args, message in ((["--port", "70000"], "not a TCP port"), (["--host", "203.0.113.7"], "cannot serve on")):
         result = run_cli("view", kitti_run, *args, timeout=60)
         assert result.returncode == 2 and message in result.stderr and "Traceback" not in result.stderr
+
+
+def test_a_missing_keyframe_file_is_one_line_for_view_and_export(kitti_run, tmp_path):
+    run = tmp_path / "run"
+    shutil.copytree(kitti_run, run)
+    (run / "keyframes" / "000003.npy").unlink()
+    with socket.socket() as probe:
+        probe.bind(("127.0.0.1", 0))
+        port = probe.getsockname()[1]
+    for args in (["view", run, "--port", str(port)], ["export", run, "--format", "ply", "--out", tmp_path / "m.ply"]):
+        result = run_cli(*args, timeout=120)
+        assert result.returncode == 2 and "Traceback" not in result.stderr, result.stderr
+        assert "000003.npy: keyframe scan listed in keyframes/index.json is missing" in result.stderr, result.stderr

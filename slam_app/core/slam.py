@@ -110,8 +110,8 @@ class LidarSlam:
         """The odometry half of ``process``: raises InputError when the stamp does not follow the
         last scan's, ScanError (state unchanged) when the scan cannot be used."""
         if self._stamps and scan.stamp <= self._stamps[-1]:
-            raise InputError(scan.source, f"scan stamp {scan.stamp!r} is not after the previous "
-                                          f"scan's {self._stamps[-1]!r} (timestamps go backwards)")
+            raise InputError(scan.source, f"scan stamp {float(scan.stamp)!r} is not after the previous "
+                                          f"scan's {float(self._stamps[-1])!r} (timestamps go backwards)")
         if (self.imu is not None and self.config.lidar.imu_prediction and self._stamps
                 and self.config.lidar.odometry == OdometryKind.kiss):  # LOAM / hybrid keep their own guess
             self._seed_rotation_from_imu(self._stamps[-1], scan.stamp)

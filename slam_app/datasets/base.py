@@ -98,7 +98,7 @@ def check_increasing(stamps: np.ndarray, path: Path, what: str = "timestamps") -
     if bad.size:
         i = int(bad[0])
         raise InputError(
-            path, f"{what} go backwards or repeat at entry {i + 1}: {stamps[i]!r} then {stamps[i + 1]!r}"
+            path, f"{what} go backwards or repeat at entry {i + 1}: {float(stamps[i])!r} then {float(stamps[i + 1])!r}"
         )
 
 

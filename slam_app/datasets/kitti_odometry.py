@@ -38,9 +38,11 @@ class KittiOdometryDataset(Dataset):
         super().__init__(path, config)
         seq_dir = _sequence_dir(self.path)
         if seq_dir is None:
-            found = sorted(p.name for p in (self.path / "sequences").glob("*/velodyne"))
+            found = sorted(p.parent.name for p in (self.path / "sequences").glob("*/velodyne") if p.is_dir())
+            if not found:
+                raise InputError(self.path, "no KITTI sequence here (expected velodyne/ or sequences/XX/velodyne/)")
             raise InputError(self.path, f"several KITTI sequences ({', '.join(found)}): "
-                                        "pass the sequence folder, e.g. sequences/00")
+                                        f"pass the sequence folder, e.g. sequences/{found[0]}")
         self.sequence_dir = seq_dir
         self.sequence_id = seq_dir.name
         self.files = sorted((seq_dir / "velodyne").glob("*.bin"), key=natural_key)

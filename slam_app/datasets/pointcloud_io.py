@@ -144,6 +144,19 @@ def read_pcd(path: Path) -> RawCloud:
         raise ScanError(path, "PCD header lacks FIELDS / SIZE / TYPE / POINTS") from None
     if not (len(fields) == len(sizes) == len(types) == len(counts)):
         raise ScanError(path, "PCD header FIELDS, SIZE, TYPE and COUNT differ in length")
+    repeated = sorted({name for name in fields if name != "_" and fields.count(name) > 1})
+    if repeated:
+        raise ScanError(path, f"PCD header lists field {repeated[0]!r} more than once")
+    if n_points < 0 or min(sizes + counts, default=1) <= 0:
+        raise ScanError(path, f"PCD header has a negative or zero count (POINTS {n_points}, SIZE / COUNT "
+                              f"{' '.join(map(str, sizes + counts))})")
+    if "WIDTH" in header and "POINTS" in header:
+        try:
+            width, height = int(header["WIDTH"][0]), int(header.get("HEIGHT", ["1"])[0])
+        except (ValueError, IndexError):
+            raise ScanError(path, "PCD header WIDTH / HEIGHT are not integers") from None
+        if width * height != n_points:
+            raise ScanError(path, f"PCD header says POINTS {n_points} but WIDTH x HEIGHT = {width * height}")
     dtype_fields = []
     for i, (name, size, kind, count) in enumerate(zip(fields, sizes, types, counts)):
         code = _PCD_TYPES.get((kind.upper(), size))

@@ -53,7 +53,13 @@ def pointcloud2_to_raw(msg, source: str) -> RawCloud:
         labels.append(field.name)
         formats.append((endian + code, (int(field.count),)) if int(field.count) > 1 else endian + code)
         offsets.append(int(field.offset))
-    dtype = np.dtype({"names": labels, "formats": formats, "offsets": offsets, "itemsize": int(msg.point_step)})
+    repeated = sorted({name for name in labels if labels.count(name) > 1})
+    if repeated:
+        raise ScanError(source, f"PointCloud2 lists field {repeated[0]!r} more than once")
+    try:
+        dtype = np.dtype({"names": labels, "formats": formats, "offsets": offsets, "itemsize": int(msg.point_step)})
+    except ValueError as exc:
+        raise ScanError(source, f"PointCloud2 fields do not fit its point_step: {exc}") from None
     width, height = int(msg.width), int(msg.height)
     data = np.asarray(msg.data, dtype=np.uint8)
     expected = int(msg.row_step) * height

@@ -18,13 +18,26 @@ from slam_app.errors import InputError, ScanError
 log = logging.getLogger(__name__)
 
 
+def _supported_files(folder: Path) -> list[Path]:
+    try:
+        return [p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in SCAN_SUFFIXES]
+    except OSError as exc:
+        raise InputError(folder, f"cannot list the folder: {exc.strerror}") from None
+
+
 def find_scan_files(folder: Path) -> list[Path]:
     """Scan files of the most common supported suffix in ``folder``, naturally sorted."""
-    files = [p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in SCAN_SUFFIXES]
+    files = _supported_files(folder)
     if not files:
         return []
     suffix, _ = Counter(p.suffix.lower() for p in files).most_common(1)[0]
     return sorted((p for p in files if p.suffix.lower() == suffix), key=natural_key)
+
+
+def ignored_scan_files(folder: Path, used: list[Path]) -> dict[str, int]:
+    """Supported files of other suffixes than the scans in ``used``: suffix -> count."""
+    kept = set(used)
+    return dict(Counter(p.suffix.lower() for p in _supported_files(folder) if p not in kept))
 
 
 def _scan_dir(path: Path) -> Path | None:
@@ -49,6 +62,11 @@ class ScanFolderDataset(Dataset):
             raise InputError(self.path, f"no scan files ({', '.join(SCAN_SUFFIXES)}) here or under scans/")
         self.scan_dir = scan_dir
         self.files = find_scan_files(scan_dir)
+        self.ignored = ignored_scan_files(scan_dir, self.files)
+        if self.ignored:
+            others = ", ".join(f"{n} {suffix}" for suffix, n in sorted(self.ignored.items()))
+            log.warning("%s: mixes scan formats: mapping the %d %s files, ignoring %s (move them elsewhere to map "
+                        "them)", scan_dir, len(self.files), self.files[0].suffix.lower(), others)
         times_path = next((p for p in (scan_dir / "times.txt", self.path / "times.txt") if p.is_file()), None)
         self.stamps, self.stamp_source = scan_stamps(times_path, len(self.files), config.nominal_period_s, self.path)
         gt_path = Path(config.gt_path) if config.gt_path else next(
@@ -74,6 +92,8 @@ class ScanFolderDataset(Dataset):
     def summary(self) -> dict:
         info = super().summary()
         info.update(scan_dir=str(self.scan_dir), stamps=self.stamp_source)
+        if self.ignored:
+            info["ignored_files"] = self.ignored
         if self.ground_truth is not None:
             info["ground_truth"] = self.ground_truth_source
         return info

@@ -50,7 +50,8 @@ def check_imu(imu: ImuBatch, source: str, max_gap_s: float = 0.1) -> list[tuple[
     bad = np.flatnonzero(steps <= 0)
     if bad.size:
         i = int(bad[0])
-        raise InputError(source, f"IMU samples out of order at {i + 1}: {imu.stamps[i]!r} then {imu.stamps[i + 1]!r}")
+        raise InputError(source, f"IMU samples out of order at {i + 1}: {float(imu.stamps[i])!r} then "
+                                 f"{float(imu.stamps[i + 1])!r}")
     gaps = [(float(imu.stamps[i]), float(steps[i])) for i in np.flatnonzero(steps > max_gap_s)]
     for start, length in gaps:
         log.warning("%s: IMU gap of %.3f s at %.3f s", source, length, start)

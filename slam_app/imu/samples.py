@@ -29,8 +29,8 @@ class ImuSamples:
         if n == 0:
             return
         if self._size and batch.stamps[0] <= self._stamps[self._size - 1]:
-            raise ValueError(f"IMU samples at {batch.stamps[0]!r} s do not follow the last one at "
-                             f"{self._stamps[self._size - 1]!r} s")
+            raise ValueError(f"IMU samples at {float(batch.stamps[0])!r} s do not follow the last one at "
+                             f"{float(self._stamps[self._size - 1])!r} s")
         needed = self._size + n
         if needed > self._stamps.shape[0]:  # (a first batch kept as it is always fills its storage)
             capacity = max(needed, 2 * self._stamps.shape[0], 1024)

@@ -91,6 +91,7 @@ class LidarMappingJob:
 
     # the steps ----------------------------------------------------------------------------
     def execute(self) -> dict:
+        self.write_ground_truth()
         self.stream()
         self.check_bad_scans()
         self.write_odometry()
@@ -101,6 +102,11 @@ class LidarMappingJob:
         metrics["map_points"] = int(world_map.shape[0])
         metrics.update(self.evaluate(result))
         return metrics
+
+    def write_ground_truth(self) -> None:
+        """The reference in the lidar frame beside the run, first (a partial run has it too)."""
+        if self.dataset.ground_truth is not None and self.dataset.ground_truth_frame == "lidar":
+            self.run.write_trajectory(self.dataset.ground_truth, prefix="groundtruth")
 
     def stream(self) -> None:
         """Every record of the data set through the core, in time order; bad scans skipped."""
@@ -208,8 +214,6 @@ class LidarMappingJob:
         """ATE / RPE against the data set's ground truth (same lidar frame, same clock)."""
         if self.dataset.ground_truth is None:
             return {}
-        if self.dataset.ground_truth_frame == "lidar":
-            self.run.write_trajectory(self.dataset.ground_truth, prefix="groundtruth")
         out = {"evaluation": self._evaluate(result.trajectory)}
         if result.graph is not None:
             out["evaluation_odometry"] = self._evaluate(result.odometry)

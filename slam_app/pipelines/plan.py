@@ -38,6 +38,11 @@ def plan_mapping(dataset: Dataset, config: SlamConfig, start: int = 0, max_frame
         pipeline, total = choose_mode(dataset, config), dataset.camera_count()
     else:
         raise InputError(dataset.path, dataset.no_lidar_reason())
+    if start < 0:
+        raise InputError(None, f"--start must be >= 0, got {start}")
+    if start >= total:
+        unit = "scans" if pipeline == "lidar" else "frames"
+        raise InputError(dataset.path, f"--start {start} is past the last of {total} {unit}")
     remaining = total - start
     return MappingPlan(pipeline, max(0, min(remaining, max_frames if max_frames is not None else remaining)))
 

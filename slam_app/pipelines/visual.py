@@ -117,7 +117,8 @@ class VisualMappingJob:
             left = pending.pop("cam0")
             right = pending.pop("cam1") if stereo else None
             if self.stamps and left.stamp <= self.stamps[-1]:
-                raise InputError(left.path, f"image stamp {left.stamp!r} is not after {self.stamps[-1]!r}")
+                raise InputError(left.path, f"image stamp {float(left.stamp)!r} is not after "
+                                            f"{float(self.stamps[-1])!r}")
             self.observations.append(self.tracker.step(left.image(), None if right is None else right.image()))
             self.stamps.append(left.stamp)
             if self.on_frame is not None:

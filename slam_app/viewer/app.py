@@ -43,6 +43,10 @@ class RunViewer:
         self.run = load_run(run_path)
         if not self.run.keyframes:
             raise InputError(self.run.path, "run has no keyframes to show")
+        missing = [k["file"] for k in self.run.keyframes if not (self.run.path / "keyframes" / k["file"]).is_file()]
+        if missing:
+            raise InputError(self.run.path / "keyframes" / missing[0], f"keyframe scan listed in keyframes/index.json "
+                                                                      f"is missing ({len(missing)} missing)")
         self.point_budget = point_budget
         self.server = start_server(host, port)
         self.server.gui.configure_theme(show_logo=False)
@@ -50,13 +54,20 @@ class RunViewer:
         self.origin = self.run.trajectory.positions.mean(axis=0) if len(self.run.trajectory) else np.zeros(3)
         self.layers: dict[str, object] = {}
         self.selected = 0
-        self._build_scene()
-        self._build_gui()
+        try:
+            self._build_scene()
+            self._build_gui()
+        except BaseException:  # a missing keyframe file: no server left running behind the error
+            self.server.stop()
+            raise
         positions = self.keyframe_poses[:, :3, 3]
         extent = float(np.ptp(positions, axis=0)[:2].max()) if len(positions) > 1 else 20.0
         self.server.initial_camera.look_at = (0.0, 0.0, 0.0)
         self.server.initial_camera.position = (-0.6 * extent - 10, -0.6 * extent - 10, 0.6 * extent + 15)
-        write_report(self.run.path, self.run.metrics)
+        try:
+            write_report(self.run.path, self.run.metrics)
+        except OSError as exc:  # a read-only run is still worth viewing
+            log.warning("%s: report.html not written: %s", self.run.path, exc.strerror)
 
     # scene ---------------------------------------------------------------------------
     def _shift(self, points: np.ndarray) -> np.ndarray:
