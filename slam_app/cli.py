@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import signal
 import sys
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -128,19 +129,32 @@ def _map(data: Path, out: Path, cfg, start: int = 0, max_frames: Optional[int] =
     return metrics
 
 
+class Terminated(KeyboardInterrupt):
+    """SIGTERM, taken like Ctrl-C: the run stops and keeps what it has."""
+
+
+def _terminate(signum, frame) -> None:
+    raise Terminated()
+
+
 @contextmanager
 def _guarded(run, out: Path) -> Iterator[None]:
-    """Bad input: one-line error, exit 2; Ctrl-C: exit 130; both keep the partial run (INCOMPLETE)."""
+    """Bad input: one-line error, exit 2; Ctrl-C: exit 130, SIGTERM: exit 143; all keep the
+    partial run (INCOMPLETE) and release its lock."""
+    previous = signal.signal(signal.SIGTERM, _terminate)
     try:
         yield
     except InputError as error:
         err_console.print(f"partial outputs kept in {out} (marked INCOMPLETE)")
         _fail(error)
-    except KeyboardInterrupt:
-        err_console.print(f"interrupted: partial outputs kept in {out} (marked INCOMPLETE)")
-        raise typer.Exit(code=130) from None
+    except KeyboardInterrupt as exc:
+        what = "terminated" if isinstance(exc, Terminated) else "interrupted"
+        err_console.print(f"{what}: partial outputs kept in {out} (marked INCOMPLETE)")
+        raise typer.Exit(code=143 if isinstance(exc, Terminated) else 130) from None
     finally:
+        signal.signal(signal.SIGTERM, previous)
         run.stop_log()
+        run.release()
 
 
 def _print_visual_summary(out: Path, metrics: dict, mode: str) -> None:
@@ -306,6 +320,9 @@ def eval_command(
         if not delta > 0:
             raise InputError(None, f"--delta must be positive, got {delta:g}")
         loaded = load_run(run)
+        if loaded.status != "complete":
+            err_console.print(f"note: the run is {loaded.status}: evaluating the {len(loaded.trajectory)} odometry "
+                              "poses it wrote before it stopped")
         estimate = loaded.trajectory
         if odometry:
             estimate = read_trajectory(loaded.path / "trajectory_odometry_tum.txt")

@@ -235,7 +235,8 @@ class RunConfig(_Strict):
         0.2, ge=0, le=1, description="fail the run when more scans than this are unusable"
     )
     flush_interval_s: float = Field(
-        10.0, ge=0, description="write partial trajectories at most this often (s); every flush rewrites them")
+        1.0, ge=0, description="write the trajectory and keyframe index so far at most this often (s): what a kill "
+        "-9 can lose")
 
 
 class SlamConfig(_Strict):

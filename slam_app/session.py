@@ -8,6 +8,9 @@ Layout::
 
     config.yaml  log.txt  metrics.json  trajectory_tum.txt  trajectory_kitti.txt
     keyframes/index.json  keyframes/NNNNNN.npy (float32 scans in the lidar frame)  map.ply
+
+``LOCK`` holds the PID of the process writing the run; it goes when the run ends (complete,
+failed or interrupted). A marker and a lock whose process is gone mean a killed run.
 """
 
 from __future__ import annotations
@@ -27,7 +30,27 @@ from slam_app.jsonio import to_json
 from slam_app.trajectory import Trajectory, format_kitti, format_tum, read_tum
 from slam_app.types import Keyframe
 
+log = logging.getLogger(__name__)
+
 INCOMPLETE = "INCOMPLETE"
+LOCK = "LOCK"
+
+
+def lock_owner(path: Path) -> tuple[int, bool] | None:
+    """The PID in ``path/LOCK`` and whether that process still runs, or None without a lock."""
+    lock = path / LOCK
+    try:
+        pid = int(lock.read_text().split()[0])
+    except (OSError, ValueError, IndexError):
+        return None
+    try:
+        os.kill(pid, 0)
+        alive = True
+    except ProcessLookupError:
+        alive = False
+    except PermissionError:  # another user's live process
+        alive = True
+    return pid, alive
 
 
 def write_atomic(path: Path, data: str | bytes) -> None:
@@ -67,6 +90,12 @@ class RunDirectory:
             source = Path(source).resolve()
             if target == source or target in source.parents:
                 raise InputError(path, f"output directory is or contains the input {source}: refusing to write there")
+        owner = lock_owner(path) if path.is_dir() else None
+        if owner is not None and owner[1]:
+            raise InputError(path, f"run directory is in use by process {owner[0]} (its LOCK): wait for it or pick "
+                                   "another --out")
+        if owner is not None:
+            log.warning("%s: stale lock of process %d, which is gone (a killed run)", path, owner[0])
         try:
             if path.is_dir() and any(path.iterdir()):
                 if not overwrite:
@@ -78,6 +107,7 @@ class RunDirectory:
                 shutil.rmtree(path)
             path.mkdir(parents=True, exist_ok=True)
             run = cls(path)
+            (path / LOCK).write_text(f"{os.getpid()}\n")
             (path / INCOMPLETE).write_text("run in progress or aborted: outputs may be partial; see metrics.json\n")
             run.keyframe_dir.mkdir()
         except OSError as exc:
@@ -135,6 +165,10 @@ class RunDirectory:
         """Last step of a successful run."""
         (self.path / INCOMPLETE).unlink(missing_ok=True)
 
+    def release(self) -> None:
+        """The run is over (complete, failed or interrupted): drop the lock."""
+        (self.path / LOCK).unlink(missing_ok=True)
+
 
 @dataclass(frozen=True, eq=False)
 class Run:
@@ -145,6 +179,7 @@ class Run:
     keyframes: list[dict]
     metrics: dict
     complete: bool
+    status: str = "complete"
 
     def keyframe_points(self, entry: dict) -> np.ndarray:
         path = self.path / "keyframes" / entry["file"]
@@ -159,8 +194,24 @@ class Run:
 def load_run(path: str | Path) -> Run:
     path = Path(path)
     if not (path / "trajectory_tum.txt").is_file():
+        if (path / INCOMPLETE).exists():
+            status = run_status(path, {})
+            raise InputError(path, f"a {status} run that has written no trajectory yet (nothing registered before "
+                                   "the first flush)")
         raise InputError(path, "not a slam_app run directory (no trajectory_tum.txt)")
     index_path = path / "keyframes" / "index.json"
     keyframes = json.loads(index_path.read_text())["keyframes"] if index_path.is_file() else []
     metrics = json.loads((path / "metrics.json").read_text()) if (path / "metrics.json").is_file() else {}
-    return Run(path, read_tum(path / "trajectory_tum.txt"), keyframes, metrics, not (path / INCOMPLETE).exists())
+    complete = not (path / INCOMPLETE).exists()
+    return Run(path, read_tum(path / "trajectory_tum.txt"), keyframes, metrics, complete, run_status(path, metrics))
+
+
+def run_status(path: Path, metrics: dict) -> str:
+    """complete | failed | interrupted | running (its process holds the lock) | killed (the
+    marker and the lock are there, the process is gone: kill -9, a crash of the machine)."""
+    if not (path / INCOMPLETE).exists():
+        return "complete"
+    owner = lock_owner(path)
+    if owner is not None:
+        return "running" if owner[1] else "killed"
+    return metrics.get("status", "killed")

@@ -58,3 +58,5 @@ def run_lifecycle(make_job: Callable[[], RunJob], config: SlamConfig, run: RunDi
         except Exception:  # never mask the original error
             log.exception("could not write partial outputs")
         raise
+    finally:
+        run.release()
