@@ -284,6 +284,10 @@ def _read_yaml(path: Path) -> dict[str, Any]:
         raise InputError(path, "config file not found")
     try:
         data = yaml.safe_load(path.read_text())
+    except UnicodeDecodeError:
+        raise InputError(path, "not a text file (a config is YAML text)") from None
+    except OSError as exc:
+        raise InputError(path, f"cannot read: {exc.strerror}") from None
     except yaml.YAMLError as exc:
         raise InputError(path, f"not valid YAML: {str(exc).splitlines()[0]}") from None
     if data is None:

@@ -270,6 +270,29 @@ def read_ply(path: Path) -> RawCloud:
     return raw_cloud_from_fields(columns, path, "PLY vertex")
 
 
+LAZ_MAX_RATIO = 50  # LAZ packs points about 5-10x: a header claiming 50x the file's size is damaged
+
+
+def _check_las_header(path: Path) -> None:
+    """The point count of the header against the file's size, before laspy reads (and allocates)
+    what a damaged header claims."""
+    import laspy
+
+    try:
+        with laspy.open(path) as reader:
+            header = reader.header
+            count, record, offset = int(header.point_count), int(header.point_format.size), int(
+                header.offset_to_point_data)
+            compressed = bool(header.are_points_compressed)
+    except Exception as exc:  # laspy raises many kinds (LaspyException, ValueError, OSError)
+        raise ScanError(path, f"unreadable LAS/LAZ header: {exc}".splitlines()[0]) from None
+    size = path.stat().st_size
+    needed = offset + count * record
+    if (not compressed and needed > size) or (compressed and count * record > LAZ_MAX_RATIO * size):
+        raise ScanError(path, f"LAS/LAZ header says {count} points ({count * record} bytes), the file holds "
+                              f"{size} bytes (truncated or damaged)")
+
+
 def read_las(path: Path) -> RawCloud:
     """LAS / LAZ: scaled x / y / z, intensity unless all zero (point formats always carry it),
     and the extra-bytes dimensions by name (``ring``, ``time``, ... as the tables pick them).
@@ -277,6 +300,7 @@ def read_las(path: Path) -> RawCloud:
     epoch of the scan stamps."""
     import laspy
 
+    _check_las_header(path)
     try:
         las = laspy.read(path)
         columns = {"x": np.asarray(las.x), "y": np.asarray(las.y), "z": np.asarray(las.z)}
