@@ -381,13 +381,36 @@ def config_dump(
         _fail(error)
 
 
+#: Shared libraries open3d loads from the system, and the Debian package of each.
+SYSTEM_LIBRARIES = {"libusb-1.0.so.0": "libusb-1.0-0", "libGL.so.1": "libgl1", "libEGL.so.1": "libegl1",
+                    "libgomp.so.1": "libgomp1", "libX11.so.6": "libx11-6"}
+
+
+def missing_library_hint(exc: ImportError) -> str | None:
+    """One line for an import that failed on a missing system library, or None."""
+    text = str(exc)
+    if "cannot open shared object file" not in text:
+        return None
+    library = text.split(":")[0].strip()
+    package = SYSTEM_LIBRARIES.get(library)
+    install = f": apt-get install {package}" if package else " (install the system package that provides it)"
+    return f"a system library is missing, {library}{install}"
+
+
 def main() -> None:
     """The console script: a usage error (an unknown option or choice, a missing argument) is
-    one line and exit 2, like every other bad input; Ctrl-C outside a run is exit 130."""
+    one line and exit 2, like every other bad input; Ctrl-C outside a run is exit 130; a missing
+    system library (open3d's) names its Debian package."""
     try:
         code = app(standalone_mode=False)
     except typer.Abort:
         sys.exit(130)
+    except ImportError as exc:
+        hint = missing_library_hint(exc)
+        if hint is None:
+            raise
+        err_console.print(Text(f"error: {hint}", style="bold red"), soft_wrap=True)
+        sys.exit(2)
     except typer.TyperException as exc:  # typer's usage errors (exit code 2) and the rest of its kind
         message = " ".join(exc.format_message().replace("Value error, ", "").split())
         err_console.print(Text(f"error: {message}", style="bold red"), soft_wrap=True)

@@ -158,3 +158,13 @@ def test_imu_samples_append_in_order_and_cover_their_span():
     with pytest.raises(ValueError, match="do not follow"):
         samples.append(ImuBatch(np.array([0.07]), np.zeros((1, 3)), np.zeros((1, 3))))
     assert not ImuSamples().covers(0.0, 0.0)
+
+
+def test_a_missing_system_library_names_its_package():
+    from slam_app.cli import missing_library_hint
+
+    error = ImportError("libusb-1.0.so.0: cannot open shared object file: No such file or directory")
+    assert missing_library_hint(error) == "a system library is missing, libusb-1.0.so.0: apt-get install libusb-1.0-0"
+    assert "install the system package" in missing_library_hint(ImportError("libfoo.so.3: cannot open shared "
+                                                                            "object file: No such file"))
+    assert missing_library_hint(ImportError("No module named 'open3d'")) is None
