@@ -158,6 +158,7 @@ def _pcd_text(path: Path, header_edit, points: int = 30) -> Path:
     (lambda t: t.replace("POINTS 30", "POINTS -1"), "negative or zero count"),
     (lambda t: t.replace("WIDTH 30", "WIDTH 29"), "POINTS 30 but WIDTH x HEIGHT = 29"),
     (lambda t: t.replace("FIELDS x y z", "FIELDS x y x"), "lists field 'x' more than once"),
+    (lambda t: t.replace("POINTS 30", "POINTS 0").replace("WIDTH 30", "WIDTH 0"), "the PCD header says 0 points"),
 ])
 def test_bad_pcd_headers_are_scan_errors(tmp_path, edit, message):
     from slam_app.datasets.pointcloud_io import read_cloud

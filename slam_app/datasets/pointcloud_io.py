@@ -147,6 +147,7 @@ def read_pcd(path: Path) -> RawCloud:
     repeated = sorted({name for name in fields if name != "_" and fields.count(name) > 1})
     if repeated:
         raise ScanError(path, f"PCD header lists field {repeated[0]!r} more than once")
+    _check_points(path, n_points)
     if n_points < 0 or min(sizes + counts, default=1) <= 0:
         raise ScanError(path, f"PCD header has a negative or zero count (POINTS {n_points}, SIZE / COUNT "
                               f"{' '.join(map(str, sizes + counts))})")
@@ -182,6 +183,11 @@ def read_pcd(path: Path) -> RawCloud:
     else:
         raise ScanError(path, f"unknown PCD DATA encoding {encoding!r}")
     return raw_cloud_from_fields(columns, path, "PCD")
+
+
+def _check_points(path: Path, n_points: int) -> None:
+    if n_points == 0:
+        raise ScanError(path, "empty scan: the PCD header says 0 points")
 
 
 def _pcd_ascii_columns(path: Path, data: bytes, fields: list[str], counts: list[int], dtype: np.dtype,
