@@ -235,8 +235,8 @@ class RunConfig(_Strict):
         0.2, ge=0, le=1, description="fail the run when more scans than this are unusable"
     )
     flush_interval_s: float = Field(
-        1.0, ge=0, description="write the trajectory and keyframe index so far at most this often (s): what a kill "
-        "-9 can lose")
+        1.0, ge=0, description="write the trajectory and keyframe index so far at most this often (s), and never "
+        "more than a tenth of the time (a flush rewrites them whole): what a kill -9 can lose")
 
 
 class SlamConfig(_Strict):

@@ -24,7 +24,7 @@ def _check_output(out: Path, run_path: Path) -> None:
     if not out.parent.is_dir():
         raise InputError(out, f"the folder {out.parent} does not exist")
     resolved = out.resolve()
-    if resolved.parent == run_path.resolve() and not resolved.name.startswith("export_"):
+    if resolved.parent == run_path.resolve() and resolved.exists() and not resolved.name.startswith("export_"):
         raise InputError(out, "is one of the run's own files: export to a new name (the default is export_<format>)")
     if run_path.resolve() / "keyframes" in resolved.parents:
         raise InputError(out, "is inside the run's keyframes folder: export elsewhere")

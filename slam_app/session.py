@@ -15,6 +15,7 @@ failed or interrupted). A marker and a lock whose process is gone mean a killed 
 
 from __future__ import annotations
 
+import fcntl
 import json
 import logging
 import os
@@ -37,20 +38,25 @@ LOCK = "LOCK"
 
 
 def lock_owner(path: Path) -> tuple[int, bool] | None:
-    """The PID in ``path/LOCK`` and whether that process still runs, or None without a lock."""
+    """The PID written in ``path/LOCK`` and whether a live process holds the lock (an flock the
+    kernel drops when its process dies, so a reused PID does not look alive), or None without
+    a lock."""
     lock = path / LOCK
     try:
-        pid = int(lock.read_text().split()[0])
-    except (OSError, ValueError, IndexError):
+        fd = os.open(lock, os.O_RDONLY)
+    except OSError:
         return None
     try:
-        os.kill(pid, 0)
-        alive = True
-    except ProcessLookupError:
-        alive = False
-    except PermissionError:  # another user's live process
-        alive = True
-    return pid, alive
+        text = os.read(fd, 64).decode(errors="replace").split()
+        pid = int(text[0]) if text and text[0].isdigit() else -1
+        try:
+            fcntl.flock(fd, fcntl.LOCK_SH | fcntl.LOCK_NB)
+        except BlockingIOError:
+            return pid, True
+        fcntl.flock(fd, fcntl.LOCK_UN)
+        return pid, False
+    finally:
+        os.close(fd)
 
 
 def write_atomic(path: Path, data: str | bytes) -> None:
@@ -74,6 +80,7 @@ class RunDirectory:
         self.keyframe_dir = self.path / "keyframes"
         self._keyframe_index: list[dict] = []
         self._log_handler: logging.Handler | None = None
+        self._lock_fd: int | None = None
 
     @classmethod
     def create(cls, path: str | Path, overwrite: bool = False, inputs: Sequence[str | Path] = ()) -> RunDirectory:
@@ -107,8 +114,8 @@ class RunDirectory:
                 shutil.rmtree(path)
             path.mkdir(parents=True, exist_ok=True)
             run = cls(path)
-            (path / LOCK).write_text(f"{os.getpid()}\n")
             (path / INCOMPLETE).write_text("run in progress or aborted: outputs may be partial; see metrics.json\n")
+            run.hold_lock()
             run.keyframe_dir.mkdir()
         except OSError as exc:
             raise InputError(path, f"cannot create the run directory: {exc.strerror or exc}") from None
@@ -165,9 +172,23 @@ class RunDirectory:
         """Last step of a successful run."""
         (self.path / INCOMPLETE).unlink(missing_ok=True)
 
+    def hold_lock(self) -> None:
+        """Write ``LOCK`` (this PID) and hold an exclusive flock on it while the run lasts."""
+        fd = os.open(self.path / LOCK, os.O_CREAT | os.O_RDWR | os.O_TRUNC, 0o644)
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            os.close(fd)
+            raise InputError(self.path, "run directory is in use by another process (its LOCK)") from None
+        os.write(fd, f"{os.getpid()}\n".encode())
+        self._lock_fd = fd
+
     def release(self) -> None:
         """The run is over (complete, failed or interrupted): drop the lock."""
-        (self.path / LOCK).unlink(missing_ok=True)
+        if self._lock_fd is not None:
+            (self.path / LOCK).unlink(missing_ok=True)
+            os.close(self._lock_fd)
+            self._lock_fd = None
 
 
 @dataclass(frozen=True, eq=False)

@@ -168,3 +168,17 @@ def test_a_missing_system_library_names_its_package():
     assert "install the system package" in missing_library_hint(ImportError("libfoo.so.3: cannot open shared "
                                                                             "object file: No such file"))
     assert missing_library_hint(ImportError("No module named 'open3d'")) is None
+
+
+def test_a_lock_whose_holder_is_gone_is_stale_even_when_its_pid_is_alive(tmp_path):
+    from slam_app.session import LOCK, RunDirectory, lock_owner
+
+    run = RunDirectory.create(tmp_path / "run")
+    assert lock_owner(run.path) == (os.getpid(), True)
+    run.release()
+    assert lock_owner(run.path) is None
+    (run.path / LOCK).write_text(f"{os.getpid()}\n")  # a killed run whose PID is in use again (our own)
+    assert lock_owner(run.path) == (os.getpid(), False)
+    again = RunDirectory.create(run.path, overwrite=True)
+    assert lock_owner(again.path)[1]
+    again.release()

@@ -71,3 +71,13 @@ def test_a_binary_file_is_refused(tmp_path):
     path.write_bytes(b"\x89PNG\r\n\x1a\n\x00\xff\xfe")
     with pytest.raises(InputError, match="not a text file"):
         check_g2o(path)
+
+
+def test_a_2d_file_with_fix_and_comment_lines_is_read_whole(tmp_path):
+    from slam_app.graph.optimize import load_g2o
+
+    path = tmp_path / "saved_2d.g2o"
+    path.write_text("VERTEX_SE2 0 0 0 0\nVERTEX_SE2 1 1 0 0\nVERTEX_SE2 2 2 0 0\nFIX 0\n# edges\n"
+                    "EDGE_SE2 0 1 1 0 0 100 0 0 100 0 100\nEDGE_SE2 1 2 1 0 0 100 0 0 100 0 100\n")
+    graph, initial, is3d = load_g2o(path)
+    assert (graph.size(), initial.size(), is3d) == (2, 3, False)

@@ -71,3 +71,18 @@ def test_a_disconnected_graph_falls_back_and_names_its_parts():
         shonan(graph, guess)
     _, result = optimize_graph(graph, guess, True, initialization="chordal")
     assert result.initialization == "file" and "disconnected parts" in result.note
+
+
+def test_shonan_takes_any_key_numbering():
+    graph, guess, _ = drifting_loops(n=20)
+    shifted_graph, shifted_guess = gtsam.NonlinearFactorGraph(), gtsam.Values()
+    for i in range(graph.size()):
+        factor = graph.at(i)
+        a, b = factor.keys()
+        shifted_graph.add(gtsam.BetweenFactorPose3(a + 7, b + 7, factor.measured(), factor.noiseModel()))
+    for key in guess.keys():
+        shifted_guess.insert(key + 7, guess.atPose3(key))
+    _, plain = optimize_graph(graph, guess, True, initialization="shonan")
+    _, shifted = optimize_graph(shifted_graph, shifted_guess, True, initialization="shonan")
+    assert shifted.initialization == "shonan" and shifted.certificate["certified"]
+    assert shifted.final_error == pytest.approx(plain.final_error, rel=1e-9)

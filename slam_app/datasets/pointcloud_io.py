@@ -276,12 +276,10 @@ def read_ply(path: Path) -> RawCloud:
     return raw_cloud_from_fields(columns, path, "PLY vertex")
 
 
-LAZ_MAX_RATIO = 50  # LAZ packs points about 5-10x: a header claiming 50x the file's size is damaged
-
-
 def _check_las_header(path: Path) -> None:
-    """The point count of the header against the file's size, before laspy reads (and allocates)
-    what a damaged header claims."""
+    """The point count of an uncompressed file's header against the file's size, before laspy
+    reads (and allocates) what a damaged header claims. (LAZ can pack constant fields to almost
+    nothing: no size bound holds for it.)"""
     import laspy
 
     try:
@@ -294,7 +292,7 @@ def _check_las_header(path: Path) -> None:
         raise ScanError(path, f"unreadable LAS/LAZ header: {exc}".splitlines()[0]) from None
     size = path.stat().st_size
     needed = offset + count * record
-    if (not compressed and needed > size) or (compressed and count * record > LAZ_MAX_RATIO * size):
+    if not compressed and needed > size:
         raise ScanError(path, f"LAS/LAZ header says {count} points ({count * record} bytes), the file holds "
                               f"{size} bytes (truncated or damaged)")
 

@@ -50,10 +50,10 @@ def pointcloud2_to_raw(msg, source: str) -> RawCloud:
         code = _FIELD_TYPES.get(int(field.datatype))
         if code is None:
             raise ScanError(source, f"PointCloud2 field {field.name!r} has unknown datatype {field.datatype}")
-        labels.append(field.name)
+        labels.append(field.name if field.name != "_" else f"_pad{len(labels)}")
         formats.append((endian + code, (int(field.count),)) if int(field.count) > 1 else endian + code)
         offsets.append(int(field.offset))
-    repeated = sorted({name for name in labels if labels.count(name) > 1})
+    repeated = sorted({name for name in labels if name != "_" and labels.count(name) > 1})
     if repeated:
         raise ScanError(source, f"PointCloud2 lists field {repeated[0]!r} more than once")
     try:

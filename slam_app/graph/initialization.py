@@ -122,21 +122,23 @@ def shonan(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, max_rank: i
     params = gtsam.ShonanAveragingParameters3(gtsam.LevenbergMarquardtParams.CeresDefaults())
     params.setOptimalityThreshold(optimality_threshold)
     try:
+        index = {key: n for n, key in enumerate(keys)}  # Shonan wants keys 0..N-1
         measurements = []
         for factor in factors:
             kappa = float(np.trace(_information(factor)[:3, :3])) / 3.0
-            measurements.append(gtsam.BinaryMeasurementRot3(*factor.keys(), factor.measured().rotation(),
+            a, b = factor.keys()
+            measurements.append(gtsam.BinaryMeasurementRot3(index[a], index[b], factor.measured().rotation(),
                                                             gtsam.noiseModel.Isotropic.Sigma(3, kappa ** -0.5)))
         averaging = gtsam.ShonanAveraging3(measurements, params)
         orientations = gtsam.InitializePose3.initializeOrientations(_with_anchor(graph, initial, keys[0], True))
         start = gtsam.Values()
         for key in keys:
-            start.insert(key, orientations.atRot3(key))
+            start.insert(index[key], orientations.atRot3(key))
         rotations, min_eigenvalue = averaging.run(start, 3, max_rank)
-    except RuntimeError as exc:
+    except (RuntimeError, ValueError) as exc:
         raise InitializationError(f"Shonan averaging failed: {_first_line(exc)}") from None
     certified = bool(min_eigenvalue >= optimality_threshold)
-    values = _poses(graph, initial, keys, {key: rotations.atRot3(key).matrix() for key in keys})
+    values = _poses(graph, initial, keys, {key: rotations.atRot3(index[key]).matrix() for key in keys})
     return InitialGuess(values, "shonan", {"certified": certified, "min_eigenvalue": float(min_eigenvalue),
                                            "threshold": optimality_threshold})
 

@@ -4,6 +4,7 @@ guess or a global one (``graph/initialization.py``)."""
 from __future__ import annotations
 
 import logging
+import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -11,7 +12,7 @@ from pathlib import Path
 import gtsam
 
 from slam_app.errors import InputError
-from slam_app.graph.g2o_check import check_g2o
+from slam_app.graph.g2o_check import LAYOUTS, check_g2o
 from slam_app.graph.initialization import InitializationError, chordal, shonan
 from slam_app.graph.io import graph_to_edges, values_to_poses, write_g2o
 
@@ -46,10 +47,15 @@ def load_g2o(path: str | Path) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values
     if not path.is_file():
         raise InputError(path, "g2o file not found")
     summary = check_g2o(path)
-    try:
-        graph, initial = gtsam.readG2o(str(path), summary.is3d)
-    except RuntimeError as exc:
-        raise InputError(path, f"gtsam could not read it: {exc}".splitlines()[0]) from None
+    # gtsam's 2D reader stops at a comment or FIX line: it reads a copy with the pose lines only
+    lines = [line for line in path.read_text().splitlines() if line.split()[:1] and line.split()[0] in LAYOUTS]
+    with tempfile.TemporaryDirectory() as tmp:
+        clean = Path(tmp) / "graph.g2o"
+        clean.write_text("\n".join(lines) + "\n")
+        try:
+            graph, initial = gtsam.readG2o(str(clean), summary.is3d)
+        except RuntimeError as exc:
+            raise InputError(path, f"gtsam could not read it: {exc}".splitlines()[0]) from None
     if initial.size() == 0:
         raise InputError(path, "no poses in the file")
     if graph.size() != summary.edges or initial.size() < summary.vertices:

@@ -112,6 +112,7 @@ class LidarMappingJob:
         """Every record of the data set through the core, in time order; bad scans skipped."""
         stream = iter(self.dataset.stream(self.start, self.max_frames))
         last_flush = time.perf_counter()
+        flush_s = 0.0
         while True:
             t0 = time.perf_counter()
             item = next(stream, None)
@@ -131,9 +132,12 @@ class LidarMappingJob:
                 self.on_scan(self.scans_seen)
             if self.on_update is not None:
                 self.on_update(self.slam)
-            if time.perf_counter() - last_flush >= self.config.run.flush_interval_s:
+            # a flush rewrites everything so far: never more than a tenth of the time on it
+            if time.perf_counter() - last_flush >= max(self.config.run.flush_interval_s, 10 * flush_s):
+                t_flush = time.perf_counter()
                 self.write_partial()
                 last_flush = time.perf_counter()
+                flush_s = last_flush - t_flush
 
     def process(self, scan: LidarScan) -> None:
         t0 = time.perf_counter()
