@@ -36,7 +36,7 @@ def make_scan(raw: RawCloud, index: int, stamp: float, source: str) -> LidarScan
         intensity = None if intensity is None else np.asarray(intensity)[finite]
         times = None if times is None else times[finite]
         rings = None if rings is None else rings[finite]
-    if (points.max(axis=0) == points.min(axis=0)).all():
+    if (points[0] == points[-1]).all() and (points == points[0]).all():  # cheap unless first == last
         raise ScanError(source, f"all {points.shape[0]} points are the same point {points[0].tolist()}: not a scan")
     return LidarScan(index=index, stamp=float(stamp), points=points,
                      intensity=None if intensity is None else np.asarray(intensity, dtype=np.float64),

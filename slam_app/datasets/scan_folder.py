@@ -25,24 +25,21 @@ def _supported_files(folder: Path) -> list[Path]:
         raise InputError(folder, f"cannot list the folder: {exc.strerror}") from None
 
 
-def find_scan_files(folder: Path) -> list[Path]:
-    """Scan files of the most common supported suffix in ``folder``, naturally sorted."""
+def scan_files(folder: Path) -> tuple[list[Path], dict[str, int]]:
+    """Scan files of the most common supported suffix in ``folder``, naturally sorted, and the
+    other supported suffixes it holds (suffix -> count), from one listing."""
     files = _supported_files(folder)
     if not files:
-        return []
-    suffix, _ = Counter(p.suffix.lower() for p in files).most_common(1)[0]
-    return sorted((p for p in files if p.suffix.lower() == suffix), key=natural_key)
-
-
-def ignored_scan_files(folder: Path, used: list[Path]) -> dict[str, int]:
-    """Supported files of other suffixes than the scans in ``used``: suffix -> count."""
-    kept = set(used)
-    return dict(Counter(p.suffix.lower() for p in _supported_files(folder) if p not in kept))
+        return [], {}
+    counts = Counter(p.suffix.lower() for p in files)
+    suffix, _ = counts.most_common(1)[0]
+    used = sorted((p for p in files if p.suffix.lower() == suffix), key=natural_key)
+    return used, {other: n for other, n in counts.items() if other != suffix}
 
 
 def _scan_dir(path: Path) -> Path | None:
     for candidate in (path, path / "scans"):
-        if candidate.is_dir() and find_scan_files(candidate):
+        if candidate.is_dir() and _supported_files(candidate):
             return candidate
     return None
 
@@ -61,8 +58,7 @@ class ScanFolderDataset(Dataset):
         if scan_dir is None:
             raise InputError(self.path, f"no scan files ({', '.join(SCAN_SUFFIXES)}) here or under scans/")
         self.scan_dir = scan_dir
-        self.files = find_scan_files(scan_dir)
-        self.ignored = ignored_scan_files(scan_dir, self.files)
+        self.files, self.ignored = scan_files(scan_dir)
         if self.ignored:
             others = ", ".join(f"{n} {suffix}" for suffix, n in sorted(self.ignored.items()))
             log.warning("%s: mixes scan formats: mapping the %d %s files, ignoring %s (move them elsewhere to map "

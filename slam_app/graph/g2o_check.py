@@ -23,9 +23,13 @@ IGNORED = ("FIX",)  # gtsam reads and ignores these
 
 @dataclass(frozen=True)
 class G2oSummary:
+    """``pose_lines``: the file's vertex and edge lines alone (gtsam's 2D reader stops at a
+    comment or FIX line, so it reads these)."""
+
     is3d: bool
     vertices: int
     edges: int
+    pose_lines: tuple[str, ...] = ()
 
 
 def _information(values: np.ndarray, size: int) -> np.ndarray:
@@ -49,6 +53,7 @@ def check_g2o(path: str | Path) -> G2oSummary:
     dimension = None
     vertices: set[int] = set()
     edges: list[tuple[int, int, int]] = []  # (line, i, j)
+    pose_lines: list[str] = []
     for line_no, line in enumerate(text.splitlines(), start=1):
         tokens = line.split()
         if not tokens or tokens[0].startswith("#") or tokens[0] in IGNORED:
@@ -73,6 +78,7 @@ def check_g2o(path: str | Path) -> G2oSummary:
             raise InputError(where, f"{tag}: a value is NaN or Inf")
         if dim == 3 and np.linalg.norm(numbers[3:7]) < 1e-9:
             raise InputError(where, f"{tag}: the quaternion is zero")
+        pose_lines.append(line)
         if tag.startswith("VERTEX"):
             vertices.add(ids[0])
             continue
@@ -89,4 +95,4 @@ def check_g2o(path: str | Path) -> G2oSummary:
             if missing:
                 raise InputError(f"{path}:{line_no}", f"edge {i}-{j} refers to vertex {missing[0]}, which the file "
                                                       "does not list")
-    return G2oSummary(dimension == 3, len(vertices), len(edges))
+    return G2oSummary(dimension == 3, len(vertices), len(edges), tuple(pose_lines))

@@ -12,7 +12,7 @@ from pathlib import Path
 import gtsam
 
 from slam_app.errors import InputError
-from slam_app.graph.g2o_check import LAYOUTS, check_g2o
+from slam_app.graph.g2o_check import check_g2o
 from slam_app.graph.initialization import InitializationError, chordal, shonan
 from slam_app.graph.io import graph_to_edges, values_to_poses, write_g2o
 
@@ -47,11 +47,9 @@ def load_g2o(path: str | Path) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values
     if not path.is_file():
         raise InputError(path, "g2o file not found")
     summary = check_g2o(path)
-    # gtsam's 2D reader stops at a comment or FIX line: it reads a copy with the pose lines only
-    lines = [line for line in path.read_text().splitlines() if line.split()[:1] and line.split()[0] in LAYOUTS]
-    with tempfile.TemporaryDirectory() as tmp:
+    with tempfile.TemporaryDirectory() as tmp:  # gtsam reads the pose lines alone (see G2oSummary)
         clean = Path(tmp) / "graph.g2o"
-        clean.write_text("\n".join(lines) + "\n")
+        clean.write_text("\n".join(summary.pose_lines) + "\n")
         try:
             graph, initial = gtsam.readG2o(str(clean), summary.is3d)
         except RuntimeError as exc:
@@ -103,7 +101,7 @@ def optimize_graph(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, is3
     problem = anchored(graph, initial, is3d)
     start = time.perf_counter()
     initial_error = float(problem.error(initial))
-    candidates: list[tuple[str, gtsam.Values]] = []
+    candidates: list[tuple[str, gtsam.Values, float]] = []  # (method, guess, its error)
     note, certificate = "", None
     if initialization in ("auto", "chordal", "shonan"):
         try:
@@ -114,14 +112,14 @@ def optimize_graph(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, is3
                 certificate = guess.certificate
             else:
                 guess = chordal(graph, initial, is3d)
-            candidates.append((guess.method, guess.values))
+            candidates.append((guess.method, guess.values, float(problem.error(guess.values))))
         except InitializationError as exc:
             note = f"{exc}; started from the file's guess"
             log.warning("%s: %s", source or "graph", note)
-    if not candidates or (initialization == "auto" and initial_error < problem.error(candidates[0][1])):
-        candidates.append(("file", initial))
+    if not candidates or (initialization == "auto" and initial_error < candidates[0][2]):
+        candidates.append(("file", initial, initial_error))
     best = None
-    for name, guess in candidates:
+    for name, guess, guess_error in candidates:  # (at most two)
         optimizer = _optimizer(problem, guess, method, max_iterations)
         try:
             values = optimizer.optimize()
@@ -129,7 +127,7 @@ def optimize_graph(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, is3
             raise InputError(source, f"optimisation failed: {exc}".splitlines()[0]) from None
         error = float(problem.error(values))
         if best is None or error < best[1]:
-            best = (name, error, values, int(optimizer.iterations()), float(problem.error(guess)))
+            best = (name, error, values, int(optimizer.iterations()), guess_error)
     name, final_error, values, iterations, start_error = best
     result = OptimizeResult(is3d, int(initial.size()), int(graph.size()), initial_error, final_error, iterations,
                             time.perf_counter() - start, name, start_error, note, certificate)

@@ -42,7 +42,6 @@ def run_lifecycle(make_job: Callable[[], RunJob], config: SlamConfig, run: RunDi
     try:
         job = make_job()
         metrics = job.execute()
-        metrics.setdefault("slam_app_version", __version__)
         run.write_metrics(metrics)
         run.mark_complete()
         return metrics

@@ -8,7 +8,7 @@ from dataclasses import dataclass
 
 from slam_app.config import SlamConfig
 from slam_app.core.slam import LidarSlam
-from slam_app.datasets.base import Dataset
+from slam_app.datasets.base import Dataset, frame_range
 from slam_app.errors import InputError
 from slam_app.pipelines.lidar import run_mapping
 from slam_app.pipelines.visual import choose_mode, run_visual
@@ -38,13 +38,7 @@ def plan_mapping(dataset: Dataset, config: SlamConfig, start: int = 0, max_frame
         pipeline, total = choose_mode(dataset, config), dataset.camera_count()
     else:
         raise InputError(dataset.path, dataset.no_lidar_reason())
-    if start < 0:
-        raise InputError(None, f"--start must be >= 0, got {start}")
-    if start >= total:
-        unit = "scans" if pipeline == "lidar" else "frames"
-        raise InputError(dataset.path, f"--start {start} is past the last of {total} {unit}")
-    remaining = total - start
-    return MappingPlan(pipeline, max(0, min(remaining, max_frames if max_frames is not None else remaining)))
+    return MappingPlan(pipeline, len(frame_range(total, start, max_frames)))  # the loaders' own range check
 
 
 def run_plan(plan: MappingPlan, dataset: Dataset, config: SlamConfig, run: RunDirectory, start: int = 0,
