@@ -72,6 +72,8 @@ def map_command(
     lidar_odometry: Optional[OdometryKind] = typer.Option(
         None, "--lidar-odometry", help="kiss (KISS-ICP, default) | loam (edge/plane features) | hybrid"),
     overwrite: bool = typer.Option(False, help="replace an existing run directory"),
+    resume: bool = typer.Option(False, "--resume", help="go on with the killed or interrupted lidar run in --out "
+                                "from its last checkpoint (with its own config and scan range)"),
     view: bool = typer.Option(False, "--view", help="show the run live in the browser viewer"),
     host: str = typer.Option("127.0.0.1", help="viewer address (with --view)"),
     port: int = typer.Option(8080, help="viewer port (with --view)"),
@@ -79,6 +81,17 @@ def map_command(
 ) -> None:
     """Map a recording into a run directory (trajectory, keyframes, map.ply, metrics.json)."""
     _setup_logging(verbose)
+    if resume:
+        given = [name for name, value in (("--config", config), ("--preset", preset), ("--dataset", dataset),
+                                          ("--gt", gt), ("--max-frames", max_frames), ("--lidar-topic", lidar_topic),
+                                          ("--imu-topic", imu_topic), ("--lidar-odometry", lidar_odometry),
+                                          ("--start", start or None), ("--overwrite", overwrite or None))
+                 if value is not None]
+        if given:
+            _fail(InputError(None, f"--resume goes on with the run's own config.yaml and scan range: drop "
+                                   f"{', '.join(given)}"))
+        _resume(data, out, view, host, port)
+        return
     try:
         cfg = load_config(config, preset)
         overrides = {"name": dataset, "gt_path": str(gt) if gt else None, "lidar_topic": lidar_topic,
@@ -91,9 +104,30 @@ def map_command(
     _map(data, out, cfg, start, max_frames, overwrite, view, host, port)
 
 
+def _resume(data: Path, out: Path, view: bool, host: str, port: int) -> None:
+    """``map --resume``: take the unfinished run in ``out`` over and go on with it."""
+    from slam_app.session import RunDirectory
+
+    try:
+        run = RunDirectory.reopen(out)
+    except InputError as error:
+        _fail(error)
+    try:
+        invocation = run.read_invocation()
+        if Path(invocation["data"]) != data.resolve():
+            raise InputError(data, f"the run in {out} maps {invocation['data']}, not this input")
+        cfg = load_config(out / "config.yaml")
+    except InputError as error:
+        run.release()
+        _fail(error)
+    _map(data, out, cfg, invocation["start"], invocation["max_frames"], view=view, host=host, port=port,
+         resumed=run)
+
+
 def _map(data: Path, out: Path, cfg, start: int = 0, max_frames: Optional[int] = None, overwrite: bool = False,
-         view: bool = False, host: str = "127.0.0.1", port: int = 8080) -> dict:
-    """Open the recording, plan, create the run directory and map with progress; prints the summary."""
+         view: bool = False, host: str = "127.0.0.1", port: int = 8080, resumed=None) -> dict:
+    """Open the recording, plan, create the run directory (or go on in ``resumed``, a reopened
+    run) and map with progress; prints the summary."""
     from slam_app.datasets import open_dataset
     from slam_app.pipelines.plan import plan_mapping, run_plan
     from slam_app.session import RunDirectory
@@ -106,9 +140,16 @@ def _map(data: Path, out: Path, cfg, start: int = 0, max_frames: Optional[int] =
             from slam_app.viewer.live import LiveViewer
 
             live = LiveViewer(host, port)  # before the run directory: a taken port leaves nothing behind
-        inputs = [data] + ([cfg.dataset.gt_path] if cfg.dataset.gt_path else [])
-        run = RunDirectory.create(out, overwrite=overwrite, inputs=inputs)
+        if resumed is None:
+            inputs = [data] + ([cfg.dataset.gt_path] if cfg.dataset.gt_path else [])
+            run = RunDirectory.create(out, overwrite=overwrite, inputs=inputs)
+            run.write_invocation({"data": str(data.resolve()), "start": start, "max_frames": max_frames,
+                                  "pipeline": plan.pipeline})
+        else:
+            run = resumed
     except InputError as error:
+        if resumed is not None:
+            resumed.release()
         _fail(error)
     run.start_log()
     if live is not None:
@@ -118,7 +159,8 @@ def _map(data: Path, out: Path, cfg, start: int = 0, max_frames: Optional[int] =
     with _guarded(run, out), Progress(*columns, console=err_console, transient=False) as progress:
         task = progress.add_task(plan.unit, total=plan.frames)
         metrics = run_plan(plan, source, cfg, run, start, max_frames,
-                           on_progress=lambda n: progress.update(task, completed=n), on_update=live)
+                           on_progress=lambda n: progress.update(task, completed=n), on_update=live,
+                           resume=resumed is not None)
     if plan.pipeline == "lidar":
         _print_summary(out, metrics)
     else:

@@ -234,9 +234,11 @@ class RunConfig(_Strict):
     max_bad_scan_fraction: float = Field(
         0.2, ge=0, le=1, description="fail the run when more scans than this are unusable"
     )
-    flush_interval_s: float = Field(
-        1.0, ge=0, description="write the trajectory and keyframe index so far at most this often (s), and never "
-        "more than a tenth of the time (a flush rewrites them whole): what a kill -9 can lose")
+    checkpoint_interval_s: float | None = Field(
+        5.0, ge=0, description="write the state `map --resume` goes on from at a keyframe at most this often (s), "
+        "and never more than a tenth of the time; a resumed run redoes the scans since the last one. None: no "
+        "checkpoints (a resumed run starts from the first scan). The trajectory and keyframe index are written as "
+        "scans are registered, whatever this is")
 
 
 class SlamConfig(_Strict):
@@ -267,11 +269,20 @@ MOVED_KEYS: dict[str, str] = {
 }
 
 
-def _moved_key(data: dict[str, Any]) -> tuple[str, str] | None:
-    for old, new in MOVED_KEYS.items():
+#: Keys of earlier versions that are gone, and why.
+REMOVED_KEYS: dict[str, str] = {
+    "run.flush_interval_s": "the trajectory and keyframe index are now written as scans are registered; "
+                            "run.checkpoint_interval_s sets how often the state for map --resume is written",
+}
+
+
+def _old_key(data: dict[str, Any]) -> str | None:
+    """The message for the first key of an earlier version in ``data``, or None."""
+    for old, message in [*((o, f"has moved to {n}") for o, n in MOVED_KEYS.items()),
+                         *((o, f"is gone: {why}") for o, why in REMOVED_KEYS.items())]:
         section, key = old.split(".")
         if isinstance(data.get(section), dict) and key in data[section]:
-            return old, new
+            return f"config key {old} {message}"
     return None
 
 
@@ -317,9 +328,9 @@ def load_config(path: str | Path | None = None, preset: str | None = None) -> Sl
         data = _merge(data, _read_yaml(preset_path))
     if path is not None:
         data = _merge(data, _read_yaml(Path(path)))
-    moved = _moved_key(data)
-    if moved is not None:
-        raise InputError(path or preset, f"config key {moved[0]} has moved to {moved[1]}")
+    old = _old_key(data)
+    if old is not None:
+        raise InputError(path or preset, old)
     try:
         return SlamConfig.model_validate(data)
     except ValidationError as exc:

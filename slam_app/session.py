@@ -2,12 +2,15 @@
 
 While a run is in progress (or after it crashed / was interrupted) the directory holds the
 marker file ``INCOMPLETE``; it is removed only after every output has been written, as the
-very last step. Files are written to a temporary name and renamed, so none is half-written.
+very last step. Files are written to a temporary name and renamed, so none is half-written,
+except the write-ahead files, which grow a line at a time while the run lasts: the trajectory
+files (one pose per registered scan) and ``keyframes/index.jsonl`` (one keyframe per line).
 
 Layout::
 
-    config.yaml  log.txt  metrics.json  trajectory_tum.txt  trajectory_kitti.txt
-    keyframes/index.json  keyframes/NNNNNN.npy (float32 scans in the lidar frame)  map.ply
+    config.yaml  invocation.json  log.txt  metrics.json  trajectory_tum.txt  trajectory_kitti.txt
+    keyframes/index.json (index.jsonl while incomplete)  keyframes/NNNNNN.npy (float32 scans in
+    the lidar frame)  map.ply  checkpoint.pkl (while incomplete: what ``map --resume`` goes on from)
 
 ``LOCK`` holds the PID of the process writing the run; it goes when the run ends (complete,
 failed or interrupted). A marker and a lock whose process is gone mean a killed run.
@@ -35,6 +38,9 @@ log = logging.getLogger(__name__)
 
 INCOMPLETE = "INCOMPLETE"
 LOCK = "LOCK"
+CHECKPOINT = "checkpoint.pkl"
+INVOCATION = "invocation.json"
+WRITE_AHEAD_TRAJECTORIES = ("trajectory_tum.txt", "trajectory_kitti.txt")
 
 
 def lock_owner(path: Path) -> tuple[int, bool] | None:
@@ -81,6 +87,7 @@ class RunDirectory:
         self._keyframe_index: list[dict] = []
         self._log_handler: logging.Handler | None = None
         self._lock_fd: int | None = None
+        self._append_fds: dict[str, int] = {}
 
     @classmethod
     def create(cls, path: str | Path, overwrite: bool = False, inputs: Sequence[str | Path] = ()) -> RunDirectory:
@@ -121,6 +128,110 @@ class RunDirectory:
             raise InputError(path, f"cannot create the run directory: {exc.strerror or exc}") from None
         return run
 
+    @classmethod
+    def reopen(cls, path: str | Path) -> RunDirectory:
+        """An unfinished run (killed or interrupted) taken over to go on with it (``map --resume``)."""
+        path = Path(path)
+        if not path.is_dir() or not _looks_like_run(path):
+            raise InputError(path, "not a slam_app run directory: nothing to resume")
+        metrics = _read_metrics(path)
+        status = run_status(path, metrics)
+        if status == "complete":
+            raise InputError(path, "the run is complete: nothing to resume")
+        if status == "running":
+            raise InputError(path, f"run directory is in use by process {lock_owner(path)[0]} (its LOCK): it is "
+                                   "still running")
+        if status == "failed":
+            raise InputError(path, f"the run failed ({metrics.get('error', 'no error recorded')}): a failed run is "
+                                   "not resumed; fix the cause and map again with --overwrite")
+        run = cls(path)
+        try:
+            run.hold_lock()
+        except OSError as exc:
+            raise InputError(path, f"cannot take the run over: {exc.strerror or exc}") from None
+        return run
+
+    def write_invocation(self, invocation: dict) -> None:
+        """What was mapped (input, start, frames, pipeline), for ``map --resume``."""
+        self.write_text(INVOCATION, to_json(invocation))
+
+    def read_invocation(self) -> dict:
+        path = self.path / INVOCATION
+        if not path.is_file():
+            raise InputError(path, "missing: the run cannot say what it was mapping")
+        try:
+            data = json.loads(path.read_text())
+        except (OSError, ValueError) as exc:
+            raise InputError(path, f"unreadable: {exc}".splitlines()[0]) from None
+        if not isinstance(data, dict) or not {"data", "start", "max_frames", "pipeline"} <= data.keys():
+            raise InputError(path, "not a slam_app invocation record (needs data, start, max_frames, pipeline)")
+        return data
+
+    # write-ahead and checkpoint ---------------------------------------------------------------
+    def append_pose(self, stamp: float, T_world_lidar: np.ndarray) -> None:
+        """One registered scan's pose onto both trajectory files (one write each, not buffered:
+        a kill -9 loses nothing written before it)."""
+        one = Trajectory(np.array([stamp]), T_world_lidar[None])
+        self._append("trajectory_tum.txt", format_tum(one))
+        self._append("trajectory_kitti.txt", format_kitti(one))
+
+    def _append(self, name: str, text: str) -> None:
+        fd = self._append_fds.get(name)
+        if fd is None:
+            fd = os.open(self.path / name, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+            self._append_fds[name] = fd
+        os.write(fd, text.encode())
+
+    def close_write_ahead(self) -> None:
+        """Stop appending (before a file is replaced whole)."""
+        for fd in self._append_fds.values():
+            os.close(fd)
+        self._append_fds.clear()
+
+    def write_checkpoint(self, data: bytes) -> None:
+        write_atomic(self.path / CHECKPOINT, data)
+
+    def read_checkpoint(self) -> bytes | None:
+        """The last checkpoint's bytes, or None when the run wrote none."""
+        try:
+            return (self.path / CHECKPOINT).read_bytes()
+        except FileNotFoundError:
+            return None
+        except OSError as exc:
+            raise InputError(self.path / CHECKPOINT, f"unreadable: {exc.strerror or exc}") from None
+
+    def keyframe_scan(self, keyframe_id: int) -> np.ndarray:
+        """A keyframe's stored scan (float32)."""
+        path = self.keyframe_dir / f"{keyframe_id:06d}.npy"
+        try:
+            return np.load(path)
+        except FileNotFoundError:
+            raise InputError(path, "keyframe scan of the checkpoint is missing") from None
+        except (OSError, ValueError) as exc:
+            raise InputError(path, f"unreadable keyframe scan: {exc}".splitlines()[0]) from None
+
+    def rewind(self, scans: int, keyframes: int) -> None:
+        """Back to a checkpoint of ``scans`` registered scans and ``keyframes`` keyframes: the
+        write-ahead files cut to that many lines, later keyframe scans and partial outputs removed."""
+        self.close_write_ahead()
+        for name in WRITE_AHEAD_TRAJECTORIES:
+            _keep_lines(self.path / name, scans)
+        jsonl = self.keyframe_dir / "index.jsonl"
+        _keep_lines(jsonl, keyframes)
+        lines = jsonl.read_text().splitlines() if jsonl.is_file() else []
+        self._keyframe_index = [json.loads(line) for line in lines]
+        if len(self._keyframe_index) != keyframes:
+            raise InputError(jsonl, f"holds {len(self._keyframe_index)} keyframes, the checkpoint {keyframes}")
+        for path in self.keyframe_dir.glob("*.npy"):
+            if path.stem.isdigit() and int(path.stem) >= keyframes:
+                path.unlink()
+        for name in ("keyframes/index.json", "trajectory_odometry_tum.txt", "trajectory_odometry_kitti.txt",
+                     "scan_timing.csv", "graph.g2o", "graph.json", "map.ply"):
+            (self.path / name).unlink(missing_ok=True)
+
+    def remove_checkpoint(self) -> None:
+        (self.path / CHECKPOINT).unlink(missing_ok=True)
+
     def start_log(self, level: int = logging.DEBUG) -> None:
         handler = logging.FileHandler(self.path / "log.txt")
         handler.setLevel(level)
@@ -145,11 +256,11 @@ class RunDirectory:
         tmp = self.keyframe_dir / f".{name}.tmp.npy"
         np.save(tmp, keyframe.points.astype(np.float32))
         os.replace(tmp, self.keyframe_dir / name)
-        self._keyframe_index.append({
-            "id": keyframe.id, "scan_index": keyframe.scan_index, "stamp": keyframe.stamp,
-            "file": name, "points": int(keyframe.points.shape[0]),
-            "T_world_lidar": keyframe.T_world_lidar.tolist(),
-        })
+        entry = {"id": keyframe.id, "scan_index": keyframe.scan_index, "stamp": keyframe.stamp,
+                 "file": name, "points": int(keyframe.points.shape[0]),
+                 "T_world_lidar": keyframe.T_world_lidar.tolist()}
+        self._keyframe_index.append(entry)
+        self._append("keyframes/index.jsonl", json.dumps(entry) + "\n")
 
     def rewrite_keyframe_poses(self, T_world_lidar: dict[int, np.ndarray]) -> None:
         """Optimised poses into the index; the odometry poses stay as ``T_world_lidar_odometry``."""
@@ -162,6 +273,8 @@ class RunDirectory:
         write_atomic(self.keyframe_dir / "index.json", to_json({"frame": "lidar", "keyframes": self._keyframe_index}))
 
     def write_trajectory(self, trajectory: Trajectory, prefix: str = "trajectory") -> None:
+        if prefix == "trajectory":
+            self.close_write_ahead()
         self.write_text(f"{prefix}_tum.txt", format_tum(trajectory))
         self.write_text(f"{prefix}_kitti.txt", format_kitti(trajectory))
 
@@ -169,7 +282,10 @@ class RunDirectory:
         self.write_text("metrics.json", to_json(metrics))
 
     def mark_complete(self) -> None:
-        """Last step of a successful run."""
+        """Last step of a successful run: the write-ahead index and the checkpoint go, then the marker."""
+        self.close_write_ahead()
+        (self.keyframe_dir / "index.jsonl").unlink(missing_ok=True)
+        self.remove_checkpoint()
         (self.path / INCOMPLETE).unlink(missing_ok=True)
 
     def hold_lock(self) -> None:
@@ -185,6 +301,7 @@ class RunDirectory:
 
     def release(self) -> None:
         """The run is over (complete, failed or interrupted): drop the lock."""
+        self.close_write_ahead()
         if self._lock_fd is not None:
             (self.path / LOCK).unlink(missing_ok=True)
             os.close(self._lock_fd)
@@ -218,13 +335,47 @@ def load_run(path: str | Path) -> Run:
         if (path / INCOMPLETE).exists():
             status = run_status(path, {})
             raise InputError(path, f"a {status} run that has written no trajectory yet (nothing registered before "
-                                   "the first flush)")
+                                   "the first scan)")
         raise InputError(path, "not a slam_app run directory (no trajectory_tum.txt)")
-    index_path = path / "keyframes" / "index.json"
-    keyframes = json.loads(index_path.read_text())["keyframes"] if index_path.is_file() else []
-    metrics = json.loads((path / "metrics.json").read_text()) if (path / "metrics.json").is_file() else {}
     complete = not (path / INCOMPLETE).exists()
+    metrics = _read_metrics(path)
+    keyframes = _read_keyframe_index(path / "keyframes", complete)
     return Run(path, read_tum(path / "trajectory_tum.txt"), keyframes, metrics, complete, run_status(path, metrics))
+
+
+def _read_metrics(path: Path) -> dict:
+    file = path / "metrics.json"
+    try:
+        return json.loads(file.read_text()) if file.is_file() else {}
+    except (OSError, ValueError) as exc:
+        raise InputError(file, f"unreadable: {exc}".splitlines()[0]) from None
+
+
+def _read_keyframe_index(folder: Path, complete: bool) -> list[dict]:
+    """index.json of a complete run; the write-ahead index.jsonl of an unfinished one (a line
+    torn by a kill at the end is left out)."""
+    index = folder / "index.json"
+    jsonl = folder / "index.jsonl"
+    try:
+        if complete or not jsonl.is_file():
+            return json.loads(index.read_text())["keyframes"] if index.is_file() else []
+        entries = []
+        for line in jsonl.read_text().splitlines():
+            try:
+                entries.append(json.loads(line))
+            except ValueError:
+                break
+        return entries
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise InputError(index, f"unreadable keyframe index: {exc}".splitlines()[0]) from None
+
+
+def _keep_lines(path: Path, count: int) -> None:
+    """``path`` cut to its first ``count`` lines (a missing file is an empty one)."""
+    lines = path.read_text().splitlines(keepends=True) if path.is_file() else []
+    if len(lines) < count:
+        raise InputError(path, f"holds {len(lines)} lines, the checkpoint needs {count}")
+    write_atomic(path, "".join(lines[:count]))
 
 
 def run_status(path: Path, metrics: dict) -> str:

@@ -72,6 +72,35 @@ def test_the_core_tracks_a_known_motion_without_touching_files(tmp_path):
     assert slam.summary()["graph"]["edges"] == {"odometry": len(keyframes) - 1}
 
 
+@pytest.mark.parametrize("odometry", ["kiss", "loam"])
+def test_a_checkpointed_core_goes_on_exactly_as_the_uninterrupted_one(odometry):
+    from slam_app.core import checkpoint
+
+    config = SlamConfig()
+    config.lidar.max_range = 20.0
+    config.lidar.odometry = odometry
+    config.keyframes.distance_m = 0.3
+    truth = [_pose(0.1 * k, 0.5 * k) for k in range(24)]
+    scans = [_room_scan(k, T) for k, T in enumerate(truth)]
+    straight = LidarSlam(config)
+    for scan in scans[:12]:
+        straight.process(scan)
+    stored = {k.id: k.points.astype(np.float32) for k in straight.keyframes}  # what the run directory keeps
+    data = checkpoint.dumps(straight, {"scans_seen": 12})
+    resumed, progress = checkpoint.loads(data, stored.__getitem__)
+    assert progress == {"scans_seen": 12} and len(resumed.keyframes) == len(straight.keyframes) >= 3
+    assert resumed.backend.keyframes[0] is resumed.keyframes[0]  # one object per keyframe, as before
+    for scan in scans[12:]:
+        a, b = straight.process(scan), resumed.process(scan)
+        np.testing.assert_array_equal(a.T_world_lidar, b.T_world_lidar)  # registration state exact
+        assert (a.keyframe is None) == (b.keyframe is None)
+    first, second = straight.finish(), resumed.finish()
+    np.testing.assert_allclose(second.trajectory.poses, first.trajectory.poses, rtol=0, atol=1e-12)
+    assert straight.summary() == resumed.summary()
+    with pytest.raises(ValueError, match="not a readable checkpoint"):
+        checkpoint.loads(data[: len(data) // 2], stored.__getitem__)
+
+
 def test_the_core_refuses_stamps_that_go_backwards():
     slam = LidarSlam(SlamConfig())
     slam.process(_room_scan(1, _pose(0.0)))
@@ -106,6 +135,9 @@ def test_config_names_moved_keys_and_round_trips(tmp_path):
     (tmp_path / "graph_off.yaml").write_text("loop:\n  optimize: false\n")
     with pytest.raises(InputError, match="loop.optimize has moved to graph.enabled"):
         load_config(tmp_path / "graph_off.yaml")
+    (tmp_path / "flush.yaml").write_text("run:\n  flush_interval_s: 1.0\n")
+    with pytest.raises(InputError, match="run.flush_interval_s is gone: .* run.checkpoint_interval_s"):
+        load_config(tmp_path / "flush.yaml")
     (tmp_path / "typo.yaml").write_text("graph:\n  enabeld: false\n")
     with pytest.raises(InputError, match="graph.enabeld"):
         load_config(tmp_path / "typo.yaml")

@@ -7,8 +7,10 @@ import pytest
 
 from slam_app.config import load_config
 from slam_app.datasets import open_dataset
+from slam_app.errors import InputError
 from slam_app.pipelines.lidar import run_mapping
 from slam_app.session import INCOMPLETE, RunDirectory, load_run
+from slam_app.trajectory import read_tum
 
 
 class _InterruptAfter:
@@ -27,9 +29,9 @@ class _InterruptAfter:
             yield item
 
 
-def test_interrupted_run_keeps_partial_outputs(kitti_scans, tmp_path):
+def test_interrupted_run_keeps_partial_outputs_and_resumes(kitti_scans, kitti_run, tmp_path):
     config = load_config()
-    config.run.flush_interval_s = 0.0  # flush after every scan
+    config.run.checkpoint_interval_s = 0.0  # a checkpoint at every keyframe
     run = RunDirectory.create(tmp_path / "run")
     with pytest.raises(KeyboardInterrupt):
         run_mapping(_InterruptAfter(open_dataset(kitti_scans), 12), config, run)
@@ -41,6 +43,33 @@ def test_interrupted_run_keeps_partial_outputs(kitti_scans, tmp_path):
     assert len(partial.keyframes) >= 5
     assert not (run.path / "map.ply").exists()
     assert not list(run.path.glob(".*.tmp"))
+    # Ctrl-C is a clean stop: --resume goes on from the last keyframe and ends as if never stopped
+    last_keyframe_scan = partial.keyframes[-1]["scan_index"]
+    metrics = run_mapping(open_dataset(kitti_scans), config, RunDirectory.reopen(run.path), resume=True)
+    assert metrics["status"] == "complete" and metrics["resumed"] == [{"from_scan": last_keyframe_scan + 1,
+                                                                       "checkpoint": True}]
+    reference = read_tum(kitti_run / "trajectory_tum.txt")
+    np.testing.assert_allclose(load_run(run.path).trajectory.poses, reference.poses, rtol=0, atol=1e-9)
+
+
+def test_only_an_unfinished_run_is_resumed(tmp_path):
+    with pytest.raises(InputError, match="not a slam_app run directory"):
+        RunDirectory.reopen(tmp_path)
+    run = RunDirectory.create(tmp_path / "run")
+    run.write_metrics({"status": "failed", "error": "bad scan"})
+    run.release()
+    with pytest.raises(InputError, match=r"the run failed \(bad scan\): a failed run is not resumed"):
+        RunDirectory.reopen(run.path)
+    run.write_metrics({"status": "interrupted"})
+    again = RunDirectory.reopen(run.path)
+    with pytest.raises(InputError, match="invocation.json: missing"):
+        again.read_invocation()
+    with pytest.raises(InputError, match="in use by process"):
+        RunDirectory.reopen(run.path)
+    again.release()
+    run.mark_complete()
+    with pytest.raises(InputError, match="the run is complete: nothing to resume"):
+        RunDirectory.reopen(run.path)
 
 
 def test_complete_run_has_no_marker_and_reloads(kitti_scans, tmp_path):
@@ -54,47 +83,90 @@ def test_complete_run_has_no_marker_and_reloads(kitti_scans, tmp_path):
     assert (again.path / INCOMPLETE).exists() and not (again.path / "metrics.json").exists()
 
 
-def _start_map(kitti_scans, out):
+def _start_map(kitti_scans, out, *options):
     import subprocess
     import sys
 
-    return subprocess.Popen([sys.executable, "-m", "slam_app.cli", "map", kitti_scans, "--out", out],
+    return subprocess.Popen([sys.executable, "-m", "slam_app.cli", "map", kitti_scans, "--out", out, *options],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
-def _wait_for_scans(out, count: int, timeout: float = 120.0) -> None:
-    import time
+def _lines_written(out) -> int:
+    path = out / "trajectory_tum.txt"
+    return len(path.read_text().splitlines()) if path.is_file() else 0
 
-    from slam_app.trajectory import read_tum
+
+def _wait_for_scans(out, count: int, timeout: float = 120.0, locked: bool = False) -> None:
+    """Until ``out`` holds ``count`` poses (``locked``: and the LOCK of a new run, not an old
+    run's trajectory)."""
+    import time
 
     start = time.monotonic()
     while time.monotonic() - start < timeout:
-        if (out / "trajectory_tum.txt").is_file() and len(read_tum(out / "trajectory_tum.txt")) >= count:
+        if (not locked or (out / "LOCK").exists()) and _lines_written(out) >= count:
             return
-        time.sleep(0.2)
+        time.sleep(0.05)
     raise AssertionError(f"no {count} scans written in {timeout} s")
 
 
-def test_kill_9_leaves_a_run_that_view_eval_and_export_accept(kitti_scans, tmp_path):
+def test_kill_9_at_several_points_then_resume_gives_the_uninterrupted_run(kitti_scans, kitti_run, tmp_path):
+    """SIGKILL by PID three times while mapping kitti_hdl64_101: each time the directory holds
+    every scan written a second before the kill (the same poses as the uninterrupted run's
+    odometry), view / eval / export accept it, and ``map --resume`` goes on; the finished run
+    has the uninterrupted run's trajectory."""
     import signal
     import time
 
     from tests.helpers import run_cli
 
+    reference = read_tum(kitti_run / "trajectory_tum.txt")
+    reference_odometry = read_tum(kitti_run / "trajectory_odometry_tum.txt")
     out = tmp_path / "killed"
-    process = _start_map(kitti_scans, out)
-    _wait_for_scans(out, 20)
-    time.sleep(1.5)  # more scans registered after that flush
-    process.send_signal(signal.SIGKILL)
-    process.wait(timeout=30)
-    run = load_run(out)
-    assert run.status == "killed" and not run.complete and len(run.trajectory) >= 20
-    assert (out / "groundtruth_tum.txt").is_file() and len(run.keyframes) > 5
+    config = tmp_path / "checkpoints.yaml"
+    config.write_text("run:\n  checkpoint_interval_s: 1.0\n")
+    options = ["--config", config]
+    for kill_after in (8, 45, 85):
+        process = _start_map(kitti_scans, out, *options)
+        _wait_for_scans(out, kill_after)
+        written = _lines_written(out)
+        time.sleep(1.0)
+        process.send_signal(signal.SIGKILL)
+        process.wait(timeout=30)
+        run = load_run(out)
+        assert run.status == "killed" and not run.complete and len(run.trajectory) >= written
+        n = len(run.trajectory)
+        np.testing.assert_allclose(run.trajectory.poses, reference_odometry.poses[:n], rtol=0, atol=1e-9)
+        assert len(run.keyframes) >= 1 and all((out / "keyframes" / k["file"]).is_file() for k in run.keyframes)
+        options = ["--resume"]
+    assert (out / "groundtruth_tum.txt").is_file()
     result = run_cli("eval", out, "--no-plots")
     assert result.returncode == 0 and "the run is killed" in result.stderr, result.stderr
     result = run_cli("export", out, "--format", "tum", "--out", tmp_path / "t.txt")
     assert result.returncode == 0 and len((tmp_path / "t.txt").read_text().splitlines()) == len(run.trajectory)
+    result = run_cli("map", tmp_path, "--out", out, "--resume")
+    assert result.returncode == 2 and f"maps {kitti_scans.resolve()}, not this input" in result.stderr, result.stderr
+    result = run_cli("map", kitti_scans, "--out", out, "--resume")
+    assert result.returncode == 0, result.stderr
+    finished = load_run(out)
+    assert finished.complete and finished.status == "complete"
+    np.testing.assert_allclose(finished.trajectory.stamps, reference.stamps)
+    np.testing.assert_allclose(finished.trajectory.poses, reference.poses, rtol=0, atol=1e-9)
+    metrics = json.loads((out / "metrics.json").read_text())
+    expected = json.loads((kitti_run / "metrics.json").read_text())
+    assert metrics["frames"] == expected["frames"] and metrics["loops"] == expected["loops"]
+    assert metrics["evaluation"]["ate"]["rmse"] == pytest.approx(expected["evaluation"]["ate"]["rmse"], abs=1e-9)
+    assert len(metrics["resumed"]) == 3 and any(r["checkpoint"] for r in metrics["resumed"])
+    assert not (out / "checkpoint.pkl").exists() and not (out / "keyframes" / "index.jsonl").exists()
+    # a finished run is not resumed, and a killed one takes none of the first run's options
+    result = run_cli("map", kitti_scans, "--out", out, "--resume")
+    assert result.returncode == 2 and "the run is complete: nothing to resume" in result.stderr, result.stderr
     # the stale lock does not block a new run into the same folder
+    process = _start_map(kitti_scans, out, "--overwrite")
+    _wait_for_scans(out, 5, locked=True)
+    process.send_signal(signal.SIGKILL)
+    process.wait(timeout=30)
+    result = run_cli("map", kitti_scans, "--out", out, "--resume", "--max-frames", 3)
+    assert result.returncode == 2 and "drop --max-frames" in result.stderr, result.stderr
     result = run_cli("map", kitti_scans, "--out", out, "--overwrite", "--max-frames", 3)
     assert result.returncode == 0 and "stale lock" in result.stderr, result.stderr
 

@@ -69,13 +69,13 @@ class PoseGraph:
         self.edges: list[Edge] = []
         self.rejected: list[Edge] = []
         self._prior: tuple[int, np.ndarray] | None = None
-        params = gtsam.ISAM2Params()
-        params.setRelinearizeThreshold(relinearize_threshold)
-        if qr:
-            params.setFactorization("QR")
+        self.relinearize_threshold = relinearize_threshold
         self.qr = qr
-        self._isam_params = params
-        self.isam = gtsam.ISAM2(params)
+        self._isam_params = self._make_isam_params()
+        self.isam = gtsam.ISAM2(self._isam_params)
+        # every call into iSAM2 (fresh solver or not, factors, values), so that a checkpoint can
+        # rebuild the solver exactly by making them again
+        self._isam_calls: list[tuple[bool, gtsam.NonlinearFactorGraph, gtsam.Values]] = []
         self._pending_factors = gtsam.NonlinearFactorGraph()
         self._pending_values = gtsam.Values()
         self._estimate: dict[int, np.ndarray] = {}
@@ -85,6 +85,40 @@ class PoseGraph:
         # (velocities, biases) they bring: always inliers, kept whole like the edges
         self.extra_factors: list[tuple[str, gtsam.NonlinearFactor]] = []
         self._extra_estimate: dict[int, object] = {}
+
+    def _make_isam_params(self) -> gtsam.ISAM2Params:
+        params = gtsam.ISAM2Params()
+        params.setRelinearizeThreshold(self.relinearize_threshold)
+        if self.qr:
+            params.setFactorization("QR")
+        return params
+
+    def __getstate__(self) -> dict:
+        """For a checkpoint: everything but the solver, which ``__setstate__`` rebuilds."""
+        state = dict(self.__dict__)
+        del state["isam"], state["_isam_params"]
+        return state
+
+    def __setstate__(self, state: dict) -> None:
+        """iSAM2 rebuilt by repeating every call made into it, in order: the same solver state
+        (linearisation points, estimate) as before the checkpoint."""
+        self.__dict__.update(state)
+        self._isam_params = self._make_isam_params()
+        self.isam = gtsam.ISAM2(self._isam_params)
+        for fresh, factors, values in self._isam_calls:
+            if fresh:
+                self.isam = gtsam.ISAM2(self._isam_params)
+            try:
+                self.isam.update(factors, values)
+            except RuntimeError:
+                pass  # it failed the first time too; what followed is in the calls after it
+
+    def _isam_update(self, factors: gtsam.NonlinearFactorGraph, values: gtsam.Values, fresh: bool = False) -> None:
+        """``isam.update`` (on a new solver when ``fresh``), recorded for ``__setstate__``."""
+        self._isam_calls.append((fresh, factors, values))
+        if fresh:
+            self.isam = gtsam.ISAM2(self._isam_params)
+        self.isam.update(factors, values)
 
     # building -------------------------------------------------------------------------
     def add_node(self, node_id: int, stamp: float, T_world_node: np.ndarray) -> None:
@@ -155,7 +189,7 @@ class PoseGraph:
         """Feed new nodes and edges to iSAM2. A failure (e.g. IndeterminantLinearSystem) drops
         the newest loop edges and rebuilds the solver from the remaining graph; never raises."""
         try:
-            self.isam.update(self._pending_factors, self._pending_values)
+            self._isam_update(self._pending_factors, self._pending_values)
             self._estimate = self._read(self.isam.calculateEstimate())
         except RuntimeError as exc:
             self._recover(f"iSAM2 update failed: {exc}".splitlines()[0])
@@ -178,9 +212,8 @@ class PoseGraph:
         self.failures.append(message)
         guess = {**self._estimate}
         while True:
-            self.isam = gtsam.ISAM2(self._isam_params)
             try:
-                self.isam.update(self.full_graph(), self.values_at(guess))
+                self._isam_update(self.full_graph(), self.values_at(guess), fresh=True)
                 self._estimate = self._read(self.isam.calculateEstimate())
                 return
             except RuntimeError as exc:

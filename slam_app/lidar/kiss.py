@@ -33,11 +33,31 @@ def interpolate_in_sweep(T_end: np.ndarray, delta: np.ndarray, fraction: float) 
     return T_end @ gtsam.Pose3.Expmap((fraction - 1.0) * xi).matrix()
 
 
+class _RecordedThreshold:
+    """KISS-ICP's threshold estimator, keeping the model deviations it was fed: its state lives
+    in C++ with no accessor, so a checkpoint rebuilds it by feeding them again (exact)."""
+
+    def __init__(self, estimator) -> None:
+        self.estimator = estimator
+        self.deviations: list[np.ndarray] = []
+
+    def get_threshold(self) -> float:
+        return self.estimator.get_threshold()
+
+    def update_model_deviation(self, model_deviation: np.ndarray) -> None:
+        self.deviations.append(np.array(model_deviation, dtype=np.float64))
+        self.estimator.update_model_deviation(model_deviation)
+
+
 class _KissICP(KissICP):
     """KissICP that keeps the map-resolution downsample (voxel / 2) of the last scan, so that
-    keyframes need not downsample the scan a second time."""
+    keyframes need not downsample the scan a second time, and the deviations its threshold saw."""
 
     last_frame_downsample: np.ndarray | None = None
+
+    def __init__(self, config: KISSConfig) -> None:
+        super().__init__(config)
+        self.adaptive_threshold = _RecordedThreshold(self.adaptive_threshold)
 
     def voxelize(self, iframe):
         source, frame_downsample = super().voxelize(iframe)
@@ -54,6 +74,25 @@ class KissOdometry:
         # KISS-ICP's internal pose is at the sweep's last point time; this maps the scan-stamp
         # pose to it (identity without point times)
         self.T_stamp_end = np.eye(4)
+
+    def __getstate__(self) -> dict:
+        """For a checkpoint: the pybind parts (local map, threshold) as arrays."""
+        kiss = self.kiss
+        deviations = kiss.adaptive_threshold.deviations
+        return {"config": self.config, "T_stamp_end": self.T_stamp_end, "last_pose": kiss.last_pose,
+                "last_delta": kiss.last_delta, "map_points": kiss.local_map.point_cloud(),
+                "deviations": np.stack(deviations) if deviations else np.empty((0, 4, 4))}
+
+    def __setstate__(self, state: dict) -> None:
+        """Rebuild from ``__getstate__``: the same voxels (each voxel's points in their order) and
+        threshold, so registrations go on exactly as without the checkpoint."""
+        self.__init__(state["config"])
+        kiss = self.kiss
+        kiss.local_map.add_points(state["map_points"])
+        for deviation in state["deviations"]:
+            kiss.adaptive_threshold.update_model_deviation(deviation)
+        kiss.last_pose, kiss.last_delta = state["last_pose"], state["last_delta"]
+        self.T_stamp_end = state["T_stamp_end"]
 
     def motion_guess(self) -> np.ndarray:
         return self.kiss.last_delta.copy()

@@ -18,6 +18,7 @@ import numpy as np
 
 from slam_app import __version__
 from slam_app.config import SlamConfig
+from slam_app.core import checkpoint
 from slam_app.core.slam import LidarSlam, SlamResult
 from slam_app.datasets.base import Dataset
 from slam_app.errors import InputError, ScanError
@@ -29,7 +30,7 @@ from slam_app.imu.samples import ImuSamples
 from slam_app.jsonio import to_json
 from slam_app.mapping import build_map, write_cloud
 from slam_app.pipelines.lifecycle import run_lifecycle
-from slam_app.session import RunDirectory
+from slam_app.session import CHECKPOINT, RunDirectory
 from slam_app.trajectory import Trajectory
 from slam_app.types import LidarScan
 
@@ -66,11 +67,17 @@ def lidar_imu_link(dataset: Dataset) -> LidarImu | None:
 
 
 class LidarMappingJob:
-    """One lidar mapping run: the steps of ``execute`` and what the lifecycle needs on failure."""
+    """One lidar mapping run: the steps of ``execute`` and what the lifecycle needs on failure.
+
+    ``resume``: go on from the run directory's checkpoint (the core's state at a keyframe and
+    these counters); without one the run starts again from its first scan. Either way the
+    write-ahead files are cut back to the point the run goes on from.
+    """
 
     def __init__(self, dataset: Dataset, config: SlamConfig, run: RunDirectory, start: int = 0,
                  max_frames: int | None = None, on_scan: ProgressCallback | None = None,
-                 inject_edges: list[Edge] | None = None, on_update: Callable[[LidarSlam], None] | None = None) -> None:
+                 inject_edges: list[Edge] | None = None, on_update: Callable[[LidarSlam], None] | None = None,
+                 resume: bool = False) -> None:
         self.dataset = dataset
         self.config = config
         self.run = run
@@ -79,15 +86,53 @@ class LidarMappingJob:
         self.on_scan = on_scan
         self.on_update = on_update
         self.inject_edges = inject_edges or []
-        self.slam = LidarSlam(config, lidar_imu_link(dataset))
         self.scan_indices: list[int] = []
         self.register_ms: list[float] = []
         self.skipped: list[dict] = []
         self.deskewed_scans = 0
         self.other_records = 0
         self.scans_seen = 0
+        self.resumed: list[dict] = []
         self.timer = StageTimer()
         self.started = time.perf_counter()
+        self.last_checkpoint = self.started
+        self.checkpoint_s = 0.0
+        saved = run.read_checkpoint() if resume else None
+        if saved is None:
+            self.slam = LidarSlam(config, lidar_imu_link(dataset))
+            if resume:
+                log.warning("%s: no checkpoint was written; mapping again from the first scan", run.path)
+                run.rewind(0, 0)
+                self.resumed.append({"from_scan": 0, "checkpoint": False})
+        else:
+            self.restore(saved)
+
+    def restore(self, saved: bytes) -> None:
+        try:
+            self.slam, progress = checkpoint.loads(saved, self.run.keyframe_scan)
+        except ValueError as exc:
+            raise InputError(self.run.path / CHECKPOINT, str(exc)) from None
+        if progress["version"] != __version__:
+            raise InputError(self.run.path / CHECKPOINT, f"written by slam_app {progress['version']}, this is "
+                                                         f"{__version__}: map again with --overwrite")
+        if self.slam.config != self.config:
+            raise InputError(self.run.path / "config.yaml", "differs from the configuration of the checkpoint")
+        for name in ("scans_seen", "scan_indices", "register_ms", "skipped", "deskewed_scans", "other_records",
+                     "resumed"):
+            setattr(self, name, progress[name])
+        self.timer.total_s.update(progress["stage_s"])
+        self.started -= progress["wall_s"]
+        self.run.rewind(len(self.slam.poses), len(self.slam.keyframes))
+        self.resumed.append({"from_scan": self.scans_seen, "checkpoint": True})
+        log.info("resuming from the checkpoint after %d scans (%d keyframes)", self.scans_seen,
+                 len(self.slam.keyframes))
+
+    def progress(self) -> dict:
+        """The counters a resumed run needs beside the core's state."""
+        return {"version": __version__, "scans_seen": self.scans_seen, "scan_indices": self.scan_indices,
+                "register_ms": self.register_ms, "skipped": self.skipped, "deskewed_scans": self.deskewed_scans,
+                "other_records": self.other_records, "resumed": self.resumed, "stage_s": dict(self.timer.total_s),
+                "wall_s": time.perf_counter() - self.started}
 
     # the steps ----------------------------------------------------------------------------
     def execute(self) -> dict:
@@ -109,10 +154,10 @@ class LidarMappingJob:
             self.run.write_trajectory(self.dataset.ground_truth, prefix="groundtruth")
 
     def stream(self) -> None:
-        """Every record of the data set through the core, in time order; bad scans skipped."""
-        stream = iter(self.dataset.stream(self.start, self.max_frames))
-        last_flush = time.perf_counter()
-        flush_s = 0.0
+        """Every record of the data set through the core, in time order (from the first scan not
+        seen yet); bad scans skipped."""
+        remaining = None if self.max_frames is None else self.max_frames - self.scans_seen
+        stream = iter(self.dataset.stream(self.start + self.scans_seen, remaining)) if remaining != 0 else iter(())
         while True:
             t0 = time.perf_counter()
             item = next(stream, None)
@@ -132,12 +177,6 @@ class LidarMappingJob:
                 self.on_scan(self.scans_seen)
             if self.on_update is not None:
                 self.on_update(self.slam)
-            # a flush rewrites everything so far: never more than a tenth of the time on it
-            if time.perf_counter() - last_flush >= max(self.config.run.flush_interval_s, 10 * flush_s):
-                t_flush = time.perf_counter()
-                self.write_partial()
-                last_flush = time.perf_counter()
-                flush_s = last_flush - t_flush
 
     def process(self, scan: LidarScan) -> None:
         t0 = time.perf_counter()
@@ -154,9 +193,24 @@ class LidarMappingJob:
         self.timer.add("keyframe", t2 - t1)
         self.deskewed_scans += int(step.deskewed)
         self.scan_indices.append(scan.index)
+        self.run.append_pose(step.stamp, step.T_world_lidar)
         if step.keyframe is not None:
             self.run.add_keyframe(step.keyframe)
-            self.timer.add("write", time.perf_counter() - t2)
+        self.timer.add("write", time.perf_counter() - t2)
+        if step.keyframe is not None:
+            self.maybe_checkpoint()
+
+    def maybe_checkpoint(self) -> None:
+        """The state ``map --resume`` goes on from, after a keyframe: at most every
+        ``run.checkpoint_interval_s`` and never more than a tenth of the time."""
+        interval = self.config.run.checkpoint_interval_s
+        now = time.perf_counter()
+        if interval is None or now - self.last_checkpoint < max(interval, 10 * self.checkpoint_s):
+            return
+        self.run.write_checkpoint(checkpoint.dumps(self.slam, self.progress()))
+        self.last_checkpoint = time.perf_counter()
+        self.checkpoint_s = self.last_checkpoint - now
+        self.timer.add("checkpoint", self.checkpoint_s)
 
     def skip(self, error: ScanError) -> None:
         log.warning("skipping scan: %s", error.one_line())
@@ -235,7 +289,8 @@ class LidarMappingJob:
     def metrics(self, status: str, error: str | None = None) -> dict:
         processed = len(self.slam.poses)
         wall = time.perf_counter() - self.started
-        loop_time = sum(self.timer.total_s.get(k, 0.0) for k in ("load", "register", "keyframe", "write"))
+        loop_time = sum(self.timer.total_s.get(k, 0.0) for k in ("load", "register", "keyframe", "write",
+                                                              "checkpoint"))
         summary = self.slam.summary()
         data = {
             "status": status,
@@ -250,6 +305,7 @@ class LidarMappingJob:
                 "non_lidar_records_ignored": self.other_records,
             },
             "skipped_scans": self.skipped,
+            "resumed": self.resumed,
             "wall_time_s": wall,
             "odometry": summary["odometry"],
             "scans_per_s": processed / loop_time if loop_time > 0 else None,
@@ -287,16 +343,17 @@ def run_mapping(
     on_scan: ProgressCallback | None = None,
     inject_edges: list[Edge] | None = None,
     on_update: Callable[[LidarSlam], None] | None = None,
+    resume: bool = False,
 ) -> dict:
     """Map the lidar scans of ``dataset`` into ``run``; returns metrics.json's content.
 
     ``inject_edges`` are added to the pose graph before the final optimisation (for tests: a
     deliberately false loop). ``on_update(slam)`` runs after every scan (the live viewer).
-    Failures follow ``run_lifecycle``.
+    ``resume``: go on from ``run``'s checkpoint (``LidarMappingJob``). Failures follow ``run_lifecycle``.
     """
     if not dataset.has_lidar:
         raise InputError(dataset.path, dataset.no_lidar_reason())
     log.info("mapping %s with %s loader: %s", dataset.path, dataset.name, dataset.summary())
     return run_lifecycle(lambda: LidarMappingJob(dataset, config, run, start, max_frames, on_scan, inject_edges,
-                                                 on_update), config, run)
+                                                 on_update, resume), config, run)
 

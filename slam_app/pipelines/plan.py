@@ -43,9 +43,14 @@ def plan_mapping(dataset: Dataset, config: SlamConfig, start: int = 0, max_frame
 
 def run_plan(plan: MappingPlan, dataset: Dataset, config: SlamConfig, run: RunDirectory, start: int = 0,
              max_frames: int | None = None, on_progress: Callable[[int], None] | None = None,
-             on_update: Callable[[LidarSlam], None] | None = None) -> dict:
+             on_update: Callable[[LidarSlam], None] | None = None, resume: bool = False) -> dict:
     """Run the planned pipeline into ``run``; ``on_progress(n)`` after each scan / frame,
-    ``on_update(slam)`` (lidar only) after each scan."""
+    ``on_update(slam)`` (lidar only) after each scan; ``resume``: go on from the run's
+    checkpoint (lidar only: the camera pipelines keep no checkpoint)."""
     if plan.pipeline == "lidar":
-        return run_mapping(dataset, config, run, start, max_frames, on_scan=on_progress, on_update=on_update)
+        return run_mapping(dataset, config, run, start, max_frames, on_scan=on_progress, on_update=on_update,
+                           resume=resume)
+    if resume:
+        raise InputError(run.path, f"a {plan.pipeline} run cannot be resumed (only lidar runs keep a checkpoint): "
+                                   "map it again with --overwrite")
     return run_visual(dataset, config, run, start, max_frames, on_frame=on_progress)

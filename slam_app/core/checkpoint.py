@@ -1,0 +1,66 @@
+"""A lidar SLAM core's whole state as bytes and back, so that a killed run can go on from its
+last checkpoint with the same result as a run that was never stopped.
+
+Everything the core holds is pickled (the KISS-ICP map and threshold and the iSAM2 solver
+through their own ``__getstate__``) except the keyframe scans: the run directory stores those
+already, so a keyframe is written as its id, scan index, stamp and pose, and its points come
+back from ``keyframe_points(id)``. Keyframe points are float32 values (``LidarSlam`` rounds
+them so), so the float32 files give them back exactly. No files are read or written here.
+
+The bytes are a pickle: load only checkpoints this program wrote (a run directory you own).
+"""
+
+from __future__ import annotations
+
+import io
+import pickle
+from collections.abc import Callable
+
+import numpy as np
+
+from slam_app.core.slam import LidarSlam
+from slam_app.types import Keyframe
+
+FORMAT = 1
+
+
+class _Pickler(pickle.Pickler):
+    def persistent_id(self, obj: object) -> tuple | None:
+        if isinstance(obj, Keyframe):
+            return ("keyframe", obj.id, obj.scan_index, obj.stamp, obj.T_world_lidar)
+        return None
+
+
+class _Unpickler(pickle.Unpickler):
+    def __init__(self, data: bytes, keyframe_points: Callable[[int], np.ndarray]) -> None:
+        super().__init__(io.BytesIO(data))
+        self.keyframe_points = keyframe_points
+        self.keyframes: dict[int, Keyframe] = {}  # one object per keyframe, shared as before
+
+    def persistent_load(self, pid: tuple) -> Keyframe:
+        kind, keyframe_id, scan_index, stamp, T_world_lidar = pid
+        if kind != "keyframe":
+            raise pickle.UnpicklingError(f"unknown persistent id {kind!r}")
+        if keyframe_id not in self.keyframes:
+            points = np.asarray(self.keyframe_points(keyframe_id), dtype=np.float32).astype(np.float64)
+            self.keyframes[keyframe_id] = Keyframe(keyframe_id, scan_index, stamp, T_world_lidar, points)
+        return self.keyframes[keyframe_id]
+
+
+def dumps(slam: LidarSlam, progress: dict) -> bytes:
+    """The core and the caller's ``progress`` (counters it needs to go on) as bytes."""
+    buffer = io.BytesIO()
+    _Pickler(buffer, protocol=pickle.HIGHEST_PROTOCOL).dump({"format": FORMAT, "slam": slam, "progress": progress})
+    return buffer.getvalue()
+
+
+def loads(data: bytes, keyframe_points: Callable[[int], np.ndarray]) -> tuple[LidarSlam, dict]:
+    """``dumps``' core and progress back; ``keyframe_points(id)`` gives a keyframe's scan.
+    Raises ValueError for bytes that are not a checkpoint of this format."""
+    try:
+        state = _Unpickler(data, keyframe_points).load()
+    except (pickle.UnpicklingError, EOFError, AttributeError, ImportError, IndexError, TypeError) as exc:
+        raise ValueError(f"not a readable checkpoint ({type(exc).__name__}: {exc})") from None
+    if not isinstance(state, dict) or state.get("format") != FORMAT or not isinstance(state.get("slam"), LidarSlam):
+        raise ValueError(f"not a checkpoint of format {FORMAT}")
+    return state["slam"], state["progress"]
