@@ -106,19 +106,18 @@ def map_command(
 
 def _resume(data: Path, out: Path, view: bool, host: str, port: int) -> None:
     """``map --resume``: take the unfinished run in ``out`` over and go on with it."""
-    from slam_app.session import RunDirectory
+    from slam_app.session import RunDirectory, read_invocation
 
     try:
-        run = RunDirectory.reopen(out)
-    except InputError as error:
-        _fail(error)
-    try:
-        invocation = run.read_invocation()
+        invocation = read_invocation(out)
         if Path(invocation["data"]) != data.resolve():
             raise InputError(data, f"the run in {out} maps {invocation['data']}, not this input")
+        if invocation["pipeline"] != "lidar":
+            raise InputError(out, f"a {invocation['pipeline']} run cannot be resumed (only lidar runs keep a "
+                                  "checkpoint): map it again with --overwrite")
         cfg = load_config(out / "config.yaml")
+        run = RunDirectory.reopen(out)
     except InputError as error:
-        run.release()
         _fail(error)
     _map(data, out, cfg, invocation["start"], invocation["max_frames"], view=view, host=host, port=port,
          resumed=run)

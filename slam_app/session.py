@@ -155,18 +155,6 @@ class RunDirectory:
         """What was mapped (input, start, frames, pipeline), for ``map --resume``."""
         self.write_text(INVOCATION, to_json(invocation))
 
-    def read_invocation(self) -> dict:
-        path = self.path / INVOCATION
-        if not path.is_file():
-            raise InputError(path, "missing: the run cannot say what it was mapping")
-        try:
-            data = json.loads(path.read_text())
-        except (OSError, ValueError) as exc:
-            raise InputError(path, f"unreadable: {exc}".splitlines()[0]) from None
-        if not isinstance(data, dict) or not {"data", "start", "max_frames", "pipeline"} <= data.keys():
-            raise InputError(path, "not a slam_app invocation record (needs data, start, max_frames, pipeline)")
-        return data
-
     # write-ahead and checkpoint ---------------------------------------------------------------
     def append_pose(self, stamp: float, T_world_lidar: np.ndarray) -> None:
         """One registered scan's pose onto both trajectory files (one write each, not buffered:
@@ -341,6 +329,22 @@ def load_run(path: str | Path) -> Run:
     metrics = _read_metrics(path)
     keyframes = _read_keyframe_index(path / "keyframes", complete)
     return Run(path, read_tum(path / "trajectory_tum.txt"), keyframes, metrics, complete, run_status(path, metrics))
+
+
+def read_invocation(run: Path) -> dict:
+    """``invocation.json`` of a run directory (what ``map --resume`` maps again)."""
+    path = Path(run) / INVOCATION
+    if not Path(run).is_dir() or not _looks_like_run(Path(run)):
+        raise InputError(run, "not a slam_app run directory: nothing to resume")
+    if not path.is_file():
+        raise InputError(path, "missing: the run cannot say what it was mapping")
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, ValueError) as exc:
+        raise InputError(path, f"unreadable: {exc}".splitlines()[0]) from None
+    if not isinstance(data, dict) or not {"data", "start", "max_frames", "pipeline"} <= data.keys():
+        raise InputError(path, "not a slam_app invocation record (needs data, start, max_frames, pipeline)")
+    return data
 
 
 def _read_metrics(path: Path) -> dict:

@@ -9,7 +9,7 @@ from slam_app.config import load_config
 from slam_app.datasets import open_dataset
 from slam_app.errors import InputError
 from slam_app.pipelines.lidar import run_mapping
-from slam_app.session import INCOMPLETE, RunDirectory, load_run
+from slam_app.session import INCOMPLETE, RunDirectory, load_run, read_invocation
 from slam_app.trajectory import read_tum
 
 
@@ -63,10 +63,17 @@ def test_only_an_unfinished_run_is_resumed(tmp_path):
     run.write_metrics({"status": "interrupted"})
     again = RunDirectory.reopen(run.path)
     with pytest.raises(InputError, match="invocation.json: missing"):
-        again.read_invocation()
+        read_invocation(run.path)
     with pytest.raises(InputError, match="in use by process"):
         RunDirectory.reopen(run.path)
     again.release()
+    from tests.helpers import run_cli
+
+    recording = tmp_path / "recording"
+    recording.mkdir()
+    run.write_invocation({"data": str(recording.resolve()), "start": 0, "max_frames": None, "pipeline": "mono_vio"})
+    result = run_cli("map", recording, "--out", run.path, "--resume")
+    assert result.returncode == 2 and "a mono_vio run cannot be resumed" in result.stderr, result.stderr
     run.mark_complete()
     with pytest.raises(InputError, match="the run is complete: nothing to resume"):
         RunDirectory.reopen(run.path)
@@ -96,6 +103,14 @@ def _lines_written(out) -> int:
     return len(path.read_text().splitlines()) if path.is_file() else 0
 
 
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
 def _wait_for_scans(out, count: int, timeout: float = 120.0, locked: bool = False) -> None:
     """Until ``out`` holds ``count`` poses (``locked``: and the LOCK of a new run, not an old
     run's trajectory)."""
@@ -117,6 +132,7 @@ def test_kill_9_at_several_points_then_resume_gives_the_uninterrupted_run(kitti_
     import signal
     import time
 
+    from slam_app.viewer.app import RunViewer
     from tests.helpers import run_cli
 
     reference = read_tum(kitti_run / "trajectory_tum.txt")
@@ -138,6 +154,11 @@ def test_kill_9_at_several_points_then_resume_gives_the_uninterrupted_run(kitti_
         np.testing.assert_allclose(run.trajectory.poses, reference_odometry.poses[:n], rtol=0, atol=1e-9)
         assert len(run.keyframes) >= 1 and all((out / "keyframes" / k["file"]).is_file() for k in run.keyframes)
         options = ["--resume"]
+    viewer = RunViewer(out, "127.0.0.1", _free_port())
+    try:
+        assert {"keyframes", "trajectory: optimised"} <= set(viewer.layers) and viewer.run.status == "killed"
+    finally:
+        viewer.server.stop()
     assert (out / "groundtruth_tum.txt").is_file()
     result = run_cli("eval", out, "--no-plots")
     assert result.returncode == 0 and "the run is killed" in result.stderr, result.stderr
