@@ -261,9 +261,13 @@ def _serve(run: Path, host: str, port: int, point_budget: int) -> None:
     import time
 
     from slam_app.viewer.app import RunViewer
+    from slam_app.viewer.batch import BatchViewer
 
     try:
-        viewer = RunViewer(run, host, port, point_budget)
+        if (run / "results.json").is_file() and not (run / "trajectory_tum.txt").is_file():
+            viewer = BatchViewer(run, host, port, point_budget)
+        else:
+            viewer = RunViewer(run, host, port, point_budget)
     except InputError as error:
         _fail(error)
     err_console.print(f"viewer on http://{host}:{port} (Ctrl-C to stop)")
@@ -276,13 +280,79 @@ def _serve(run: Path, host: str, port: int, point_budget: int) -> None:
 
 @app.command("view")
 def view_command(
-    run: Path = typer.Argument(..., help="run directory"),
+    run: Path = typer.Argument(..., help="run directory, or a batch directory"),
     host: str = typer.Option("127.0.0.1", help="address to serve on (0.0.0.0 for all)"),
     port: int = typer.Option(8080, help="port"),
     point_budget: int = typer.Option(1_000_000, help="most map points sent to the browser"),
 ) -> None:
-    """Serve the browser viewer for a run (Ctrl-C to stop)."""
+    """Serve the browser viewer for a run, or a batch directory's runs together (Ctrl-C to stop)."""
     _serve(run, host, port, point_budget)
+
+
+@app.command("batch")
+def batch_command(
+    plan: Path = typer.Argument(..., help="batch plan (YAML: recordings, configurations, sweeps)"),
+    out: Path = typer.Option(..., "--out", "-o", help="batch directory: one run directory per run, results"),
+    address: Optional[str] = typer.Option(None, help="an existing Ray cluster (e.g. ray://host:10001 or auto); "
+                                          "default: Ray started here"),
+    workers: Optional[int] = typer.Option(None, help="runs at a time (default: the CPUs here / resources.num_cpus)"),
+    resume: bool = typer.Option(False, "--resume", help="go on with the batch in --out: completed runs are kept, "
+                                "killed or interrupted ones resume, the rest run"),
+    verbose: bool = typer.Option(False, "--verbose", "-v"),
+) -> None:
+    """Map every (recording, configuration) of a plan as Ray tasks; results.csv / .json, report.html.
+    Exit 0 when every run completed, 1 when some failed."""
+    from rich.progress import TimeRemainingColumn
+
+    from slam_app.batch.plan import parse_plan
+    from slam_app.batch.runner import require_ray, run_batch
+
+    _setup_logging(verbose)
+    try:
+        require_ray()
+        if workers is not None and workers < 1:
+            raise InputError(None, f"--workers must be at least 1, got {workers}")
+        try:
+            text = plan.read_text()
+        except (OSError, UnicodeDecodeError) as exc:
+            raise InputError(plan, f"cannot read the plan: {getattr(exc, 'strerror', None) or exc}") from None
+        parsed = parse_plan(text, plan)
+    except InputError as error:
+        _fail(error)
+    previous = signal.signal(signal.SIGTERM, _terminate)
+    columns = [TextColumn("[bold]batch"), BarColumn(), MofNCompleteColumn(), TextColumn("{task.description}"),
+               TimeElapsedColumn(), TextColumn("eta"), TimeRemainingColumn()]
+    try:
+        with Progress(*columns, console=err_console) as progress:
+            task = progress.add_task("", total=len(parsed.runs))
+
+            def show(state) -> None:
+                progress.update(task, completed=state.done, description=f"running {state.running}, failed "
+                                f"{state.failed}, kept {state.skipped}")
+
+            rows = run_batch(parsed, text, out, address, workers, resume, on_progress=show)
+    except InputError as error:
+        _fail(error)
+    except KeyboardInterrupt as exc:
+        err_console.print(f"{'terminated' if isinstance(exc, Terminated) else 'interrupted'}: results so far in "
+                          f"{out}; go on with: slam-app batch {plan} --out {out} --resume")
+        raise typer.Exit(code=143 if isinstance(exc, Terminated) else 130) from None
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+    table = Table(title=f"batch {out}")
+    for column in ("run", "status", "ATE m", "loops", "scans/s", "wall s"):
+        table.add_column(column)
+    for row in rows:
+        table.add_row(row["name"], row["status"] if row["status"] == "complete" else f"{row['status']}: "
+                      f"{row['error']}", "-" if row["ate_rmse_m"] is None else f"{row['ate_rmse_m']:.4f}",
+                      str(row["loops_accepted"] if row["loops_accepted"] is not None else "-"),
+                      "-" if not row["scans_per_s"] else f"{row['scans_per_s']:.1f}",
+                      "-" if row["wall_time_s"] is None else f"{row['wall_time_s']:.1f}")
+    Console().print(table)
+    Console().print(f"results: {out / 'results.csv'}, {out / 'report.html'}; compare the trajectories with: "
+                    f"slam-app view {out}")
+    if any(row["status"] != "complete" for row in rows):
+        raise typer.Exit(code=1)
 
 
 @app.command("export")

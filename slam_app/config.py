@@ -318,8 +318,10 @@ def _merge(base: dict[str, Any], override: dict[str, Any]) -> dict[str, Any]:
     return merged
 
 
-def load_config(path: str | Path | None = None, preset: str | None = None) -> SlamConfig:
-    """Defaults, then the preset (if any), then the YAML file (if any)."""
+def load_config(path: str | Path | None = None, preset: str | None = None,
+                settings: dict[str, Any] | None = None) -> SlamConfig:
+    """Defaults, then the preset (if any), then the YAML file (if any), then ``settings``
+    (dotted keys, e.g. ``{"lidar.kiss.mapping.voxel_size": 0.5}``: a batch plan's values)."""
     data: dict[str, Any] = {}
     if preset is not None:
         preset_path = PRESET_DIR / f"{preset}.yaml"
@@ -328,6 +330,11 @@ def load_config(path: str | Path | None = None, preset: str | None = None) -> Sl
         data = _merge(data, _read_yaml(preset_path))
     if path is not None:
         data = _merge(data, _read_yaml(Path(path)))
+    for dotted, value in (settings or {}).items():
+        nested: Any = value
+        for part in reversed(dotted.split(".")):
+            nested = {part: nested}
+        data = _merge(data, nested)
     old = _old_key(data)
     if old is not None:
         raise InputError(path or preset, old)

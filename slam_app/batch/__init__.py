@@ -1,0 +1,1 @@
+"""Batch runs: a plan of recordings x configurations, one Ray task per run, one results table."""

@@ -1,0 +1,175 @@
+"""`slam-app batch`: every run of a plan as a Ray task (local Ray started in-process, or an
+existing cluster by address), at most ``workers`` at a time, each reserving its CPUs and
+memory. A worker that dies (killed, out of memory) is retried ``plan.retries`` times, then the
+run is marked failed with the reason; the batch goes on. Results are written after every run.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+
+from slam_app.batch.plan import BatchRun, Plan
+from slam_app.batch.report import write_report
+from slam_app.batch.results import row_from_metrics, write_results
+from slam_app.errors import InputError
+from slam_app.jsonio import to_json
+from slam_app.session import run_status, write_atomic
+
+log = logging.getLogger(__name__)
+
+BATCH_JSON = "batch.json"
+INSTALL_HINT = "slam-app batch needs Ray, an optional extra: pip install -e \".[distributed]\" (or pip install ray)"
+
+
+@dataclass
+class Progress:
+    total: int
+    done: int = 0
+    failed: int = 0
+    running: int = 0
+    skipped: int = 0
+
+
+def require_ray():
+    try:
+        import ray
+    except ImportError:
+        raise InputError(None, INSTALL_HINT) from None
+    return ray
+
+
+def prepare_directory(out_dir: Path, plan: Plan, plan_text: str, resume: bool) -> None:
+    """A new batch directory, or (``resume``) the existing one of this batch; never deletes."""
+    if out_dir.exists() and not out_dir.is_dir():
+        raise InputError(out_dir, "batch output path exists and is not a directory")
+    holds_batch = (out_dir / BATCH_JSON).is_file()
+    if resume and not holds_batch:
+        raise InputError(out_dir, "not a batch directory (no batch.json): nothing to resume")
+    if not resume and out_dir.is_dir() and any(out_dir.iterdir()):
+        hint = "pass --resume to go on with this batch" if holds_batch else "it is not a batch"
+        raise InputError(out_dir, f"output directory is not empty ({hint}, or pick another --out)")
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        write_atomic(out_dir / "plan.yaml", plan_text)
+        write_atomic(out_dir / BATCH_JSON, to_json({"runs": [run.__dict__ for run in plan.runs],
+                                                    "resources": plan.resources.model_dump(),
+                                                    "retries": plan.retries}))
+    except OSError as exc:
+        raise InputError(out_dir, f"cannot write the batch directory: {exc.strerror or exc}") from None
+
+
+def completed_row(run: BatchRun, out_dir: Path) -> dict | None:
+    """The row of a run that already completed in ``out_dir`` (``--resume`` skips it), else None."""
+    path = out_dir / run.name
+    if not (path / "metrics.json").is_file() or run_status(path, {}) != "complete":
+        return None
+    try:
+        metrics = json.loads((path / "metrics.json").read_text())
+    except (OSError, ValueError):
+        return None
+    return row_from_metrics(run, metrics, path) if metrics.get("status") == "complete" else None
+
+
+def _failure_reason(ray, exc: BaseException) -> str:
+    if isinstance(exc, ray.exceptions.OutOfMemoryError):
+        return "out of memory: the worker was killed (raise resources.memory_gb or lower the workers)"
+    if isinstance(exc, ray.exceptions.WorkerCrashedError):
+        return "the worker process died (killed or crashed) on every attempt"
+    if isinstance(exc, ray.exceptions.TaskCancelledError):
+        return "cancelled"
+    if isinstance(exc, ray.exceptions.RayTaskError):
+        cause = exc.cause if exc.cause is not None else exc
+        return f"{type(cause).__name__}: {cause}".splitlines()[0]
+    return f"{type(exc).__name__}: {exc}".splitlines()[0]
+
+
+def run_batch(plan: Plan, plan_text: str, out_dir: Path, address: str | None = None, workers: int | None = None,
+              resume: bool = False, on_progress: Callable[[Progress], None] | None = None) -> list[dict]:
+    """Run the plan into ``out_dir``; returns the rows (also in results.json / .csv, report.html)."""
+    from slam_app.batch.task import map_one
+
+    ray = require_ray()
+    out_dir = Path(out_dir)
+    prepare_directory(out_dir, plan, plan_text, resume)
+    rows: dict[str, dict] = {}
+    pending: list[BatchRun] = []
+    for run in plan.runs:
+        row = completed_row(run, out_dir) if resume else None
+        if row is not None:
+            rows[run.name] = row
+        else:
+            pending.append(run)
+    progress = Progress(total=len(plan.runs), done=len(rows), skipped=len(rows))
+    started = time.time()
+
+    def save(status: str) -> list[dict]:
+        ordered = [rows[r.name] for r in plan.runs if r.name in rows]
+        summary = {"status": status, "started_unix": started, "wall_time_s": time.time() - started,
+                   "runs_total": len(plan.runs), "runs_skipped_complete": progress.skipped}
+        write_results(out_dir, ordered, plan.swept_keys, summary)
+        return ordered
+
+    cpus = plan.resources.num_cpus
+    limit = workers or (len(pending) if address else None)
+    if address is None:
+        import os
+
+        local_cpus = os.cpu_count() or 1
+        limit = limit or max(1, int(local_cpus // cpus))
+        ray.init(num_cpus=max(cpus, limit * cpus), include_dashboard=False, log_to_driver=False,
+                 object_store_memory=256 * 2**20, logging_level=logging.ERROR)
+    else:
+        try:
+            ray.init(address=address, include_dashboard=False, log_to_driver=False, logging_level=logging.ERROR)
+        except (ConnectionError, RuntimeError, ValueError) as exc:
+            raise InputError(None, f"cannot join the Ray cluster at {address}: {exc}".splitlines()[0]) from None
+    task = ray.remote(num_cpus=cpus, memory=int(plan.resources.memory_gb * 2**30),
+                      max_retries=plan.retries)(map_one)
+    in_flight: dict = {}
+    queue = list(pending)
+    try:
+        if on_progress is not None:
+            on_progress(progress)
+        while queue or in_flight:
+            while queue and len(in_flight) < limit:
+                run = queue.pop(0)
+                in_flight[task.remote(run, out_dir, cpus)] = run
+            progress.running = len(in_flight)
+            if on_progress is not None:
+                on_progress(progress)
+            ready, _ = ray.wait(list(in_flight), num_returns=1, timeout=0.5)
+            for ref in ready:
+                run = in_flight.pop(ref)
+                try:
+                    row = ray.get(ref)
+                except Exception as exc:  # a worker lost on every attempt, or a bug inside the run
+                    row = row_from_metrics(run, {"status": "failed", "error": _failure_reason(ray, exc)},
+                                           out_dir / run.name)
+                    row["attempts"] = plan.retries + 1 if isinstance(exc, ray.exceptions.WorkerCrashedError) else 1
+                rows[run.name] = row
+                progress.done += 1
+                progress.failed += int(row["status"] != "complete")
+                if row["status"] != "complete":
+                    log.warning("run %s failed: %s", run.name, row["error"])
+                save("running")
+        progress.running = 0
+        if on_progress is not None:
+            on_progress(progress)
+        ordered = save("complete")
+        write_report(out_dir, ordered, plan.swept_keys)
+        return ordered
+    except BaseException:  # Ctrl-C, SIGTERM: stop the workers, keep what finished
+        for ref in in_flight:
+            ray.cancel(ref, force=True)
+        for run in plan.runs:
+            rows.setdefault(run.name, {**row_from_metrics(run, {"status": "not run"}, out_dir / run.name),
+                                       "attempts": 0})
+        save("interrupted")
+        raise
+    finally:
+        ray.shutdown()
