@@ -169,6 +169,26 @@ retries: 2
                                read_tum(straight / "trajectory_tum.txt").poses, rtol=0, atol=1e-9)
     assert "ATE" in (out / "report.html").read_text() and list(out.glob("batch_*.png"))
     _report_in_chromium(out / "report.html", tmp_path)
+    _batch_viewer_shows_every_complete_run(out)
+
+
+def _batch_viewer_shows_every_complete_run(out: Path) -> None:
+    import socket
+
+    from slam_app.viewer.batch import BatchViewer
+
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        port = sock.getsockname()[1]
+    viewer = BatchViewer(out, "127.0.0.1", port)
+    try:
+        runs = {"kitti-voxel-voxel_size=0.8", "kitti-voxel-voxel_size=1.2"}
+        assert set(viewer.layers) == {"map", "ground truth"} | runs and viewer.recording == "kitti"
+        colors = {tuple(viewer.layers[name].colors[0, 0]) for name in runs}
+        assert len(colors) == 2  # one colour per run
+        assert all(toggle.value for toggle in viewer.toggles.values())
+    finally:
+        viewer.stop()
 
 
 def _report_in_chromium(report: Path, tmp_path: Path) -> None:
@@ -212,7 +232,7 @@ resources: {{num_cpus: 1, memory_gb: 1}}
     assert process.returncode == 130 and "--resume" in stderr, stderr
     summary = json.loads((out / "results.json").read_text())
     assert summary["status"] == "interrupted"
-    assert [r["status"] for r in summary["runs"]][0] == "complete"
+    assert [r["status"] for r in summary["runs"]] == ["complete", "interrupted"]
     kept = (first / "metrics.json").stat().st_mtime_ns
     result = run_cli("batch", tmp_path / "plan.yaml", "--out", out)
     assert result.returncode == 2 and "pass --resume" in result.stderr, result.stderr

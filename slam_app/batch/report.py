@@ -7,7 +7,6 @@ import html
 from importlib import resources
 from pathlib import Path
 
-
 from slam_app.errors import InputError
 from slam_app.trajectory import read_tum
 
@@ -35,6 +34,18 @@ def _trajectory(row: dict):
         return read_tum(path).positions
     except InputError:
         return None
+
+
+def _reference(rows: list[dict], recording: str):
+    """The ground truth beside the first complete run of ``recording`` (lidar frame), or None."""
+    for row in rows:
+        path = Path(row["run_dir"]) / "groundtruth_tum.txt"
+        if row["recording"] == recording and row["status"] == "complete" and path.is_file():
+            try:
+                return read_tum(path).positions
+            except InputError:
+                return None
+    return None
 
 
 def _plots(out_dir: Path, rows: list[dict], swept_keys: list[str]) -> list[str]:
@@ -73,6 +84,9 @@ def _plots(out_dir: Path, rows: list[dict], swept_keys: list[str]) -> list[str]:
         if not tracks:
             continue
         fig, ax = plt.subplots(figsize=(7, 6))
+        reference = _reference(rows, recording)
+        if reference is not None:
+            ax.plot(reference[:, 0], reference[:, 1], "k--", linewidth=1.0, label="ground truth")
         for run_name, positions in tracks:
             ax.plot(positions[:, 0], positions[:, 1], linewidth=1.2, label=run_name)
         ax.set_aspect("equal", adjustable="datalim")

@@ -36,6 +36,9 @@ class Progress:
 
 
 def require_ray():
+    import os
+
+    os.environ.setdefault("RAY_BACKEND_LOG_LEVEL", "error")  # no C++ info lines on the terminal
     try:
         import ray
     except ImportError:
@@ -56,7 +59,9 @@ def prepare_directory(out_dir: Path, plan: Plan, plan_text: str, resume: bool) -
     try:
         out_dir.mkdir(parents=True, exist_ok=True)
         write_atomic(out_dir / "plan.yaml", plan_text)
-        write_atomic(out_dir / BATCH_JSON, to_json({"runs": [run.__dict__ for run in plan.runs],
+        runs = [{key: str(value) if isinstance(value, Path) else value for key, value in vars(run).items()}
+                for run in plan.runs]
+        write_atomic(out_dir / BATCH_JSON, to_json({"runs": runs,
                                                     "resources": plan.resources.model_dump(),
                                                     "retries": plan.retries}))
     except OSError as exc:
@@ -164,8 +169,10 @@ def run_batch(plan: Plan, plan_text: str, out_dir: Path, address: str | None = N
         write_report(out_dir, ordered, plan.swept_keys)
         return ordered
     except BaseException:  # Ctrl-C, SIGTERM: stop the workers, keep what finished
-        for ref in in_flight:
+        for ref, run in in_flight.items():
             ray.cancel(ref, force=True)
+            rows[run.name] = {**row_from_metrics(run, {"status": "interrupted"}, out_dir / run.name),
+                              "attempts": 1}
         for run in plan.runs:
             rows.setdefault(run.name, {**row_from_metrics(run, {"status": "not run"}, out_dir / run.name),
                                        "attempts": 0})

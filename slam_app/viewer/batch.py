@@ -13,6 +13,7 @@ import numpy as np
 from slam_app.batch.results import read_results
 from slam_app.errors import InputError
 from slam_app.session import load_run
+from slam_app.trajectory import read_tum
 from slam_app.viewer.scene import budget_downsample, height_colors, polyline_segments
 from slam_app.viewer.server import start_server
 
@@ -76,6 +77,11 @@ class BatchViewer:
             self.layers["map"] = scene.add_point_cloud("/map", (world_map - self.origin).astype(np.float32),
                                                        height_colors(world_map), point_size=0.08,
                                                        precision="float32")
+        reference = Path(rows[0]["run_dir"]) / "groundtruth_tum.txt"
+        if reference.is_file():
+            segments = polyline_segments(read_tum(reference).positions - self.origin).astype(np.float32)
+            colors = np.full(segments.shape, 40, np.uint8)
+            self.layers["ground truth"] = scene.add_line_segments("/ground_truth", segments, colors, thickness=0.08)
         for row, color in zip(rows, run_colors(len(rows))):
             segments = polyline_segments(self.trajectories[row["name"]] - self.origin).astype(np.float32)
             colors = np.broadcast_to(np.array(color, np.uint8), segments.shape).copy()
