@@ -1,7 +1,7 @@
 """LOAM features vs KISS-ICP vs the two hybrids, as slam-app lidar odometry on the same real
 scans, in one run: ATE, RPE, scans/s, registration ms and peak RSS per variant.
 
-    python bench/loam_vs_kiss.py [--data kitti|livox] [--margin-sweep] [--out bench/results]
+    python bench/loam_vs_kiss.py [--data kitti|livox] [--out bench/results]
 
 Each variant runs `run_mapping` in its own process (so that peak RSS is its own) with the pose
 graph off (`graph.enabled: false`): this compares front-ends. kitti = kitti_hdl64_101 with its
@@ -34,10 +34,7 @@ VARIANTS = {
     "hybrid kiss->loam": {"odometry": "hybrid", "hybrid_order": "kiss_then_loam"},
     "hybrid loam->kiss": {"odometry": "hybrid", "hybrid_order": "loam_then_kiss"},
 }
-# --margin-sweep: hybrid loam->kiss at each lidar.loam.still_hypothesis_margin (None = off)
-SWEEP = {f"hybrid loam->kiss, still margin {'off' if m is None else m}": {**VARIANTS["hybrid loam->kiss"],
-                                                                          "still_margin": m}
-         for m in (None, 1.0, 1.05, 1.1, 1.15, 1.2, 1.25)}
+# the sweep of lidar.loam.still_hypothesis_margin is a batch plan: bench/plans/livox_still_margin.yaml
 
 
 def worker(data_key: str, variant: str, workdir: Path) -> dict:
@@ -54,10 +51,8 @@ def worker(data_key: str, variant: str, workdir: Path) -> dict:
     config.graph.enabled = False
     if gt is not None:
         config.dataset.gt_path = str(gt)
-    settings = {**VARIANTS, **SWEEP}[variant]
+    settings = VARIANTS[variant]
     config.lidar.odometry = settings["odometry"]
-    if "still_margin" in settings:
-        config.lidar.loam.still_hypothesis_margin = settings["still_margin"]
     if "hybrid_order" in settings:
         config.lidar.loam.hybrid_order = settings["hybrid_order"]
     dataset = open_dataset(folder, config.dataset)
@@ -77,8 +72,6 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--data", choices=sorted(DATASETS), default="kitti")
     parser.add_argument("--out", type=Path, default=REPO / "bench" / "results")
-    parser.add_argument("--margin-sweep", action="store_true",
-                        help="also hybrid loam->kiss at each still-start margin (how sensitive the result is)")
     parser.add_argument("--worker", help=argparse.SUPPRESS)
     parser.add_argument("--workdir", type=Path, help=argparse.SUPPRESS)
     args = parser.parse_args()
@@ -87,8 +80,7 @@ def main() -> None:
         return
     results = {}
     with tempfile.TemporaryDirectory() as tmp:
-        variants = list(VARIANTS) + (list(SWEEP) if args.margin_sweep else [])
-        for variant in variants:
+        for variant in VARIANTS:
             done = subprocess.run([sys.executable, __file__, "--data", args.data, "--worker", variant,
                                    "--workdir", tmp], capture_output=True, text=True)
             if done.returncode != 0:

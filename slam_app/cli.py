@@ -120,13 +120,13 @@ def _resume(data: Path, out: Path, view: bool, host: str, port: int) -> None:
     except InputError as error:
         _fail(error)
     _map(data, out, cfg, invocation["start"], invocation["max_frames"], view=view, host=host, port=port,
-         resumed=run)
+         reopened=run)
 
 
 def _map(data: Path, out: Path, cfg, start: int = 0, max_frames: Optional[int] = None, overwrite: bool = False,
-         view: bool = False, host: str = "127.0.0.1", port: int = 8080, resumed=None) -> dict:
-    """Open the recording, plan, create the run directory (or go on in ``resumed``, a reopened
-    run) and map with progress; prints the summary."""
+         view: bool = False, host: str = "127.0.0.1", port: int = 8080, reopened=None) -> dict:
+    """Open the recording, plan, create the run directory (or go on in ``reopened``, a run
+    taken over for --resume) and map with progress; prints the summary."""
     from slam_app.datasets import open_dataset
     from slam_app.pipelines.plan import plan_mapping, run_plan
     from slam_app.session import RunDirectory
@@ -139,16 +139,16 @@ def _map(data: Path, out: Path, cfg, start: int = 0, max_frames: Optional[int] =
             from slam_app.viewer.live import LiveViewer
 
             live = LiveViewer(host, port)  # before the run directory: a taken port leaves nothing behind
-        if resumed is None:
+        if reopened is None:
             inputs = [data] + ([cfg.dataset.gt_path] if cfg.dataset.gt_path else [])
             run = RunDirectory.create(out, overwrite=overwrite, inputs=inputs)
             run.write_invocation({"data": str(data.resolve()), "start": start, "max_frames": max_frames,
                                   "pipeline": plan.pipeline})
         else:
-            run = resumed
+            run = reopened
     except InputError as error:
-        if resumed is not None:
-            resumed.release()
+        if reopened is not None:
+            reopened.release()
         _fail(error)
     run.start_log()
     if live is not None:
@@ -159,7 +159,7 @@ def _map(data: Path, out: Path, cfg, start: int = 0, max_frames: Optional[int] =
         task = progress.add_task(plan.unit, total=plan.frames)
         metrics = run_plan(plan, source, cfg, run, start, max_frames,
                            on_progress=lambda n: progress.update(task, completed=n), on_update=live,
-                           resume=resumed is not None)
+                           resume=reopened is not None)
     if plan.pipeline == "lidar":
         _print_summary(out, metrics)
     else:
@@ -314,8 +314,10 @@ def batch_command(
             raise InputError(None, f"--workers must be at least 1, got {workers}")
         try:
             text = plan.read_text()
-        except (OSError, UnicodeDecodeError) as exc:
-            raise InputError(plan, f"cannot read the plan: {getattr(exc, 'strerror', None) or exc}") from None
+        except OSError as exc:
+            raise InputError(plan, f"cannot read the plan: {exc.strerror or exc}") from None
+        except UnicodeDecodeError:
+            raise InputError(plan, "cannot read the plan: not a text file") from None
         parsed = parse_plan(text, plan)
     except InputError as error:
         _fail(error)

@@ -134,8 +134,12 @@ class RunDirectory:
         path = Path(path)
         if not path.is_dir() or not _looks_like_run(path):
             raise InputError(path, "not a slam_app run directory: nothing to resume")
-        metrics = _read_metrics(path)
+        metrics = read_metrics(path)
         status = run_status(path, metrics)
+        if status == "killed" and metrics.get("status") == "complete":  # killed while marking itself complete
+            cls(path).mark_complete()
+            (path / LOCK).unlink(missing_ok=True)
+            status = "complete"
         if status == "complete":
             raise InputError(path, "the run is complete: nothing to resume")
         if status == "running":
@@ -272,18 +276,19 @@ class RunDirectory:
     def mark_complete(self) -> None:
         """Last step of a successful run: the write-ahead index and the checkpoint go, then the marker."""
         self.close_write_ahead()
+        self.remove_checkpoint()  # first: a kill from here on leaves nothing to go on from but the outputs
         (self.keyframe_dir / "index.jsonl").unlink(missing_ok=True)
-        self.remove_checkpoint()
         (self.path / INCOMPLETE).unlink(missing_ok=True)
 
     def hold_lock(self) -> None:
         """Write ``LOCK`` (this PID) and hold an exclusive flock on it while the run lasts."""
-        fd = os.open(self.path / LOCK, os.O_CREAT | os.O_RDWR | os.O_TRUNC, 0o644)
+        fd = os.open(self.path / LOCK, os.O_CREAT | os.O_RDWR, 0o644)  # no O_TRUNC: the holder's PID stays
         try:
             fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
         except BlockingIOError:
             os.close(fd)
             raise InputError(self.path, "run directory is in use by another process (its LOCK)") from None
+        os.ftruncate(fd, 0)
         os.write(fd, f"{os.getpid()}\n".encode())
         self._lock_fd = fd
 
@@ -326,7 +331,7 @@ def load_run(path: str | Path) -> Run:
                                    "the first scan)")
         raise InputError(path, "not a slam_app run directory (no trajectory_tum.txt)")
     complete = not (path / INCOMPLETE).exists()
-    metrics = _read_metrics(path)
+    metrics = read_metrics(path)
     keyframes = _read_keyframe_index(path / "keyframes", complete)
     return Run(path, read_tum(path / "trajectory_tum.txt"), keyframes, metrics, complete, run_status(path, metrics))
 
@@ -342,13 +347,19 @@ def read_invocation(run: Path) -> dict:
         data = json.loads(path.read_text())
     except (OSError, ValueError) as exc:
         raise InputError(path, f"unreadable: {exc}".splitlines()[0]) from None
-    if not isinstance(data, dict) or not {"data", "start", "max_frames", "pipeline"} <= data.keys():
-        raise InputError(path, "not a slam_app invocation record (needs data, start, max_frames, pipeline)")
+    types_ok = (isinstance(data, dict) and isinstance(data.get("data"), str) and isinstance(data.get("pipeline"), str)
+                and isinstance(data.get("start"), int) and not isinstance(data.get("start"), bool)
+                and data["start"] >= 0 and (data.get("max_frames") is None
+                                            or (isinstance(data["max_frames"], int) and data["max_frames"] > 0)))
+    if not types_ok or "max_frames" not in data:
+        raise InputError(path, "not a slam_app invocation record (needs data and pipeline as text, start >= 0, "
+                               "max_frames > 0 or null)")
     return data
 
 
-def _read_metrics(path: Path) -> dict:
-    file = path / "metrics.json"
+def read_metrics(path: Path) -> dict:
+    """A run directory's metrics.json ({} when there is none)."""
+    file = Path(path) / "metrics.json"
     try:
         return json.loads(file.read_text()) if file.is_file() else {}
     except (OSError, ValueError) as exc:

@@ -73,6 +73,7 @@ configurations:
     ("recordings: [{name: a, path: x}]\nname: '{nope}'", "may use {recording} and {configuration}"),
     ("recordings: [{name: a, path: x}]\nretries: -1", "invalid plan at retries"),
     ("recordings: [a, b", "not valid YAML"),
+    ("recordings: [{name: a, path: x}]\nname: '../{recording}'", "is not a plain folder name"),
 ])
 def test_a_bad_plan_is_one_line_naming_the_problem(tmp_path, text, message):
     with pytest.raises(InputError, match=message.replace("{", r"\{").replace("}", r"\}")) as error:

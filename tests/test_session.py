@@ -45,6 +45,12 @@ def test_interrupted_run_keeps_partial_outputs_and_resumes(kitti_scans, kitti_ru
     assert not list(run.path.glob(".*.tmp"))
     # Ctrl-C is a clean stop: --resume goes on from the last keyframe and ends as if never stopped
     last_keyframe_scan = partial.keyframes[-1]["scan_index"]
+    saved = (run.path / "checkpoint.pkl").read_bytes()
+    (run.path / "checkpoint.pkl").write_bytes(saved[: len(saved) // 3])  # damaged: refused, the run kept as it was
+    with pytest.raises(InputError, match="checkpoint.pkl: not a readable checkpoint"):
+        run_mapping(open_dataset(kitti_scans), config, RunDirectory.reopen(run.path), resume=True)
+    assert json.loads((run.path / "metrics.json").read_text())["status"] == "interrupted"
+    (run.path / "checkpoint.pkl").write_bytes(saved)
     metrics = run_mapping(open_dataset(kitti_scans), config, RunDirectory.reopen(run.path), resume=True)
     assert metrics["status"] == "complete" and metrics["resumed"] == [{"from_scan": last_keyframe_scan + 1,
                                                                        "checkpoint": True}]
@@ -67,6 +73,9 @@ def test_only_an_unfinished_run_is_resumed(tmp_path):
     with pytest.raises(InputError, match="in use by process"):
         RunDirectory.reopen(run.path)
     again.release()
+    run.write_invocation({"data": None, "start": 0, "max_frames": None, "pipeline": "lidar"})
+    with pytest.raises(InputError, match="not a slam_app invocation record"):
+        read_invocation(run.path)
     from tests.helpers import run_cli
 
     recording = tmp_path / "recording"
@@ -74,9 +83,11 @@ def test_only_an_unfinished_run_is_resumed(tmp_path):
     run.write_invocation({"data": str(recording.resolve()), "start": 0, "max_frames": None, "pipeline": "mono_vio"})
     result = run_cli("map", recording, "--out", run.path, "--resume")
     assert result.returncode == 2 and "a mono_vio run cannot be resumed" in result.stderr, result.stderr
-    run.mark_complete()
+    run.write_metrics({"status": "complete"})
+    (run.path / "LOCK").write_text("999999\n")  # killed after its metrics, before it removed its marker
     with pytest.raises(InputError, match="the run is complete: nothing to resume"):
         RunDirectory.reopen(run.path)
+    assert not (run.path / INCOMPLETE).exists() and not (run.path / "LOCK").exists()
 
 
 def test_complete_run_has_no_marker_and_reloads(kitti_scans, tmp_path):

@@ -33,6 +33,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_valida
 from slam_app.errors import InputError
 
 _NAME = re.compile(r"^[A-Za-z0-9_.-]+$")
+_RUN_NAME = re.compile(r"^[A-Za-z0-9_.=-]+$")  # a name and its "-key=value" parts
 
 
 class _Strict(BaseModel):
@@ -166,6 +167,9 @@ def parse_plan(text: str, source: Path) -> Plan:
                     raise InputError(source, f"name: {plan.name!r} may use {{recording}} and {{configuration}} "
                                              f"only ({exc})") from None
                 name += "".join(f"-{key.rsplit('.', 1)[-1]}={_value_text(v)}" for key, v in point.items())
+                if not _RUN_NAME.match(name) or name in (".", ".."):
+                    raise InputError(source, f"run name {name!r} (from name: {plan.name!r}) is not a plain folder "
+                                             "name: use letters, digits, '_', '.', '-'")
                 runs.append(BatchRun(
                     name=name, recording=recording.name, configuration=configuration.name,
                     data=(base / recording.path).resolve(), dataset=recording.dataset,

@@ -61,4 +61,7 @@ def read_results(out_dir: Path) -> dict:
         raise InputError(path, f"unreadable: {exc}".splitlines()[0]) from None
     if not isinstance(data, dict) or not isinstance(data.get("runs"), list):
         raise InputError(path, "not a slam_app batch results file (no runs list)")
+    for index, row in enumerate(data["runs"]):
+        if not isinstance(row, dict) or not all(isinstance(row.get(k), str) for k in ("name", "recording", "status")):
+            raise InputError(path, f"run {index + 1} is not a results row (needs name, recording and status)")
     return data

@@ -6,7 +6,6 @@ run is marked failed with the reason; the batch goes on. Results are written aft
 
 from __future__ import annotations
 
-import json
 import logging
 import time
 from collections.abc import Callable
@@ -18,7 +17,7 @@ from slam_app.batch.report import write_report
 from slam_app.batch.results import row_from_metrics, write_results
 from slam_app.errors import InputError
 from slam_app.jsonio import to_json
-from slam_app.session import run_status, write_atomic
+from slam_app.session import read_metrics, run_status, write_atomic
 
 log = logging.getLogger(__name__)
 
@@ -27,7 +26,7 @@ INSTALL_HINT = "slam-app batch needs Ray, an optional extra: pip install -e \".[
 
 
 @dataclass
-class Progress:
+class BatchProgress:
     total: int
     done: int = 0
     failed: int = 0
@@ -68,16 +67,20 @@ def prepare_directory(out_dir: Path, plan: Plan, plan_text: str, resume: bool) -
         raise InputError(out_dir, f"cannot write the batch directory: {exc.strerror or exc}") from None
 
 
-def completed_row(run: BatchRun, out_dir: Path) -> dict | None:
-    """The row of a run that already completed in ``out_dir`` (``--resume`` skips it), else None."""
+def completed_row(run: BatchRun, out_dir: Path, num_cpus: float) -> dict | None:
+    """The row of a run that already completed in ``out_dir`` with the plan's recording and
+    configuration (``--resume`` keeps it), else None."""
+    from slam_app.batch.task import matches_plan, run_config
+
     path = out_dir / run.name
-    if not (path / "metrics.json").is_file() or run_status(path, {}) != "complete":
-        return None
     try:
-        metrics = json.loads((path / "metrics.json").read_text())
-    except (OSError, ValueError):
+        metrics = read_metrics(path)
+        config = run_config(run, num_cpus)
+    except InputError:
         return None
-    return row_from_metrics(run, metrics, path) if metrics.get("status") == "complete" else None
+    if run_status(path, metrics) != "complete" or metrics.get("status") != "complete":
+        return None
+    return row_from_metrics(run, metrics, path) if matches_plan(run, path, config) else None
 
 
 def _failure_reason(ray, exc: BaseException) -> str:
@@ -93,23 +96,33 @@ def _failure_reason(ray, exc: BaseException) -> str:
     return f"{type(exc).__name__}: {exc}".splitlines()[0]
 
 
+def _check_feasible(ray, plan: Plan) -> None:
+    """A run needing more CPUs or memory than the whole cluster has would wait for ever."""
+    available = ray.cluster_resources()
+    need_memory = plan.resources.memory_gb * 2**30
+    if available.get("CPU", 0) < plan.resources.num_cpus or available.get("memory", 0) < need_memory:
+        raise InputError(None, f"a run reserves {plan.resources.num_cpus:g} CPUs and {plan.resources.memory_gb:g} GiB "
+                               f"(plan resources:), the Ray cluster has {available.get('CPU', 0):g} CPUs and "
+                               f"{available.get('memory', 0) / 2**30:.1f} GiB: lower them")
+
+
 def run_batch(plan: Plan, plan_text: str, out_dir: Path, address: str | None = None, workers: int | None = None,
-              resume: bool = False, on_progress: Callable[[Progress], None] | None = None) -> list[dict]:
+              resume: bool = False, on_progress: Callable[[BatchProgress], None] | None = None) -> list[dict]:
     """Run the plan into ``out_dir``; returns the rows (also in results.json / .csv, report.html)."""
     from slam_app.batch.task import map_one
 
     ray = require_ray()
-    out_dir = Path(out_dir)
+    out_dir = Path(out_dir).resolve()  # run_dir in the results: valid from anywhere, and for remote workers
     prepare_directory(out_dir, plan, plan_text, resume)
     rows: dict[str, dict] = {}
     pending: list[BatchRun] = []
     for run in plan.runs:
-        row = completed_row(run, out_dir) if resume else None
+        row = completed_row(run, out_dir, plan.resources.num_cpus) if resume else None
         if row is not None:
             rows[run.name] = row
         else:
             pending.append(run)
-    progress = Progress(total=len(plan.runs), done=len(rows), skipped=len(rows))
+    progress = BatchProgress(total=len(plan.runs), done=len(rows), skipped=len(rows))
     started = time.time()
 
     def save(status: str) -> list[dict]:
@@ -126,15 +139,23 @@ def run_batch(plan: Plan, plan_text: str, out_dir: Path, address: str | None = N
 
         local_cpus = os.cpu_count() or 1
         limit = limit or max(1, int(local_cpus // cpus))
-        ray.init(num_cpus=max(cpus, limit * cpus), include_dashboard=False, log_to_driver=False,
-                 object_store_memory=256 * 2**20, logging_level=logging.ERROR)
+        options = {"num_cpus": max(cpus, limit * cpus), "object_store_memory": 256 * 2**20}
     else:
-        try:
-            ray.init(address=address, include_dashboard=False, log_to_driver=False, logging_level=logging.ERROR)
-        except (ConnectionError, RuntimeError, ValueError) as exc:
-            raise InputError(None, f"cannot join the Ray cluster at {address}: {exc}".splitlines()[0]) from None
-    task = ray.remote(num_cpus=cpus, memory=int(plan.resources.memory_gb * 2**30),
-                      max_retries=plan.retries)(map_one)
+        options = {"address": address}
+    try:
+        ray.init(include_dashboard=False, log_to_driver=False, logging_level=logging.ERROR, **options)
+    except (ConnectionError, RuntimeError, ValueError) as exc:
+        where = f"join the Ray cluster at {address}" if address else "start Ray here"
+        raise InputError(None, f"cannot {where}: {exc}".splitlines()[0]) from None
+    try:
+        _check_feasible(ray, plan)
+    except InputError:
+        ray.shutdown()
+        raise
+    # max_calls=1: a fresh worker process per run, so that its peak RSS is its own and nothing
+    # (memory, threads) carries from one run into the next
+    task = ray.remote(num_cpus=cpus, memory=int(plan.resources.memory_gb * 2**30), max_retries=plan.retries,
+                      max_calls=1)(map_one)
     in_flight: dict = {}
     queue = list(pending)
     try:
@@ -155,7 +176,9 @@ def run_batch(plan: Plan, plan_text: str, out_dir: Path, address: str | None = N
                 except Exception as exc:  # a worker lost on every attempt, or a bug inside the run
                     row = row_from_metrics(run, {"status": "failed", "error": _failure_reason(ray, exc)},
                                            out_dir / run.name)
-                    row["attempts"] = plan.retries + 1 if isinstance(exc, ray.exceptions.WorkerCrashedError) else 1
+                    lost = (ray.exceptions.WorkerCrashedError, ray.exceptions.OutOfMemoryError,
+                            ray.exceptions.NodeDiedError)
+                    row["attempts"] = plan.retries + 1 if isinstance(exc, lost) else 1
                 rows[run.name] = row
                 progress.done += 1
                 progress.failed += int(row["status"] != "complete")

@@ -15,7 +15,7 @@ from slam_app.batch.plan import BatchRun
 from slam_app.batch.results import row_from_metrics
 from slam_app.config import load_config
 from slam_app.errors import InputError
-from slam_app.session import RunDirectory, read_invocation, run_status
+from slam_app.session import RunDirectory, read_invocation, read_metrics, run_status
 
 log = logging.getLogger(__name__)
 
@@ -32,14 +32,27 @@ def run_config(run: BatchRun, num_cpus: float):
     return config
 
 
-def _resumable(path: Path) -> bool:
-    if not (path / "INCOMPLETE").exists():
-        return False
+def matches_plan(run: BatchRun, path: Path, config) -> bool:
+    """Whether the run directory at ``path`` maps what ``run`` asks: the same recording, scan
+    range and configuration (a plan edited between two ``--resume`` makes it stale)."""
     try:
         invocation = read_invocation(path)
+        stored = load_config(path / "config.yaml")
     except InputError:
         return False
-    return invocation["pipeline"] == "lidar" and run_status(path, {}) in ("killed", "interrupted")
+    return (invocation["data"] == str(run.data) and invocation["start"] == run.start
+            and invocation["max_frames"] == run.max_frames and stored == config)
+
+
+def _resumable(run: BatchRun, path: Path, config) -> bool:
+    """A killed or interrupted lidar run of this very plan entry, which goes on from its checkpoint."""
+    if not (path / "INCOMPLETE").exists() or not matches_plan(run, path, config):
+        return False
+    try:
+        status = run_status(path, read_metrics(path))
+    except InputError:
+        return False
+    return read_invocation(path)["pipeline"] == "lidar" and status in ("killed", "interrupted")
 
 
 def map_one(run: BatchRun, out_dir: Path, num_cpus: float) -> dict:
@@ -55,7 +68,7 @@ def map_one(run: BatchRun, out_dir: Path, num_cpus: float) -> dict:
         config = run_config(run, num_cpus)
         dataset = open_dataset(run.data, config.dataset)
         plan = plan_mapping(dataset, config, run.start, run.max_frames)
-        resume = _resumable(path)
+        resume = _resumable(run, path, config)
         if resume:
             directory = RunDirectory.reopen(path)
         else:

@@ -19,6 +19,7 @@ from collections.abc import Callable
 import numpy as np
 
 from slam_app.core.slam import LidarSlam
+from slam_app.errors import InputError
 from slam_app.types import Keyframe
 
 FORMAT = 1
@@ -59,8 +60,11 @@ def loads(data: bytes, keyframe_points: Callable[[int], np.ndarray]) -> tuple[Li
     Raises ValueError for bytes that are not a checkpoint of this format."""
     try:
         state = _Unpickler(data, keyframe_points).load()
-    except (pickle.UnpicklingError, EOFError, AttributeError, ImportError, IndexError, TypeError) as exc:
-        raise ValueError(f"not a readable checkpoint ({type(exc).__name__}: {exc})") from None
+    except InputError:
+        raise  # a keyframe scan it needs is missing or unreadable: that file's own message
+    except Exception as exc:  # a damaged pickle fails anywhere: in pickle, numpy, gtsam's deserialiser
+        message = f"{type(exc).__name__}: {exc}".splitlines()[0][:200]
+        raise ValueError(f"not a readable checkpoint ({message})") from None
     if not isinstance(state, dict) or state.get("format") != FORMAT or not isinstance(state.get("slam"), LidarSlam):
         raise ValueError(f"not a checkpoint of format {FORMAT}")
     return state["slam"], state["progress"]

@@ -355,5 +355,5 @@ def run_mapping(
         raise InputError(dataset.path, dataset.no_lidar_reason())
     log.info("mapping %s with %s loader: %s", dataset.path, dataset.name, dataset.summary())
     return run_lifecycle(lambda: LidarMappingJob(dataset, config, run, start, max_frames, on_scan, inject_edges,
-                                                 on_update, resume), config, run)
+                                                 on_update, resume), config, run, resuming=resume)
 

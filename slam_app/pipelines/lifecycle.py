@@ -33,19 +33,27 @@ class RunJob(Protocol):
         ...
 
 
-def run_lifecycle(make_job: Callable[[], RunJob], config: SlamConfig, run: RunDirectory) -> dict:
+def run_lifecycle(make_job: Callable[[], RunJob], config: SlamConfig, run: RunDirectory,
+                  resuming: bool = False) -> dict:
     """Write the config, build the job (``make_job``) and run it inside ``run``; returns its
     metrics. Exceptions propagate after the partial outputs and the failed / interrupted status
-    have been written; the marker stays then."""
-    run.write_config(dump_config(config))
+    have been written; the marker stays then. ``resuming``: the run goes on from its checkpoint;
+    when the job cannot be built from it, the run is left as it was (still resumable once the
+    cause is fixed), and its config is rewritten only after the checkpoint matched it."""
+    if not resuming:
+        run.write_config(dump_config(config))
     job: RunJob | None = None
     try:
         job = make_job()
+        if resuming:
+            run.write_config(dump_config(config))
         metrics = job.execute()
         run.write_metrics(metrics)
         run.mark_complete()
         return metrics
     except BaseException as exc:
+        if job is None and resuming:
+            raise
         status = "interrupted" if isinstance(exc, KeyboardInterrupt) else "failed"
         message = exc.one_line() if isinstance(exc, InputError) else f"{type(exc).__name__}: {exc}"
         try:

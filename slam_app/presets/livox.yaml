@@ -3,7 +3,7 @@
 # from the last pose (hand-held motion breaks the constant-velocity guess). On the one Livox
 # recording here (livox_avia_hku_loop) this gives ATE 0.28 m against the reference where
 # KISS-ICP alone gives 3.89 m, LOAM alone 4.64 m and the hybrid without the second start 1.16 m
-# (python bench/loam_vs_kiss.py --data livox --margin-sweep; the margin was picked on this data).
+# (slam-app batch bench/plans/livox_still_margin.yaml; the margin was picked on this data).
 lidar:
   odometry: hybrid
   loam:

@@ -31,7 +31,10 @@ def _load_map(run_dir: Path) -> np.ndarray:
         return np.zeros((0, 3))
     import open3d as o3d
 
-    return o3d.t.io.read_point_cloud(str(path)).point["positions"].numpy().astype(np.float64)
+    cloud = o3d.t.io.read_point_cloud(str(path))
+    if "positions" not in cloud.point:
+        raise InputError(path, "unreadable map (no points)")
+    return cloud.point["positions"].numpy().astype(np.float64)
 
 
 class BatchViewer:
@@ -40,9 +43,9 @@ class BatchViewer:
         self.path = Path(batch_dir)
         results = read_results(self.path)
         self.runs: dict[str, list[dict]] = {}
-        for row in results["runs"]:
-            if row["status"] == "complete" and (Path(row["run_dir"]) / "trajectory_tum.txt").is_file():
-                self.runs.setdefault(row["recording"], []).append(row)
+        for row in results["runs"]:  # each run directory is DIR/<name>, wherever DIR is now
+            if row["status"] == "complete" and (self.path / row["name"] / "trajectory_tum.txt").is_file():
+                self.runs.setdefault(row["recording"], []).append({**row, "run_dir": str(self.path / row["name"])})
         if not self.runs:
             raise InputError(self.path, "no complete run in this batch to show")
         self.point_budget = point_budget
