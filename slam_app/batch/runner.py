@@ -35,9 +35,6 @@ class BatchProgress:
 
 
 def require_ray():
-    import os
-
-    os.environ.setdefault("RAY_BACKEND_LOG_LEVEL", "error")  # no C++ info lines on the terminal
     try:
         import ray
     except ImportError:
