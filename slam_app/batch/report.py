@@ -31,21 +31,40 @@ def _trajectory(row: dict):
     if row["status"] != "complete" or not path.is_file():
         return None
     try:
-        return read_tum(path).positions
+        return read_tum(path)
     except InputError:
         return None
 
 
-def _reference(rows: list[dict], recording: str):
-    """The ground truth beside the first complete run of ``recording`` (lidar frame), or None."""
+def _reference(rows: list[dict], recording: str, first: float, last: float):
+    """The ground truth beside the first complete run of ``recording`` (lidar frame) over the
+    stamps the runs mapped, or None."""
     for row in rows:
         path = Path(row["run_dir"]) / "groundtruth_tum.txt"
         if row["recording"] == recording and row["status"] == "complete" and path.is_file():
             try:
-                return read_tum(path).positions
+                reference = read_tum(path)
             except InputError:
                 return None
+            inside = (reference.stamps >= first) & (reference.stamps <= last)
+            return reference.positions[inside]
     return None
+
+
+def _finish(fig, ax, labels: tuple[str, str, str], path: Path) -> str:
+    """Axis labels and title, grid, legend; the figure saved to ``path``; its file name."""
+    import matplotlib.pyplot as plt
+
+    xlabel, ylabel, title = labels
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.set_title(title)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path.name
 
 
 def _plots(out_dir: Path, rows: list[dict], swept_keys: list[str]) -> list[str]:
@@ -68,38 +87,23 @@ def _plots(out_dir: Path, rows: list[dict], swept_keys: list[str]) -> list[str]:
         for (recording, configuration), points in sorted(groups.items()):
             points.sort()
             ax.plot(*zip(*points), marker="o", label=f"{recording} / {configuration}")
-        ax.set_xlabel(key)
-        ax.set_ylabel("ATE rmse (m)")
-        ax.set_title(f"ATE against {key}")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=8)
-        name = f"batch_ate_{key.replace('.', '_')}.png"
-        fig.tight_layout()
-        fig.savefig(out_dir / name, dpi=110)
-        plt.close(fig)
-        names.append(name)
+        names.append(_finish(fig, ax, (key, "ATE rmse (m)", f"ATE against {key}"),
+                             out_dir / f"batch_ate_{key.replace('.', '_')}.png"))
     for recording in sorted({r["recording"] for r in rows}):
         tracks = [(r["name"], _trajectory(r)) for r in rows if r["recording"] == recording]
         tracks = [(n, t) for n, t in tracks if t is not None and len(t)]
         if not tracks:
             continue
         fig, ax = plt.subplots(figsize=(7, 6))
-        reference = _reference(rows, recording)
-        if reference is not None:
+        first, last = min(t.stamps[0] for _, t in tracks), max(t.stamps[-1] for _, t in tracks)
+        reference = _reference(rows, recording, first, last)
+        if reference is not None and len(reference):
             ax.plot(reference[:, 0], reference[:, 1], "k--", linewidth=1.0, label="ground truth")
-        for run_name, positions in tracks:
-            ax.plot(positions[:, 0], positions[:, 1], linewidth=1.2, label=run_name)
+        for run_name, trajectory in tracks:
+            ax.plot(trajectory.positions[:, 0], trajectory.positions[:, 1], linewidth=1.2, label=run_name)
         ax.set_aspect("equal", adjustable="datalim")
-        ax.set_xlabel("x (m)")
-        ax.set_ylabel("y (m)")
-        ax.set_title(f"trajectories on {recording} (top view, world = first scan)")
-        ax.grid(alpha=0.3)
-        ax.legend(fontsize=7)
-        name = f"batch_trajectories_{recording}.png"
-        fig.tight_layout()
-        fig.savefig(out_dir / name, dpi=110)
-        plt.close(fig)
-        names.append(name)
+        names.append(_finish(fig, ax, ("x (m)", "y (m)", f"trajectories on {recording} (top view, world = first "
+                                                         "scan)"), out_dir / f"batch_trajectories_{recording}.png"))
     return names
 
 

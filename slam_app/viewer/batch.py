@@ -49,7 +49,7 @@ class BatchViewer:
         if not self.runs:
             raise InputError(self.path, "no complete run in this batch to show")
         self.point_budget = point_budget
-        self.trajectories = {row["name"]: load_run(row["run_dir"]).trajectory.positions
+        self.trajectories = {row["name"]: load_run(row["run_dir"]).trajectory
                              for rows in self.runs.values() for row in rows}
         self.server = start_server(host, port)
         self.server.gui.configure_theme(show_logo=False)
@@ -73,7 +73,8 @@ class BatchViewer:
         self.layers, self.toggles = {}, {}
         rows = self.runs[recording]
         world_map, _ = budget_downsample(_load_map(Path(rows[0]["run_dir"])), self.point_budget)
-        positions = np.vstack([self.trajectories[r["name"]] for r in rows])
+        tracks = [self.trajectories[r["name"]] for r in rows]
+        positions = np.vstack([t.positions for t in tracks])
         self.origin = positions.mean(axis=0)
         scene = self.server.scene
         if len(world_map):
@@ -81,12 +82,15 @@ class BatchViewer:
                                                        height_colors(world_map), point_size=0.08,
                                                        precision="float32")
         reference = Path(rows[0]["run_dir"]) / "groundtruth_tum.txt"
-        if reference.is_file():
-            segments = polyline_segments(read_tum(reference).positions - self.origin).astype(np.float32)
+        if reference.is_file():  # over the stamps the runs mapped
+            truth = read_tum(reference)
+            first, last = min(t.stamps[0] for t in tracks), max(t.stamps[-1] for t in tracks)
+            inside = (truth.stamps >= first) & (truth.stamps <= last)
+            segments = polyline_segments(truth.positions[inside] - self.origin).astype(np.float32)
             colors = np.full(segments.shape, 40, np.uint8)
             self.layers["ground truth"] = scene.add_line_segments("/ground_truth", segments, colors, thickness=0.08)
         for row, color in zip(rows, run_colors(len(rows))):
-            segments = polyline_segments(self.trajectories[row["name"]] - self.origin).astype(np.float32)
+            segments = polyline_segments(self.trajectories[row["name"]].positions - self.origin).astype(np.float32)
             colors = np.broadcast_to(np.array(color, np.uint8), segments.shape).copy()
             self.layers[row["name"]] = scene.add_line_segments(f"/runs/{row['name']}", segments, colors,
                                                                thickness=0.12)
