@@ -260,6 +260,9 @@ def _serve(run: Path, host: str, port: int, point_budget: int) -> None:
     """Serve the viewer for ``run`` until Ctrl-C."""
     import time
 
+    if point_budget < 1:
+        _fail(InputError(None, f"--point-budget must be at least 1, got {point_budget}"))
+
     from slam_app.viewer.app import RunViewer
     from slam_app.viewer.batch import BatchViewer
 

@@ -95,6 +95,13 @@ class RunDirectory:
         ``overwrite`` and it is a slam_app run (never deletes foreign files), and a directory
         that is or holds one of ``inputs`` (the recording, its ground truth) is never replaced."""
         path = Path(path)
+        try:
+            return cls._create(path, overwrite, inputs)
+        except OSError as exc:  # e.g. a name too long for the file system, a path it cannot stat
+            raise InputError(path, f"cannot create the run directory: {exc.strerror or exc}") from None
+
+    @classmethod
+    def _create(cls, path: Path, overwrite: bool, inputs: Sequence[str | Path]) -> RunDirectory:
         if path.is_symlink() and not path.exists():
             raise InputError(path, "output path is a dangling symbolic link")
         if path.exists() and not path.is_dir():
@@ -196,11 +203,15 @@ class RunDirectory:
         """A keyframe's stored scan (float32)."""
         path = self.keyframe_dir / f"{keyframe_id:06d}.npy"
         try:
-            return np.load(path)
+            points = np.load(path)
         except FileNotFoundError:
             raise InputError(path, "keyframe scan of the checkpoint is missing") from None
         except (OSError, ValueError) as exc:
             raise InputError(path, f"unreadable keyframe scan: {exc}".splitlines()[0]) from None
+        if points.ndim != 2 or points.shape[1] != 3 or not np.issubdtype(points.dtype, np.floating):
+            raise InputError(path, f"not a keyframe scan (an N x 3 float array; this is {points.dtype} "
+                                   f"{points.shape})")
+        return points
 
     def rewind(self, scans: int, keyframes: int) -> None:
         """Back to a checkpoint of ``scans`` registered scans and ``keyframes`` keyframes: the
@@ -211,7 +222,7 @@ class RunDirectory:
         jsonl = self.keyframe_dir / "index.jsonl"
         _keep_lines(jsonl, keyframes)
         lines = jsonl.read_text().splitlines() if jsonl.is_file() else []
-        self._keyframe_index = [json.loads(line) for line in lines]
+        self._keyframe_index = [_index_entry(jsonl, number, line) for number, line in enumerate(lines, 1)]
         if len(self._keyframe_index) != keyframes:
             raise InputError(jsonl, f"holds {len(self._keyframe_index)} keyframes, the checkpoint {keyframes}")
         for path in self.keyframe_dir.glob("*.npy"):
@@ -361,9 +372,12 @@ def read_metrics(path: Path) -> dict:
     """A run directory's metrics.json ({} when there is none)."""
     file = Path(path) / "metrics.json"
     try:
-        return json.loads(file.read_text()) if file.is_file() else {}
+        data = json.loads(file.read_text()) if file.is_file() else {}
     except (OSError, ValueError) as exc:
         raise InputError(file, f"unreadable: {exc}".splitlines()[0]) from None
+    if not isinstance(data, dict):
+        raise InputError(file, "not a slam_app metrics file (not a JSON object)")
+    return data
 
 
 def _read_keyframe_index(folder: Path, complete: bool) -> list[dict]:
@@ -385,9 +399,26 @@ def _read_keyframe_index(folder: Path, complete: bool) -> list[dict]:
         raise InputError(index, f"unreadable keyframe index: {exc}".splitlines()[0]) from None
 
 
+_INDEX_KEYS = ("id", "scan_index", "stamp", "file", "points", "T_world_lidar")
+
+
+def _index_entry(path: Path, number: int, line: str) -> dict:
+    """One line of keyframes/index.jsonl, checked."""
+    try:
+        entry = json.loads(line)
+    except ValueError:
+        entry = None
+    if not isinstance(entry, dict) or not all(key in entry for key in _INDEX_KEYS):
+        raise InputError(f"{path}:{number}", f"not a keyframe entry (needs {', '.join(_INDEX_KEYS)})")
+    return entry
+
+
 def _keep_lines(path: Path, count: int) -> None:
     """``path`` cut to its first ``count`` lines (a missing file is an empty one)."""
-    lines = path.read_text().splitlines(keepends=True) if path.is_file() else []
+    try:
+        lines = path.read_text().splitlines(keepends=True) if path.is_file() else []
+    except UnicodeDecodeError:
+        raise InputError(path, "not a text file (a write-ahead file of this run is damaged)") from None
     if len(lines) < count:
         raise InputError(path, f"holds {len(lines)} lines, the checkpoint needs {count}")
     write_atomic(path, "".join(lines[:count]))

@@ -96,6 +96,25 @@ def test_without_ray_batch_says_how_to_install_it(tmp_path):
     assert "Traceback" not in result.stderr and not (tmp_path / "out").exists()
 
 
+@pytest.mark.parametrize("plan_extra, options, message", [
+    ("configurations: [{name: c, set: {lidar.voxl: 1}}]", [], "invalid config at lidar.voxl"),
+    ("configurations: [{name: c, preset: nope}]", [], "unknown preset 'nope'"),
+    ("resources: {num_cpus: 1000}", [], "a run reserves 1000 CPUs (plan resources:), this machine has"),
+    ("", ["--address", "127.0.0.1:1"], "cannot reach the Ray cluster at 127.0.0.1:1"),
+    ("", ["--address", "nowhere"], "expected host:port"),
+])
+def test_a_batch_that_cannot_start_says_why_before_starting_ray(tmp_path, plan_extra, options, message):
+    plan = _plan(tmp_path, f"recordings: [{{name: a, path: {tmp_path}}}]\n{plan_extra}\n")
+    result = run_cli("batch", plan, "--out", tmp_path / "out", *options)
+    assert result.returncode == 2 and message in result.stderr, result.stderr
+    assert "Traceback" not in result.stderr and not (tmp_path / "out").exists()
+
+
+def test_view_refuses_a_point_budget_below_one(tmp_path):
+    result = run_cli("view", tmp_path, "--point-budget", 0)
+    assert result.returncode == 2 and "--point-budget must be at least 1" in result.stderr, result.stderr
+
+
 def _start_batch(plan: Path, out: Path, *options) -> subprocess.Popen:
     return subprocess.Popen([sys.executable, "-m", "slam_app.cli", "batch", plan, "--out", out, *map(str, options)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,

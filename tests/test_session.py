@@ -219,3 +219,20 @@ def test_sigterm_is_taken_like_ctrl_c_and_a_live_run_is_locked(kitti_scans, tmp_
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["status"] == "interrupted" and metrics["frames"]["registered"] >= 10
     assert load_run(out).status == "interrupted" and not (out / "LOCK").exists()
+
+
+def test_damaged_write_ahead_files_are_one_line_naming_the_file(tmp_path):
+    run = RunDirectory.create(tmp_path / "run")
+    (run.keyframe_dir / "index.jsonl").write_text('{"id": 0}\n')
+    with pytest.raises(InputError, match=r"index.jsonl:1: not a keyframe entry"):
+        run.rewind(0, 1)
+    (run.keyframe_dir / "index.jsonl").write_bytes(bytes(range(256)) * 4)
+    with pytest.raises(InputError, match="index.jsonl: not a text file"):
+        run.rewind(0, 0)
+    np.save(run.keyframe_dir / "000000.npy", np.zeros(5))
+    with pytest.raises(InputError, match=r"000000.npy: not a keyframe scan \(an N x 3 float array"):
+        run.keyframe_scan(0)
+    run.write_text("metrics.json", "[1, 2]")
+    run.release()
+    with pytest.raises(InputError, match="metrics.json: not a slam_app metrics file"):
+        RunDirectory.reopen(run.path)

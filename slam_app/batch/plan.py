@@ -147,6 +147,10 @@ def parse_plan(text: str, source: Path) -> Plan:
         where = ".".join(str(p) for p in first["loc"])
         raise InputError(source, f"invalid plan at {where}: {first['msg']}") from None
     base = source.resolve().parent
+    for entry in [r.path for r in plan.recordings] + [r.gt for r in plan.recordings if r.gt] + [
+            c.config for c in plan.configurations if c.config]:
+        if "\0" in entry:
+            raise InputError(source, f"path {entry!r} holds a NUL character")
     names = [r.name for r in plan.recordings]
     for kind, seen in (("recording", names), ("configuration", [c.name for c in plan.configurations])):
         duplicate = next((n for n in seen if seen.count(n) > 1), None)
@@ -163,11 +167,11 @@ def parse_plan(text: str, source: Path) -> Plan:
             for point in _sweep_points(configuration):
                 try:
                     name = plan.name.format(recording=recording.name, configuration=configuration.name)
-                except (KeyError, IndexError, ValueError) as exc:
+                except (KeyError, IndexError, ValueError, AttributeError, TypeError) as exc:
                     raise InputError(source, f"name: {plan.name!r} may use {{recording}} and {{configuration}} "
                                              f"only ({exc})") from None
                 name += "".join(f"-{key.rsplit('.', 1)[-1]}={_value_text(v)}" for key, v in point.items())
-                if not _RUN_NAME.match(name) or name in (".", ".."):
+                if not _RUN_NAME.match(name) or name in (".", "..") or len(name) > 200:
                     raise InputError(source, f"run name {name!r} (from name: {plan.name!r}) is not a plain folder "
                                              "name: use letters, digits, '_', '.', '-'")
                 runs.append(BatchRun(

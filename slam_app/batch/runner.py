@@ -42,8 +42,8 @@ def require_ray():
     return ray
 
 
-def prepare_directory(out_dir: Path, plan: Plan, plan_text: str, resume: bool) -> None:
-    """A new batch directory, or (``resume``) the existing one of this batch; never deletes."""
+def check_directory(out_dir: Path, resume: bool) -> None:
+    """``out_dir`` may take a new batch, or (``resume``) holds one; never deletes."""
     if out_dir.exists() and not out_dir.is_dir():
         raise InputError(out_dir, "batch output path exists and is not a directory")
     holds_batch = (out_dir / BATCH_JSON).is_file()
@@ -52,6 +52,10 @@ def prepare_directory(out_dir: Path, plan: Plan, plan_text: str, resume: bool) -
     if not resume and out_dir.is_dir() and any(out_dir.iterdir()):
         hint = "pass --resume to go on with this batch" if holds_batch else "it is not a batch"
         raise InputError(out_dir, f"output directory is not empty ({hint}, or pick another --out)")
+
+
+def write_plan(out_dir: Path, plan: Plan, plan_text: str) -> None:
+    """The plan as given and as expanded (batch.json) into the batch directory."""
     try:
         out_dir.mkdir(parents=True, exist_ok=True)
         write_atomic(out_dir / "plan.yaml", plan_text)
@@ -93,6 +97,23 @@ def _failure_reason(ray, exc: BaseException) -> str:
     return f"{type(exc).__name__}: {exc}".splitlines()[0]
 
 
+def _check_reachable(address: str, timeout_s: float = 5.0) -> None:
+    """A ``host:port`` address must answer within ``timeout_s``: Ray itself retries an unreachable
+    one without end. (``auto`` and ``ray://`` addresses Ray checks itself.)"""
+    import socket
+
+    if address == "auto" or "://" in address:
+        return
+    host, _, port = address.rpartition(":")
+    if not host or not port.isdigit():
+        raise InputError(None, f"--address {address!r}: expected host:port, auto or ray://host:port")
+    try:
+        with socket.create_connection((host, int(port)), timeout=timeout_s):
+            pass
+    except OSError as exc:
+        raise InputError(None, f"cannot reach the Ray cluster at {address}: {exc.strerror or exc}") from None
+
+
 def _check_feasible(ray, plan: Plan) -> None:
     """A run needing more CPUs or memory than the whole cluster has would wait for ever."""
     available = ray.cluster_resources()
@@ -106,15 +127,42 @@ def _check_feasible(ray, plan: Plan) -> None:
 def run_batch(plan: Plan, plan_text: str, out_dir: Path, address: str | None = None, workers: int | None = None,
               resume: bool = False, on_progress: Callable[[BatchProgress], None] | None = None) -> list[dict]:
     """Run the plan into ``out_dir``; returns the rows (also in results.json / .csv, report.html)."""
-    from slam_app.batch.task import map_one
+    from slam_app.batch.task import map_one, run_config
 
     ray = require_ray()
     out_dir = Path(out_dir).resolve()  # run_dir in the results: valid from anywhere, and for remote workers
-    prepare_directory(out_dir, plan, plan_text, resume)
+    check_directory(out_dir, resume)
+    cpus = plan.resources.num_cpus
+    for run in plan.runs:  # a bad preset, config file or key: one line now, not a failure per run later
+        run_config(run, cpus)
+    if address is None:
+        import math
+        import os
+
+        local_cpus = os.cpu_count() or 1
+        if cpus > local_cpus:
+            raise InputError(None, f"a run reserves {cpus:g} CPUs (plan resources:), this machine has {local_cpus}")
+        limit = workers or max(1, int(local_cpus // cpus))
+        options = {"num_cpus": math.ceil(limit * cpus), "object_store_memory": 256 * 2**20}
+    else:
+        limit = workers or len(plan.runs)
+        _check_reachable(address)
+        options = {"address": address}
+    try:
+        ray.init(include_dashboard=False, log_to_driver=False, logging_level=logging.ERROR, **options)
+    except (ConnectionError, RuntimeError, ValueError) as exc:
+        where = f"join the Ray cluster at {address}" if address else "start Ray here"
+        raise InputError(None, f"cannot {where}: {exc}".splitlines()[0]) from None
+    try:
+        _check_feasible(ray, plan)
+        write_plan(out_dir, plan, plan_text)  # after Ray is up: a failed start leaves no folder
+    except InputError:
+        ray.shutdown()
+        raise
     rows: dict[str, dict] = {}
     pending: list[BatchRun] = []
     for run in plan.runs:
-        row = completed_row(run, out_dir, plan.resources.num_cpus) if resume else None
+        row = completed_row(run, out_dir, cpus) if resume else None
         if row is not None:
             rows[run.name] = row
         else:
@@ -129,26 +177,6 @@ def run_batch(plan: Plan, plan_text: str, out_dir: Path, address: str | None = N
         write_results(out_dir, ordered, plan.swept_keys, summary)
         return ordered
 
-    cpus = plan.resources.num_cpus
-    limit = workers or (len(pending) if address else None)
-    if address is None:
-        import os
-
-        local_cpus = os.cpu_count() or 1
-        limit = limit or max(1, int(local_cpus // cpus))
-        options = {"num_cpus": max(cpus, limit * cpus), "object_store_memory": 256 * 2**20}
-    else:
-        options = {"address": address}
-    try:
-        ray.init(include_dashboard=False, log_to_driver=False, logging_level=logging.ERROR, **options)
-    except (ConnectionError, RuntimeError, ValueError) as exc:
-        where = f"join the Ray cluster at {address}" if address else "start Ray here"
-        raise InputError(None, f"cannot {where}: {exc}".splitlines()[0]) from None
-    try:
-        _check_feasible(ray, plan)
-    except InputError:
-        ray.shutdown()
-        raise
     # max_calls=1: a fresh worker process per run, so that its peak RSS is its own and nothing
     # (memory, threads) carries from one run into the next
     task = ray.remote(num_cpus=cpus, memory=int(plan.resources.memory_gb * 2**30), max_retries=plan.retries,

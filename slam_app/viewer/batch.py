@@ -51,6 +51,12 @@ class BatchViewer:
         self.point_budget = point_budget
         self.trajectories = {row["name"]: load_run(row["run_dir"]).trajectory
                              for rows in self.runs.values() for row in rows}
+        for recording, rows in list(self.runs.items()):  # a run with an empty trajectory has nothing to draw
+            self.runs[recording] = [r for r in rows if len(self.trajectories[r["name"]])]
+            if not self.runs[recording]:
+                del self.runs[recording]
+        if not self.runs:
+            raise InputError(self.path, "no complete run with a trajectory in this batch to show")
         self.server = start_server(host, port)
         self.server.gui.configure_theme(show_logo=False)
         self.layers: dict[str, object] = {}
@@ -96,8 +102,8 @@ class BatchViewer:
                                                                thickness=0.12)
         with self.folder:
             for name, handle in self.layers.items():
-                ate = next((r["ate_rmse_m"] for r in rows if r["name"] == name), None)
-                label = name if ate is None else f"{name} (ATE {ate:.3f} m)"
+                ate = next((r.get("ate_rmse_m") for r in rows if r["name"] == name), None)
+                label = f"{name} (ATE {ate:.3f} m)" if isinstance(ate, (int, float)) else name
                 toggle = self.server.gui.add_checkbox(label, True)
                 toggle.on_update(lambda _, h=handle, t=toggle: setattr(h, "visible", t.value))
                 self.toggles[name] = toggle
