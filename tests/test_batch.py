@@ -72,6 +72,7 @@ configurations:
      "one length"),
     ("recordings: [{name: a, path: x}]\nname: '{nope}'", "may use {recording} and {configuration}"),
     ("recordings: [{name: a, path: x}]\nretries: -1", "invalid plan at retries"),
+    ("recordings: [{name: a, path: x, max_frames: true}]", "invalid plan at recordings.0.max_frames"),
     ("recordings: [a, b", "not valid YAML"),
     ("recordings: [{name: a, path: x}]\nname: '../{recording}'", "is not a plain folder name"),
 ])

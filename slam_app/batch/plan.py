@@ -45,8 +45,8 @@ class Recording(_Strict):
     path: str = Field(description="recording (KITTI sequence, scan folder, bag, ...), relative to the plan file")
     dataset: str | None = Field(None, description="loader name (see `slam-app datasets`); None: guessed")
     gt: str | None = Field(None, description="ground-truth file (KITTI or TUM), relative to the plan file")
-    start: int = Field(0, ge=0, description="first scan index")
-    max_frames: int | None = Field(None, gt=0, description="number of scans to map; None: all")
+    start: int = Field(0, ge=0, strict=True, description="first scan index")
+    max_frames: int | None = Field(None, gt=0, strict=True, description="number of scans to map; None: all")
 
     @field_validator("name")
     @classmethod
