@@ -128,8 +128,7 @@ def _map(data: Path, out: Path, cfg, start: int = 0, max_frames: Optional[int] =
     """Open the recording, plan, create the run directory (or go on in ``reopened``, a run
     taken over for --resume) and map with progress; prints the summary."""
     from slam_app.datasets import open_dataset
-    from slam_app.pipelines.plan import plan_mapping, run_plan
-    from slam_app.session import RunDirectory
+    from slam_app.pipelines.plan import create_run, plan_mapping, run_plan
 
     try:
         source = open_dataset(data, cfg.dataset)
@@ -139,13 +138,7 @@ def _map(data: Path, out: Path, cfg, start: int = 0, max_frames: Optional[int] =
             from slam_app.viewer.live import LiveViewer
 
             live = LiveViewer(host, port)  # before the run directory: a taken port leaves nothing behind
-        if reopened is None:
-            inputs = [data] + ([cfg.dataset.gt_path] if cfg.dataset.gt_path else [])
-            run = RunDirectory.create(out, overwrite=overwrite, inputs=inputs)
-            run.write_invocation({"data": str(data.resolve()), "start": start, "max_frames": max_frames,
-                                  "pipeline": plan.pipeline})
-        else:
-            run = reopened
+        run = reopened if reopened is not None else create_run(data, out, cfg, plan, start, max_frames, overwrite)
     except InputError as error:
         if reopened is not None:
             reopened.release()

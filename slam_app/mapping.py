@@ -7,6 +7,7 @@ from pathlib import Path
 
 import numpy as np
 
+from slam_app.errors import InputError
 from slam_app.pointcloud import voxel_downsample
 
 
@@ -17,6 +18,16 @@ def build_map(T_world_lidar: Sequence[np.ndarray], scans_lidar: Sequence[np.ndar
         return np.empty((0, 3))
     world = [pts @ T[:3, :3].T + T[:3, 3] for T, pts in zip(T_world_lidar, scans_lidar)]
     return voxel_downsample(np.vstack(world), voxel_size)
+
+
+def read_map(path: str | Path) -> np.ndarray:
+    """A run's map.ply as (N, 3) float64 points; InputError when open3d finds no points in it."""
+    import open3d as o3d
+
+    cloud = o3d.t.io.read_point_cloud(str(path))
+    if "positions" not in cloud.point:
+        raise InputError(path, "unreadable map (no points)")
+    return cloud.point["positions"].numpy().astype(np.float64)
 
 
 def write_cloud(path: str | Path, points: np.ndarray) -> None:

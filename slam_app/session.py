@@ -221,8 +221,7 @@ class RunDirectory:
             _keep_lines(self.path / name, scans)
         jsonl = self.keyframe_dir / "index.jsonl"
         _keep_lines(jsonl, keyframes)
-        lines = jsonl.read_text().splitlines() if jsonl.is_file() else []
-        self._keyframe_index = [_index_entry(jsonl, number, line) for number, line in enumerate(lines, 1)]
+        self._keyframe_index = _read_index_jsonl(jsonl)
         if len(self._keyframe_index) != keyframes:
             raise InputError(jsonl, f"holds {len(self._keyframe_index)} keyframes, the checkpoint {keyframes}")
         for path in self.keyframe_dir.glob("*.npy"):
@@ -388,13 +387,7 @@ def _read_keyframe_index(folder: Path, complete: bool) -> list[dict]:
     try:
         if complete or not jsonl.is_file():
             return json.loads(index.read_text())["keyframes"] if index.is_file() else []
-        entries = []
-        for line in jsonl.read_text().splitlines():
-            try:
-                entries.append(json.loads(line))
-            except ValueError:
-                break
-        return entries
+        return _read_index_jsonl(jsonl)
     except (OSError, ValueError, KeyError, TypeError) as exc:
         raise InputError(index, f"unreadable keyframe index: {exc}".splitlines()[0]) from None
 
@@ -411,6 +404,19 @@ def _index_entry(path: Path, number: int, line: str) -> dict:
     if not isinstance(entry, dict) or not all(key in entry for key in _INDEX_KEYS):
         raise InputError(f"{path}:{number}", f"not a keyframe entry (needs {', '.join(_INDEX_KEYS)})")
     return entry
+
+
+def _read_index_jsonl(path: Path) -> list[dict]:
+    """The entries of a write-ahead keyframe index, each checked; a last line torn by a kill
+    (no newline at its end) is left out."""
+    try:
+        text = path.read_text() if path.is_file() else ""
+    except UnicodeDecodeError:
+        raise InputError(path, "not a text file (a write-ahead file of this run is damaged)") from None
+    lines = text.splitlines()
+    if lines and not text.endswith("\n"):
+        lines.pop()
+    return [_index_entry(path, number, line) for number, line in enumerate(lines, 1)]
 
 
 def _keep_lines(path: Path, count: int) -> None:

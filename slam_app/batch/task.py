@@ -32,34 +32,42 @@ def run_config(run: BatchRun, num_cpus: float):
     return config
 
 
+def _stored(path: Path) -> tuple[dict, object] | None:
+    """The invocation and configuration a run directory holds, or None when either is unreadable."""
+    try:
+        return read_invocation(path), load_config(path / "config.yaml")
+    except InputError:
+        return None
+
+
 def matches_plan(run: BatchRun, path: Path, config) -> bool:
     """Whether the run directory at ``path`` maps what ``run`` asks: the same recording, scan
     range and configuration (a plan edited between two ``--resume`` makes it stale)."""
-    try:
-        invocation = read_invocation(path)
-        stored = load_config(path / "config.yaml")
-    except InputError:
-        return False
+    stored = _stored(path)
+    return stored is not None and _same(run, config, *stored)
+
+
+def _same(run: BatchRun, config, invocation: dict, stored_config) -> bool:
     return (invocation["data"] == str(run.data) and invocation["start"] == run.start
-            and invocation["max_frames"] == run.max_frames and stored == config)
+            and invocation["max_frames"] == run.max_frames and stored_config == config)
 
 
 def _resumable(run: BatchRun, path: Path, config) -> bool:
     """A killed or interrupted lidar run of this very plan entry, which goes on from its checkpoint."""
-    if not (path / "INCOMPLETE").exists() or not matches_plan(run, path, config):
+    stored = _stored(path) if (path / "INCOMPLETE").exists() else None
+    if stored is None or not _same(run, config, *stored) or stored[0]["pipeline"] != "lidar":
         return False
     try:
-        status = run_status(path, read_metrics(path))
+        return run_status(path, read_metrics(path)) in ("killed", "interrupted")
     except InputError:
         return False
-    return read_invocation(path)["pipeline"] == "lidar" and status in ("killed", "interrupted")
 
 
 def map_one(run: BatchRun, out_dir: Path, num_cpus: float) -> dict:
     """Map ``run`` into ``out_dir / run.name``; its results row (status complete or failed with
     the one-line reason). A worker that dies mid-run raises nothing here: Ray retries it."""
     from slam_app.datasets import open_dataset
-    from slam_app.pipelines.plan import plan_mapping, run_plan
+    from slam_app.pipelines.plan import create_run, plan_mapping, run_plan
 
     path = out_dir / run.name
     started = time.perf_counter()
@@ -72,10 +80,7 @@ def map_one(run: BatchRun, out_dir: Path, num_cpus: float) -> dict:
         if resume:
             directory = RunDirectory.reopen(path)
         else:
-            inputs = [run.data] + ([run.gt] if run.gt else [])
-            directory = RunDirectory.create(path, overwrite=True, inputs=inputs)
-            directory.write_invocation({"data": str(run.data), "start": run.start, "max_frames": run.max_frames,
-                                        "pipeline": plan.pipeline})
+            directory = create_run(run.data, path, config, plan, run.start, run.max_frames, overwrite=True)
         directory.start_log()
         metrics = run_plan(plan, dataset, config, directory, run.start, run.max_frames, resume=resume)
         return row_from_metrics(run, metrics, path)

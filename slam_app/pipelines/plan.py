@@ -5,6 +5,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from pathlib import Path
 
 from slam_app.config import SlamConfig
 from slam_app.core.slam import LidarSlam
@@ -39,6 +40,17 @@ def plan_mapping(dataset: Dataset, config: SlamConfig, start: int = 0, max_frame
     else:
         raise InputError(dataset.path, dataset.no_lidar_reason())
     return MappingPlan(pipeline, len(frame_range(total, start, max_frames)))  # the loaders' own range check
+
+
+def create_run(data: Path, out: Path, config: SlamConfig, plan: MappingPlan, start: int = 0,
+               max_frames: int | None = None, overwrite: bool = False) -> RunDirectory:
+    """A fresh run directory for mapping ``data`` (never one holding the recording or its ground
+    truth), with the invocation ``map --resume`` reads back."""
+    inputs = [data] + ([config.dataset.gt_path] if config.dataset.gt_path else [])
+    run = RunDirectory.create(out, overwrite=overwrite, inputs=inputs)
+    run.write_invocation({"data": str(Path(data).resolve()), "start": start, "max_frames": max_frames,
+                          "pipeline": plan.pipeline})
+    return run
 
 
 def run_plan(plan: MappingPlan, dataset: Dataset, config: SlamConfig, run: RunDirectory, start: int = 0,

@@ -74,12 +74,11 @@ class RunViewer:
         return (points - self.origin).astype(np.float32)
 
     def _load_map(self) -> np.ndarray:
+        from slam_app.mapping import build_map, read_map
+
         path = self.run.path / "map.ply"
         if path.is_file():
-            import open3d as o3d
-
-            return o3d.t.io.read_point_cloud(str(path)).point["positions"].numpy().astype(np.float64)
-        from slam_app.mapping import build_map
+            return read_map(path)
 
         return build_map(list(self.keyframe_poses), [self.run.keyframe_points(k) for k in self.run.keyframes], 0.2)
 

@@ -12,6 +12,7 @@ import numpy as np
 
 from slam_app.batch.results import read_results
 from slam_app.errors import InputError
+from slam_app.mapping import read_map
 from slam_app.session import load_run
 from slam_app.trajectory import read_tum
 from slam_app.viewer.scene import budget_downsample, height_colors, polyline_segments
@@ -27,14 +28,7 @@ def run_colors(count: int) -> list[tuple[int, int, int]]:
 
 def _load_map(run_dir: Path) -> np.ndarray:
     path = run_dir / "map.ply"
-    if not path.is_file():
-        return np.zeros((0, 3))
-    import open3d as o3d
-
-    cloud = o3d.t.io.read_point_cloud(str(path))
-    if "positions" not in cloud.point:
-        raise InputError(path, "unreadable map (no points)")
-    return cloud.point["positions"].numpy().astype(np.float64)
+    return read_map(path) if path.is_file() else np.zeros((0, 3))
 
 
 class BatchViewer:
