@@ -218,6 +218,87 @@ def _print_summary(out: Path, metrics: dict) -> None:
     console.print(table)
 
 
+@app.command("localize")
+def localize_command(
+    map_run: Path = typer.Argument(..., help="a complete `slam-app map` run: the map to localise in"),
+    data: Path = typer.Argument(..., help="the recording to localise (any lidar loader)"),
+    out: Path = typer.Option(..., "--out", "-o", help="run directory to create"),
+    initial_pose: Optional[str] = typer.Option(None, "--initial-pose", help="x,y,z,yaw (m, m, m, deg) of the first "
+                                               "scan in the map's frame; default: the map's origin, then a search"),
+    search: bool = typer.Option(False, "--global", help="no guess: find the recording in the map by place "
+                                "recognition, trying later scans until it is sure"),
+    extend: bool = typer.Option(False, "--extend", help="map what lies outside the map (keyframes, map.ply)"),
+    config: Optional[Path] = typer.Option(None, "--config", "-c", help="YAML over the map run's config.yaml "
+                                          "(e.g. a localize: section)"),
+    dataset: Optional[str] = typer.Option(None, "--dataset", "-d", help="loader name (see `datasets`)"),
+    gt: Optional[Path] = typer.Option(None, "--gt", help="ground truth file (KITTI or TUM)"),
+    start: int = typer.Option(0, help="first scan index"),
+    max_frames: Optional[int] = typer.Option(None, "--max-frames", help="number of scans to localise"),
+    overwrite: bool = typer.Option(False, help="replace an existing run directory"),
+    view: bool = typer.Option(False, "--view", help="show the localisation live in the browser viewer"),
+    host: str = typer.Option("127.0.0.1", help="viewer address (with --view)"),
+    port: int = typer.Option(8080, help="viewer port (with --view)"),
+    verbose: bool = typer.Option(False, "--verbose", "-v", help="log details to the terminal"),
+) -> None:
+    """Track a recording in a saved run's map (poses in the map's frame, a status per scan)."""
+    from slam_app.datasets import open_dataset
+    from slam_app.datasets.base import frame_range
+    from slam_app.pipelines.localize import parse_initial_pose, read_map_run, run_localization
+    from slam_app.session import RunDirectory
+
+    _setup_logging(verbose)
+    try:
+        if search and initial_pose is not None:
+            raise InputError(None, "--global searches the map without a guess: drop --initial-pose or --global")
+        if max_frames is not None and max_frames <= 0:
+            raise InputError(None, f"--max-frames must be positive, got {max_frames}")
+        pose = parse_initial_pose(initial_pose) if initial_pose is not None else None
+        map_run = read_map_run(map_run)
+        cfg = load_config(config, base=map_run.path / "config.yaml")
+        overrides = {"name": dataset, "gt_path": str(gt) if gt else None}
+        cfg.dataset = cfg.dataset.model_copy(update={k: v for k, v in overrides.items() if v is not None})
+        source = open_dataset(data, cfg.dataset)
+        if not source.has_lidar:
+            raise InputError(data, source.no_lidar_reason())
+        live = None
+        if view:
+            from slam_app.viewer.live import LiveLocalizationViewer
+
+            live = LiveLocalizationViewer(host, port, map_run.prior)
+        total = len(frame_range(source.lidar_count(), start, max_frames))
+        inputs = [data, map_run.path] + ([cfg.dataset.gt_path] if cfg.dataset.gt_path else [])
+        run = RunDirectory.create(out, overwrite=overwrite, inputs=inputs)
+    except InputError as error:
+        _fail(error)
+    run.start_log()
+    if live is not None:
+        err_console.print(f"live viewer on http://{host}:{port}")
+    columns = [TextColumn("[bold]localising"), BarColumn(), MofNCompleteColumn(), _RateColumn(), TimeElapsedColumn()]
+    with _guarded(run, out), Progress(*columns, console=err_console, transient=False) as progress:
+        task = progress.add_task("scans", total=total)
+        metrics = run_localization(source, map_run, cfg, run, pose, search, extend, start, max_frames,
+                                   on_scan=lambda n: progress.update(task, completed=n), on_step=live)
+    _print_localization_summary(out, metrics)
+    if live is not None:
+        live.stop()
+
+
+def _print_localization_summary(out: Path, metrics: dict) -> None:
+    console = Console()
+    table = Table(title=f"localisation {out} in {metrics['map_run']}", show_header=False)
+    counts = metrics["localization"]["status_counts"]
+    table.add_row("scans", " / ".join(f"{n} {status}" for status, n in counts.items()))
+    first = metrics["localization"]["first_localised_scan"]
+    table.add_row("first localised", "never: the recording was not found in the map" if first is None else
+                  f"scan {first} ({metrics['localization']['scans_until_localised']} scans in)")
+    rate = metrics.get("scans_per_s")
+    table.add_row("throughput", f"{rate:.1f} scans/s" if rate else "-")
+    evaluation = metrics.get("evaluation", {})
+    if "ate" in evaluation:
+        table.add_row("ATE rmse (SE3)", f"{evaluation['ate']['rmse']:.4f} m")
+    console.print(table)
+
+
 @app.command("demo")
 def demo_command(
     out: Path = typer.Option(Path("runs/demo"), "--out", "-o", help="run directory (replaced if it is a run)"),

@@ -241,6 +241,37 @@ class RunConfig(_Strict):
         "scans are registered, whatever this is")
 
 
+class LocalizeConfig(_Strict):
+    """`slam-app localize`: tracking a recording in a saved run's map, and finding it there."""
+
+    search_correspondence_schedule_m: list[float] = Field(
+        [6.0, 2.0, 1.0], min_length=1, description="registration of a place hypothesis (no motion guess to go "
+        "on): one KISS-ICP alignment per stage at this correspondence distance (m; its kernel a third of it)")
+    inlier_distance_m: float | None = Field(
+        None, gt=0, description="a scan point is explained by the map when a map point is this close after "
+        "registration (m); None = half the lidar voxel size (the spacing of the stored keyframe points)")
+    min_fitness: float = Field(0.75, gt=0, le=1, description="share of the scan's points the map must explain for "
+                               "a scan to count as localised")
+    retry_below_fitness: float = Field(0.9, gt=0, le=1, description="a tracked scan the map explains less of is "
+                                       "registered again, coarse to fine, from the motion guess and from no motion; "
+                                       "the best of the three is kept")
+    relocalize_min_fitness: float = Field(0.8, gt=0, le=1, description="the same, for a pose found by place "
+                                          "recognition (no motion guess to go on)")
+    relocalize_ambiguity_margin: float = Field(
+        0.1, ge=0, le=1, description="a found pose is trusted only when every other hypothesis more than "
+        "relocalize_distinct_m away explains at least this much less of the scan (else: try the next scan)")
+    relocalize_distinct_m: float = Field(2.0, gt=0, description="hypotheses farther apart than this are distinct (m)")
+    relocalize_candidates: int = Field(5, ge=1, description="map keyframes verified by registration per search "
+                                       "(the nearest by Scan Context distance)")
+    relocalize_max_descriptor_distance: float = Field(0.5, gt=0, le=1, description="Scan Context distance above "
+                                                      "which a map keyframe is no candidate")
+    relocalize_after_lost: int = Field(5, ge=1, description="scans lost in a row before the map is searched again")
+    end_margin_m: float = Field(0.5, ge=0, description="a scan more than this past either end of the map run's "
+                                "path is outside the map (m)")
+    max_path_distance_m: float = Field(10.0, gt=0, description="a scan farther than this from the map run's path is "
+                                       "outside the map (m)")
+
+
 class SlamConfig(_Strict):
     dataset: DatasetConfig = DatasetConfig()
     lidar: LidarConfig = LidarConfig()
@@ -249,6 +280,7 @@ class SlamConfig(_Strict):
     loop: LoopConfig = LoopConfig()
     camera: CameraConfig = CameraConfig()
     map: MapConfig = MapConfig()
+    localize: LocalizeConfig = LocalizeConfig()
     run: RunConfig = RunConfig()
 
 
@@ -319,10 +351,11 @@ def _merge(base: dict[str, Any], override: dict[str, Any]) -> dict[str, Any]:
 
 
 def load_config(path: str | Path | None = None, preset: str | None = None,
-                settings: dict[str, Any] | None = None) -> SlamConfig:
-    """Defaults, then the preset (if any), then the YAML file (if any), then ``settings``
-    (dotted keys, e.g. ``{"lidar.kiss.mapping.voxel_size": 0.5}``: a batch plan's values)."""
-    data: dict[str, Any] = {}
+                settings: dict[str, Any] | None = None, base: str | Path | None = None) -> SlamConfig:
+    """Defaults, then ``base`` (a YAML file: a map run's config.yaml under ``localize``), the
+    preset (if any), the YAML file (if any), then ``settings`` (dotted keys, e.g.
+    ``{"lidar.kiss.mapping.voxel_size": 0.5}``: a batch plan's values)."""
+    data: dict[str, Any] = _read_yaml(Path(base)) if base is not None else {}
     if preset is not None:
         preset_path = PRESET_DIR / f"{preset}.yaml"
         if not preset_path.is_file():

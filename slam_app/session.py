@@ -10,7 +10,11 @@ Layout::
 
     config.yaml  invocation.json  log.txt  metrics.json  trajectory_tum.txt  trajectory_kitti.txt
     keyframes/index.json (index.jsonl while incomplete)  keyframes/NNNNNN.npy (float32 scans in
-    the lidar frame)  map.ply  checkpoint.pkl (while incomplete: what ``map --resume`` goes on from)
+    the lidar frame)  keyframes/descriptors.npy (one Scan Context per keyframe)  map.ply
+    checkpoint.pkl (while incomplete: what ``map --resume`` goes on from)
+
+``RUN_FORMAT`` (in metrics.json and keyframes/index.json) is the version of this layout, what
+``slam-app localize`` and ``merge`` check before they reuse a run's map.
 
 ``LOCK`` holds the PID of the process writing the run; it goes when the run ends (complete,
 failed or interrupted). A marker and a lock whose process is gone mean a killed run.
@@ -41,6 +45,8 @@ LOCK = "LOCK"
 CHECKPOINT = "checkpoint.pkl"
 INVOCATION = "invocation.json"
 WRITE_AHEAD_TRAJECTORIES = ("trajectory_tum.txt", "trajectory_kitti.txt")
+DESCRIPTORS = "descriptors.npy"
+RUN_FORMAT = 1
 
 
 def lock_owner(path: Path) -> tuple[int, bool] | None:
@@ -227,7 +233,7 @@ class RunDirectory:
         for path in self.keyframe_dir.glob("*.npy"):
             if path.stem.isdigit() and int(path.stem) >= keyframes:
                 path.unlink()
-        for name in ("keyframes/index.json", "trajectory_odometry_tum.txt", "trajectory_odometry_kitti.txt",
+        for name in ("keyframes/index.json", f"keyframes/{DESCRIPTORS}", "trajectory_odometry_tum.txt", "trajectory_odometry_kitti.txt",
                      "scan_timing.csv", "graph.g2o", "graph.json", "map.ply"):
             (self.path / name).unlink(missing_ok=True)
 
@@ -272,7 +278,14 @@ class RunDirectory:
         self.write_keyframe_index()
 
     def write_keyframe_index(self) -> None:
-        write_atomic(self.keyframe_dir / "index.json", to_json({"frame": "lidar", "keyframes": self._keyframe_index}))
+        write_atomic(self.keyframe_dir / "index.json", to_json({"format": RUN_FORMAT, "frame": "lidar",
+                                                                "keyframes": self._keyframe_index}))
+
+    def write_descriptors(self, descriptors: np.ndarray) -> None:
+        """The keyframes' place descriptors (K, rings, sectors), for localisation and merging."""
+        tmp = self.keyframe_dir / f".{DESCRIPTORS}.tmp.npy"
+        np.save(tmp, np.asarray(descriptors, dtype=np.float32))
+        os.replace(tmp, self.keyframe_dir / DESCRIPTORS)
 
     def write_trajectory(self, trajectory: Trajectory, prefix: str = "trajectory") -> None:
         if prefix == "trajectory":
@@ -281,7 +294,7 @@ class RunDirectory:
         self.write_text(f"{prefix}_kitti.txt", format_kitti(trajectory))
 
     def write_metrics(self, metrics: dict) -> None:
-        self.write_text("metrics.json", to_json(metrics))
+        self.write_text("metrics.json", to_json({**metrics, "run_format": RUN_FORMAT}))
 
     def mark_complete(self) -> None:
         """Last step of a successful run: the write-ahead index and the checkpoint go, then the marker."""

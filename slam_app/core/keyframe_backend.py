@@ -13,7 +13,7 @@ from slam_app.config import GraphSolverConfig, LoopConfig
 from slam_app.graph.imu_factors import ImuChain, LidarImu
 from slam_app.graph.pose_graph import Edge, PoseGraph
 from slam_app.lidar.information import registration_information
-from slam_app.loop.descriptors import ScanContextParams
+from slam_app.loop.descriptors import scan_context_params
 from slam_app.loop.search import Candidate, PlaceDatabase
 from slam_app.loop.verify import VerifyParams, verify_loop
 from slam_app.types import Keyframe
@@ -58,7 +58,7 @@ class KeyframeBackend:
         self.odometry_correspondence_m = odometry_correspondence_m
         self.keyframes: list[Keyframe] = []  # T_world_lidar = odometry pose
         self.places = PlaceDatabase(
-            ScanContextParams(config.sc_rings, config.sc_sectors, config.sc_max_radius_m, config.sc_height_offset_m),
+            scan_context_params(config),
             config.min_path_gap_m, config.ring_key_candidates, config.max_descriptor_distance, config.radius_m)
         self.verify_params = VerifyParams(tuple(config.icp_correspondence_schedule_m), config.min_fitness,
                                           config.max_rmse_m, effective_points=config.effective_points,

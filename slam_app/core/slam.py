@@ -24,6 +24,7 @@ from slam_app.imu.preintegration import integrate_rotation
 from slam_app.lidar.interface import OdometryStep
 from slam_app.lidar.keyframes import KeyframeSelector
 from slam_app.lidar.odometry import make_odometry
+from slam_app.loop.descriptors import scan_context, scan_context_params
 from slam_app.pointcloud import voxel_downsample
 from slam_app.trajectory import Trajectory
 from slam_app.types import ImuBatch, Keyframe, LidarScan
@@ -153,6 +154,17 @@ class LidarSlam:
         imu_edges = chain.export_edges() if chain is not None else []
         return SlamResult(odometry, self._corrected(odometry, keyframe_poses), keyframe_poses, self.backend.graph,
                           imu_edges)
+
+    def place_descriptors(self) -> np.ndarray:
+        """One Scan Context descriptor per keyframe (K, rings, sectors): the loop search's (of
+        ``loop.submap_keyframes`` keyframes each) when it ran, else of each keyframe's own scan."""
+        if self.backend is not None and len(self.backend.places.descriptors) == len(self._keyframes):
+            descriptors = self.backend.places.descriptors
+        else:
+            params = scan_context_params(self.config.loop)
+            descriptors = [scan_context(k.points, params) for k in self._keyframes]
+        loop = self.config.loop
+        return np.stack(descriptors) if descriptors else np.empty((0, loop.sc_rings, loop.sc_sectors))
 
     def summary(self) -> dict:
         """The odometry's, the loops' and the graph's counters (for metrics.json)."""

@@ -7,6 +7,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from slam_app.config import LoopConfig
+
 
 @dataclass(frozen=True)
 class ScanContextParams:
@@ -14,6 +16,11 @@ class ScanContextParams:
     sectors: int = 60
     max_radius: float = 80.0  # m
     height_offset: float = 2.0  # m added to z so that the ground is positive (sensor ~2 m up)
+
+
+def scan_context_params(loop: LoopConfig) -> ScanContextParams:
+    """The descriptor settings of a ``LoopConfig``."""
+    return ScanContextParams(loop.sc_rings, loop.sc_sectors, loop.sc_max_radius_m, loop.sc_height_offset_m)
 
 
 def scan_context(points: np.ndarray, params: ScanContextParams) -> np.ndarray:

@@ -142,6 +142,7 @@ class LidarMappingJob:
         self.write_odometry()
         result = self.optimise()
         self.write_graph(result)
+        self.write_descriptors()
         world_map = self.write_map(result)
         metrics = self.metrics("complete")
         metrics["map_points"] = int(world_map.shape[0])
@@ -257,6 +258,10 @@ class LidarMappingJob:
         self.run.write_trajectory(result.trajectory)
         self.run.rewrite_keyframe_poses(result.keyframe_poses)
         self.timer.add("optimize", time.perf_counter() - t0)
+
+    def write_descriptors(self) -> None:
+        """The keyframes' place descriptors, which ``localize`` and ``merge`` reuse."""
+        self.run.write_descriptors(self.slam.place_descriptors())
 
     def write_map(self, result: SlamResult) -> np.ndarray:
         t0 = time.perf_counter()

@@ -60,3 +60,49 @@ class LiveViewer:
 
     def stop(self) -> None:
         self.server.stop()
+
+
+#: Colour of the live scan per localisation status.
+STATUS_COLORS = {"localised": (40, 200, 60), "lost": (230, 40, 40), "outside map": (250, 170, 0)}
+
+
+class LiveLocalizationViewer:
+    """Live view of `slam-app localize --view`: the prior map greyed (sent once), the path so
+    far and the live scan coloured by its status, pushed at most every ``min_interval_s``."""
+
+    def __init__(self, host: str, port: int, prior, min_interval_s: float = 1.0, map_voxel: float = 0.4,
+                 point_budget: int = 1_000_000) -> None:
+        self.server = start_server(host, port)
+        self.min_interval_s = min_interval_s
+        self._last = 0.0
+        world = np.vstack([scan @ T[:3, :3].T + T[:3, 3] for T, scan in zip(prior.T_world_lidar, prior.scans)])
+        world = voxel_downsample(world, map_voxel)[:point_budget]
+        self._origin = prior.T_world_lidar[0][:3, 3].copy()
+        self.server.scene.add_point_cloud("/prior_map", (world - self._origin).astype(np.float32), (150, 150, 150),
+                                          point_size=0.06, precision="float32")
+        self._positions: list[np.ndarray] = []
+        self.status = self.server.gui.add_text("status", "waiting for scans", disabled=True)
+
+    def __call__(self, step, scan) -> None:
+        """Called after every scan (``LocalizationStep`` and its ``LidarScan``)."""
+        if step.T_map_lidar is not None:
+            self._positions.append(step.T_map_lidar[:3, 3] - self._origin)
+        now = time.perf_counter()
+        if now - self._last < self.min_interval_s:
+            return
+        self._last = now
+        scene = self.server.scene
+        if len(self._positions) > 1:
+            segments = polyline_segments(np.stack(self._positions))
+            color = np.broadcast_to(np.array(TRAJECTORY_COLORS["odometry"], np.uint8), segments.shape).copy()
+            scene.add_line_segments("/live/trajectory", segments.astype(np.float32), color, thickness=0.15)
+        if step.T_map_lidar is not None:
+            T = step.T_map_lidar
+            points = voxel_downsample(scan.points, 0.2) @ T[:3, :3].T + T[:3, 3] - self._origin
+            scene.add_point_cloud("/live/current_scan", points.astype(np.float32), STATUS_COLORS[step.status.value],
+                                  point_size=0.1, precision="float32")
+        fitness = "-" if step.fitness is None else f"{step.fitness:.2f}"
+        self.status.value = f"scan {step.scan_index}: {step.status.value} (fitness {fitness})"
+
+    def stop(self) -> None:
+        self.server.stop()

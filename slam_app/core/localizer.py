@@ -1,0 +1,339 @@
+"""Localisation in a prior map (``slam-app localize``): scans in, poses in the map's frame out,
+each with a status (``localised``, ``lost``, ``outside map``). The prior map is never changed,
+unless ``extend`` maps what lies outside it.
+
+Per scan: a motion guess (constant velocity, scaled by the stamp gap), KISS-ICP's
+point-to-point alignment against the prior map's voxels (its adaptive threshold: how far off the
+guesses have been) and the share of the scan the map explains (its fitness). Before the first pose, and after
+``localize.relocalize_after_lost`` lost scans, the map is searched: the initial guess first
+(when there is one), then Scan Context against every map keyframe, the nearest verified by the
+same registration; a found pose is trusted when it explains enough of the scan and no distinct
+hypothesis comes close. Until then the scan has no pose. Where a scan is past either end of
+the path the map run drove (or far from it) it is ``outside map`` and followed by odometry
+against its own recent scans (KISS-ICP's local map), or, with ``extend``, against the prior map
+that it then grows.
+
+Pure: records in, steps out; the run directory is the pipeline's (``pipelines/localize.py``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from enum import Enum
+
+import gtsam
+import numpy as np
+from kiss_icp.mapping import VoxelHashMap
+from kiss_icp.registration import Registration
+from kiss_icp.threshold import get_threshold_estimator
+from kiss_icp.voxelization import voxel_down_sample
+from scipy.spatial import cKDTree
+from scipy.spatial.transform import Rotation
+
+from slam_app.config import KeyframeConfig, LidarConfig, LocalizeConfig
+from slam_app.errors import InputError
+from slam_app.lidar.information import registration_information
+from slam_app.lidar.keyframes import KeyframeSelector
+from slam_app.lidar.kiss import kiss_config
+from slam_app.lidar.preprocess import check_point_times, check_points_in_range
+from slam_app.loop.descriptors import ScanContextParams, ring_key, scan_context, scan_context_distance, shift_to_yaw
+from slam_app.loop.search import yaw_transform
+from slam_app.pointcloud import voxel_downsample
+from slam_app.types import Keyframe, LidarScan
+
+
+class Status(str, Enum):
+    localised = "localised"
+    lost = "lost"
+    outside = "outside map"
+
+
+@dataclass(frozen=True, eq=False)
+class PriorMap:
+    """What a saved run gives localisation: its keyframes' optimised poses (K, 4, 4) and scans
+    (lidar frame), one Scan Context descriptor per keyframe scan (K, rings, sectors) and the
+    positions, in order, of every scan the map run registered (where it drove)."""
+
+    T_world_lidar: np.ndarray
+    scans: Sequence[np.ndarray]
+    descriptors: np.ndarray
+    path: np.ndarray
+
+
+@dataclass(frozen=True, eq=False)
+class LocalizationStep:
+    """One scan: its status, its pose in the map frame (None while the map has not been found),
+    the fitness of its registration against the prior map (None when it was not registered
+    against it), what happened (a relocalisation, a search that found nothing) and, with
+    ``extend``, the keyframe it added to the map."""
+
+    scan_index: int
+    stamp: float
+    status: Status
+    T_map_lidar: np.ndarray | None
+    fitness: float | None
+    event: str | None = None
+    keyframe: Keyframe | None = None
+
+
+@dataclass(frozen=True)
+class _Hypothesis:
+    T_map_lidar: np.ndarray
+    fitness: float
+    source: str
+
+
+def _compressed_path(path: np.ndarray, min_step_m: float = 0.05) -> np.ndarray:
+    """The path without steps shorter than ``min_step_m`` (a vehicle standing still), ends kept."""
+    if len(path) < 2:
+        return path
+    kept = [path[0]]
+    for point in path[1:]:
+        if np.linalg.norm(point - kept[-1]) >= min_step_m:
+            kept.append(point)
+    if len(kept) == 1:
+        kept.append(path[-1])
+    return np.asarray(kept)
+
+
+def distance_past_path(path: np.ndarray, position: np.ndarray) -> tuple[float, float]:
+    """Distance (m) of ``position`` from the polyline ``path`` (P, 3), and how far it lies past
+    the nearer end of the path along the path's direction there (0 when the nearest point is
+    not an end)."""
+    if len(path) == 1:
+        distance = float(np.linalg.norm(position - path[0]))
+        return distance, distance
+    a, b = path[:-1], path[1:]
+    ab = b - a
+    length2 = np.einsum("ij,ij->i", ab, ab)
+    t = np.clip(np.einsum("ij,ij->i", position - a, ab) / np.maximum(length2, 1e-12), 0.0, 1.0)
+    distances = np.linalg.norm(a + t[:, None] * ab - position, axis=1)
+    i = int(np.argmin(distances))
+    past = 0.0
+    if i == 0 and t[0] == 0.0:
+        past = float(-(position - a[0]) @ ab[0] / np.sqrt(length2[0]))
+    elif i == len(ab) - 1 and t[-1] == 1.0:
+        past = float((position - b[-1]) @ ab[-1] / np.sqrt(length2[-1]))
+    return float(distances[i]), max(past, 0.0)
+
+
+def _scaled_motion(delta: np.ndarray, scale: float) -> np.ndarray:
+    return gtsam.Pose3.Expmap(scale * gtsam.Pose3.Logmap(gtsam.Pose3(delta))).matrix()
+
+
+class Localizer:
+    """Scans of a new recording tracked in ``prior``.
+
+    ``initial_pose``: the first scan's guessed ``T_map_lidar`` (identity when None and not
+    ``search``); when it does not register, the map is searched. ``search``: search the map
+    from the first scan (no guess). ``extend``: scans outside the map are mapped into it, and
+    keyframes are taken of them (``keyframes`` config).
+    """
+
+    def __init__(self, prior: PriorMap, config: LocalizeConfig, lidar: LidarConfig, keyframes: KeyframeConfig,
+                 scan_context_params: ScanContextParams, initial_pose: np.ndarray | None = None,
+                 search: bool = False, extend: bool = False) -> None:
+        if len(prior.T_world_lidar) == 0:
+            raise ValueError("the prior map has no keyframes")
+        self.config = config
+        self.lidar = lidar
+        self.sc_params = scan_context_params
+        self.extend = extend
+        self.voxel = lidar.effective_voxel_size()
+        self.inlier_distance = config.inlier_distance_m or self.voxel / 2
+        kiss = lidar.kiss
+        self.registration = Registration(kiss.registration.max_num_iterations, kiss.registration.convergence_criterion,
+                                         kiss.registration.max_num_threads)
+        points = kiss.mapping.max_points_per_voxel
+        self.prior_voxels = VoxelHashMap(self.voxel, 1e9, points)
+        world = [scan @ T[:3, :3].T + T[:3, 3] for T, scan in zip(prior.T_world_lidar, prior.scans)]
+        self._map_parts = [voxel_downsample(np.vstack(world), self.voxel / 2)]
+        self.prior_voxels.add_points(self._map_parts[0])
+        self._tree: cKDTree | None = None
+        self.T_keyframes = np.asarray(prior.T_world_lidar)
+        self.descriptors = np.asarray(prior.descriptors)
+        self.ring_keys = self.descriptors.mean(axis=2)
+        self.path = _compressed_path(np.asarray(prior.path, dtype=np.float64))
+        self.local_map = VoxelHashMap(self.voxel, lidar.max_range, points)
+        self.threshold = get_threshold_estimator(kiss_config(lidar))
+        self.guess = None if search else (np.eye(4) if initial_pose is None else np.asarray(initial_pose, float))
+        self.selector = KeyframeSelector(keyframes.distance_m, keyframes.angle_deg)
+        self.extension: list[Keyframe] = []
+        self.T_last: np.ndarray | None = None
+        self.delta = np.eye(4)
+        self.delta_dt: float | None = None
+        self.last_stamp: float | None = None
+        self.lost_in_a_row = 0
+
+    # one scan -------------------------------------------------------------------------------
+    def process(self, scan: LidarScan) -> LocalizationStep:
+        """Raises InputError when the stamp does not follow the last scan's, ScanError (state
+        unchanged) when the scan cannot be used."""
+        if self.last_stamp is not None and scan.stamp <= self.last_stamp:
+            raise InputError(scan.source, f"scan stamp {float(scan.stamp)!r} is not after the previous scan's "
+                                          f"{float(self.last_stamp)!r} (timestamps go backwards)")
+        keep = check_points_in_range(scan, self.lidar.min_range, self.lidar.max_range)
+        prediction = self._predict(scan.stamp)
+        frame = self._deskew(scan, keep)
+        frame_ds = voxel_down_sample(frame, self.voxel * 0.5)
+        source = voxel_down_sample(frame_ds, self.voxel * 1.5)
+        event = None
+        fitness = None
+        if prediction is None or (self.lost_in_a_row >= self.config.relocalize_after_lost):
+            found, event = self._acquire(source, frame_ds)
+            if found is not None:
+                T, fitness, status = found.T_map_lidar, found.fitness, Status.localised
+            elif prediction is None:
+                self.last_stamp = scan.stamp
+                return LocalizationStep(scan.index, scan.stamp, Status.lost, None, None, event)
+            else:
+                T, status = self._odometry(source, prediction), Status.lost
+                self.lost_in_a_row += 1
+        elif self._outside(prediction[:3, 3]):
+            T, status = self._odometry(source, prediction, self.prior_voxels if self.extend else None), Status.outside
+        else:
+            T, fitness = self._track(source, frame_ds, prediction)
+            if fitness >= self.config.min_fitness:
+                status = Status.localised
+            else:
+                T, status = self._odometry(source, prediction), Status.lost
+        if status == Status.localised:
+            self.lost_in_a_row = 0
+            if self._outside(T[:3, 3]):
+                status = Status.outside
+        elif status == Status.lost and event is None:
+            self.lost_in_a_row += 1
+        if prediction is not None:
+            self.threshold.update_model_deviation(np.linalg.inv(prediction) @ T)
+        keyframe = self._grow(scan, T, frame_ds) if self.extend and status == Status.outside else None
+        self.local_map.update(frame_ds, T)
+        self._advance(scan.stamp, T)
+        return LocalizationStep(scan.index, scan.stamp, status, T, fitness, event, keyframe)
+
+    # inside -----------------------------------------------------------------------------------
+    def _predict(self, stamp: float) -> np.ndarray | None:
+        """Constant velocity over the stamp gap (a gap of two periods: twice the motion)."""
+        if self.T_last is None:
+            return None
+        if self.delta_dt is None:
+            return self.T_last.copy()
+        return self.T_last @ _scaled_motion(self.delta, (stamp - self.last_stamp) / self.delta_dt)
+
+    def _advance(self, stamp: float, T: np.ndarray) -> None:
+        if self.T_last is not None:
+            self.delta = np.linalg.inv(self.T_last) @ T
+            self.delta_dt = stamp - self.last_stamp
+        self.T_last, self.last_stamp = T, stamp
+
+    def _deskew(self, scan: LidarScan, keep: np.ndarray) -> np.ndarray:
+        """The range-cropped scan (``keep``), each point moved to the scan stamp under the
+        current velocity when the scan has per-point times (and ``lidar.deskew``)."""
+        points = scan.points[keep]
+        if not (self.lidar.deskew and scan.times is not None and self.delta_dt):
+            return points
+        check_point_times(scan)
+        xi = gtsam.Pose3.Logmap(gtsam.Pose3(self.delta)) / self.delta_dt  # rad/s, m/s in the lidar frame
+        times = scan.times[keep][:, None]
+        return Rotation.from_rotvec(times * xi[:3]).apply(points) + times * xi[3:]
+
+    def _align(self, source: np.ndarray, voxels: VoxelHashMap, guess: np.ndarray,
+               schedule: Sequence[float]) -> np.ndarray:
+        T = guess
+        for distance in schedule:
+            T = np.asarray(self.registration.align_points_to_map(source, voxels, T, distance, distance / 3.0))
+        return T
+
+    def _odometry(self, source: np.ndarray, prediction: np.ndarray, voxels: VoxelHashMap | None = None) -> np.ndarray:
+        """KISS-ICP's step from the motion guess, with its adaptive threshold: against the scans'
+        own recent points (or ``voxels``: the prior map)."""
+        voxels = voxels or self.local_map
+        if voxels.empty():
+            return prediction
+        sigma = self.threshold.get_threshold()
+        return np.asarray(self.registration.align_points_to_map(source, voxels, prediction, 3.0 * sigma, sigma))
+
+    def _track(self, source: np.ndarray, frame_ds: np.ndarray, prediction: np.ndarray) -> tuple[np.ndarray, float]:
+        """Against the prior map from the motion guess; when the map explains less of the scan
+        than ``localize.retry_below_fitness``, again coarse to fine from the guess and from the
+        last pose (no motion: a hand-held sensor, a stop); the best of them."""
+        T = self._odometry(source, prediction, self.prior_voxels)
+        T = self._align(source, self.prior_voxels, T, [self.voxel])  # the adaptive threshold can be wide
+        best = (T, self._fitness(frame_ds, T))
+        if best[1] >= self.config.retry_below_fitness:
+            return best
+        for start in (prediction, self.T_last):
+            T = self._align(source, self.prior_voxels, start, self.config.search_correspondence_schedule_m)
+            fitness = self._fitness(frame_ds, T)
+            if fitness > best[1]:
+                best = (T, fitness)
+        return best
+
+    def _fitness(self, frame_ds: np.ndarray, T: np.ndarray) -> float:
+        if self._tree is None:
+            self._tree = cKDTree(np.vstack(self._map_parts))
+        return registration_information(frame_ds, self._tree, T, self.inlier_distance).fitness
+
+    def _outside(self, position: np.ndarray) -> bool:
+        distance, past = distance_past_path(self.path, position)
+        return distance > self.config.max_path_distance_m or past > self.config.end_margin_m
+
+    def _acquire(self, source: np.ndarray, frame_ds: np.ndarray) -> tuple[_Hypothesis | None, str]:
+        """The first pose, or one after being lost: the initial guess (on the first try only) and
+        the map's keyframes nearest by Scan Context, each verified by registration; the best is
+        trusted when it explains enough of the scan and no distinct hypothesis comes close."""
+        config = self.config
+        hypotheses = self._hypotheses(source, frame_ds)
+        if self.guess is not None:
+            T = self._align(source, self.prior_voxels, self.guess, self.config.search_correspondence_schedule_m)
+            hypotheses.append(_Hypothesis(T, self._fitness(frame_ds, T), "the initial pose"))
+            self.guess = None
+        if not hypotheses:
+            return None, "no map keyframe looks like this scan: trying the next scan"
+        best = max(hypotheses, key=lambda h: h.fitness)
+        rivals = [h.fitness for h in hypotheses
+                  if np.linalg.norm(h.T_map_lidar[:3, 3] - best.T_map_lidar[:3, 3]) > config.relocalize_distinct_m]
+        rival = max(rivals, default=0.0)
+        if best.fitness < config.relocalize_min_fitness:
+            return None, (f"the best place, {best.source}, explains {best.fitness:.2f} of the scan (below "
+                          f"{config.relocalize_min_fitness}): trying the next scan")
+        if rival > best.fitness - config.relocalize_ambiguity_margin:
+            return None, (f"ambiguous: {best.source} explains {best.fitness:.2f} of the scan, a place "
+                          f"{config.relocalize_distinct_m} m or more away {rival:.2f}: trying the next scan")
+        return best, f"localised at {best.source} (fitness {best.fitness:.2f}; next distinct place {rival:.2f})"
+
+    def _hypotheses(self, source: np.ndarray, frame_ds: np.ndarray) -> list[_Hypothesis]:
+        config = self.config
+        descriptor = scan_context(frame_ds, self.sc_params)
+        by_key = np.argsort(np.linalg.norm(self.ring_keys - ring_key(descriptor), axis=1))
+        scored = []
+        for k in by_key[: 4 * config.relocalize_candidates]:
+            distance, shift = scan_context_distance(descriptor, self.descriptors[k])
+            if distance <= config.relocalize_max_descriptor_distance:
+                scored.append((distance, int(k), shift))
+        scored.sort()
+        schedule = self.config.search_correspondence_schedule_m
+        hypotheses = []
+        for distance, k, shift in scored[: config.relocalize_candidates]:
+            yaw = shift_to_yaw(shift, self.sc_params.sectors)
+            guess = self.T_keyframes[k] @ yaw_transform(-yaw)
+            T = self._align(source, self.prior_voxels, guess, schedule)
+            hypotheses.append(_Hypothesis(T, self._fitness(frame_ds, T), f"map keyframe {k} (descriptor "
+                                                                         f"{distance:.2f})"))
+        return hypotheses
+
+    def _grow(self, scan: LidarScan, T: np.ndarray, frame_ds: np.ndarray) -> Keyframe | None:
+        """``extend``: the scan's points into the prior map; a keyframe when it is one."""
+        self.prior_voxels.add_points(frame_ds @ T[:3, :3].T + T[:3, 3])
+        if not self.selector.is_keyframe(T):
+            return None
+        points = frame_ds.astype(np.float32).astype(np.float64)
+        keyframe = Keyframe(len(self.extension), scan.index, scan.stamp, T, points)
+        self.extension.append(keyframe)
+        self._map_parts.append(points @ T[:3, :3].T + T[:3, 3])
+        self._tree = None
+        self.path = np.vstack([self.path, T[:3, 3]])
+        self.T_keyframes = np.concatenate([self.T_keyframes, T[None]])
+        self.descriptors = np.concatenate([self.descriptors, scan_context(points, self.sc_params)[None]])
+        self.ring_keys = self.descriptors.mean(axis=2)
+        return keyframe
