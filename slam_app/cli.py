@@ -255,6 +255,7 @@ def localize_command(
         pose = parse_initial_pose(initial_pose) if initial_pose is not None else None
         map_run = read_map_run(map_run)
         cfg = load_config(config, base=map_run.path / "config.yaml")
+        cfg.localize = load_config(config).localize  # the map run's own localize section is not this run's
         overrides = {"name": dataset, "gt_path": str(gt) if gt else None}
         cfg.dataset = cfg.dataset.model_copy(update={k: v for k, v in overrides.items() if v is not None})
         source = open_dataset(data, cfg.dataset)
@@ -296,6 +297,38 @@ def _print_localization_summary(out: Path, metrics: dict) -> None:
     evaluation = metrics.get("evaluation", {})
     if "ate" in evaluation:
         table.add_row("ATE rmse (SE3)", f"{evaluation['ate']['rmse']:.4f} m")
+    console.print(table)
+
+
+@app.command("merge")
+def merge_command(
+    run_a: Path = typer.Argument(..., help="the first session (a complete `slam-app map` run): its frame is kept"),
+    run_b: Path = typer.Argument(..., help="the second session, put into the first's frame"),
+    out: Path = typer.Option(..., "--out", "-o", help="run directory to create"),
+    overwrite: bool = typer.Option(False, help="replace an existing run directory"),
+    verbose: bool = typer.Option(False, "--verbose", "-v", help="log details to the terminal"),
+) -> None:
+    """Join two mapping sessions into one map and pose graph (inter-session loops, GNC)."""
+    from slam_app.pipelines.merge import read_sessions, run_merge
+    from slam_app.session import RunDirectory
+
+    _setup_logging(verbose)
+    try:
+        a, b = read_sessions(run_a, run_b)
+        run = RunDirectory.create(out, overwrite=overwrite, inputs=[run_a, run_b])
+    except InputError as error:
+        _fail(error)
+    run.start_log()
+    with _guarded(run, out):
+        err_console.print("merging: looking for session B's places in session A ...")
+        metrics = run_merge(a, b, run)
+    console = Console()
+    table = Table(title=f"merged {run_a} + {run_b} -> {out}", show_header=False)
+    table.add_row("keyframes", f"{metrics['frames']['keyframes_a']} + {metrics['frames']['keyframes_b']}")
+    stats = metrics["inter_session"]
+    table.add_row("inter-session edges", f"{stats['accepted']} verified, {stats['kept_by_gnc']} kept by GNC")
+    if "ate" in metrics.get("evaluation", {}):
+        table.add_row("ATE rmse (SE3, vs A's reference)", f"{metrics['evaluation']['ate']['rmse']:.4f} m")
     console.print(table)
 
 

@@ -233,7 +233,8 @@ class RunDirectory:
         for path in self.keyframe_dir.glob("*.npy"):
             if path.stem.isdigit() and int(path.stem) >= keyframes:
                 path.unlink()
-        for name in ("keyframes/index.json", f"keyframes/{DESCRIPTORS}", "trajectory_odometry_tum.txt", "trajectory_odometry_kitti.txt",
+        for name in ("keyframes/index.json", f"keyframes/{DESCRIPTORS}", "trajectory_odometry_tum.txt",
+                     "trajectory_odometry_kitti.txt",
                      "scan_timing.csv", "graph.g2o", "graph.json", "map.ply"):
             (self.path / name).unlink(missing_ok=True)
 
@@ -259,14 +260,15 @@ class RunDirectory:
     def write_config(self, config_yaml: str) -> None:
         self.write_text("config.yaml", config_yaml)
 
-    def add_keyframe(self, keyframe: Keyframe) -> None:
+    def add_keyframe(self, keyframe: Keyframe, session: str | None = None) -> None:
+        """A keyframe's scan and index line (``session``: which merged session it came from)."""
         name = f"{keyframe.id:06d}.npy"
         tmp = self.keyframe_dir / f".{name}.tmp.npy"
         np.save(tmp, keyframe.points.astype(np.float32))
         os.replace(tmp, self.keyframe_dir / name)
         entry = {"id": keyframe.id, "scan_index": keyframe.scan_index, "stamp": keyframe.stamp,
                  "file": name, "points": int(keyframe.points.shape[0]),
-                 "T_world_lidar": keyframe.T_world_lidar.tolist()}
+                 "T_world_lidar": keyframe.T_world_lidar.tolist(), **({"session": session} if session else {})}
         self._keyframe_index.append(entry)
         self._append("keyframes/index.jsonl", json.dumps(entry) + "\n")
 

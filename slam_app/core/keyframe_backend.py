@@ -15,6 +15,7 @@ from slam_app.graph.pose_graph import Edge, PoseGraph
 from slam_app.lidar.information import registration_information
 from slam_app.loop.descriptors import scan_context_params
 from slam_app.loop.search import Candidate, PlaceDatabase
+from slam_app.loop.submap import submap_points
 from slam_app.loop.verify import VerifyParams, verify_loop
 from slam_app.types import Keyframe
 
@@ -69,12 +70,9 @@ class KeyframeBackend:
 
     def _submap(self, center: int, before: int, after: int) -> np.ndarray:
         """Keyframe scans around ``center`` in its lidar frame (odometry poses: locally consistent)."""
-        T_center_world = np.linalg.inv(self.keyframes[center].T_world_lidar)
-        parts = []
-        for k in range(max(0, center - before), min(len(self.keyframes), center + after + 1)):
-            T = T_center_world @ self.keyframes[k].T_world_lidar
-            parts.append(self.keyframes[k].points @ T[:3, :3].T + T[:3, 3])
-        return np.vstack(parts)
+        low, high = max(0, center - before), min(len(self.keyframes), center + after + 1)
+        near = self.keyframes[low:high]
+        return submap_points([k.T_world_lidar for k in near], [k.points for k in near], center - low, before, after)
 
     def add_keyframe(self, keyframe: Keyframe) -> list[Edge]:
         """Add a keyframe (its odometry edge, IMU factor, loop search); returns the loop edges

@@ -29,14 +29,13 @@ from kiss_icp.registration import Registration
 from kiss_icp.threshold import get_threshold_estimator
 from kiss_icp.voxelization import voxel_down_sample
 from scipy.spatial import cKDTree
-from scipy.spatial.transform import Rotation
 
 from slam_app.config import KeyframeConfig, LidarConfig, LocalizeConfig
 from slam_app.errors import InputError
 from slam_app.lidar.information import registration_information
 from slam_app.lidar.keyframes import KeyframeSelector
-from slam_app.lidar.kiss import kiss_config
-from slam_app.lidar.preprocess import check_point_times, check_points_in_range
+from slam_app.lidar.kiss import KissOdometry, kiss_config
+from slam_app.lidar.preprocess import check_points_in_range
 from slam_app.loop.descriptors import ScanContextParams, ring_key, scan_context, scan_context_distance, shift_to_yaw
 from slam_app.loop.search import yaw_transform
 from slam_app.pointcloud import voxel_downsample
@@ -156,6 +155,9 @@ class Localizer:
         self.ring_keys = self.descriptors.mean(axis=2)
         self.path = _compressed_path(np.asarray(prior.path, dtype=np.float64))
         self.local_map = VoxelHashMap(self.voxel, lidar.max_range, points)
+        self.kiss = KissOdometry(lidar)  # for scans with per-point times
+        self.T_odometry_last: np.ndarray | None = None
+        self.odometry_motion = False  # whether this scan's guess came from that odometry
         self.threshold = get_threshold_estimator(kiss_config(lidar))
         self.guess = None if search else (np.eye(4) if initial_pose is None else np.asarray(initial_pose, float))
         self.selector = KeyframeSelector(keyframes.distance_m, keyframes.angle_deg)
@@ -165,6 +167,7 @@ class Localizer:
         self.delta_dt: float | None = None
         self.last_stamp: float | None = None
         self.lost_in_a_row = 0
+        self.motion_model_error_m = 0.0  # how far the last constant-velocity guess was off
 
     # one scan -------------------------------------------------------------------------------
     def process(self, scan: LidarScan) -> LocalizationStep:
@@ -175,7 +178,11 @@ class Localizer:
                                           f"{float(self.last_stamp)!r} (timestamps go backwards)")
         keep = check_points_in_range(scan, self.lidar.min_range, self.lidar.max_range)
         prediction = self._predict(scan.stamp)
-        frame = self._deskew(scan, keep)
+        if self.lidar.deskew and scan.times is not None:
+            frame, prediction = self._deskewed_by_odometry(scan)
+        else:
+            frame = scan.points[keep]
+            self.odometry_motion = False
         frame_ds = voxel_down_sample(frame, self.voxel * 0.5)
         source = voxel_down_sample(frame_ds, self.voxel * 1.5)
         event = None
@@ -205,7 +212,9 @@ class Localizer:
         elif status == Status.lost and event is None:
             self.lost_in_a_row += 1
         if prediction is not None:
-            self.threshold.update_model_deviation(np.linalg.inv(prediction) @ T)
+            deviation = np.linalg.inv(prediction) @ T
+            self.threshold.update_model_deviation(deviation)
+            self.motion_model_error_m = float(np.linalg.norm(deviation[:3, 3]))
         keyframe = self._grow(scan, T, frame_ds) if self.extend and status == Status.outside else None
         self.local_map.update(frame_ds, T)
         self._advance(scan.stamp, T)
@@ -226,16 +235,19 @@ class Localizer:
             self.delta_dt = stamp - self.last_stamp
         self.T_last, self.last_stamp = T, stamp
 
-    def _deskew(self, scan: LidarScan, keep: np.ndarray) -> np.ndarray:
-        """The range-cropped scan (``keep``), each point moved to the scan stamp under the
-        current velocity when the scan has per-point times (and ``lidar.deskew``)."""
-        points = scan.points[keep]
-        if not (self.lidar.deskew and scan.times is not None and self.delta_dt):
-            return points
-        check_point_times(scan)
-        xi = gtsam.Pose3.Logmap(gtsam.Pose3(self.delta)) / self.delta_dt  # rad/s, m/s in the lidar frame
-        times = scan.times[keep][:, None]
-        return Rotation.from_rotvec(times * xi[:3]).apply(points) + times * xi[3:]
+    def _deskewed_by_odometry(self, scan: LidarScan) -> tuple[np.ndarray, np.ndarray | None]:
+        """A scan with per-point times: KISS-ICP odometry over the recording's own scans
+        deskews it (at the scan stamp) and gives the motion since the last scan, which moves
+        the last map pose to this scan's guess. (Deskewing with the velocity of the map poses
+        instead feeds their jitter back into the next deskew and diverges: measured on the
+        simulator.)"""
+        step = self.kiss.register(scan)
+        guess = None
+        if self.T_last is not None and self.T_odometry_last is not None:
+            guess = self.T_last @ np.linalg.inv(self.T_odometry_last) @ step.T_world_lidar
+        self.T_odometry_last = step.T_world_lidar
+        self.odometry_motion = guess is not None
+        return step.points, guess
 
     def _align(self, source: np.ndarray, voxels: VoxelHashMap, guess: np.ndarray,
                schedule: Sequence[float]) -> np.ndarray:
@@ -246,7 +258,10 @@ class Localizer:
 
     def _odometry(self, source: np.ndarray, prediction: np.ndarray, voxels: VoxelHashMap | None = None) -> np.ndarray:
         """KISS-ICP's step from the motion guess, with its adaptive threshold: against the scans'
-        own recent points (or ``voxels``: the prior map)."""
+        own recent points (or ``voxels``: the prior map). The guess is already that when the
+        odometry deskewed the scan."""
+        if voxels is None and self.odometry_motion:
+            return prediction
         voxels = voxels or self.local_map
         if voxels.empty():
             return prediction
@@ -254,15 +269,19 @@ class Localizer:
         return np.asarray(self.registration.align_points_to_map(source, voxels, prediction, 3.0 * sigma, sigma))
 
     def _track(self, source: np.ndarray, frame_ds: np.ndarray, prediction: np.ndarray) -> tuple[np.ndarray, float]:
-        """Against the prior map from the motion guess; when the map explains less of the scan
-        than ``localize.retry_below_fitness``, again coarse to fine from the guess and from the
-        last pose (no motion: a hand-held sensor, a stop); the best of them."""
-        T = self._odometry(source, prediction, self.prior_voxels)
-        T = self._align(source, self.prior_voxels, T, [self.voxel])  # the adaptive threshold can be wide
+        """Against the prior map from the motion guess, or, when the last constant-velocity
+        guess was more than ``localize.odometry_guess_above_m`` off (a hand-held sensor), from
+        odometry against the recording's own recent scans first; when the map explains less
+        of the scan than ``localize.retry_below_fitness``, again coarse to fine from that guess
+        and from the last pose (no motion: a stop, a jerk); the best of them."""
+        guess = prediction
+        if self.motion_model_error_m > self.config.odometry_guess_above_m and not self.odometry_motion:
+            guess = self._odometry(source, prediction)  # the recording's own recent scans first
+        T = self._odometry(source, guess, self.prior_voxels)
         best = (T, self._fitness(frame_ds, T))
         if best[1] >= self.config.retry_below_fitness:
             return best
-        for start in (prediction, self.T_last):
+        for start in (guess, self.T_last):
             T = self._align(source, self.prior_voxels, start, self.config.search_correspondence_schedule_m)
             fitness = self._fitness(frame_ds, T)
             if fitness > best[1]:

@@ -19,7 +19,9 @@ from slam_app.graph.initialization import InitializationError, chordal, shonan
 
 log = logging.getLogger(__name__)
 
-EDGE_KINDS = ("odometry", "loop", "imu", "vio")
+EDGE_KINDS = ("odometry", "loop", "imu", "vio", "inter_session")
+#: Edge kinds that may be wrong (place recognition): GNC decides them, a solver failure drops them.
+UNCERTAIN_KINDS = ("loop", "inter_session")
 
 
 @dataclass
@@ -198,7 +200,7 @@ class PoseGraph:
 
     def _drop_newest_loop(self) -> bool:
         for index in range(len(self.edges) - 1, -1, -1):
-            if self.edges[index].kind == "loop":
+            if self.edges[index].kind in UNCERTAIN_KINDS:
                 edge = self.edges.pop(index)
                 edge.accepted = False
                 edge.info["dropped"] = "solver failure"
@@ -286,7 +288,7 @@ class PoseGraph:
         """
         while True:
             try:
-                if any(e.kind == "loop" for e in self.edges):
+                if any(e.kind in UNCERTAIN_KINDS for e in self.edges):
                     self._estimate = self.gnc_estimate(max_iterations)
                     if not self.extra_factors:
                         return self.estimate()
@@ -320,7 +322,7 @@ class PoseGraph:
         known_inliers = [0]
         loop_edges = []
         for edge in self.edges:
-            if edge.kind == "loop":  # GNC needs the Gaussian version; other edges keep their kernel
+            if edge.kind in UNCERTAIN_KINDS:  # GNC needs the Gaussian version; other edges keep their kernel
                 loop_edges.append((graph.size(), edge))
                 graph.add(between_factor(Edge(edge.i, edge.j, edge.kind, edge.T_i_j, edge.information)))
             else:
@@ -343,7 +345,7 @@ class PoseGraph:
                 edge.accepted = False
                 edge.info["rejected_by"] = "gnc"
                 self.rejected.append(edge)
-                log.info("GNC rejected loop %d-%d", edge.i, edge.j)
+                log.info("GNC rejected %s edge %d-%d", edge.kind, edge.i, edge.j)
         return result
 
 

@@ -21,7 +21,7 @@ import numpy as np
 
 from slam_app import __version__
 from slam_app.config import SlamConfig, load_config
-from slam_app.core.localizer import Localizer, LocalizationStep, PriorMap, Status
+from slam_app.core.localizer import LocalizationStep, Localizer, PriorMap, Status
 from slam_app.datasets.base import Dataset
 from slam_app.errors import InputError, ScanError
 from slam_app.evaluation import evaluate

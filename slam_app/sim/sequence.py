@@ -34,7 +34,8 @@ FORMAT_VERSION = 2
 
 @dataclass(frozen=True)
 class SimConfig:
-    seed: int = 0
+    seed: int = 0  # sensor noise and dropout (and the town, unless world_seed is set)
+    world_seed: int | None = None  # the town; None = seed. Two drives of one town: same world_seed
     duration_s: float = 95.0  # one lap of the road loop (80 s) and 15 s more over the start
     road: RoadLoop = field(default_factory=RoadLoop)
     lidar: LidarModel = field(default_factory=LidarModel)
@@ -43,7 +44,15 @@ class SimConfig:
     lidar_offset_m: tuple[float, float, float] = (0.3, 0.0, 0.4)  # lidar in the body (= IMU) frame
 
     def key(self) -> str:
-        text = json.dumps({"v": FORMAT_VERSION, **asdict(self)}, sort_keys=True)
+        """Hash of the parameters; the parameters added later are left out at their defaults,
+        so that sequences made before them keep their key."""
+        params = asdict(self)
+        if params["world_seed"] is None:
+            del params["world_seed"]
+        for name, default in (("start_s", 0.0), ("direction", 1)):
+            if params["road"][name] == default:
+                del params["road"][name]
+        text = json.dumps({"v": FORMAT_VERSION, **params}, sort_keys=True)
         return hashlib.sha256(text.encode()).hexdigest()[:16]
 
     def T_body_lidar(self) -> np.ndarray:
@@ -80,7 +89,7 @@ def _euroc_yaml(imu: ImuModel) -> str:
 def generate(config: SimConfig, out: Path, on_scan: Callable[[int, int], None] | None = None) -> Path:
     """Simulate and write the sequence into ``out`` (written beside it, then renamed)."""
     rng = np.random.default_rng(config.seed)
-    world = build_world(config.road, config.seed)
+    world = build_world(config.road, config.seed if config.world_seed is None else config.world_seed)
     tmp = out.with_name(f".{out.name}.tmp{os.getpid()}")
     shutil.rmtree(tmp, ignore_errors=True)
     (tmp / "lidar" / "scans").mkdir(parents=True)

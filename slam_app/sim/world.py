@@ -11,28 +11,48 @@ import open3d as o3d
 
 @dataclass(frozen=True)
 class RoadLoop:
-    """The closed road: x = a cos(th), y = b sin(th) + c sin(2 th), th = 2 pi t / period."""
+    """The closed road: x = a cos(th), y = b sin(th) + c sin(2 th), th = 2 pi u / period, driven
+    from ``u = start_s`` forward (``direction`` 1) or the other way round (-1): at time t the
+    vehicle is where ``u = start_s + direction * t``. The town along it does not depend on
+    where or which way a drive goes."""
 
     a: float = 70.0
     b: float = 40.0
     c: float = 10.0
     period_s: float = 80.0
     height_m: float = 1.8  # sensor height above the ground
+    start_s: float = 0.0
+    direction: int = 1
 
-    def position(self, t: np.ndarray) -> np.ndarray:
-        th = 2 * np.pi * np.asarray(t) / self.period_s
+    def __post_init__(self) -> None:
+        if self.direction not in (1, -1):
+            raise ValueError(f"direction must be 1 or -1, got {self.direction}")
+
+    def _u(self, t: np.ndarray) -> np.ndarray:
+        return self.start_s + self.direction * np.asarray(t, dtype=np.float64)
+
+    def path_position(self, u: np.ndarray) -> np.ndarray:
+        """The road at path parameter ``u`` (s of the forward drive from the road's origin)."""
+        th = 2 * np.pi * np.asarray(u) / self.period_s
         return np.stack([self.a * np.cos(th), self.b * np.sin(th) + self.c * np.sin(2 * th),
                          np.full_like(th, self.height_m)], axis=-1)
 
-    def velocity(self, t: np.ndarray) -> np.ndarray:
+    def path_velocity(self, u: np.ndarray) -> np.ndarray:
+        """d path_position / du."""
         w = 2 * np.pi / self.period_s
-        th = w * np.asarray(t)
+        th = w * np.asarray(u)
         return np.stack([-self.a * w * np.sin(th), self.b * w * np.cos(th) + 2 * self.c * w * np.cos(2 * th),
                          np.zeros_like(th)], axis=-1)
 
+    def position(self, t: np.ndarray) -> np.ndarray:
+        return self.path_position(self._u(t))
+
+    def velocity(self, t: np.ndarray) -> np.ndarray:
+        return self.direction * self.path_velocity(self._u(t))
+
     def acceleration(self, t: np.ndarray) -> np.ndarray:
         w = 2 * np.pi / self.period_s
-        th = w * np.asarray(t)
+        th = w * self._u(t)
         return np.stack([-self.a * w**2 * np.cos(th),
                          -self.b * w**2 * np.sin(th) - 4 * self.c * w**2 * np.sin(2 * th),
                          np.zeros_like(th)], axis=-1)
@@ -76,8 +96,8 @@ def build_world(road: RoadLoop, seed: int = 0) -> World:
     gaps, poles and short walls near the kerb, a ground plane. Deterministic for a seed."""
     rng = np.random.default_rng(seed)
     parts = [_box((0, 0, -0.05), (400, 300, 0.1), 0.0)]
-    samples = road.position(np.linspace(0, road.period_s, 400, endpoint=False))
-    tangents = road.velocity(np.linspace(0, road.period_s, 400, endpoint=False))
+    samples = road.path_position(np.linspace(0, road.period_s, 400, endpoint=False))
+    tangents = road.path_velocity(np.linspace(0, road.period_s, 400, endpoint=False))
     normals = np.stack([-tangents[:, 1], tangents[:, 0]], axis=1)
     normals /= np.linalg.norm(normals, axis=1, keepdims=True)
 
