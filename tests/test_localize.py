@@ -1,0 +1,210 @@
+"""`slam-app localize` and `slam-app merge` on real KITTI scans (kitti_hdl64_101 = KITTI 00
+frames 0-100), the localiser's exact geometry, and the bad inputs they refuse."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from slam_app.core.localizer import distance_past_path
+from slam_app.datasets.derived import derive_scan_folder
+from slam_app.errors import InputError
+from slam_app.lidar.field_of_view import field_of_view, sensor_mismatch
+from slam_app.pipelines.localize import parse_initial_pose
+from slam_app.trajectory import read_tum
+from tests.helpers import run_cli
+
+# -- exact geometry (unit tier) ------------------------------------------------------------------
+
+
+def test_distance_past_path_ends_and_sides() -> None:
+    path = np.array([[0.0, 0, 0], [1, 0, 0], [2, 0, 0]])
+    assert distance_past_path(path, np.array([1.0, 0.5, 0])) == pytest.approx((0.5, 0.0))
+    assert distance_past_path(path, np.array([3.0, 0, 0])) == pytest.approx((1.0, 1.0))  # past the end
+    assert distance_past_path(path, np.array([-0.25, 0, 0])) == pytest.approx((0.25, 0.25))  # before the start
+    distance, past = distance_past_path(path, np.array([2.0, 3.0, 0]))  # beside the end, not past it
+    assert distance == pytest.approx(3.0) and past == pytest.approx(0.0)
+
+
+def test_initial_pose_parsing() -> None:
+    T = parse_initial_pose("1,2,3,90")
+    np.testing.assert_allclose(T[:3, 3], [1, 2, 3])
+    np.testing.assert_allclose(T[:3, :3] @ [1, 0, 0], [0, 1, 0], atol=1e-12)
+    for bad in ("1,2,3", "a,b,c,d", "1,2,3,nan"):
+        with pytest.raises(InputError, match="initial-pose"):
+            parse_initial_pose(bad)
+
+
+def test_field_of_view_tells_spinning_from_forward_looking() -> None:
+    rng = np.random.default_rng(0)
+    azimuth = rng.uniform(-np.pi, np.pi, 20000)
+    elevation = rng.uniform(np.radians(-24), np.radians(2), 20000)
+    spinning = 20 * np.column_stack([np.cos(azimuth) * np.cos(elevation), np.sin(azimuth) * np.cos(elevation),
+                                     np.sin(elevation)])
+    forward = spinning[np.abs(azimuth) < np.radians(35)]
+    a, b = field_of_view(spinning), field_of_view(forward)
+    assert a.horizontal_deg == 360.0 and 65 <= b.horizontal_deg <= 75
+    assert sensor_mismatch(a, field_of_view(spinning[::2])) is None  # half the points: the same sensor
+    assert "azimuth" in sensor_mismatch(a, b)
+
+
+# -- real data ------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def runs(kitti_scans: Path, tmp_path_factory) -> Path:
+    return tmp_path_factory.mktemp("localize")
+
+
+@pytest.fixture(scope="module")
+def map_0_70(kitti_scans: Path, runs: Path) -> Path:
+    out = runs / "map_0_70"
+    result = run_cli("map", kitti_scans, "--out", out, "--max-frames", 71)
+    assert result.returncode == 0, result.stderr
+    return out
+
+
+@pytest.fixture(scope="module")
+def scans_30_100_half(kitti_scans: Path, runs: Path) -> Path:
+    """KITTI scans 30-100 with half of each scan's points dropped (seeded)."""
+    return derive_scan_folder(kitti_scans, runs / "scans_30_100_half", range(30, 101), drop_fraction=0.5, seed=7)
+
+
+@pytest.fixture(scope="module")
+def map_85_100(kitti_scans: Path, runs: Path) -> Path:
+    out = runs / "map_85_100"
+    result = run_cli("map", kitti_scans, "--out", out, "--start", 85)
+    assert result.returncode == 0, result.stderr
+    return out
+
+
+def _localization(out: Path) -> tuple[list[dict], dict]:
+    return json.loads((out / "localization.json").read_text())["scans"], json.loads((out / "metrics.json").read_text())
+
+
+def _rmse_against(run: Path, out: Path, first_stamp: float, last_stamp: float) -> float:
+    """Position RMSE of the localised poses against the map run's own poses of the same scans
+    (same stamps), in the map's frame, no alignment."""
+    mapped, localised = read_tum(run / "trajectory_tum.txt"), read_tum(out / "trajectory_tum.txt")
+    by_stamp = {round(s, 6): T for s, T in zip(mapped.stamps, mapped.poses)}
+    errors = [np.linalg.norm(T[:3, 3] - by_stamp[round(s, 6)][:3, 3]) for s, T in zip(localised.stamps, localised.poses)
+              if first_stamp <= s <= last_stamp]
+    assert errors
+    return float(np.sqrt(np.mean(np.square(errors))))
+
+
+def test_localize_from_the_identity_guess(map_0_70: Path, scans_30_100_half: Path, runs: Path) -> None:
+    """Scans 30-70 in the map within 0.05 m of the mapping run's own poses (the identity guess
+    does not register 25 m away, so the map is searched); 71-100 reported outside the map."""
+    out = runs / "loc_identity"
+    result = run_cli("localize", map_0_70, scans_30_100_half, "--out", out)
+    assert result.returncode == 0, result.stderr
+    scans, metrics = _localization(out)
+    status = [s["status"] for s in scans]
+    assert status[:41] == ["localised"] * 41, status[:41]
+    assert status[41:] == ["outside map"] * 30
+    stamps = np.loadtxt(scans_30_100_half / "times.txt")
+    assert _rmse_against(map_0_70, out, stamps[0], stamps[40]) <= 0.05
+    assert metrics["localization"]["first_localised_scan"] == 0
+    assert len(read_tum(out / "trajectory_tum.txt").stamps) == 71
+
+
+def test_localize_global_from_scan_50(map_0_70: Path, scans_30_100_half: Path, runs: Path) -> None:
+    out = runs / "loc_global"
+    result = run_cli("localize", map_0_70, scans_30_100_half, "--out", out, "--global", "--start", 20,
+                     "--max-frames", 21)
+    assert result.returncode == 0, result.stderr
+    scans, metrics = _localization(out)
+    assert metrics["localization"]["scans_until_localised"] <= 5
+    assert all(s["status"] == "localised" for s in scans[metrics["localization"]["scans_until_localised"] - 1:])
+    stamps = np.loadtxt(scans_30_100_half / "times.txt")
+    assert _rmse_against(map_0_70, out, stamps[20], stamps[40]) <= 0.05
+
+
+def test_localize_extend_maps_the_new_part(map_0_70: Path, scans_30_100_half: Path, kitti_run: Path,
+                                           runs: Path) -> None:
+    """With --extend the scans past the map are mapped (keyframes, map.ply) and the whole
+    trajectory's ATE is within 1.2x that of mapping all 101 scans in one run."""
+    out = runs / "loc_extend"
+    result = run_cli("localize", map_0_70, scans_30_100_half, "--out", out, "--extend")
+    assert result.returncode == 0, result.stderr
+    metrics = json.loads((out / "metrics.json").read_text())
+    single = json.loads((kitti_run / "metrics.json").read_text())["evaluation"]["ate"]["rmse"]
+    assert metrics["evaluation"]["ate"]["rmse"] <= 1.2 * single
+    assert metrics["frames"]["keyframes"] > 5 and (out / "map.ply").is_file()
+    index = json.loads((out / "keyframes" / "index.json").read_text())["keyframes"]
+    assert len(index) == metrics["frames"]["keyframes"]
+
+
+def test_a_recording_that_never_enters_the_map_stays_lost(kitti_scans: Path, map_85_100: Path, runs: Path) -> None:
+    """Map scans 85-100, localise scans 0-5 (about 70 m before the map begins): every scan
+    lost, no pose written, exit 0."""
+    out = runs / "loc_never"
+    result = run_cli("localize", map_85_100, kitti_scans, "--out", out, "--global", "--max-frames", 6)
+    assert result.returncode == 0, result.stderr
+    scans, metrics = _localization(out)
+    assert [s["status"] for s in scans] == ["lost"] * 6 and not any(s["has_pose"] for s in scans)
+    assert (out / "trajectory_tum.txt").read_text() == ""
+    assert metrics["localization"]["first_localised_scan"] is None
+
+
+def test_localize_refuses_unusable_map_runs(map_0_70: Path, kitti_scans: Path, shared_data: Path,
+                                            runs: Path) -> None:
+    incomplete = runs / "incomplete"
+    shutil.copytree(map_0_70, incomplete)
+    (incomplete / "INCOMPLETE").write_text("")
+    old = runs / "old_format"
+    shutil.copytree(map_0_70, old)
+    metrics = json.loads((old / "metrics.json").read_text())
+    metrics.pop("run_format")
+    (old / "metrics.json").write_text(json.dumps(metrics))
+    cases = [(incomplete, kitti_scans, "not complete"), (old, kitti_scans, "run format"),
+             (map_0_70, shared_data / "livox_avia_hku_loop", "another kind of sensor"),
+             (runs / "missing", kitti_scans, "not a directory")]
+    for number, (map_run, data, message) in enumerate(cases):
+        out = runs / f"refused_{number}"
+        result = run_cli("localize", map_run, data, "--out", out)
+        assert result.returncode == 2, (message, result.stderr)
+        assert message in result.stderr and "Traceback" not in result.stderr
+        assert not (out / "metrics.json").exists() or json.loads((out / "metrics.json").read_text())["status"] != \
+            "complete"
+
+
+def test_merge_two_sessions(kitti_scans: Path, kitti_run: Path, map_85_100: Path, runs: Path) -> None:
+    """Scans 0-60 and 40-100 mapped as two sessions, each from its own origin: the merge finds
+    inter-session edges in the overlap, keeps the first session's frame and its ATE is within
+    1.2x that of the single run."""
+    a, b, out = runs / "session_a", runs / "session_b", runs / "merged"
+    assert run_cli("map", kitti_scans, "--out", a, "--max-frames", 61).returncode == 0
+    assert run_cli("map", kitti_scans, "--out", b, "--start", 40).returncode == 0
+    result = run_cli("merge", a, b, "--out", out)
+    assert result.returncode == 0, result.stderr
+    metrics = json.loads((out / "metrics.json").read_text())
+    single = json.loads((kitti_run / "metrics.json").read_text())["evaluation"]["ate"]["rmse"]
+    assert metrics["evaluation"]["ate"]["rmse"] <= 1.2 * single
+    graph = json.loads((out / "graph.json").read_text())
+    stamps = {n["id"]: n["stamp"] for n in graph["nodes"]}
+    inter = [e for e in graph["edges"] if e["kind"] == "inter_session" and e["accepted"]]
+    times = np.loadtxt(kitti_scans / "times.txt")
+    assert sum(times[40] <= stamps[e["to"]] <= times[60] for e in inter) >= 5
+    reference = read_tum(a / "groundtruth_tum.txt")
+    at = {round(s, 6): T for s, T in zip(reference.stamps, reference.poses)}
+    for edge in inter:  # each one true: the relative pose of its two scans in the reference
+        T_ref = np.linalg.inv(at[round(stamps[edge["from"]], 6)]) @ at[round(stamps[edge["to"]], 6)]
+        assert np.linalg.norm(T_ref[:3, 3] - np.asarray(edge["T_from_to"])[:3, 3]) < 0.3, edge["details"]
+    assert {n["session"] for n in graph["nodes"]} == {"a", "b"}
+    first_a = json.loads((a / "keyframes" / "index.json").read_text())["keyframes"][0]["T_world_lidar"]
+    np.testing.assert_allclose(graph["nodes"][0]["T_world_node"], first_a, atol=1e-3)
+    index = json.loads((out / "keyframes" / "index.json").read_text())["keyframes"]
+    assert [e["session"] for e in index].count("b") == metrics["frames"]["keyframes_b"]
+    # the merged run is a map run of its own: localise in it
+    assert run_cli("localize", out, kitti_scans, "--out", runs / "loc_merged", "--start", 90).returncode == 0
+    # bad input: the same run twice; sessions with no place in common
+    same = run_cli("merge", a, a, "--out", runs / "merged_same")
+    assert same.returncode == 2 and "same run" in same.stderr
+    apart = run_cli("merge", map_85_100, a, "--out", runs / "merged_apart")
+    assert apart.returncode == 2 and "share no place" in apart.stderr, apart.stderr
