@@ -255,7 +255,8 @@ def localize_command(
         pose = parse_initial_pose(initial_pose) if initial_pose is not None else None
         map_run = read_map_run(map_run)
         cfg = load_config(config, base=map_run.path / "config.yaml")
-        cfg.localize = load_config(config).localize  # the map run's own localize section is not this run's
+        own = load_config(config)  # the map run's recording and localize settings are not this run's
+        cfg.dataset, cfg.localize = own.dataset, own.localize
         overrides = {"name": dataset, "gt_path": str(gt) if gt else None}
         cfg.dataset = cfg.dataset.model_copy(update={k: v for k, v in overrides.items() if v is not None})
         source = open_dataset(data, cfg.dataset)

@@ -250,7 +250,7 @@ class LocalizeConfig(_Strict):
     inlier_distance_m: float | None = Field(
         None, gt=0, description="a scan point is explained by the map when a map point is this close after "
         "registration (m); None = half the lidar voxel size (the spacing of the stored keyframe points)")
-    min_fitness: float = Field(0.75, gt=0, le=1, description="share of the scan's points the map must explain for "
+    min_fitness: float = Field(0.85, gt=0, le=1, description="share of the scan's points the map must explain for "
                                "a scan to count as localised")
     odometry_guess_above_m: float = Field(
         0.1, ge=0, description="when the last constant-velocity guess was further off than this (m), the next scan "
@@ -258,7 +258,7 @@ class LocalizeConfig(_Strict):
     retry_below_fitness: float = Field(0.9, gt=0, le=1, description="a tracked scan the map explains less of is "
                                        "registered again, coarse to fine, from the motion guess and from no motion; "
                                        "the best of the three is kept")
-    relocalize_min_fitness: float = Field(0.8, gt=0, le=1, description="the same, for a pose found by place "
+    relocalize_min_fitness: float = Field(0.85, gt=0, le=1, description="the same, for a pose found by place "
                                           "recognition (no motion guess to go on)")
     relocalize_ambiguity_margin: float = Field(
         0.1, ge=0, le=1, description="a found pose is trusted only when every other hypothesis more than "
@@ -268,7 +268,9 @@ class LocalizeConfig(_Strict):
                                        "(the nearest by Scan Context distance)")
     relocalize_max_descriptor_distance: float = Field(0.5, gt=0, le=1, description="Scan Context distance above "
                                                       "which a map keyframe is no candidate")
-    relocalize_after_lost: int = Field(1, ge=1, description="scans lost in a row before the map is searched again")
+    relocalize_after_lost: int = Field(0, ge=0, description="scans lost in a row (the map explains too little of "
+                                       "them from the motion guess) before the map is searched again; 0 = at once, "
+                                       "on the first such scan")
     end_margin_m: float = Field(0.5, ge=0, description="a scan more than this past either end of the map run's "
                                 "path is outside the map (m)")
     max_path_distance_m: float = Field(10.0, gt=0, description="a scan farther than this from the map run's path is "

@@ -5,18 +5,28 @@ from __future__ import annotations
 
 import json
 import shutil
+import socket
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from slam_app.core.localizer import distance_past_path
+from slam_app.core.merge import Session, consensus_alignment, moved_with_keyframes
 from slam_app.datasets.derived import derive_scan_folder
 from slam_app.errors import InputError
+from slam_app.graph.pose_graph import Edge
 from slam_app.lidar.field_of_view import field_of_view, sensor_mismatch
 from slam_app.pipelines.localize import parse_initial_pose
 from slam_app.trajectory import read_tum
+from slam_app.viewer.app import RunViewer
 from tests.helpers import run_cli
+
+
+def _free_port() -> int:
+    with socket.socket() as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
 
 # -- exact geometry (unit tier) ------------------------------------------------------------------
 
@@ -50,6 +60,38 @@ def test_field_of_view_tells_spinning_from_forward_looking() -> None:
     assert a.horizontal_deg == 360.0 and 65 <= b.horizontal_deg <= 75
     assert sensor_mismatch(a, field_of_view(spinning[::2])) is None  # half the points: the same sensor
     assert "azimuth" in sensor_mismatch(a, b)
+
+
+def test_scans_move_with_their_keyframe() -> None:
+    stamps = np.array([0.0, 0.5, 1.0, 1.5, 2.0])
+    poses = np.tile(np.eye(4), (5, 1, 1))
+    poses[:, 0, 3] = stamps
+    keyframe_stamps = np.array([0.0, 1.0])
+    before = poses[[0, 2]]
+    after = before.copy()
+    after[1, 1, 3] = 3.0  # keyframe 1 moved 3 m along y
+    moved = moved_with_keyframes(stamps, poses, keyframe_stamps, before, after)
+    np.testing.assert_allclose(moved[:2], poses[:2])
+    np.testing.assert_allclose(moved[2:, 1, 3], 3.0)
+    np.testing.assert_allclose(moved[:, 0, 3], stamps)
+
+
+def test_the_alignment_most_places_agree_on_wins_over_a_false_one() -> None:
+    T_a_b = np.eye(4)
+    T_a_b[:3, 3] = [10.0, -2.0, 0.5]
+    poses = np.tile(np.eye(4), (4, 1, 1))
+    poses[:, 0, 3] = np.arange(4.0)
+    a = Session(poses, [np.zeros((1, 3))] * 4, np.zeros((4, 2, 4)), np.arange(4.0), [])
+    b = Session(poses, [np.zeros((1, 3))] * 4, np.zeros((4, 2, 4)), np.arange(4.0), [])
+    edges = []
+    for k in range(4):  # T_k_j = inv(T_a(k)) T_a_b T_b(j), the last one 5 m off
+        T = np.linalg.inv(poses[k]) @ T_a_b @ poses[k]
+        if k == 3:
+            T[1, 3] += 5.0
+        edges.append(Edge(k, 4 + k, "inter_session", T, np.eye(6), info={"fitness": 0.9}))
+    found, support = consensus_alignment(a, b, edges, offset=4)
+    np.testing.assert_allclose(found, T_a_b, atol=1e-12)
+    assert support == 3
 
 
 # -- real data ------------------------------------------------------------------------------------
@@ -111,6 +153,11 @@ def test_localize_from_the_identity_guess(map_0_70: Path, scans_30_100_half: Pat
     assert _rmse_against(map_0_70, out, stamps[0], stamps[40]) <= 0.05
     assert metrics["localization"]["first_localised_scan"] == 0
     assert len(read_tum(out / "trajectory_tum.txt").stamps) == 71
+    viewer = RunViewer(out, "127.0.0.1", _free_port())
+    try:  # a localisation run is shown on its map run's map
+        assert viewer.mapped.path == map_0_70.resolve() and "trajectory: optimised" in viewer.layers
+    finally:
+        viewer.stop()
 
 
 def test_localize_global_from_scan_50(map_0_70: Path, scans_30_100_half: Path, runs: Path) -> None:
@@ -201,6 +248,12 @@ def test_merge_two_sessions(kitti_scans: Path, kitti_run: Path, map_85_100: Path
     np.testing.assert_allclose(graph["nodes"][0]["T_world_node"], first_a, atol=1e-3)
     index = json.loads((out / "keyframes" / "index.json").read_text())["keyframes"]
     assert [e["session"] for e in index].count("b") == metrics["frames"]["keyframes_b"]
+    viewer = RunViewer(out, "127.0.0.1", _free_port())
+    try:  # the viewer shows both sessions in two colours
+        assert {"trajectory: session a", "trajectory: session b", "graph: inter_session"} <= set(viewer.layers)
+        assert "session" in viewer.map_colors
+    finally:
+        viewer.stop()
     # the merged run is a map run of its own: localise in it
     assert run_cli("localize", out, kitti_scans, "--out", runs / "loc_merged", "--start", 90).returncode == 0
     # bad input: the same run twice; sessions with no place in common

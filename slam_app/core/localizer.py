@@ -187,30 +187,30 @@ class Localizer:
         source = voxel_down_sample(frame_ds, self.voxel * 1.5)
         event = None
         fitness = None
-        if prediction is None or (self.lost_in_a_row >= self.config.relocalize_after_lost):
+        if prediction is None:
             found, event = self._acquire(source, frame_ds)
-            if found is not None:
-                T, fitness, status = found.T_map_lidar, found.fitness, Status.localised
-            elif prediction is None:
+            if found is None:
                 self.last_stamp = scan.stamp
                 return LocalizationStep(scan.index, scan.stamp, Status.lost, None, None, event)
-            else:
-                T, status = self._odometry(source, prediction), Status.lost
-                self.lost_in_a_row += 1
+            T, fitness, status = found.T_map_lidar, found.fitness, Status.localised
         elif self._outside(prediction[:3, 3]):
             T, status = self._odometry(source, prediction, self.prior_voxels if self.extend else None), Status.outside
         else:
             T, fitness = self._track(source, frame_ds, prediction)
-            if fitness >= self.config.min_fitness:
-                status = Status.localised
-            else:
-                T, status = self._odometry(source, prediction), Status.lost
+            status = Status.localised
+            if fitness < self.config.min_fitness:
+                self.lost_in_a_row += 1
+                found = None
+                if self.lost_in_a_row > self.config.relocalize_after_lost:
+                    found, event = self._acquire(source, frame_ds)
+                if found is not None:
+                    T, fitness = found.T_map_lidar, found.fitness
+                else:
+                    T, status = self._odometry(source, prediction), Status.lost
         if status == Status.localised:
             self.lost_in_a_row = 0
             if self._outside(T[:3, 3]):
                 status = Status.outside
-        elif status == Status.lost and event is None:
-            self.lost_in_a_row += 1
         if prediction is not None:
             deviation = np.linalg.inv(prediction) @ T
             self.threshold.update_model_deviation(deviation)

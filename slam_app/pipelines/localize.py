@@ -66,6 +66,8 @@ def read_map_run(path: str | Path) -> MapRun:
         written = "no run format (written before runs recorded one)" if version is None else f"run format {version}"
         raise InputError(path / "metrics.json", f"{written}; this slam_app reads run format {RUN_FORMAT}: map the "
                                                 "recording again")
+    if metrics.get("pipeline") == "localize":
+        raise InputError(path, f"a localisation run, not a map: use its map run {metrics.get('map_run')}")
     run = load_run(path)
     if not run.keyframes:
         raise InputError(path, "the run has no lidar keyframes (a camera run, or no scan registered): no map to use")

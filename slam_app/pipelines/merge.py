@@ -36,6 +36,7 @@ from slam_app.trajectory import Trajectory, read_tum
 from slam_app.types import Keyframe
 
 log = logging.getLogger(__name__)
+POSE_EDGE_KINDS = ("odometry", "loop", "inter_session")
 
 @dataclass(frozen=True, eq=False)
 class SessionRun:
@@ -44,6 +45,7 @@ class SessionRun:
     trajectory: Trajectory
     config: SlamConfig
     reference: Trajectory | None
+    keyframes: list[dict]  # keyframes/index.json entries
 
 
 def read_session(path: str | Path) -> SessionRun:
@@ -56,12 +58,12 @@ def read_session(path: str | Path) -> SessionRun:
     edges = _read_edges(path / "graph.json", len(map_run.prior.scans))
     reference = read_tum(path / "groundtruth_tum.txt") if (path / "groundtruth_tum.txt").is_file() else None
     session = Session(map_run.prior.T_world_lidar, map_run.prior.scans, descriptors, map_run.stamps, edges)
-    return SessionRun(path, session, run.trajectory, map_run.config, reference)
+    return SessionRun(path, session, run.trajectory, map_run.config, reference, run.keyframes)
 
 
 def _read_edges(path: Path, keyframes: int) -> list[Edge]:
-    """The accepted odometry and loop edges of a run's graph.json (odometry only chains: a
-    run without a graph gets its keyframe chain from the poses instead, by the caller)."""
+    """The accepted pose edges of a run's graph.json: odometry, loops and, for a merged run,
+    its inter-session edges (IMU and VIO edges are summaries of factors, not measurements)."""
     if not path.is_file():
         raise InputError(path, "missing: the run kept no pose graph (graph.enabled was off); map it with the graph")
     try:
@@ -69,7 +71,7 @@ def _read_edges(path: Path, keyframes: int) -> list[Edge]:
         edges = [Edge(int(e["from"]), int(e["to"]), e["kind"], np.asarray(e["T_from_to"], dtype=np.float64),
                       np.asarray(e["information_rot_trans"], dtype=np.float64), e.get("robust_kernel"),
                       float(e.get("robust_param") or 1.0))
-                 for e in data["edges"] if e.get("accepted", True) and e["kind"] in ("odometry", "loop")]
+                 for e in data["edges"] if e.get("accepted", True) and e["kind"] in POSE_EDGE_KINDS]
     except (OSError, ValueError, KeyError, TypeError) as exc:
         raise InputError(path, f"unreadable pose graph: {exc}".splitlines()[0]) from None
     bad = [e for e in edges if not (0 <= e.i < keyframes and 0 <= e.j < keyframes)
@@ -128,11 +130,9 @@ class MergeJob:
                                                                   session.session.T_world_lidar, poses))
 
     def write_keyframes(self, poses_a: np.ndarray, poses_b: np.ndarray) -> None:
-        entries_a = load_run(self.a.path).keyframes
-        entries_b = load_run(self.b.path).keyframes
         node = 0
-        for name, entries, session, poses in (("a", entries_a, self.a.session, poses_a),
-                                              ("b", entries_b, self.b.session, poses_b)):
+        for name, entries, session, poses in (("a", self.a.keyframes, self.a.session, poses_a),
+                                              ("b", self.b.keyframes, self.b.session, poses_b)):
             for entry, points, T in zip(entries, session.scans, poses):
                 self.run.add_keyframe(Keyframe(node, int(entry["scan_index"]), float(entry["stamp"]), T, points),
                                       session=name)

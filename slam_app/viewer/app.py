@@ -15,6 +15,7 @@ from slam_app.session import load_run
 from slam_app.trajectory import read_tum
 from slam_app.viewer.report import metrics_panel_html, write_report
 from slam_app.viewer.scene import (
+    SESSION_COLORS,
     TRAJECTORY_COLORS,
     budget_downsample,
     edge_segments,
@@ -41,16 +42,22 @@ class RunViewer:
     def __init__(self, run_path: str | Path, host: str = "127.0.0.1", port: int = 8080,
                  point_budget: int = 1_000_000) -> None:
         self.run = load_run(run_path)
-        if not self.run.keyframes:
+        # the run whose keyframes and map are shown: a localisation run's map run unless it mapped (--extend)
+        self.mapped = self.run
+        map_run = self.run.metrics.get("map_run") if self.run.metrics.get("pipeline") == "localize" else None
+        if not self.run.keyframes and map_run is not None:
+            self.mapped = load_run(map_run)
+        if not self.mapped.keyframes:
             raise InputError(self.run.path, "run has no keyframes to show")
-        missing = [k["file"] for k in self.run.keyframes if not (self.run.path / "keyframes" / k["file"]).is_file()]
+        mapped = self.mapped
+        missing = [k["file"] for k in mapped.keyframes if not (mapped.path / "keyframes" / k["file"]).is_file()]
         if missing:
-            raise InputError(self.run.path / "keyframes" / missing[0], f"keyframe scan listed in keyframes/index.json "
-                                                                      f"is missing ({len(missing)} missing)")
+            raise InputError(mapped.path / "keyframes" / missing[0], f"keyframe scan listed in keyframes/index.json "
+                                                                     f"is missing ({len(missing)} missing)")
         self.point_budget = point_budget
         self.server = start_server(host, port)
         self.server.gui.configure_theme(show_logo=False)
-        self.keyframe_poses = np.stack([np.array(k["T_world_lidar"]) for k in self.run.keyframes])
+        self.keyframe_poses = np.stack([np.array(k["T_world_lidar"]) for k in self.mapped.keyframes])
         self.origin = self.run.trajectory.positions.mean(axis=0) if len(self.run.trajectory) else np.zeros(3)
         self.layers: dict[str, object] = {}
         self.selected = 0
@@ -76,11 +83,12 @@ class RunViewer:
     def _load_map(self) -> np.ndarray:
         from slam_app.mapping import build_map, read_map
 
-        path = self.run.path / "map.ply"
+        path = self.mapped.path / "map.ply"
         if path.is_file():
             return read_map(path)
 
-        return build_map(list(self.keyframe_poses), [self.run.keyframe_points(k) for k in self.run.keyframes], 0.2)
+        mapped = self.mapped
+        return build_map(list(self.keyframe_poses), [mapped.keyframe_points(k) for k in mapped.keyframes], 0.2)
 
     def _build_scene(self) -> None:
         scene = self.server.scene
@@ -89,10 +97,16 @@ class RunViewer:
         _, nearest = cKDTree(self.keyframe_poses[:, :3, 3]).query(world_map)
         self.map_colors = {"height": height_colors(world_map),
                            "time (nearest keyframe)": index_colors(nearest, len(self.keyframe_poses))}
+        sessions = [k.get("session") for k in self.mapped.keyframes]
+        if all(sessions):  # a merged run: the map coloured by the session that saw each part
+            palette = np.array([SESSION_COLORS.get(name, (200, 200, 200)) for name in sessions], np.uint8)
+            self.map_colors["session"] = palette[nearest]
         self.layers["map"] = scene.add_point_cloud("/map", self._shift(world_map), self.map_colors["height"],
                                                    point_size=0.08, precision="float32")
         trajectories = {"optimised": self.run.trajectory}
-        for label, name in (("odometry", "trajectory_odometry_tum.txt"), ("ground truth", "groundtruth_tum.txt")):
+        for label, name in (("odometry", "trajectory_odometry_tum.txt"), ("ground truth", "groundtruth_tum.txt"),
+                            ("session a", "trajectory_session_a_tum.txt"),
+                            ("session b", "trajectory_session_b_tum.txt")):
             if (self.run.path / name).is_file():
                 trajectories[label] = read_tum(self.run.path / name)
         for label, trajectory in trajectories.items():
@@ -103,7 +117,7 @@ class RunViewer:
         graph_path = self.run.path / "graph.json"
         if graph_path.is_file():
             graph = json.loads(graph_path.read_text())
-            poses = {k["id"]: np.array(k["T_world_lidar"]) for k in self.run.keyframes}
+            poses = {k["id"]: np.array(k["T_world_lidar"]) for k in self.mapped.keyframes}
             for layer, (segments, colors) in edge_segments(graph, poses).items():
                 segments = segments - self.origin
                 self.layers[f"graph: {layer}"] = scene.add_line_segments(
@@ -116,9 +130,9 @@ class RunViewer:
         self._show_keyframe(0)
 
     def _show_keyframe(self, index: int) -> None:
-        entry = self.run.keyframes[index]
+        entry = self.mapped.keyframes[index]
         T = self.keyframe_poses[index]
-        points = self.run.keyframe_points(entry) @ T[:3, :3].T + T[:3, 3]
+        points = self.mapped.keyframe_points(entry) @ T[:3, :3].T + T[:3, 3]
         self.layers["selected scan"].points = self._shift(points)
         self.layers["selected scan"].colors = np.broadcast_to(np.array(SELECTED_COLOR, np.uint8), points.shape).copy()
         self.selected = index
@@ -127,7 +141,7 @@ class RunViewer:
     def _build_gui(self) -> None:
         gui = self.server.gui
         with gui.add_folder("Timeline"):
-            self.slider = gui.add_slider("keyframe", 0, len(self.run.keyframes) - 1, 1, 0)
+            self.slider = gui.add_slider("keyframe", 0, len(self.mapped.keyframes) - 1, 1, 0)
             self.selected_text = gui.add_text("selected", self._selected_label(), disabled=True)
             self.follow = gui.add_checkbox("camera follow", False)
         with gui.add_folder("Layers"):
@@ -166,7 +180,7 @@ class RunViewer:
             event.client.send_file_download(f"{self.run.path.name}_map.ply", self.map_ply_bytes())
 
     def _selected_label(self) -> str:
-        entry = self.run.keyframes[self.selected]
+        entry = self.mapped.keyframes[self.selected]
         return f"keyframe {entry['id']} (scan {entry['scan_index']}, t = {entry['stamp']:.2f} s)"
 
     def _add_plots(self) -> None:

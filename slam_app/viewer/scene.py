@@ -13,8 +13,13 @@ EDGE_COLORS: dict[str, tuple[int, int, int]] = {
     "loop_rejected": (230, 50, 50),
     "imu": (250, 170, 30),
     "vio": (190, 90, 230),
+    "inter_session": (0, 220, 220),
+    "inter_session_rejected": (230, 50, 50),
 }
-TRAJECTORY_COLORS = {"optimised": (255, 120, 0), "odometry": (120, 120, 120), "ground truth": (0, 170, 255)}
+TRAJECTORY_COLORS = {"optimised": (255, 120, 0), "odometry": (120, 120, 120), "ground truth": (0, 170, 255),
+                     "session a": (255, 120, 0), "session b": (160, 60, 220)}
+#: Map colour per merged session (``slam-app merge``), as the sessions' trajectories.
+SESSION_COLORS = {"a": TRAJECTORY_COLORS["session a"], "b": TRAJECTORY_COLORS["session b"]}
 
 
 def budget_downsample(points: np.ndarray, budget: int, initial_voxel: float = 0.05) -> tuple[np.ndarray, float]:
@@ -56,7 +61,7 @@ def edge_segments(graph: dict, poses: dict[int, np.ndarray]) -> dict[str, tuple[
         if edge["from"] not in poses or edge["to"] not in poses:
             continue
         kind = edge["kind"]
-        layer = f"{kind}_rejected" if kind == "loop" and not edge["accepted"] else kind
+        layer = f"{kind}_rejected" if kind in ("loop", "inter_session") and not edge["accepted"] else kind
         segment = np.stack([poses[edge["from"]][:3, 3], poses[edge["to"]][:3, 3]])
         layers.setdefault(layer, []).append(segment)
     out = {}
