@@ -15,10 +15,12 @@ livox (livox_avia_hku_loop, livox preset): map all 314 scans; localise every 2nd
 lidar.kiss.mapping.voxel_size 0.5. "floor": each of those scans registered against the map from
 the mapping run's own pose: how far the map itself moves it (the reference's own disagreement
 with its map, which no localiser can go below).
-sim (the simulator's town, 64 beams): drive 1 = the demo's 95 s; drive 2 = another noise seed in
-the same town, starting half a lap later and going the other way round, 40 s, localised with
---global against the exact truth (in the map's frame: raw, and after the map run's own SE3
-alignment to the truth, which removes the map's error); merge of the two drives.
+sim (the simulator's town, 64 beams, lidar + IMU): drive 1 = the demo's 95 s; drive 2 = another
+noise seed in the same town, starting half a lap later and going the other way round, 40 s,
+localised with --global against the exact truth (in the map's frame: raw, and after the map
+run's own SE3 alignment to the truth, which removes the map's error); merge of the two drives:
+both drives against the exact truth in drive 1's frame, and the merged ATE (drive 1's scans,
+SE3) beside drive 1 mapped alone.
 """
 
 from __future__ import annotations
@@ -211,10 +213,19 @@ def sim(work: Path) -> list[dict]:
     b = read_tum(merged / "trajectory_session_b_tum.txt")
     truth_b = np.linalg.inv(T_world_map) @ second.road.T_world_body(b.stamps) @ second.T_body_lidar()
     error_b = np.linalg.norm(truth_b[:, :3, 3] - b.poses[:, :3, 3], axis=1)
+    a = read_tum(merged / "trajectory_session_a_tum.txt")
+    truth_a = np.linalg.inv(T_world_map) @ first.road.T_world_body(a.stamps) @ first.T_body_lidar()
+    error_a = np.linalg.norm(truth_a[:, :3, 3] - a.poses[:, :3, 3], axis=1)
+    alone = read_tum(map_1 / "trajectory_tum.txt")
+    error_alone = np.linalg.norm(truth_a[:, :3, 3] - alone.poses[:, :3, 3], axis=1)
     m = metrics(merged)
     rows.append(row("sim", "merge drive 1 + drive 2", inter_session=m["inter_session"],
                     first_frame_kept_m=float(np.linalg.norm(first_node[:3, 3] - own_first[:3, 3])),
-                    drive_2_rmse_vs_truth_m=float(np.sqrt(np.mean(error_b**2))), wall_s=wall))
+                    drive_2_rmse_vs_truth_m=float(np.sqrt(np.mean(error_b**2))),
+                    drive_1_rmse_vs_truth_m=float(np.sqrt(np.mean(error_a**2))),
+                    drive_1_alone_rmse_vs_truth_m=float(np.sqrt(np.mean(error_alone**2))),
+                    ate_m=m["evaluation"]["ate"]["rmse"], single_run_ate_m=metrics(map_1)["evaluation"]["ate"]["rmse"],
+                    drive_2_alone_ate_m=metrics(map_2)["evaluation"]["ate"]["rmse"], wall_s=wall))
     return rows
 
 
@@ -242,8 +253,9 @@ def main() -> None:
             rmse = f"{r['rmse_vs_truth_m']:.3f} / {r['rmse_vs_truth_after_map_alignment_m']:.3f}"
             reference = f"exact truth raw / after the map's alignment (map ATE {r['map_run_ate_m']:.3f})"
         elif "drive_2_rmse_vs_truth_m" in r:
-            rmse = fmt(r["drive_2_rmse_vs_truth_m"])
-            reference = f"exact truth (drive 2), first frame moved {r['first_frame_kept_m']:.1e} m"
+            rmse = f"{r['drive_1_rmse_vs_truth_m']:.3f} / {r['drive_2_rmse_vs_truth_m']:.3f}"
+            reference = (f"exact truth, drive 1 / 2 in drive 1's frame, no alignment (drive 1 alone "
+                         f"{r['drive_1_alone_rmse_vs_truth_m']:.3f}); first pose moved {r['first_frame_kept_m']:.1e} m")
         else:
             rmse, reference = "-", "-"
         ate = f"{r['ate_m']:.4f} ({r['single_run_ate_m']:.4f})" if "ate_m" in r else "-"
