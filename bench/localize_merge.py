@@ -14,7 +14,8 @@ livox (livox_avia_hku_loop, livox preset): map all 314 scans; localise every 2nd
 150, half of each scan's points dropped, --global, with the preset's voxel (1 m) and with
 lidar.kiss.mapping.voxel_size 0.5. "floor": each of those scans registered against the map from
 the mapping run's own pose: how far the map itself moves it (the reference's own disagreement
-with its map, which no localiser can go below).
+with its map, which no localiser can go below), and the share of those scans that, started 0.5 m
+to the side, are not pulled back (the map cannot tell the two poses apart).
 sim (the simulator's town, 64 beams, lidar + IMU): drive 1 = the demo's 95 s; drive 2 = another
 noise seed in the same town, starting half a lap later and going the other way round, 40 s,
 localised with --global against the exact truth (in the map's frame: raw, and after the map
@@ -119,9 +120,11 @@ def kitti(work: Path) -> list[dict]:
     return rows
 
 
-def registration_floor(map_run: Path, scans: Path, indices: list[int], voxel: float) -> float:
+def registration_floor(map_run: Path, scans: Path, indices: list[int], voxel: float) -> tuple[float, float]:
     """Each scan registered against the map from the mapping run's own pose (the localiser's
-    registration, point-to-point at the voxel): RMSE of how far it moves."""
+    registration, point-to-point at the voxel): RMSE of how far it moves; and the share of the
+    scans that, started 0.5 m to the side of that pose, stay more than 0.25 m away from where
+    they went from the pose itself (the map does not tell the two apart)."""
     from kiss_icp.registration import Registration
     from kiss_icp.voxelization import voxel_down_sample
 
@@ -139,15 +142,21 @@ def registration_floor(map_run: Path, scans: Path, indices: list[int], voxel: fl
     registration = Registration(500, 1e-4, 0)
     poses = load_run(map_run).trajectory.poses
     dataset = open_dataset(scans, load_config().dataset)
-    moved = []
+    def register(source: np.ndarray, T: np.ndarray) -> np.ndarray:
+        for distance in (2.0, 1.0, voxel):
+            T = np.asarray(registration.align_points_to_map(source, voxels, T, distance, distance / 3))
+        return T
+
+    moved, stays = [], []
+    side = np.eye(4)
+    side[1, 3] = 0.5
     for index in indices:
         scan = next(iter(dataset.stream(index, 1)))
         source = voxel_down_sample(scan.points, 1.5 * voxel)
-        T = poses[index]
-        for distance in (2.0, 1.0, voxel):
-            T = np.asarray(registration.align_points_to_map(source, voxels, T, distance, distance / 3))
+        T = register(source, poses[index])
         moved.append(np.linalg.norm(T[:3, 3] - poses[index][:3, 3]))
-    return float(np.sqrt(np.mean(np.square(moved))))
+        stays.append(np.linalg.norm(register(source, poses[index] @ side)[:3, 3] - T[:3, 3]) > 0.25)
+    return float(np.sqrt(np.mean(np.square(moved)))), float(np.mean(stays))
 
 
 def livox(work: Path) -> list[dict]:
@@ -170,9 +179,10 @@ def livox(work: Path) -> list[dict]:
         wall = cli("localize", map_run, half, "--out", out, "--global", *extra)
         rmse, n = rmse_against_run(map_run, out)
         m = metrics(out)
-        floor = registration_floor(map_run, scans, indices, voxel or 1.0)
+        floor, ambiguous = registration_floor(map_run, scans, indices, voxel or 1.0)
         rows.append(row("livox", f"every 2nd scan from 150, --global, voxel {voxel or 1.0} m",
-                        rmse_vs_map_run_m=rmse, scans_compared=n, floor_m=floor, status=status_counts(out),
+                        rmse_vs_map_run_m=rmse, scans_compared=n, floor_m=floor,
+                        side_start_not_pulled_back=ambiguous, status=status_counts(out),
                         scans_until_localised=m["localization"]["scans_until_localised"],
                         scans_per_s=m["scans_per_s"], wall_s=wall))
     return rows
@@ -243,7 +253,8 @@ def main() -> None:
         for name in args.only:
             rows += {"kitti": kitti, "livox": livox, "sim": sim}[name](Path(tmp))
     table = Table(title="localize / merge (one run, this machine)")
-    for column in ("data", "case", "RMSE m", "reference", "floor m", "ATE m (single run)", "statuses",
+    for column in ("data", "case", "RMSE m", "reference", "floor m (0.5 m aside stays)", "ATE m (single run)",
+                   "statuses",
                    "scans to localise", "scans/s", "wall s"):
         table.add_column(column)
     for r in rows:
@@ -261,7 +272,8 @@ def main() -> None:
         ate = f"{r['ate_m']:.4f} ({r['single_run_ate_m']:.4f})" if "ate_m" in r else "-"
         statuses = ", ".join(f"{n} {k}" for k, n in r["status"].items()) if "status" in r else \
             f"{r['inter_session']['accepted']} inter-session, {r['inter_session']['kept_by_gnc']} kept"
-        table.add_row(r["data"], r["case"], rmse, reference, fmt(r.get("floor_m")), ate, statuses,
+        floor = "-" if "floor_m" not in r else f"{r['floor_m']:.3f} ({100 * r['side_start_not_pulled_back']:.0f}%)"
+        table.add_row(r["data"], r["case"], rmse, reference, floor, ate, statuses,
                       fmt(r.get("scans_until_localised")), fmt(r.get("scans_per_s"), ".1f"), fmt(r["wall_s"], ".1f"))
     Console(width=240).print(table)
     args.out.mkdir(parents=True, exist_ok=True)

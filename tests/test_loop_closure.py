@@ -66,12 +66,13 @@ def test_kitti_no_revisit_no_loop_and_graph_keeps_odometry(kitti_run):
 
 
 @pytest.fixture(scope="module")
-def livox_runs(shared_data, tmp_path_factory):
-    """The real Livox loop mapped twice: as is, and with a false loop (5 m off) injected."""
+def livox_runs(shared_data, livox_run, tmp_path_factory):
+    """The real Livox loop mapped twice: as is (the session's ``livox_run``), and with a false
+    loop (5 m off) injected."""
     folder = shared_data / "livox_avia_hku_loop"
     dataset_config = DatasetConfig(gt_path=str(folder / "optimized_poses.txt"))
-    runs = {}
-    for name in ("plain", "false_loop"):
+    runs = {"plain": livox_run}
+    for name in ("false_loop",):
         config = load_config(preset="livox")
         config.dataset = dataset_config
         run = RunDirectory.create(tmp_path_factory.mktemp("livox") / name)

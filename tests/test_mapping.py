@@ -5,11 +5,8 @@ import json
 import numpy as np
 import open3d as o3d
 
-from slam_app.config import DatasetConfig, load_config
-from slam_app.datasets import open_dataset
 from slam_app.lidar.keyframes import rotation_angle_deg
-from slam_app.pipelines.lidar import run_mapping
-from slam_app.session import INCOMPLETE, RunDirectory, load_run
+from slam_app.session import INCOMPLETE, load_run
 from slam_app.trajectory import read_trajectory
 
 
@@ -49,12 +46,8 @@ def test_keyframes_follow_thresholds_and_rebuild_the_map(kitti_run):
     assert points[:, 0].max() - points[:, 0].min() > 100
 
 
-def test_livox_maps_without_error(shared_data, tmp_path):
-    folder = shared_data / "livox_avia_hku_loop"
-    config = load_config(preset="livox")
-    config.dataset = DatasetConfig(gt_path=str(folder / "optimized_poses.txt"))
-    run = RunDirectory.create(tmp_path / "livox")
-    metrics = run_mapping(open_dataset(folder, config.dataset), config, run)
+def test_livox_maps_without_error(livox_run):
+    metrics = json.loads((livox_run / "metrics.json").read_text())
     assert metrics["status"] == "complete"
     assert metrics["frames"]["registered"] == 314 and metrics["frames"]["skipped"] == 0
     assert np.isfinite(metrics["evaluation"]["ate"]["rmse"])
