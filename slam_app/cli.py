@@ -224,7 +224,8 @@ def localize_command(
     data: Path = typer.Argument(..., help="the recording to localise (any lidar loader)"),
     out: Path = typer.Option(..., "--out", "-o", help="run directory to create"),
     initial_pose: Optional[str] = typer.Option(None, "--initial-pose", help="x,y,z,yaw (m, m, m, deg) of the first "
-                                               "scan in the map's frame; default: the map's origin, then a search"),
+                                               "scan in the map's frame, taken when it registers; default: place "
+                                               "recognition, the map's origin one more hypothesis"),
     search: bool = typer.Option(False, "--global", help="no guess: find the recording in the map by place "
                                 "recognition, trying later scans until it is sure"),
     extend: bool = typer.Option(False, "--extend", help="map what lies outside the map (keyframes, map.ply)"),
@@ -327,7 +328,8 @@ def merge_command(
     table = Table(title=f"merged {run_a} + {run_b} -> {out}", show_header=False)
     table.add_row("keyframes", f"{metrics['frames']['keyframes_a']} + {metrics['frames']['keyframes_b']}")
     stats = metrics["inter_session"]
-    table.add_row("inter-session edges", f"{stats['accepted']} verified, {stats['kept_by_gnc']} kept by GNC")
+    table.add_row("inter-session edges", f"{stats['accepted']} passed ICP of {stats['verified']} tried, "
+                                         f"{stats['kept_by_gnc']} kept by GNC")
     if "ate" in metrics.get("evaluation", {}):
         table.add_row("ATE rmse (SE3, vs A's reference)", f"{metrics['evaluation']['ate']['rmse']:.4f} m")
     console.print(table)

@@ -245,8 +245,9 @@ class LocalizeConfig(_Strict):
     """`slam-app localize`: tracking a recording in a saved run's map, and finding it there."""
 
     search_correspondence_schedule_m: list[float] = Field(
-        [6.0, 2.0, 1.0], min_length=1, description="registration of a place hypothesis (no motion guess to go "
-        "on): one KISS-ICP alignment per stage at this correspondence distance (m; its kernel a third of it)")
+        [6.0, 2.0, 1.0], min_length=1, description="registration from a place hypothesis, the initial pose or a "
+        "retry of a poorly explained scan: one KISS-ICP alignment per stage at this correspondence distance (m; its "
+        "kernel a third of it)")
     inlier_distance_m: float | None = Field(
         None, gt=0, description="a scan point is explained by the map when a map point is this close after "
         "registration (m); None = half the lidar voxel size (the spacing of the stored keyframe points)")
@@ -258,8 +259,8 @@ class LocalizeConfig(_Strict):
     retry_below_fitness: float = Field(0.9, gt=0, le=1, description="a tracked scan the map explains less of is "
                                        "registered again, coarse to fine, from the motion guess and from no motion; "
                                        "the best of the three is kept")
-    relocalize_min_fitness: float = Field(0.85, gt=0, le=1, description="the same, for a pose found by place "
-                                          "recognition (no motion guess to go on)")
+    relocalize_min_fitness: float = Field(0.85, gt=0, le=1, description="share of the scan's points the map must "
+                                          "explain for a pose found by place recognition (or a given initial pose)")
     relocalize_ambiguity_margin: float = Field(
         0.1, ge=0, le=1, description="a found pose is trusted only when every other hypothesis more than "
         "relocalize_distinct_m away explains at least this much less of the scan (else: try the next scan)")

@@ -39,6 +39,9 @@ def test_distance_past_path_ends_and_sides() -> None:
     assert distance_past_path(path, np.array([-0.25, 0, 0])) == pytest.approx((0.25, 0.25))  # before the start
     distance, past = distance_past_path(path, np.array([2.0, 3.0, 0]))  # beside the end, not past it
     assert distance == pytest.approx(3.0) and past == pytest.approx(0.0)
+    standing = np.array([[0.0, 0, 0], [0, 0, 0], [1, 0, 0], [1, 0, 0]])  # zero-length steps at both ends
+    assert distance_past_path(standing, np.array([1.5, 0, 0])) == pytest.approx((0.5, 0.5))
+    assert distance_past_path(standing[:2], np.array([0.0, 2, 0])) == pytest.approx((2.0, 2.0))
 
 
 def test_initial_pose_parsing() -> None:

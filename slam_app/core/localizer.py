@@ -51,13 +51,14 @@ class Status(str, Enum):
 @dataclass(frozen=True, eq=False)
 class PriorMap:
     """What a saved run gives localisation: its keyframes' optimised poses (K, 4, 4) and scans
-    (lidar frame), one Scan Context descriptor per keyframe scan (K, rings, sectors) and the
-    positions, in order, of every scan the map run registered (where it drove)."""
+    (lidar frame), one Scan Context descriptor per keyframe scan (K, rings, sectors) and where
+    it drove: the positions, in order, of every scan it registered, one array per drive (a
+    merged run has two)."""
 
     T_world_lidar: np.ndarray
     scans: Sequence[np.ndarray]
     descriptors: np.ndarray
-    path: np.ndarray
+    paths: Sequence[np.ndarray]
 
 
 @dataclass(frozen=True, eq=False)
@@ -84,15 +85,14 @@ class _Hypothesis:
 
 
 def _compressed_path(path: np.ndarray, min_step_m: float = 0.05) -> np.ndarray:
-    """The path without steps shorter than ``min_step_m`` (a vehicle standing still), ends kept."""
+    """The path without steps shorter than ``min_step_m`` (a vehicle standing still): the
+    first point, then each point at least that far from the last one kept."""
     if len(path) < 2:
         return path
     kept = [path[0]]
     for point in path[1:]:
         if np.linalg.norm(point - kept[-1]) >= min_step_m:
             kept.append(point)
-    if len(kept) == 1:
-        kept.append(path[-1])
     return np.asarray(kept)
 
 
@@ -100,13 +100,15 @@ def distance_past_path(path: np.ndarray, position: np.ndarray) -> tuple[float, f
     """Distance (m) of ``position`` from the polyline ``path`` (P, 3), and how far it lies past
     the nearer end of the path along the path's direction there (0 when the nearest point is
     not an end)."""
-    if len(path) == 1:
+    a, b = path[:-1], path[1:]
+    moving = np.einsum("ij,ij->i", b - a, b - a) > 0  # steps of no length have no direction: left out
+    a, b = a[moving], b[moving]
+    if len(a) == 0:  # one point: every way out of it is past it
         distance = float(np.linalg.norm(position - path[0]))
         return distance, distance
-    a, b = path[:-1], path[1:]
     ab = b - a
     length2 = np.einsum("ij,ij->i", ab, ab)
-    t = np.clip(np.einsum("ij,ij->i", position - a, ab) / np.maximum(length2, 1e-12), 0.0, 1.0)
+    t = np.clip(np.einsum("ij,ij->i", position - a, ab) / length2, 0.0, 1.0)
     distances = np.linalg.norm(a + t[:, None] * ab - position, axis=1)
     i = int(np.argmin(distances))
     past = 0.0
@@ -124,8 +126,9 @@ def _scaled_motion(delta: np.ndarray, scale: float) -> np.ndarray:
 class Localizer:
     """Scans of a new recording tracked in ``prior``.
 
-    ``initial_pose``: the first scan's guessed ``T_map_lidar`` (identity when None and not
-    ``search``); when it does not register, the map is searched. ``search``: search the map
+    ``initial_pose``: the first scan's guessed ``T_map_lidar``, taken when it registers (else
+    the map is searched); without one (and without ``search``) the map's origin competes with
+    the place hypotheses. ``search``: search the map
     from the first scan (no guess). ``extend``: scans outside the map are mapped into it, and
     keyframes are taken of them (``keyframes`` config).
     """
@@ -153,13 +156,15 @@ class Localizer:
         self.T_keyframes = np.asarray(prior.T_world_lidar)
         self.descriptors = np.asarray(prior.descriptors)
         self.ring_keys = self.descriptors.mean(axis=2)
-        self.path = _compressed_path(np.asarray(prior.path, dtype=np.float64))
+        self.paths = [_compressed_path(np.asarray(path, dtype=np.float64)) for path in prior.paths]
+        self.extending = False  # whether the last scan grew the map (with ``extend``)
         self.local_map = VoxelHashMap(self.voxel, lidar.max_range, points)
         self.kiss = KissOdometry(lidar)  # for scans with per-point times
         self.T_odometry_last: np.ndarray | None = None
         self.odometry_motion = False  # whether this scan's guess came from that odometry
         self.threshold = get_threshold_estimator(kiss_config(lidar))
         self.guess = None if search else (np.eye(4) if initial_pose is None else np.asarray(initial_pose, float))
+        self.guess_given = initial_pose is not None  # a user's guess that registers is taken as it is
         self.selector = KeyframeSelector(keyframes.distance_m, keyframes.angle_deg)
         self.extension: list[Keyframe] = []
         self.T_last: np.ndarray | None = None
@@ -205,22 +210,37 @@ class Localizer:
                     found, event = self._acquire(source, frame_ds)
                 if found is not None:
                     T, fitness = found.T_map_lidar, found.fitness
+                    self._forget_motion()  # the jump is the relocalisation's, not the motion's
+                    prediction = None
                 else:
                     T, status = self._odometry(source, prediction), Status.lost
         if status == Status.localised:
             self.lost_in_a_row = 0
             if self._outside(T[:3, 3]):
                 status = Status.outside
+        if status == Status.outside:
+            self.lost_in_a_row = 0
         if prediction is not None:
             deviation = np.linalg.inv(prediction) @ T
             self.threshold.update_model_deviation(deviation)
             self.motion_model_error_m = float(np.linalg.norm(deviation[:3, 3]))
-        keyframe = self._grow(scan, T, frame_ds) if self.extend and status == Status.outside else None
+        keyframe = None
+        if self.extend and status == Status.outside:
+            keyframe = self._grow(scan, T, frame_ds)
+        else:
+            self.extending = False
         self.local_map.update(frame_ds, T)
         self._advance(scan.stamp, T)
         return LocalizationStep(scan.index, scan.stamp, status, T, fitness, event, keyframe)
 
     # inside -----------------------------------------------------------------------------------
+    def _forget_motion(self) -> None:
+        """After a relocalisation: the last pose was wrong, so its velocity and the recording's
+        recent scans (placed by it) are dropped."""
+        self.T_last = None
+        self.delta, self.delta_dt = np.eye(4), None
+        self.motion_model_error_m = 0.0
+        self.local_map.clear()
     def _predict(self, stamp: float) -> np.ndarray | None:
         """Constant velocity over the stamp gap (a gap of two periods: twice the motion)."""
         if self.T_last is None:
@@ -230,7 +250,7 @@ class Localizer:
         return self.T_last @ _scaled_motion(self.delta, (stamp - self.last_stamp) / self.delta_dt)
 
     def _advance(self, stamp: float, T: np.ndarray) -> None:
-        if self.T_last is not None:
+        if self.T_last is not None and self.last_stamp is not None:
             self.delta = np.linalg.inv(self.T_last) @ T
             self.delta_dt = stamp - self.last_stamp
         self.T_last, self.last_stamp = T, stamp
@@ -262,7 +282,7 @@ class Localizer:
         odometry deskewed the scan."""
         if voxels is None and self.odometry_motion:
             return prediction
-        voxels = voxels or self.local_map
+        voxels = self.local_map if voxels is None else voxels
         if voxels.empty():
             return prediction
         sigma = self.threshold.get_threshold()
@@ -294,19 +314,27 @@ class Localizer:
         return registration_information(frame_ds, self._tree, T, self.inlier_distance).fitness
 
     def _outside(self, position: np.ndarray) -> bool:
-        distance, past = distance_past_path(self.path, position)
-        return distance > self.config.max_path_distance_m or past > self.config.end_margin_m
+        """Past either end of every drive of the map (or too far from all of them)."""
+        for path in self.paths:
+            distance, past = distance_past_path(path, position)
+            if distance <= self.config.max_path_distance_m and past <= self.config.end_margin_m:
+                return False
+        return True
 
     def _acquire(self, source: np.ndarray, frame_ds: np.ndarray) -> tuple[_Hypothesis | None, str]:
         """The first pose, or one after being lost: the initial guess (on the first try only) and
         the map's keyframes nearest by Scan Context, each verified by registration; the best is
         trusted when it explains enough of the scan and no distinct hypothesis comes close."""
         config = self.config
-        hypotheses = self._hypotheses(source, frame_ds)
+        hypotheses = []
         if self.guess is not None:
             T = self._align(source, self.prior_voxels, self.guess, self.config.search_correspondence_schedule_m)
-            hypotheses.append(_Hypothesis(T, self._fitness(frame_ds, T), "the initial pose"))
+            guess = _Hypothesis(T, self._fitness(frame_ds, T), "the initial pose")
             self.guess = None
+            if self.guess_given and guess.fitness >= config.relocalize_min_fitness:  # the user's word, confirmed
+                return guess, f"localised at the initial pose (fitness {guess.fitness:.2f})"
+            hypotheses.append(guess)
+        hypotheses += self._hypotheses(source, frame_ds)
         if not hypotheses:
             return None, "no map keyframe looks like this scan: trying the next scan"
         best = max(hypotheses, key=lambda h: h.fitness)
@@ -351,7 +379,11 @@ class Localizer:
         self.extension.append(keyframe)
         self._map_parts.append(points @ T[:3, :3].T + T[:3, 3])
         self._tree = None
-        self.path = np.vstack([self.path, T[:3, 3]])
+        if self.extending:  # the stretch outside the map so far is one more drive of it
+            self.paths[-1] = np.vstack([self.paths[-1], T[:3, 3]])
+        else:
+            self.paths.append(T[None, :3, 3].copy())
+            self.extending = True
         self.T_keyframes = np.concatenate([self.T_keyframes, T[None]])
         self.descriptors = np.concatenate([self.descriptors, scan_context(points, self.sc_params)[None]])
         self.ring_keys = self.descriptors.mean(axis=2)

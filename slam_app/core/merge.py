@@ -3,7 +3,8 @@
 Every keyframe of the second session looks for its place among the first session's keyframes
 (Scan Context), each candidate verified by the loop closure's ICP; the verified places give the
 second session's frame in the first's (the transform most of them agree on), and one graph
-holds both sessions' own edges (odometry and loops, as their runs weighed them) and the
+holds both sessions' own edges (odometry, loops and the IMU edges that summarise their IMU
+factors, as their runs weighed them) and the
 ``inter_session`` edges, which GNC may reject like loops. The first session's frame is kept
 (the prior stays on its first keyframe). Node ids: the first session's keyframe ids, then the
 second's shifted by the first's keyframe count.
@@ -20,7 +21,6 @@ import numpy as np
 
 from slam_app.config import LoopConfig
 from slam_app.graph.pose_graph import Edge, PoseGraph
-from slam_app.lidar.keyframes import rotation_angle_deg
 from slam_app.loop.descriptors import scan_context_distance, shift_to_yaw
 from slam_app.loop.search import yaw_transform
 from slam_app.loop.submap import submap_points
@@ -55,6 +55,10 @@ class MergeResult:
     stats: dict = field(default_factory=dict)
 
 
+#: Verified places that must agree on the second session's frame before it is joined.
+MIN_AGREEING_PLACES = 2
+
+
 class NoOverlap(ValueError):
     """The sessions share no verified place."""
 
@@ -80,7 +84,7 @@ def inter_session_edges(a: Session, b: Session, loop: LoopConfig, offset: int) -
                           effective_points=loop.effective_points, voxel_size=loop.icp_voxel_m)
     half = loop.submap_keyframes // 2
     edges: list[Edge] = []
-    stats = {"candidates": 0, "verified": 0, "accepted": 0}
+    stats = {"candidates": 0, "verified": 0, "accepted": 0}  # verified: ICP runs; accepted: passed
     robust = None if loop.robust_kernel.value == "none" else loop.robust_kernel.value
     for j in range(len(b.scans)):
         found = _candidates(a, b.descriptors[j], loop)
@@ -103,16 +107,17 @@ def inter_session_edges(a: Session, b: Session, loop: LoopConfig, offset: int) -
     return edges, stats
 
 
-def consensus_alignment(a: Session, b: Session, edges: list[Edge], offset: int, max_distance_m: float = 1.0,
-                        max_angle_deg: float = 5.0) -> tuple[np.ndarray, int]:
+def consensus_alignment(a: Session, b: Session, edges: list[Edge], offset: int,
+                        max_distance_m: float = 1.0) -> tuple[np.ndarray, int]:
     """``T_a_b`` that most edges agree on (each edge gives one: ``T_a(k) T_k_j inv(T_b(j))``),
-    the best-fitting of that group, and how many agree."""
+    the best-fitting of that group, and how many agree. Two agree when they put every verified
+    keyframe of ``b`` within ``max_distance_m`` of each other (so a small rotation far from b's
+    origin counts as what it moves there)."""
     candidates = [a.T_world_lidar[e.i] @ e.T_i_j @ np.linalg.inv(b.T_world_lidar[e.j - offset]) for e in edges]
-    support = []
-    for T in candidates:
-        agree = [U for U in candidates if np.linalg.norm(U[:3, 3] - T[:3, 3]) <= max_distance_m
-                 and rotation_angle_deg(T[:3, :3].T @ U[:3, :3]) <= max_angle_deg]
-        support.append(len(agree))
+    places = np.stack([b.T_world_lidar[e.j - offset][:3, 3] for e in edges])  # in b's frame
+    placed = np.stack([places @ T[:3, :3].T + T[:3, 3] for T in candidates])  # (candidate, place, 3)
+    spread = np.linalg.norm(placed[:, None] - placed[None, :], axis=3).max(axis=2)  # (candidate, candidate)
+    support = list((spread <= max_distance_m).sum(axis=1))
     best = max(range(len(candidates)), key=lambda i: (support[i], edges[i].info["fitness"]))
     return candidates[best], support[best]
 
@@ -126,6 +131,9 @@ def merge_sessions(a: Session, b: Session, loop: LoopConfig, final_iterations: i
         raise NoOverlap(f"none of the second session's {len(b.scans)} keyframes was found in the first session "
                         f"({stats['candidates']} candidates, none verified): the sessions share no place")
     T_a_b, support = consensus_alignment(a, b, edges, offset)
+    if support < MIN_AGREEING_PLACES:
+        raise NoOverlap(f"{len(edges)} places of the second session verified in the first, but no "
+                        f"{MIN_AGREEING_PLACES} of them agree on where it lies: not enough to join them")
     graph = PoseGraph(gnc_inlier_probability=gnc_inlier_probability)
     for k, T in enumerate(a.T_world_lidar):
         graph.add_node(k, float(a.stamps[k]), T)
@@ -140,6 +148,8 @@ def merge_sessions(a: Session, b: Session, loop: LoopConfig, final_iterations: i
         graph.add_edge(edge)
     poses = graph.optimize_batch(final_iterations)
     kept = sum(e.accepted for e in edges)
+    if kept == 0:
+        raise NoOverlap(f"GNC rejected all {len(edges)} verified places between the sessions: nothing joins them")
     stats.update({"kept_by_gnc": kept, "rejected_by_gnc": len(edges) - kept, "alignment_support": support})
     return MergeResult(poses, offset, T_a_b, graph, edges, stats)
 

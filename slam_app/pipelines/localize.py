@@ -11,6 +11,7 @@ prior map and the new part). The map run is only read.
 
 from __future__ import annotations
 
+import json
 import logging
 import time
 from collections.abc import Callable
@@ -33,7 +34,7 @@ from slam_app.pipelines.lidar import StageTimer, peak_rss_mb
 from slam_app.pipelines.lifecycle import run_lifecycle
 from slam_app.pointcloud import voxel_downsample
 from slam_app.session import DESCRIPTORS, INCOMPLETE, RUN_FORMAT, RunDirectory, load_run, read_metrics, run_status
-from slam_app.trajectory import Trajectory
+from slam_app.trajectory import Trajectory, read_tum
 from slam_app.types import LidarScan
 
 log = logging.getLogger(__name__)
@@ -78,9 +79,25 @@ def read_map_run(path: str | Path) -> MapRun:
     descriptors = _read_descriptors(path / "keyframes" / DESCRIPTORS, len(scans), params)
     if config.loop.submap_keyframes != 1:  # the run's describe several keyframes; a query is one scan
         descriptors = np.stack([scan_context(scan, params) for scan in scans])
-    prior = PriorMap(poses, scans, descriptors, run.trajectory.poses[:, :3, 3])
+    index_format = _index_format(path / "keyframes" / "index.json")
+    if index_format != RUN_FORMAT:
+        raise InputError(path / "keyframes" / "index.json", f"run format {index_format}, metrics.json says "
+                                                            f"{RUN_FORMAT}: the run directory is mixed up")
+    drives = [path / f"trajectory_session_{name}_tum.txt" for name in ("a", "b")]
+    if metrics.get("pipeline") == "merge" and all(p.is_file() for p in drives):
+        paths = [read_tum(p).poses[:, :3, 3] for p in drives]  # two drives: the union would leave B's out
+    else:
+        paths = [run.trajectory.poses[:, :3, 3]]
+    prior = PriorMap(poses, scans, descriptors, paths)
     stamps = np.array([entry["stamp"] for entry in run.keyframes], dtype=np.float64)
     return MapRun(path, prior, config, field_of_view(np.vstack(scans[:5])), stamps)
+
+
+def _index_format(path: Path) -> object:
+    try:
+        return json.loads(path.read_text()).get("format")
+    except (OSError, ValueError, AttributeError) as exc:
+        raise InputError(path, f"unreadable keyframe index: {exc}".splitlines()[0]) from None
 
 
 def _read_descriptors(path: Path, count: int, params) -> np.ndarray:
@@ -112,8 +129,9 @@ class LocalizationJob:
         self.on_scan = on_scan
         self.on_step = on_step
         self.mode = "global" if search else ("initial pose" if initial_pose is not None else "identity guess")
+        # the map's descriptors were made with its own Scan Context settings: the queries must match them
         self.localizer = Localizer(map_run.prior, config.localize, config.lidar, config.keyframes,
-                                   scan_context_params(config.loop), initial_pose, search, extend)
+                                   scan_context_params(map_run.config.loop), initial_pose, search, extend)
         self.extend = extend
         self.steps: list[LocalizationStep] = []
         self.skipped: list[dict] = []

@@ -31,12 +31,12 @@ from slam_app.mapping import build_map, write_cloud
 from slam_app.pipelines.lidar import peak_rss_mb
 from slam_app.pipelines.lifecycle import run_lifecycle
 from slam_app.pipelines.localize import read_map_run
-from slam_app.session import DESCRIPTORS, RunDirectory, load_run
+from slam_app.session import DESCRIPTORS, RunDirectory, load_run, read_metrics
 from slam_app.trajectory import Trajectory, read_tum
 from slam_app.types import Keyframe
 
 log = logging.getLogger(__name__)
-POSE_EDGE_KINDS = ("odometry", "loop", "inter_session", "imu")
+POSE_EDGE_KINDS = ("odometry", "loop", "imu")
 
 @dataclass(frozen=True, eq=False)
 class SessionRun:
@@ -53,6 +53,8 @@ def read_session(path: str | Path) -> SessionRun:
     and its reference (``groundtruth_tum.txt``) when it has one."""
     map_run = read_map_run(path)
     path = map_run.path
+    if read_metrics(path).get("pipeline") == "merge":
+        raise InputError(path, "a merged run cannot be merged again yet: merge the sessions it was made of")
     run = load_run(path)
     descriptors = np.load(path / "keyframes" / DESCRIPTORS).astype(np.float64)  # read_map_run checked it
     edges = _read_edges(path / "graph.json", len(map_run.prior.scans))
@@ -62,8 +64,9 @@ def read_session(path: str | Path) -> SessionRun:
 
 
 def _read_edges(path: Path, keyframes: int) -> list[Edge]:
-    """The accepted pose edges of a run's graph.json: odometry, loops and, for a merged run,
-    its inter-session edges (IMU and VIO edges are summaries of factors, not measurements)."""
+    """The accepted pose edges of a run's graph.json: odometry, loops and the IMU edges (the
+    motion its IMU factors predicted, with their information: without them two sessions' roll
+    and pitch drift apart in the merged graph)."""
     if not path.is_file():
         raise InputError(path, "missing: the run kept no pose graph (graph.enabled was off); map it with the graph")
     try:
@@ -118,8 +121,11 @@ class MergeJob:
         metrics["map_points"] = int(world_map.shape[0])
         if a.reference is not None:
             max_diff = 0.5 * self.config.dataset.nominal_period_s
-            metrics["evaluation"] = evaluate(union, a.reference, max_diff=max_diff)
-            metrics["evaluation"]["reference"] = str(a.path / "groundtruth_tum.txt")
+            try:
+                metrics["evaluation"] = evaluate(union, a.reference, max_diff=max_diff)
+                metrics["evaluation"]["reference"] = str(a.path / "groundtruth_tum.txt")
+            except ValueError as exc:
+                metrics["evaluation"] = {"skipped": str(exc)}
         return metrics
 
     @staticmethod
@@ -150,7 +156,8 @@ class MergeJob:
         data["sessions"] = {"a": str(self.a.path.resolve()), "b": str(self.b.path.resolve()),
                             "b_first_node": result.offset}
         self.run.write_text("graph.json", to_json(data))
-        self.run.write_text("graph.g2o", format_g2o(result.T_world_lidar, graph.edges))
+        lidar_edges = [e for e in graph.edges if e.kind != "imu"]  # as a lidar run's graph.g2o: no kinds in g2o
+        self.run.write_text("graph.g2o", format_g2o(result.T_world_lidar, lidar_edges))
 
     def write_partial(self) -> None:
         pass  # the outputs are written at the end, each whole: nothing partial to add
