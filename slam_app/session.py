@@ -80,6 +80,17 @@ def write_atomic(path: Path, data: str | bytes) -> None:
     os.replace(tmp, path)
 
 
+def read_array(path: Path, missing: str, what: str) -> np.ndarray:
+    """A ``.npy`` file of the run; InputError ``missing`` when it is not there, "unreadable
+    ``what``" when numpy cannot read it."""
+    try:
+        return np.load(path)
+    except FileNotFoundError:
+        raise InputError(path, missing) from None
+    except (OSError, ValueError) as exc:
+        raise InputError(path, f"unreadable {what}: {exc}".splitlines()[0]) from None
+
+
 def _looks_like_run(path: Path) -> bool:
     return (path / INCOMPLETE).exists() or (path / "metrics.json").exists()
 
@@ -208,12 +219,7 @@ class RunDirectory:
     def keyframe_scan(self, keyframe_id: int) -> np.ndarray:
         """A keyframe's stored scan (float32)."""
         path = self.keyframe_dir / f"{keyframe_id:06d}.npy"
-        try:
-            points = np.load(path)
-        except FileNotFoundError:
-            raise InputError(path, "keyframe scan of the checkpoint is missing") from None
-        except (OSError, ValueError) as exc:
-            raise InputError(path, f"unreadable keyframe scan: {exc}".splitlines()[0]) from None
+        points = read_array(path, "keyframe scan of the checkpoint is missing", "keyframe scan")
         if points.ndim != 2 or points.shape[1] != 3 or not np.issubdtype(points.dtype, np.floating):
             raise InputError(path, f"not a keyframe scan (an N x 3 float array; this is {points.dtype} "
                                    f"{points.shape})")
@@ -339,12 +345,8 @@ class Run:
 
     def keyframe_points(self, entry: dict) -> np.ndarray:
         path = self.path / "keyframes" / entry["file"]
-        try:
-            return np.load(path).astype(np.float64)
-        except FileNotFoundError:
-            raise InputError(path, "keyframe scan listed in keyframes/index.json is missing") from None
-        except (OSError, ValueError) as exc:
-            raise InputError(path, f"unreadable keyframe scan: {exc}".splitlines()[0]) from None
+        return read_array(path, "keyframe scan listed in keyframes/index.json is missing",
+                          "keyframe scan").astype(np.float64)
 
 
 def load_run(path: str | Path) -> Run:

@@ -11,7 +11,7 @@ from __future__ import annotations
 import logging
 import resource
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -20,7 +20,7 @@ from slam_app import __version__
 from slam_app.config import SlamConfig
 from slam_app.core import checkpoint
 from slam_app.core.slam import LidarSlam, SlamResult
-from slam_app.datasets.base import Dataset
+from slam_app.datasets.base import Dataset, StreamItem
 from slam_app.errors import InputError, ScanError
 from slam_app.evaluation import evaluate
 from slam_app.graph.imu_factors import LidarImu
@@ -53,6 +53,18 @@ class StageTimer:
     def as_ms(self, scans: int) -> dict:
         return {stage: {"total_ms": 1e3 * t, "per_scan_ms": 1e3 * t / max(scans, 1)}
                 for stage, t in self.total_s.items()}
+
+
+def timed_records(stream: Iterable[StreamItem], timer: StageTimer) -> Iterator[StreamItem]:
+    """The records of a data set's stream, the time spent reading each added to ``load``."""
+    records = iter(stream)
+    while True:
+        t0 = time.perf_counter()
+        item = next(records, None)
+        timer.add("load", time.perf_counter() - t0)
+        if item is None:
+            return
+        yield item
 
 
 def lidar_imu_link(dataset: Dataset) -> LidarImu | None:
@@ -158,13 +170,8 @@ class LidarMappingJob:
         """Every record of the data set through the core, in time order (from the first scan not
         seen yet); bad scans skipped."""
         remaining = None if self.max_frames is None else self.max_frames - self.scans_seen
-        stream = iter(self.dataset.stream(self.start + self.scans_seen, remaining)) if remaining != 0 else iter(())
-        while True:
-            t0 = time.perf_counter()
-            item = next(stream, None)
-            self.timer.add("load", time.perf_counter() - t0)
-            if item is None:
-                break
+        stream = self.dataset.stream(self.start + self.scans_seen, remaining) if remaining != 0 else iter(())
+        for item in timed_records(stream, self.timer):
             if isinstance(item, ScanError):
                 self.scans_seen += 1
                 self.skip(item)

@@ -30,10 +30,19 @@ from slam_app.jsonio import to_json
 from slam_app.lidar.field_of_view import FieldOfView, field_of_view, sensor_mismatch
 from slam_app.loop.descriptors import scan_context, scan_context_params
 from slam_app.mapping import build_map, write_cloud
-from slam_app.pipelines.lidar import StageTimer, peak_rss_mb
+from slam_app.pipelines.lidar import StageTimer, peak_rss_mb, timed_records
 from slam_app.pipelines.lifecycle import run_lifecycle
 from slam_app.pointcloud import voxel_downsample
-from slam_app.session import DESCRIPTORS, INCOMPLETE, RUN_FORMAT, RunDirectory, load_run, read_metrics, run_status
+from slam_app.session import (
+    DESCRIPTORS,
+    INCOMPLETE,
+    RUN_FORMAT,
+    RunDirectory,
+    load_run,
+    read_array,
+    read_metrics,
+    run_status,
+)
 from slam_app.trajectory import Trajectory, read_tum
 from slam_app.types import LidarScan
 
@@ -101,12 +110,7 @@ def _index_format(path: Path) -> object:
 
 
 def _read_descriptors(path: Path, count: int, params) -> np.ndarray:
-    try:
-        descriptors = np.load(path)
-    except FileNotFoundError:
-        raise InputError(path, "missing: the run keeps no place descriptors of its keyframes") from None
-    except (OSError, ValueError) as exc:
-        raise InputError(path, f"unreadable: {exc}".splitlines()[0]) from None
+    descriptors = read_array(path, "missing: the run keeps no place descriptors of its keyframes", "descriptors")
     if descriptors.shape != (count, params.rings, params.sectors):
         raise InputError(path, f"shape {descriptors.shape}, the run's {count} keyframes need "
                                f"{(count, params.rings, params.sectors)}")
@@ -152,13 +156,7 @@ class LocalizationJob:
         return metrics
 
     def stream(self) -> None:
-        stream = iter(self.dataset.stream(self.start, self.max_frames))
-        while True:
-            t0 = time.perf_counter()
-            item = next(stream, None)
-            self.timer.add("load", time.perf_counter() - t0)
-            if item is None:
-                break
+        for item in timed_records(self.dataset.stream(self.start, self.max_frames), self.timer):
             if isinstance(item, ScanError):
                 self.scans_seen += 1
                 log.warning("skipping scan: %s", item.one_line())
