@@ -98,6 +98,28 @@ def test_the_alignment_most_places_agree_on_wins_over_a_false_one() -> None:
     assert support == 3
 
 
+def test_the_live_localisation_view_shows_each_status() -> None:
+    from slam_app.core.localizer import LocalizationStep, PriorMap, Status
+    from slam_app.types import LidarScan
+    from slam_app.viewer.live import LiveLocalizationViewer
+
+    rng = np.random.default_rng(0)
+    scan = rng.uniform(-10, 10, (500, 3))
+    prior = PriorMap(np.eye(4)[None], [scan], np.zeros((1, 20, 60)), [np.zeros((1, 3))])
+    viewer = LiveLocalizationViewer("127.0.0.1", _free_port(), prior, min_interval_s=0.0)
+    try:
+        for index, status in enumerate(Status):
+            T = np.eye(4)
+            T[0, 3] = index
+            step = LocalizationStep(index, float(index), status, T, 0.9)
+            viewer(step, LidarScan(index, float(index), scan))
+            assert viewer.status.value == f"scan {index}: {status.value} (fitness 0.90)"
+        viewer(LocalizationStep(3, 3.0, Status.lost, None, None, "searching"), LidarScan(3, 3.0, scan))
+        assert viewer.status.value == "scan 3: lost (fitness -)"
+    finally:
+        viewer.stop()
+
+
 # -- real data ------------------------------------------------------------------------------------
 
 
