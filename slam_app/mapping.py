@@ -30,6 +30,13 @@ def read_map(path: str | Path) -> np.ndarray:
     return cloud.point["positions"].numpy().astype(np.float64)
 
 
+def write_map_ply(run_path: Path, points: np.ndarray) -> None:
+    """A run's ``map.ply``, written beside it and renamed (never half-written)."""
+    tmp = Path(run_path) / ".map.tmp.ply"
+    write_cloud(tmp, points)
+    tmp.replace(Path(run_path) / "map.ply")
+
+
 def write_cloud(path: str | Path, points: np.ndarray) -> None:
     """Write points (float64) as .ply / .pcd (open3d) or .las / .laz (laspy, 1 mm scale)."""
     path = Path(path)

@@ -32,12 +32,12 @@ from scipy.spatial import cKDTree
 
 from slam_app.config import KeyframeConfig, LidarConfig, LocalizeConfig
 from slam_app.errors import InputError
-from slam_app.lidar.information import registration_information
+from slam_app.lidar.information import inlier_fraction
 from slam_app.lidar.keyframes import KeyframeSelector
 from slam_app.lidar.kiss import KissOdometry, kiss_config
 from slam_app.lidar.preprocess import check_points_in_range
-from slam_app.loop.descriptors import ScanContextParams, ring_key, scan_context, scan_context_distance, shift_to_yaw
-from slam_app.loop.search import yaw_transform
+from slam_app.loop.descriptors import ScanContextParams, scan_context, shift_to_yaw
+from slam_app.loop.search import nearest_places, yaw_transform
 from slam_app.pointcloud import voxel_downsample
 from slam_app.types import Keyframe, LidarScan
 
@@ -182,11 +182,10 @@ class Localizer:
             raise InputError(scan.source, f"scan stamp {float(scan.stamp)!r} is not after the previous scan's "
                                           f"{float(self.last_stamp)!r} (timestamps go backwards)")
         keep = check_points_in_range(scan, self.lidar.min_range, self.lidar.max_range)
-        prediction = self._predict(scan.stamp)
         if self.lidar.deskew and scan.times is not None:
             frame, prediction = self._deskewed_by_odometry(scan)
         else:
-            frame = scan.points[keep]
+            frame, prediction = scan.points[keep], self._predict(scan.stamp)
             self.odometry_motion = False
         frame_ds = voxel_down_sample(frame, self.voxel * 0.5)
         source = voxel_down_sample(frame_ds, self.voxel * 1.5)
@@ -229,7 +228,8 @@ class Localizer:
             keyframe = self._grow(scan, T, frame_ds)
         else:
             self.extending = False
-        self.local_map.update(frame_ds, T)
+        if not self.odometry_motion:  # with point times the odometry keeps its own local map
+            self.local_map.update(frame_ds, T)
         self._advance(scan.stamp, T)
         return LocalizationStep(scan.index, scan.stamp, status, T, fitness, event, keyframe)
 
@@ -241,6 +241,7 @@ class Localizer:
         self.delta, self.delta_dt = np.eye(4), None
         self.motion_model_error_m = 0.0
         self.local_map.clear()
+
     def _predict(self, stamp: float) -> np.ndarray | None:
         """Constant velocity over the stamp gap (a gap of two periods: twice the motion)."""
         if self.T_last is None:
@@ -311,7 +312,7 @@ class Localizer:
     def _fitness(self, frame_ds: np.ndarray, T: np.ndarray) -> float:
         if self._tree is None:
             self._tree = cKDTree(np.vstack(self._map_parts))
-        return registration_information(frame_ds, self._tree, T, self.inlier_distance).fitness
+        return inlier_fraction(frame_ds, self._tree, T, self.inlier_distance)
 
     def _outside(self, position: np.ndarray) -> bool:
         """Past either end of every drive of the map (or too far from all of them)."""
@@ -351,17 +352,12 @@ class Localizer:
 
     def _hypotheses(self, source: np.ndarray, frame_ds: np.ndarray) -> list[_Hypothesis]:
         config = self.config
-        descriptor = scan_context(frame_ds, self.sc_params)
-        by_key = np.argsort(np.linalg.norm(self.ring_keys - ring_key(descriptor), axis=1))
-        scored = []
-        for k in by_key[: 4 * config.relocalize_candidates]:
-            distance, shift = scan_context_distance(descriptor, self.descriptors[k])
-            if distance <= config.relocalize_max_descriptor_distance:
-                scored.append((distance, int(k), shift))
-        scored.sort()
+        places = nearest_places(scan_context(frame_ds, self.sc_params), self.descriptors, self.ring_keys,
+                                4 * config.relocalize_candidates)
+        places = [place for place in places if place[1] <= config.relocalize_max_descriptor_distance]
         schedule = self.config.search_correspondence_schedule_m
         hypotheses = []
-        for distance, k, shift in scored[: config.relocalize_candidates]:
+        for k, distance, shift in places[: config.relocalize_candidates]:
             yaw = shift_to_yaw(shift, self.sc_params.sectors)
             guess = self.T_keyframes[k] @ yaw_transform(-yaw)
             T = self._align(source, self.prior_voxels, guess, schedule)

@@ -21,8 +21,8 @@ import numpy as np
 
 from slam_app.config import LoopConfig
 from slam_app.graph.pose_graph import Edge, PoseGraph
-from slam_app.loop.descriptors import scan_context_distance, shift_to_yaw
-from slam_app.loop.search import yaw_transform
+from slam_app.loop.descriptors import shift_to_yaw
+from slam_app.loop.search import nearest_places, yaw_transform
 from slam_app.loop.submap import submap_points
 from slam_app.loop.verify import VerifyParams, verify_loop
 
@@ -57,24 +57,13 @@ class MergeResult:
 
 #: Verified places that must agree on the second session's frame before it is joined.
 MIN_AGREEING_PLACES = 2
+#: At most this many of the verified places (spread over them) measure whether two candidate
+#: frames agree: the comparison costs candidates^2 x this, not candidates^3.
+AGREEMENT_PLACES = 16
 
 
 class NoOverlap(ValueError):
     """The sessions share no verified place."""
-
-
-def _candidates(a: Session, descriptor: np.ndarray, loop: LoopConfig) -> tuple[int, float, int] | None:
-    """The first session's keyframe most like ``descriptor``: (keyframe, distance, shift)."""
-    keys = a.descriptors.mean(axis=2)
-    order = np.argsort(np.linalg.norm(keys - descriptor.mean(axis=1), axis=1))[: loop.ring_key_candidates]
-    best = None
-    for k in order:
-        distance, shift = scan_context_distance(descriptor, a.descriptors[k])
-        if best is None or distance < best[1]:
-            best = (int(k), distance, shift)
-    if best is None or best[1] > loop.max_descriptor_distance:
-        return None
-    return best
 
 
 def inter_session_edges(a: Session, b: Session, loop: LoopConfig, offset: int) -> tuple[list[Edge], dict]:
@@ -86,11 +75,12 @@ def inter_session_edges(a: Session, b: Session, loop: LoopConfig, offset: int) -
     edges: list[Edge] = []
     stats = {"candidates": 0, "verified": 0, "accepted": 0}  # verified: ICP runs; accepted: passed
     robust = None if loop.robust_kernel.value == "none" else loop.robust_kernel.value
+    ring_keys = a.descriptors.mean(axis=2)
     for j in range(len(b.scans)):
-        found = _candidates(a, b.descriptors[j], loop)
-        if found is None:
+        places = nearest_places(b.descriptors[j], a.descriptors, ring_keys, loop.ring_key_candidates)
+        if not places or places[0][1] > loop.max_descriptor_distance:
             continue
-        k, distance, shift = found
+        k, distance, shift = places[0]
         stats["candidates"] += 1
         yaw = shift_to_yaw(shift, a.descriptors.shape[2])
         source = submap_points(b.T_world_lidar, b.scans, j, loop.submap_keyframes - 1, 0)
@@ -115,6 +105,7 @@ def consensus_alignment(a: Session, b: Session, edges: list[Edge], offset: int,
     origin counts as what it moves there)."""
     candidates = [a.T_world_lidar[e.i] @ e.T_i_j @ np.linalg.inv(b.T_world_lidar[e.j - offset]) for e in edges]
     places = np.stack([b.T_world_lidar[e.j - offset][:3, 3] for e in edges])  # in b's frame
+    places = places[np.unique(np.linspace(0, len(places) - 1, AGREEMENT_PLACES).astype(int))]  # spread, bounded
     placed = np.stack([places @ T[:3, :3].T + T[:3, 3] for T in candidates])  # (candidate, place, 3)
     spread = np.linalg.norm(placed[:, None] - placed[None, :], axis=3).max(axis=2)  # (candidate, candidate)
     support = list((spread <= max_distance_m).sum(axis=1))

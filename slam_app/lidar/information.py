@@ -29,6 +29,27 @@ def skew(v: np.ndarray) -> np.ndarray:
     return out
 
 
+def _correspondences(source: np.ndarray, target: np.ndarray | cKDTree, T_target_source: np.ndarray,
+                     max_correspondence: float, max_points: int) -> tuple[np.ndarray, np.ndarray]:
+    """A regular subsample of ``source`` (at most ``max_points``: the statistics keep their
+    shape) and each point's distance to its nearest target point once moved (inf beyond
+    ``max_correspondence``)."""
+    if len(source) > max_points:
+        source = source[:: int(np.ceil(len(source) / max_points))]
+    tree = target if isinstance(target, cKDTree) else cKDTree(target)
+    moved = source @ T_target_source[:3, :3].T + T_target_source[:3, 3]
+    distances, _ = tree.query(moved, distance_upper_bound=max_correspondence)
+    return source, distances
+
+
+def inlier_fraction(source: np.ndarray, target: np.ndarray | cKDTree, T_target_source: np.ndarray,
+                    max_correspondence: float, max_points: int = 4000) -> float:
+    """The share of ``source`` points with a target point within ``max_correspondence`` once
+    moved by ``T_target_source`` (the fitness of ``registration_information``, without its Hessian)."""
+    _, distances = _correspondences(source, target, T_target_source, max_correspondence, max_points)
+    return float(np.isfinite(distances).mean()) if len(distances) else 0.0
+
+
 def registration_information(
     source: np.ndarray,
     target: np.ndarray | cKDTree,
@@ -45,11 +66,8 @@ def registration_information(
     ``min_sigma``): the shape (degenerate directions) comes from the geometry, the scale from
     the residuals, and neighbouring points are not counted as independent measurements.
     """
-    if len(source) > max_points:  # the Hessian is normalised by N: a regular subsample keeps its shape
-        source = source[:: int(np.ceil(len(source) / max_points))]
-    tree = target if isinstance(target, cKDTree) else cKDTree(target)
-    moved = source @ T_target_source[:3, :3].T + T_target_source[:3, 3]
-    distances, _ = tree.query(moved, distance_upper_bound=max_correspondence)
+    # the Hessian is normalised by N: a regular subsample keeps its shape
+    source, distances = _correspondences(source, target, T_target_source, max_correspondence, max_points)
     inlier = np.isfinite(distances)
     n = int(inlier.sum())
     if n < 6:

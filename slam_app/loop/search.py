@@ -3,6 +3,7 @@ and by radius in the current estimate, both skipping the most recent stretch of 
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -24,6 +25,19 @@ def yaw_transform(yaw: float) -> np.ndarray:
     c, s = np.cos(yaw), np.sin(yaw)
     T[:2, :2] = [[c, -s], [s, c]]
     return T
+
+
+def nearest_places(descriptor: np.ndarray, descriptors: Sequence[np.ndarray], ring_keys: np.ndarray,
+                   ring_key_candidates: int, among: np.ndarray | None = None) -> list[tuple[int, float, int]]:
+    """The ``ring_key_candidates`` places (indices into ``descriptors``, only those in ``among``
+    when given) nearest to ``descriptor`` by ring key, as (index, Scan Context distance, column
+    shift), nearest by distance first (ties in ring-key order)."""
+    ids = np.arange(len(ring_keys)) if among is None else np.asarray(among)
+    if ids.size == 0:
+        return []
+    order = ids[np.argsort(np.linalg.norm(ring_keys[ids] - ring_key(descriptor), axis=1))[:ring_key_candidates]]
+    scored = [(int(i), *scan_context_distance(descriptor, descriptors[i])) for i in order]
+    return sorted(scored, key=lambda place: place[1])
 
 
 class PlaceDatabase:
@@ -57,17 +71,13 @@ class PlaceDatabase:
         if eligible.size == 0:
             return []
         found: list[Candidate] = []
-        keys = np.stack([self.ring_keys[i] for i in eligible])
-        order = np.argsort(np.linalg.norm(keys - self.ring_keys[new], axis=1))[: self.ring_key_candidates]
-        best = None
-        for i in eligible[order]:
-            distance, shift = scan_context_distance(self.descriptors[new], self.descriptors[i])
-            if best is None or distance < best[0]:
-                best = (distance, int(i), shift)
-        if best is not None and best[0] <= self.max_descriptor_distance:
-            yaw = shift_to_yaw(best[2], self.params.sectors)
+        places = nearest_places(self.descriptors[new], self.descriptors, np.asarray(self.ring_keys),
+                                self.ring_key_candidates, among=eligible)
+        if places and places[0][1] <= self.max_descriptor_distance:
+            old, distance, shift = places[0]
+            yaw = shift_to_yaw(shift, self.params.sectors)
             # the best shift rolls the old descriptor onto the new one: R_new_old = Rz(yaw)
-            found.append(Candidate(best[1], new, "descriptor", yaw_transform(-yaw), best[0]))
+            found.append(Candidate(old, new, "descriptor", yaw_transform(-yaw), distance))
         near = eligible[np.linalg.norm(positions[eligible] - positions[new], axis=1) <= self.radius_m]
         if near.size:
             i = int(near[np.argmin(np.linalg.norm(positions[near] - positions[new], axis=1))])

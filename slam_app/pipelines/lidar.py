@@ -28,7 +28,7 @@ from slam_app.graph.io import format_g2o, graph_json
 from slam_app.graph.pose_graph import Edge
 from slam_app.imu.samples import ImuSamples
 from slam_app.jsonio import to_json
-from slam_app.mapping import build_map, write_cloud
+from slam_app.mapping import build_map, write_map_ply
 from slam_app.pipelines.lifecycle import run_lifecycle
 from slam_app.session import CHECKPOINT, RunDirectory
 from slam_app.trajectory import Trajectory
@@ -275,8 +275,7 @@ class LidarMappingJob:
         keyframes = self.slam.keyframes
         world_map = build_map([result.keyframe_poses[k.id] for k in keyframes], [k.points for k in keyframes],
                               self.config.map.voxel_size)
-        write_cloud(self.run.path / ".map.tmp.ply", world_map)
-        (self.run.path / ".map.tmp.ply").replace(self.run.path / "map.ply")
+        write_map_ply(self.run.path, world_map)
         self.timer.add("map", time.perf_counter() - t0)
         return world_map
 

@@ -29,7 +29,7 @@ from slam_app.evaluation import evaluate
 from slam_app.jsonio import to_json
 from slam_app.lidar.field_of_view import FieldOfView, field_of_view, sensor_mismatch
 from slam_app.loop.descriptors import scan_context, scan_context_params
-from slam_app.mapping import build_map, write_cloud
+from slam_app.mapping import build_map, write_map_ply
 from slam_app.pipelines.lidar import StageTimer, peak_rss_mb, timed_records
 from slam_app.pipelines.lifecycle import run_lifecycle
 from slam_app.pointcloud import voxel_downsample
@@ -37,6 +37,7 @@ from slam_app.session import (
     DESCRIPTORS,
     INCOMPLETE,
     RUN_FORMAT,
+    Run,
     RunDirectory,
     load_run,
     read_array,
@@ -51,13 +52,21 @@ log = logging.getLogger(__name__)
 
 @dataclass(frozen=True, eq=False)
 class MapRun:
-    """A saved run read back for reuse: its map, the config that made it and its sensor's field of view."""
+    """A saved run read back for reuse: its map, the config that made it, its sensor's field of
+    view, the run as read (trajectory, keyframe entries, metrics) and its keyframes' place
+    descriptors as stored (the loop search's; ``prior`` has one per keyframe scan)."""
 
     path: Path
     prior: PriorMap
     config: SlamConfig
     field_of_view: FieldOfView
-    stamps: np.ndarray  # of its keyframes
+    run: Run
+    descriptors: np.ndarray
+
+    @property
+    def stamps(self) -> np.ndarray:
+        """Of its keyframes."""
+        return np.array([entry["stamp"] for entry in self.run.keyframes], dtype=np.float64)
 
 
 def read_map_run(path: str | Path) -> MapRun:
@@ -85,7 +94,8 @@ def read_map_run(path: str | Path) -> MapRun:
     poses = np.stack([np.asarray(entry["T_world_lidar"], dtype=np.float64) for entry in run.keyframes])
     scans = [run.keyframe_points(entry) for entry in run.keyframes]
     params = scan_context_params(config.loop)
-    descriptors = _read_descriptors(path / "keyframes" / DESCRIPTORS, len(scans), params)
+    stored = _read_descriptors(path / "keyframes" / DESCRIPTORS, len(scans), params)
+    descriptors = stored
     if config.loop.submap_keyframes != 1:  # the run's describe several keyframes; a query is one scan
         descriptors = np.stack([scan_context(scan, params) for scan in scans])
     index_format = _index_format(path / "keyframes" / "index.json")
@@ -98,8 +108,7 @@ def read_map_run(path: str | Path) -> MapRun:
     else:
         paths = [run.trajectory.poses[:, :3, 3]]
     prior = PriorMap(poses, scans, descriptors, paths)
-    stamps = np.array([entry["stamp"] for entry in run.keyframes], dtype=np.float64)
-    return MapRun(path, prior, config, field_of_view(np.vstack(scans[:5])), stamps)
+    return MapRun(path, prior, config, field_of_view(np.vstack(scans[:5])), run, stored)
 
 
 def _index_format(path: Path) -> object:
@@ -223,8 +232,7 @@ class LocalizationJob:
         added = self.localizer.extension
         world_map = build_map([*prior.T_world_lidar, *(k.T_world_lidar for k in added)],
                               [*prior.scans, *(k.points for k in added)], self.config.map.voxel_size)
-        write_cloud(self.run.path / ".map.tmp.ply", world_map)
-        (self.run.path / ".map.tmp.ply").replace(self.run.path / "map.ply")
+        write_map_ply(self.run.path, world_map)
         return int(world_map.shape[0])
 
     def metrics(self, status: str, error: str | None = None) -> dict:

@@ -27,11 +27,11 @@ from slam_app.evaluation import evaluate
 from slam_app.graph.io import format_g2o, graph_json
 from slam_app.graph.pose_graph import Edge
 from slam_app.jsonio import to_json
-from slam_app.mapping import build_map, write_cloud
+from slam_app.mapping import build_map, write_map_ply
 from slam_app.pipelines.lidar import peak_rss_mb
 from slam_app.pipelines.lifecycle import run_lifecycle
 from slam_app.pipelines.localize import read_map_run
-from slam_app.session import DESCRIPTORS, RunDirectory, load_run, read_metrics
+from slam_app.session import RunDirectory
 from slam_app.trajectory import Trajectory, read_tum
 from slam_app.types import Keyframe
 
@@ -52,14 +52,13 @@ def read_session(path: str | Path) -> SessionRun:
     """A complete lidar run (``read_map_run``'s checks) with its graph edges, its trajectory
     and its reference (``groundtruth_tum.txt``) when it has one."""
     map_run = read_map_run(path)
-    path = map_run.path
-    if read_metrics(path).get("pipeline") == "merge":
+    path, run = map_run.path, map_run.run
+    if run.metrics.get("pipeline") == "merge":
         raise InputError(path, "a merged run cannot be merged again yet: merge the sessions it was made of")
-    run = load_run(path)
-    descriptors = np.load(path / "keyframes" / DESCRIPTORS).astype(np.float64)  # read_map_run checked it
     edges = _read_edges(path / "graph.json", len(map_run.prior.scans))
     reference = read_tum(path / "groundtruth_tum.txt") if (path / "groundtruth_tum.txt").is_file() else None
-    session = Session(map_run.prior.T_world_lidar, map_run.prior.scans, descriptors, map_run.stamps, edges)
+    session = Session(map_run.prior.T_world_lidar, map_run.prior.scans, map_run.descriptors.astype(np.float64),
+                      map_run.stamps, edges)
     return SessionRun(path, session, run.trajectory, map_run.config, reference, run.keyframes)
 
 
@@ -115,8 +114,7 @@ class MergeJob:
         self.write_keyframes(poses_a, poses_b)
         self.write_graph(result)
         world_map = build_map([*poses_a, *poses_b], [*a.session.scans, *b.session.scans], self.config.map.voxel_size)
-        write_cloud(self.run.path / ".map.tmp.ply", world_map)
-        (self.run.path / ".map.tmp.ply").replace(self.run.path / "map.ply")
+        write_map_ply(self.run.path, world_map)
         metrics = self.metrics("complete")
         metrics["map_points"] = int(world_map.shape[0])
         if a.reference is not None:
