@@ -37,8 +37,11 @@ from slam_app.trajectory import read_tum
 REPO = Path(__file__).resolve().parents[1]
 
 
-def edge_chi2(graph: dict, reference_stamps: np.ndarray, reference_poses: np.ndarray, kind: str) -> np.ndarray:
-    """Chi-square of each accepted edge of ``kind`` against the reference poses (same stamps)."""
+def edge_residuals(graph: dict, reference_stamps: np.ndarray, reference_poses: np.ndarray, kind: str,
+                   accepted_only: bool = True) -> list[dict]:
+    """Each edge of ``kind`` (only those in the optimised graph unless ``accepted_only`` is
+    False) against the reference poses (same stamps): its chi-square, translation error (m),
+    rotation error (deg), and whether the graph kept it."""
     stamp = {node["id"]: node["stamp"] for node in graph["nodes"]}
 
     def pose(node_id: int) -> np.ndarray:
@@ -49,13 +52,21 @@ def edge_chi2(graph: dict, reference_stamps: np.ndarray, reference_poses: np.nda
 
     out = []
     for edge in graph["edges"]:
-        if edge["kind"] != kind or not edge["accepted"]:
+        if edge["kind"] != kind or (accepted_only and not edge["accepted"]):
             continue
         Z, information = np.array(edge["T_from_to"]), np.array(edge["information_rot_trans"])
         truth = np.linalg.inv(pose(edge["from"])) @ pose(edge["to"])
         r = gtsam.Pose3.Logmap(gtsam.Pose3(np.linalg.inv(Z) @ truth))
-        out.append(float(r @ information @ r))
-    return np.array(out)
+        out.append({"from": edge["from"], "to": edge["to"], "chi2": float(r @ information @ r),
+                    "translation_error_m": float(np.linalg.norm(r[3:])),
+                    "rotation_error_deg": float(np.degrees(np.linalg.norm(r[:3]))), "kept": bool(edge["accepted"]),
+                    "verified": edge.get("details", {}).get("reason", "ok") == "ok"})
+    return out
+
+
+def edge_chi2(graph: dict, reference_stamps: np.ndarray, reference_poses: np.ndarray, kind: str) -> np.ndarray:
+    """Chi-square of each accepted edge of ``kind`` against the reference poses (same stamps)."""
+    return np.array([e["chi2"] for e in edge_residuals(graph, reference_stamps, reference_poses, kind)])
 
 
 def trimmed_mean(values: np.ndarray, keep: float = 0.95) -> float:
@@ -115,6 +126,7 @@ def main() -> None:
         loop_edges = sum(1 for e in graph["edges"] if e["kind"] == "loop" and e["accepted"])
         results[name] = {"dataset": str(path), "ate_rmse_m": ate, "loops_verified": metrics["loops"]["accepted"],
                          "loops_in_graph": loop_edges}
+        results[name]["loops"] = edge_residuals(graph, reference.stamps, reference.poses, "loop", accepted_only=False)
         for kind in ("odometry", "loop"):
             chi2 = edge_chi2(graph, reference.stamps, reference.poses, kind)
             if chi2.size == 0:
@@ -129,6 +141,14 @@ def main() -> None:
                           f"{r['consistent_effective_points']:.0f}", f"{ate:.4f}",
                           f"{metrics['loops']['accepted']} / {loop_edges}")
     Console().print(table)
+    loops = Table(title="loops that passed verification, against the reference (dropped = rejected by GNC)")
+    for column in ("data", "from -> to", "translation error m", "rotation error deg", "chi2", "GNC"):
+        loops.add_column(column)
+    for name, r in results.items():
+        for e in (e for e in r["loops"] if e["verified"]):
+            loops.add_row(name, f"{e['from']} -> {e['to']}", f"{e['translation_error_m']:.3f}",
+                          f"{e['rotation_error_deg']:.2f}", f"{e['chi2']:.1f}", "kept" if e["kept"] else "dropped")
+    Console().print(loops)
     args.out.mkdir(parents=True, exist_ok=True)
     out = args.out / f"edge_consistency_{datetime.now(timezone.utc):%Y%m%dT%H%M%S}.json"
     out.write_text(json.dumps({"duration_s": args.duration, "results": results}, indent=2))

@@ -110,6 +110,19 @@ class KissConfig(_Strict):
     adaptive_threshold: KissAdaptiveThresholdConfig = KissAdaptiveThresholdConfig()
 
 
+class KissStartConfig(_Strict):
+    """How KISS-ICP starts: its first scans see a map of one or a few sweeps, where the rings a
+    spinning lidar draws on flat ground lie at the same ranges in every sweep and pull
+    point-to-point ICP towards no motion."""
+
+    plane_scans: int = Field(20, ge=0, description="the first scans are registered point-to-plane against the young "
+                             "local map (ground then constrains height, roll and pitch only); 0 = KISS-ICP's "
+                             "point-to-point from the first scan")
+    search_first_motion: bool = Field(True, description="with per-point times: deskew the first scan with the motion "
+                                      "the second one gives, registering the second again until that motion stops "
+                                      "changing (else the first scan is mapped as if the sensor stood still)")
+
+
 class LidarConfig(_Strict):
     """Lidar odometry: the range crop and deskewing every backend shares, the backend choice,
     KISS-ICP's settings and LOAM's."""
@@ -125,6 +138,7 @@ class LidarConfig(_Strict):
                                  "scan step replaces KISS-ICP's constant-velocity rotation guess (and so drives its "
                                  "deskewing)")
     kiss: KissConfig = KissConfig()
+    kiss_start: KissStartConfig = KissStartConfig()
     loam: LoamConfig = LoamConfig()
 
     def effective_voxel_size(self) -> float:
@@ -145,7 +159,7 @@ class LoopConfig(_Strict):
 
     enabled: bool = Field(True, description="search for loop closures and add the verified ones to the pose graph")
     effective_points: float = Field(
-        100.0, gt=0, description="loop edges' information, and odometry edges' unless "
+        800.0, gt=0, description="loop edges' information, and odometry edges' unless "
         "graph.*.odometry_effective_points says otherwise: the registration Hessian's shape, scaled as this many "
         "independent point residuals at the inlier RMSE (how it matches the real errors: bench/edge_consistency.py)")
     submap_keyframes: int = Field(1, ge=1, description="keyframes accumulated per place descriptor")

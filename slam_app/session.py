@@ -268,15 +268,27 @@ class RunDirectory:
 
     def add_keyframe(self, keyframe: Keyframe, session: str | None = None) -> None:
         """A keyframe's scan and index line (``session``: which merged session it came from)."""
-        name = f"{keyframe.id:06d}.npy"
-        tmp = self.keyframe_dir / f".{name}.tmp.npy"
-        np.save(tmp, keyframe.points.astype(np.float32))
-        os.replace(tmp, self.keyframe_dir / name)
+        name = self._write_keyframe_scan(keyframe)
         entry = {"id": keyframe.id, "scan_index": keyframe.scan_index, "stamp": keyframe.stamp,
                  "file": name, "points": int(keyframe.points.shape[0]),
                  "T_world_lidar": keyframe.T_world_lidar.tolist(), **({"session": session} if session else {})}
         self._keyframe_index.append(entry)
         self._append("keyframes/index.jsonl", json.dumps(entry) + "\n")
+
+    def replace_keyframe_scan(self, keyframe: Keyframe) -> None:
+        """A keyframe's stored scan, written again (its index line keeps the pose; the point
+        count in ``index.json`` follows)."""
+        self._write_keyframe_scan(keyframe)
+        for entry in self._keyframe_index:
+            if entry["id"] == keyframe.id:
+                entry["points"] = int(keyframe.points.shape[0])
+
+    def _write_keyframe_scan(self, keyframe: Keyframe) -> str:
+        name = f"{keyframe.id:06d}.npy"
+        tmp = self.keyframe_dir / f".{name}.tmp.npy"
+        np.save(tmp, keyframe.points.astype(np.float32))
+        os.replace(tmp, self.keyframe_dir / name)
+        return name
 
     def rewrite_keyframe_poses(self, T_world_lidar: dict[int, np.ndarray]) -> None:
         """Optimised poses into the index; the odometry poses stay as ``T_world_lidar_odometry``."""

@@ -1,5 +1,5 @@
 """The built-in simulator: deterministic, IMU consistent with the trajectory, and the demo
-maps it end to end (loop closed, ATE < 0.10 m)."""
+maps it end to end (loop closed, ATE < 0.10 m, the first poses of its moving start within 0.1 m)."""
 
 import hashlib
 import json
@@ -13,6 +13,7 @@ from slam_app.datasets import open_dataset
 from slam_app.sim.sensors import ImuModel, simulate_imu
 from slam_app.sim.sequence import SimConfig, generate
 from slam_app.sim.world import RoadLoop
+from slam_app.trajectory import read_tum
 from tests.helpers import run_cli
 
 
@@ -96,6 +97,11 @@ def test_demo_closes_the_loop_under_ten_centimetres(tmp_path):
     assert metrics["evaluation"]["ate"]["rmse"] < metrics["evaluation_odometry"]["ate"]["rmse"]
     assert (out / "groundtruth_tum.txt").is_file() and (out / "trajectory_tum.txt").is_file()
     assert "loops:" in result.stdout and "ATE" in result.stdout
+    # the drive starts at speed: its first poses, unaligned (both start at the first scan's frame)
+    trajectory, truth = read_tum(out / "trajectory_tum.txt"), read_tum(out / "groundtruth_tum.txt")
+    np.testing.assert_array_equal(trajectory.stamps[:10], truth.stamps[:10])
+    first = np.linalg.norm(trajectory.poses[:10, :3, 3] - truth.poses[:10, :3, 3], axis=1)
+    assert first.max() < 0.1, first
 
 
 @pytest.mark.sim

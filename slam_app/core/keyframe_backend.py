@@ -74,6 +74,14 @@ class KeyframeBackend:
         near = self.keyframes[low:high]
         return submap_points([k.T_world_lidar for k in near], [k.points for k in near], center - low, before, after)
 
+    def replace_first_keyframe(self, keyframe: Keyframe) -> None:
+        """Keyframe 0, while it is the only one, with new points (its pose unchanged)."""
+        if len(self.keyframes) != 1 or keyframe.id != 0:
+            raise ValueError("only keyframe 0, while it is the only one, can be replaced")
+        self.keyframes[0] = keyframe
+        if self.config.enabled:
+            self.places.replace(0, self._submap(0, self.config.submap_keyframes - 1, 0))
+
     def add_keyframe(self, keyframe: Keyframe) -> list[Edge]:
         """Add a keyframe (its odometry edge, IMU factor, loop search); returns the loop edges
         accepted with it."""

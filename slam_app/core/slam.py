@@ -10,7 +10,7 @@ does both; ``finish`` runs the final batch optimisation.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -33,7 +33,9 @@ from slam_app.types import ImuBatch, Keyframe, LidarScan
 @dataclass(frozen=True, eq=False)
 class SlamStep:
     """What one scan did: its odometry pose at the scan stamp, whether per-point times deskewed
-    it, the keyframe it became (or None) and the loop edges accepted with that keyframe."""
+    it, the keyframe it became (or None) and the loop edges accepted with that keyframe;
+    ``first_keyframe_again``: keyframe 0 with the points the odometry deskewed again (see
+    ``OdometryStep.first_scan_again``), to store in its place."""
 
     scan_index: int
     stamp: float
@@ -41,6 +43,7 @@ class SlamStep:
     deskewed: bool
     keyframe: Keyframe | None = None
     loops: list[Edge] = field(default_factory=list)
+    first_keyframe_again: Keyframe | None = None
 
 
 @dataclass(frozen=True, eq=False)
@@ -122,6 +125,9 @@ class LidarSlam:
         """The second half of ``process``: the keyframe decision and, for a keyframe, the pose graph."""
         self._stamps.append(registration.stamp)
         self._poses.append(registration.T_world_lidar)
+        first_again = None
+        if registration.first_scan_again is not None:
+            first_again = self._first_keyframe_again(registration.first_scan_again)
         keyframe = None
         loops: list[Edge] = []
         if self.selector.is_keyframe(registration.T_world_lidar):
@@ -132,7 +138,7 @@ class LidarSlam:
                 loops = self.backend.add_keyframe(keyframe)
         self._keyframe_of_scan.append(len(self._keyframes) - 1)
         return SlamStep(scan.index, registration.stamp, registration.T_world_lidar, registration.deskewed,
-                        keyframe, loops)
+                        keyframe, loops, first_again)
 
     def process(self, scan: LidarScan) -> SlamStep:
         return self.commit(scan, self.register(scan))
@@ -192,6 +198,16 @@ class LidarSlam:
         else:
             points = voxel_downsample(registration.points, voxel or self.config.lidar.effective_voxel_size() / 2)
         return points.astype(np.float32).astype(np.float64)  # as stored: map == rebuilt map
+
+    def _first_keyframe_again(self, first: OdometryStep) -> Keyframe:
+        """Keyframe 0 (the first scan's; the only one so far) with the points of ``first``."""
+        if len(self._keyframes) != 1 or not np.array_equal(first.T_world_lidar, self._keyframes[0].T_world_lidar):
+            raise ValueError("the first scan again comes with the second scan, while keyframe 0 is the only one")
+        keyframe = replace(self._keyframes[0], points=self._keyframe_points(first))
+        self._keyframes[0] = keyframe
+        if self.backend is not None:
+            self.backend.replace_first_keyframe(keyframe)
+        return keyframe
 
     def _seed_rotation_from_imu(self, t0: float, t1: float) -> None:
         """Replace the odometry's rotation guess over [t0, t1] by the gyro's (bias from the pose

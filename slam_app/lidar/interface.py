@@ -20,6 +20,9 @@ class OdometryStep:
     then downsamples the keyframes only); ``deskewed`` says whether per-point times were used. ``information``
     (6x6, rotation first, body-frame tangent) is the registration's information when the backend
     computes one (LOAM); the pose graph derives its own keyframe-to-keyframe information.
+    ``first_scan_again`` (on the second scan's step only, from a backend that searches the first
+    motion) is the first scan registered again: the same pose, its points deskewed with the
+    motion the second scan gave.
     """
 
     stamp: float
@@ -28,6 +31,7 @@ class OdometryStep:
     points_downsampled: np.ndarray | None
     deskewed: bool
     information: np.ndarray | None = None
+    first_scan_again: OdometryStep | None = None
 
 
 class Odometry(Protocol):

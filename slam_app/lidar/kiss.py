@@ -10,6 +10,7 @@ from kiss_icp.kiss_icp import KissICP
 
 from slam_app.config import LidarConfig
 from slam_app.lidar.interface import OdometryStep
+from slam_app.lidar.plane_icp import align_to_map_planes
 from slam_app.lidar.preprocess import check_point_times, check_points_in_range
 from slam_app.types import LidarScan
 
@@ -33,6 +34,13 @@ def interpolate_in_sweep(T_end: np.ndarray, delta: np.ndarray, fraction: float) 
     return T_end @ gtsam.Pose3.Expmap((fraction - 1.0) * xi).matrix()
 
 
+def sweep_fraction(times: np.ndarray) -> float:
+    """Where the scan stamp (time 0) lies in the sweep, as KISS-ICP's deskewing normalises the
+    point times (0 = first point, 1 = last)."""
+    t_min, t_max = float(times.min()), float(times.max())
+    return (0.0 - t_min) / (t_max - t_min)
+
+
 class _RecordedThreshold:
     """KISS-ICP's threshold estimator, keeping the model deviations it was fed: its state lives
     in C++ with no accessor, so a checkpoint rebuilds it by feeding them again (exact)."""
@@ -51,18 +59,47 @@ class _RecordedThreshold:
 
 class _KissICP(KissICP):
     """KissICP that keeps the map-resolution downsample (voxel / 2) of the last scan, so that
-    keyframes need not downsample the scan a second time, and the deviations its threshold saw."""
+    keyframes need not downsample the scan a second time, and the deviations its threshold saw;
+    its first ``plane_scans`` scans after the first are registered point-to-plane (see
+    ``KissStartConfig``), the rest as KISS-ICP does."""
 
     last_frame_downsample: np.ndarray | None = None
 
-    def __init__(self, config: KISSConfig) -> None:
+    def __init__(self, config: KISSConfig, plane_scans: int = 0) -> None:
         super().__init__(config)
         self.adaptive_threshold = _RecordedThreshold(self.adaptive_threshold)
+        self.plane_scans = plane_scans
+        self.scans_mapped = 0
 
     def voxelize(self, iframe):
         source, frame_downsample = super().voxelize(iframe)
         self.last_frame_downsample = frame_downsample
         return source, frame_downsample
+
+    def register_frame(self, frame, timestamps):
+        young = 0 < self.scans_mapped <= self.plane_scans
+        self.scans_mapped += 1
+        if not young:
+            return super().register_frame(frame, timestamps)
+        # KissICP.register_frame's steps with the alignment done point-to-plane
+        frame = self.preprocessor.preprocess(frame, timestamps, self.last_delta)
+        source, frame_downsample = self.voxelize(frame)
+        sigma = self.adaptive_threshold.get_threshold()
+        initial_guess = self.last_pose @ self.last_delta
+        voxel = self.config.mapping.voxel_size
+        new_pose = align_to_map_planes(
+            source, self.local_map.point_cloud(), initial_guess, max_distance=min(3.0 * sigma, 3.0 * voxel),
+            kernel=min(sigma, voxel), normal_radius=2.0 * voxel, max_iterations=PLANE_ITERATIONS)
+        self.adaptive_threshold.update_model_deviation(np.linalg.inv(initial_guess) @ new_pose)
+        self.local_map.update(frame_downsample, new_pose)
+        self.last_delta = np.linalg.inv(self.last_pose) @ new_pose
+        self.last_pose = new_pose
+        return frame, source
+
+
+PLANE_ITERATIONS = 50
+FIRST_MOTION_PASSES = 6
+FIRST_MOTION_TOLERANCE_M = 0.005  # and 1e-3 rad: the first motion has stopped changing
 
 
 class KissOdometry:
@@ -70,16 +107,25 @@ class KissOdometry:
 
     def __init__(self, config: LidarConfig) -> None:
         self.config = config
-        self.kiss = _KissICP(kiss_config(config))
+        self.kiss = self._new_kiss()
         # KISS-ICP's internal pose is at the sweep's last point time; this maps the scan-stamp
         # pose to it (identity without point times)
         self.T_stamp_end = np.eye(4)
+        # the first scan while it is the only one, when it has point times: the second scan
+        # gives the motion to map it again with (see register)
+        self.first_scan: LidarScan | None = None
+        self.scans_registered = 0
+
+    def _new_kiss(self) -> _KissICP:
+        return _KissICP(kiss_config(self.config), self.config.kiss_start.plane_scans)
 
     def __getstate__(self) -> dict:
         """For a checkpoint: the pybind parts (local map, threshold) as arrays."""
         kiss = self.kiss
         deviations = kiss.adaptive_threshold.deviations
         return {"config": self.config, "T_stamp_end": self.T_stamp_end, "last_pose": kiss.last_pose,
+                "first_scan": self.first_scan, "scans_registered": self.scans_registered,
+                "scans_mapped": kiss.scans_mapped,
                 "last_delta": kiss.last_delta, "map_points": kiss.local_map.point_cloud(),
                 "deviations": np.stack(deviations) if deviations else np.empty((0, 4, 4))}
 
@@ -92,7 +138,9 @@ class KissOdometry:
         for deviation in state["deviations"]:
             kiss.adaptive_threshold.update_model_deviation(deviation)
         kiss.last_pose, kiss.last_delta = state["last_pose"], state["last_delta"]
+        kiss.scans_mapped = state["scans_mapped"]
         self.T_stamp_end = state["T_stamp_end"]
+        self.first_scan, self.scans_registered = state["first_scan"], state["scans_registered"]
 
     def motion_guess(self) -> np.ndarray:
         return self.kiss.last_delta.copy()
@@ -108,6 +156,36 @@ class KissOdometry:
     def summary(self) -> dict:
         return {"kind": "kiss"}
 
+    def _search_first_motion(self, scan: LidarScan) -> tuple[np.ndarray, np.ndarray, OdometryStep]:
+        """Register the second scan while searching the motion the first two share.
+
+        The first scan was mapped with no motion to deskew it with. From the motion the second
+        scan's registration gives, both scans are deskewed again and registered again in a
+        fresh KISS-ICP (the first scan at its stamp = the world origin), until the motion stops
+        changing (at most ``FIRST_MOTION_PASSES`` times). Returns the motion the second scan was
+        deskewed with, its deskewed points, and the first scan's step again (pose: the origin).
+        """
+        first = self.first_scan
+        f0 = sweep_fraction(first.times)
+        T_delta = self.kiss.last_delta.copy()
+        for _ in range(FIRST_MOTION_PASSES):
+            kiss = self._new_kiss()
+            T_stamp0_end0 = np.linalg.inv(interpolate_in_sweep(np.eye(4), T_delta, f0))
+            # on the empty map KISS-ICP keeps its prediction last_pose @ last_delta
+            kiss.last_pose, kiss.last_delta = np.linalg.inv(T_delta) @ T_stamp0_end0, T_delta
+            first_frame, _ = kiss.register_frame(first.points, first.times)
+            first_downsampled = np.asarray(kiss.last_frame_downsample)
+            frame, _ = kiss.register_frame(scan.points, scan.times)
+            T_delta_found = np.linalg.inv(T_stamp0_end0) @ kiss.last_pose
+            change = gtsam.Pose3.Logmap(gtsam.Pose3(np.linalg.inv(T_delta) @ T_delta_found))
+            delta_used, T_delta, self.kiss = T_delta, T_delta_found, kiss
+            if np.linalg.norm(change[3:]) < FIRST_MOTION_TOLERANCE_M and np.linalg.norm(change[:3]) < 1e-3:
+                break
+        R, t = T_stamp0_end0[:3, :3], T_stamp0_end0[:3, 3]
+        first_step = OdometryStep(first.stamp, np.eye(4), np.asarray(first_frame) @ R.T + t,
+                                  first_downsampled @ R.T + t, True)
+        return delta_used, frame, first_step
+
     def register(self, scan: LidarScan) -> OdometryStep:
         """Register a scan; raises ScanError (state unchanged) when it cannot be used."""
         check_points_in_range(scan, self.config.min_range, self.config.max_range)
@@ -117,19 +195,25 @@ class KissOdometry:
             timestamps = scan.times
         else:
             timestamps = np.empty(0)
-        delta_before = self.kiss.last_delta.copy()
-        frame, _ = self.kiss.register_frame(scan.points, timestamps)
+        first_step = None
+        if use_times and self.first_scan is not None and self.config.kiss_start.search_first_motion:
+            delta_before, frame, first_step = self._search_first_motion(scan)
+        else:
+            delta_before = self.kiss.last_delta.copy()
+            frame, _ = self.kiss.register_frame(scan.points, timestamps)
+        searching = use_times and self.config.kiss_start.search_first_motion
+        self.first_scan = scan if searching and self.scans_registered == 0 else None
+        self.scans_registered += 1
         T_end = self.kiss.last_pose.copy()
         downsampled = np.asarray(self.kiss.last_frame_downsample)
         if not use_times:
             self.T_stamp_end = np.eye(4)
             return OdometryStep(scan.stamp, T_end, np.asarray(frame), downsampled, False)
         # KISS-ICP deskews to the latest point time; move pose and points to the scan stamp.
-        t_min, t_max = float(timestamps.min()), float(timestamps.max())
-        fraction = (0.0 - t_min) / (t_max - t_min)
+        fraction = sweep_fraction(timestamps)
         T_stamp = interpolate_in_sweep(T_end, delta_before, fraction)
         T_stamp_end = np.linalg.inv(T_stamp) @ T_end
         self.T_stamp_end = T_stamp_end
         R, t = T_stamp_end[:3, :3], T_stamp_end[:3, 3]
         points = np.asarray(frame) @ R.T + t
-        return OdometryStep(scan.stamp, T_stamp, points, downsampled @ R.T + t, True)
+        return OdometryStep(scan.stamp, T_stamp, points, downsampled @ R.T + t, True, first_scan_again=first_step)

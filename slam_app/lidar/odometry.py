@@ -42,13 +42,13 @@ class HybridOdometry:
             self._T_kiss_last = kiss_step.T_world_lidar
             step = self.loam.finish(scan, points, features, self.loam.refine(features, guess), deskewed)
             return OdometryStep(step.stamp, step.T_world_lidar, kiss_step.points, kiss_step.points_downsampled,
-                                kiss_step.deskewed, step.information)
+                                kiss_step.deskewed, step.information, kiss_step.first_scan_again)
         T_loam, information = self.loam.refine(features, self.loam.T_last @ self.loam.delta)
         self.kiss.set_pose_guess(T_loam)
         kiss_step = self.kiss.register(scan)
         self.loam.finish(scan, points, features, (kiss_step.T_world_lidar, information), deskewed)
         return OdometryStep(kiss_step.stamp, kiss_step.T_world_lidar, kiss_step.points,
-                            kiss_step.points_downsampled, kiss_step.deskewed, information)
+                            kiss_step.points_downsampled, kiss_step.deskewed, information, kiss_step.first_scan_again)
 
 
     def motion_guess(self) -> np.ndarray:

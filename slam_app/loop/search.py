@@ -61,6 +61,12 @@ class PlaceDatabase:
         self.path_length.append(path_length_m)
         return len(self.descriptors) - 1
 
+    def replace(self, index: int, submap_points: np.ndarray) -> None:
+        """The descriptor and ring key of place ``index`` from new points (same path length)."""
+        descriptor = scan_context(submap_points, self.params)
+        self.descriptors[index] = descriptor
+        self.ring_keys[index] = ring_key(descriptor)
+
     def _eligible(self, new: int) -> np.ndarray:
         lengths = np.asarray(self.path_length[:new])
         return np.flatnonzero(lengths <= self.path_length[new] - self.min_path_gap_m)

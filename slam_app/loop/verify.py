@@ -6,9 +6,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-import open3d as o3d
 
 from slam_app.lidar.information import RegistrationQuality, registration_information
+from slam_app.lidar.plane_icp import align_point_to_plane
 
 
 @dataclass(frozen=True)
@@ -30,11 +30,6 @@ class Verification:
     reason: str
 
 
-def _cloud(points: np.ndarray) -> o3d.geometry.PointCloud:
-    cloud = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.ascontiguousarray(points)))
-    return cloud
-
-
 def verify_loop(source: np.ndarray, target: np.ndarray, T_init: np.ndarray, params: VerifyParams) -> Verification:
     """Register ``source`` (current keyframe's submap, its frame) to ``target`` (the old
     keyframe's submap, its frame) from ``T_init`` = initial ``T_target_source``."""
@@ -42,16 +37,8 @@ def verify_loop(source: np.ndarray, target: np.ndarray, T_init: np.ndarray, para
 
     source = voxel_downsample(source, params.voxel_size)
     target = voxel_downsample(target, params.voxel_size)
-    target_cloud = _cloud(target)
-    target_cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=params.normal_radius, max_nn=30))
-    source_cloud = _cloud(source)
-    T = T_init.copy()
-    criteria = o3d.pipelines.registration.ICPConvergenceCriteria(max_iteration=params.max_iterations)
-    estimation = o3d.pipelines.registration.TransformationEstimationPointToPlane()
-    for distance in params.correspondence_schedule:
-        result = o3d.pipelines.registration.registration_icp(source_cloud, target_cloud, distance, T,
-                                                             estimation, criteria)
-        T = np.asarray(result.transformation).copy()
+    T = align_point_to_plane(source, target, T_init, distances=params.correspondence_schedule,
+                             normal_radius=params.normal_radius, max_iterations=params.max_iterations)
     final = params.correspondence_schedule[-1]
     quality = registration_information(source, np.asarray(target), T, final, params.effective_points)
     if quality.fitness < params.min_fitness:

@@ -202,6 +202,8 @@ class LidarMappingJob:
         self.deskewed_scans += int(step.deskewed)
         self.scan_indices.append(scan.index)
         self.run.append_pose(step.stamp, step.T_world_lidar)
+        if step.first_keyframe_again is not None:
+            self.run.replace_keyframe_scan(step.first_keyframe_again)
         if step.keyframe is not None:
             self.run.add_keyframe(step.keyframe)
         self.timer.add("write", time.perf_counter() - t2)

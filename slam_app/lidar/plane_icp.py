@@ -1,0 +1,99 @@
+"""Point-to-plane ICP of a scan against a point map, whose normals come from the map's own
+neighbourhoods: open3d's for loop verification, and a deterministic one (numpy, scipy) for
+KISS-ICP's young local map."""
+
+from __future__ import annotations
+
+import gtsam
+import numpy as np
+import open3d as o3d
+from scipy.spatial import cKDTree
+
+NORMAL_NEIGHBOURS = 30
+MIN_PLANE_SPREAD = 0.05  # second over first principal variance of a neighbourhood with a plane
+
+
+def _cloud(points: np.ndarray) -> o3d.geometry.PointCloud:
+    return o3d.geometry.PointCloud(o3d.utility.Vector3dVector(np.ascontiguousarray(points, dtype=np.float64)))
+
+
+def align_point_to_plane(source: np.ndarray, target: np.ndarray, T_guess: np.ndarray, *,
+                         distances: tuple[float, ...], normal_radius: float, max_iterations: int,
+                         kernel: float | None = None) -> np.ndarray:
+    """``T_target_source`` from ``T_guess``: one ICP stage per correspondence distance in
+    ``distances`` (coarse to fine), each minimising the point-to-plane distances of ``source``
+    (N, 3) to ``target`` (M, 3), squared or, with ``kernel``, under Tukey's robust loss of that
+    scale. The target's normals come from its points within ``normal_radius``."""
+    target_cloud = _cloud(target)
+    target_cloud.estimate_normals(o3d.geometry.KDTreeSearchParamHybrid(radius=normal_radius, max_nn=NORMAL_NEIGHBOURS))
+    source_cloud = _cloud(source)
+    registration = o3d.pipelines.registration
+    if kernel is None:
+        estimation = registration.TransformationEstimationPointToPlane()
+    else:
+        estimation = registration.TransformationEstimationPointToPlane(registration.TukeyLoss(k=kernel))
+    criteria = registration.ICPConvergenceCriteria(max_iteration=max_iterations)
+    T = np.array(T_guess, dtype=np.float64)
+    for distance in distances:
+        T = np.asarray(registration.registration_icp(source_cloud, target_cloud, distance, T, estimation,
+                                                     criteria).transformation).copy()
+    return T
+
+
+def _normals(target: np.ndarray, tree: cKDTree, indices: np.ndarray, radius: float) -> np.ndarray:
+    """Unit normals (K, 3) of the plane through each ``target[indices]`` point's neighbours
+    within ``radius`` (NaN where fewer than three, or where they lie along a line)."""
+    distance, neighbour = tree.query(target[indices], k=NORMAL_NEIGHBOURS, distance_upper_bound=radius)
+    valid = np.isfinite(distance)
+    points = target[np.where(valid, neighbour, 0)]
+    count = valid.sum(axis=1)
+    weights = valid[:, :, None].astype(np.float64)
+    mean = (points * weights).sum(axis=1) / np.maximum(count, 1)[:, None]
+    centred = (points - mean[:, None, :]) * weights
+    covariance = np.einsum("kni,knj->kij", centred, centred)
+    values, vectors = np.linalg.eigh(covariance)
+    normals = vectors[:, :, 0]
+    # a plane needs spread in two directions: neighbours along one line (a ring on the ground
+    # seen point by point) give no normal
+    normals[(count < 3) | (values[:, 1] < MIN_PLANE_SPREAD * values[:, 2])] = np.nan
+    return normals
+
+
+def align_to_map_planes(source: np.ndarray, map_points: np.ndarray, T_guess: np.ndarray, *,
+                        max_distance: float, kernel: float, normal_radius: float, max_iterations: int,
+                        tolerance: float = 1e-4) -> np.ndarray:
+    """``T_map_source`` from ``T_guess`` by Gauss-Newton on the point-to-plane distances of
+    ``source`` (N, 3) to its nearest ``map_points`` (M, 3) within ``max_distance``, under
+    Tukey's robust loss of scale ``kernel``; each map point's normal is the plane through its
+    neighbours within ``normal_radius``. Deterministic: the map is taken in sorted order (its
+    order in memory does not matter), and no step runs on threads."""
+    target = np.asarray(map_points, dtype=np.float64)
+    target = target[np.lexsort(target.T[::-1])]
+    tree = cKDTree(target)
+    normals = np.full_like(target, np.nan)
+    known = np.zeros(len(target), dtype=bool)
+    T = np.array(T_guess, dtype=np.float64)
+    for _ in range(max_iterations):
+        moved = source @ T[:3, :3].T + T[:3, 3]
+        distance, nearest = tree.query(moved, distance_upper_bound=max_distance)
+        found = np.isfinite(distance)
+        moved, nearest = moved[found], nearest[found]
+        new = np.unique(nearest[~known[nearest]])
+        if new.size:
+            normals[new] = _normals(target, tree, new, normal_radius)
+            known[new] = True
+        n = normals[nearest]
+        planar = np.isfinite(n[:, 0])
+        moved, n, q = moved[planar], n[planar], target[nearest[planar]]
+        residual = np.einsum("ij,ij->i", n, moved - q)
+        weight = np.where(np.abs(residual) < kernel, (1.0 - (residual / kernel) ** 2) ** 2, 0.0)
+        if np.count_nonzero(weight) < 6:
+            break
+        J = np.hstack([np.cross(moved, n), n])  # d residual / d [rotation, translation], left perturbation
+        H = J.T @ (J * weight[:, None])
+        g = J.T @ (weight * residual)
+        xi = -np.linalg.solve(H, g)
+        T = gtsam.Pose3.Expmap(xi).matrix() @ T
+        if np.linalg.norm(xi) < tolerance:
+            break
+    return T
