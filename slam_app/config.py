@@ -123,6 +123,23 @@ class KissStartConfig(_Strict):
                                       "changing (else the first scan is mapped as if the sensor stood still)")
 
 
+class SweepTimesConfig(_Strict):
+    """Per-point times from azimuth for spinning scans stored without them. The sweep defaults
+    are KITTI's Velodyne HDL-64E as kiss-icp's KITTI loader models it (the kitti preset turns them
+    on); off by default, since a wrong model deskews worse than none and the point order does not
+    tell the model (kitti_hdl64_101's files go round counter-clockwise; the model that fits the
+    official KITTI 00 poses turns clockwise)."""
+
+    enabled: bool = Field(False, description="give scans without per-point times the times of a spinning sweep "
+                          "from each point's azimuth, so that deskewing works (a scan that does not fill the "
+                          "azimuth circle in ring order gets none)")
+    period_s: float = Field(0.1, gt=0, description="one turn of the sensor (s)")
+    direction: Literal["cw", "ccw"] = Field("cw", description="which way the sensor turns, seen from above")
+    start_azimuth_deg: float = Field(180.0, description="where a sweep begins (0 = the lidar's +x, 90 = +y)")
+    stamp_fraction: float = Field(0.5, ge=0, le=1, description="where the scan stamp lies in the sweep "
+                                  "(0 = its start, 1 = its end; KITTI's is when the sensor faces forward)")
+
+
 class LidarConfig(_Strict):
     """Lidar odometry: the range crop and deskewing every backend shares, the backend choice,
     KISS-ICP's settings and LOAM's."""
@@ -139,6 +156,7 @@ class LidarConfig(_Strict):
                                  "deskewing)")
     kiss: KissConfig = KissConfig()
     kiss_start: KissStartConfig = KissStartConfig()
+    sweep_times: SweepTimesConfig = SweepTimesConfig()
     loam: LoamConfig = LoamConfig()
 
     def effective_voxel_size(self) -> float:

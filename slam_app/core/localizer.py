@@ -36,6 +36,7 @@ from slam_app.lidar.information import inlier_fraction
 from slam_app.lidar.keyframes import KeyframeSelector
 from slam_app.lidar.kiss import KissOdometry, kiss_config
 from slam_app.lidar.preprocess import check_points_in_range
+from slam_app.lidar.sweep_times import with_sweep_times
 from slam_app.loop.descriptors import ScanContextParams, scan_context, shift_to_yaw
 from slam_app.loop.search import nearest_places, yaw_transform
 from slam_app.pointcloud import voxel_downsample
@@ -181,6 +182,7 @@ class Localizer:
         if self.last_stamp is not None and scan.stamp <= self.last_stamp:
             raise InputError(scan.source, f"scan stamp {float(scan.stamp)!r} is not after the previous scan's "
                                           f"{float(self.last_stamp)!r} (timestamps go backwards)")
+        scan = with_sweep_times(scan, self.lidar.sweep_times)
         keep = check_points_in_range(scan, self.lidar.min_range, self.lidar.max_range)
         if self.lidar.deskew and scan.times is not None:
             frame, prediction = self._deskewed_by_odometry(scan)

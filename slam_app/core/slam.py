@@ -24,6 +24,7 @@ from slam_app.imu.preintegration import integrate_rotation
 from slam_app.lidar.interface import OdometryStep
 from slam_app.lidar.keyframes import KeyframeSelector
 from slam_app.lidar.odometry import make_odometry
+from slam_app.lidar.sweep_times import with_sweep_times
 from slam_app.loop.descriptors import scan_context, scan_context_params
 from slam_app.pointcloud import voxel_downsample
 from slam_app.trajectory import Trajectory
@@ -119,7 +120,7 @@ class LidarSlam:
         if (self.imu is not None and self.config.lidar.imu_prediction and self._stamps
                 and self.config.lidar.odometry == OdometryKind.kiss):  # LOAM / hybrid keep their own guess
             self._seed_rotation_from_imu(self._stamps[-1], scan.stamp)
-        return self.odometry.register(scan)
+        return self.odometry.register(with_sweep_times(scan, self.config.lidar.sweep_times))
 
     def commit(self, scan: LidarScan, registration: OdometryStep) -> SlamStep:
         """The second half of ``process``: the keyframe decision and, for a keyframe, the pose graph."""
