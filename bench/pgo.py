@@ -18,15 +18,23 @@ import gtsam
 from rich.console import Console
 from rich.table import Table
 
+from slam_app.graph.g2o_check import check_g2o
 from slam_app.graph.optimize import PRIOR_SIGMA, optimize_g2o
 
 REPO = Path(__file__).resolve().parents[1]
+# SE-Sync's convention for its benchmark graphs: each edge's translation and rotation blocks alone
+# (cubicle's information is not positive definite with its cross terms: 5021 of 16869 edges)
+INFORMATION = "blocks"
 DEFAULT = ["tinyGrid3D", "smallGrid3D", "parking-garage", "sphere2500", "torus3D", "cubicle", "kitti_00"]
 
 
 def direct_gtsam(path: Path, is3d: bool) -> tuple[float, float]:
-    """gtsam alone: readG2o, prior on the first key, LM (100 iterations). Time excludes I/O."""
-    graph, initial = gtsam.readG2o(str(path), is3d)
+    """gtsam alone: readG2o (of the pose lines as ``--information blocks`` reads them, the same
+    graph as ours), prior on the first key, LM (100 iterations). Time excludes I/O."""
+    with tempfile.TemporaryDirectory() as tmp:
+        clean = Path(tmp) / path.name
+        clean.write_text("\n".join(check_g2o(path, INFORMATION).pose_lines) + "\n")
+        graph, initial = gtsam.readG2o(str(clean), is3d)
     first = min(initial.keys())
     if is3d:
         noise = gtsam.noiseModel.Isotropic.Sigma(6, PRIOR_SIGMA)
@@ -65,7 +73,8 @@ def main() -> None:
                 if method == "shonan" and name == "kitti_00":
                     cells[method] = "2D: -"
                     continue
-                result = optimize_g2o(path, Path(tmp) / "out.g2o", "lm", initialization=method)
+                result = optimize_g2o(path, Path(tmp) / "out.g2o", "lm", initialization=method,
+                                      information=INFORMATION)
                 row["poses"] = result.vertices
                 row[method] = {"error": result.final_error, "s": result.seconds, "start": result.initialization,
                                "start_error": result.start_error, "note": result.note,

@@ -50,6 +50,15 @@ class OptimizerMethod(str, Enum):
     gn = "gn"
 
 
+class G2oInformation(str, Enum):
+    """How a g2o edge's information matrix is read: ``full`` as written (refused unless positive
+    definite); ``blocks`` its translation and rotation blocks alone, the cross terms dropped, as
+    SE-Sync reads its benchmark graphs."""
+
+    full = "full"
+    blocks = "blocks"
+
+
 class Initialization(str, Enum):
     """Where a pose-graph optimisation starts: ``auto`` = chordal, or the given guess when that
     starts lower (then the lower of both ends); ``file`` = the given guess (a g2o file's vertices,

@@ -21,6 +21,7 @@ from slam_app.choices import (
     Alignment,
     DeltaUnit,
     ExportFormat,
+    G2oInformation,
     Initialization,
     LidarBeams,
     OdometryKind,
@@ -497,12 +498,15 @@ def optimize_command(
         Initialization.auto, "--init", help="starting guess: auto (chordal, or the file's when it starts lower), "
         "file, chordal, shonan (certified rotations)"),
     max_iterations: int = typer.Option(100, help="optimizer iterations"),
+    information: G2oInformation = typer.Option(
+        G2oInformation.full, help="full: each edge's information as written (refused unless positive definite); "
+        "blocks: its translation and rotation blocks alone, as SE-Sync reads its benchmark graphs"),
 ) -> None:
     """Optimise a g2o pose graph (first pose anchored) and write the result."""
     from slam_app.graph.optimize import optimize_g2o
 
     try:
-        result = optimize_g2o(graph, out, method.value, max_iterations, init.value)
+        result = optimize_g2o(graph, out, method.value, max_iterations, init.value, information.value)
     except InputError as error:
         _fail(error)
     table = Table(title=f"{graph.name} ({'3D' if result.is3d else '2D'})", show_header=False)

@@ -17,6 +17,10 @@ class InputError(Exception):
         self.message = message
         super().__init__(self.one_line())
 
+    def __reduce__(self):
+        """Picklable with its own arguments (a multiprocessing or Ray worker sends it back)."""
+        return type(self), (self.path, self.message)
+
     def one_line(self) -> str:
         text = self.message.replace("\n", " ")
         return f"{self.path}: {text}" if self.path is not None else text

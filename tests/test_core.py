@@ -214,3 +214,15 @@ def test_a_lock_whose_holder_is_gone_is_stale_even_when_its_pid_is_alive(tmp_pat
     again = RunDirectory.create(run.path, overwrite=True)
     assert lock_owner(again.path)[1]
     again.release()
+
+
+def test_input_errors_travel_between_processes_whole():
+    """A worker process (bench/run_all.py's pool, a Ray task) sends its InputError back pickled:
+    it must come back the same, not as an unpicklable object that hangs the pool."""
+    import pickle
+
+    from slam_app.errors import InputError, ScanError
+
+    for error in (InputError("/data/x.bin", "truncated"), ScanError("/data/y.bin", "all NaN"), InputError(None, "bad")):
+        back = pickle.loads(pickle.dumps(error))
+        assert type(back) is type(error) and back.path == error.path and str(back) == str(error)

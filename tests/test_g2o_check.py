@@ -81,3 +81,21 @@ def test_a_2d_file_with_fix_and_comment_lines_is_read_whole(tmp_path):
                     "EDGE_SE2 0 1 1 0 0 100 0 0 100 0 100\nEDGE_SE2 1 2 1 0 0 100 0 0 100 0 100\n")
     graph, initial, is3d = load_g2o(path)
     assert (graph.size(), initial.size(), is3d) == (2, 3, False)
+
+
+def test_cross_terms_that_break_the_information_are_refused_or_dropped_on_request(tmp_path):
+    """SE-Sync's cubicle has 5021 edges whose translation-rotation terms make the information
+    indefinite while its translation and rotation blocks are fine: refused as written, read
+    without those terms with ``--information blocks`` (SE-Sync's own reading)."""
+    path = _square_loop(tmp_path)
+    _with_line(path, 6, _replace_value(22, "1000"))  # I[2, 3] = 1000 beside I[2, 2] = I[3, 3] = 100
+    with pytest.raises(InputError, match=r":6: EDGE_SE3:QUAT 1-2: the information matrix is not positive definite "
+                                         r"\(its translation and rotation blocks are: --information blocks"):
+        check_g2o(path)
+    summary = check_g2o(path, "blocks")
+    assert summary.cross_terms_dropped == 1 and summary.edges == 4
+    assert float(summary.pose_lines[5].split()[22]) == 0.0
+    out = tmp_path / "out.g2o"
+    result = run_cli("optimize", path, "--out", out, "--information", "blocks")
+    assert result.returncode == 0, result.stderr
+    assert "1 of 4 edges had translation-rotation terms" in result.stderr and out.is_file()

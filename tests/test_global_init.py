@@ -86,3 +86,31 @@ def test_shonan_takes_any_key_numbering():
     _, shifted = optimize_graph(shifted_graph, shifted_guess, True, initialization="shonan")
     assert shifted.initialization == "shonan" and shifted.certificate["certified"]
     assert shifted.final_error == pytest.approx(plain.final_error, rel=1e-9)
+
+
+def _rotation_edges(graph: gtsam.NonlinearFactorGraph) -> list:
+    """(i, j, R_ij, kappa) of every between factor: its rotation, and the isotropic weight Shonan
+    takes (here 1 / ROT_SIGMA^2)."""
+    edges = []
+    for index in range(graph.size()):
+        factor = graph.at(index)
+        a, b = factor.keys()
+        edges.append((a, b, factor.measured().rotation().matrix(), ROT_SIGMA ** -2))
+    return edges
+
+
+def test_our_certificate_agrees_with_gtsams_where_gtsams_eigensolver_works():
+    """The certificate computed with scipy (used when gtsam's SparseMinimumEigenValue gives up,
+    as on cubicle): at Shonan's certified rotations its smallest eigenvalue is gtsam's (both
+    zero to solver precision), and at rotations moved off the optimum it is clearly negative."""
+    from slam_app.graph.initialization import certificate_eigenvalues
+
+    graph, guess, _ = drifting_loops()
+    certified = shonan(graph, guess)
+    assert certified.certificate["certified"]
+    R = np.array([certified.values.atPose3(k).rotation().matrix() for k in sorted(certified.values.keys())])
+    low, high = certificate_eigenvalues(_rotation_edges(graph), R)
+    assert high > 100 and abs(low - certified.certificate["min_eigenvalue"]) < 1e-6 * high
+    rng = np.random.default_rng(3)
+    moved = np.array([gtsam.Rot3.Expmap(rng.normal(size=3) * 0.3).matrix() @ r for r in R])
+    assert certificate_eigenvalues(_rotation_edges(graph), moved)[0] < -1.0

@@ -30,6 +30,7 @@ class G2oSummary:
     vertices: int
     edges: int
     pose_lines: tuple[str, ...] = ()
+    cross_terms_dropped: int = 0  # edges whose translation-rotation terms were not zero (``blocks``)
 
 
 def _information(values: np.ndarray, size: int) -> np.ndarray:
@@ -38,11 +39,26 @@ def _information(values: np.ndarray, size: int) -> np.ndarray:
     return matrix + np.triu(matrix, 1).T
 
 
-def check_g2o(path: str | Path) -> G2oSummary:
+def _without_cross_terms(information: np.ndarray, size: int) -> np.ndarray:
+    """The translation and rotation blocks alone (g2o order: translation first)."""
+    t = 3 if size == 6 else 2
+    blocks = information.copy()
+    blocks[:t, t:] = 0.0
+    blocks[t:, :t] = 0.0
+    return blocks
+
+
+def _information_text(information: np.ndarray) -> list[str]:
+    return [repr(float(v)) for v in information[np.triu_indices(information.shape[0])]]
+
+
+def check_g2o(path: str | Path, information: str = "full") -> G2oSummary:
     """Read ``path`` line by line; raise InputError naming ``file:line`` for a malformed line, a
     number that is NaN / Inf, a zero quaternion, an information matrix that is not positive
     definite, an edge to a vertex the file does not list, a file mixing 2D and 3D, or a file
-    with no pose-graph line at all."""
+    with no pose-graph line at all. With ``information="blocks"`` each edge's translation and
+    rotation blocks are used alone (the cross terms dropped from its pose line), and those must
+    be positive definite."""
     path = Path(path)
     try:
         text = path.read_text()
@@ -54,6 +70,7 @@ def check_g2o(path: str | Path) -> G2oSummary:
     vertices: set[int] = set()
     edges: list[tuple[int, int, int]] = []  # (line, i, j)
     pose_lines: list[str] = []
+    cross_terms_dropped = 0
     for line_no, line in enumerate(text.splitlines(), start=1):
         tokens = line.split()
         if not tokens or tokens[0].startswith("#") or tokens[0] in IGNORED:
@@ -83,9 +100,19 @@ def check_g2o(path: str | Path) -> G2oSummary:
             vertices.add(ids[0])
             continue
         size = 6 if dim == 3 else 3
-        information = _information(numbers[-size * (size + 1) // 2:], size)
-        if np.linalg.eigvalsh(information).min() <= 0:
-            raise InputError(where, f"{tag} {ids[0]}-{ids[1]}: the information matrix is not positive definite")
+        count = size * (size + 1) // 2
+        matrix = _information(numbers[-count:], size)
+        if information == "blocks":
+            blocks = _without_cross_terms(matrix, size)
+            if not np.array_equal(blocks, matrix):
+                cross_terms_dropped += 1
+                pose_lines[-1] = " ".join(tokens[:len(tokens) - count] + _information_text(blocks))
+            matrix = blocks
+        if np.linalg.eigvalsh(matrix).min() <= 0:
+            hint = ""
+            if information == "full" and np.linalg.eigvalsh(_without_cross_terms(matrix, size)).min() > 0:
+                hint = " (its translation and rotation blocks are: --information blocks uses those alone)"
+            raise InputError(where, f"{tag} {ids[0]}-{ids[1]}: the information matrix is not positive definite{hint}")
         edges.append((line_no, ids[0], ids[1]))
     if dimension is None:
         raise InputError(path, "no VERTEX_SE3/EDGE_SE3 or VERTEX_SE2/EDGE_SE2 lines: not a g2o pose graph")
@@ -95,4 +122,4 @@ def check_g2o(path: str | Path) -> G2oSummary:
             if missing:
                 raise InputError(f"{path}:{line_no}", f"edge {i}-{j} refers to vertex {missing[0]}, which the file "
                                                       "does not list")
-    return G2oSummary(dimension == 3, len(vertices), len(edges), tuple(pose_lines))
+    return G2oSummary(dimension == 3, len(vertices), len(edges), tuple(pose_lines), cross_terms_dropped)

@@ -121,26 +121,87 @@ def shonan(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, max_rank: i
     factors = between_factors(graph, True)
     params = gtsam.ShonanAveragingParameters3(gtsam.LevenbergMarquardtParams.CeresDefaults())
     params.setOptimalityThreshold(optimality_threshold)
+    index = {key: n for n, key in enumerate(keys)}  # Shonan wants keys 0..N-1
+    edges = []  # (i, j, R_ij, kappa)
     try:
-        index = {key: n for n, key in enumerate(keys)}  # Shonan wants keys 0..N-1
         measurements = []
         for factor in factors:
             kappa = float(np.trace(_information(factor)[:3, :3])) / 3.0
             a, b = factor.keys()
-            measurements.append(gtsam.BinaryMeasurementRot3(index[a], index[b], factor.measured().rotation(),
+            rotation = factor.measured().rotation()
+            edges.append((index[a], index[b], rotation.matrix(), kappa))
+            measurements.append(gtsam.BinaryMeasurementRot3(index[a], index[b], rotation,
                                                             gtsam.noiseModel.Isotropic.Sigma(3, kappa ** -0.5)))
         averaging = gtsam.ShonanAveraging3(measurements, params)
         orientations = gtsam.InitializePose3.initializeOrientations(_with_anchor(graph, initial, keys[0], True))
         start = gtsam.Values()
         for key in keys:
             start.insert(index[key], orientations.atRot3(key))
-        rotations, min_eigenvalue = averaging.run(start, 3, max_rank)
     except (RuntimeError, ValueError) as exc:
         raise InitializationError(f"Shonan averaging failed: {_first_line(exc)}") from None
-    certified = bool(min_eigenvalue >= optimality_threshold)
+    certificate = {"threshold": optimality_threshold}
+    try:
+        rotations, min_eigenvalue = averaging.run(start, 3, max_rank)
+        certificate.update(certified=bool(min_eigenvalue >= optimality_threshold), min_eigenvalue=float(min_eigenvalue))
+    except RuntimeError as exc:
+        if "MinimumEigenValue" not in str(exc):
+            raise InitializationError(f"Shonan averaging failed: {_first_line(exc)}") from None
+        # gtsam's eigenvalue solver gave up (cubicle): optimise at rank 3 and check the
+        # certificate with scipy's Lanczos instead
+        lifted = gtsam.Values()
+        for n in range(len(keys)):
+            lifted.insert(n, gtsam.SOn.FromMatrix(start.atRot3(n).matrix()))
+        try:
+            rotations = averaging.roundSolution(averaging.tryOptimizingAt(3, lifted))
+        except RuntimeError as exc2:
+            raise InitializationError(f"Shonan averaging failed: {_first_line(exc2)}") from None
+        R = np.array([rotations.atRot3(n).matrix() for n in range(len(keys))])
+        low, high = certificate_eigenvalues(edges, R)
+        tolerance = abs(optimality_threshold) + CERTIFICATE_RELATIVE_TOL * high
+        certificate.update(certified=bool(low >= -tolerance), min_eigenvalue=low, max_eigenvalue=high,
+                           tolerance=tolerance, eigensolver="scipy (gtsam's SparseMinimumEigenValue failed)")
     values = _poses(graph, initial, keys, {key: rotations.atRot3(index[key]).matrix() for key in keys})
-    return InitialGuess(values, "shonan", {"certified": certified, "min_eigenvalue": float(min_eigenvalue),
-                                           "threshold": optimality_threshold})
+    return InitialGuess(values, "shonan", certificate)
+
+
+CERTIFICATE_RELATIVE_TOL = 1e-9  # scipy eigsh's relative tolerance: the certificate's eigenvalues are known to it
+
+
+def certificate_eigenvalues(edges: list[tuple[int, int, np.ndarray, float]], R: np.ndarray) -> tuple[float, float]:
+    """The smallest and largest eigenvalue of the rotation-averaging certificate ``S = Q - Lambda``
+    at the rotations ``R`` (N, 3, 3), for the cost ``sum kappa ||R_i R_ij - R_j||^2`` over
+    ``edges`` (i, j, R_ij, kappa): ``Q`` the connection Laplacian, ``Lambda`` the symmetric
+    block diagonal of ``Q Y^T Y`` (``Y`` the rotations side by side). ``R`` is a global optimum
+    when ``S`` is positive semidefinite (Rosen et al., SE-Sync). The smallest comes from the
+    largest of ``lambda_max I - S``, both by Lanczos (scipy's eigsh)."""
+    from scipy.sparse.linalg import eigsh
+
+    n = len(R)
+    rows, cols, blocks = [], [], []
+    degree = np.zeros(n)
+    r3 = np.arange(3)
+    for i, j, R_ij, kappa in edges:
+        for a, b, block in ((i, j, -kappa * R_ij), (j, i, -kappa * R_ij.T)):
+            rows.append(np.repeat(3 * a + r3, 3))
+            cols.append(np.tile(3 * b + r3, 3))
+            blocks.append(block.ravel())
+        degree[i] += kappa
+        degree[j] += kappa
+    for i in range(n):
+        rows.append(np.repeat(3 * i + r3, 3))
+        cols.append(np.tile(3 * i + r3, 3))
+        blocks.append((degree[i] * np.eye(3)).ravel())
+    Q = sp.csr_matrix((np.concatenate(blocks), (np.concatenate(rows), np.concatenate(cols))), shape=(3 * n, 3 * n))
+    QYt = (Q @ np.hstack(R).T).reshape(n, 3, 3)  # (Q Y^T)_i
+    Lambda = np.einsum("nij,njk->nik", QYt, R)
+    Lambda = 0.5 * (Lambda + np.transpose(Lambda, (0, 2, 1)))
+    S = Q - sp.block_diag(list(Lambda), format="csr")
+    v0 = np.ones(3 * n) / np.sqrt(3 * n)  # a fixed start vector: the same eigenvalues every run
+    high = float(eigsh(S, k=1, which="LA", return_eigenvectors=False, tol=CERTIFICATE_RELATIVE_TOL, v0=v0)[0])
+    shifted = high * sp.identity(3 * n, format="csr") - S
+    top = float(eigsh(shifted, k=1, which="LA", return_eigenvectors=False, tol=CERTIFICATE_RELATIVE_TOL,
+                      maxiter=50 * 3 * n, v0=v0)[0])
+    return high - top, high
 
 
 def _translations(factors: list, R: dict[int, np.ndarray], keys: list[int], anchor_t: np.ndarray) -> dict:

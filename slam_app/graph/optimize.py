@@ -40,13 +40,18 @@ class OptimizeResult:
     certificate: dict | None = None
 
 
-def load_g2o(path: str | Path) -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values, bool]:
-    """The whole file or an InputError: checked line by line first (``check_g2o``), then read
-    by gtsam, whose factor and pose counts must match the check's."""
+def load_g2o(path: str | Path, information: str = "full") -> tuple[gtsam.NonlinearFactorGraph, gtsam.Values, bool]:
+    """The whole file or an InputError: checked line by line first (``check_g2o``, which also
+    reads the information as ``information`` says), then read by gtsam, whose factor and pose
+    counts must match the check's."""
     path = Path(path)
     if not path.is_file():
         raise InputError(path, "g2o file not found")
-    summary = check_g2o(path)
+    summary = check_g2o(path, information)
+    if summary.cross_terms_dropped:
+        log.warning(
+            "%s: %d of %d edges had translation-rotation terms in their information; read without them "
+            "(--information blocks)", path, summary.cross_terms_dropped, summary.edges)
     with tempfile.TemporaryDirectory() as tmp:  # gtsam reads the pose lines alone (see G2oSummary)
         clean = Path(tmp) / "graph.g2o"
         clean.write_text("\n".join(summary.pose_lines) + "\n")
@@ -94,10 +99,12 @@ def optimize_graph(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, is3
                    source: Path | None = None) -> tuple[gtsam.Values, OptimizeResult]:
     """Anchor the first pose, make the starting guess ``initialization`` asks for, optimise.
 
-    ``auto``: the chordal guess; when the given guess starts with a lower error, both are
-    optimised and the lower end is kept (so the result is never worse than from the given
-    guess). A global guess that cannot be made (disconnected graph, a failed solve) falls back
-    to the given guess, and ``note`` says why."""
+    ``auto``: the chordal guess, optimised; then the given guess too when it starts below the
+    error that optimisation ended at (from there it can only end lower), and the lower end is
+    kept. So the result is never above the given guess's own error, and a given guess far
+    from the optimum (an odometry chain) costs no second optimisation. A global guess that
+    cannot be made (disconnected graph, a failed solve) falls back to the given guess, and
+    ``note`` says why."""
     problem = anchored(graph, initial, is3d)
     start = time.perf_counter()
     initial_error = float(problem.error(initial))
@@ -116,10 +123,11 @@ def optimize_graph(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, is3
         except InitializationError as exc:
             note = f"{exc}; started from the file's guess"
             log.warning("%s: %s", source or "graph", note)
-    if not candidates or (initialization == "auto" and initial_error < candidates[0][2]):
+    if not candidates:
         candidates.append(("file", initial, initial_error))
     best = None
-    for name, guess, guess_error in candidates:  # (at most two)
+    while candidates:  # (at most two)
+        name, guess, guess_error = candidates.pop(0)
         optimizer = _optimizer(problem, guess, method, max_iterations)
         try:
             values = optimizer.optimize()
@@ -128,6 +136,8 @@ def optimize_graph(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, is3
         error = float(problem.error(values))
         if best is None or error < best[1]:
             best = (name, error, values, int(optimizer.iterations()), guess_error)
+        if initialization == "auto" and name != "file" and initial_error < error:
+            candidates.append(("file", initial, initial_error))
     name, final_error, values, iterations, start_error = best
     result = OptimizeResult(is3d, int(initial.size()), int(graph.size()), initial_error, final_error, iterations,
                             time.perf_counter() - start, name, start_error, note, certificate)
@@ -135,10 +145,11 @@ def optimize_graph(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, is3
 
 
 def optimize_g2o(path: str | Path, out: str | Path | None = None, method: str = "lm",
-                 max_iterations: int = 100, initialization: str = "auto") -> OptimizeResult:
-    """Read ``path``, anchor the first pose, optimise (lm | dogleg | gn) from the guess
-    ``initialization`` asks for (see ``optimize_graph``), write ``out``."""
-    graph, initial, is3d = load_g2o(path)
+                 max_iterations: int = 100, initialization: str = "auto", information: str = "full") -> OptimizeResult:
+    """Read ``path`` (its information as ``information`` says: ``full`` or ``blocks``), anchor
+    the first pose, optimise (lm | dogleg | gn) from the guess ``initialization`` asks for (see
+    ``optimize_graph``), write ``out``."""
+    graph, initial, is3d = load_g2o(path, information)
     values, result = optimize_graph(graph, initial, is3d, method, max_iterations, initialization, Path(path))
     if out is not None:
         if is3d:
