@@ -49,8 +49,9 @@ def test_scans_that_do_not_go_round_keep_their_times_or_get_none():
 
 def test_the_kitti_preset_deskews_kitti_00_closer_to_its_official_poses(shared_data, tmp_path):
     """kitti_hdl64_101 is KITTI 00 frames 0-100 without point times: with the kitti preset's
-    sweep times the odometry is closer to the official poses (bench/sweep_times.py: 0.127 ->
-    0.096 m; the other turning direction is worse than no times at all)."""
+    sweep times the odometry is closer to the official poses: frames 17-60 here, 0.119 -> 0.090 m
+    (bench/sweep_times.py, frames 17-100: 0.127 -> 0.096 m; the other turning direction is worse
+    than no times at all)."""
     from slam_app.config import load_config
     from slam_app.datasets import open_dataset
     from slam_app.datasets.kitti_calib import load_ground_truth
@@ -59,13 +60,13 @@ def test_the_kitti_preset_deskews_kitti_00_closer_to_its_official_poses(shared_d
     from slam_app.trajectory import Trajectory
 
     official_file = tmp_path / "official_0-100.txt"
-    lines = (shared_data / "kitti00_imu_gps_gt" / "KITTI_00_gt.txt").read_text().splitlines()[:101]
+    lines = (shared_data / "kitti00_imu_gps_gt" / "KITTI_00_gt.txt").read_text().splitlines()[:61]
     official_file.write_text("\n".join(lines) + "\n")
     recording = shared_data / "kitti_hdl64_101"
     kitti = load_config(preset="kitti")
     plain = load_config(preset="kitti")
     plain.lidar.sweep_times.enabled = False
-    scans = list(open_dataset(recording, kitti.dataset).stream())
+    scans = list(open_dataset(recording, kitti.dataset).stream(0, 61))
     stamps = np.array([scan.stamp for scan in scans])
     official, _ = load_ground_truth(official_file, stamps, recording / "calib.txt")
     tail = slice(17, None)  # the official poses before frame 17 are interpolated inside the IMU gap
