@@ -495,7 +495,8 @@ def optimize_command(
     out: Path = typer.Option(..., "--out", "-o", help="optimised g2o file"),
     method: OptimizerMethod = typer.Option(OptimizerMethod.lm, help="optimizer"),
     init: Initialization = typer.Option(
-        Initialization.auto, "--init", help="starting guess: auto (chordal, or the file's when it starts lower), "
+        Initialization.auto, "--init", help="starting guess: auto (chordal, and the file's too when it starts below "
+        "where chordal ended), "
         "file, chordal, shonan (certified rotations)"),
     max_iterations: int = typer.Option(100, help="optimizer iterations"),
     information: G2oInformation = typer.Option(

@@ -282,6 +282,10 @@ class RunDirectory:
         for entry in self._keyframe_index:
             if entry["id"] == keyframe.id:
                 entry["points"] = int(keyframe.points.shape[0])
+        jsonl = self.keyframe_dir / "index.jsonl"
+        if jsonl.exists():  # the write-ahead index again, with the new count
+            self.close_write_ahead()
+            write_atomic(jsonl, "".join(json.dumps(entry) + "\n" for entry in self._keyframe_index))
 
     def _write_keyframe_scan(self, keyframe: Keyframe) -> str:
         name = f"{keyframe.id:06d}.npy"

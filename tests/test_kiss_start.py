@@ -41,6 +41,7 @@ def test_point_to_plane_sees_the_motion_over_ground_rings_that_point_to_point_mi
     np.testing.assert_allclose(T[:3, :3], np.eye(3), atol=1e-4)
     config = KISSConfig()
     config.mapping.voxel_size = 1.0
+    config.registration.max_num_threads = 1  # kiss-icp's thread limit is process-wide: keep ours (1)
     kiss = KissICP(config)
     kiss.local_map.update(map_scan, np.eye(4))
     T_point = kiss.registration.align_points_to_map(points=scan, voxel_map=kiss.local_map, initial_guess=np.eye(4),
@@ -95,3 +96,13 @@ def test_the_first_keyframe_is_deskewed_with_the_searched_motion(moving_start):
     again = np.median(tree.query(second.first_keyframe_again.points)[0])
     before = np.median(tree.query(skewed)[0])
     assert again < 0.02 and before > 0.1, (again, before)  # measured 0.007 and 0.14
+
+
+@pytest.mark.sim
+def test_no_first_motion_is_searched_across_a_lost_scan(moving_start):
+    """The search takes the motion between the first two stamps as one sweep's: with the second
+    scan lost, the third comes two sweeps later, and the first keyframe stays as it was."""
+    scans, _ = moving_start
+    slam = LidarSlam(SlamConfig())
+    slam.process(scans[0])
+    assert slam.process(scans[2]).first_keyframe_again is None

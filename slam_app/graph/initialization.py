@@ -143,6 +143,8 @@ def shonan(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, max_rank: i
     try:
         rotations, min_eigenvalue = averaging.run(start, 3, max_rank)
         certificate.update(certified=bool(min_eigenvalue >= optimality_threshold), min_eigenvalue=float(min_eigenvalue))
+    except ValueError as exc:
+        raise InitializationError(f"Shonan averaging failed: {_first_line(exc)}") from None
     except RuntimeError as exc:
         if "MinimumEigenValue" not in str(exc):
             raise InitializationError(f"Shonan averaging failed: {_first_line(exc)}") from None
@@ -156,7 +158,10 @@ def shonan(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, max_rank: i
         except RuntimeError as exc2:
             raise InitializationError(f"Shonan averaging failed: {_first_line(exc2)}") from None
         R = np.array([rotations.atRot3(n).matrix() for n in range(len(keys))])
-        low, high = certificate_eigenvalues(edges, R)
+        try:
+            low, high = certificate_eigenvalues(edges, R)
+        except (RuntimeError, ValueError) as exc3:  # ARPACK did not converge
+            raise InitializationError(f"Shonan's certificate could not be computed: {_first_line(exc3)}") from None
         tolerance = abs(optimality_threshold) + CERTIFICATE_RELATIVE_TOL * high
         certificate.update(certified=bool(low >= -tolerance), min_eigenvalue=low, max_eigenvalue=high,
                            tolerance=tolerance, eigensolver="scipy (gtsam's SparseMinimumEigenValue failed)")

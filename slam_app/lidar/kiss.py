@@ -138,9 +138,10 @@ class KissOdometry:
         for deviation in state["deviations"]:
             kiss.adaptive_threshold.update_model_deviation(deviation)
         kiss.last_pose, kiss.last_delta = state["last_pose"], state["last_delta"]
-        kiss.scans_mapped = state["scans_mapped"]
+        kiss.scans_mapped = state.get("scans_mapped", kiss.plane_scans + 1)
         self.T_stamp_end = state["T_stamp_end"]
-        self.first_scan, self.scans_registered = state["first_scan"], state["scans_registered"]
+        # a checkpoint from before the start was searched: past the start, no young map
+        self.first_scan, self.scans_registered = state.get("first_scan"), state.get("scans_registered", 2)
 
     def motion_guess(self) -> np.ndarray:
         return self.kiss.last_delta.copy()
@@ -186,6 +187,12 @@ class KissOdometry:
                                   first_downsampled @ R.T + t, True)
         return delta_used, frame, first_step
 
+    def _follows_first_scan(self, scan: LidarScan) -> bool:
+        """Whether ``scan`` comes one sweep after the first (within half a sweep), so that the
+        motion between their stamps is one sweep's."""
+        sweep = float(np.ptp(self.first_scan.times))
+        return scan.times is not None and abs((scan.stamp - self.first_scan.stamp) - sweep) <= 0.5 * sweep
+
     def register(self, scan: LidarScan) -> OdometryStep:
         """Register a scan; raises ScanError (state unchanged) when it cannot be used."""
         check_points_in_range(scan, self.config.min_range, self.config.max_range)
@@ -196,6 +203,8 @@ class KissOdometry:
         else:
             timestamps = np.empty(0)
         first_step = None
+        if self.first_scan is not None and not self._follows_first_scan(scan):
+            self.first_scan = None  # a scan lost or skipped between: no one-sweep motion to search
         if use_times and self.first_scan is not None and self.config.kiss_start.search_first_motion:
             delta_before, frame, first_step = self._search_first_motion(scan)
         else:

@@ -59,6 +59,21 @@ def _normals(target: np.ndarray, tree: cKDTree, indices: np.ndarray, radius: flo
     return normals
 
 
+MIN_CONSTRAINT_RATIO = 1e-3  # of the best-constrained direction's, rotation in metres at the scan's extent
+
+
+def _constrained_step(H: np.ndarray, g: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """The Gauss-Newton step ``-H^-1 g`` in the directions the planes constrain, zero in the
+    others (flat ground alone leaves x, y and yaw free: the guess stays there). Rotation is
+    weighed in metres at the points' RMS range, so that both kinds of direction compare."""
+    extent = max(float(np.sqrt(np.mean(np.einsum("ij,ij->i", points, points)))), 1.0)
+    D = np.r_[np.full(3, 1.0 / extent), np.ones(3)]  # tangent scaled: rotation * extent, translation
+    values, vectors = np.linalg.eigh(H * np.outer(D, D))
+    keep = values > MIN_CONSTRAINT_RATIO * values.max()
+    basis = vectors[:, keep]
+    return -D * (basis @ ((basis.T @ (D * g)) / values[keep]))
+
+
 def align_to_map_planes(source: np.ndarray, map_points: np.ndarray, T_guess: np.ndarray, *,
                         max_distance: float, kernel: float, normal_radius: float, max_iterations: int,
                         tolerance: float = 1e-4) -> np.ndarray:
@@ -66,7 +81,7 @@ def align_to_map_planes(source: np.ndarray, map_points: np.ndarray, T_guess: np.
     ``source`` (N, 3) to its nearest ``map_points`` (M, 3) within ``max_distance``, under
     Tukey's robust loss of scale ``kernel``; each map point's normal is the plane through its
     neighbours within ``normal_radius``. Deterministic: the map is taken in sorted order (its
-    order in memory does not matter), and no step runs on threads."""
+    order in memory does not matter), and no sum runs on threads (einsum, not BLAS)."""
     target = np.asarray(map_points, dtype=np.float64)
     target = target[np.lexsort(target.T[::-1])]
     tree = cKDTree(target)
@@ -74,7 +89,7 @@ def align_to_map_planes(source: np.ndarray, map_points: np.ndarray, T_guess: np.
     known = np.zeros(len(target), dtype=bool)
     T = np.array(T_guess, dtype=np.float64)
     for _ in range(max_iterations):
-        moved = source @ T[:3, :3].T + T[:3, 3]
+        moved = np.einsum("ij,nj->ni", T[:3, :3], source) + T[:3, 3]  # einsum: no threaded BLAS, same sums every run
         distance, nearest = tree.query(moved, distance_upper_bound=max_distance)
         found = np.isfinite(distance)
         moved, nearest = moved[found], nearest[found]
@@ -90,9 +105,8 @@ def align_to_map_planes(source: np.ndarray, map_points: np.ndarray, T_guess: np.
         if np.count_nonzero(weight) < 6:
             break
         J = np.hstack([np.cross(moved, n), n])  # d residual / d [rotation, translation], left perturbation
-        H = J.T @ (J * weight[:, None])
-        g = J.T @ (weight * residual)
-        xi = -np.linalg.solve(H, g)
+        H = np.einsum("ni,nj->ij", J * weight[:, None], J)
+        xi = _constrained_step(H, np.einsum("ni,n->i", J, weight * residual), moved)
         T = gtsam.Pose3.Expmap(xi).matrix() @ T
         if np.linalg.norm(xi) < tolerance:
             break
