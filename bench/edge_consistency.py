@@ -6,9 +6,10 @@ higher), then for every odometry and loop edge takes the residual ``Log(Z^-1 T_i
 against the reference poses and its chi-square ``r^T I r`` (6 on average if the information is
 right). Information scales with
 ``effective_points``, so ``effective_points * 6 / mean chi-square`` is the value that makes a
-kind of edge consistent. Mean and a 95 % trimmed mean are both given: KISS-ICP's first
-registration (the first scan is not deskewed) is an outlier on its own. Prints a table, writes
-JSON.
+kind of edge consistent. Mean and a 95 % trimmed mean are both given (a few edges, such as a
+verified loop GNC then rejects, are outliers on their own). A second table lists every loop
+that passed verification against the reference, kept or dropped by GNC. Prints the tables,
+writes JSON.
 
     python bench/edge_consistency.py [--duration 95] [--data sim kitti livox] [--loop-effective-points N]
                                      [--odometry-effective-points N] [--out bench/results]

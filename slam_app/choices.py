@@ -62,9 +62,9 @@ class G2oInformation(str, Enum):
 class Initialization(str, Enum):
     """Where a pose-graph optimisation starts: ``auto`` = chordal, and the given guess too when
     it starts below where chordal ended (then the lower of both ends); ``file`` = the given
-    guess (a g2o file's vertices, the mapping run's iSAM2 estimate); ``chordal`` = chordal rotation averaging, then the
-    translations; ``shonan`` = Shonan averaging's rotations, certified when they are globally
-    optimal, then the translations."""
+    guess (a g2o file's vertices, the mapping run's iSAM2 estimate); ``chordal`` = chordal
+    rotation averaging, then the translations; ``shonan`` = Shonan averaging's rotations,
+    certified when they are globally optimal, then the translations."""
 
     auto = "auto"
     file = "file"

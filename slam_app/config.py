@@ -115,9 +115,10 @@ class KissStartConfig(_Strict):
     spinning lidar draws on flat ground lie at the same ranges in every sweep and pull
     point-to-point ICP towards no motion."""
 
-    plane_scans: int = Field(20, ge=0, description="the first scans are registered point-to-plane against the young "
-                             "local map (ground then constrains height, roll and pitch only); 0 = KISS-ICP's "
-                             "point-to-point from the first scan")
+    plane_scans: int = Field(20, ge=0, description="the first scans of a sensor that sees all around (a spinning "
+                             "one) are registered point-to-plane against the young local map (ground then "
+                             "constrains height, roll and pitch only); 0 = KISS-ICP's point-to-point from the "
+                             "first scan, as for a solid-state sensor, whose scans draw no rings")
     search_first_motion: bool = Field(True, description="with per-point times: deskew the first scan with the motion "
                                       "the second one gives, registering the second again until that motion stops "
                                       "changing (else the first scan is mapped as if the sensor stood still)")

@@ -276,8 +276,9 @@ class RunDirectory:
         self._append("keyframes/index.jsonl", json.dumps(entry) + "\n")
 
     def replace_keyframe_scan(self, keyframe: Keyframe) -> None:
-        """A keyframe's stored scan, written again (its index line keeps the pose; the point
-        count in ``index.json`` follows)."""
+        """A keyframe's stored scan, written again; its point count follows in the index (the
+        write-ahead ``index.jsonl`` is rewritten: it is done at the second scan, when it holds
+        one line)."""
         self._write_keyframe_scan(keyframe)
         for entry in self._keyframe_index:
             if entry["id"] == keyframe.id:

@@ -5,7 +5,8 @@ import numpy as np
 import pytest
 
 from slam_app.config import SweepTimesConfig
-from slam_app.lidar.sweep_times import covers_a_turn, sweep_point_times, with_sweep_times
+from slam_app.lidar.field_of_view import sees_all_around
+from slam_app.lidar.sweep_times import sweep_point_times, with_sweep_times
 from slam_app.types import LidarScan
 
 
@@ -36,12 +37,15 @@ def test_times_follow_the_turn_from_its_start(direction, start_deg):
 def test_scans_that_do_not_go_round_keep_their_times_or_get_none():
     points = _spinning_scan(1, 0.0)
     config = SweepTimesConfig(enabled=True)
-    assert covers_a_turn(points)
+    assert sees_all_around(points)
     azimuth = np.degrees(np.arctan2(points[:, 1], points[:, 0]))
     crop = points[np.abs(azimuth) < 35.0]  # a 70 deg field of view
-    assert not covers_a_turn(crop) and with_sweep_times(LidarScan(0, 1.0, crop), config).times is None
-    assert not covers_a_turn(points[np.random.default_rng(0).permutation(len(points))])  # no order
-    assert not covers_a_turn(np.repeat([[5.0, 0.0, 0.0]], 500, axis=0))  # all at one azimuth
+    assert not sees_all_around(crop) and with_sweep_times(LidarScan(0, 1.0, crop), config).times is None
+    order = np.random.default_rng(0).permutation(len(points))  # the file's order does not matter
+    np.testing.assert_array_equal(with_sweep_times(LidarScan(0, 1.0, points[order]), config).times,
+                                  with_sweep_times(LidarScan(0, 1.0, points), config).times[order])
+    one_azimuth = np.repeat([[5.0, 0.0, 0.0]], 500, axis=0)
+    assert not sees_all_around(one_azimuth) and with_sweep_times(LidarScan(0, 1.0, one_azimuth), config).times is None
     own = np.linspace(0.0, 0.1, len(points))
     assert with_sweep_times(LidarScan(0, 1.0, points, times=own), config).times is own  # a file's own times
     assert with_sweep_times(LidarScan(0, 1.0, points), SweepTimesConfig()).times is None  # off by default

@@ -108,7 +108,7 @@ def optimize_graph(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, is3
     problem = anchored(graph, initial, is3d)
     start = time.perf_counter()
     initial_error = float(problem.error(initial))
-    candidates: list[tuple[str, gtsam.Values, float]] = []  # (method, guess, its error)
+    global_guess = None  # (method, guess, its error)
     note, certificate = "", None
     if initialization in ("auto", "chordal", "shonan"):
         try:
@@ -119,25 +119,22 @@ def optimize_graph(graph: gtsam.NonlinearFactorGraph, initial: gtsam.Values, is3
                 certificate = guess.certificate
             else:
                 guess = chordal(graph, initial, is3d)
-            candidates.append((guess.method, guess.values, float(problem.error(guess.values))))
+            global_guess = (guess.method, guess.values, float(problem.error(guess.values)))
         except InitializationError as exc:
             note = f"{exc}; started from the file's guess"
             log.warning("%s: %s", source or "graph", note)
-    if not candidates:
-        candidates.append(("file", initial, initial_error))
-    best = None
-    while candidates:  # (at most two)
-        name, guess, guess_error = candidates.pop(0)
+    def optimised(name: str, guess: gtsam.Values, guess_error: float) -> tuple:
         optimizer = _optimizer(problem, guess, method, max_iterations)
         try:
             values = optimizer.optimize()
         except RuntimeError as exc:
             raise InputError(source, f"optimisation failed: {exc}".splitlines()[0]) from None
-        error = float(problem.error(values))
-        if best is None or error < best[1]:
-            best = (name, error, values, int(optimizer.iterations()), guess_error)
-        if initialization == "auto" and name != "file" and initial_error < error:
-            candidates.append(("file", initial, initial_error))
+        return name, float(problem.error(values)), values, int(optimizer.iterations()), guess_error
+
+    best = optimised(*global_guess) if global_guess else optimised("file", initial, initial_error)
+    if initialization == "auto" and best[0] != "file" and initial_error < best[1]:
+        from_file = optimised("file", initial, initial_error)
+        best = from_file if from_file[1] < best[1] else best
     name, final_error, values, iterations, start_error = best
     result = OptimizeResult(is3d, int(initial.size()), int(graph.size()), initial_error, final_error, iterations,
                             time.perf_counter() - start, name, start_error, note, certificate)

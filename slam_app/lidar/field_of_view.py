@@ -8,6 +8,7 @@ from dataclasses import dataclass
 import numpy as np
 
 AZIMUTH_BIN_DEG = 5.0
+ALL_AROUND_MIN_DEG = 330.0  # a sensor that sees all around: a spinning one (a Livox Avia sees 70 deg)
 
 
 @dataclass(frozen=True)
@@ -24,16 +25,26 @@ class FieldOfView:
                 f"{self.elevation_max_deg:.0f} deg")
 
 
+def horizontal_coverage_deg(azimuth_rad: np.ndarray) -> float:
+    """The azimuth covered by points at these azimuths (rad), in 5 deg bins; bins with fewer
+    than 0.1 % of the points (a stray return) do not count."""
+    bins = int(360 / AZIMUTH_BIN_DEG)
+    index = np.minimum(((np.degrees(azimuth_rad) + 180.0) / AZIMUTH_BIN_DEG).astype(int), bins - 1)
+    counts = np.bincount(index, minlength=bins)
+    return float(np.count_nonzero(counts > 0.001 * len(azimuth_rad)) * AZIMUTH_BIN_DEG)
+
+
+def sees_all_around(points: np.ndarray) -> bool:
+    """Whether a scan covers (nearly) the whole azimuth circle, as a spinning lidar's does."""
+    return horizontal_coverage_deg(np.arctan2(points[:, 1], points[:, 0])) >= ALL_AROUND_MIN_DEG
+
+
 def field_of_view(points: np.ndarray) -> FieldOfView:
-    """The field of view of one or more scans' points (lidar frame); bins with fewer than
-    0.1 % of the points (a stray return) do not count."""
+    """The field of view of one or more scans' points (lidar frame)."""
     points = points[np.linalg.norm(points, axis=1) > 0.5]
     if len(points) == 0:
         return FieldOfView(0.0, 0.0, 0.0)
-    azimuth = np.degrees(np.arctan2(points[:, 1], points[:, 0])) + 180.0
-    counts = np.bincount(np.minimum((azimuth / AZIMUTH_BIN_DEG).astype(int), int(360 / AZIMUTH_BIN_DEG) - 1),
-                         minlength=int(360 / AZIMUTH_BIN_DEG))
-    covered = float(np.count_nonzero(counts > 0.001 * len(points)) * AZIMUTH_BIN_DEG)
+    covered = horizontal_coverage_deg(np.arctan2(points[:, 1], points[:, 0]))
     elevation = np.degrees(np.arctan2(points[:, 2], np.hypot(points[:, 0], points[:, 1])))
     low, high = np.percentile(elevation, [1, 99])
     return FieldOfView(covered, float(low), float(high))

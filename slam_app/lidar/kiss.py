@@ -9,6 +9,7 @@ from kiss_icp.config.config import DataConfig
 from kiss_icp.kiss_icp import KissICP
 
 from slam_app.config import LidarConfig
+from slam_app.lidar.field_of_view import sees_all_around
 from slam_app.lidar.interface import OdometryStep
 from slam_app.lidar.plane_icp import align_to_map_planes
 from slam_app.lidar.preprocess import check_point_times, check_points_in_range
@@ -32,6 +33,10 @@ def interpolate_in_sweep(T_end: np.ndarray, delta: np.ndarray, fraction: float) 
     the end pose and the motion ``delta`` over one sweep: ``T_end @ Exp((fraction - 1) Log(delta))``."""
     xi = gtsam.Pose3.Logmap(gtsam.Pose3(delta))
     return T_end @ gtsam.Pose3.Expmap((fraction - 1.0) * xi).matrix()
+
+
+def _moved(points: np.ndarray, T: np.ndarray) -> np.ndarray:
+    return np.asarray(points) @ T[:3, :3].T + T[:3, 3]
 
 
 def sweep_fraction(times: np.ndarray) -> float:
@@ -107,6 +112,9 @@ class KissOdometry:
 
     def __init__(self, config: LidarConfig) -> None:
         self.config = config
+        # young-map scans registered point-to-plane: ground rings come from a spinning lidar,
+        # so the first scan decides (a sensor that does not see all around gets none)
+        self.plane_scans = config.kiss_start.plane_scans
         self.kiss = self._new_kiss()
         # KISS-ICP's internal pose is at the sweep's last point time; this maps the scan-stamp
         # pose to it (identity without point times)
@@ -114,18 +122,16 @@ class KissOdometry:
         # the first scan while it is the only one, when it has point times: the second scan
         # gives the motion to map it again with (see register)
         self.first_scan: LidarScan | None = None
-        self.scans_registered = 0
 
     def _new_kiss(self) -> _KissICP:
-        return _KissICP(kiss_config(self.config), self.config.kiss_start.plane_scans)
+        return _KissICP(kiss_config(self.config), self.plane_scans)
 
     def __getstate__(self) -> dict:
         """For a checkpoint: the pybind parts (local map, threshold) as arrays."""
         kiss = self.kiss
         deviations = kiss.adaptive_threshold.deviations
         return {"config": self.config, "T_stamp_end": self.T_stamp_end, "last_pose": kiss.last_pose,
-                "first_scan": self.first_scan, "scans_registered": self.scans_registered,
-                "scans_mapped": kiss.scans_mapped,
+                "first_scan": self.first_scan, "plane_scans": self.plane_scans, "scans_mapped": kiss.scans_mapped,
                 "last_delta": kiss.last_delta, "map_points": kiss.local_map.point_cloud(),
                 "deviations": np.stack(deviations) if deviations else np.empty((0, 4, 4))}
 
@@ -133,15 +139,16 @@ class KissOdometry:
         """Rebuild from ``__getstate__``: the same voxels (each voxel's points in their order) and
         threshold, so registrations go on exactly as without the checkpoint."""
         self.__init__(state["config"])
-        kiss = self.kiss
+        self.plane_scans = state.get("plane_scans", self.plane_scans)
+        self.kiss = kiss = self._new_kiss()
         kiss.local_map.add_points(state["map_points"])
         for deviation in state["deviations"]:
             kiss.adaptive_threshold.update_model_deviation(deviation)
         kiss.last_pose, kiss.last_delta = state["last_pose"], state["last_delta"]
+        # a checkpoint from before the start was searched: past the start, no young map
         kiss.scans_mapped = state.get("scans_mapped", kiss.plane_scans + 1)
         self.T_stamp_end = state["T_stamp_end"]
-        # a checkpoint from before the start was searched: past the start, no young map
-        self.first_scan, self.scans_registered = state.get("first_scan"), state.get("scans_registered", 2)
+        self.first_scan = state.get("first_scan")
 
     def motion_guess(self) -> np.ndarray:
         return self.kiss.last_delta.copy()
@@ -182,9 +189,8 @@ class KissOdometry:
             delta_used, T_delta, self.kiss = T_delta, T_delta_found, kiss
             if np.linalg.norm(change[3:]) < FIRST_MOTION_TOLERANCE_M and np.linalg.norm(change[:3]) < 1e-3:
                 break
-        R, t = T_stamp0_end0[:3, :3], T_stamp0_end0[:3, 3]
-        first_step = OdometryStep(first.stamp, np.eye(4), np.asarray(first_frame) @ R.T + t,
-                                  first_downsampled @ R.T + t, True)
+        first_step = OdometryStep(first.stamp, np.eye(4), _moved(first_frame, T_stamp0_end0),
+                                  _moved(first_downsampled, T_stamp0_end0), True)
         return delta_used, frame, first_step
 
     def _follows_first_scan(self, scan: LidarScan) -> bool:
@@ -202,6 +208,8 @@ class KissOdometry:
             timestamps = scan.times
         else:
             timestamps = np.empty(0)
+        if self.kiss.scans_mapped == 0 and not sees_all_around(scan.points):
+            self.plane_scans = self.kiss.plane_scans = 0
         first_step = None
         if self.first_scan is not None and not self._follows_first_scan(scan):
             self.first_scan = None  # a scan lost or skipped between: no one-sweep motion to search
@@ -211,8 +219,7 @@ class KissOdometry:
             delta_before = self.kiss.last_delta.copy()
             frame, _ = self.kiss.register_frame(scan.points, timestamps)
         searching = use_times and self.config.kiss_start.search_first_motion
-        self.first_scan = scan if searching and self.scans_registered == 0 else None
-        self.scans_registered += 1
+        self.first_scan = scan if searching and self.kiss.scans_mapped == 1 else None
         T_end = self.kiss.last_pose.copy()
         downsampled = np.asarray(self.kiss.last_frame_downsample)
         if not use_times:
@@ -223,6 +230,5 @@ class KissOdometry:
         T_stamp = interpolate_in_sweep(T_end, delta_before, fraction)
         T_stamp_end = np.linalg.inv(T_stamp) @ T_end
         self.T_stamp_end = T_stamp_end
-        R, t = T_stamp_end[:3, :3], T_stamp_end[:3, 3]
-        points = np.asarray(frame) @ R.T + t
-        return OdometryStep(scan.stamp, T_stamp, points, downsampled @ R.T + t, True, first_scan_again=first_step)
+        return OdometryStep(scan.stamp, T_stamp, _moved(frame, T_stamp_end), _moved(downsampled, T_stamp_end), True,
+                            first_scan_again=first_step)

@@ -9,8 +9,6 @@ lidar:
   loam:
     hybrid_order: loam_then_kiss
     still_hypothesis_margin: 1.1  # hand-held: the constant-velocity guess can be far off
-  kiss_start:
-    plane_scans: 0  # a non-repetitive scan draws no rings on the ground (on this recording: 0.63 m with 20)
 keyframes:
   distance_m: 0.5
   angle_deg: 10.0
