@@ -132,8 +132,8 @@ class SweepTimesConfig(_Strict):
     official KITTI 00 poses turns clockwise)."""
 
     enabled: bool = Field(False, description="give scans without per-point times the times of a spinning sweep "
-                          "from each point's azimuth, so that deskewing works (a scan that does not fill the "
-                          "azimuth circle in ring order gets none)")
+                          "from each point's azimuth, so that deskewing works (a scan that does not see all "
+                          "around, 330 deg of azimuth, gets none)")
     period_s: float = Field(0.1, gt=0, description="one turn of the sensor (s)")
     direction: Literal["cw", "ccw"] = Field("cw", description="which way the sensor turns, seen from above")
     start_azimuth_deg: float = Field(180.0, description="where a sweep begins (0 = the lidar's +x, 90 = +y)")
