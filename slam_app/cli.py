@@ -130,10 +130,17 @@ def _map(data: Path, out: Path, cfg, start: int = 0, max_frames: Optional[int] =
     taken over for --resume) and map with progress; prints the summary."""
     from slam_app.datasets import open_dataset
     from slam_app.pipelines.plan import create_run, plan_mapping, run_plan
+    from slam_app.pipelines.profile import profile_config
 
     try:
         source = open_dataset(data, cfg.dataset)
         plan = plan_mapping(source, cfg, start, max_frames)
+        profiled = None
+        if plan.pipeline == "lidar":
+            profiled = profile_config(source, cfg, start)
+            cfg = profiled.config
+            if profiled.profile is not None:
+                err_console.print(profiled.profile.describe(), highlight=False)
         live = None
         if view and plan.pipeline == "lidar":
             from slam_app.viewer.live import LiveViewer
@@ -153,7 +160,7 @@ def _map(data: Path, out: Path, cfg, start: int = 0, max_frames: Optional[int] =
         task = progress.add_task(plan.unit, total=plan.frames)
         metrics = run_plan(plan, source, cfg, run, start, max_frames,
                            on_progress=lambda n: progress.update(task, completed=n), on_update=live,
-                           resume=reopened is not None)
+                           resume=reopened is not None, profiled=profiled)
     if plan.pipeline == "lidar":
         _print_summary(out, metrics)
     else:
@@ -602,12 +609,30 @@ def datasets_command() -> None:
 
 @config_app.command("dump")
 def config_dump(
+    data: Optional[Path] = typer.Argument(None, help="a recording: apply its sensor profile, as `map` would"),
     preset: Optional[str] = typer.Option(None, help=f"start from a preset: {', '.join(list_presets())}"),
     config: Optional[Path] = typer.Option(None, "--config", "-c", help="YAML to merge on top"),
+    dataset: Optional[str] = typer.Option(None, "--dataset", "-d", help="loader name (see `datasets`)"),
 ) -> None:
-    """Print the full configuration (defaults, preset, file) as YAML."""
+    """Print the full configuration (defaults, preset, file; with DATA, the settings its sensor
+    profile gives) as YAML; the profile and what it set go to stderr."""
     try:
-        sys.stdout.write(dump_config(load_config(config, preset)))
+        cfg = load_config(config, preset)
+        if data is not None:
+            from slam_app.datasets import open_dataset
+            from slam_app.pipelines.profile import profile_config
+
+            if dataset is not None:
+                cfg.dataset = cfg.dataset.model_copy(update={"name": dataset})
+            profiled = profile_config(open_dataset(data, cfg.dataset), cfg)
+            cfg = profiled.config
+            if profiled.profile is not None:
+                err_console.print(profiled.profile.describe(), highlight=False)
+            for setting in profiled.derived:
+                err_console.print(f"  {setting.key}: {setting.value}  ({setting.why})", highlight=False)
+            for key in profiled.kept:
+                err_console.print(f"  {key}: kept as the config sets it", highlight=False)
+        sys.stdout.write(dump_config(cfg))
     except InputError as error:
         _fail(error)
 

@@ -32,9 +32,13 @@ class DatasetConfig(_Strict):
 class LoamConfig(_Strict):
     """LOAM-style edge / plane feature registration (``lidar.odometry: loam | hybrid``)."""
 
-    sensor: Literal["auto", "hdl64", "hdl32", "vlp16", "vlp32", "os1-64", "os1-128", "livox"] = Field(
-        "auto", description="ring model: auto = the data's ring field if any, else hdl64 for elevations "
-        "spanning >= 20 deg below the horizon, else the kNN curvature (non-repetitive sensors)")
+    sensor: Literal["auto", "measured", "hdl64", "hdl32", "vlp16", "vlp32", "os1-64", "os1-128", "livox"] = Field(
+        "auto", description="ring model: auto = the data's ring field if any, else ring_elevations_deg (measured), "
+        "else hdl64 for elevations spanning >= 20 deg below the horizon, else the kNN curvature (non-repetitive "
+        "sensors); livox = the kNN curvature")
+    ring_elevations_deg: list[float] | None = Field(
+        None, min_length=2, description="the sensor's ring elevations (deg, low to high; the sensor profile measures "
+        "them): each point goes to the nearest ring")
     curvature_half_window: int = Field(5, ge=2, description="points each side along a ring")
     sectors_per_ring: int = Field(6, ge=1)
     edges_per_sector: int = Field(20, ge=1, description="sharpest points kept per ring sector")
@@ -145,6 +149,10 @@ class LidarConfig(_Strict):
     """Lidar odometry: the range crop and deskewing every backend shares, the backend choice,
     KISS-ICP's settings and LOAM's."""
 
+    profile_scans: int = Field(
+        10, ge=0, description="the first scans measured for the sensor profile (rings, field of view, ranges, "
+        "period); the settings that depend on the sensor follow from it unless the config sets them "
+        "(lidar/sensor_defaults.py). 0 = no profile: every setting as configured")
     odometry: OdometryKind = Field(
         OdometryKind.kiss, description="kiss = KISS-ICP; loam = edge/plane features; hybrid = one after the other "
         "(lidar.loam.hybrid_order)")
@@ -416,6 +424,43 @@ def load_config(path: str | Path | None = None, preset: str | None = None,
         first = exc.errors()[0]
         where = ".".join(str(p) for p in first["loc"])
         raise InputError(path or preset, f"invalid config at {where}: {first['msg']}") from None
+
+
+def get_setting(config: BaseModel, key: str) -> Any:
+    """The value at a dotted key, e.g. ``get_setting(config, "lidar.max_range")``."""
+    value: Any = config
+    for part in key.split("."):
+        value = getattr(value, part)
+    return value
+
+
+def is_set(config: BaseModel, key: str) -> bool:
+    """Whether the configuration gave the dotted key a value (a preset, a file, a setting or an
+    assignment), as against leaving it at its default."""
+    *sections, name = key.split(".")
+    model: Any = config
+    for part in sections:
+        if part not in model.model_fields_set:
+            return False
+        model = getattr(model, part)
+    return name in model.model_fields_set
+
+
+def with_unset(config: SlamConfig, settings: dict[str, Any]) -> tuple[SlamConfig, dict[str, Any]]:
+    """A copy of ``config`` with each dotted key of ``settings`` that the configuration did not
+    set given that value; returns the copy and the settings it took."""
+    updated = config.model_copy(deep=True)
+    taken: dict[str, Any] = {}
+    for key, value in settings.items():
+        if is_set(config, key):
+            continue
+        *sections, name = key.split(".")
+        model: Any = updated
+        for part in sections:
+            model = getattr(model, part)
+        setattr(model, name, value)
+        taken[key] = value
+    return updated, taken
 
 
 def dump_config(config: SlamConfig) -> str:

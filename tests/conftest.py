@@ -46,15 +46,16 @@ def kitti_scans(shared_data: Path) -> Path:
 
 @pytest.fixture(scope="session")
 def livox_run(shared_data: Path, tmp_path_factory) -> Path:
-    """The real Livox loop mapped once per test session with the livox preset, against its
-    reference (in process: the run's metrics are what the tests read)."""
+    """The real Livox loop mapped once per test session with no preset and no config (the
+    sensor profile chooses), against its reference (in process: the run's metrics are what the
+    tests read)."""
     from slam_app.config import DatasetConfig, load_config
     from slam_app.datasets import open_dataset
     from slam_app.pipelines.lidar import run_mapping
     from slam_app.session import RunDirectory
 
     folder = shared_data / "livox_avia_hku_loop"
-    config = load_config(preset="livox")
+    config = load_config()
     config.dataset = DatasetConfig(gt_path=str(folder / "optimized_poses.txt"))
     run = RunDirectory.create(tmp_path_factory.mktemp("livox") / "plain")
     run_mapping(open_dataset(folder, config.dataset), config, run)

@@ -73,7 +73,7 @@ def livox_runs(shared_data, livox_run, tmp_path_factory):
     dataset_config = DatasetConfig(gt_path=str(folder / "optimized_poses.txt"))
     runs = {"plain": livox_run}
     for name in ("false_loop",):
-        config = load_config(preset="livox")
+        config = load_config()
         config.dataset = dataset_config
         run = RunDirectory.create(tmp_path_factory.mktemp("livox") / name)
         inject = None

@@ -28,7 +28,8 @@ class Dataset(ABC):
     ``imu`` (all IMU samples, on the recording's clock), ``gps`` (no loader reads GPS yet),
     ``calibration`` (extrinsics, intrinsics, IMU noise), ``ground_truth`` (``T_world_lidar`` for
     lidar data sets, ``T_world_base`` (base = IMU) or ``T_world_cam0`` for camera ones;
-    ``ground_truth_frame`` says which) and ``ground_truth_source`` (where it came from).
+    ``ground_truth_frame`` says which) and ``ground_truth_source`` (where it came from);
+    ``nominal_stamps`` is True when the scan stamps are frame index x a nominal period.
     A scan that cannot be read comes out of :meth:`stream` as a ScanError record, so that
     the caller decides whether to skip it.
     """
@@ -45,6 +46,7 @@ class Dataset(ABC):
         self.ground_truth: Trajectory | None = None
         self.ground_truth_frame = "lidar"
         self.ground_truth_source: str | None = None
+        self.nominal_stamps = False
 
     @classmethod
     @abstractmethod
@@ -102,6 +104,9 @@ def check_increasing(stamps: np.ndarray, path: Path, what: str = "timestamps") -
         )
 
 
+NOMINAL_STAMPS = "nominal"
+
+
 def scan_stamps(times_path: Path | None, count: int, nominal_period_s: float, where: Path) -> tuple[np.ndarray, str]:
     """Scan stamps from a times.txt, else frame index x the nominal period (logged); returns the
     stamps and where they came from."""
@@ -109,7 +114,7 @@ def scan_stamps(times_path: Path | None, count: int, nominal_period_s: float, wh
         return read_times_file(times_path, count), str(times_path)
     log.warning("%s: no times.txt; scan stamps are frame index x %.3f s", where, nominal_period_s)
     return (np.arange(count, dtype=np.float64) * nominal_period_s,
-            f"nominal: frame index x {nominal_period_s} s (no times.txt)")
+            f"{NOMINAL_STAMPS}: frame index x {nominal_period_s} s (no times.txt)")
 
 
 def read_times_file(path: Path, expected: int) -> np.ndarray:

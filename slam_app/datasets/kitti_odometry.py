@@ -8,7 +8,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 from slam_app.config import DatasetConfig
-from slam_app.datasets.base import Dataset, StreamItem, frame_range, natural_key, scan_stamps
+from slam_app.datasets.base import NOMINAL_STAMPS, Dataset, StreamItem, frame_range, natural_key, scan_stamps
 from slam_app.datasets.kitti_calib import load_ground_truth
 from slam_app.datasets.pointcloud_io import read_bin
 from slam_app.datasets.scan_checks import make_scan
@@ -50,6 +50,7 @@ class KittiOdometryDataset(Dataset):
             raise InputError(seq_dir / "velodyne", "no .bin scans")
         self.stamps, self.stamp_source = scan_stamps(seq_dir / "times.txt", len(self.files),
                                                      config.nominal_period_s, seq_dir)
+        self.nominal_stamps = self.stamp_source.startswith(NOMINAL_STAMPS)
         calib_path = seq_dir / "calib.txt"
         default_gt = seq_dir.parent.parent / "poses" / f"{self.sequence_id}.txt"
         gt_path = Path(config.gt_path) if config.gt_path else default_gt

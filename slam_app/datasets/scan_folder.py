@@ -9,7 +9,7 @@ from collections.abc import Iterator
 from pathlib import Path
 
 from slam_app.config import DatasetConfig
-from slam_app.datasets.base import Dataset, StreamItem, frame_range, natural_key, scan_stamps
+from slam_app.datasets.base import NOMINAL_STAMPS, Dataset, StreamItem, frame_range, natural_key, scan_stamps
 from slam_app.datasets.kitti_calib import load_ground_truth
 from slam_app.datasets.pointcloud_io import SCAN_SUFFIXES, read_cloud
 from slam_app.datasets.scan_checks import make_scan
@@ -65,6 +65,7 @@ class ScanFolderDataset(Dataset):
                         "them)", scan_dir, len(self.files), self.files[0].suffix.lower(), others)
         times_path = next((p for p in (scan_dir / "times.txt", self.path / "times.txt") if p.is_file()), None)
         self.stamps, self.stamp_source = scan_stamps(times_path, len(self.files), config.nominal_period_s, self.path)
+        self.nominal_stamps = self.stamp_source.startswith(NOMINAL_STAMPS)
         gt_path = Path(config.gt_path) if config.gt_path else next(
             (p for p in (self.path / "poses.txt", scan_dir / "poses.txt") if p.is_file()), None)
         if gt_path is not None:

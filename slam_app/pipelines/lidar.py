@@ -30,6 +30,7 @@ from slam_app.imu.samples import ImuSamples
 from slam_app.jsonio import to_json
 from slam_app.mapping import build_map, write_map_ply
 from slam_app.pipelines.lifecycle import run_lifecycle
+from slam_app.pipelines.profile import ProfiledConfig, profile_config
 from slam_app.session import CHECKPOINT, RunDirectory
 from slam_app.trajectory import Trajectory
 from slam_app.types import LidarScan
@@ -89,9 +90,10 @@ class LidarMappingJob:
     def __init__(self, dataset: Dataset, config: SlamConfig, run: RunDirectory, start: int = 0,
                  max_frames: int | None = None, on_scan: ProgressCallback | None = None,
                  inject_edges: list[Edge] | None = None, on_update: Callable[[LidarSlam], None] | None = None,
-                 resume: bool = False) -> None:
+                 resume: bool = False, sensor_profile: dict | None = None) -> None:
         self.dataset = dataset
         self.config = config
+        self.sensor_profile = sensor_profile or {"measured": False}
         self.run = run
         self.start = start
         self.max_frames = max_frames
@@ -309,6 +311,7 @@ class LidarMappingJob:
             "status": status,
             "slam_app_version": __version__,
             "dataset": self.dataset.summary(),
+            "sensor_profile": self.sensor_profile,
             "frames": {
                 "scans_seen": self.scans_seen,
                 "registered": processed,
@@ -357,8 +360,12 @@ def run_mapping(
     inject_edges: list[Edge] | None = None,
     on_update: Callable[[LidarSlam], None] | None = None,
     resume: bool = False,
+    profiled: ProfiledConfig | None = None,
 ) -> dict:
     """Map the lidar scans of ``dataset`` into ``run``; returns metrics.json's content.
+
+    The sensor profile of the first scans sets what ``config`` leaves unset (``profile_config``);
+    ``profiled`` is that result when the caller has it already (its config is the one mapped).
 
     ``inject_edges`` are added to the pose graph before the final optimisation (for tests: a
     deliberately false loop). ``on_update(slam)`` runs after every scan (the live viewer).
@@ -367,6 +374,10 @@ def run_mapping(
     if not dataset.has_lidar:
         raise InputError(dataset.path, dataset.no_lidar_reason())
     log.info("mapping %s with %s loader: %s", dataset.path, dataset.name, dataset.summary())
+    if profiled is None:
+        profiled = profile_config(dataset, config, start)
+    config = profiled.config
     return run_lifecycle(lambda: LidarMappingJob(dataset, config, run, start, max_frames, on_scan, inject_edges,
-                                                 on_update, resume), config, run, resuming=resume)
+                                                 on_update, resume, profiled.summary()), config, run,
+                         resuming=resume)
 

@@ -12,6 +12,7 @@ from slam_app.core.slam import LidarSlam
 from slam_app.datasets.base import Dataset, frame_range
 from slam_app.errors import InputError
 from slam_app.pipelines.lidar import run_mapping
+from slam_app.pipelines.profile import ProfiledConfig
 from slam_app.pipelines.visual import choose_mode, run_visual
 from slam_app.session import RunDirectory
 
@@ -55,13 +56,15 @@ def create_run(data: Path, out: Path, config: SlamConfig, plan: MappingPlan, sta
 
 def run_plan(plan: MappingPlan, dataset: Dataset, config: SlamConfig, run: RunDirectory, start: int = 0,
              max_frames: int | None = None, on_progress: Callable[[int], None] | None = None,
-             on_update: Callable[[LidarSlam], None] | None = None, resume: bool = False) -> dict:
+             on_update: Callable[[LidarSlam], None] | None = None, resume: bool = False,
+             profiled: ProfiledConfig | None = None) -> dict:
     """Run the planned pipeline into ``run``; ``on_progress(n)`` after each scan / frame,
     ``on_update(slam)`` (lidar only) after each scan; ``resume``: go on from the run's
-    checkpoint (lidar only: the camera pipelines keep no checkpoint)."""
+    checkpoint (lidar only: the camera pipelines keep no checkpoint); ``profiled``: the sensor
+    profile's config (``profile_config``), measured here when not given."""
     if plan.pipeline == "lidar":
         return run_mapping(dataset, config, run, start, max_frames, on_scan=on_progress, on_update=on_update,
-                           resume=resume)
+                           resume=resume, profiled=profiled)
     if resume:
         raise InputError(run.path, f"a {plan.pipeline} run cannot be resumed (only lidar runs keep a checkpoint): "
                                    "map it again with --overwrite")

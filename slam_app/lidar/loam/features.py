@@ -55,12 +55,26 @@ def uniform_rings(elevation: np.ndarray, beams: int, low: float, high: float) ->
     return rings
 
 
+def nearest_rings(elevation: np.ndarray, ring_elevations_deg: list[float]) -> np.ndarray:
+    """Ring per point: the nearest of the measured ring elevations (deg, low to high), -1 for a
+    point more than half a ring spacing beyond the lowest or highest ring."""
+    centres = np.asarray(ring_elevations_deg, np.float64)
+    bounds = 0.5 * (centres[1:] + centres[:-1])
+    rings = np.searchsorted(bounds, elevation).astype(np.int64)
+    margin = 0.5 * float(np.median(np.diff(centres))) if len(centres) > 1 else 0.5
+    rings[(elevation < centres[0] - margin) | (elevation > centres[-1] + margin)] = -1
+    return rings
+
+
 def resolve_sensor(config: LoamConfig, points: np.ndarray, rings: np.ndarray | None) -> str:
-    """The sensor model to use: the configured one, or from the data (``auto``)."""
+    """The sensor model to use: the configured one, or from the data (``auto``): the ring field,
+    else the ring elevations of the sensor profile, else a fixed rule on the elevations."""
     if config.sensor != "auto":
         return config.sensor
     if rings is not None:
         return "ring-field"
+    if config.ring_elevations_deg is not None:
+        return "measured"
     elevation = elevation_deg(points)
     low, high = np.percentile(elevation, [0.5, 99.5])
     if low < -20.0 and high < 5.0:
@@ -68,13 +82,19 @@ def resolve_sensor(config: LoamConfig, points: np.ndarray, rings: np.ndarray | N
     return "livox"
 
 
-def assign_rings(points: np.ndarray, sensor: str, rings: np.ndarray | None = None) -> np.ndarray | None:
-    """Ring per point (-1 = unusable), or None for a non-repetitive sensor."""
+def assign_rings(points: np.ndarray, sensor: str, rings: np.ndarray | None = None,
+                 ring_elevations_deg: list[float] | None = None) -> np.ndarray | None:
+    """Ring per point (-1 = unusable), or None for a non-repetitive sensor; ``measured`` takes
+    the nearest of ``ring_elevations_deg``."""
     if sensor == "ring-field":
         return np.asarray(rings, np.int64)
     if sensor == "livox":
         return None
     elevation = elevation_deg(points)
+    if sensor == "measured":
+        if ring_elevations_deg is None:
+            raise ValueError("the measured ring model needs lidar.loam.ring_elevations_deg")
+        return nearest_rings(elevation, ring_elevations_deg)
     if sensor == "hdl64":
         return hdl64_rings(elevation)
     beams, low, high = UNIFORM_MODELS[sensor]
@@ -183,7 +203,7 @@ def extract_features(points: np.ndarray, config: LoamConfig, rings: np.ndarray |
                      sensor: str | None = None) -> Features:
     """Edge and planar features of one scan (lidar frame)."""
     sensor = sensor or resolve_sensor(config, points, rings)
-    ring_index = assign_rings(points, sensor, rings)
+    ring_index = assign_rings(points, sensor, rings, config.ring_elevations_deg)
     if ring_index is None:
         return knn_features(points, config)
     return ring_features(points, ring_index, config)
