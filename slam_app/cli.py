@@ -130,23 +130,18 @@ def _map(data: Path, out: Path, cfg, start: int = 0, max_frames: Optional[int] =
     taken over for --resume) and map with progress; prints the summary."""
     from slam_app.datasets import open_dataset
     from slam_app.pipelines.plan import create_run, plan_mapping, run_plan
-    from slam_app.pipelines.profile import profile_config
 
     try:
         source = open_dataset(data, cfg.dataset)
         plan = plan_mapping(source, cfg, start, max_frames)
-        profiled = None
-        if plan.pipeline == "lidar":
-            profiled = profile_config(source, cfg, start)
-            cfg = profiled.config
-            if profiled.profile is not None:
-                err_console.print(profiled.profile.describe(), highlight=False)
+        if plan.profiled is not None and plan.profiled.profile is not None:
+            err_console.print(plan.profiled.profile.describe(), highlight=False)
         live = None
         if view and plan.pipeline == "lidar":
             from slam_app.viewer.live import LiveViewer
 
             live = LiveViewer(host, port)  # before the run directory: a taken port leaves nothing behind
-        run = reopened if reopened is not None else create_run(data, out, cfg, plan, start, max_frames, overwrite)
+        run = reopened if reopened is not None else create_run(data, out, plan, start, max_frames, overwrite)
     except InputError as error:
         if reopened is not None:
             reopened.release()
@@ -158,9 +153,9 @@ def _map(data: Path, out: Path, cfg, start: int = 0, max_frames: Optional[int] =
                MofNCompleteColumn()] + ([_RateColumn()] if plan.pipeline == "lidar" else []) + [TimeElapsedColumn()]
     with _guarded(run, out), Progress(*columns, console=err_console, transient=False) as progress:
         task = progress.add_task(plan.unit, total=plan.frames)
-        metrics = run_plan(plan, source, cfg, run, start, max_frames,
+        metrics = run_plan(plan, source, run, start, max_frames,
                            on_progress=lambda n: progress.update(task, completed=n), on_update=live,
-                           resume=reopened is not None, profiled=profiled)
+                           resume=reopened is not None)
     if plan.pipeline == "lidar":
         _print_summary(out, metrics)
     else:

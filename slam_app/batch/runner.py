@@ -71,12 +71,12 @@ def write_plan(out_dir: Path, plan: Plan, plan_text: str) -> None:
 def completed_row(run: BatchRun, out_dir: Path, num_cpus: float) -> dict | None:
     """The row of a run that already completed in ``out_dir`` with the plan's recording and
     configuration (``--resume`` keeps it), else None."""
-    from slam_app.batch.task import matches_plan, run_config
+    from slam_app.batch.task import matches_plan, planned_config
 
     path = out_dir / run.name
     try:
         metrics = read_metrics(path)
-        config = run_config(run, num_cpus)
+        config = planned_config(run, num_cpus)
     except InputError:
         return None
     if run_status(path, metrics) != "complete" or metrics.get("status") != "complete":

@@ -32,6 +32,16 @@ def run_config(run: BatchRun, num_cpus: float):
     return config
 
 
+def planned_config(run: BatchRun, num_cpus: float):
+    """``run_config`` with what the recording's sensor profile sets (``plan_mapping``): the
+    configuration the run maps with and writes to its config.yaml."""
+    from slam_app.datasets import open_dataset
+    from slam_app.pipelines.plan import plan_mapping
+
+    config = run_config(run, num_cpus)
+    return plan_mapping(open_dataset(run.data, config.dataset), config, run.start, run.max_frames).config
+
+
 def _stored(path: Path) -> tuple[dict, object] | None:
     """The invocation and configuration a run directory holds, or None when either is unreadable."""
     try:
@@ -75,14 +85,14 @@ def map_one(run: BatchRun, out_dir: Path, num_cpus: float) -> dict:
     try:
         config = run_config(run, num_cpus)
         dataset = open_dataset(run.data, config.dataset)
-        plan = plan_mapping(dataset, config, run.start, run.max_frames)
-        resume = _resumable(run, path, config)
+        plan = plan_mapping(dataset, config, run.start, run.max_frames)  # with the sensor profile's settings
+        resume = _resumable(run, path, plan.config)
         if resume:
             directory = RunDirectory.reopen(path)
         else:
-            directory = create_run(run.data, path, config, plan, run.start, run.max_frames, overwrite=True)
+            directory = create_run(run.data, path, plan, run.start, run.max_frames, overwrite=True)
         directory.start_log()
-        metrics = run_plan(plan, dataset, config, directory, run.start, run.max_frames, resume=resume)
+        metrics = run_plan(plan, dataset, directory, run.start, run.max_frames, resume=resume)
         return row_from_metrics(run, metrics, path)
     except InputError as error:
         return row_from_metrics(run, {"status": "failed", "error": error.one_line(),
