@@ -9,6 +9,7 @@ class OdometryKind(str, Enum):
     kiss = "kiss"
     loam = "loam"
     hybrid = "hybrid"
+    genz = "genz"
 
 
 class RobustKernel(str, Enum):

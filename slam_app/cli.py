@@ -71,7 +71,8 @@ def map_command(
     lidar_topic: Optional[str] = typer.Option(None, help="rosbag PointCloud2 topic"),
     imu_topic: Optional[str] = typer.Option(None, help="rosbag Imu topic"),
     lidar_odometry: Optional[OdometryKind] = typer.Option(
-        None, "--lidar-odometry", help="kiss (KISS-ICP, default) | loam (edge/plane features) | hybrid"),
+        None, "--lidar-odometry", help="kiss (KISS-ICP) | loam (edge/plane features) | hybrid | genz (GenZ-ICP); "
+        "default: the sensor profile's choice"),
     overwrite: bool = typer.Option(False, help="replace an existing run directory"),
     resume: bool = typer.Option(False, "--resume", help="go on with the killed or interrupted lidar run in --out "
                                 "from its last checkpoint (with its own config and scan range)"),

@@ -145,6 +145,23 @@ class SweepTimesConfig(_Strict):
                                   "(0 = its start, 1 = its end; KITTI's is when the sensor faces forward)")
 
 
+class GenzConfig(_Strict):
+    """GenZ-ICP's settings (``lidar.odometry: genz``; the defaults are the genz-icp package's)."""
+
+    voxel_size: float = Field(0.3, gt=0, description="m: the local map's voxel, and the first scan's source voxel "
+                              "(later ones adapt towards desired_num_voxelized_points)")
+    desired_num_voxelized_points: int = Field(2000, ge=10, description="source points per scan the adaptive voxel "
+                                              "aims at")
+    planarity_threshold: float = Field(0.2, gt=0, description="a map neighbourhood flatter than this is planar "
+                                       "(point-to-plane), else point-to-point")
+    max_points_per_voxel: int = Field(1, ge=1)
+    map_cleanup_radius: float = Field(100.0, gt=0, description="m kept around the sensor in the local map")
+    max_num_iterations: int = Field(100, ge=1)
+    convergence_criterion: float = Field(1e-4, gt=0)
+    initial_threshold: float = Field(2.0, gt=0, description="m: the correspondence threshold until the sensor moved")
+    min_motion_th: float = Field(0.1, gt=0, description="m: motion below which the threshold does not adapt")
+
+
 class LidarConfig(_Strict):
     """Lidar odometry: the range crop and deskewing every backend shares, the backend choice,
     KISS-ICP's settings and LOAM's."""
@@ -155,7 +172,7 @@ class LidarConfig(_Strict):
         "(lidar/sensor_defaults.py). 0 = no profile: every setting as configured")
     odometry: OdometryKind = Field(
         OdometryKind.kiss, description="kiss = KISS-ICP; loam = edge/plane features; hybrid = one after the other "
-        "(lidar.loam.hybrid_order)")
+        "(lidar.loam.hybrid_order); genz = GenZ-ICP (adaptive point-to-plane / point-to-point)")
     max_range: float = Field(100.0, gt=0, description="m; points farther away are dropped")
     min_range: float = Field(0.0, ge=0, description="m; points closer are dropped")
     deskew: bool = Field(True, description="correct each point for the motion during the sweep when the scan has "
@@ -167,6 +184,7 @@ class LidarConfig(_Strict):
     kiss_start: KissStartConfig = KissStartConfig()
     sweep_times: SweepTimesConfig = SweepTimesConfig()
     loam: LoamConfig = LoamConfig()
+    genz: GenzConfig = GenzConfig()
 
     def effective_voxel_size(self) -> float:
         voxel = self.kiss.mapping.voxel_size

@@ -72,7 +72,7 @@ def test_the_core_tracks_a_known_motion_without_touching_files(tmp_path):
     assert slam.summary()["graph"]["edges"] == {"odometry": len(keyframes) - 1}
 
 
-@pytest.mark.parametrize("odometry", ["kiss", "loam"])
+@pytest.mark.parametrize("odometry", ["kiss", "loam", "genz"])
 def test_a_checkpointed_core_goes_on_exactly_as_the_uninterrupted_one(odometry):
     from slam_app.core import checkpoint
 

@@ -118,7 +118,7 @@ class LidarSlam:
             raise InputError(scan.source, f"scan stamp {float(scan.stamp)!r} is not after the previous "
                                           f"scan's {float(self._stamps[-1])!r} (timestamps go backwards)")
         if (self.imu is not None and self.config.lidar.imu_prediction and self._stamps
-                and self.config.lidar.odometry == OdometryKind.kiss):  # LOAM / hybrid keep their own guess
+                and self.config.lidar.odometry in (OdometryKind.kiss, OdometryKind.genz)):  # LOAM / hybrid: their own
             self._seed_rotation_from_imu(self._stamps[-1], scan.stamp)
         return self.odometry.register(with_sweep_times(scan, self.config.lidar.sweep_times))
 

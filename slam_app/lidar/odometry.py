@@ -1,7 +1,8 @@
 """Lidar odometry backends behind one interface: ``register(scan) -> OdometryStep``.
 
 ``kiss`` is KISS-ICP, ``loam`` the edge / plane feature registration, ``hybrid`` both in the
-order ``lidar.loam.hybrid_order`` names: the first gives the coarse motion, the second refines.
+order ``lidar.loam.hybrid_order`` names: the first gives the coarse motion, the second refines;
+``genz`` is GenZ-ICP.
 """
 
 from __future__ import annotations
@@ -10,6 +11,7 @@ import numpy as np
 
 from slam_app.choices import OdometryKind
 from slam_app.config import LidarConfig
+from slam_app.lidar.genz import GenzOdometry
 from slam_app.lidar.interface import Odometry, OdometryStep
 from slam_app.lidar.kiss import KissOdometry
 from slam_app.lidar.loam.odometry import LoamOdometry
@@ -67,4 +69,6 @@ def make_odometry(config: LidarConfig) -> Odometry:
         return LoamOdometry(config)
     if config.odometry == OdometryKind.hybrid:
         return HybridOdometry(config)
+    if config.odometry == OdometryKind.genz:
+        return GenzOdometry(config)
     return KissOdometry(config)

@@ -1,0 +1,173 @@
+"""Lidar odometry with GenZ-ICP's registration (the ``genz-icp`` package): point-to-plane where
+the local map is planar, point-to-point where it is not, weighted by how structured the scene
+is (made for corridors and other degenerate structure).
+
+The steps are GenZ-ICP's own pipeline (``GenZICP::RegisterFrame``) built from its pybind
+pieces, so that the state lives here: the motion guess can be set (``set_motion_guess``: the
+IMU, the hybrids), the adaptive source voxel is this instance's (the package keeps it in a
+process-wide static, shared by every instance), and a checkpoint restores it exactly.
+genz-icp 0.3.2's registration prints a status screen to stdout on every call, with no switch
+outside its pipeline class: the call runs with stdout (fd 1) pointed at /dev/null. Its linear
+system is summed by TBB threads in whatever order they finish (runs differ at 1e-15), and its
+thread count cannot be set: TBB sizes its thread pool from the CPU affinity of the thread that
+first uses it, so the first registration in the process runs pinned to one CPU (its own
+statically linked TBB: KISS-ICP's is another), and every later one is single-threaded and
+bit-reproducible.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from contextlib import contextmanager
+
+import numpy as np
+from genz_icp.pybind import genz_icp_pybind as genz
+
+from slam_app.config import LidarConfig
+from slam_app.lidar.interface import OdometryStep
+from slam_app.lidar.kiss import interpolate_in_sweep
+from slam_app.lidar.preprocess import check_point_times, check_points_in_range
+from slam_app.types import LidarScan
+
+MIN_VOXEL_M, MAX_VOXEL_M = 0.02, 2.0   # GenZ-ICP's clamp of the adaptive source voxel
+MOVED_FACTOR = 5.0                     # GenZ-ICP: the threshold adapts once it moved 5 x min_motion_th
+
+
+@contextmanager
+def _quiet_stdout():
+    sys.stdout.flush()
+    saved = os.dup(1)
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, 1)
+        yield
+    finally:
+        os.dup2(saved, 1)
+        os.close(saved)
+        os.close(devnull)
+
+
+_single_threaded = False
+
+
+def _start_single_threaded() -> None:
+    """Size genz-icp's TBB pool to one thread: one tiny registration with this thread pinned to
+    one CPU, then its affinity restored (see the module docstring)."""
+    global _single_threaded
+    if _single_threaded:
+        return
+    cpus = os.sched_getaffinity(0)
+    os.sched_setaffinity(0, {min(cpus)})
+    try:
+        points = _vectors(np.random.default_rng(0).uniform(-5.0, 5.0, (200, 3)))
+        voxel_map = genz._VoxelHashMap(0.5, 100.0, 100.0, 0.2, 1)
+        voxel_map._update(points, np.eye(4))
+        with _quiet_stdout():
+            genz._Registration(5, 1e-4, 1)._align_points_to_map(points, voxel_map, np.eye(4), 1.0, 0.3)
+    finally:
+        os.sched_setaffinity(0, cpus)
+    _single_threaded = True
+
+
+def _vectors(points: np.ndarray):
+    return genz._Vector3dVector(np.ascontiguousarray(points, dtype=np.float64))
+
+
+def _moved(points: np.ndarray, T: np.ndarray) -> np.ndarray:
+    return np.asarray(points) @ T[:3, :3].T + T[:3, 3]
+
+
+class GenzOdometry:
+    """GenZ-ICP scan-to-map odometry (``lidar.odometry: genz``, settings in ``lidar.genz``)."""
+
+    def __init__(self, config: LidarConfig) -> None:
+        _start_single_threaded()
+        self.config = config
+        g = config.genz
+        self.local_map = genz._VoxelHashMap(g.voxel_size, config.max_range, g.map_cleanup_radius,
+                                            g.planarity_threshold, g.max_points_per_voxel)
+        self.registration = genz._Registration(g.max_num_iterations, g.convergence_criterion, 1)
+        self.preprocessor = genz._Preprocessor(config.max_range, config.min_range, config.deskew, 1)
+        self.threshold = genz._AdaptiveThreshold(g.initial_threshold, g.min_motion_th, config.max_range)
+        self.threshold_log: list[np.ndarray | None] = []  # None = a threshold computed; a matrix = fed
+        self.source_voxel = g.voxel_size
+        self.first_pose: np.ndarray | None = None
+        self.last_pose = np.eye(4)
+        self.last_delta = np.eye(4)
+
+    def __getstate__(self) -> dict:
+        """For a checkpoint: the voxel map's points and the threshold's history as arrays."""
+        return {"config": self.config, "map_points": np.asarray(self.local_map._point_cloud()),
+                "threshold_log": self.threshold_log, "source_voxel": self.source_voxel,
+                "first_pose": self.first_pose, "last_pose": self.last_pose, "last_delta": self.last_delta}
+
+    def __setstate__(self, state: dict) -> None:
+        self.__init__(state["config"])
+        self.local_map._add_points(_vectors(state["map_points"]))
+        for entry in state["threshold_log"]:
+            self._threshold_step(entry)
+        self.source_voxel = state["source_voxel"]
+        self.first_pose, self.last_pose, self.last_delta = state["first_pose"], state["last_pose"], state["last_delta"]
+
+    def _threshold_step(self, entry: np.ndarray | None) -> float | None:
+        self.threshold_log.append(entry)
+        if entry is None:
+            return float(self.threshold._compute_threshold())
+        self.threshold._update_model_deviation(entry)
+        return None
+
+    def _sigma(self) -> float:
+        moved = self.first_pose is not None and np.linalg.norm(
+            (np.linalg.inv(self.first_pose) @ self.last_pose)[:3, 3]) > MOVED_FACTOR * self.config.genz.min_motion_th
+        return self._threshold_step(None) if moved else self.config.genz.initial_threshold
+
+    def motion_guess(self) -> np.ndarray:
+        return self.last_delta.copy()
+
+    def set_motion_guess(self, T_delta: np.ndarray) -> None:
+        self.last_delta = np.array(T_delta, dtype=np.float64)
+
+    def summary(self) -> dict:
+        return {"kind": "genz", "source_voxel_m": self.source_voxel}
+
+    def register(self, scan: LidarScan) -> OdometryStep:
+        """Register a scan; raises ScanError (state unchanged) when it cannot be used."""
+        check_points_in_range(scan, self.config.min_range, self.config.max_range)
+        use_times = self.config.deskew and scan.times is not None
+        if use_times:
+            check_point_times(scan)
+            t_min, t_max = float(scan.times.min()), float(scan.times.max())
+            normalised = (scan.times - t_min) / (t_max - t_min)  # GenZ-ICP deskews over [0, 1]
+        else:
+            normalised = np.empty(0)
+        deskew_motion = self.last_delta.copy()
+        frame = np.asarray(self.preprocessor._preprocess(_vectors(scan.points), list(normalised), deskew_motion))
+        # LOCUS 2.0's adaptive voxel: aim at desired_num_voxelized_points source points
+        g = self.config.genz
+        trial = np.asarray(genz._voxel_down_sample(_vectors(frame), self.source_voxel))
+        voxel = self.source_voxel * len(trial) / g.desired_num_voxelized_points
+        voxel = float(np.clip(voxel, MIN_VOXEL_M, MAX_VOXEL_M))
+        frame_downsample = np.asarray(genz._voxel_down_sample(_vectors(frame), max(0.5 * voxel, MIN_VOXEL_M)))
+        source = np.asarray(genz._voxel_down_sample(_vectors(frame_downsample), voxel))
+        self.source_voxel = voxel
+        sigma = self._sigma()
+        initial_guess = self.last_pose @ self.last_delta
+        with _quiet_stdout():
+            new_pose = np.asarray(self.registration._align_points_to_map(
+                _vectors(source), self.local_map, initial_guess, 3.0 * sigma, sigma / 3.0))
+        self._threshold_step(np.linalg.inv(initial_guess) @ new_pose)
+        self.local_map._update(_vectors(frame_downsample), new_pose)
+        self.last_delta = np.linalg.inv(self.last_pose) @ new_pose
+        self.last_pose = new_pose
+        if self.first_pose is None:
+            self.first_pose = new_pose.copy()
+        if not use_times:
+            return OdometryStep(scan.stamp, new_pose.copy(), frame, frame_downsample, False)
+        # GenZ-ICP deskews to the sweep's middle, where the registered pose lies; move pose and
+        # points to the scan stamp, at its own fraction of the sweep
+        fraction = (0.0 - t_min) / (t_max - t_min)
+        T_stamp = interpolate_in_sweep(new_pose, deskew_motion, fraction + 0.5)
+        T_stamp_mid = np.linalg.inv(T_stamp) @ new_pose
+        return OdometryStep(scan.stamp, T_stamp, _moved(frame, T_stamp_mid), _moved(frame_downsample, T_stamp_mid),
+                            True)
