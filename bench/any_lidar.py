@@ -1,5 +1,6 @@
 """Any lidar with no flags: `slam-app map` defaults (the sensor profile chooses) against the
-named preset, plain kiss-icp (its defaults) and LOAM, on the real recordings and on
+named preset, plain kiss-icp (its defaults), LOAM and GenZ-ICP (``--lidar-odometry loam | genz``,
+the rest as the profile sets it), on the real recordings and on
 pseudo-sensors derived from them at run time (never committed): kitti_hdl64_101 with 32 and 16
 of its 64 rings, every 5th scan (2 Hz), a 70 deg forward view, and the Livox loop at half its
 points. One table: data set x variant, SE3 ATE against the reference and scans/s, and the profile
@@ -7,7 +8,9 @@ each default run measured.
 
     python bench/any_lidar.py [--only kitti,livox,...] [--out bench/results]
 
-Each run goes in its own process (kiss-icp's thread count is process-wide). The references:
+The profile leaves KISS-ICP's voxel and range at kiss-icp's defaults (``lidar/sensor_defaults.py``),
+so "plain kiss-icp with the profile's voxel / range" is the kiss-icp column itself. Each run goes in
+its own process (kiss-icp's thread count is process-wide). The references:
 kitti_hdl64_101's poses.txt (the lines of the kept scans), the Livox loop's optimized_poses.txt.
 """
 
@@ -40,7 +43,7 @@ RECORDINGS = {
     "livox_avia_hku_loop": (LIVOX, "livox", None),
     "livox half points": (LIVOX, "livox", {"drop_fraction": 0.5}),
 }
-VARIANTS = ("default", "preset", "kiss-icp", "loam")
+VARIANTS = ("default", "preset", "kiss-icp", "loam", "genz")
 
 
 def derive(name: str, workdir: Path) -> Path:
@@ -97,7 +100,7 @@ def worker(name: str, folder: Path, variant: str, workdir: Path) -> dict:
         ev = evaluate(trajectory, dataset.ground_truth, 0.05)
         return {"ate_rmse_m": ev["ate"]["rmse"], "scans_per_s": rate}
     preset = RECORDINGS[name][1] if variant == "preset" else None
-    settings = dict(gt, **({"lidar.odometry": "loam"} if variant == "loam" else {}))
+    settings = dict(gt, **({"lidar.odometry": variant} if variant in ("loam", "genz") else {}))
     config = load_config(preset=preset, settings=settings)
     dataset = open_dataset(folder, config.dataset)
     run = RunDirectory.create(workdir / f"{variant}_{time.monotonic_ns()}")

@@ -36,12 +36,23 @@ def spinning_scan(index: int, stamp: float, elevations=RING_ELEVATIONS, columns:
     return LidarScan(index, stamp, points)
 
 
-def rosette_scan(index: int, stamp: float, points: int = 5000, fov_deg: float = 70.0) -> LidarScan:
-    """A non-repetitive solid-state pattern: directions spread over a 70 deg cone ahead."""
+def rosette_scan(index: int, stamp: float, points: int = 5000, fov_deg: float = 70.0,
+                 petal_order: bool = False) -> LidarScan:
+    """A non-repetitive solid-state pattern: directions spread over a 70 deg cone ahead, in
+    random order or (``petal_order``) stroke after stroke, each sweeping the azimuth from one
+    side to the other while its elevation crosses the whole view (as the petals of a Livox
+    rosette go), then jumping back."""
     rng = np.random.default_rng(index)
     half = np.radians(fov_deg / 2)
-    az = rng.uniform(-half, half, points)
-    el = rng.uniform(-half, half, points)
+    if petal_order:
+        strokes = 25
+        s = np.linspace(0.0, 1.0, points // strokes)
+        az = np.tile(half * (2 * s - 1), strokes)
+        el = np.concatenate([half * np.sin(np.pi * (s + rng.uniform())) * rng.choice([-1, 1])
+                             for _ in range(strokes)])
+    else:
+        az = rng.uniform(-half, half, points)
+        el = rng.uniform(-half, half, points)
     r = rng.uniform(2.0, 40.0, points)
     return LidarScan(index, stamp, np.stack([r * np.cos(el) * np.cos(az), r * np.cos(el) * np.sin(az),
                                              r * np.sin(el)], axis=1))
@@ -70,6 +81,8 @@ def test_a_non_repetitive_sensor_gets_the_hybrid_odometry_and_a_longer_place_des
     assert settings["lidar.odometry"] == "hybrid" and settings["lidar.loam.hybrid_order"] == "loam_then_kiss"
     assert settings["keyframes.distance_m"] == 0.5 and settings["loop.submap_keyframes"] == 10
     assert settings["loop.sc_max_radius_m"] == 40.0  # 99 % of uniform 2-40 m ranges lie within 39.6 m
+    petals = measure_profile([rosette_scan(i, 0.1 * i, petal_order=True) for i in range(10)])
+    assert petals.pattern == "non_repetitive" and petals.rings is None  # back and forth is no ring
     spinning = {s.key: s.value for s in sensor_settings(measure_profile([spinning_scan(0, 0.0)]))}
     assert "lidar.odometry" not in spinning and "loop.submap_keyframes" not in spinning
     assert spinning["lidar.loam.ring_elevations_deg"] == pytest.approx(list(RING_ELEVATIONS), abs=1e-3)

@@ -8,6 +8,7 @@ import numpy as np
 MIN_RINGS = 4                # fewer "rings" than this are no multi-beam pattern
 MIN_SEGMENT_SHARE = 0.2      # a ring holds at least this share of the median ring's points
 RING_START_JUMP_DEG = 20.0   # the azimuth jumps back at least this much where a new ring starts
+MAX_RING_SPREAD_SHARE = 0.15  # a ring's elevations (interquartile range): less than this share of the rings' span
 
 
 def _elevation_deg(points: np.ndarray) -> np.ndarray:
@@ -43,6 +44,12 @@ def point_order_rings(points: np.ndarray) -> tuple[list[np.ndarray], str] | None
     elevation = _elevation_deg(points)
     medians = np.array([np.median(elevation[s]) for s in segments])
     spacing = np.median(np.abs(np.diff(medians)))
+    # a ring keeps nearly one elevation (a tilted sensor's varies with azimuth, KITTI's by about
+    # 0.7 deg): its spread is a small share of the scan's span of elevations; the petals of a
+    # non-repetitive pattern go back and forth in azimuth too, but each over many elevations
+    spread = np.median([np.subtract(*np.percentile(elevation[s], [75, 25])) for s in segments])
+    if not spread < MAX_RING_SPREAD_SHARE * np.ptp(medians):
+        return None
     rings = [segments[0]]
     for previous, current, segment in zip(medians[:-1], medians[1:], segments[1:]):
         if abs(current - previous) < spacing / 3 and len(segment) < 0.5 * median:
