@@ -167,7 +167,7 @@ class LidarConfig(_Strict):
     KISS-ICP's settings and LOAM's."""
 
     profile_scans: int = Field(
-        10, ge=0, description="the first scans measured for the sensor profile (rings, field of view, ranges, "
+        5, ge=0, description="the first scans measured for the sensor profile (rings, field of view, ranges, "
         "period); the settings that depend on the sensor follow from it unless the config sets them "
         "(lidar/sensor_defaults.py). 0 = no profile: every setting as configured")
     odometry: OdometryKind = Field(

@@ -25,6 +25,7 @@ import numpy as np
 from genz_icp.pybind import genz_icp_pybind as genz
 
 from slam_app.config import LidarConfig
+from slam_app.lidar.first_motion import first_motion, first_scan_points
 from slam_app.lidar.interface import OdometryStep
 from slam_app.lidar.kiss import interpolate_in_sweep
 from slam_app.lidar.preprocess import check_point_times, check_points_in_range
@@ -95,12 +96,16 @@ class GenzOdometry:
         self.first_pose: np.ndarray | None = None
         self.last_pose = np.eye(4)
         self.last_delta = np.eye(4)
+        self.scans = 0
+        self.guess_given = False  # set_motion_guess called since the last scan
+        self.first_points: np.ndarray | None = None  # the first scan's, until the second registers
 
     def __getstate__(self) -> dict:
         """For a checkpoint: the voxel map's points and the threshold's history as arrays."""
         return {"config": self.config, "map_points": np.asarray(self.local_map._point_cloud()),
                 "threshold_log": self.threshold_log, "source_voxel": self.source_voxel,
-                "first_pose": self.first_pose, "last_pose": self.last_pose, "last_delta": self.last_delta}
+                "first_pose": self.first_pose, "last_pose": self.last_pose, "last_delta": self.last_delta,
+                "scans": self.scans, "guess_given": self.guess_given, "first_points": self.first_points}
 
     def __setstate__(self, state: dict) -> None:
         self.__init__(state["config"])
@@ -109,6 +114,7 @@ class GenzOdometry:
             self._threshold_step(entry)
         self.source_voxel = state["source_voxel"]
         self.first_pose, self.last_pose, self.last_delta = state["first_pose"], state["last_pose"], state["last_delta"]
+        self.scans, self.guess_given, self.first_points = state["scans"], state["guess_given"], state["first_points"]
 
     def _threshold_step(self, entry: np.ndarray | None) -> float | None:
         self.threshold_log.append(entry)
@@ -127,6 +133,7 @@ class GenzOdometry:
 
     def set_motion_guess(self, T_delta: np.ndarray) -> None:
         self.last_delta = np.array(T_delta, dtype=np.float64)
+        self.guess_given = True
 
     def summary(self) -> dict:
         return {"kind": "genz", "source_voxel_m": self.source_voxel}
@@ -141,6 +148,10 @@ class GenzOdometry:
             normalised = (scan.times - t_min) / (t_max - t_min)  # GenZ-ICP deskews over [0, 1]
         else:
             normalised = np.empty(0)
+        if self.scans == 1 and not self.guess_given and self.first_points is not None:
+            # no velocity yet and none given: the first motion searched (lidar/first_motion.py)
+            cropped = np.asarray(self.preprocessor._preprocess(_vectors(scan.points), [], np.eye(4)))
+            self.last_delta = first_motion(self.first_points, cropped, self.config.effective_voxel_size())
         deskew_motion = self.last_delta.copy()
         frame = np.asarray(self.preprocessor._preprocess(_vectors(scan.points), list(normalised), deskew_motion))
         # LOCUS 2.0's adaptive voxel: aim at desired_num_voxelized_points source points
@@ -162,12 +173,16 @@ class GenzOdometry:
         self.last_pose = new_pose
         if self.first_pose is None:
             self.first_pose = new_pose.copy()
+        self.first_points = first_scan_points(frame, self.config.effective_voxel_size()) if self.scans == 0 else None
+        self.guess_given = False
+        self.scans += 1
+        # the keyframes are not GenZ-ICP's map downsample: its voxel adapts to keep ~2000 source
+        # points (1.65 m on the simulator), too sparse to verify loops on; they get the lidar voxel's
         if not use_times:
-            return OdometryStep(scan.stamp, new_pose.copy(), frame, frame_downsample, False)
+            return OdometryStep(scan.stamp, new_pose.copy(), frame, None, False)
         # GenZ-ICP deskews to the sweep's middle, where the registered pose lies; move pose and
         # points to the scan stamp, at its own fraction of the sweep
         fraction = (0.0 - t_min) / (t_max - t_min)
         T_stamp = interpolate_in_sweep(new_pose, deskew_motion, fraction + 0.5)
         T_stamp_mid = np.linalg.inv(T_stamp) @ new_pose
-        return OdometryStep(scan.stamp, T_stamp, _moved(frame, T_stamp_mid), _moved(frame_downsample, T_stamp_mid),
-                            True)
+        return OdometryStep(scan.stamp, T_stamp, _moved(frame, T_stamp_mid), None, True)

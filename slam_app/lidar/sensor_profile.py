@@ -25,6 +25,7 @@ ELEVATION_BIN_DEG = 0.05       # histogram of elevations for rings without a rin
 RING_GAP_SHARE = 0.2           # ring gaps: elevation bins holding less than this share of a typical ring bin
 MIN_RING_SHARE_OF_POINTS = 0.8  # rings found in elevations must hold this share of the points
 MIN_RANGE_M = 0.5              # returns closer than this (the vehicle, the sensor's housing) are not measured
+STATISTICS_POINTS = 20_000     # field of view and ranges from at most this many points per scan
 
 
 @dataclass(frozen=True)
@@ -115,10 +116,12 @@ def measure_profile(scans: Sequence[LidarScan], nominal_stamps: bool = False) ->
         raise InputError(None, "the first scans hold no points: no sensor to measure")
     warnings: list[str] = []
     ranges = [np.linalg.norm(s.points, axis=1) for s in scans]
-    points = [s.points[r > MIN_RANGE_M] for s, r in zip(scans, ranges)]
-    first = points[0]
-    all_points = np.vstack(points)
-    fov = field_of_view(all_points)
+    first = scans[0].points[ranges[0] > MIN_RANGE_M]  # whole, in file order: the rings' order
+    # the statistics from at most STATISTICS_POINTS evenly spaced points of each scan
+    samples = [s.points[::max(1, len(s.points) // STATISTICS_POINTS)] for s in scans]
+    sample_ranges = [r[::max(1, len(r) // STATISTICS_POINTS)] for r in ranges]
+    points = [p[r > MIN_RANGE_M] for p, r in zip(samples, sample_ranges)]
+    fov = field_of_view(np.vstack(points))
     if fov.horizontal_deg <= 5.0 and len(first) > 0:
         raise InputError(scans[0].source or None, f"scan {scans[0].index}: every point lies at one azimuth "
                                                   "(a single column: not a scan to map)")
@@ -161,7 +164,7 @@ def measure_profile(scans: Sequence[LidarScan], nominal_stamps: bool = False) ->
         steps = np.diff(stamps)
         if steps.max() > 1.5 * steps.min() + 1e-6:
             warnings.append(f"the scan spacing varies from {steps.min():.3f} to {steps.max():.3f} s")
-    valid = np.concatenate(ranges)
+    valid = np.concatenate(sample_ranges)
     valid = valid[valid > MIN_RANGE_M]
     quantiles = (1, 50, 95, 99, 99.9)
     percentiles = {f"p{q:g}": float(v) for q, v in zip(quantiles, np.percentile(valid, quantiles))}

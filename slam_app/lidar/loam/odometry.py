@@ -10,6 +10,7 @@ import numpy as np
 
 from slam_app.config import LidarConfig
 from slam_app.errors import ScanError
+from slam_app.lidar.first_motion import first_motion, first_scan_points
 from slam_app.lidar.interface import OdometryStep
 from slam_app.lidar.loam.features import Features, extract_features, resolve_sensor
 from slam_app.lidar.loam.registration import FeatureMap, register
@@ -44,15 +45,25 @@ class LoamOdometry:
         self.scans = 0
         self.sensor: str | None = None
         self.still_chosen = 0  # scans where the no-motion start won (still_hypothesis_margin)
+        self.guess_given = False  # set_motion_guess called since the last scan
+        self.first_points: np.ndarray | None = None  # the first scan's, until the second registers
 
     def motion_guess(self) -> np.ndarray:
         return self.delta.copy()
 
     def set_motion_guess(self, T_delta: np.ndarray) -> None:
         self.delta = np.array(T_delta, dtype=np.float64)
+        self.guess_given = True
 
     def summary(self) -> dict:
         return {"kind": "loam", "loam_still_start_chosen": self.still_chosen}
+
+    def predicted_pose(self, points: np.ndarray) -> np.ndarray:
+        """Where the next registration starts: the constant-velocity prediction, or on the second
+        scan (no velocity yet, none given) the first motion searched (``lidar/first_motion.py``)."""
+        if self.scans == 1 and not self.guess_given and self.first_points is not None:
+            return self.T_last @ first_motion(self.first_points, points, self.config.effective_voxel_size())
+        return self.T_last @ self.delta
 
     def prepare(self, scan: LidarScan) -> tuple[np.ndarray, np.ndarray | None, bool]:
         """Range-cropped (and, with point times, constant-velocity deskewed to the scan stamp)
@@ -81,8 +92,7 @@ class LoamOdometry:
         features = self.features(points, rings)
         if len(features.edges) + len(features.planes) < 10:
             raise ScanError(scan.source, f"only {len(features.edges)} edge and {len(features.planes)} planar features")
-        T_guess = self.T_last @ self.delta
-        return self.finish(scan, points, features, self.refine(features, T_guess), deskewed)
+        return self.finish(scan, points, features, self.refine(features, self.predicted_pose(points)), deskewed)
 
     def refine(self, features: Features, T_guess: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
         """Registration from ``T_guess`` (first scan: the guess itself) -> pose, information.
@@ -109,6 +119,8 @@ class LoamOdometry:
         self.delta = np.linalg.inv(self.T_last) @ T if self.scans else np.eye(4)
         self.T_last = T
         self.last_stamp = scan.stamp
+        self.first_points = first_scan_points(points, self.config.effective_voxel_size()) if self.scans == 0 else None
+        self.guess_given = False
         self.scans += 1
         return OdometryStep(scan.stamp, T, points, None, deskewed, information)
 
