@@ -30,7 +30,7 @@ def test_the_profile_of_each_pseudo_sensor(kitti_scans, tmp_path, derivation, ri
 @pytest.mark.parametrize("odometry", ["loam", "genz"])
 def test_a_fast_start_at_2_hz_does_not_diverge(kitti_scans, tmp_path, odometry):
     """kitti_hdl64_101 at 2 Hz: 3.5 m between the first two scans. From no motion, LOAM ended
-    21.9 m and GenZ-ICP 23.4 m off (ATE); with the first motion searched 0.111 / 0.090 m, against
+    21.9 m and GenZ-ICP 23.4 m off (ATE); with the first motion searched 0.111 / 0.100 m, against
     KISS-ICP's 0.097 m (python bench/any_lidar.py): below 2x KISS-ICP's is the bar."""
     folder = derive_scan_folder(kitti_scans, tmp_path / "2hz", list(range(0, 101, 5)))
     out = tmp_path / odometry

@@ -25,14 +25,17 @@ import numpy as np
 from genz_icp.pybind import genz_icp_pybind as genz
 
 from slam_app.config import LidarConfig
+from slam_app.lidar.field_of_view import sees_all_around
 from slam_app.lidar.first_motion import first_motion, first_scan_points
 from slam_app.lidar.interface import OdometryStep
-from slam_app.lidar.kiss import interpolate_in_sweep
+from slam_app.lidar.kiss import PLANE_ITERATIONS, interpolate_in_sweep
+from slam_app.lidar.plane_icp import align_to_map_planes
 from slam_app.lidar.preprocess import check_point_times, check_points_in_range
 from slam_app.types import LidarScan
 
 MIN_VOXEL_M, MAX_VOXEL_M = 0.02, 2.0   # GenZ-ICP's clamp of the adaptive source voxel
 MOVED_FACTOR = 5.0                     # GenZ-ICP: the threshold adapts once it moved 5 x min_motion_th
+NO_CROP_M = 1e9
 
 
 @contextmanager
@@ -89,7 +92,9 @@ class GenzOdometry:
         self.local_map = genz._VoxelHashMap(g.voxel_size, config.max_range, g.map_cleanup_radius,
                                             g.planarity_threshold, g.max_points_per_voxel)
         self.registration = genz._Registration(g.max_num_iterations, g.convergence_criterion, 1)
-        self.preprocessor = genz._Preprocessor(config.max_range, config.min_range, config.deskew, 1)
+        # no crop of its own: it crops before deskewing with the uncropped times (their indices
+        # then point at other points); the range crop is done here, points and times together
+        self.preprocessor = genz._Preprocessor(NO_CROP_M, 0.0, config.deskew, 1)
         self.threshold = genz._AdaptiveThreshold(g.initial_threshold, g.min_motion_th, config.max_range)
         self.threshold_log: list[np.ndarray | None] = []  # None = a threshold computed; a matrix = fed
         self.source_voxel = g.voxel_size
@@ -99,13 +104,16 @@ class GenzOdometry:
         self.scans = 0
         self.guess_given = False  # set_motion_guess called since the last scan
         self.first_points: np.ndarray | None = None  # the first scan's, until the second registers
+        self.pending_first: LidarScan | None = None  # the first scan with point times, until the second
+        self.plane_scans = config.kiss_start.plane_scans  # young-map scans registered point-to-plane
 
     def __getstate__(self) -> dict:
         """For a checkpoint: the voxel map's points and the threshold's history as arrays."""
         return {"config": self.config, "map_points": np.asarray(self.local_map._point_cloud()),
                 "threshold_log": self.threshold_log, "source_voxel": self.source_voxel,
                 "first_pose": self.first_pose, "last_pose": self.last_pose, "last_delta": self.last_delta,
-                "scans": self.scans, "guess_given": self.guess_given, "first_points": self.first_points}
+                "scans": self.scans, "guess_given": self.guess_given, "first_points": self.first_points,
+                "pending_first": self.pending_first, "plane_scans": self.plane_scans}
 
     def __setstate__(self, state: dict) -> None:
         self.__init__(state["config"])
@@ -115,6 +123,7 @@ class GenzOdometry:
         self.source_voxel = state["source_voxel"]
         self.first_pose, self.last_pose, self.last_delta = state["first_pose"], state["last_pose"], state["last_delta"]
         self.scans, self.guess_given, self.first_points = state["scans"], state["guess_given"], state["first_points"]
+        self.pending_first, self.plane_scans = state["pending_first"], state["plane_scans"]
 
     def _threshold_step(self, entry: np.ndarray | None) -> float | None:
         self.threshold_log.append(entry)
@@ -138,42 +147,106 @@ class GenzOdometry:
     def summary(self) -> dict:
         return {"kind": "genz", "source_voxel_m": self.source_voxel}
 
+    def _crop(self, scan: LidarScan, times: np.ndarray, motion: np.ndarray) -> np.ndarray:
+        """The range crop, deskewed with ``motion`` over the sweep when ``times`` (normalised,
+        one per point of the scan) are given."""
+        keep = check_points_in_range(scan, self.config.min_range, self.config.max_range)
+        kept_times = list(np.asarray(times)[keep]) if len(times) else []
+        return np.asarray(self.preprocessor._preprocess(_vectors(scan.points[keep]), kept_times, motion))
+
+    def _downsample(self, frame: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """LOCUS 2.0's adaptive voxel (aiming at desired_num_voxelized_points source points):
+        the map's points and the registration's source."""
+        trial = np.asarray(genz._voxel_down_sample(_vectors(frame), self.source_voxel))
+        voxel = self.source_voxel * len(trial) / self.config.genz.desired_num_voxelized_points
+        voxel = float(np.clip(voxel, MIN_VOXEL_M, MAX_VOXEL_M))
+        frame_downsample = np.asarray(genz._voxel_down_sample(_vectors(frame), max(0.5 * voxel, MIN_VOXEL_M)))
+        self.source_voxel = voxel
+        return frame_downsample, np.asarray(genz._voxel_down_sample(_vectors(frame_downsample), voxel))
+
+    def _map_first(self, frame: np.ndarray, T_world_lidar: np.ndarray) -> None:
+        """The first scan into the empty map at ``T_world_lidar`` (its registration on an empty
+        map returns the guess)."""
+        frame_downsample, _ = self._downsample(frame)
+        self._threshold_step(np.eye(4))
+        self.local_map._update(_vectors(frame_downsample), T_world_lidar)
+        self.first_pose = self.last_pose = T_world_lidar.copy()
+        self.last_delta = np.eye(4)
+        self.first_points = first_scan_points(frame, self.config.effective_voxel_size())
+
+    @staticmethod
+    def _follows(first: LidarScan, scan: LidarScan) -> bool:
+        """Whether ``scan`` comes one sweep after ``first`` (within half a sweep)."""
+        sweep = float(np.ptp(first.times))
+        return scan.times is not None and abs((scan.stamp - first.stamp) - sweep) <= 0.5 * sweep
+
     def register(self, scan: LidarScan) -> OdometryStep:
-        """Register a scan; raises ScanError (state unchanged) when it cannot be used."""
+        """Register a scan; raises ScanError (state unchanged) when it cannot be used.
+
+        With per-point times, the first scan is mapped once the second gives the motion to
+        deskew it with (the first motion searched, ``lidar/first_motion.py``): the second
+        scan's step carries it again as ``first_scan_again``. Without, the first scan is mapped
+        as it is and the first motion is searched from it."""
         check_points_in_range(scan, self.config.min_range, self.config.max_range)
         use_times = self.config.deskew and scan.times is not None
+        normalised = np.empty(0)
         if use_times:
             check_point_times(scan)
             t_min, t_max = float(scan.times.min()), float(scan.times.max())
             normalised = (scan.times - t_min) / (t_max - t_min)  # GenZ-ICP deskews over [0, 1]
-        else:
-            normalised = np.empty(0)
-        if self.scans == 1 and not self.guess_given and self.first_points is not None:
-            # no velocity yet and none given: the first motion searched (lidar/first_motion.py)
-            cropped = np.asarray(self.preprocessor._preprocess(_vectors(scan.points), [], np.eye(4)))
-            self.last_delta = first_motion(self.first_points, cropped, self.config.effective_voxel_size())
+        first_again = None
+        if self.scans == 0:
+            frame = self._crop(scan, [], np.eye(4))
+            self.scans = 1
+            if not sees_all_around(scan.points):
+                self.plane_scans = 0
+            if use_times:  # mapped with the second scan
+                self.pending_first = scan
+                return OdometryStep(scan.stamp, np.eye(4), frame, None, False)
+            self._map_first(frame, np.eye(4))
+            return OdometryStep(scan.stamp, np.eye(4), frame, None, False)
+        if self.pending_first is not None:
+            first, self.pending_first = self.pending_first, None
+            first_frame = self._crop(first, [], np.eye(4))
+            if self._follows(first, scan) and not self.guess_given:
+                T_delta = first_motion(first_scan_points(first_frame, self.config.effective_voxel_size()),
+                                       self._crop(scan, [], np.eye(4)), self.config.effective_voxel_size())
+                f_min, f_max = float(first.times.min()), float(first.times.max())
+                fraction = (0.0 - f_min) / (f_max - f_min)
+                T_mid = interpolate_in_sweep(np.eye(4), T_delta, 1.5 - fraction)  # the first stamp at the origin
+                first_frame = self._crop(first, (first.times - f_min) / (f_max - f_min), T_delta)
+                self._map_first(first_frame, T_mid)
+                self.last_delta = T_delta
+                self.guess_given = True
+                first_again = OdometryStep(first.stamp, np.eye(4), _moved(first_frame, T_mid), None, True)
+            else:  # a scan lost or skipped between: no one-sweep motion to deskew the first with
+                self._map_first(first_frame, np.eye(4))
+        elif self.scans == 1 and not self.guess_given and self.first_points is not None:
+            # no velocity yet and none given: the first motion searched
+            self.last_delta = first_motion(self.first_points, self._crop(scan, [], np.eye(4)),
+                                           self.config.effective_voxel_size())
         deskew_motion = self.last_delta.copy()
-        frame = np.asarray(self.preprocessor._preprocess(_vectors(scan.points), list(normalised), deskew_motion))
-        # LOCUS 2.0's adaptive voxel: aim at desired_num_voxelized_points source points
-        g = self.config.genz
-        trial = np.asarray(genz._voxel_down_sample(_vectors(frame), self.source_voxel))
-        voxel = self.source_voxel * len(trial) / g.desired_num_voxelized_points
-        voxel = float(np.clip(voxel, MIN_VOXEL_M, MAX_VOXEL_M))
-        frame_downsample = np.asarray(genz._voxel_down_sample(_vectors(frame), max(0.5 * voxel, MIN_VOXEL_M)))
-        source = np.asarray(genz._voxel_down_sample(_vectors(frame_downsample), voxel))
-        self.source_voxel = voxel
+        frame = self._crop(scan, normalised, deskew_motion)
+        frame_downsample, source = self._downsample(frame)
         sigma = self._sigma()
         initial_guess = self.last_pose @ self.last_delta
-        with _quiet_stdout():
-            new_pose = np.asarray(self.registration._align_points_to_map(
-                _vectors(source), self.local_map, initial_guess, 3.0 * sigma, sigma / 3.0))
+        if self.scans <= self.plane_scans:
+            # the young map of a sensor that sees all around: its ground rings hold GenZ-ICP's
+            # point-to-point part near no motion (0.2 m short of the simulator's 0.47 m first
+            # step, and every later pose as far behind), as they do KISS-ICP's (lidar.kiss_start)
+            voxel = self.config.effective_voxel_size()
+            new_pose = align_to_map_planes(
+                source, np.asarray(self.local_map._point_cloud()), initial_guess, max_distance=min(3.0 * sigma,
+                3.0 * voxel), kernel=min(sigma, voxel), normal_radius=2.0 * voxel, max_iterations=PLANE_ITERATIONS)
+        else:
+            with _quiet_stdout():
+                new_pose = np.asarray(self.registration._align_points_to_map(
+                    _vectors(source), self.local_map, initial_guess, 3.0 * sigma, sigma / 3.0))
         self._threshold_step(np.linalg.inv(initial_guess) @ new_pose)
         self.local_map._update(_vectors(frame_downsample), new_pose)
         self.last_delta = np.linalg.inv(self.last_pose) @ new_pose
         self.last_pose = new_pose
-        if self.first_pose is None:
-            self.first_pose = new_pose.copy()
-        self.first_points = first_scan_points(frame, self.config.effective_voxel_size()) if self.scans == 0 else None
+        self.first_points = None
         self.guess_given = False
         self.scans += 1
         # the keyframes are not GenZ-ICP's map downsample: its voxel adapts to keep ~2000 source
@@ -185,4 +258,4 @@ class GenzOdometry:
         fraction = (0.0 - t_min) / (t_max - t_min)
         T_stamp = interpolate_in_sweep(new_pose, deskew_motion, fraction + 0.5)
         T_stamp_mid = np.linalg.inv(T_stamp) @ new_pose
-        return OdometryStep(scan.stamp, T_stamp, _moved(frame, T_stamp_mid), None, True)
+        return OdometryStep(scan.stamp, T_stamp, _moved(frame, T_stamp_mid), None, True, first_scan_again=first_again)
