@@ -152,3 +152,4 @@ def test_livox_maps_with_no_preset_and_no_config(livox_run, shared_data):
                              .dataset).ground_truth
     rmse = ate(read_tum(livox_run / "trajectory_tum.txt"), reference, max_diff=0.05).stats.rmse
     assert rmse <= 0.30, rmse
+

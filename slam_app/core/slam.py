@@ -24,6 +24,7 @@ from slam_app.imu.preintegration import integrate_rotation
 from slam_app.lidar.interface import OdometryStep
 from slam_app.lidar.keyframes import KeyframeSelector
 from slam_app.lidar.odometry import make_odometry
+from slam_app.lidar.scan_gaps import gap_scale, scaled_motion
 from slam_app.lidar.sweep_times import with_sweep_times
 from slam_app.loop.descriptors import scan_context, scan_context_params
 from slam_app.pointcloud import voxel_downsample
@@ -63,11 +64,16 @@ class SlamResult:
 class LidarSlam:
     """One lidar (+ IMU) SLAM estimate, fed scan by scan.
 
+    A scan after a frame gap (or the one after that) starts from the motion guess scaled to its
+    own step (``lidar/scan_gaps.py``); ``summary`` counts them.
+
     ``imu``: the IMU's calibration and samples, when the recording has both; its factors go into
     the graph with ``graph.imu_factors``, its rotation seeds the odometry with
     ``lidar.imu_prediction``. Samples must arrive (``add_imu``) before the scans they span: a
     keyframe step they do not cover gets no IMU factor.
     """
+
+    _gap_scans = 0  # scans whose motion guess was scaled (a class default: checkpoints from before it)
 
     def __init__(self, config: SlamConfig, imu: LidarImu | None = None) -> None:
         self.config = config
@@ -117,6 +123,10 @@ class LidarSlam:
         if self._stamps and scan.stamp <= self._stamps[-1]:
             raise InputError(scan.source, f"scan stamp {float(scan.stamp)!r} is not after the previous "
                                           f"scan's {float(self._stamps[-1])!r} (timestamps go backwards)")
+        scale = gap_scale(self._stamps, scan.stamp)
+        if scale is not None:  # a frame gap (or the step after one): the guess over this scan's own step
+            self.odometry.set_motion_guess(scaled_motion(self.odometry.motion_guess(), scale))
+            self._gap_scans += 1
         if (self.imu is not None and self.config.lidar.imu_prediction and self._stamps
                 and self.config.lidar.odometry in (OdometryKind.kiss, OdometryKind.genz)):  # LOAM / hybrid: their own
             self._seed_rotation_from_imu(self._stamps[-1], scan.stamp)
@@ -175,7 +185,7 @@ class LidarSlam:
 
     def summary(self) -> dict:
         """The odometry's, the loops' and the graph's counters (for metrics.json)."""
-        data = {"odometry": self.odometry.summary()}
+        data = {"odometry": {**self.odometry.summary(), "gap_scaled_guesses": self._gap_scans}}
         if self.backend is not None:
             graph = self.backend.graph
             edges_by_kind: dict[str, int] = {}
