@@ -115,9 +115,9 @@ class KissConfig(_Strict):
 
 
 class KissStartConfig(_Strict):
-    """How KISS-ICP starts: its first scans see a map of one or a few sweeps, where the rings a
-    spinning lidar draws on flat ground lie at the same ranges in every sweep and pull
-    point-to-point ICP towards no motion."""
+    """How KISS-ICP starts (and GenZ-ICP: ``plane_scans``): their first scans see a map of one
+    or a few sweeps, where the rings a spinning lidar draws on flat ground lie at the same ranges
+    in every sweep and pull point-to-point ICP towards no motion."""
 
     plane_scans: int = Field(20, ge=0, description="the first scans of a sensor that sees all around (a spinning "
                              "one) are registered point-to-plane against the young local map (ground then "
