@@ -151,3 +151,30 @@ def test_stereo_observations_triangulate_to_the_landmarks(tmp_path):
         errors.append(np.linalg.norm(T[:3, :3] @ p_cam + T[:3, 3] - landmarks[int(lid), 1:]))
         assert abs(v0 - v1) < 1e-6  # rectified: same row
     assert np.max(errors) < 1e-3
+
+
+def test_the_rosette_pattern_stays_in_its_view_and_never_repeats():
+    from slam_app.sim.sensors import LidarModel, rosette_directions
+
+    model = LidarModel(pattern="rosette")
+    first, times = rosette_directions(model, 0.0)
+    second, _ = rosette_directions(model, 0.1)
+    assert first.shape == (model.rosette_points, 1, 3) and np.all(np.diff(times) > 0) and times[-1] < 0.1
+    np.testing.assert_allclose(np.linalg.norm(first, axis=-1), 1.0)
+    azimuth = np.degrees(np.arctan2(first[:, 0, 1], first[:, 0, 0]))
+    elevation = np.degrees(np.arcsin(first[:, 0, 2]))
+    assert np.abs(azimuth).max() <= model.fov_deg / 2 + 1e-9 and np.abs(elevation).max() <= model.fov_deg / 2 + 1e-9
+    assert np.abs(azimuth).max() > 0.95 * model.fov_deg / 2  # the petals reach the edge of the view
+    assert np.min(np.linalg.norm(first[:, 0] - second[:, 0], axis=1)) > 1e-6  # the next scan draws elsewhere
+
+
+@pytest.mark.sim
+def test_a_rosette_sequence_profiles_as_a_non_repetitive_sensor(tmp_path):
+    from slam_app.config import SlamConfig
+    from slam_app.pipelines.profile import profile_config
+    from slam_app.sim.sensors import LidarModel
+
+    folder = generate(SimConfig(duration_s=1.0, lidar=LidarModel(pattern="rosette")), tmp_path / "seq")
+    profiled = profile_config(open_dataset(folder / "lidar"), SlamConfig())
+    assert profiled.profile.pattern == "non_repetitive" and not profiled.profile.all_around
+    assert profiled.config.lidar.odometry == "hybrid" and profiled.profile.per_point_times

@@ -1,5 +1,6 @@
-"""Simulated sensors on the road loop: a spinning multi-beam lidar (ray cast, per-point times,
-so motion distortion is real) and a 200 Hz IMU consistent with the trajectory."""
+"""Simulated sensors on the road loop: a spinning multi-beam lidar or a non-repetitive
+solid-state one (ray cast, per-point times, so motion distortion is real) and a 200 Hz IMU
+consistent with the trajectory."""
 
 from __future__ import annotations
 
@@ -15,6 +16,12 @@ GRAVITY = 9.81
 
 @dataclass(frozen=True)
 class LidarModel:
+    """``pattern``: ``spinning`` (``beams`` rings at even elevations, ``azimuth_steps`` columns a
+    turn) or ``rosette``: a Livox-style non-repetitive pattern ahead of the sensor, ``fov_deg``
+    across, ``rosette_points`` a scan, drawn by two prisms turning at ``prism_hz`` (the sum of
+    two rotating deflections, as a Risley pair makes): the pattern never repeats, so each scan
+    covers other directions."""
+
     beams: int = 64
     elevation_min_deg: float = -22.0
     elevation_max_deg: float = 10.0
@@ -23,6 +30,24 @@ class LidarModel:
     max_range_m: float = 100.0
     range_noise_m: float = 0.02
     dropout: float = 0.05
+    pattern: str = "spinning"
+    fov_deg: float = 70.4
+    rosette_points: int = 24_000
+    prism_hz: tuple[float, float] = (1371.3, -917.9)
+
+
+def rosette_directions(model: LidarModel, stamp: float) -> tuple[np.ndarray, np.ndarray]:
+    """Unit ray directions in the lidar frame (+x ahead), (rosette_points, 1, 3), and their
+    times after ``stamp`` (s): each of two prisms deflects the beam by a quarter of the field of
+    view, turning at its own rate, so the sum sweeps petals that never repeat."""
+    times = np.arange(model.rosette_points) / model.rosette_points / model.rate_hz
+    t = stamp + times
+    half = np.radians(model.fov_deg / 2)
+    (f1, f2) = model.prism_hz
+    u = 0.5 * half * (np.cos(2 * np.pi * f1 * t) + np.cos(2 * np.pi * f2 * t))
+    v = 0.5 * half * (np.sin(2 * np.pi * f1 * t) + np.sin(2 * np.pi * f2 * t))
+    dirs = np.stack([np.cos(v) * np.cos(u), np.cos(v) * np.sin(u), np.sin(v)], axis=-1)
+    return dirs[:, None, :], times
 
 
 @dataclass(frozen=True)
@@ -47,9 +72,12 @@ def lidar_directions(model: LidarModel) -> tuple[np.ndarray, np.ndarray]:
 def simulate_scan(world: World, road: RoadLoop, T_body_lidar: np.ndarray, stamp: float, model: LidarModel,
                   rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
     """One sweep starting at ``stamp``: points in the lidar frame at each point's firing time
-    (as a real spinning lidar reports them) and per-point times relative to ``stamp`` (s)."""
-    dirs, _ = lidar_directions(model)
-    column_times = np.arange(model.azimuth_steps) / model.azimuth_steps / model.rate_hz
+    (as a real lidar reports them) and per-point times relative to ``stamp`` (s)."""
+    if model.pattern == "rosette":
+        dirs, column_times = rosette_directions(model, stamp)
+    else:
+        dirs, _ = lidar_directions(model)
+        column_times = np.arange(model.azimuth_steps) / model.azimuth_steps / model.rate_hz
     T_world_lidar = road.T_world_body(stamp + column_times) @ T_body_lidar  # (A, 4, 4)
     world_dirs = np.einsum("aij,abj->abi", T_world_lidar[:, :3, :3], dirs)
     origins = np.broadcast_to(T_world_lidar[:, None, :3, 3], world_dirs.shape)

@@ -52,6 +52,9 @@ class SimConfig:
         for name, default in (("start_s", 0.0), ("direction", 1)):
             if params["road"][name] == default:
                 del params["road"][name]
+        if params["lidar"]["pattern"] == "spinning":  # the solid-state pattern came later
+            for name in ("pattern", "fov_deg", "rosette_points", "prism_hz"):
+                del params["lidar"][name]
         text = json.dumps({"v": FORMAT_VERSION, **params}, sort_keys=True)
         return hashlib.sha256(text.encode()).hexdigest()[:16]
 

@@ -1,0 +1,70 @@
+"""The simulator's solid-state lidar (a Livox-style 70 deg rosette) against its spinning 64-beam
+one over the same 95 s route (the demo's), both mapped with `slam-app map` defaults (the sensor
+profile chooses): SE3 ATE against the exact truth, odometry-only ATE, loops, scans/s.
+
+    python bench/sim_solid_state.py [--duration 95] [--out bench/results]
+
+The sequences are simulated once and cached (``~/.cache/slam_app/sim``), as `slam-app demo` does.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+from datetime import datetime, timezone
+from pathlib import Path
+
+from rich.console import Console
+from rich.table import Table
+
+from slam_app.config import load_config
+from slam_app.datasets import open_dataset
+from slam_app.pipelines.lidar import run_mapping
+from slam_app.session import RunDirectory
+from slam_app.sim.sensors import LidarModel
+from slam_app.sim.sequence import SimConfig, cached_sequence
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--duration", type=float, default=95.0)
+    parser.add_argument("--out", type=Path, default=REPO / "bench" / "results")
+    args = parser.parse_args()
+    results = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        for name, lidar in (("spinning 64-beam", LidarModel()), ("rosette 70 deg", LidarModel(pattern="rosette"))):
+            sequence = cached_sequence(SimConfig(duration_s=args.duration, lidar=lidar))
+            config = load_config()
+            metrics = run_mapping(open_dataset(sequence / "lidar", config.dataset), config,
+                                  RunDirectory.create(Path(tmp) / name.replace(" ", "_")))
+            profile = metrics["sensor_profile"]
+            results[name] = {"sequence": str(sequence), "ate_rmse_m": metrics["evaluation"]["ate"]["rmse"],
+                             "ate_rmse_odometry_m": metrics["evaluation_odometry"]["ate"]["rmse"],
+                             "loops": metrics["loops"]["accepted"], "scans_per_s": metrics["scans_per_s"],
+                             "odometry": metrics["odometry"]["kind"],
+                             "profile": {k: profile[k] for k in ("pattern", "rings", "azimuth_deg", "points_per_scan")},
+                             "profile_settings": [s["key"] for s in profile["settings"]]}
+    table = Table(title=f"simulator, {args.duration:.0f} s route, slam-app map defaults")
+    for column in ("lidar", "profile", "odometry", "ATE m", "odometry-only ATE m", "loops", "scans/s"):
+        table.add_column(column)
+    for name, r in results.items():
+        p = r["profile"]
+        table.add_row(name, f"{p['pattern']}, {p['azimuth_deg']:.0f} deg, {p['points_per_scan']} pts", r["odometry"],
+                      f"{r['ate_rmse_m']:.4f}", f"{r['ate_rmse_odometry_m']:.4f}", str(r["loops"]),
+                      f"{r['scans_per_s']:.1f}")
+    ratio = results["rosette 70 deg"]["ate_rmse_m"] / results["spinning 64-beam"]["ate_rmse_m"]
+    console = Console(width=140)
+    console.print(table)
+    console.print(f"ATE ratio rosette / spinning: {ratio:.2f}")
+    args.out.mkdir(parents=True, exist_ok=True)
+    out = args.out / f"sim_solid_state_{datetime.now(timezone.utc):%Y%m%dT%H%M%S}.json"
+    out.write_text(json.dumps({"command": f"python bench/sim_solid_state.py --duration {args.duration:g}",
+                               "results": results, "ate_ratio_rosette_vs_spinning": ratio}, indent=2))
+    console.print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main()
