@@ -73,13 +73,17 @@ def test_rings_from_the_point_order_and_from_the_elevations():
     assert measure_profile([spinning_scan(0, 0.0, uneven)]).rings == 32
 
 
-def test_a_non_repetitive_sensor_gets_the_hybrid_odometry_and_a_longer_place_descriptor():
+def test_a_non_repetitive_sensor_gets_its_odometry_and_a_longer_place_descriptor():
     profile = measure_profile([rosette_scan(i, 0.1 * i) for i in range(10)])
     assert profile.pattern == "non_repetitive" and profile.rings is None and not profile.all_around
-    assert 70.0 <= profile.azimuth_deg <= 80.0
+    assert 70.0 <= profile.azimuth_deg <= 80.0 and profile.regular_stamps
     settings = {s.key: s.value for s in sensor_settings(profile)}
-    assert settings["lidar.odometry"] == "hybrid" and settings["lidar.loam.hybrid_order"] == "loam_then_kiss"
+    assert settings["lidar.odometry"] == "genz"  # its own scans, one period apart
     assert settings["keyframes.distance_m"] == 0.5 and settings["loop.submap_keyframes"] == 10
+    keyframes = measure_profile([rosette_scan(i, t) for i, t in enumerate([0.0, 0.1, 0.5, 0.6, 1.4])])
+    assert not keyframes.regular_stamps and any("spacing varies" in w for w in keyframes.warnings)
+    settings = {s.key: s.value for s in sensor_settings(keyframes)}
+    assert settings["lidar.odometry"] == "hybrid" and settings["lidar.loam.hybrid_order"] == "loam_then_kiss"
     assert settings["loop.sc_max_radius_m"] == 40.0  # 99 % of uniform 2-40 m ranges lie within 39.6 m
     petals = measure_profile([rosette_scan(i, 0.1 * i, petal_order=True) for i in range(10)])
     assert petals.pattern == "non_repetitive" and petals.rings is None  # back and forth is no ring

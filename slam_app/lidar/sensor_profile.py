@@ -39,7 +39,9 @@ class SensorProfile:
     bins), ``all_around`` whether that is a whole turn. ``point_order`` is the direction the
     azimuth runs in each ring of the file (``ccw`` / ``cw``, None when the points are not stored
     in azimuth order): the file's order, which need not be the way the sensor turns.
-    ``period_s`` is the median scan spacing and ``period_source`` where it came from.
+    ``period_s`` is the median scan spacing and ``period_source`` where it came from;
+    ``regular_stamps`` whether the scans come one period apart (within 1.5x), as a sensor's
+    own scans do, unlike keyframes kept at uneven spacing.
     """
 
     scans: int
@@ -57,6 +59,7 @@ class SensorProfile:
     per_point_times: bool
     period_s: float | None
     period_source: str
+    regular_stamps: bool = True
     warnings: list[str] = field(default_factory=list)
 
     def describe(self) -> str:
@@ -158,11 +161,13 @@ def measure_profile(scans: Sequence[LidarScan], nominal_stamps: bool = False) ->
     stamps = np.array([s.stamp for s in scans])
     period = float(np.median(np.diff(stamps))) if len(stamps) > 1 else None
     source = "nominal" if nominal_stamps else "stamps"
+    regular = True
     if nominal_stamps:
         warnings.append("the scan stamps are nominal (frame index x a period), not measured")
     elif len(stamps) > 2:
         steps = np.diff(stamps)
-        if steps.max() > 1.5 * steps.min() + 1e-6:
+        regular = bool(steps.max() <= 1.5 * steps.min() + 1e-6)
+        if not regular:
             warnings.append(f"the scan spacing varies from {steps.min():.3f} to {steps.max():.3f} s")
     valid = np.concatenate(sample_ranges)
     valid = valid[valid > MIN_RANGE_M]
@@ -176,4 +181,5 @@ def measure_profile(scans: Sequence[LidarScan], nominal_stamps: bool = False) ->
         elevation_min_deg=fov.elevation_min_deg, elevation_max_deg=fov.elevation_max_deg, point_order=order,
         range_percentiles_m=percentiles, points_per_scan=int(np.median(counts)),
         per_point_times=all(s.times is not None for s in scans), period_s=period, period_source=source,
+        regular_stamps=regular,
         warnings=warnings)
