@@ -177,6 +177,9 @@ class LidarConfig(_Strict):
     min_range: float = Field(0.0, ge=0, description="m; points closer are dropped")
     deskew: bool = Field(True, description="correct each point for the motion during the sweep when the scan has "
                          "per-point times")
+    gap_scaled_guess: bool = Field(True, description="a scan after a frame gap (and the one after it), in a "
+                                   "recording with regular scan steps, starts from the motion guess scaled to its "
+                                   "own step (lidar/scan_gaps.py); not for scans with per-point times")
     imu_prediction: bool = Field(False, description="with an IMU and kiss odometry: the gyro's rotation over each "
                                  "scan step replaces KISS-ICP's constant-velocity rotation guess (and so drives its "
                                  "deskewing)")
@@ -454,12 +457,10 @@ def get_setting(config: BaseModel, key: str) -> Any:
 
 def is_set(config: BaseModel, key: str) -> bool:
     """Whether the configuration gave the dotted key a value (a preset, a file, a setting or an
-    assignment), as against leaving it at its default."""
+    assignment, ``config.lidar.odometry = ...`` too), as against leaving it at its default."""
     *sections, name = key.split(".")
     model: Any = config
     for part in sections:
-        if part not in model.model_fields_set:
-            return False
         model = getattr(model, part)
     return name in model.model_fields_set
 

@@ -27,8 +27,15 @@ def _sweeps(count: int, step_m: float) -> list[tuple[np.ndarray, LidarScan]]:
     return out
 
 
+def _native(max_range: float = 30.0) -> LidarConfig:
+    """GenZ-ICP's own registration from the second scan (no point-to-plane start)."""
+    config = LidarConfig(max_range=max_range)
+    config.kiss_start.plane_scans = 0
+    return config
+
+
 def test_genz_follows_a_known_motion_quietly(capfd):
-    odometry = GenzOdometry(LidarConfig(max_range=30.0))
+    odometry = GenzOdometry(_native())
     errors = []
     for T_true, scan in _sweeps(12, 0.15):
         step = odometry.register(scan)
@@ -41,7 +48,7 @@ def test_genz_follows_a_known_motion_quietly(capfd):
 
 def test_a_motion_guess_starts_the_next_registration():
     scans = _sweeps(8, 0.15)
-    guided, free = GenzOdometry(LidarConfig(max_range=30.0)), GenzOdometry(LidarConfig(max_range=30.0))
+    guided, free = GenzOdometry(_native()), GenzOdometry(_native())
     for _, scan in scans[:4]:
         guided.register(scan)
         free.register(scan)

@@ -23,8 +23,8 @@ def test_a_frame_gap_scales_the_motion_guess_to_its_step():
 @pytest.mark.data
 def test_kitti_with_frames_skipped(kitti_scans, tmp_path):
     """kitti_hdl64_101 with 14 of its scans dropped in five gaps of 2 to 4 scans: one step of
-    constant velocity as the guess across each gap sent KISS-ICP to 1.78 m ATE (LOAM 3.85 m,
-    GenZ-ICP 1.40 m); the guess scaled to the gap keeps it at 0.127 m (0.058 / 0.097 m)."""
+    constant velocity as the guess across each gap sent KISS-ICP to 1.78 m ATE; the guess scaled
+    to the gap keeps it at 0.127 m (python bench/frame_gaps.py, LOAM and GenZ-ICP too)."""
     import json
 
     from slam_app.datasets.derived import derive_scan_folder
@@ -37,3 +37,23 @@ def test_kitti_with_frames_skipped(kitti_scans, tmp_path):
     metrics = json.loads((tmp_path / "run" / "metrics.json").read_text())
     assert metrics["odometry"]["gap_scaled_guesses"] == 10  # each gap, and the step after it
     assert metrics["evaluation"]["ate"]["rmse"] < 0.2
+
+
+def test_a_skipped_scan_leaves_the_motion_guess_as_it_was():
+    from slam_app.config import SlamConfig
+    from slam_app.core.slam import LidarSlam
+    from slam_app.errors import ScanError
+    from slam_app.types import LidarScan
+    from tests.helpers import scan_room
+
+    config = SlamConfig()
+    config.lidar.max_range = 30.0
+    slam = LidarSlam(config)
+    for k in range(6):
+        points, _ = scan_room(beams=16, columns=360, position=np.array([0.1 * k - 1.0, 0.0, 0.0]))
+        slam.process(LidarScan(k, 0.1 * k, points))
+    guess = slam.odometry.motion_guess()
+    with pytest.raises(ScanError):  # two periods on (a gap), but too few points to register
+        slam.register(LidarScan(6, 0.7, np.full((5, 3), 1.0)))
+    np.testing.assert_array_equal(slam.odometry.motion_guess(), guess)
+    assert slam.summary()["odometry"]["gap_scaled_guesses"] == 0

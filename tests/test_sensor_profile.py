@@ -108,6 +108,9 @@ def test_what_the_config_sets_wins_over_the_profile():
     summary = profiled.summary()
     assert {s["key"] for s in summary["settings"]} >= {"keyframes.distance_m", "loop.submap_keyframes"}
     assert "lidar.odometry" not in {s["key"] for s in summary["settings"]}
+    assigned = load_config()
+    assigned.lidar.odometry = "loam"  # an assignment sets the key too (the benches do this)
+    assert profile_config(Folder(), assigned).config.lidar.odometry == "loam"
     off = profile_config(Folder(), load_config(settings={"lidar.profile_scans": 0}))
     assert off.profile is None and off.config == load_config(settings={"lidar.profile_scans": 0})
 
@@ -119,6 +122,10 @@ def test_scans_that_are_no_sensor_pattern_are_reported():
         measure_profile([LidarScan(0, 0.0, column, source="scan0.pcd")])
     with pytest.raises(InputError, match="no points"):
         measure_profile([LidarScan(0, 0.0, np.zeros((0, 3)))])
+    with pytest.raises(InputError, match="within 0.5 m"):
+        measure_profile([LidarScan(0, 0.0, 0.01 * spinning_scan(0, 0.0).points)])
+    skipped = measure_profile([rosette_scan(i, 0.1 * i) for i in (0, 1, 3, 4, 5)])  # scan 2 unreadable
+    assert skipped.regular_stamps and skipped.period_s == pytest.approx(0.1)
     mixed = measure_profile([spinning_scan(i, 0.1 * i) if i % 2 else rosette_scan(i, 0.1 * i) for i in range(6)])
     assert any("several sensors" in w for w in mixed.warnings)
 

@@ -17,7 +17,7 @@ import numpy as np
 from slam_app.choices import OdometryKind
 from slam_app.config import SlamConfig
 from slam_app.core.keyframe_backend import KeyframeBackend
-from slam_app.errors import InputError
+from slam_app.errors import InputError, ScanError
 from slam_app.graph.imu_factors import LidarImu
 from slam_app.graph.pose_graph import Edge, PoseGraph
 from slam_app.imu.preintegration import integrate_rotation
@@ -123,14 +123,28 @@ class LidarSlam:
         if self._stamps and scan.stamp <= self._stamps[-1]:
             raise InputError(scan.source, f"scan stamp {float(scan.stamp)!r} is not after the previous "
                                           f"scan's {float(self._stamps[-1])!r} (timestamps go backwards)")
-        scale = gap_scale(self._stamps, scan.stamp)
-        if scale is not None:  # a frame gap (or the step after one): the guess over this scan's own step
-            self.odometry.set_motion_guess(scaled_motion(self.odometry.motion_guess(), scale))
-            self._gap_scans += 1
+        scan = with_sweep_times(scan, self.config.lidar.sweep_times)
+        guess = self.odometry.motion_guess()
+        changed = False
+        # a frame gap (or the step after one): the guess over this scan's own step; not for a
+        # scan with point times, which KISS-ICP and GenZ-ICP deskew with that same motion (a
+        # sweep still lasts one period)
+        deskewed = self.config.lidar.deskew and scan.times is not None
+        scale = gap_scale(self._stamps, scan.stamp) if self.config.lidar.gap_scaled_guess and not deskewed else None
+        if scale is not None:
+            self.odometry.set_motion_guess(scaled_motion(guess, scale))
+            changed = True
         if (self.imu is not None and self.config.lidar.imu_prediction and self._stamps
                 and self.config.lidar.odometry in (OdometryKind.kiss, OdometryKind.genz)):  # LOAM / hybrid: their own
-            self._seed_rotation_from_imu(self._stamps[-1], scan.stamp)
-        return self.odometry.register(with_sweep_times(scan, self.config.lidar.sweep_times))
+            changed = self._seed_rotation_from_imu(self._stamps[-1], scan.stamp) or changed
+        try:
+            step = self.odometry.register(scan)
+        except ScanError:
+            if changed:  # the scan is skipped: the next one starts from the guess as it was
+                self.odometry.set_motion_guess(guess)
+            raise
+        self._gap_scans += scale is not None
+        return step
 
     def commit(self, scan: LidarScan, registration: OdometryStep) -> SlamStep:
         """The second half of ``process``: the keyframe decision and, for a keyframe, the pose graph."""
@@ -220,11 +234,11 @@ class LidarSlam:
             self.backend.replace_first_keyframe(keyframe)
         return keyframe
 
-    def _seed_rotation_from_imu(self, t0: float, t1: float) -> None:
+    def _seed_rotation_from_imu(self, t0: float, t1: float) -> bool:
         """Replace the odometry's rotation guess over [t0, t1] by the gyro's (bias from the pose
-        graph's IMU chain once it has one)."""
+        graph's IMU chain once it has one); whether it did (the samples cover the step)."""
         if not self.imu.samples.covers(t0, t1):
-            return
+            return False
         bias = None
         chain = self.backend.imu_chain if self.backend is not None else None
         if chain is not None and chain.params is not None and self._keyframes:
@@ -234,6 +248,7 @@ class LidarSlam:
         guess = self.odometry.motion_guess()
         guess[:3, :3] = R_li @ R_imu @ R_li.T
         self.odometry.set_motion_guess(guess)
+        return True
 
     def _corrected(self, odometry: Trajectory, optimized: dict[int, np.ndarray]) -> Trajectory:
         """Every scan pose moved with the correction of its keyframe:

@@ -9,10 +9,10 @@ process-wide static, shared by every instance), and a checkpoint restores it exa
 genz-icp 0.3.2's registration prints a status screen to stdout on every call, with no switch
 outside its pipeline class: the call runs with stdout (fd 1) pointed at /dev/null. Its linear
 system is summed by TBB threads in whatever order they finish (runs differ at 1e-15), and its
-thread count cannot be set: TBB sizes its thread pool from the CPU affinity of the thread that
-first uses it, so the first registration in the process runs pinned to one CPU (its own
-statically linked TBB: KISS-ICP's is another), and every later one is single-threaded and
-bit-reproducible.
+thread count cannot be set (the pybind wrappers take ``max_num_threads`` and ignore it): TBB
+sizes its thread pool from the CPU affinity of the thread that first uses it, so the first
+registration in the process runs pinned to one CPU (its own statically linked TBB: KISS-ICP's
+is another), and every later one is single-threaded and bit-reproducible.
 """
 
 from __future__ import annotations
@@ -219,8 +219,11 @@ class GenzOdometry:
                 self.last_delta = T_delta
                 self.guess_given = True
                 first_again = OdometryStep(first.stamp, np.eye(4), _moved(first_frame, T_mid), None, True)
-            else:  # a scan lost or skipped between: no one-sweep motion to deskew the first with
+            else:  # a scan lost or skipped between (or a guess given): the first mapped as it is
                 self._map_first(first_frame, np.eye(4))
+                if not self.guess_given:  # no velocity yet: the first motion searched
+                    self.last_delta = first_motion(self.first_points, self._crop(scan, [], np.eye(4)),
+                                                   self.config.effective_voxel_size())
         elif self.scans == 1 and not self.guess_given and self.first_points is not None:
             # no velocity yet and none given: the first motion searched
             self.last_delta = first_motion(self.first_points, self._crop(scan, [], np.eye(4)),

@@ -159,18 +159,23 @@ def measure_profile(scans: Sequence[LidarScan], nominal_stamps: bool = False) ->
     if counts.max() > 3 * counts.min():
         warnings.append(f"points per scan vary from {counts.min()} to {counts.max()}")
     stamps = np.array([s.stamp for s in scans])
-    period = float(np.median(np.diff(stamps))) if len(stamps) > 1 else None
+    # per scan step: a scan that could not be read leaves a gap of two steps, not an uneven one
+    index_steps = np.maximum(np.diff([s.index for s in scans]), 1)
+    period = float(np.median(np.diff(stamps) / index_steps)) if len(stamps) > 1 else None
     source = "nominal" if nominal_stamps else "stamps"
     regular = True
     if nominal_stamps:
         warnings.append("the scan stamps are nominal (frame index x a period), not measured")
     elif len(stamps) > 2:
-        steps = np.diff(stamps)
+        steps = np.diff(stamps) / index_steps
         regular = bool(steps.max() <= 1.5 * steps.min() + 1e-6)
         if not regular:
             warnings.append(f"the scan spacing varies from {steps.min():.3f} to {steps.max():.3f} s")
     valid = np.concatenate(sample_ranges)
     valid = valid[valid > MIN_RANGE_M]
+    if valid.size == 0:
+        raise InputError(scans[0].source or None, f"scan {scans[0].index} and the next: every return lies within "
+                                                  f"{MIN_RANGE_M} m of the sensor (not a scan to map)")
     quantiles = (1, 50, 95, 99, 99.9)
     percentiles = {f"p{q:g}": float(v) for q, v in zip(quantiles, np.percentile(valid, quantiles))}
     return SensorProfile(
