@@ -22,9 +22,9 @@ import subprocess
 import sys
 import tempfile
 import time
-from datetime import datetime, timezone
 from pathlib import Path
 
+from bench_json import write_results
 from rich.console import Console
 from rich.table import Table
 
@@ -160,10 +160,9 @@ def main() -> None:
                      f"{p.get('period_s') or 0:.2f} s") if p else ""
         table.add_row(name, *cells, "" if ratio is None else f"{ratio:.2f}", described)
     console.print(table)
-    args.out.mkdir(parents=True, exist_ok=True)
-    out = args.out / f"any_lidar_{datetime.now(timezone.utc):%Y%m%dT%H%M%S}.json"
-    out.write_text(json.dumps({"command": "python bench/any_lidar.py" + (f" --only {args.only}" if args.only else ""),
-                               "results": results}, indent=2))
+    out = write_results(
+        args.out, "any_lidar", {"command": "python bench/any_lidar.py" + (f" --only {args.only}" if args.only else ""),
+                               "results": results})
     console.print(f"wrote {out}")
 
 

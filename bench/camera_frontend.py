@@ -8,13 +8,12 @@ estimated from the tracks vs none; EuRoC V1_01 monocular VIO. Prints a table, wr
 from __future__ import annotations
 
 import argparse
-import json
 import tempfile
 import time
-from datetime import datetime, timezone
 from pathlib import Path
 
 import numpy as np
+from bench_json import write_results
 from rich.console import Console
 from rich.table import Table
 from scipy.spatial.transform import Rotation
@@ -83,9 +82,7 @@ def main() -> None:
         table.add_row(name, text)
     console = Console()
     console.print(table)
-    args.out.mkdir(parents=True, exist_ok=True)
-    out = args.out / f"camera_frontend_{datetime.now(timezone.utc):%Y%m%dT%H%M%S}.json"
-    out.write_text(json.dumps(results, indent=2))
+    out = write_results(args.out, "camera_frontend", results)
     console.print(f"wrote {out}")
 
 

@@ -20,11 +20,11 @@ from __future__ import annotations
 import argparse
 import json
 import tempfile
-from datetime import datetime, timezone
 from pathlib import Path
 
 import gtsam
 import numpy as np
+from bench_json import write_results
 from rich.console import Console
 from rich.table import Table
 
@@ -150,9 +150,7 @@ def main() -> None:
             loops.add_row(name, f"{e['from']} -> {e['to']}", f"{e['translation_error_m']:.3f}",
                           f"{e['rotation_error_deg']:.2f}", f"{e['chi2']:.1f}", "kept" if e["kept"] else "dropped")
     Console().print(loops)
-    args.out.mkdir(parents=True, exist_ok=True)
-    out = args.out / f"edge_consistency_{datetime.now(timezone.utc):%Y%m%dT%H%M%S}.json"
-    out.write_text(json.dumps({"duration_s": args.duration, "results": results}, indent=2))
+    out = write_results(args.out, "edge_consistency", {"duration_s": args.duration, "results": results})
     Console().print(f"wrote {out}")
 
 

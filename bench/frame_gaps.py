@@ -8,11 +8,10 @@ the gaps (``lidar.gap_scaled_guess``, the default) and without: SE3 ATE against 
 from __future__ import annotations
 
 import argparse
-import json
 import tempfile
-from datetime import datetime, timezone
 from pathlib import Path
 
+from bench_json import write_results
 from rich.console import Console
 from rich.table import Table
 
@@ -51,10 +50,9 @@ def main() -> None:
                       str(row["scaled"]["gap_scaled_guesses"]))
     console = Console(width=120)
     console.print(table)
-    args.out.mkdir(parents=True, exist_ok=True)
-    out = args.out / f"frame_gaps_{datetime.now(timezone.utc):%Y%m%dT%H%M%S}.json"
-    out.write_text(json.dumps({"command": "python bench/frame_gaps.py", "skipped_scans": sorted(SKIPPED),
-                               "results": results}, indent=2))
+    out = write_results(
+        args.out, "frame_gaps", {"command": "python bench/frame_gaps.py", "skipped_scans": sorted(SKIPPED),
+                               "results": results})
     console.print(f"wrote {out}")
 
 

@@ -7,14 +7,13 @@ examples tried and the outcome. Prints a table, writes JSON.
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import subprocess
 import sys
 import time
-from datetime import datetime, timezone
 from pathlib import Path
 
+from bench_json import write_results
 from rich.console import Console
 from rich.table import Table
 
@@ -48,9 +47,7 @@ def main() -> None:
     for row in rows:
         if row["detail"]:
             Console().print(f"[bold]{row['format']}[/bold]\n{row['detail']}")
-    args.out.mkdir(parents=True, exist_ok=True)
-    out = args.out / f"fuzz_readers_{datetime.now(timezone.utc):%Y%m%dT%H%M%S}.json"
-    out.write_text(json.dumps(rows, indent=2))
+    out = write_results(args.out, "fuzz_readers", rows)
     Console().print(f"wrote {out}")
 
 

@@ -7,14 +7,13 @@ real scans, in one run: ATE of both against the reference, throughput ratio.
 from __future__ import annotations
 
 import argparse
-import json
 import tempfile
 import time
-from datetime import datetime, timezone
 from pathlib import Path
 
 import laspy
 import numpy as np
+from bench_json import write_results
 from kiss_icp.config import load_config as kiss_load_config
 from kiss_icp.kiss_icp import KissICP
 from rich.console import Console
@@ -94,12 +93,11 @@ def main() -> None:
     console.print(f"throughput ratio without the pose graph / loop search: {bare:.3f} (loop)")
     console.print(f"throughput ratio slam-app / plain kiss-icp: {ratio:.3f} (loop), {ratio_e2e:.3f} (end to end, "
                   "incl. map.ply and evaluation)")
-    args.out.mkdir(parents=True, exist_ok=True)
-    out = args.out / f"kiss_vs_slamapp_{datetime.now(timezone.utc):%Y%m%dT%H%M%S}.json"
-    out.write_text(json.dumps({"data": str(args.data), "scans": len(files), "repeats": args.repeats,
+    out = write_results(
+        args.out, "kiss_vs_slamapp", {"data": str(args.data), "scans": len(files), "repeats": args.repeats,
                                "results": results, "throughput_ratio_loop": ratio,
                                "throughput_ratio_end_to_end": ratio_e2e,
-                               "throughput_ratio_loop_no_pose_graph": bare}, indent=2))
+                               "throughput_ratio_loop_no_pose_graph": bare})
     console.print(f"wrote {out}")
 
 

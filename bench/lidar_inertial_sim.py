@@ -9,11 +9,10 @@ writes JSON.
 from __future__ import annotations
 
 import argparse
-import json
 import tempfile
-from datetime import datetime, timezone
 from pathlib import Path
 
+from bench_json import write_results
 from rich.console import Console
 from rich.table import Table
 
@@ -57,9 +56,8 @@ def main() -> None:
                       str(r["solver_failures"]),
                       f"{r['scans_per_s']:.1f}")
     Console().print(table)
-    args.out.mkdir(parents=True, exist_ok=True)
-    out = args.out / f"lidar_inertial_sim_{datetime.now(timezone.utc):%Y%m%dT%H%M%S}.json"
-    out.write_text(json.dumps({"sequence": str(sequence), "duration_s": args.duration, "results": results}, indent=2))
+    out = write_results(
+        args.out, "lidar_inertial_sim", {"sequence": str(sequence), "duration_s": args.duration, "results": results})
     Console().print(f"wrote {out}")
 
 

@@ -7,14 +7,13 @@
 from __future__ import annotations
 
 import argparse
-import json
 import socket
 import tempfile
 import threading
 import time
-from datetime import datetime, timezone
 from pathlib import Path
 
+from bench_json import write_results
 from rich.console import Console
 
 from slam_app.config import load_config
@@ -99,10 +98,8 @@ def main() -> None:
     console.print(f"throughput ratio live / no view: {ratio:.3f}; live / chromium-only: {ratio_updates:.3f} "
                   "(what the updates themselves cost)")
     console.print(f"server side only (no browser on this machine): {ratio_server:.3f}")
-    args.out.mkdir(parents=True, exist_ok=True)
-    out = args.out / f"live_view_{datetime.now(timezone.utc):%Y%m%dT%H%M%S}.json"
-    out.write_text(json.dumps({"data": str(args.data), "rates": rates, "ratio": ratio,
-                               "ratio_vs_browser_only": ratio_updates, "ratio_server_only": ratio_server}, indent=2))
+    out = write_results(args.out, "live_view", {"data": str(args.data), "rates": rates, "ratio": ratio,
+                               "ratio_vs_browser_only": ratio_updates, "ratio_server_only": ratio_server})
     console.print(f"wrote {out}")
 
 

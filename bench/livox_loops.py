@@ -10,10 +10,10 @@ from __future__ import annotations
 import argparse
 import json
 import tempfile
-from datetime import datetime, timezone
 from pathlib import Path
 
 import numpy as np
+from bench_json import write_results
 from rich.console import Console
 from rich.table import Table
 from scipy.spatial.transform import Rotation
@@ -93,9 +93,7 @@ def main() -> None:
         console.print(f"odometry attitude vs reference: max {excursion['max_attitude_error_deg']:.1f} deg at keyframe "
                       f"{excursion['at_keyframe']}; over 5 deg from keyframe {bad.min()} to {bad.max()} "
                       f"({bad.size} keyframes)")
-    args.out.mkdir(parents=True, exist_ok=True)
-    out = args.out / f"livox_loops_{datetime.now(timezone.utc):%Y%m%dT%H%M%S}.json"
-    out.write_text(json.dumps({"summary": summary, "loops": loops}, indent=2))
+    out = write_results(args.out, "livox_loops", {"summary": summary, "loops": loops})
     console.print(f"wrote {out}")
 
 

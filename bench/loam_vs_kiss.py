@@ -16,9 +16,9 @@ import resource
 import subprocess
 import sys
 import tempfile
-from datetime import datetime, timezone
 from pathlib import Path
 
+from bench_json import write_results
 from rich.console import Console
 from rich.table import Table
 
@@ -103,9 +103,8 @@ def main() -> None:
             if variant != "kiss" and "error" not in r:
                 console.print(f"{variant}: ATE ratio vs kiss {r['ate_rmse_m'] / results['kiss']['ate_rmse_m']:.3f}, "
                               f"throughput ratio {r['scans_per_s'] / results['kiss']['scans_per_s']:.3f}")
-    args.out.mkdir(parents=True, exist_ok=True)
-    out = args.out / f"loam_vs_kiss_{args.data}_{datetime.now(timezone.utc):%Y%m%dT%H%M%S}.json"
-    out.write_text(json.dumps({"data": str(DATASETS[args.data][0]), "results": results}, indent=2))
+    out = write_results(
+        args.out, f"loam_vs_kiss_{args.data}", {"data": str(DATASETS[args.data][0]), "results": results})
     console.print(f"wrote {out}")
 
 

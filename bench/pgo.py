@@ -8,13 +8,12 @@ its certificate, auto = the default): final error and time (guess + optimiser).
 from __future__ import annotations
 
 import argparse
-import json
 import tempfile
 import time
-from datetime import datetime, timezone
 from pathlib import Path
 
 import gtsam
+from bench_json import write_results
 from rich.console import Console
 from rich.table import Table
 
@@ -95,9 +94,7 @@ def main() -> None:
                           "-" if row["auto_vs_certified"] is None else f"{row['auto_vs_certified']:+.1e}",
                           f"{row['auto_vs_file']:+.1e}")
     Console().print(table)
-    args.out.mkdir(parents=True, exist_ok=True)
-    out = args.out / f"pgo_{datetime.now(timezone.utc):%Y%m%dT%H%M%S}.json"
-    out.write_text(json.dumps(rows, indent=2))
+    out = write_results(args.out, "pgo", rows)
     Console().print(f"wrote {out}")
 
 

@@ -10,11 +10,10 @@ The sequences are simulated once and cached (``~/.cache/slam_app/sim``), as `sla
 from __future__ import annotations
 
 import argparse
-import json
 import tempfile
-from datetime import datetime, timezone
 from pathlib import Path
 
+from bench_json import write_results
 from rich.console import Console
 from rich.table import Table
 
@@ -59,10 +58,9 @@ def main() -> None:
     console = Console(width=140)
     console.print(table)
     console.print(f"ATE ratio rosette / spinning: {ratio:.2f}")
-    args.out.mkdir(parents=True, exist_ok=True)
-    out = args.out / f"sim_solid_state_{datetime.now(timezone.utc):%Y%m%dT%H%M%S}.json"
-    out.write_text(json.dumps({"command": f"python bench/sim_solid_state.py --duration {args.duration:g}",
-                               "results": results, "ate_ratio_rosette_vs_spinning": ratio}, indent=2))
+    out = write_results(
+        args.out, "sim_solid_state", {"command": f"python bench/sim_solid_state.py --duration {args.duration:g}",
+                               "results": results, "ate_ratio_rosette_vs_spinning": ratio})
     console.print(f"wrote {out}")
 
 

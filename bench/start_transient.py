@@ -11,11 +11,10 @@ reference). Prints a table, writes JSON.
 from __future__ import annotations
 
 import argparse
-import json
-from datetime import datetime, timezone
 from pathlib import Path
 
 import numpy as np
+from bench_json import write_results
 from rich.console import Console
 from rich.table import Table
 
@@ -64,9 +63,7 @@ def main() -> None:
             table.add_row(name, "on (default)" if on else "off (kiss-icp's start)", f"{errors[:10].max():.3f}",
                           f"{errors[9]:.3f}", f"{errors[-1]:.3f}")
     Console().print(table)
-    args.out.mkdir(parents=True, exist_ok=True)
-    out = args.out / f"start_transient_{datetime.now(timezone.utc):%Y%m%dT%H%M%S}.json"
-    out.write_text(json.dumps({"scans": args.scans, "rows": rows}, indent=2))
+    out = write_results(args.out, "start_transient", {"scans": args.scans, "rows": rows})
     Console().print(f"wrote {out}")
 
 

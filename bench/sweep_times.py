@@ -14,11 +14,10 @@ inside the IMU gap). Prints a table, writes JSON.
 from __future__ import annotations
 
 import argparse
-import json
 import tempfile
-from datetime import datetime, timezone
 from pathlib import Path
 
+from bench_json import write_results
 from rich.console import Console
 from rich.table import Table
 
@@ -75,9 +74,7 @@ def main() -> None:
         table.add_row(row["model"], str(row["deskewed_scans"]), f"{row['ate_vs_poses_txt_m']:.4f} m",
                       f"{row['ate_vs_official_17_100_m']:.4f} m")
     Console().print(table)
-    args.out.mkdir(parents=True, exist_ok=True)
-    out = args.out / f"sweep_times_{datetime.now(timezone.utc):%Y%m%dT%H%M%S}.json"
-    out.write_text(json.dumps({"recording": str(recording), "rows": rows}, indent=2))
+    out = write_results(args.out, "sweep_times", {"recording": str(recording), "rows": rows})
     Console().print(f"wrote {out}")
 
 

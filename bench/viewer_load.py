@@ -7,14 +7,13 @@ map.ply replaced by N points spread over the same extent.
 from __future__ import annotations
 
 import argparse
-import json
 import shutil
 import tempfile
 import time
-from datetime import datetime, timezone
 from pathlib import Path
 
 import numpy as np
+from bench_json import write_results
 
 from slam_app.config import load_config
 from slam_app.datasets import open_dataset
@@ -45,9 +44,7 @@ def main() -> None:
         viewer.stop()
         shutil.rmtree(run.path)
     print(f"{shown} map points ready in the viewer (server side) in {seconds:.2f} s")
-    args.out.mkdir(parents=True, exist_ok=True)
-    out = args.out / f"viewer_load_{datetime.now(timezone.utc):%Y%m%dT%H%M%S}.json"
-    out.write_text(json.dumps({"points": shown, "seconds": seconds}, indent=2))
+    out = write_results(args.out, "viewer_load", {"points": shown, "seconds": seconds})
     print(f"wrote {out}")
 
 

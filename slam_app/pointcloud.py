@@ -12,3 +12,13 @@ def voxel_downsample(points: np.ndarray, voxel_size: float) -> np.ndarray:
     if points.shape[0] == 0:
         return points
     return np.asarray(voxel_down_sample(np.ascontiguousarray(points, dtype=np.float64), voxel_size))
+
+
+def transformed(points: np.ndarray, T: np.ndarray) -> np.ndarray:
+    """``points`` (N, 3) moved by the 4x4 transform ``T``: ``R p + t`` for each."""
+    return np.asarray(points) @ T[:3, :3].T + T[:3, 3]
+
+
+def elevation_deg(points: np.ndarray) -> np.ndarray:
+    """Each point's elevation above the sensor's xy plane (deg)."""
+    return np.degrees(np.arctan2(points[:, 2], np.hypot(points[:, 0], points[:, 1])))

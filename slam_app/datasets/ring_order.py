@@ -5,14 +5,12 @@ from __future__ import annotations
 
 import numpy as np
 
+from slam_app.pointcloud import elevation_deg
+
 MIN_RINGS = 4                # fewer "rings" than this are no multi-beam pattern
 MIN_SEGMENT_SHARE = 0.2      # a ring holds at least this share of the median ring's points
 RING_START_JUMP_DEG = 20.0   # the azimuth jumps back at least this much where a new ring starts
 MAX_RING_SPREAD_SHARE = 0.15  # a ring's elevations (interquartile range): less than this share of the rings' span
-
-
-def _elevation_deg(points: np.ndarray) -> np.ndarray:
-    return np.degrees(np.arctan2(points[:, 2], np.hypot(points[:, 0], points[:, 1])))
 
 
 def point_order_rings(points: np.ndarray) -> tuple[list[np.ndarray], str] | None:
@@ -41,7 +39,7 @@ def point_order_rings(points: np.ndarray) -> tuple[list[np.ndarray], str] | None
         return None
     # a piece shorter than half a ring right after a ring at the same elevation (closer than a
     # third of the typical ring spacing) is that ring's tail, cut off where the azimuth wrapped
-    elevation = _elevation_deg(points)
+    elevation = elevation_deg(points)
     medians = np.array([np.median(elevation[s]) for s in segments])
     spacing = np.median(np.abs(np.diff(medians)))
     # a ring keeps nearly one elevation (a tilted sensor's varies with azimuth, KITTI's by about

@@ -7,6 +7,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from slam_app.pointcloud import elevation_deg
+
 AZIMUTH_BIN_DEG = 5.0
 ALL_AROUND_MIN_DEG = 330.0  # a sensor that sees all around: a spinning one (a Livox Avia sees 70 deg)
 
@@ -45,7 +47,7 @@ def field_of_view(points: np.ndarray) -> FieldOfView:
     if len(points) == 0:
         return FieldOfView(0.0, 0.0, 0.0)
     covered = horizontal_coverage_deg(np.arctan2(points[:, 1], points[:, 0]))
-    elevation = np.degrees(np.arctan2(points[:, 2], np.hypot(points[:, 0], points[:, 1])))
+    elevation = elevation_deg(points)
     low, high = np.percentile(elevation, [1, 99])
     return FieldOfView(covered, float(low), float(high))
 

@@ -28,9 +28,10 @@ from slam_app.config import LidarConfig
 from slam_app.lidar.field_of_view import sees_all_around
 from slam_app.lidar.first_motion import first_motion, first_scan_points
 from slam_app.lidar.interface import OdometryStep
-from slam_app.lidar.kiss import PLANE_ITERATIONS, interpolate_in_sweep
-from slam_app.lidar.plane_icp import align_to_map_planes
+from slam_app.lidar.kiss import interpolate_in_sweep, sweep_fraction
+from slam_app.lidar.plane_icp import align_to_young_map
 from slam_app.lidar.preprocess import check_point_times, check_points_in_range
+from slam_app.pointcloud import transformed
 from slam_app.types import LidarScan
 
 MIN_VOXEL_M, MAX_VOXEL_M = 0.02, 2.0   # GenZ-ICP's clamp of the adaptive source voxel
@@ -76,10 +77,6 @@ def _start_single_threaded() -> None:
 
 def _vectors(points: np.ndarray):
     return genz._Vector3dVector(np.ascontiguousarray(points, dtype=np.float64))
-
-
-def _moved(points: np.ndarray, T: np.ndarray) -> np.ndarray:
-    return np.asarray(points) @ T[:3, :3].T + T[:3, 3]
 
 
 class GenzOdometry:
@@ -147,20 +144,30 @@ class GenzOdometry:
     def summary(self) -> dict:
         return {"kind": "genz", "source_voxel_m": self.source_voxel}
 
-    def _crop(self, scan: LidarScan, times: np.ndarray, motion: np.ndarray) -> np.ndarray:
-        """The range crop, deskewed with ``motion`` over the sweep when ``times`` (normalised,
-        one per point of the scan) are given."""
+    def _in_range(self, scan: LidarScan) -> tuple[np.ndarray, np.ndarray | None]:
+        """The scan's points within the range crop and, when it deskews with point times, their
+        times normalised over the sweep (GenZ-ICP deskews over [0, 1]); raises ScanError."""
         keep = check_points_in_range(scan, self.config.min_range, self.config.max_range)
-        kept_times = list(np.asarray(times)[keep]) if len(times) else []
-        return np.asarray(self.preprocessor._preprocess(_vectors(scan.points[keep]), kept_times, motion))
+        if not (self.config.deskew and scan.times is not None):
+            return scan.points[keep], None
+        check_point_times(scan)
+        t_min, t_max = float(scan.times.min()), float(scan.times.max())
+        return scan.points[keep], ((scan.times - t_min) / (t_max - t_min))[keep]
+
+    def _deskewed(self, points: np.ndarray, times: np.ndarray | None, motion: np.ndarray) -> np.ndarray:
+        """``points`` deskewed with ``motion`` over the sweep (to its middle); as they are without times."""
+        if times is None:
+            return points
+        return np.asarray(self.preprocessor._preprocess(_vectors(points), times, motion))
 
     def _downsample(self, frame: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """LOCUS 2.0's adaptive voxel (aiming at desired_num_voxelized_points source points):
         the map's points and the registration's source."""
-        trial = np.asarray(genz._voxel_down_sample(_vectors(frame), self.source_voxel))
+        points = _vectors(frame)
+        trial = np.asarray(genz._voxel_down_sample(points, self.source_voxel))
         voxel = self.source_voxel * len(trial) / self.config.genz.desired_num_voxelized_points
         voxel = float(np.clip(voxel, MIN_VOXEL_M, MAX_VOXEL_M))
-        frame_downsample = np.asarray(genz._voxel_down_sample(_vectors(frame), max(0.5 * voxel, MIN_VOXEL_M)))
+        frame_downsample = np.asarray(genz._voxel_down_sample(points, max(0.5 * voxel, MIN_VOXEL_M)))
         self.source_voxel = voxel
         return frame_downsample, np.asarray(genz._voxel_down_sample(_vectors(frame_downsample), voxel))
 
@@ -187,49 +194,39 @@ class GenzOdometry:
         deskew it with (the first motion searched, ``lidar/first_motion.py``): the second
         scan's step carries it again as ``first_scan_again``. Without, the first scan is mapped
         as it is and the first motion is searched from it."""
-        check_points_in_range(scan, self.config.min_range, self.config.max_range)
-        use_times = self.config.deskew and scan.times is not None
-        normalised = np.empty(0)
-        if use_times:
-            check_point_times(scan)
-            t_min, t_max = float(scan.times.min()), float(scan.times.max())
-            normalised = (scan.times - t_min) / (t_max - t_min)  # GenZ-ICP deskews over [0, 1]
+        points, times = self._in_range(scan)
+        voxel_m = self.config.effective_voxel_size()
         first_again = None
         if self.scans == 0:
-            frame = self._crop(scan, [], np.eye(4))
             self.scans = 1
             if not sees_all_around(scan.points):
                 self.plane_scans = 0
-            if use_times:  # mapped with the second scan
+            if times is not None:  # mapped with the second scan
                 self.pending_first = scan
-                return OdometryStep(scan.stamp, np.eye(4), frame, None, False)
-            self._map_first(frame, np.eye(4))
-            return OdometryStep(scan.stamp, np.eye(4), frame, None, False)
+                return OdometryStep(scan.stamp, np.eye(4), points, None, False)
+            self._map_first(points, np.eye(4))
+            return OdometryStep(scan.stamp, np.eye(4), points, None, False)
         if self.pending_first is not None:
             first, self.pending_first = self.pending_first, None
-            first_frame = self._crop(first, [], np.eye(4))
+            first_points, first_times = self._in_range(first)
             if self._follows(first, scan) and not self.guess_given:
-                T_delta = first_motion(first_scan_points(first_frame, self.config.effective_voxel_size()),
-                                       self._crop(scan, [], np.eye(4)), self.config.effective_voxel_size())
-                f_min, f_max = float(first.times.min()), float(first.times.max())
-                fraction = (0.0 - f_min) / (f_max - f_min)
-                T_mid = interpolate_in_sweep(np.eye(4), T_delta, 1.5 - fraction)  # the first stamp at the origin
-                first_frame = self._crop(first, (first.times - f_min) / (f_max - f_min), T_delta)
+                T_delta = first_motion(first_scan_points(first_points, voxel_m), points, voxel_m)
+                # the first scan's mid-sweep pose, its stamp at the origin
+                T_mid = interpolate_in_sweep(np.eye(4), T_delta, 1.5 - sweep_fraction(first.times))
+                first_frame = self._deskewed(first_points, first_times, T_delta)
                 self._map_first(first_frame, T_mid)
                 self.last_delta = T_delta
                 self.guess_given = True
-                first_again = OdometryStep(first.stamp, np.eye(4), _moved(first_frame, T_mid), None, True)
+                first_again = OdometryStep(first.stamp, np.eye(4), transformed(first_frame, T_mid), None, True)
             else:  # a scan lost or skipped between (or a guess given): the first mapped as it is
-                self._map_first(first_frame, np.eye(4))
+                self._map_first(first_points, np.eye(4))
                 if not self.guess_given:  # no velocity yet: the first motion searched
-                    self.last_delta = first_motion(self.first_points, self._crop(scan, [], np.eye(4)),
-                                                   self.config.effective_voxel_size())
+                    self.last_delta = first_motion(self.first_points, points, voxel_m)
         elif self.scans == 1 and not self.guess_given and self.first_points is not None:
             # no velocity yet and none given: the first motion searched
-            self.last_delta = first_motion(self.first_points, self._crop(scan, [], np.eye(4)),
-                                           self.config.effective_voxel_size())
+            self.last_delta = first_motion(self.first_points, points, voxel_m)
         deskew_motion = self.last_delta.copy()
-        frame = self._crop(scan, normalised, deskew_motion)
+        frame = self._deskewed(points, times, deskew_motion)
         frame_downsample, source = self._downsample(frame)
         sigma = self._sigma()
         initial_guess = self.last_pose @ self.last_delta
@@ -237,10 +234,8 @@ class GenzOdometry:
             # the young map of a sensor that sees all around: its ground rings hold GenZ-ICP's
             # point-to-point part near no motion (0.2 m short of the simulator's 0.47 m first
             # step, and every later pose as far behind), as they do KISS-ICP's (lidar.kiss_start)
-            voxel = self.config.effective_voxel_size()
-            new_pose = align_to_map_planes(
-                source, np.asarray(self.local_map._point_cloud()), initial_guess, max_distance=min(3.0 * sigma,
-                3.0 * voxel), kernel=min(sigma, voxel), normal_radius=2.0 * voxel, max_iterations=PLANE_ITERATIONS)
+            new_pose = align_to_young_map(source, np.asarray(self.local_map._point_cloud()), initial_guess, sigma,
+                                          self.config.effective_voxel_size())
         else:
             with _quiet_stdout():
                 new_pose = np.asarray(self.registration._align_points_to_map(
@@ -254,11 +249,11 @@ class GenzOdometry:
         self.scans += 1
         # the keyframes are not GenZ-ICP's map downsample: its voxel adapts to keep ~2000 source
         # points (1.65 m on the simulator), too sparse to verify loops on; they get the lidar voxel's
-        if not use_times:
+        if times is None:
             return OdometryStep(scan.stamp, new_pose.copy(), frame, None, False)
         # GenZ-ICP deskews to the sweep's middle, where the registered pose lies; move pose and
         # points to the scan stamp, at its own fraction of the sweep
-        fraction = (0.0 - t_min) / (t_max - t_min)
-        T_stamp = interpolate_in_sweep(new_pose, deskew_motion, fraction + 0.5)
+        T_stamp = interpolate_in_sweep(new_pose, deskew_motion, sweep_fraction(scan.times) + 0.5)
         T_stamp_mid = np.linalg.inv(T_stamp) @ new_pose
-        return OdometryStep(scan.stamp, T_stamp, _moved(frame, T_stamp_mid), None, True, first_scan_again=first_again)
+        return OdometryStep(scan.stamp, T_stamp, transformed(frame, T_stamp_mid), None, True,
+                            first_scan_again=first_again)

@@ -11,8 +11,9 @@ from kiss_icp.kiss_icp import KissICP
 from slam_app.config import LidarConfig
 from slam_app.lidar.field_of_view import sees_all_around
 from slam_app.lidar.interface import OdometryStep
-from slam_app.lidar.plane_icp import align_to_map_planes
+from slam_app.lidar.plane_icp import align_to_young_map
 from slam_app.lidar.preprocess import check_point_times, check_points_in_range
+from slam_app.pointcloud import transformed
 from slam_app.types import LidarScan
 
 
@@ -33,10 +34,6 @@ def interpolate_in_sweep(T_end: np.ndarray, delta: np.ndarray, fraction: float) 
     the end pose and the motion ``delta`` over one sweep: ``T_end @ Exp((fraction - 1) Log(delta))``."""
     xi = gtsam.Pose3.Logmap(gtsam.Pose3(delta))
     return T_end @ gtsam.Pose3.Expmap((fraction - 1.0) * xi).matrix()
-
-
-def _moved(points: np.ndarray, T: np.ndarray) -> np.ndarray:
-    return np.asarray(points) @ T[:3, :3].T + T[:3, 3]
 
 
 def sweep_fraction(times: np.ndarray) -> float:
@@ -91,10 +88,8 @@ class _KissICP(KissICP):
         source, frame_downsample = self.voxelize(frame)
         sigma = self.adaptive_threshold.get_threshold()
         initial_guess = self.last_pose @ self.last_delta
-        voxel = self.config.mapping.voxel_size
-        new_pose = align_to_map_planes(
-            source, self.local_map.point_cloud(), initial_guess, max_distance=min(3.0 * sigma, 3.0 * voxel),
-            kernel=min(sigma, voxel), normal_radius=2.0 * voxel, max_iterations=PLANE_ITERATIONS)
+        new_pose = align_to_young_map(source, self.local_map.point_cloud(), initial_guess, sigma,
+                                      self.config.mapping.voxel_size)
         self.adaptive_threshold.update_model_deviation(np.linalg.inv(initial_guess) @ new_pose)
         self.local_map.update(frame_downsample, new_pose)
         self.last_delta = np.linalg.inv(self.last_pose) @ new_pose
@@ -102,7 +97,6 @@ class _KissICP(KissICP):
         return frame, source
 
 
-PLANE_ITERATIONS = 50
 FIRST_MOTION_PASSES = 6
 FIRST_MOTION_TOLERANCE_M = 0.005  # and 1e-3 rad: the first motion has stopped changing
 
@@ -189,8 +183,8 @@ class KissOdometry:
             delta_used, T_delta, self.kiss = T_delta, T_delta_found, kiss
             if np.linalg.norm(change[3:]) < FIRST_MOTION_TOLERANCE_M and np.linalg.norm(change[:3]) < 1e-3:
                 break
-        first_step = OdometryStep(first.stamp, np.eye(4), _moved(first_frame, T_stamp0_end0),
-                                  _moved(first_downsampled, T_stamp0_end0), True)
+        first_step = OdometryStep(first.stamp, np.eye(4), transformed(first_frame, T_stamp0_end0),
+                                  transformed(first_downsampled, T_stamp0_end0), True)
         return delta_used, frame, first_step
 
     def _follows_first_scan(self, scan: LidarScan) -> bool:
@@ -230,5 +224,5 @@ class KissOdometry:
         T_stamp = interpolate_in_sweep(T_end, delta_before, fraction)
         T_stamp_end = np.linalg.inv(T_stamp) @ T_end
         self.T_stamp_end = T_stamp_end
-        return OdometryStep(scan.stamp, T_stamp, _moved(frame, T_stamp_end), _moved(downsampled, T_stamp_end), True,
-                            first_scan_again=first_step)
+        return OdometryStep(scan.stamp, T_stamp, transformed(frame, T_stamp_end), transformed(downsampled, T_stamp_end),
+                            True, first_scan_again=first_step)

@@ -111,3 +111,16 @@ def align_to_map_planes(source: np.ndarray, map_points: np.ndarray, T_guess: np.
         if np.linalg.norm(xi) < tolerance:
             break
     return T
+
+
+YOUNG_MAP_ITERATIONS = 50
+
+
+def align_to_young_map(source: np.ndarray, map_points: np.ndarray, T_guess: np.ndarray, sigma: float,
+                       voxel_m: float) -> np.ndarray:
+    """A scan against a local map of one or a few sweeps, point-to-plane (``lidar.kiss_start``):
+    correspondences within 3 x the adaptive threshold ``sigma`` (at most 3 voxels), Tukey's kernel
+    at ``sigma`` (at most a voxel), normals from neighbours within 2 voxels."""
+    return align_to_map_planes(source, map_points, T_guess, max_distance=min(3.0 * sigma, 3.0 * voxel_m),
+                               kernel=min(sigma, voxel_m), normal_radius=2.0 * voxel_m,
+                               max_iterations=YOUNG_MAP_ITERATIONS)

@@ -18,6 +18,7 @@ import numpy as np
 from slam_app.datasets.ring_order import point_order_rings
 from slam_app.errors import InputError
 from slam_app.lidar.field_of_view import ALL_AROUND_MIN_DEG, field_of_view
+from slam_app.pointcloud import elevation_deg
 from slam_app.types import LidarScan
 
 MIN_RINGS = 4                  # fewer "rings" than this are no multi-beam pattern
@@ -80,18 +81,14 @@ class SensorProfile:
         return asdict(self)
 
 
-def _elevation_deg(points: np.ndarray) -> np.ndarray:
-    return np.degrees(np.arctan2(points[:, 2], np.hypot(points[:, 0], points[:, 1])))
-
-
-def elevation_rings(elevation_deg: np.ndarray) -> list[float] | None:
+def elevation_rings(elevations: np.ndarray) -> list[float] | None:
     """The ring elevations of a multi-beam sensor's points (deg, low to high): runs of elevation
     bins separated by empty gaps; None when the elevations fill their span (no rings)."""
-    if len(elevation_deg) < 100:
+    if len(elevations) < 100:
         return None
-    low, high = np.percentile(elevation_deg, [0.5, 99.5])
+    low, high = np.percentile(elevations, [0.5, 99.5])
     edges = np.arange(low - ELEVATION_BIN_DEG, high + 2 * ELEVATION_BIN_DEG, ELEVATION_BIN_DEG)
-    counts, edges = np.histogram(elevation_deg, bins=edges)
+    counts, edges = np.histogram(elevations, bins=edges)
     typical = np.percentile(counts[counts > 0], 90)
     occupied = counts >= RING_GAP_SHARE * typical
     change = np.diff(np.r_[0, occupied.astype(np.int8), 0])
@@ -134,18 +131,18 @@ def measure_profile(scans: Sequence[LidarScan], nominal_stamps: bool = False) ->
     if all(s.rings is not None for s in scans):
         rings_field = scans[0].rings[ranges[0] > MIN_RANGE_M]
         ids = np.unique(rings_field)
-        elevation = _elevation_deg(first)
+        elevation = elevation_deg(first)
         ring_elevations = sorted(float(np.median(elevation[rings_field == i])) for i in ids)
         ring_source = "ring field"
     else:
         by_order = point_order_rings(first)
         if by_order is not None:
             rings, order = by_order
-            elevation = _elevation_deg(first)
+            elevation = elevation_deg(first)
             ring_elevations = sorted(float(np.median(elevation[r])) for r in rings)
             ring_source = "point order"
         else:
-            ring_elevations = elevation_rings(_elevation_deg(first))
+            ring_elevations = elevation_rings(elevation_deg(first))
             ring_source = "elevations" if ring_elevations is not None else None
     pattern = "multi_beam" if ring_elevations is not None else "non_repetitive"
     if pattern == "non_repetitive" and fov.horizontal_deg >= ALL_AROUND_MIN_DEG:

@@ -14,7 +14,7 @@ from scipy.ndimage import maximum_filter1d
 from scipy.spatial import cKDTree
 
 from slam_app.config import LoamConfig
-from slam_app.pointcloud import voxel_downsample
+from slam_app.pointcloud import elevation_deg, voxel_downsample
 
 # (beams, lowest elevation deg, highest elevation deg) of uniformly spaced spinning lidars
 UNIFORM_MODELS = {
@@ -32,10 +32,6 @@ class Features:
 
     edges: np.ndarray
     planes: np.ndarray
-
-
-def elevation_deg(points: np.ndarray) -> np.ndarray:
-    return np.degrees(np.arctan2(points[:, 2], np.hypot(points[:, 0], points[:, 1])))
 
 
 def hdl64_rings(elevation: np.ndarray) -> np.ndarray:
