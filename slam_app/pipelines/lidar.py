@@ -31,6 +31,7 @@ from slam_app.jsonio import to_json
 from slam_app.mapping import build_map, write_map_ply
 from slam_app.pipelines.lifecycle import run_lifecycle
 from slam_app.pipelines.profile import ProfiledConfig, profile_config
+from slam_app.pipelines.prefetch import read_ahead
 from slam_app.session import CHECKPOINT, RunDirectory
 from slam_app.trajectory import Trajectory
 from slam_app.types import LidarScan
@@ -57,8 +58,9 @@ class StageTimer:
 
 
 def timed_records(stream: Iterable[StreamItem], timer: StageTimer) -> Iterator[StreamItem]:
-    """The records of a data set's stream, the time spent reading each added to ``load``."""
-    records = iter(stream)
+    """The records of a data set's stream, read ahead in a background thread (``prefetch.py``);
+    the time spent waiting for each added to ``load``."""
+    records = read_ahead(stream)
     while True:
         t0 = time.perf_counter()
         item = next(records, None)

@@ -102,10 +102,9 @@ def ring_curvature(points: np.ndarray, rings: np.ndarray, half_window: int, occl
     """Points sorted by (ring, azimuth), their ring, LOAM curvature
     ``|sum_j (X_j - X_i)| / (2 w |X_i|)`` over the ``w`` neighbours each side, and a validity
     mask (window inside one ring, not occluded, not on a beam nearly parallel to the surface)."""
-    keep = rings >= 0
-    points, rings = points[keep], rings[keep]
     azimuth = np.arctan2(points[:, 1], points[:, 0])
-    order = np.argsort(rings + (azimuth + np.pi) / (2.0 * np.pi + 1e-6), kind="stable")  # ring, then azimuth
+    key = np.where(rings >= 0, rings + (azimuth + np.pi) / (2.0 * np.pi + 1e-6), np.inf)  # ring, then azimuth
+    order = np.argsort(key, kind="stable")[:np.count_nonzero(rings >= 0)]  # the ringless (-1) sort last
     P, ring = points[order], rings[order]
     n, w = len(P), half_window
     if n < 2 * w + 1:

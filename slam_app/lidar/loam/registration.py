@@ -15,6 +15,7 @@ from scipy.spatial import cKDTree
 
 from slam_app.config import LoamConfig
 from slam_app.lidar.information import skew
+from slam_app.lidar.loam.eigen3 import eigenvector, symmetric_eigenvalues
 from slam_app.lidar.loam.features import Features
 from slam_app.pointcloud import voxel_downsample
 
@@ -29,17 +30,22 @@ class Correspondences:
 
 
 def _neighbourhoods(tree: cKDTree, map_points: np.ndarray, query: np.ndarray, k: int, max_distance: float
-                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Mask of queries with k neighbours within ``max_distance``, neighbourhood means and
-    ascending eigen-decompositions of their covariances."""
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Mask of queries with k neighbours within ``max_distance``, neighbourhood means, covariances
+    and their ascending eigenvalues."""
     distance, index = tree.query(query, k=k, distance_upper_bound=max_distance, workers=-1)
     ok = np.isfinite(distance[:, -1])
     neighbours = map_points[index[ok]]  # (m, k, 3)
     mean = neighbours.mean(axis=1)
     centred = neighbours - mean[:, None, :]
     covariance = np.einsum("mki,mkj->mij", centred, centred) / k
-    eigenvalues, eigenvectors = np.linalg.eigh(covariance)
-    return ok, mean, (eigenvalues, eigenvectors)
+    return ok, mean, covariance, symmetric_eigenvalues(covariance)
+
+
+def _tree(points: np.ndarray, neighbours: int) -> cKDTree | None:
+    """A k-d tree rebuilt with every scan: sliding-midpoint splits and no node compaction build
+    in about half the time of scipy's defaults, for the same neighbours."""
+    return cKDTree(points, balanced_tree=False, compact_nodes=False) if len(points) >= neighbours else None
 
 
 class FeatureMap:
@@ -65,8 +71,8 @@ class FeatureMap:
         # the map keeps half the scan's feature spacing: more detail than one scan, bounded size
         self.edges = voxel_downsample(edges, self.config.edge_voxel / 2)
         self.planes = voxel_downsample(planes, self.config.plane_voxel / 2)
-        self._edge_tree = cKDTree(self.edges) if len(self.edges) >= self.config.neighbours else None
-        self._plane_tree = cKDTree(self.planes) if len(self.planes) >= self.config.neighbours else None
+        self._edge_tree = _tree(self.edges, self.config.neighbours)
+        self._plane_tree = _tree(self.planes, self.config.neighbours)
 
     def edge_correspondences(self, edges: np.ndarray, T: np.ndarray) -> Correspondences:
         """Edges against lines: neighbourhoods with one dominant direction (largest eigenvalue
@@ -83,13 +89,14 @@ class FeatureMap:
         if tree is None or len(source) == 0:
             return Correspondences(np.empty((0, 3)), np.empty((0, 3)), np.empty((0, 3)))
         world = source @ T[:3, :3].T + T[:3, 3]
-        ok, mean, (values, vectors) = _neighbourhoods(tree, map_points, world, self.config.neighbours,
-                                                      self.config.max_neighbour_distance)
+        ok, mean, covariance, values = _neighbourhoods(tree, map_points, world, self.config.neighbours,
+                                                       self.config.max_neighbour_distance)
         if shape == "line":
-            good, axis = values[:, 2] > 3.0 * values[:, 1], vectors[:, :, 2]
+            good, which = values[:, 2] > 3.0 * values[:, 1], 2
         else:
-            good, axis = values[:, 0] < 0.01 * np.maximum(values.sum(axis=1), 1e-12), vectors[:, :, 0]
-        return Correspondences(source[ok][good], mean[good], axis[good])
+            good, which = values[:, 0] < 0.01 * np.maximum(values.sum(axis=1), 1e-12), 0
+        axis = eigenvector(covariance[good], values[good, which])
+        return Correspondences(source[ok][good], mean[good], axis)
 
 
 @dataclass(frozen=True, eq=False)
