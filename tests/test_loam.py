@@ -9,6 +9,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from slam_app.config import LoamConfig, SlamConfig
+from slam_app.lidar.loam.eigen3 import eigenvector, symmetric_eigenvalues
 from slam_app.lidar.loam.features import assign_rings, extract_features, resolve_sensor
 from slam_app.lidar.loam.registration import FeatureMap, register
 from slam_app.types import LidarScan
@@ -124,3 +125,69 @@ def test_loam_and_hybrid_run_on_real_livox(shared_data):
         backend = make_odometry(config.lidar)
         poses = [backend.register(item).T_world_lidar for item in dataset.stream() if isinstance(item, LidarScan)]
         assert len(poses) == 314 and np.isfinite(np.stack(poses)).all()
+
+
+def test_closed_form_eigen_decomposition_matches_lapack():
+    rng = np.random.default_rng(3)
+    shapes = rng.normal(size=(2000, 6, 3)) * [4.0, 1.0, 0.02]  # plane-like, line-like and round ones
+    shapes[:500] *= [1.0, 0.01, 0.01]
+    shapes[500:700] *= [1.0, 1.0, 50.0]
+    rotations = Rotation.random(2000, random_state=4).as_matrix()
+    points = np.einsum("mij,mkj->mki", rotations, shapes) + rng.normal(size=(2000, 1, 3)) * 100.0
+    centred = points - points.mean(axis=1, keepdims=True)
+    covariance = np.einsum("mki,mkj->mij", centred, centred) / 6
+    covariance[-1] = np.eye(3)  # a repeated eigenvalue: any unit vector is an eigenvector
+    values, vectors = np.linalg.eigh(covariance)
+    scale = values[:, 2:]  # each matrix's largest eigenvalue: the errors are relative to it
+    closed = symmetric_eigenvalues(covariance)
+    assert np.all(np.abs(closed - values) < 1e-8 * scale)
+    for which in (0, 2):
+        vector = eigenvector(covariance, closed[:, which])
+        assert np.allclose(np.linalg.norm(vector, axis=1), 1.0)
+        residual = np.einsum("mij,mj->mi", covariance, vector) - closed[:, which, None] * vector
+        assert np.all(np.abs(residual) < 1e-8 * scale)
+        simple = np.abs(np.diff(values, axis=1)).min(axis=1) > 1e-3 * values[:, 2]
+        alignment = np.abs(np.einsum("mi,mi->m", vector, vectors[:, :, which]))[simple]
+        assert simple.sum() > 1000 and np.allclose(alignment, 1.0, atol=1e-6)
+
+
+def moving_room_scans(count: int, velocity: np.ndarray, period: float = 0.1, columns: int = 1800
+                      ) -> list[LidarScan]:
+    """A 32-beam sweep of the box room per ``period`` from a sensor moving at ``velocity`` (m/s,
+    no rotation): each column cast from where the sensor is when it fires, the points in that
+    column's sensor frame, with their times after the sweep's stamp (as a real lidar gives them)."""
+    scans = []
+    for index in range(count):
+        stamp = index * period
+        times = np.arange(columns) / columns * period
+        points, rings = scan_room(columns=columns)  # directions only: ranges follow per column
+        directions = (points / np.linalg.norm(points, axis=1)[:, None]).reshape(32, columns, 3)
+        positions = (stamp + times)[:, None] * velocity  # (columns, 3)
+        faces = np.where(directions > 0, ROOM - positions, -ROOM - positions)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            ranges = np.min(np.where(np.abs(directions) > 1e-12, faces / directions, np.inf), axis=2)
+        scans.append(LidarScan(index, stamp, (directions * ranges[:, :, None]).reshape(-1, 3),
+                               times=np.tile(times, 32), rings=rings, source=f"room {index}"))
+    return scans
+
+
+def test_loam_deskews_a_moving_sweep_without_feedback():
+    """The room swept at 3 m/s (0.3 m per sweep, so a sweep's end is 0.3 m from its start): the
+    poses at the stamps follow the motion from the second scan on, with a steady step. The
+    velocity that deskews each sweep comes from the last two registrations; deskewing to the
+    sweep's start, the stamps' poses fed back into it and the steps swung by +-30 %."""
+    from slam_app.config import LidarConfig
+    from slam_app.lidar.loam.odometry import LoamOdometry
+
+    velocity = np.array([3.0, 0.5, 0.0])
+    config = LidarConfig(min_range=0.5, loam=LoamConfig(
+        edge_threshold=0.004, plane_threshold=0.001, edge_voxel=0.05, plane_voxel=0.1))
+    odometry = LoamOdometry(config)
+    steps = [odometry.register(scan) for scan in moving_room_scans(8, velocity)]
+    assert all(step.deskewed for step in steps[1:])
+    assert steps[1].first_scan_again is not None  # the first sweep deskewed once the motion is known
+    positions = np.array([step.T_world_lidar[:3, 3] for step in steps])
+    truth = np.arange(8)[:, None] * 0.1 * velocity
+    assert np.abs(positions - truth).max() < 0.02, positions - truth
+    step_lengths = np.linalg.norm(np.diff(positions, axis=0), axis=1)
+    assert np.ptp(step_lengths[1:]) < 0.02, step_lengths

@@ -33,8 +33,8 @@ class HybridOdometry:
         self._T_kiss_last: np.ndarray | None = None
 
     def register(self, scan: LidarScan) -> OdometryStep:
-        points, rings, deskewed = self.loam.prepare(scan)
-        features = self.loam.features(points, rings)
+        prepared = self.loam.prepare(scan)
+        features = self.loam.features(prepared.points, prepared.rings)
         if self.order == "kiss_then_loam":
             kiss_step = self.kiss.register(scan)
             if self._T_kiss_last is None:
@@ -42,13 +42,13 @@ class HybridOdometry:
             else:
                 guess = self.loam.T_last @ np.linalg.inv(self._T_kiss_last) @ kiss_step.T_world_lidar
             self._T_kiss_last = kiss_step.T_world_lidar
-            step = self.loam.finish(scan, points, features, self.loam.refine(features, guess), deskewed)
+            step = self.loam.finish(scan, prepared, features, self.loam.refine(features, guess, prepared))
             return OdometryStep(step.stamp, step.T_world_lidar, kiss_step.points, kiss_step.points_downsampled,
                                 kiss_step.deskewed, step.information, kiss_step.first_scan_again)
-        T_loam, information = self.loam.refine(features, self.loam.T_last @ self.loam.delta)
+        T_loam, information = self.loam.refine(features, self.loam.T_last @ self.loam.delta, prepared)
         self.kiss.set_pose_guess(T_loam)
         kiss_step = self.kiss.register(scan)
-        self.loam.finish(scan, points, features, (kiss_step.T_world_lidar, information), deskewed)
+        self.loam.finish(scan, prepared, features, (kiss_step.T_world_lidar, information))
         return OdometryStep(kiss_step.stamp, kiss_step.T_world_lidar, kiss_step.points,
                             kiss_step.points_downsampled, kiss_step.deskewed, information, kiss_step.first_scan_again)
 

@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import logging
+from dataclasses import dataclass
 
 import gtsam
 import numpy as np
@@ -15,9 +16,22 @@ from slam_app.lidar.interface import OdometryStep
 from slam_app.lidar.loam.features import Features, extract_features, resolve_sensor
 from slam_app.lidar.loam.registration import FeatureMap, register
 from slam_app.lidar.preprocess import check_point_times, check_points_in_range
+from slam_app.pointcloud import transformed
 from slam_app.types import LidarScan
 
 log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True, eq=False)
+class PreparedScan:
+    """One scan ready for features: ``points`` (lidar frame at the sweep's middle when
+    ``deskewed``, else at the stamp), their rings, and ``T_stamp_middle``, the lidar's motion
+    from the stamp to that middle (identity when not deskewed)."""
+
+    points: np.ndarray
+    rings: np.ndarray | None
+    T_stamp_middle: np.ndarray
+    deskewed: bool
 
 
 def right_information(hessian_left: np.ndarray, T_world_lidar: np.ndarray, rmse: float, matches: int,
@@ -39,7 +53,8 @@ class LoamOdometry:
         self.config = config
         self.loam = config.loam
         self.map = FeatureMap(self.loam)
-        self.T_last = np.eye(4)
+        self.T_last = np.eye(4)  # the last scan's pose at its stamp
+        self.T_last_middle = np.eye(4)  # ... at the middle of its sweep (the stamp's without point times)
         self.delta = np.eye(4)  # motion of the last scan step (lidar frame)
         self.last_stamp: float | None = None
         self.scans = 0
@@ -47,6 +62,7 @@ class LoamOdometry:
         self.still_chosen = 0  # scans where the no-motion start won (still_hypothesis_margin)
         self.guess_given = False  # set_motion_guess called since the last scan
         self.first_points: np.ndarray | None = None  # the first scan's, until the second registers
+        self.first_scan: LidarScan | None = None  # the first scan, with point times, until then
 
     def motion_guess(self) -> np.ndarray:
         return self.delta.copy()
@@ -65,21 +81,25 @@ class LoamOdometry:
             return self.T_last @ first_motion(self.first_points, points, self.config.effective_voxel_size())
         return self.T_last @ self.delta
 
-    def prepare(self, scan: LidarScan) -> tuple[np.ndarray, np.ndarray | None, bool]:
-        """Range-cropped (and, with point times, constant-velocity deskewed to the scan stamp)
-        points and their rings."""
+    def prepare(self, scan: LidarScan, period: float | None = None) -> PreparedScan:
+        """Range-cropped points and their rings; with point times, deskewed under the constant
+        velocity (``delta`` over ``period``, default the time since the last scan) to the middle
+        of the sweep, as KISS-ICP does: a velocity error then stretches the scan about its middle
+        instead of shifting it. Deskewed to the sweep's start, with the velocity from the stamps'
+        poses, each error fed back into the next scan's velocity and the steps swung by +-30 %
+        (0.3 m of 0.47 m on the simulator)."""
         keep = check_points_in_range(scan, self.config.min_range, self.config.max_range)
         points = scan.points[keep]
         rings = None if scan.rings is None else scan.rings[keep]
-        deskewed = False
-        if self.config.deskew and scan.times is not None and self.last_stamp is not None:
-            check_point_times(scan)
-            times = scan.times[keep]
-            period = max(scan.stamp - self.last_stamp, 1e-3)
-            twist = gtsam.Pose3.Logmap(gtsam.Pose3(self.delta)) / period  # per second, body frame
-            points = _deskew(points, times, twist)
-            deskewed = True
-        return points, rings, deskewed
+        if not (self.config.deskew and scan.times is not None and self.last_stamp is not None):
+            return PreparedScan(points, rings, np.eye(4), False)
+        check_point_times(scan)
+        times = scan.times[keep]
+        period = max(scan.stamp - self.last_stamp if period is None else period, 1e-3)
+        twist = gtsam.Pose3.Logmap(gtsam.Pose3(self.delta)) / period  # per second, body frame
+        middle = 0.5 * (float(times.min()) + float(times.max())) if len(times) else 0.0
+        T_stamp_middle = gtsam.Pose3.Expmap(middle * twist).matrix()
+        return PreparedScan(_deskew(points, times - middle, twist), rings, T_stamp_middle, True)
 
     def features(self, points: np.ndarray, rings: np.ndarray | None) -> Features:
         if self.sensor is None:
@@ -88,41 +108,77 @@ class LoamOdometry:
         return extract_features(points, self.loam, rings, self.sensor)
 
     def register(self, scan: LidarScan) -> OdometryStep:
-        points, rings, deskewed = self.prepare(scan)
-        features = self.features(points, rings)
+        prepared = self.prepare(scan)
+        T_guess = self.predicted_pose(prepared.points)
+        first_again = None
+        if self.first_scan is not None and prepared.deskewed:
+            # the second scan of a recording with point times: neither it nor the first could be
+            # deskewed before the first motion was known
+            first_again = self.map_first_scan_again(np.linalg.inv(self.T_last) @ T_guess, scan.stamp - self.last_stamp)
+            prepared = self.prepare(scan)
+        features = self.features(prepared.points, prepared.rings)
         if len(features.edges) + len(features.planes) < 10:
             raise ScanError(scan.source, f"only {len(features.edges)} edge and {len(features.planes)} planar features")
-        return self.finish(scan, points, features, self.refine(features, self.predicted_pose(points)), deskewed)
+        step = self.finish(scan, prepared, features, self.refine(features, T_guess, prepared))
+        if first_again is None:
+            return step
+        return OdometryStep(step.stamp, step.T_world_lidar, step.points, None, True, step.information, first_again)
 
-    def refine(self, features: Features, T_guess: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
-        """Registration from ``T_guess`` (first scan: the guess itself) -> pose, information.
+    def map_first_scan_again(self, T_delta: np.ndarray, period: float) -> OdometryStep:
+        """The feature map again from the first scan deskewed with ``T_delta`` (the first motion
+        searched) as the motion over the ``period`` of the step, which the second scan's deskewing then uses too;
+        the first scan's step with its points deskewed (``OdometryStep.first_scan_again``)."""
+        first = self.first_scan
+        self.delta = T_delta
+        prepared = self.prepare(first, period)
+        self.map = FeatureMap(self.loam)
+        self.T_last_middle = self.T_last @ prepared.T_stamp_middle
+        self.map.add(self.features(prepared.points, prepared.rings), self.T_last_middle)
+        return OdometryStep(first.stamp, self.T_last, transformed(prepared.points, prepared.T_stamp_middle), None, True)
+
+    def refine(self, features: Features, T_guess: np.ndarray, prepared: PreparedScan
+               ) -> tuple[np.ndarray, np.ndarray | None]:
+        """Registration from ``T_guess`` (the pose at the scan stamp; first scan: the guess
+        itself) -> the pose at the stamp, information.
 
         With ``still_hypothesis_margin``, a second registration starts from the last pose, and
         wins when it matches clearly more features: a wrong constant-velocity guess (a hand-held
         sensor that stops turning) otherwise converges to a wrong minimum with fewer matches."""
         if len(self.map) == 0:
             return T_guess, None
-        result = register(features, self.map, T_guess, self.loam)
+        to_middle = prepared.T_stamp_middle
+        result = register(features, self.map, T_guess @ to_middle, self.loam)
         margin = self.loam.still_hypothesis_margin
         if margin is not None and self.scans > 1:
-            still = register(features, self.map, self.T_last, self.loam)
+            still = register(features, self.map, self.T_last @ to_middle, self.loam)
             if still.matches > margin * result.matches:
                 result = still
                 self.still_chosen += 1
-        information = right_information(result.hessian, result.T_world_lidar, result.rmse, result.matches)
-        return result.T_world_lidar, information
+        T_stamp = result.T_world_lidar @ np.linalg.inv(to_middle)
+        # a left (world-frame) perturbation moves the pose at the middle and at the stamp alike
+        information = right_information(result.hessian, T_stamp, result.rmse, result.matches)
+        return T_stamp, information
 
-    def finish(self, scan: LidarScan, points: np.ndarray, features: Features,
-               pose: tuple[np.ndarray, np.ndarray | None], deskewed: bool) -> OdometryStep:
+    def finish(self, scan: LidarScan, prepared: PreparedScan, features: Features,
+               pose: tuple[np.ndarray, np.ndarray | None]) -> OdometryStep:
+        """The scan registered at ``pose`` (at its stamp): its features into the map, the motion
+        and the points moved to the stamp."""
         T, information = pose
-        self.map.add(features, T)
-        self.delta = np.linalg.inv(self.T_last) @ T if self.scans else np.eye(4)
+        T_middle = T @ prepared.T_stamp_middle
+        self.map.add(features, T_middle)
+        points = prepared.points if not prepared.deskewed else transformed(prepared.points, prepared.T_stamp_middle)
+        # the motion between the sweeps' middles: what the registration measures, not the stamp
+        # poses, which depend on the velocity used to move back to the stamp (a feedback loop)
+        self.delta = np.linalg.inv(self.T_last_middle) @ T_middle if self.scans else np.eye(4)
         self.T_last = T
+        self.T_last_middle = T_middle
         self.last_stamp = scan.stamp
         self.first_points = first_scan_points(points, self.config.effective_voxel_size()) if self.scans == 0 else None
+        first_with_times = self.scans == 0 and self.config.deskew and scan.times is not None
+        self.first_scan = scan if first_with_times else None
         self.guess_given = False
         self.scans += 1
-        return OdometryStep(scan.stamp, T, points, None, deskewed, information)
+        return OdometryStep(scan.stamp, T, points, None, prepared.deskewed, information)
 
 
 def _deskew(points: np.ndarray, times: np.ndarray, twist: np.ndarray) -> np.ndarray:
