@@ -88,7 +88,7 @@ def test_a_non_repetitive_sensor_gets_its_odometry_and_a_longer_place_descriptor
     petals = measure_profile([rosette_scan(i, 0.1 * i, petal_order=True) for i in range(10)])
     assert petals.pattern == "non_repetitive" and petals.rings is None  # back and forth is no ring
     spinning = {s.key: s.value for s in sensor_settings(measure_profile([spinning_scan(0, 0.0)]))}
-    assert "lidar.odometry" not in spinning and "loop.submap_keyframes" not in spinning
+    assert spinning["lidar.odometry"] == "loam" and "loop.submap_keyframes" not in spinning
     assert spinning["lidar.loam.ring_elevations_deg"] == pytest.approx(list(RING_ELEVATIONS), abs=1e-3)
 
 
