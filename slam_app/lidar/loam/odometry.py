@@ -91,9 +91,11 @@ class LoamOdometry:
         keep = check_points_in_range(scan, self.config.min_range, self.config.max_range)
         points = scan.points[keep]
         rings = None if scan.rings is None else scan.rings[keep]
-        if not (self.config.deskew and scan.times is not None and self.last_stamp is not None):
+        if not (self.config.deskew and scan.times is not None):
             return PreparedScan(points, rings, np.eye(4), False)
-        check_point_times(scan)
+        check_point_times(scan)  # from the first scan on, though it cannot be deskewed yet
+        if self.last_stamp is None:
+            return PreparedScan(points, rings, np.eye(4), False)
         times = scan.times[keep]
         period = max(scan.stamp - self.last_stamp if period is None else period, 1e-3)
         twist = gtsam.Pose3.Logmap(gtsam.Pose3(self.delta)) / period  # per second, body frame
