@@ -9,6 +9,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import gtsam
 import numpy as np
 from rosbags.typesys import Stores, get_typestore
 
@@ -144,3 +145,19 @@ def write_bag(path: Path, kind: str, scans: list[tuple[float, np.ndarray, np.nda
             receive_ns = int(round((stamp + 0.005) * 1e9))
             writer.write(connections[topic], receive_ns, serialize(msg, msgtype))
     return path
+
+
+def edge_chi2(graph: dict, truth, kind: str) -> np.ndarray:
+    """``r^T I r`` of each kept edge of ``kind``, ``r = Log(Z^-1 T_i^-1 T_j)`` at the true poses."""
+    stamp = {node["id"]: node["stamp"] for node in graph["nodes"]}
+
+    def pose(node: int) -> np.ndarray:
+        return truth.poses[int(np.argmin(np.abs(truth.stamps - stamp[node])))]
+
+    out = []
+    for edge in graph["edges"]:
+        if edge["kind"] == kind and edge["accepted"]:
+            Z = np.array(edge["T_from_to"])
+            r = gtsam.Pose3.Logmap(gtsam.Pose3(np.linalg.inv(Z) @ np.linalg.inv(pose(edge["from"])) @ pose(edge["to"])))
+            out.append(float(r @ np.array(edge["information_rot_trans"]) @ r))
+    return np.array(out)

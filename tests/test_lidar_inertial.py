@@ -96,6 +96,7 @@ def _ate(sequence, imu_factors: bool, tmp_path) -> float:
     from slam_app.session import RunDirectory
 
     config = load_config()
+    config.lidar.odometry = "kiss"  # (LOAM, the profile's choice here, is 0.003 m alone: nothing left to correct)
     config.loop.enabled = False  # only the IMU differs
     # KISS-ICP's own start (no searched first motion, point-to-point from the second scan):
     # its first registrations are 0.3-0.9 m short on this moving start, a lidar error to correct

@@ -7,15 +7,22 @@ import open3d as o3d
 
 from slam_app.lidar.keyframes import rotation_angle_deg
 from slam_app.session import INCOMPLETE, load_run
-from slam_app.trajectory import read_trajectory
+from slam_app.trajectory import read_trajectory, read_tum
+from tests.helpers import edge_chi2
 
 
 def test_kitti_ate_and_run_directory(kitti_run, kitti_scans):
     metrics = json.loads((kitti_run / "metrics.json").read_text())
     assert metrics["status"] == "complete" and not (kitti_run / INCOMPLETE).exists()
     assert metrics["frames"]["registered"] == 101 and metrics["frames"]["skipped"] == 0
-    # ATE against the reference poses moved to the lidar frame; plain kiss-icp: ~0.12 m
-    assert metrics["evaluation"]["ate"]["rmse"] <= 0.15
+    # ATE against the reference poses moved to the lidar frame: the sensor profile's LOAM (plain
+    # kiss-icp ~0.12 m, GenZ-ICP 0.096 m)
+    assert metrics["evaluation"]["ate"]["rmse"] <= 0.096
+    # the odometry edges' information matches their errors against the reference (6 if exact;
+    # 95 % trimmed mean): what calibrates it
+    chi2 = np.sort(edge_chi2(json.loads((kitti_run / "graph.json").read_text()),
+                             read_tum(kitti_run / "groundtruth_tum.txt"), "odometry"))
+    assert 3.0 <= chi2[: int(round(0.95 * len(chi2)))].mean() <= 12.0
     assert metrics["evaluation"]["ate"]["pairs"] == 101
     for stage in ("load", "register", "keyframe", "map"):
         assert metrics["stages"][stage]["total_ms"] > 0

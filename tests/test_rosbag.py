@@ -57,7 +57,8 @@ def test_bag_maps_like_the_folder(kind, kitti_folder_slice, tmp_path):
     from_bag = _map(bag, tmp_path, "bag")
     from_folder = _map(folder, tmp_path, "folder")
     np.testing.assert_allclose(from_bag.stamps, from_folder.stamps, atol=1e-6)
-    np.testing.assert_allclose(from_bag.positions, from_folder.positions, atol=2e-3)
+    # the bag's points are float32: LOAM's features move by their rounding (2.1 mm once, of 36)
+    np.testing.assert_allclose(from_bag.positions, from_folder.positions, atol=5e-3)
     assert np.linalg.norm(from_folder.positions[-1]) > 7.0  # it really moved (about 0.7 m / scan)
 
 

@@ -144,7 +144,7 @@ def test_kitti_profile(kitti_scans):
     assert profile.pattern == "multi_beam" and profile.rings == 64 and profile.ring_source == "point order"
     assert profile.all_around and profile.period_s == pytest.approx(0.1, abs=1e-3) and not profile.warnings
     assert -24.5 < profile.ring_elevations_deg[0] < -23.0 and 2.0 < profile.ring_elevations_deg[-1] < 3.0
-    assert profiled.config.lidar.odometry == "kiss" and profiled.config.keyframes.distance_m == 1.0
+    assert profiled.config.lidar.odometry == "loam" and profiled.config.keyframes.distance_m == 1.0
     assert profiled.config.loop.sc_max_radius_m == 60.0  # 99 % of the returns within 58 m
 
 

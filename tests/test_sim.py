@@ -14,7 +14,7 @@ from slam_app.sim.sensors import ImuModel, simulate_imu
 from slam_app.sim.sequence import SimConfig, generate
 from slam_app.sim.world import RoadLoop
 from slam_app.trajectory import read_tum
-from tests.helpers import run_cli
+from tests.helpers import edge_chi2, run_cli
 
 
 def _digest(folder):
@@ -102,28 +102,15 @@ def test_demo_closes_the_loop_under_ten_centimetres(tmp_path):
     np.testing.assert_allclose(trajectory.stamps[:10], truth.stamps[:10], rtol=0, atol=1e-9)
     first = np.linalg.norm(trajectory.poses[:10, :3, 3] - truth.poses[:10, :3, 3], axis=1)
     assert first.max() < 0.1, first
-    # the edges' information matches their errors against the truth (6 if exact; 95 % trimmed mean)
+    # the edges' information never claims more than their errors against the truth (6 if
+    # exact; 95 % trimmed mean). LOAM on the simulator's exact planes is far better than on real
+    # scans: its odometry edges measure 0.09 here and 6.2 on kitti_hdl64_101 (test_mapping.py),
+    # where the information is calibrated
     graph = json.loads((out / "graph.json").read_text())
     for kind in ("odometry", "loop"):
-        chi2 = np.sort(_edge_chi2(graph, truth, kind))
+        chi2 = np.sort(edge_chi2(graph, truth, kind))
         trimmed = chi2[: int(round(0.95 * len(chi2)))].mean()
-        assert 3.0 <= trimmed <= 12.0, (kind, trimmed)
-
-
-def _edge_chi2(graph: dict, truth, kind: str) -> np.ndarray:
-    """``r^T I r`` of each kept edge of ``kind``, ``r = Log(Z^-1 T_i^-1 T_j)`` at the true poses."""
-    stamp = {node["id"]: node["stamp"] for node in graph["nodes"]}
-
-    def pose(node: int) -> np.ndarray:
-        return truth.poses[int(np.argmin(np.abs(truth.stamps - stamp[node])))]
-
-    out = []
-    for edge in graph["edges"]:
-        if edge["kind"] == kind and edge["accepted"]:
-            Z = np.array(edge["T_from_to"])
-            r = gtsam.Pose3.Logmap(gtsam.Pose3(np.linalg.inv(Z) @ np.linalg.inv(pose(edge["from"])) @ pose(edge["to"])))
-            out.append(float(r @ np.array(edge["information_rot_trans"]) @ r))
-    return np.array(out)
+        assert trimmed <= 12.0, (kind, trimmed)
 
 
 @pytest.mark.sim

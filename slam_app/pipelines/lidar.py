@@ -30,8 +30,8 @@ from slam_app.imu.samples import ImuSamples
 from slam_app.jsonio import to_json
 from slam_app.mapping import build_map, write_map_ply
 from slam_app.pipelines.lifecycle import run_lifecycle
-from slam_app.pipelines.profile import ProfiledConfig, profile_config
 from slam_app.pipelines.prefetch import read_ahead
+from slam_app.pipelines.profile import ProfiledConfig, profile_config
 from slam_app.session import CHECKPOINT, RunDirectory
 from slam_app.trajectory import Trajectory
 from slam_app.types import LidarScan

@@ -93,9 +93,9 @@ class LoamOdometry:
         rings = None if scan.rings is None else scan.rings[keep]
         if not (self.config.deskew and scan.times is not None):
             return PreparedScan(points, rings, np.eye(4), False)
-        check_point_times(scan)  # from the first scan on, though it cannot be deskewed yet
-        if self.last_stamp is None:
-            return PreparedScan(points, rings, np.eye(4), False)
+        check_point_times(scan)
+        if self.last_stamp is None:  # no motion yet (``map_first_scan_again`` deskews it later)
+            return PreparedScan(points, rings, np.eye(4), True)
         times = scan.times[keep]
         period = max(scan.stamp - self.last_stamp if period is None else period, 1e-3)
         twist = gtsam.Pose3.Logmap(gtsam.Pose3(self.delta)) / period  # per second, body frame
