@@ -1,10 +1,11 @@
 """Any lidar with no flags: `slam-app map` defaults (the sensor profile chooses) against the
-named preset, plain kiss-icp (its defaults), LOAM and GenZ-ICP (``--lidar-odometry loam | genz``,
-the rest as the profile sets it), on the real recordings and on
+named preset, plain kiss-icp (its defaults), and our pipeline with each registration
+(``--lidar-odometry kiss | loam | genz``, the rest as the profile sets it), on the real recordings and on
 pseudo-sensors derived from them at run time (never committed): kitti_hdl64_101 with 32 and 16
 of its 64 rings, every 5th scan (2 Hz), a 70 deg forward view, and the Livox loop at half its
 points. One table: data set x variant, SE3 ATE against the reference and scans/s, and the profile
-each default run measured.
+each default run measured, and the ratios the issue checks: default / plain kiss-icp (<= 1.1) and
+LOAM / plain kiss-icp (< 2: LOAM does not diverge).
 
     python bench/any_lidar.py [--only kitti,livox,...] [--out bench/results]
 
@@ -43,7 +44,7 @@ RECORDINGS = {
     "livox_avia_hku_loop": (LIVOX, "livox", None),
     "livox half points": (LIVOX, "livox", {"drop_fraction": 0.5}),
 }
-VARIANTS = ("default", "preset", "kiss-icp", "loam", "genz")
+VARIANTS = ("default", "preset", "kiss-icp", "kiss", "loam", "genz")
 
 
 def derive(name: str, workdir: Path) -> Path:
@@ -100,7 +101,7 @@ def worker(name: str, folder: Path, variant: str, workdir: Path) -> dict:
         ev = evaluate(trajectory, dataset.ground_truth, 0.05)
         return {"ate_rmse_m": ev["ate"]["rmse"], "scans_per_s": rate}
     preset = RECORDINGS[name][1] if variant == "preset" else None
-    settings = dict(gt, **({"lidar.odometry": variant} if variant in ("loam", "genz") else {}))
+    settings = dict(gt, **({"lidar.odometry": variant} if variant in ("kiss", "loam", "genz") else {}))
     config = load_config(preset=preset, settings=settings)
     dataset = open_dataset(folder, config.dataset)
     run = RunDirectory.create(workdir / f"{variant}_{time.monotonic_ns()}")
@@ -145,20 +146,22 @@ def main() -> None:
     table.add_column("recording")
     for variant in VARIANTS:
         table.add_column(variant)
-    table.add_column("default / best other")
+    table.add_column("default / kiss-icp")
+    table.add_column("loam / kiss-icp")
     table.add_column("profile (default run)")
     for name, row in results.items():
         cells = []
         for variant in VARIANTS:
             r = row[variant]
             cells.append("failed" if "error" in r else f"{r['ate_rmse_m']:.3f} / {r['scans_per_s']:.1f}")
-        others = [row[v]["ate_rmse_m"] for v in ("preset", "kiss-icp") if "error" not in row[v]]
-        ratio = (row["default"]["ate_rmse_m"] / min(others)) if others and "error" not in row["default"] else None
-        row["default_vs_best_of_preset_and_kiss_icp"] = ratio
+        plain = row["kiss-icp"].get("ate_rmse_m")
+        ratios = {v: (row[v]["ate_rmse_m"] / plain if plain and "error" not in row[v] else None)
+                  for v in ("default", "loam")}
+        row["default_vs_kiss_icp"], row["loam_vs_kiss_icp"] = ratios["default"], ratios["loam"]
         p = row["default"].get("profile", {})
         described = (f"{p.get('pattern')}, {p.get('rings')} rings, {p.get('azimuth_deg', 0):.0f} deg, "
                      f"{p.get('period_s') or 0:.2f} s") if p else ""
-        table.add_row(name, *cells, "" if ratio is None else f"{ratio:.2f}", described)
+        table.add_row(name, *cells, *("" if r is None else f"{r:.2f}" for r in ratios.values()), described)
     console.print(table)
     out = write_results(
         args.out, "any_lidar", {"command": "python bench/any_lidar.py" + (f" --only {args.only}" if args.only else ""),
