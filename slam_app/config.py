@@ -53,6 +53,13 @@ class LoamConfig(_Strict):
     outer_iterations: int = Field(3, ge=1, description="re-associations per scan")
     inner_iterations: int = Field(4, ge=1, description="Gauss-Newton steps per association")
     robust_scale: float = Field(0.1, gt=0, description="m, Cauchy kernel scale on the residuals")
+    self_check: bool = Field(True, description="register a scan whose inliers collapse or whose motion jumps "
+                             "again from no motion and from a scan-to-scan ICP, keeping the result with the most "
+                             "inliers (lidar/loam/self_check.py)")
+    self_check_inlier_drop: float = Field(0.85, gt=0, le=1, description="check a registration whose inlier share "
+                                          "is below this fraction of the median of the last 10 scans'")
+    self_check_jump: float = Field(1.0, gt=0, description="check a registration that moves the predicted pose by "
+                                   "more than this times the predicted step (at least 0.1 m / 2 deg)")
     still_hypothesis_margin: float | None = Field(
         None, gt=0, description="also register from the last pose (no motion) and keep that result when it has this "
         "factor more correspondences than the constant-velocity one (e.g. 1.1); for hand-held motion, where the "

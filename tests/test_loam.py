@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from slam_app.config import LoamConfig, SlamConfig
+from slam_app.config import LoamConfig
 from slam_app.lidar.loam.eigen3 import eigenvector, symmetric_eigenvalues
 from slam_app.lidar.loam.features import assign_rings, extract_features, resolve_sensor
 from slam_app.lidar.loam.registration import FeatureMap, register
@@ -112,21 +112,6 @@ def test_lidar_odometry_option_is_checked(kitti_scans, tmp_path):
     assert len(result.stderr.strip().splitlines()) == 1
 
 
-def test_loam_and_hybrid_run_on_real_livox(shared_data):
-    """The Livox loop (no rings: kNN features) runs through both backends that use LOAM."""
-    from slam_app.datasets import open_dataset
-    from slam_app.lidar.odometry import make_odometry
-
-    dataset = open_dataset(shared_data / "livox_avia_hku_loop")
-    for odometry, order in (("loam", "kiss_then_loam"), ("hybrid", "loam_then_kiss")):
-        config = SlamConfig()
-        config.lidar.odometry = odometry
-        config.lidar.loam.hybrid_order = order
-        backend = make_odometry(config.lidar)
-        poses = [backend.register(item).T_world_lidar for item in dataset.stream() if isinstance(item, LidarScan)]
-        assert len(poses) == 314 and np.isfinite(np.stack(poses)).all()
-
-
 def test_closed_form_eigen_decomposition_matches_lapack():
     rng = np.random.default_rng(3)
     shapes = rng.normal(size=(2000, 6, 3)) * [4.0, 1.0, 0.02]  # plane-like, line-like and round ones
@@ -191,3 +176,60 @@ def test_loam_deskews_a_moving_sweep_without_feedback():
     assert np.abs(positions - truth).max() < 0.02, positions - truth
     step_lengths = np.linalg.norm(np.diff(positions, axis=0), axis=1)
     assert np.ptp(step_lengths[1:]) < 0.02, step_lengths
+
+
+def test_the_self_check_flags_collapsed_inliers_and_motion_jumps():
+    from slam_app.lidar.loam.self_check import SelfCheck, motion_jump
+
+    step = np.eye(4)
+    step[:3, 3] = [1.0, 0.0, 0.0]  # the predicted motion: 1 m forward
+    small, large = np.eye(4), np.eye(4)
+    small[:3, 3], large[:3, 3] = [0.05, 0.0, 0.0], [1.2, 0.0, 0.0]
+    turned = np.eye(4)
+    turned[:3, :3] = Rotation.from_euler("z", 3.0, degrees=True).as_matrix()
+    assert not motion_jump(step, small, 1.0) and motion_jump(step, large, 1.0)
+    assert motion_jump(step, turned, 1.0)  # 3 deg against a straight step (at least 2 deg)
+    still_drift = np.eye(4)
+    still_drift[:3, 3] = [0.0, 0.11, 0.0]
+    assert motion_jump(np.eye(4), still_drift, 1.0)  # standing still: 0.1 m at least
+    check = SelfCheck(inlier_drop=0.85, jump=1.0)
+    assert check.why(0.6, step, small) == ["first scans"]
+    for share in (0.60, 0.62, 0.58):
+        check.record(share, [], None)
+    assert check.why(0.55, step, small) == []  # within 85 % of the median 0.60
+    assert check.why(0.45, step, large) == ["inlier drop", "motion jump"]
+    check.record(0.61, ["inlier drop"], "scan to scan")
+    assert check.summary() == {"checked": 1, "reasons": {"inlier drop": 1}, "kept": {"scan to scan": 1}}
+
+
+def test_loam_does_not_diverge_on_the_real_livox_loop(shared_data):
+    """`--lidar-odometry loam` on the Livox loop (no rings: kNN features; the profile's other
+    settings) against plain kiss-icp on the same scans: LOAM's odometry stays below twice
+    kiss-icp's ATE (it diverged to 6 m before its self-check; kiss-icp gets 3.9 m)."""
+    from kiss_icp.config import load_config as kiss_load_config
+    from kiss_icp.kiss_icp import KissICP
+
+    from slam_app.config import DatasetConfig, load_config
+    from slam_app.datasets import open_dataset
+    from slam_app.evaluation import ate
+    from slam_app.lidar.odometry import make_odometry
+    from slam_app.pipelines.profile import profile_config
+    from slam_app.trajectory import Trajectory
+
+    folder = shared_data / "livox_avia_hku_loop"
+    dataset = open_dataset(folder, DatasetConfig(gt_path=str(folder / "optimized_poses.txt")))
+    config = profile_config(dataset, load_config(settings={"lidar.odometry": "loam"})).config
+    scans = [item for item in dataset.stream() if isinstance(item, LidarScan)]
+    stamps = np.array([scan.stamp for scan in scans])
+    loam = make_odometry(config.lidar)
+    loam_poses = np.stack([loam.register(scan).T_world_lidar for scan in scans])
+    kiss = KissICP(kiss_load_config(None))
+    kiss_poses = []
+    for scan in scans:
+        kiss.register_frame(scan.points, np.empty(0))
+        kiss_poses.append(kiss.last_pose.copy())
+    loam_ate = ate(Trajectory(stamps, loam_poses), dataset.ground_truth, max_diff=0.05).stats.rmse
+    kiss_ate = ate(Trajectory(stamps, np.stack(kiss_poses)), dataset.ground_truth, max_diff=0.05).stats.rmse
+    assert loam_ate < 2.0 * kiss_ate, (loam_ate, kiss_ate)
+    checks = loam.summary()["self_check"]
+    assert checks["checked"] > 50 and checks["kept"]["scan to scan"] > 0

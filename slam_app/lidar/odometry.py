@@ -61,7 +61,9 @@ class HybridOdometry:
         self.kiss.set_motion_guess(T_delta)
 
     def summary(self) -> dict:
-        return {"kind": "hybrid", "order": self.order, "loam_still_start_chosen": self.loam.still_chosen}
+        loam = self.loam.summary()
+        loam.pop("kind")
+        return {"kind": "hybrid", "order": self.order, **loam}
 
 
 def make_odometry(config: LidarConfig) -> Odometry:

@@ -45,12 +45,10 @@ def sensor_settings(profile: SensorProfile) -> list[DerivedSetting]:
                                   "GenZ-ICP (chosen on the simulator's rosette: 0.007 m against the hybrid's 0.067 m "
                                   "and KISS-ICP's 0.072 m; no such real recording here)"))
     if profile.pattern == "non_repetitive" and not profile.regular_stamps:
-        why = ("a non-repetitive sensor's scans at uneven spacing (keyframes): LOAM's kNN features seed KISS-ICP and a "
-               "second start from the last pose catches motion the constant-velocity guess misses (chosen on "
-               "livox_avia_hku_loop, the one such recording here; GenZ-ICP diverges there)")
+        why = ("a non-repetitive sensor's scans at uneven spacing (keyframes): LOAM's kNN features, self-checked, "
+               "seed KISS-ICP (chosen on livox_avia_hku_loop, the one such recording here; GenZ-ICP diverges there)")
         out += [DerivedSetting("lidar.odometry", "hybrid", why),
-                DerivedSetting("lidar.loam.hybrid_order", "loam_then_kiss", why),
-                DerivedSetting("lidar.loam.still_hypothesis_margin", 1.1, why)]
+                DerivedSetting("lidar.loam.hybrid_order", "loam_then_kiss", why)]
     if profile.pattern == "non_repetitive":
         out.append(DerivedSetting("lidar.loam.sensor", "livox", "no rings: LOAM's curvature from kNN neighbourhoods"))
         keyframe_distance_m = 0.5

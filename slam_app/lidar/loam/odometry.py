@@ -14,7 +14,8 @@ from slam_app.errors import ScanError
 from slam_app.lidar.first_motion import first_motion, first_scan_points
 from slam_app.lidar.interface import OdometryStep
 from slam_app.lidar.loam.features import Features, extract_features, resolve_sensor
-from slam_app.lidar.loam.registration import FeatureMap, register
+from slam_app.lidar.loam.registration import FeatureMap, RegistrationResult, register
+from slam_app.lidar.loam.self_check import SelfCheck
 from slam_app.lidar.preprocess import check_point_times, check_points_in_range
 from slam_app.pointcloud import transformed
 from slam_app.types import LidarScan
@@ -47,7 +48,9 @@ def right_information(hessian_left: np.ndarray, T_world_lidar: np.ndarray, rmse:
 
 
 class LoamOdometry:
-    """Features per scan, scan-to-map registration from a constant-velocity prediction, map update."""
+    """Features per scan, scan-to-map registration from a constant-velocity prediction (checked,
+    ``loam/self_check.py``: a registration that looks wrong is done again from other starts),
+    map update."""
 
     def __init__(self, config: LidarConfig) -> None:
         self.config = config
@@ -63,6 +66,8 @@ class LoamOdometry:
         self.guess_given = False  # set_motion_guess called since the last scan
         self.first_points: np.ndarray | None = None  # the first scan's, until the second registers
         self.first_scan: LidarScan | None = None  # the first scan, with point times, until then
+        self.last_points: np.ndarray | None = None  # the last scan's (at its stamp), for the self-check
+        self.check = SelfCheck(self.loam.self_check_inlier_drop, self.loam.self_check_jump)
 
     def motion_guess(self) -> np.ndarray:
         return self.delta.copy()
@@ -72,7 +77,10 @@ class LoamOdometry:
         self.guess_given = True
 
     def summary(self) -> dict:
-        return {"kind": "loam", "loam_still_start_chosen": self.still_chosen}
+        out = {"kind": "loam", "loam_still_start_chosen": self.still_chosen}
+        if self.loam.self_check:
+            out["self_check"] = self.check.summary()
+        return out
 
     def predicted_pose(self, points: np.ndarray) -> np.ndarray:
         """Where the next registration starts: the constant-velocity prediction, or on the second
@@ -150,6 +158,8 @@ class LoamOdometry:
             return T_guess, None
         to_middle = prepared.T_stamp_middle
         result = register(features, self.map, T_guess @ to_middle, self.loam)
+        if self.loam.self_check and self.scans > 1:
+            result = self.checked(result, features, T_guess, prepared)
         margin = self.loam.still_hypothesis_margin
         if margin is not None and self.scans > 1:
             still = register(features, self.map, self.T_last @ to_middle, self.loam)
@@ -160,6 +170,27 @@ class LoamOdometry:
         # a left (world-frame) perturbation moves the pose at the middle and at the stamp alike
         information = right_information(result.hessian, T_stamp, result.rmse, result.matches)
         return T_stamp, information
+
+    def checked(self, result: RegistrationResult, features: Features, T_guess: np.ndarray,
+                prepared: PreparedScan) -> RegistrationResult:
+        """The self-check (``loam/self_check.py``): ``result``, or when it looks wrong the best
+        of it and the registrations from the other starts (most inliers)."""
+        count = max(len(features.edges) + len(features.planes), 1)
+        T_start = T_guess @ prepared.T_stamp_middle
+        reasons = self.check.why(result.inliers / count, np.linalg.inv(self.T_last) @ T_guess,
+                                 np.linalg.inv(T_start) @ result.T_world_lidar)
+        kept = None
+        if reasons:
+            voxel = self.config.effective_voxel_size()
+            scan_to_scan = first_motion(first_scan_points(self.last_points, voxel), prepared.points, voxel)
+            starts = {"no motion": self.T_last @ prepared.T_stamp_middle, "scan to scan": self.T_last @ scan_to_scan}
+            kept = "constant velocity"
+            for name, start in starts.items():
+                other = register(features, self.map, start, self.loam)
+                if other.inliers > result.inliers:
+                    result, kept = other, name
+        self.check.record(result.inliers / count, reasons, kept)
+        return result
 
     def finish(self, scan: LidarScan, prepared: PreparedScan, features: Features,
                pose: tuple[np.ndarray, np.ndarray | None]) -> OdometryStep:
@@ -174,6 +205,7 @@ class LoamOdometry:
         self.delta = np.linalg.inv(self.T_last_middle) @ T_middle if self.scans else np.eye(4)
         self.T_last = T
         self.T_last_middle = T_middle
+        self.last_points = points
         self.last_stamp = scan.stamp
         self.first_points = first_scan_points(points, self.config.effective_voxel_size()) if self.scans == 0 else None
         first_with_times = self.scans == 0 and self.config.deskew and scan.times is not None

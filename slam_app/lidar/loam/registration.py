@@ -102,13 +102,15 @@ class FeatureMap:
 @dataclass(frozen=True, eq=False)
 class RegistrationResult:
     """``T_world_lidar``; ``hessian`` (6x6, left world-frame perturbation, rotation first, robust
-    weights, unscaled); residual RMSE (m) of the inliers and the numbers of correspondences."""
+    weights, unscaled); residual RMSE (m) of the inliers (within 3 robust scales), the numbers of
+    correspondences and of the residuals within one robust scale (``inliers``)."""
 
     T_world_lidar: np.ndarray
     hessian: np.ndarray
     rmse: float
     edge_matches: int
     plane_matches: int
+    inliers: int
 
     @property
     def matches(self) -> int:
@@ -173,4 +175,5 @@ def register(features: Features, feature_map: FeatureMap, T_guess: np.ndarray, c
     H, _, magnitudes = _linear_system(edges, planes, T, config.robust_scale)
     inliers = magnitudes[magnitudes < 3 * config.robust_scale]
     rmse = float(np.sqrt(np.mean(inliers**2))) if inliers.size else float("inf")
-    return RegistrationResult(T, H, rmse, len(edges.source), len(planes.source))
+    return RegistrationResult(T, H, rmse, len(edges.source), len(planes.source),
+                              int(np.count_nonzero(magnitudes < config.robust_scale)))

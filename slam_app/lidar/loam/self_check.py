@@ -1,0 +1,71 @@
+"""LOAM's self-check: a registration that looks wrong is done again from other starts.
+
+A scan is checked when its registration's inlier share collapses against the recent ones (below
+``self_check_inlier_drop`` of the median of the last ``HISTORY`` scans), or when it moved the
+constant-velocity prediction by more than the recent motion allows (``self_check_jump`` of the
+predicted step, at least ``MIN_JUMP_M`` / ``MIN_JUMP_DEG``). It is then registered again from
+no motion since the last scan and from the motion a coarse-to-fine point-to-plane ICP of the
+scan against the last one finds (``lidar/first_motion.py``), and the result with the most
+inliers is kept. A sensor's first steps are always checked: there is no history to trust yet.
+
+Chosen on livox_avia_hku_loop, where LOAM's basin is small (sparse 70 deg scans, hand-held
+motion at uneven spacing): started from the reference's motion its steps are 1-5 cm off, from the
+constant-velocity guess it diverged (odometry ATE 6 m); kitti_hdl64_101 is checked on its first
+scans only (bench/any_lidar.py).
+"""
+
+from __future__ import annotations
+
+from collections import Counter, deque
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from slam_app.lidar.keyframes import rotation_angle_deg
+
+HISTORY = 10  # scans whose inlier shares make the "recent" median
+MIN_HISTORY = 3  # fewer: every scan is checked
+MIN_JUMP_M = 0.1
+MIN_JUMP_DEG = 2.0
+
+
+def motion_jump(T_predicted: np.ndarray, T_correction: np.ndarray, relative: float) -> bool:
+    """Whether the registration's ``T_correction`` of the prediction (4x4) exceeds ``relative``
+    times the predicted step ``T_predicted`` (at least ``MIN_JUMP_M`` / ``MIN_JUMP_DEG``)."""
+    step_m = float(np.linalg.norm(T_predicted[:3, 3]))
+    step_deg = rotation_angle_deg(T_predicted[:3, :3])
+    return (float(np.linalg.norm(T_correction[:3, 3])) > max(MIN_JUMP_M, relative * step_m)
+            or rotation_angle_deg(T_correction[:3, :3]) > max(MIN_JUMP_DEG, relative * step_deg))
+
+
+@dataclass
+class SelfCheck:
+    """The recent inlier shares and what the checks did (for ``metrics.json``)."""
+
+    inlier_drop: float
+    jump: float
+    recent: deque = field(default_factory=lambda: deque(maxlen=HISTORY))
+    reasons: Counter = field(default_factory=Counter)
+    kept: Counter = field(default_factory=Counter)
+
+    def why(self, inlier_share: float, T_predicted: np.ndarray, T_correction: np.ndarray) -> list[str]:
+        """The reasons to check this registration (none: keep it)."""
+        reasons = []
+        if len(self.recent) < MIN_HISTORY:
+            reasons.append("first scans")
+        elif inlier_share < self.inlier_drop * float(np.median(self.recent)):
+            reasons.append("inlier drop")
+        if motion_jump(T_predicted, T_correction, self.jump):
+            reasons.append("motion jump")
+        return reasons
+
+    def record(self, inlier_share: float, reasons: list[str], kept: str | None) -> None:
+        """One scan's outcome: its kept inlier share, and the check's reasons and the start
+        kept when it was checked."""
+        self.recent.append(inlier_share)
+        self.reasons.update(reasons)
+        if kept is not None:
+            self.kept[kept] += 1
+
+    def summary(self) -> dict:
+        return {"checked": int(sum(self.kept.values())), "reasons": dict(self.reasons), "kept": dict(self.kept)}
