@@ -29,6 +29,11 @@ def metric_rows(metrics: dict) -> list[tuple[str, str]]:
     if loops:
         rows.append(("loops", f"{loops['accepted']} accepted / {loops['rejected']} rejected of "
                               f"{loops['candidates']} candidates"))
+    check = metrics.get("odometry", {}).get("self_check")
+    if check:
+        reasons = ", ".join(f"{n} {why}" for why, n in check["reasons"].items()) or "none"
+        kept = ", ".join(f"{start} {n}" for start, n in check["kept"].items()) or "none"
+        rows.append(("odometry self-check", f"{check['checked']} checked ({reasons}); kept: {kept}"))
     if metrics.get("scans_per_s"):
         rows.append(("throughput", f"{metrics['scans_per_s']:.1f} scans/s"))
     for stage, timing in metrics.get("stages", {}).items():
