@@ -121,16 +121,19 @@ def test_closed_form_eigen_decomposition_matches_lapack():
     points = np.einsum("mij,mkj->mki", rotations, shapes) + rng.normal(size=(2000, 1, 3)) * 100.0
     centred = points - points.mean(axis=1, keepdims=True)
     covariance = np.einsum("mki,mkj->mij", centred, centred) / 6
-    covariance[-1] = np.eye(3)  # a repeated eigenvalue: any unit vector is an eigenvector
+    covariance[-1] = np.eye(3)  # a triple eigenvalue: any unit vector is an eigenvector
+    line = rng.normal(size=(20, 3))
+    covariance[-21:-1] = np.einsum("mi,mj->mij", line, line)  # collinear: two zero eigenvalues
+    covariance[-22] = 1e-130 * covariance[0]  # tiny: no underflow
     values, vectors = np.linalg.eigh(covariance)
-    scale = values[:, 2:]  # each matrix's largest eigenvalue: the errors are relative to it
+    scale = np.abs(values).max(axis=1, keepdims=True)  # each matrix's largest: errors are relative to it
     closed = symmetric_eigenvalues(covariance)
-    assert np.all(np.abs(closed - values) < 1e-8 * scale)
+    assert np.all(np.abs(closed - values) < 1e-7 * scale)  # half the digits near a repeated root
     for which in (0, 2):
         vector = eigenvector(covariance, closed[:, which])
         assert np.allclose(np.linalg.norm(vector, axis=1), 1.0)
         residual = np.einsum("mij,mj->mi", covariance, vector) - closed[:, which, None] * vector
-        assert np.all(np.abs(residual) < 1e-8 * scale)
+        assert np.all(np.abs(residual) < 1e-7 * scale)
         simple = np.abs(np.diff(values, axis=1)).min(axis=1) > 1e-3 * values[:, 2]
         alignment = np.abs(np.einsum("mi,mi->m", vector, vectors[:, :, which]))[simple]
         assert simple.sum() > 1000 and np.allclose(alignment, 1.0, atol=1e-6)
@@ -159,8 +162,8 @@ def moving_room_scans(count: int, velocity: np.ndarray, period: float = 0.1, col
 def test_loam_deskews_a_moving_sweep_without_feedback():
     """The room swept at 3 m/s (0.3 m per sweep, so a sweep's end is 0.3 m from its start): the
     poses at the stamps follow the motion from the second scan on, with a steady step. The
-    velocity that deskews each sweep comes from the last two registrations; deskewing to the
-    sweep's start, the stamps' poses fed back into it and the steps swung by +-30 %."""
+    velocity that deskews each sweep comes from the last two registrations; deskewed to the
+    stamp with the velocity from the stamps' poses (the code before), the steps swung by +-30 %."""
     from slam_app.config import LidarConfig
     from slam_app.lidar.loam.odometry import LoamOdometry
 
@@ -232,4 +235,4 @@ def test_loam_does_not_diverge_on_the_real_livox_loop(shared_data):
     kiss_ate = ate(Trajectory(stamps, np.stack(kiss_poses)), dataset.ground_truth, max_diff=0.05).stats.rmse
     assert loam_ate < 2.0 * kiss_ate, (loam_ate, kiss_ate)
     checks = loam.summary()["self_check"]
-    assert checks["checked"] > 50 and checks["kept"]["scan to scan"] > 0
+    assert checks["checked"] > 50 and checks["kept"].get("scan to scan", 0) > 0

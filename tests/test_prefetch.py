@@ -19,7 +19,9 @@ def test_the_records_come_in_order_and_the_reader_runs_ahead():
 
     records = read_ahead(stream(), depth=2)
     assert next(records) == 0
-    time.sleep(0.2)
+    deadline = time.monotonic() + 5.0
+    while len(read) < 3 and time.monotonic() < deadline:
+        time.sleep(0.01)
     assert len(read) >= 3  # read on while the first record was being used
     assert list(records) == list(range(1, 50))
 
@@ -43,8 +45,11 @@ def test_stopping_early_stops_the_reader():
             yield index
             index += 1
 
-    before = threading.active_count()
+    def readers() -> list[threading.Thread]:
+        return [t for t in threading.enumerate() if t.name == "slam-app-read-ahead"]
+
     records = read_ahead(endless())
     assert [next(records) for _ in range(5)] == [0, 1, 2, 3, 4]
+    assert len(readers()) == 1
     records.close()
-    assert threading.active_count() == before
+    assert readers() == []

@@ -110,7 +110,7 @@ def test_demo_closes_the_loop_under_ten_centimetres(tmp_path):
     for kind in ("odometry", "loop"):
         chi2 = np.sort(edge_chi2(graph, truth, kind))
         trimmed = chi2[: int(round(0.95 * len(chi2)))].mean()
-        assert trimmed <= 12.0, (kind, trimmed)
+        assert (1.0 if kind == "loop" else 0.0) <= trimmed <= 12.0, (kind, trimmed)  # loops measure 1.5
 
 
 @pytest.mark.sim

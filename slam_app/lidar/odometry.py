@@ -33,7 +33,7 @@ class HybridOdometry:
         self._T_kiss_last: np.ndarray | None = None
 
     def register(self, scan: LidarScan) -> OdometryStep:
-        prepared = self.loam.prepare(scan)
+        prepared, T_loam_guess = self.loam.start(scan)
         features = self.loam.features(prepared.points, prepared.rings)
         if self.order == "kiss_then_loam":
             kiss_step = self.kiss.register(scan)
@@ -45,7 +45,7 @@ class HybridOdometry:
             step = self.loam.finish(scan, prepared, features, self.loam.refine(features, guess, prepared))
             return OdometryStep(step.stamp, step.T_world_lidar, kiss_step.points, kiss_step.points_downsampled,
                                 kiss_step.deskewed, step.information, kiss_step.first_scan_again)
-        T_loam, information = self.loam.refine(features, self.loam.T_last @ self.loam.delta, prepared)
+        T_loam, information = self.loam.refine(features, T_loam_guess, prepared)
         self.kiss.set_pose_guess(T_loam)
         kiss_step = self.kiss.register(scan)
         self.loam.finish(scan, prepared, features, (kiss_step.T_world_lidar, information))

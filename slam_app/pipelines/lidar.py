@@ -12,6 +12,7 @@ import logging
 import resource
 import time
 from collections.abc import Callable, Iterable, Iterator
+from contextlib import closing
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -60,14 +61,14 @@ class StageTimer:
 def timed_records(stream: Iterable[StreamItem], timer: StageTimer) -> Iterator[StreamItem]:
     """The records of a data set's stream, read ahead in a background thread (``prefetch.py``);
     the time spent waiting for each added to ``load``."""
-    records = read_ahead(stream)
-    while True:
-        t0 = time.perf_counter()
-        item = next(records, None)
-        timer.add("load", time.perf_counter() - t0)
-        if item is None:
-            return
-        yield item
+    with closing(read_ahead(stream)) as records:
+        while True:
+            t0 = time.perf_counter()
+            item = next(records, None)
+            timer.add("load", time.perf_counter() - t0)
+            if item is None:
+                return
+            yield item
 
 
 def lidar_imu_link(dataset: Dataset) -> LidarImu | None:
@@ -175,20 +176,21 @@ class LidarMappingJob:
         seen yet); bad scans skipped."""
         remaining = None if self.max_frames is None else self.max_frames - self.scans_seen
         stream = self.dataset.stream(self.start + self.scans_seen, remaining) if remaining != 0 else iter(())
-        for item in timed_records(stream, self.timer):
-            if isinstance(item, ScanError):
-                self.scans_seen += 1
-                self.skip(item)
-            elif isinstance(item, LidarScan):
-                self.scans_seen += 1
-                self.process(item)
-            else:  # camera frames; IMU records (the core has the declared ``dataset.imu`` already)
-                self.other_records += 1
-                continue
-            if self.on_scan is not None:
-                self.on_scan(self.scans_seen)
-            if self.on_update is not None:
-                self.on_update(self.slam)
+        with closing(timed_records(stream, self.timer)) as records:  # an error here stops the reader
+            for item in records:
+                if isinstance(item, ScanError):
+                    self.scans_seen += 1
+                    self.skip(item)
+                elif isinstance(item, LidarScan):
+                    self.scans_seen += 1
+                    self.process(item)
+                else:  # camera frames; IMU records (the core has the declared ``dataset.imu`` already)
+                    self.other_records += 1
+                    continue
+                if self.on_scan is not None:
+                    self.on_scan(self.scans_seen)
+                if self.on_update is not None:
+                    self.on_update(self.slam)
 
     def process(self, scan: LidarScan) -> None:
         t0 = time.perf_counter()

@@ -15,6 +15,7 @@ import json
 import logging
 import time
 from collections.abc import Callable
+from contextlib import closing
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -165,18 +166,19 @@ class LocalizationJob:
         return metrics
 
     def stream(self) -> None:
-        for item in timed_records(self.dataset.stream(self.start, self.max_frames), self.timer):
-            if isinstance(item, ScanError):
-                self.scans_seen += 1
-                log.warning("skipping scan: %s", item.one_line())
-                self.skipped.append({"source": str(item.path), "reason": item.message})
-            elif isinstance(item, LidarScan):
-                self.scans_seen += 1
-                self.process(item)
-            else:
-                continue
-            if self.on_scan is not None:
-                self.on_scan(self.scans_seen)
+        with closing(timed_records(self.dataset.stream(self.start, self.max_frames), self.timer)) as records:
+            for item in records:
+                if isinstance(item, ScanError):
+                    self.scans_seen += 1
+                    log.warning("skipping scan: %s", item.one_line())
+                    self.skipped.append({"source": str(item.path), "reason": item.message})
+                elif isinstance(item, LidarScan):
+                    self.scans_seen += 1
+                    self.process(item)
+                else:
+                    continue
+                if self.on_scan is not None:
+                    self.on_scan(self.scans_seen)
 
     def process(self, scan: LidarScan) -> None:
         if not self.steps:

@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import queue
 import threading
-from collections.abc import Iterable, Iterator
+from collections.abc import Generator, Iterable, Iterator
 from typing import TypeVar
 
 Item = TypeVar("Item")
@@ -41,6 +41,9 @@ def read_ahead(stream: Iterable[Item], depth: int = 2) -> Iterator[Item]:
         except BaseException as error:  # handed to the consumer, raised there
             put((_END, error))
             return
+        finally:
+            if isinstance(stream, Generator):  # its files (a bag reader's) close now, not at collection
+                stream.close()
         put((_END, None))
 
     thread = threading.Thread(target=reader, name="slam-app-read-ahead", daemon=True)

@@ -11,17 +11,21 @@ import numpy as np
 
 
 def symmetric_eigenvalues(A: np.ndarray) -> np.ndarray:
-    """Eigenvalues (m, 3), ascending, of the symmetric matrices ``A`` (m, 3, 3)."""
+    """Eigenvalues (m, 3), ascending, of the symmetric matrices ``A`` (m, 3, 3). Near a
+    repeated eigenvalue the cubic's solution keeps about half the digits (relative error ~1e-8
+    of the largest), far below what LOAM's line / plane tests look at."""
     a00, a11, a22 = A[:, 0, 0], A[:, 1, 1], A[:, 2, 2]
     a01, a02, a12 = A[:, 0, 1], A[:, 0, 2], A[:, 1, 2]
     q = (a00 + a11 + a22) / 3.0
     b00, b11, b22 = a00 - q, a11 - q, a22 - q
     p1 = a01 * a01 + a02 * a02 + a12 * a12
     p = np.sqrt((b00 * b00 + b11 * b11 + b22 * b22 + 2.0 * p1) / 6.0)
-    safe_p = np.where(p > 0, p, 1.0)
-    # det((A - qI) / p) / 2 = cos(3 phi)
-    det = (b00 * (b11 * b22 - a12 * a12) - a01 * (a01 * b22 - a12 * a02) + a02 * (a01 * a12 - b11 * a02))
-    r = np.clip(det / (2.0 * safe_p**3), -1.0, 1.0)
+    inverse_p = 1.0 / np.where(p > 0, p, 1.0)
+    # det(B) / 2 = cos(3 phi) with B = (A - qI) / p (scaled first: p^3 can underflow)
+    c00, c11, c22 = b00 * inverse_p, b11 * inverse_p, b22 * inverse_p
+    c01, c02, c12 = a01 * inverse_p, a02 * inverse_p, a12 * inverse_p
+    det = c00 * (c11 * c22 - c12 * c12) - c01 * (c01 * c22 - c12 * c02) + c02 * (c01 * c12 - c11 * c02)
+    r = np.clip(det / 2.0, -1.0, 1.0)
     phi = np.arccos(r) / 3.0
     largest = q + 2.0 * p * np.cos(phi)
     smallest = q + 2.0 * p * np.cos(phi + 2.0 * np.pi / 3.0)
@@ -31,8 +35,35 @@ def symmetric_eigenvalues(A: np.ndarray) -> np.ndarray:
 
 def eigenvector(A: np.ndarray, value: np.ndarray) -> np.ndarray:
     """Unit eigenvectors (m, 3) of ``A`` (m, 3, 3) for the eigenvalues ``value`` (m,): the longest
-    cross product of two rows of ``A - value I`` (exact for a simple eigenvalue; for a repeated
-    one any vector of its eigenspace is as good, and a degenerate row set gives a unit axis)."""
+    cross product of two rows of ``A - value I``, exact for a simple eigenvalue. For a doubly
+    repeated one (a collinear neighbourhood's two zero eigenvalues) those products are rounding
+    noise: any vector perpendicular to the third, simple eigenvalue's eigenvector is then one, and
+    that is what comes back (a matrix of one triple eigenvalue gives a unit axis)."""
+    scale = np.max(np.abs(A), axis=(1, 2))
+    scale = np.where(scale > 0, scale, 1.0)
+    A, value = A / scale[:, None, None], value / scale  # unit scale: the products cannot underflow
+    vector, length = _longest_row_cross(A, value)
+    repeated = length <= 1e-8
+    if np.any(repeated):
+        B = A[repeated]
+        values = symmetric_eigenvalues(B)
+        far = np.where(np.abs(values[:, 0] - value[repeated]) > np.abs(values[:, 2] - value[repeated]),
+                       values[:, 0], values[:, 2])  # the eigenvalue that is not repeated
+        simple, simple_length = _longest_row_cross(B, far)
+        simple = simple / np.where(simple_length > 0, simple_length, 1.0)[:, None]
+        axis = np.eye(3)[np.argmin(np.abs(simple), axis=1)]  # the axis least along it
+        perpendicular = np.cross(simple, axis)
+        perpendicular_length = np.linalg.norm(perpendicular, axis=1)
+        vector[repeated] = perpendicular
+        length[repeated] = perpendicular_length
+    degenerate = length <= 1e-150
+    vector[degenerate] = (1.0, 0.0, 0.0)
+    length[degenerate] = 1.0
+    return vector / length[:, None]
+
+
+def _longest_row_cross(A: np.ndarray, value: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The longest cross product of two rows of ``A - value I`` and its length."""
     m00, m11, m22 = A[:, 0, 0] - value, A[:, 1, 1] - value, A[:, 2, 2] - value
     m01, m02, m12 = A[:, 0, 1], A[:, 0, 2], A[:, 1, 2]
     # the rows (m00, m01, m02), (m01, m11, m12), (m02, m12, m22) crossed pairwise
@@ -44,9 +75,4 @@ def eigenvector(A: np.ndarray, value: np.ndarray) -> np.ndarray:
     norms = np.einsum("mci,mci->mc", candidates, candidates)
     best = np.argmax(norms, axis=1)
     rows = np.arange(len(A))
-    vector = candidates[rows, best]
-    length = np.sqrt(norms[rows, best])
-    degenerate = length <= 1e-30
-    vector[degenerate] = (1.0, 0.0, 0.0)
-    length[degenerate] = 1.0
-    return vector / length[:, None]
+    return candidates[rows, best], np.sqrt(norms[rows, best])

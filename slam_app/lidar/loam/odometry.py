@@ -4,7 +4,7 @@
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import gtsam
 import numpy as np
@@ -24,15 +24,28 @@ log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True, eq=False)
+class FirstScanAgain:
+    """The first scan deskewed once the second gave the motion: the feature map made from it,
+    its pose at its sweep's middle and its step (``OdometryStep.first_scan_again``)."""
+
+    feature_map: FeatureMap
+    T_world_middle: np.ndarray
+    step: OdometryStep
+
+
+@dataclass(frozen=True, eq=False)
 class PreparedScan:
     """One scan ready for features: ``points`` (lidar frame at the sweep's middle when
-    ``deskewed``, else at the stamp), their rings, and ``T_stamp_middle``, the lidar's motion
-    from the stamp to that middle (identity when not deskewed)."""
+    deskewed with a motion, else at the stamp), their rings, ``T_stamp_middle``, the lidar's
+    motion from the stamp to that middle (identity without a motion), and whether the scan has
+    point times to deskew with (``deskewed``; the first scan's wait for the motion, see
+    ``LoamOdometry.start``). ``first_again``: on the second scan, the first one again."""
 
     points: np.ndarray
     rings: np.ndarray | None
     T_stamp_middle: np.ndarray
     deskewed: bool
+    first_again: FirstScanAgain | None = None
 
 
 def right_information(hessian_left: np.ndarray, T_world_lidar: np.ndarray, rmse: float, matches: int,
@@ -68,6 +81,8 @@ class LoamOdometry:
         self.first_scan: LidarScan | None = None  # the first scan, with point times, until then
         self.last_points: np.ndarray | None = None  # the last scan's (at its stamp), for the self-check
         self.check = SelfCheck(self.loam.self_check_inlier_drop, self.loam.self_check_jump)
+        self.pending_check: tuple | None = None  # the self-check of the scan being registered
+        self.last_step_s: float | None = None  # the time the last motion (``delta``) took
 
     def motion_guess(self) -> np.ndarray:
         return self.delta.copy()
@@ -89,24 +104,30 @@ class LoamOdometry:
             return self.T_last @ first_motion(self.first_points, points, self.config.effective_voxel_size())
         return self.T_last @ self.delta
 
-    def prepare(self, scan: LidarScan, period: float | None = None) -> PreparedScan:
-        """Range-cropped points and their rings; with point times, deskewed under the constant
-        velocity (``delta`` over ``period``, default the time since the last scan) to the middle
-        of the sweep, as KISS-ICP does: a velocity error then stretches the scan about its middle
-        instead of shifting it. Deskewed to the sweep's start, with the velocity from the stamps'
-        poses, each error fed back into the next scan's velocity and the steps swung by +-30 %
-        (0.3 m of 0.47 m on the simulator)."""
+    def prepare(self, scan: LidarScan, T_delta: np.ndarray | None = None, period: float | None = None
+                ) -> PreparedScan:
+        """Range-cropped points and their rings; with point times, deskewed to the middle of the
+        sweep under the constant velocity ``T_delta`` over ``period`` (default: the last step's
+        motion over its duration, or a given motion guess over this step). To the middle, as
+        KISS-ICP does: a velocity error then stretches the scan about its middle instead of
+        shifting it. (Deskewed to the stamp, with the velocity from the stamps' poses, each error
+        fed back into the next scan's velocity, and the steps swung by +-30 %: 0.3 m of 0.47 m on
+        the simulator.) The first scan has no motion yet: ``start`` deskews it with the second."""
         keep = check_points_in_range(scan, self.config.min_range, self.config.max_range)
         points = scan.points[keep]
         rings = None if scan.rings is None else scan.rings[keep]
         if not (self.config.deskew and scan.times is not None):
             return PreparedScan(points, rings, np.eye(4), False)
         check_point_times(scan)
-        if self.last_stamp is None:  # no motion yet (``map_first_scan_again`` deskews it later)
+        if self.last_stamp is None:
             return PreparedScan(points, rings, np.eye(4), True)
+        if T_delta is None:
+            T_delta = self.delta
+        if period is None:
+            given = self.guess_given or self.last_step_s is None
+            period = scan.stamp - self.last_stamp if given else self.last_step_s
         times = scan.times[keep]
-        period = max(scan.stamp - self.last_stamp if period is None else period, 1e-3)
-        twist = gtsam.Pose3.Logmap(gtsam.Pose3(self.delta)) / period  # per second, body frame
+        twist = gtsam.Pose3.Logmap(gtsam.Pose3(T_delta)) / max(period, 1e-3)  # per second, body frame
         middle = 0.5 * (float(times.min()) + float(times.max())) if len(times) else 0.0
         T_stamp_middle = gtsam.Pose3.Expmap(middle * twist).matrix()
         return PreparedScan(_deskew(points, times - middle, twist), rings, T_stamp_middle, True)
@@ -117,64 +138,70 @@ class LoamOdometry:
             log.info("LOAM features: sensor model %s", self.sensor)
         return extract_features(points, self.loam, rings, self.sensor)
 
-    def register(self, scan: LidarScan) -> OdometryStep:
+    def start(self, scan: LidarScan) -> tuple[PreparedScan, np.ndarray]:
+        """The scan prepared and the pose (at its stamp) its registration starts from. On the
+        second scan of a recording with point times, neither it nor the first could be deskewed
+        before the first motion was known: both are prepared again with it, and the first
+        scan's features go into a new map (``PreparedScan.first_again``, which ``finish``
+        keeps). Changes no state: a ScanError after it leaves the odometry as it was."""
         prepared = self.prepare(scan)
         T_guess = self.predicted_pose(prepared.points)
-        first_again = None
-        if self.first_scan is not None and prepared.deskewed:
-            # the second scan of a recording with point times: neither it nor the first could be
-            # deskewed before the first motion was known
-            first_again = self.map_first_scan_again(np.linalg.inv(self.T_last) @ T_guess, scan.stamp - self.last_stamp)
-            prepared = self.prepare(scan)
+        if self.first_scan is None or not prepared.deskewed:
+            return prepared, T_guess
+        T_delta = np.linalg.inv(self.T_last) @ T_guess
+        period = scan.stamp - self.last_stamp
+        first = self.prepare(self.first_scan, T_delta, period)
+        T_first_middle = self.T_last @ first.T_stamp_middle
+        feature_map = FeatureMap(self.loam)
+        feature_map.add(self.features(first.points, first.rings), T_first_middle)
+        step = OdometryStep(self.first_scan.stamp, self.T_last, transformed(first.points, first.T_stamp_middle),
+                            None, True)
+        prepared = self.prepare(scan, T_delta, period)
+        return replace(prepared, first_again=FirstScanAgain(feature_map, T_first_middle, step)), T_guess
+
+    def register(self, scan: LidarScan) -> OdometryStep:
+        prepared, T_guess = self.start(scan)
         features = self.features(prepared.points, prepared.rings)
         if len(features.edges) + len(features.planes) < 10:
             raise ScanError(scan.source, f"only {len(features.edges)} edge and {len(features.planes)} planar features")
         step = self.finish(scan, prepared, features, self.refine(features, T_guess, prepared))
-        if first_again is None:
+        if prepared.first_again is None:
             return step
-        return OdometryStep(step.stamp, step.T_world_lidar, step.points, None, True, step.information, first_again)
-
-    def map_first_scan_again(self, T_delta: np.ndarray, period: float) -> OdometryStep:
-        """The feature map again from the first scan deskewed with ``T_delta`` (the first motion
-        searched) as the motion over the ``period`` of the step, which the second scan's deskewing then uses too;
-        the first scan's step with its points deskewed (``OdometryStep.first_scan_again``)."""
-        first = self.first_scan
-        self.delta = T_delta
-        prepared = self.prepare(first, period)
-        self.map = FeatureMap(self.loam)
-        self.T_last_middle = self.T_last @ prepared.T_stamp_middle
-        self.map.add(self.features(prepared.points, prepared.rings), self.T_last_middle)
-        return OdometryStep(first.stamp, self.T_last, transformed(prepared.points, prepared.T_stamp_middle), None, True)
+        return OdometryStep(step.stamp, step.T_world_lidar, step.points, None, True, step.information,
+                            prepared.first_again.step)
 
     def refine(self, features: Features, T_guess: np.ndarray, prepared: PreparedScan
                ) -> tuple[np.ndarray, np.ndarray | None]:
         """Registration from ``T_guess`` (the pose at the scan stamp; first scan: the guess
-        itself) -> the pose at the stamp, information.
+        itself) -> the pose at the stamp, information. Changes no state (``finish`` does).
 
         With ``still_hypothesis_margin``, a second registration starts from the last pose, and
-        wins when it matches clearly more features: a wrong constant-velocity guess (a hand-held
-        sensor that stops turning) otherwise converges to a wrong minimum with fewer matches."""
-        if len(self.map) == 0:
+        wins when it matches clearly more features. Then, with ``self_check``, a result that
+        looks wrong is registered again from other starts (``checked``)."""
+        feature_map = self.map if prepared.first_again is None else prepared.first_again.feature_map
+        self.pending_check = None
+        if len(feature_map) == 0:
             return T_guess, None
         to_middle = prepared.T_stamp_middle
-        result = register(features, self.map, T_guess @ to_middle, self.loam)
-        if self.loam.self_check and self.scans > 1:
-            result = self.checked(result, features, T_guess, prepared)
+        result = register(features, feature_map, T_guess @ to_middle, self.loam)
         margin = self.loam.still_hypothesis_margin
         if margin is not None and self.scans > 1:
-            still = register(features, self.map, self.T_last @ to_middle, self.loam)
+            still = register(features, feature_map, self.T_last @ to_middle, self.loam)
             if still.matches > margin * result.matches:
                 result = still
                 self.still_chosen += 1
+        if self.loam.self_check and self.scans > 1:
+            result = self.checked(result, features, feature_map, T_guess, prepared)
         T_stamp = result.T_world_lidar @ np.linalg.inv(to_middle)
         # a left (world-frame) perturbation moves the pose at the middle and at the stamp alike
         information = right_information(result.hessian, T_stamp, result.rmse, result.matches)
         return T_stamp, information
 
-    def checked(self, result: RegistrationResult, features: Features, T_guess: np.ndarray,
-                prepared: PreparedScan) -> RegistrationResult:
+    def checked(self, result: RegistrationResult, features: Features, feature_map: FeatureMap,
+                T_guess: np.ndarray, prepared: PreparedScan) -> RegistrationResult:
         """The self-check (``loam/self_check.py``): ``result``, or when it looks wrong the best
-        of it and the registrations from the other starts (most inliers)."""
+        of it and the registrations from the other starts (most inliers). What it did is
+        recorded when the scan is kept (``finish``)."""
         count = max(len(features.edges) + len(features.planes), 1)
         T_start = T_guess @ prepared.T_stamp_middle
         reasons = self.check.why(result.inliers / count, np.linalg.inv(self.T_last) @ T_guess,
@@ -186,10 +213,10 @@ class LoamOdometry:
             starts = {"no motion": self.T_last @ prepared.T_stamp_middle, "scan to scan": self.T_last @ scan_to_scan}
             kept = "constant velocity"
             for name, start in starts.items():
-                other = register(features, self.map, start, self.loam)
+                other = register(features, feature_map, start, self.loam)
                 if other.inliers > result.inliers:
                     result, kept = other, name
-        self.check.record(result.inliers / count, reasons, kept)
+        self.pending_check = (result.inliers / count, reasons, kept)
         return result
 
     def finish(self, scan: LidarScan, prepared: PreparedScan, features: Features,
@@ -197,12 +224,19 @@ class LoamOdometry:
         """The scan registered at ``pose`` (at its stamp): its features into the map, the motion
         and the points moved to the stamp."""
         T, information = pose
+        if prepared.first_again is not None:
+            self.map = prepared.first_again.feature_map
+            self.T_last_middle = prepared.first_again.T_world_middle
+        if self.pending_check is not None:
+            self.check.record(*self.pending_check)
+            self.pending_check = None
         T_middle = T @ prepared.T_stamp_middle
         self.map.add(features, T_middle)
         points = prepared.points if not prepared.deskewed else transformed(prepared.points, prepared.T_stamp_middle)
         # the motion between the sweeps' middles: what the registration measures, not the stamp
         # poses, which depend on the velocity used to move back to the stamp (a feedback loop)
         self.delta = np.linalg.inv(self.T_last_middle) @ T_middle if self.scans else np.eye(4)
+        self.last_step_s = None if self.last_stamp is None else scan.stamp - self.last_stamp
         self.T_last = T
         self.T_last_middle = T_middle
         self.last_points = points
@@ -216,8 +250,9 @@ class LoamOdometry:
 
 
 def _deskew(points: np.ndarray, times: np.ndarray, twist: np.ndarray) -> np.ndarray:
-    """Move each point from its firing time (s after the stamp) to the stamp under a constant
-    body-frame ``twist`` (rotation first, per second): first-order, as the motion in one sweep is small."""
+    """Move each point from its firing time (``times``: s after the reference time, negative
+    before it) to the reference time under a constant body-frame ``twist`` (rotation first, per
+    second): first-order, as the motion in one sweep is small."""
     omega, velocity = twist[:3], twist[3:]
     tau = times[:, None]
     return points + tau * (np.cross(omega, points) + velocity)
