@@ -113,7 +113,7 @@ def test_livox_loops_join_start_and_end_and_agree_with_the_reference(livox_runs,
     every accepted loop's relative pose is within 0.5 m / 2 deg of the reference's (a FAST-LIO2 +
     SC-PGO estimate, decimetre-level); the loops do not make the ATE worse than odometry only.
     (They improved it while the odometry drifted; with LOAM's self-check the odometry alone is
-    0.160 m, at the reference's own accuracy, and the loops leave it at 0.161 m.)"""
+    within a few centimetres of 0.15 m, the reference's own accuracy, and loops move it by 1 %.)"""
     from scipy.spatial.transform import Rotation
 
     reference = open_dataset(shared_data / "livox_avia_hku_loop",
