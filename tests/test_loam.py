@@ -196,13 +196,37 @@ def test_the_self_check_flags_collapsed_inliers_and_motion_jumps():
     still_drift[:3, 3] = [0.0, 0.11, 0.0]
     assert motion_jump(np.eye(4), still_drift, 1.0)  # standing still: 0.1 m at least
     check = SelfCheck(inlier_drop=0.85, jump=1.0)
-    assert check.why(0.6, step, small) == ["first scans"]
+    assert check.why(0.6, 1.0, step, small) == ["first scans"]
     for share in (0.60, 0.62, 0.58):
-        check.record(share, [], None)
-    assert check.why(0.55, step, small) == []  # within 85 % of the median 0.60
-    assert check.why(0.45, step, large) == ["inlier drop", "motion jump"]
-    check.record(0.61, ["inlier drop"], "scan to scan")
+        check.record(share, 1.0, [], None)
+    assert check.why(0.55, 1.0, step, small) == []  # within 85 % of the median 0.60
+    assert check.why(0.45, 1.0, step, large) == ["inlier drop", "motion jump"]
+    assert check.why(0.60, 0.1, step, small) == ["degenerate"]  # below 20 % of the recent 1.0
+    check.record(0.61, 1.0, ["inlier drop"], "scan to scan")
     assert check.summary() == {"checked": 1, "reasons": {"inlier drop": 1}, "kept": {"scan to scan": 1}}
+
+
+def test_a_corridor_is_degenerate_along_its_axis():
+    """Point-to-plane residuals on the walls, floor and ceiling of a corridor along x (normals
+    along y and z only): the Hessian holds no translation along x, whatever the rotation
+    terms; a box room holds every direction."""
+    from slam_app.lidar.loam.self_check import weakest_translation
+
+    def hessian(points: np.ndarray, normals: np.ndarray) -> np.ndarray:
+        J = np.concatenate([np.cross(points, normals), normals], axis=1)  # as LOAM's planes
+        return J.T @ J
+
+    rng = np.random.default_rng(5)
+    x = rng.uniform(-20, 20, 400)
+    walls = np.stack([x, np.where(np.arange(400) % 2, 2.0, -2.0), rng.uniform(-1, 1, 400)], axis=1)
+    floor = np.stack([x, rng.uniform(-2, 2, 400), np.where(np.arange(400) % 2, 1.5, -1.5)], axis=1)
+    corridor = np.vstack([walls, floor])
+    normals = np.vstack([np.tile([0.0, 1.0, 0.0], (400, 1)), np.tile([0.0, 0.0, 1.0], (400, 1))])
+    assert weakest_translation(hessian(corridor, normals), 800) < 1e-9
+    end_wall = np.stack([np.full(200, 20.0), rng.uniform(-2, 2, 200), rng.uniform(-1.5, 1.5, 200)], axis=1)
+    room = np.vstack([corridor, end_wall])
+    room_normals = np.vstack([normals, np.tile([1.0, 0.0, 0.0], (200, 1))])
+    assert weakest_translation(hessian(room, room_normals), 1000) > 0.05
 
 
 def test_loam_does_not_diverge_on_the_real_livox_loop(shared_data):

@@ -15,7 +15,7 @@ from slam_app.lidar.first_motion import first_motion, first_scan_points
 from slam_app.lidar.interface import OdometryStep
 from slam_app.lidar.loam.features import Features, extract_features, resolve_sensor
 from slam_app.lidar.loam.registration import FeatureMap, RegistrationResult, register
-from slam_app.lidar.loam.self_check import SelfCheck
+from slam_app.lidar.loam.self_check import SelfCheck, weakest_translation
 from slam_app.lidar.preprocess import check_point_times, check_points_in_range
 from slam_app.pointcloud import transformed
 from slam_app.types import LidarScan
@@ -114,6 +114,8 @@ class LoamOdometry:
         fed back into the next scan's velocity, and the steps swung by +-30 %: 0.3 m of 0.47 m on
         the simulator.) The first scan has no motion yet: ``start`` deskews it with the second."""
         keep = check_points_in_range(scan, self.config.min_range, self.config.max_range)
+        if keep.all():  # no copy (a KITTI scan lies within the 100 m)
+            keep = slice(None)
         points = scan.points[keep]
         rings = None if scan.rings is None else scan.rings[keep]
         if not (self.config.deskew and scan.times is not None):
@@ -204,8 +206,8 @@ class LoamOdometry:
         recorded when the scan is kept (``finish``)."""
         count = max(len(features.edges) + len(features.planes), 1)
         T_start = T_guess @ prepared.T_stamp_middle
-        reasons = self.check.why(result.inliers / count, np.linalg.inv(self.T_last) @ T_guess,
-                                 np.linalg.inv(T_start) @ result.T_world_lidar)
+        reasons = self.check.why(result.inliers / count, weakest_translation(result.hessian, result.matches),
+                                 np.linalg.inv(self.T_last) @ T_guess, np.linalg.inv(T_start) @ result.T_world_lidar)
         kept = None
         if reasons:
             voxel = self.config.effective_voxel_size()
@@ -216,7 +218,8 @@ class LoamOdometry:
                 other = register(features, feature_map, start, self.loam)
                 if other.inliers > result.inliers:
                     result, kept = other, name
-        self.pending_check = (result.inliers / count, reasons, kept)
+        self.pending_check = (result.inliers / count, weakest_translation(result.hessian, result.matches), reasons,
+                              kept)
         return result
 
     def finish(self, scan: LidarScan, prepared: PreparedScan, features: Features,
