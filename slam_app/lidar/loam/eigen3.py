@@ -40,16 +40,15 @@ def eigenvector(A: np.ndarray, value: np.ndarray) -> np.ndarray:
     noise: any vector perpendicular to the third, simple eigenvalue's eigenvector is then one, and
     that is what comes back (a matrix of one triple eigenvalue gives a unit axis)."""
     scale = np.max(np.abs(A), axis=(1, 2))
-    scale = np.where(scale > 0, scale, 1.0)
-    A, value = A / scale[:, None, None], value / scale  # unit scale: the products cannot underflow
-    vector, length = _longest_row_cross(A, value)
+    scale = np.where(scale > 0, scale, 1.0)  # at unit scale the products cannot underflow
+    vector, length = _longest_row_cross(A, value, scale)
     repeated = length <= 1e-8
     if np.any(repeated):
-        B = A[repeated]
+        B, own = A[repeated], value[repeated]
         values = symmetric_eigenvalues(B)
-        far = np.where(np.abs(values[:, 0] - value[repeated]) > np.abs(values[:, 2] - value[repeated]),
+        far = np.where(np.abs(values[:, 0] - own) > np.abs(values[:, 2] - own),
                        values[:, 0], values[:, 2])  # the eigenvalue that is not repeated
-        simple, simple_length = _longest_row_cross(B, far)
+        simple, simple_length = _longest_row_cross(B, far, scale[repeated])
         simple = simple / np.where(simple_length > 0, simple_length, 1.0)[:, None]
         axis = np.eye(3)[np.argmin(np.abs(simple), axis=1)]  # the axis least along it
         perpendicular = np.cross(simple, axis)
@@ -62,10 +61,11 @@ def eigenvector(A: np.ndarray, value: np.ndarray) -> np.ndarray:
     return vector / length[:, None]
 
 
-def _longest_row_cross(A: np.ndarray, value: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The longest cross product of two rows of ``A - value I`` and its length."""
-    m00, m11, m22 = A[:, 0, 0] - value, A[:, 1, 1] - value, A[:, 2, 2] - value
-    m01, m02, m12 = A[:, 0, 1], A[:, 0, 2], A[:, 1, 2]
+def _longest_row_cross(A: np.ndarray, value: np.ndarray, scale: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The longest cross product of two rows of ``(A - value I) / scale`` and its length."""
+    inverse = 1.0 / scale
+    m00, m11, m22 = (A[:, 0, 0] - value) * inverse, (A[:, 1, 1] - value) * inverse, (A[:, 2, 2] - value) * inverse
+    m01, m02, m12 = A[:, 0, 1] * inverse, A[:, 0, 2] * inverse, A[:, 1, 2] * inverse
     # the rows (m00, m01, m02), (m01, m11, m12), (m02, m12, m22) crossed pairwise
     candidates = np.stack([
         np.stack([m01 * m12 - m02 * m11, m02 * m01 - m00 * m12, m00 * m11 - m01 * m01], axis=1),

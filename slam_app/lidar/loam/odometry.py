@@ -82,6 +82,7 @@ class LoamOdometry:
         self.last_points: np.ndarray | None = None  # the last scan's (at its stamp), for the self-check
         self.check = SelfCheck(self.loam.self_check_inlier_drop, self.loam.self_check_jump)
         self.pending_check: tuple | None = None  # the self-check of the scan being registered
+        self.pending_still = False  # ... and whether its still start won
         self.last_step_s: float | None = None  # the time the last motion (``delta``) took
 
     def motion_guess(self) -> np.ndarray:
@@ -181,7 +182,7 @@ class LoamOdometry:
         wins when it matches clearly more features. Then, with ``self_check``, a result that
         looks wrong is registered again from other starts (``checked``)."""
         feature_map = self.map if prepared.first_again is None else prepared.first_again.feature_map
-        self.pending_check = None
+        self.pending_check, self.pending_still = None, False
         if len(feature_map) == 0:
             return T_guess, None
         to_middle = prepared.T_stamp_middle
@@ -190,8 +191,7 @@ class LoamOdometry:
         if margin is not None and self.scans > 1:
             still = register(features, feature_map, self.T_last @ to_middle, self.loam)
             if still.matches > margin * result.matches:
-                result = still
-                self.still_chosen += 1
+                result, self.pending_still = still, True
         if self.loam.self_check and self.scans > 1:
             result = self.checked(result, features, feature_map, T_guess, prepared)
         T_stamp = result.T_world_lidar @ np.linalg.inv(to_middle)
@@ -206,8 +206,9 @@ class LoamOdometry:
         recorded when the scan is kept (``finish``)."""
         count = max(len(features.edges) + len(features.planes), 1)
         T_start = T_guess @ prepared.T_stamp_middle
-        reasons = self.check.why(result.inliers / count, weakest_translation(result.hessian, result.matches),
-                                 np.linalg.inv(self.T_last) @ T_guess, np.linalg.inv(T_start) @ result.T_world_lidar)
+        weakest = weakest_translation(result.hessian, result.matches)
+        reasons = self.check.why(result.inliers / count, weakest, np.linalg.inv(self.T_last) @ T_guess,
+                                 np.linalg.inv(T_start) @ result.T_world_lidar)
         kept = None
         if reasons:
             voxel = self.config.effective_voxel_size()
@@ -218,8 +219,9 @@ class LoamOdometry:
                 other = register(features, feature_map, start, self.loam)
                 if other.inliers > result.inliers:
                     result, kept = other, name
-        self.pending_check = (result.inliers / count, weakest_translation(result.hessian, result.matches), reasons,
-                              kept)
+            if kept != "constant velocity":
+                weakest = weakest_translation(result.hessian, result.matches)
+        self.pending_check = (result.inliers / count, weakest, reasons, kept)
         return result
 
     def finish(self, scan: LidarScan, prepared: PreparedScan, features: Features,
@@ -232,7 +234,8 @@ class LoamOdometry:
             self.T_last_middle = prepared.first_again.T_world_middle
         if self.pending_check is not None:
             self.check.record(*self.pending_check)
-            self.pending_check = None
+        self.still_chosen += self.pending_still
+        self.pending_check, self.pending_still = None, False
         T_middle = T @ prepared.T_stamp_middle
         self.map.add(features, T_middle)
         points = prepared.points if not prepared.deskewed else transformed(prepared.points, prepared.T_stamp_middle)

@@ -17,7 +17,7 @@ from slam_app.config import LoamConfig
 from slam_app.lidar.information import skew
 from slam_app.lidar.loam.eigen3 import eigenvector, symmetric_eigenvalues
 from slam_app.lidar.loam.features import Features
-from slam_app.pointcloud import voxel_downsample
+from slam_app.pointcloud import transformed, voxel_downsample
 
 
 @dataclass(frozen=True, eq=False)
@@ -62,10 +62,10 @@ class FeatureMap:
         return len(self.edges) + len(self.planes)
 
     def add(self, features: Features, T_world_lidar: np.ndarray) -> None:
-        R, t = T_world_lidar[:3, :3], T_world_lidar[:3, 3]
+        t = T_world_lidar[:3, 3]
         radius_sq = self.config.map_radius**2
-        edges = np.vstack([self.edges, features.edges @ R.T + t])
-        planes = np.vstack([self.planes, features.planes @ R.T + t])
+        edges = np.vstack([self.edges, transformed(features.edges, T_world_lidar)])
+        planes = np.vstack([self.planes, transformed(features.planes, T_world_lidar)])
         edges = edges[np.einsum("ij,ij->i", edges - t, edges - t) < radius_sq]
         planes = planes[np.einsum("ij,ij->i", planes - t, planes - t) < radius_sq]
         # the map keeps half the scan's feature spacing: more detail than one scan, bounded size
@@ -88,7 +88,7 @@ class FeatureMap:
                     shape: str) -> Correspondences:
         if tree is None or len(source) == 0:
             return Correspondences(np.empty((0, 3)), np.empty((0, 3)), np.empty((0, 3)))
-        world = source @ T[:3, :3].T + T[:3, 3]
+        world = transformed(source, T)
         ok, mean, covariance, values = _neighbourhoods(tree, map_points, world, self.config.neighbours,
                                                        self.config.max_neighbour_distance)
         if shape == "line":
