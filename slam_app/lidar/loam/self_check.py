@@ -11,10 +11,11 @@ scan against the last one finds (``lidar/first_motion.py``), and the result with
 inliers is kept. A sensor's first steps are always checked: there is no history to trust yet.
 
 Chosen on livox_avia_hku_loop, where LOAM's basin is small (sparse 70 deg scans, hand-held
-motion at uneven spacing): started from the reference's motion its steps are 1-5 cm off, from the
-constant-velocity guess it diverged (odometry ATE 6 m); kitti_hdl64_101 is checked on its first
-scans only (bench/any_lidar.py). The degenerate rule is a guess: no recording here has a
-degenerate stretch; it flags none of kitti_hdl64_101's scans and 2 of the Livox loop's.
+motion at uneven spacing): from the constant-velocity guess it diverged (odometry ATE 6 m). There
+it checks 222 of 314 scans (``slam-app map ... --lidar-odometry loam``, ``metrics.json``
+``odometry.self_check``); kitti_hdl64_101 is checked on its first scans only. The degenerate rule
+is a guess: no recording here has a degenerate stretch; it flags none of kitti_hdl64_101's scans
+and 4 of the Livox loop's.
 """
 
 from __future__ import annotations
