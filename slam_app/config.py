@@ -53,13 +53,6 @@ class LoamConfig(_Strict):
     outer_iterations: int = Field(3, ge=1, description="re-associations per scan")
     inner_iterations: int = Field(4, ge=1, description="Gauss-Newton steps per association")
     robust_scale: float = Field(0.1, gt=0, description="m, Cauchy kernel scale on the residuals")
-    self_check: bool = Field(True, description="register a scan whose inliers collapse or whose motion jumps "
-                             "again from no motion and from a scan-to-scan ICP, keeping the result with the most "
-                             "inliers (lidar/loam/self_check.py)")
-    self_check_inlier_drop: float = Field(0.85, gt=0, le=1, description="check a registration whose inlier share "
-                                          "is below this fraction of the median of the last 10 scans'")
-    self_check_jump: float = Field(1.0, gt=0, description="check a registration that moves the predicted pose by "
-                                   "more than this times the predicted step (at least 0.1 m / 2 deg)")
     still_hypothesis_margin: float | None = Field(
         None, gt=0, description="also register from the last pose (no motion) and keep that result when it has this "
         "factor more correspondences than the constant-velocity one (e.g. 1.1); for hand-held motion, where the "
@@ -169,6 +162,18 @@ class GenzConfig(_Strict):
     min_motion_th: float = Field(0.1, gt=0, description="m: motion below which the threshold does not adapt")
 
 
+class SelfCheckConfig(_Strict):
+    """The odometry's self-check (every backend, ``lidar/self_check.py``)."""
+
+    enabled: bool = Field(True, description="register a scan whose inliers collapse, whose Hessian turns degenerate "
+                          "or whose motion jumps again from no motion and from a scan-to-scan ICP, keeping the "
+                          "result with the most inliers")
+    inlier_drop: float = Field(0.85, gt=0, le=1, description="check a registration whose inlier share is below this "
+                               "fraction of the median of the last 10 scans'")
+    jump: float = Field(1.0, gt=0, description="check a registration that moves the predicted pose by more than "
+                        "this times the predicted step (at least 0.1 m / 2 deg)")
+
+
 class LidarConfig(_Strict):
     """Lidar odometry: the range crop and deskewing every backend shares, the backend choice,
     KISS-ICP's settings and LOAM's."""
@@ -193,6 +198,7 @@ class LidarConfig(_Strict):
     kiss: KissConfig = KissConfig()
     kiss_start: KissStartConfig = KissStartConfig()
     sweep_times: SweepTimesConfig = SweepTimesConfig()
+    self_check: SelfCheckConfig = SelfCheckConfig()
     loam: LoamConfig = LoamConfig()
     genz: GenzConfig = GenzConfig()
 
@@ -373,6 +379,9 @@ MOVED_KEYS: dict[str, str] = {
     "lidar.imu_odometry_cauchy": "graph.with_imu.odometry_kernel_param",
     "lidar.imu_odometry_effective_points": "graph.with_imu.odometry_effective_points",
     "loop.optimize": "graph.enabled",
+    "lidar.loam.self_check": "lidar.self_check.enabled",
+    "lidar.loam.self_check_inlier_drop": "lidar.self_check.inlier_drop",
+    "lidar.loam.self_check_jump": "lidar.self_check.jump",
 }
 
 
@@ -387,8 +396,11 @@ def _old_key(data: dict[str, Any]) -> str | None:
     """The message for the first key of an earlier version in ``data``, or None."""
     for old, message in [*((o, f"has moved to {n}") for o, n in MOVED_KEYS.items()),
                          *((o, f"is gone: {why}") for o, why in REMOVED_KEYS.items())]:
-        section, key = old.split(".")
-        if isinstance(data.get(section), dict) and key in data[section]:
+        *sections, key = old.split(".")
+        node: Any = data
+        for section in sections:
+            node = node.get(section) if isinstance(node, dict) else None
+        if isinstance(node, dict) and key in node:
             return f"config key {old} {message}"
     return None
 

@@ -135,6 +135,9 @@ def test_config_names_moved_keys_and_round_trips(tmp_path):
     (tmp_path / "graph_off.yaml").write_text("loop:\n  optimize: false\n")
     with pytest.raises(InputError, match="loop.optimize has moved to graph.enabled"):
         load_config(tmp_path / "graph_off.yaml")
+    (tmp_path / "check.yaml").write_text("lidar:\n  loam:\n    self_check_jump: 2.0\n")  # three levels deep
+    with pytest.raises(InputError, match="lidar.loam.self_check_jump has moved to lidar.self_check.jump"):
+        load_config(tmp_path / "check.yaml")
     (tmp_path / "flush.yaml").write_text("run:\n  flush_interval_s: 1.0\n")
     with pytest.raises(InputError, match="run.flush_interval_s is gone: .* run.checkpoint_interval_s"):
         load_config(tmp_path / "flush.yaml")

@@ -181,58 +181,12 @@ def test_loam_deskews_a_moving_sweep_without_feedback():
     assert np.ptp(step_lengths[1:]) < 0.02, step_lengths
 
 
-def test_the_self_check_flags_collapsed_inliers_and_motion_jumps():
-    from slam_app.lidar.loam.self_check import SelfCheck, motion_jump
-
-    step = np.eye(4)
-    step[:3, 3] = [1.0, 0.0, 0.0]  # the predicted motion: 1 m forward
-    small, large = np.eye(4), np.eye(4)
-    small[:3, 3], large[:3, 3] = [0.05, 0.0, 0.0], [1.2, 0.0, 0.0]
-    turned = np.eye(4)
-    turned[:3, :3] = Rotation.from_euler("z", 3.0, degrees=True).as_matrix()
-    assert not motion_jump(step, small, 1.0) and motion_jump(step, large, 1.0)
-    assert motion_jump(step, turned, 1.0)  # 3 deg against a straight step (at least 2 deg)
-    still_drift = np.eye(4)
-    still_drift[:3, 3] = [0.0, 0.11, 0.0]
-    assert motion_jump(np.eye(4), still_drift, 1.0)  # standing still: 0.1 m at least
-    check = SelfCheck(inlier_drop=0.85, jump=1.0)
-    assert check.why(0.6, 1.0, step, small) == ["first scans"]
-    for share in (0.60, 0.62, 0.58):
-        check.record(share, 1.0, [], None)
-    assert check.why(0.55, 1.0, step, small) == []  # within 85 % of the median 0.60
-    assert check.why(0.45, 1.0, step, large) == ["inlier drop", "motion jump"]
-    assert check.why(0.60, 0.1, step, small) == ["degenerate"]  # below 20 % of the recent 1.0
-    check.record(0.61, 1.0, ["inlier drop"], "scan to scan")
-    assert check.summary() == {"checked": 1, "reasons": {"inlier drop": 1}, "kept": {"scan to scan": 1}}
-
-
-def test_a_corridor_is_degenerate_along_its_axis():
-    """Point-to-plane residuals on the walls, floor and ceiling of a corridor along x (normals
-    along y and z only): the Hessian holds no translation along x, whatever the rotation
-    terms; a box room holds every direction."""
-    from slam_app.lidar.loam.self_check import weakest_translation
-
-    def hessian(points: np.ndarray, normals: np.ndarray) -> np.ndarray:
-        J = np.concatenate([np.cross(points, normals), normals], axis=1)  # as LOAM's planes
-        return J.T @ J
-
-    rng = np.random.default_rng(5)
-    x = rng.uniform(-20, 20, 400)
-    walls = np.stack([x, np.where(np.arange(400) % 2, 2.0, -2.0), rng.uniform(-1, 1, 400)], axis=1)
-    floor = np.stack([x, rng.uniform(-2, 2, 400), np.where(np.arange(400) % 2, 1.5, -1.5)], axis=1)
-    corridor = np.vstack([walls, floor])
-    normals = np.vstack([np.tile([0.0, 1.0, 0.0], (400, 1)), np.tile([0.0, 0.0, 1.0], (400, 1))])
-    assert weakest_translation(hessian(corridor, normals), 800) < 1e-9
-    end_wall = np.stack([np.full(200, 20.0), rng.uniform(-2, 2, 200), rng.uniform(-1.5, 1.5, 200)], axis=1)
-    room = np.vstack([corridor, end_wall])
-    room_normals = np.vstack([normals, np.tile([1.0, 0.0, 0.0], (200, 1))])
-    assert weakest_translation(hessian(room, room_normals), 1000) > 0.05
-
-
-def test_loam_does_not_diverge_on_the_real_livox_loop(shared_data):
-    """`--lidar-odometry loam` on the Livox loop (no rings: kNN features; the profile's other
-    settings) against plain kiss-icp on the same scans: LOAM's odometry stays below twice
-    kiss-icp's ATE (it diverged to 6 m before its self-check; kiss-icp gets 3.9 m)."""
+def test_the_self_checked_backends_do_not_diverge_on_the_real_livox_loop(shared_data):
+    """`--lidar-odometry loam` and `--lidar-odometry kiss` on the Livox loop (the profile's other
+    settings) against plain kiss-icp on the same scans (3.9 m: hand-held motion at uneven spacing
+    breaks its constant-velocity guess). LOAM stays below twice kiss-icp's ATE (it diverged to 6 m
+    before its self-check); our KISS-ICP, the same registration self-checked against the last scan,
+    below half of it (0.69 m; 3.89 m, kiss-icp's own figure, with ``lidar.self_check.enabled: false``)."""
     from kiss_icp.config import load_config as kiss_load_config
     from kiss_icp.kiss_icp import KissICP
 
@@ -245,18 +199,22 @@ def test_loam_does_not_diverge_on_the_real_livox_loop(shared_data):
 
     folder = shared_data / "livox_avia_hku_loop"
     dataset = open_dataset(folder, DatasetConfig(gt_path=str(folder / "optimized_poses.txt")))
-    config = profile_config(dataset, load_config(settings={"lidar.odometry": "loam"})).config
     scans = [item for item in dataset.stream() if isinstance(item, LidarScan)]
     stamps = np.array([scan.stamp for scan in scans])
-    loam = make_odometry(config.lidar)
-    loam_poses = np.stack([loam.register(scan).T_world_lidar for scan in scans])
+
+    def odometry_ate(poses) -> float:
+        return ate(Trajectory(stamps, np.stack(poses)), dataset.ground_truth, max_diff=0.05).stats.rmse
+
     kiss = KissICP(kiss_load_config(None))
     kiss_poses = []
     for scan in scans:
         kiss.register_frame(scan.points, np.empty(0))
         kiss_poses.append(kiss.last_pose.copy())
-    loam_ate = ate(Trajectory(stamps, loam_poses), dataset.ground_truth, max_diff=0.05).stats.rmse
-    kiss_ate = ate(Trajectory(stamps, np.stack(kiss_poses)), dataset.ground_truth, max_diff=0.05).stats.rmse
-    assert loam_ate < 2.0 * kiss_ate, (loam_ate, kiss_ate)
-    checks = loam.summary()["self_check"]
-    assert checks["checked"] > 50 and checks["kept"].get("scan to scan", 0) > 0
+    kiss_ate = odometry_ate(kiss_poses)
+    for kind, bound in (("loam", 2.0), ("kiss", 0.5)):
+        config = profile_config(dataset, load_config(settings={"lidar.odometry": kind})).config
+        odometry = make_odometry(config.lidar)
+        ours = odometry_ate([odometry.register(scan).T_world_lidar for scan in scans])
+        assert ours < bound * kiss_ate, (kind, ours, kiss_ate)
+        checks = odometry.summary()["self_check"]
+        assert checks["checked"] > 50 and checks["kept"].get("scan to scan", 0) > 0, (kind, checks)

@@ -29,8 +29,10 @@ from slam_app.lidar.field_of_view import sees_all_around
 from slam_app.lidar.first_motion import first_motion, first_scan_points
 from slam_app.lidar.interface import OdometryStep
 from slam_app.lidar.kiss import interpolate_in_sweep, sweep_fraction
+from slam_app.lidar.last_scan import LastScan, checked_against_last_scan
 from slam_app.lidar.plane_icp import align_to_young_map
 from slam_app.lidar.preprocess import check_point_times, check_points_in_range
+from slam_app.lidar.self_check import SelfCheck
 from slam_app.pointcloud import transformed
 from slam_app.types import LidarScan
 
@@ -103,6 +105,9 @@ class GenzOdometry:
         self.first_points: np.ndarray | None = None  # the first scan's, until the second registers
         self.pending_first: LidarScan | None = None  # the first scan with point times, until the second
         self.plane_scans = config.kiss_start.plane_scans  # young-map scans registered point-to-plane
+        self.check = SelfCheck(config.self_check.inlier_drop, config.self_check.jump) if config.self_check.enabled \
+            else None
+        self.last_scan: LastScan | None = None  # the last scan's map points, for the self-check
 
     def __getstate__(self) -> dict:
         """For a checkpoint: the voxel map's points and the threshold's history as arrays."""
@@ -110,7 +115,8 @@ class GenzOdometry:
                 "threshold_log": self.threshold_log, "source_voxel": self.source_voxel,
                 "first_pose": self.first_pose, "last_pose": self.last_pose, "last_delta": self.last_delta,
                 "scans": self.scans, "guess_given": self.guess_given, "first_points": self.first_points,
-                "pending_first": self.pending_first, "plane_scans": self.plane_scans}
+                "pending_first": self.pending_first, "plane_scans": self.plane_scans, "check": self.check,
+                "last_scan": None if self.last_scan is None else (self.last_scan.points, self.last_scan.T_world_lidar)}
 
     def __setstate__(self, state: dict) -> None:
         self.__init__(state["config"])
@@ -121,6 +127,9 @@ class GenzOdometry:
         self.first_pose, self.last_pose, self.last_delta = state["first_pose"], state["last_pose"], state["last_delta"]
         self.scans, self.guess_given, self.first_points = state["scans"], state["guess_given"], state["first_points"]
         self.pending_first, self.plane_scans = state["pending_first"], state["plane_scans"]
+        self.check = state.get("check", self.check)
+        if state.get("last_scan") is not None:
+            self.last_scan = LastScan(*state["last_scan"])
 
     def _threshold_step(self, entry: np.ndarray | None) -> float | None:
         self.threshold_log.append(entry)
@@ -142,7 +151,10 @@ class GenzOdometry:
         self.guess_given = True
 
     def summary(self) -> dict:
-        return {"kind": "genz", "source_voxel_m": self.source_voxel}
+        out = {"kind": "genz", "source_voxel_m": self.source_voxel}
+        if self.check is not None:
+            out["self_check"] = self.check.summary()
+        return out
 
     def _in_range(self, scan: LidarScan) -> tuple[np.ndarray, np.ndarray | None]:
         """The scan's points within the range crop and, when it deskews with point times, their
@@ -177,9 +189,21 @@ class GenzOdometry:
         frame_downsample, _ = self._downsample(frame)
         self._threshold_step(np.eye(4))
         self.local_map._update(_vectors(frame_downsample), T_world_lidar)
+        self.remember(frame_downsample, T_world_lidar)
         self.first_pose = self.last_pose = T_world_lidar.copy()
         self.last_delta = np.eye(4)
         self.first_points = first_scan_points(frame, self.config.effective_voxel_size())
+
+    def remember(self, frame_downsample: np.ndarray, T_world_lidar: np.ndarray) -> None:
+        """The scan just mapped, for the next one's self-check."""
+        if self.check is not None:
+            self.last_scan = LastScan(frame_downsample, T_world_lidar)
+
+    def _align(self, source: np.ndarray, T_start: np.ndarray, sigma: float) -> np.ndarray:
+        with _quiet_stdout():
+            return np.asarray(self.registration._align_points_to_map(
+                _vectors(source), self.local_map, T_start, 3.0 * sigma, sigma / 3.0))
+
 
     @staticmethod
     def _follows(first: LidarScan, scan: LidarScan) -> bool:
@@ -237,11 +261,14 @@ class GenzOdometry:
             new_pose = align_to_young_map(source, np.asarray(self.local_map._point_cloud()), initial_guess, sigma,
                                           self.config.effective_voxel_size())
         else:
-            with _quiet_stdout():
-                new_pose = np.asarray(self.registration._align_points_to_map(
-                    _vectors(source), self.local_map, initial_guess, 3.0 * sigma, sigma / 3.0))
+            new_pose = self._align(source, initial_guess, sigma)
+            if self.check is not None and self.last_scan is not None:
+                new_pose = checked_against_last_scan(self.check, self.last_scan, source, frame_downsample, new_pose,
+                                                     initial_guess, lambda T: self._align(source, T, sigma),
+                                                     self.config.effective_voxel_size())
         self._threshold_step(np.linalg.inv(initial_guess) @ new_pose)
         self.local_map._update(_vectors(frame_downsample), new_pose)
+        self.remember(frame_downsample, new_pose)
         self.last_delta = np.linalg.inv(self.last_pose) @ new_pose
         self.last_pose = new_pose
         self.first_points = None

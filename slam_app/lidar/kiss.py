@@ -11,8 +11,10 @@ from kiss_icp.kiss_icp import KissICP
 from slam_app.config import LidarConfig
 from slam_app.lidar.field_of_view import sees_all_around
 from slam_app.lidar.interface import OdometryStep
+from slam_app.lidar.last_scan import LastScan, checked_against_last_scan
 from slam_app.lidar.plane_icp import align_to_young_map
 from slam_app.lidar.preprocess import check_point_times, check_points_in_range
+from slam_app.lidar.self_check import SelfCheck
 from slam_app.pointcloud import transformed
 from slam_app.types import LidarScan
 
@@ -63,7 +65,8 @@ class _KissICP(KissICP):
     """KissICP that keeps the map-resolution downsample (voxel / 2) of the last scan, so that
     keyframes need not downsample the scan a second time, and the deviations its threshold saw;
     its first ``plane_scans`` scans after the first are registered point-to-plane (see
-    ``KissStartConfig``), the rest as KISS-ICP does."""
+    ``KissStartConfig``), the rest as KISS-ICP does, each then self-checked against the last
+    scan once ``start_checking`` gave it a check (``lidar/self_check.py``)."""
 
     last_frame_downsample: np.ndarray | None = None
 
@@ -72,6 +75,14 @@ class _KissICP(KissICP):
         self.adaptive_threshold = _RecordedThreshold(self.adaptive_threshold)
         self.plane_scans = plane_scans
         self.scans_mapped = 0
+        self.check: SelfCheck | None = None
+        self.last_scan: LastScan | None = None
+
+    def start_checking(self, check: SelfCheck) -> None:
+        """Self-check every later registration with ``check``, from the last scan on."""
+        self.check = check
+        if self.last_frame_downsample is not None:
+            self.last_scan = LastScan(self.last_frame_downsample, self.last_pose)
 
     def voxelize(self, iframe):
         source, frame_downsample = super().voxelize(iframe)
@@ -79,22 +90,34 @@ class _KissICP(KissICP):
         return source, frame_downsample
 
     def register_frame(self, frame, timestamps):
+        """KissICP.register_frame's steps: the alignment point-to-plane on a young map, and
+        self-checked after it."""
         young = 0 < self.scans_mapped <= self.plane_scans
         self.scans_mapped += 1
-        if not young:
-            return super().register_frame(frame, timestamps)
-        # KissICP.register_frame's steps with the alignment done point-to-plane
         frame = self.preprocessor.preprocess(frame, timestamps, self.last_delta)
         source, frame_downsample = self.voxelize(frame)
         sigma = self.adaptive_threshold.get_threshold()
         initial_guess = self.last_pose @ self.last_delta
-        new_pose = align_to_young_map(source, self.local_map.point_cloud(), initial_guess, sigma,
-                                      self.config.mapping.voxel_size)
+        if young:
+            new_pose = align_to_young_map(source, self.local_map.point_cloud(), initial_guess, sigma,
+                                          self.config.mapping.voxel_size)
+        else:
+            new_pose = self._align(source, initial_guess, sigma)
+            if self.check is not None and self.last_scan is not None:
+                new_pose = checked_against_last_scan(self.check, self.last_scan, source, frame_downsample, new_pose,
+                                                     initial_guess, lambda T: self._align(source, T, sigma),
+                                                     self.config.mapping.voxel_size)
         self.adaptive_threshold.update_model_deviation(np.linalg.inv(initial_guess) @ new_pose)
         self.local_map.update(frame_downsample, new_pose)
         self.last_delta = np.linalg.inv(self.last_pose) @ new_pose
         self.last_pose = new_pose
+        if self.check is not None:
+            self.last_scan = LastScan(frame_downsample, new_pose)
         return frame, source
+
+    def _align(self, source: np.ndarray, T_start: np.ndarray, sigma: float) -> np.ndarray:
+        return self.registration.align_points_to_map(points=source, voxel_map=self.local_map, initial_guess=T_start,
+                                                     max_correspondance_distance=3 * sigma, kernel=sigma)
 
 
 FIRST_MOTION_PASSES = 6
@@ -102,10 +125,14 @@ FIRST_MOTION_TOLERANCE_M = 0.005  # and 1e-3 rad: the first motion has stopped c
 
 
 class KissOdometry:
-    """KISS-ICP with the scan checks it lacks (all-equal point times abort it, empty scans)."""
+    """KISS-ICP with the scan checks it lacks (all-equal point times abort it, empty scans) and
+    the self-check (``lidar.self_check``, unless ``self_checked`` is False: a hybrid checks
+    its LOAM part)."""
 
-    def __init__(self, config: LidarConfig) -> None:
+    def __init__(self, config: LidarConfig, self_checked: bool = True) -> None:
         self.config = config
+        self.check = (SelfCheck(config.self_check.inlier_drop, config.self_check.jump)
+                      if self_checked and config.self_check.enabled else None)
         # young-map scans registered point-to-plane: ground rings come from a spinning lidar,
         # so the first scan decides (a sensor that does not see all around gets none)
         self.plane_scans = config.kiss_start.plane_scans
@@ -117,14 +144,18 @@ class KissOdometry:
         # gives the motion to map it again with (see register)
         self.first_scan: LidarScan | None = None
 
-    def _new_kiss(self) -> _KissICP:
-        return _KissICP(kiss_config(self.config), self.plane_scans)
+    def _new_kiss(self, checked: bool = True) -> _KissICP:
+        kiss = _KissICP(kiss_config(self.config), self.plane_scans)
+        if checked and self.check is not None:
+            kiss.start_checking(self.check)
+        return kiss
 
     def __getstate__(self) -> dict:
         """For a checkpoint: the pybind parts (local map, threshold) as arrays."""
         kiss = self.kiss
         deviations = kiss.adaptive_threshold.deviations
-        return {"config": self.config, "T_stamp_end": self.T_stamp_end, "last_pose": kiss.last_pose,
+        return {"config": self.config, "check": self.check, "last_frame_downsample": kiss.last_frame_downsample,
+                "T_stamp_end": self.T_stamp_end, "last_pose": kiss.last_pose,
                 "first_scan": self.first_scan, "plane_scans": self.plane_scans, "scans_mapped": kiss.scans_mapped,
                 "last_delta": kiss.last_delta, "map_points": kiss.local_map.point_cloud(),
                 "deviations": np.stack(deviations) if deviations else np.empty((0, 4, 4))}
@@ -133,12 +164,16 @@ class KissOdometry:
         """Rebuild from ``__getstate__``: the same voxels (each voxel's points in their order) and
         threshold, so registrations go on exactly as without the checkpoint."""
         self.__init__(state["config"])
+        self.check = state.get("check", self.check)
         self.plane_scans = state.get("plane_scans", self.plane_scans)
-        self.kiss = kiss = self._new_kiss()
+        self.kiss = kiss = self._new_kiss(checked=False)
         kiss.local_map.add_points(state["map_points"])
         for deviation in state["deviations"]:
             kiss.adaptive_threshold.update_model_deviation(deviation)
         kiss.last_pose, kiss.last_delta = state["last_pose"], state["last_delta"]
+        kiss.last_frame_downsample = state.get("last_frame_downsample")
+        if self.check is not None:
+            kiss.start_checking(self.check)
         # a checkpoint from before the start was searched: past the start, no young map
         kiss.scans_mapped = state.get("scans_mapped", kiss.plane_scans + 1)
         self.T_stamp_end = state["T_stamp_end"]
@@ -156,7 +191,10 @@ class KissOdometry:
         self.kiss.last_delta = np.linalg.inv(self.kiss.last_pose) @ T_world_lidar @ self.T_stamp_end
 
     def summary(self) -> dict:
-        return {"kind": "kiss"}
+        out = {"kind": "kiss"}
+        if self.check is not None:
+            out["self_check"] = self.check.summary()
+        return out
 
     def _search_first_motion(self, scan: LidarScan) -> tuple[np.ndarray, np.ndarray, OdometryStep]:
         """Register the second scan while searching the motion the first two share.
@@ -171,7 +209,7 @@ class KissOdometry:
         f0 = sweep_fraction(first.times)
         T_delta = self.kiss.last_delta.copy()
         for _ in range(FIRST_MOTION_PASSES):
-            kiss = self._new_kiss()
+            kiss = self._new_kiss(checked=False)
             T_stamp0_end0 = np.linalg.inv(interpolate_in_sweep(np.eye(4), T_delta, f0))
             # on the empty map KISS-ICP keeps its prediction last_pose @ last_delta
             kiss.last_pose, kiss.last_delta = np.linalg.inv(T_delta) @ T_stamp0_end0, T_delta
@@ -183,6 +221,8 @@ class KissOdometry:
             delta_used, T_delta, self.kiss = T_delta, T_delta_found, kiss
             if np.linalg.norm(change[3:]) < FIRST_MOTION_TOLERANCE_M and np.linalg.norm(change[:3]) < 1e-3:
                 break
+        if self.check is not None:
+            self.kiss.start_checking(self.check)
         first_step = OdometryStep(first.stamp, np.eye(4), transformed(first_frame, T_stamp0_end0),
                                   transformed(first_downsampled, T_stamp0_end0), True)
         return delta_used, frame, first_step

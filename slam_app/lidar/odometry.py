@@ -28,7 +28,7 @@ class HybridOdometry:
 
     def __init__(self, config: LidarConfig) -> None:
         self.order = config.loam.hybrid_order
-        self.kiss = KissOdometry(config)
+        self.kiss = KissOdometry(config, self_checked=False)  # LOAM's part is checked
         self.loam = LoamOdometry(config)
         self._T_kiss_last: np.ndarray | None = None
 

@@ -1,6 +1,6 @@
 # Livox Avia style solid-state lidar: 70 deg FoV, sparse scans, hand-held.
-# Odometry: LOAM features (kNN neighbourhoods: no rings) seed KISS-ICP. LOAM's self-check
-# (lidar/loam/self_check.py) registers a scan whose inliers collapse or whose motion jumps again
+# Odometry: LOAM features (kNN neighbourhoods: no rings) seed KISS-ICP. The self-check
+# (lidar/self_check.py) registers a scan whose inliers collapse or whose motion jumps again
 # from other starts: hand-held motion breaks the constant-velocity guess. It replaced a second
 # start from the last pose with a margin picked on this data (still_hypothesis_margin 1.1). On
 # the one Livox recording here (livox_avia_hku_loop) this is the sensor profile's choice too;

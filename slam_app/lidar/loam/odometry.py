@@ -15,8 +15,8 @@ from slam_app.lidar.first_motion import first_motion, first_scan_points
 from slam_app.lidar.interface import OdometryStep
 from slam_app.lidar.loam.features import Features, extract_features, resolve_sensor
 from slam_app.lidar.loam.registration import FeatureMap, RegistrationResult, register
-from slam_app.lidar.loam.self_check import SelfCheck, weakest_translation
 from slam_app.lidar.preprocess import check_point_times, check_points_in_range
+from slam_app.lidar.self_check import Registered, SelfCheck, weakest_translation
 from slam_app.pointcloud import transformed
 from slam_app.types import LidarScan
 
@@ -62,7 +62,7 @@ def right_information(hessian_left: np.ndarray, T_world_lidar: np.ndarray, rmse:
 
 class LoamOdometry:
     """Features per scan, scan-to-map registration from a constant-velocity prediction (checked,
-    ``loam/self_check.py``: a registration that looks wrong is done again from other starts),
+    ``lidar/self_check.py``: a registration that looks wrong is done again from other starts),
     map update."""
 
     def __init__(self, config: LidarConfig) -> None:
@@ -80,9 +80,8 @@ class LoamOdometry:
         self.first_points: np.ndarray | None = None  # the first scan's, until the second registers
         self.first_scan: LidarScan | None = None  # the first scan, with point times, until then
         self.last_points: np.ndarray | None = None  # the last scan's (at its stamp), for the self-check
-        self.check = SelfCheck(self.loam.self_check_inlier_drop, self.loam.self_check_jump)
-        self.pending_check: tuple | None = None  # the self-check of the scan being registered
-        self.pending_still = False  # ... and whether its still start won
+        self.check = SelfCheck(config.self_check.inlier_drop, config.self_check.jump)
+        self.pending_still = False  # whether the still start won on the scan being registered
         self.last_step_s: float | None = None  # the time the last motion (``delta``) took
 
     def motion_guess(self) -> np.ndarray:
@@ -94,7 +93,7 @@ class LoamOdometry:
 
     def summary(self) -> dict:
         out = {"kind": "loam", "loam_still_start_chosen": self.still_chosen}
-        if self.loam.self_check:
+        if self.config.self_check.enabled:
             out["self_check"] = self.check.summary()
         return out
 
@@ -179,10 +178,11 @@ class LoamOdometry:
         itself) -> the pose at the stamp, information. Changes no state (``finish`` does).
 
         With ``still_hypothesis_margin``, a second registration starts from the last pose, and
-        wins when it matches clearly more features. Then, with ``self_check``, a result that
+        wins when it matches clearly more features. Then, with ``lidar.self_check``, a result that
         looks wrong is registered again from other starts (``checked``)."""
         feature_map = self.map if prepared.first_again is None else prepared.first_again.feature_map
-        self.pending_check, self.pending_still = None, False
+        self.check.discard()
+        self.pending_still = False
         if len(feature_map) == 0:
             return T_guess, None
         to_middle = prepared.T_stamp_middle
@@ -192,7 +192,7 @@ class LoamOdometry:
             still = register(features, feature_map, self.T_last @ to_middle, self.loam)
             if still.matches > margin * result.matches:
                 result, self.pending_still = still, True
-        if self.loam.self_check and self.scans > 1:
+        if self.config.self_check.enabled and self.scans > 1:
             result = self.checked(result, features, feature_map, T_guess, prepared)
         T_stamp = result.T_world_lidar @ np.linalg.inv(to_middle)
         # a left (world-frame) perturbation moves the pose at the middle and at the stamp alike
@@ -201,28 +201,26 @@ class LoamOdometry:
 
     def checked(self, result: RegistrationResult, features: Features, feature_map: FeatureMap,
                 T_guess: np.ndarray, prepared: PreparedScan) -> RegistrationResult:
-        """The self-check (``loam/self_check.py``): ``result``, or when it looks wrong the best
-        of it and the registrations from the other starts (most inliers). What it did is
-        recorded when the scan is kept (``finish``)."""
+        """The self-check (``lidar/self_check.py``) on LOAM's own matches: ``result``, or when
+        it looks wrong the best of it and the registrations from the other starts (most inliers).
+        What it did is recorded when the scan is kept (``finish``)."""
         count = max(len(features.edges) + len(features.planes), 1)
-        T_start = T_guess @ prepared.T_stamp_middle
-        weakest = weakest_translation(result.hessian, result.matches)
-        reasons = self.check.why(result.inliers / count, weakest, np.linalg.inv(self.T_last) @ T_guess,
-                                 np.linalg.inv(T_start) @ result.T_world_lidar)
-        kept = None
-        if reasons:
+
+        def registered(outcome: RegistrationResult) -> Registered:
+            return Registered(outcome.T_world_lidar, outcome.inliers / count,
+                              weakest_translation(outcome.hessian, outcome.matches), outcome)
+
+        def register_from(T_start: np.ndarray) -> Registered:
+            return registered(register(features, feature_map, T_start, self.loam))
+
+        def other_starts() -> dict[str, np.ndarray]:
             voxel = self.config.effective_voxel_size()
             scan_to_scan = first_motion(first_scan_points(self.last_points, voxel), prepared.points, voxel)
-            starts = {"no motion": self.T_last @ prepared.T_stamp_middle, "scan to scan": self.T_last @ scan_to_scan}
-            kept = "constant velocity"
-            for name, start in starts.items():
-                other = register(features, feature_map, start, self.loam)
-                if other.inliers > result.inliers:
-                    result, kept = other, name
-            if kept != "constant velocity":
-                weakest = weakest_translation(result.hessian, result.matches)
-        self.pending_check = (result.inliers / count, weakest, reasons, kept)
-        return result
+            return {"no motion": self.T_last @ prepared.T_stamp_middle, "scan to scan": self.T_last @ scan_to_scan}
+
+        kept = self.check.run(registered(result), T_guess @ prepared.T_stamp_middle,
+                              np.linalg.inv(self.T_last) @ T_guess, register_from, other_starts)
+        return kept.detail
 
     def finish(self, scan: LidarScan, prepared: PreparedScan, features: Features,
                pose: tuple[np.ndarray, np.ndarray | None]) -> OdometryStep:
@@ -232,10 +230,9 @@ class LoamOdometry:
         if prepared.first_again is not None:
             self.map = prepared.first_again.feature_map
             self.T_last_middle = prepared.first_again.T_world_middle
-        if self.pending_check is not None:
-            self.check.record(*self.pending_check)
+        self.check.commit()
         self.still_chosen += self.pending_still
-        self.pending_check, self.pending_still = None, False
+        self.pending_still = False
         T_middle = T @ prepared.T_stamp_middle
         self.map.add(features, T_middle)
         points = prepared.points if not prepared.deskewed else transformed(prepared.points, prepared.T_stamp_middle)

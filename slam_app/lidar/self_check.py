@@ -1,0 +1,149 @@
+"""The odometry's self-check: a registration that looks wrong is done again from other starts.
+
+Every backend runs it (``lidar.self_check``). A scan is checked when its registration's inlier
+share collapses against the recent ones (below ``inlier_drop`` of the median of the last
+``HISTORY`` scans), when its Hessian turns degenerate (the information of its worst-held direction
+of motion below ``DEGENERATE_DROP`` of the recent median: a corridor, an open field), or when it
+moved the constant-velocity prediction by more than the recent motion allows (``jump`` of the
+predicted step, at least ``MIN_JUMP_M`` / ``MIN_JUMP_DEG``). It is then registered again from no
+motion since the last scan and from the motion a coarse-to-fine point-to-plane ICP of the scan
+against the last one finds (``lidar/first_motion.py``), and the result with the most inliers is
+kept (the prediction's when another start ends at the same pose: ``same_solution``). A sensor's
+first checked steps always are: there is no history to trust yet.
+
+LOAM measures its inliers and Hessian on its own feature matches; KISS-ICP and GenZ-ICP report
+neither, so their registrations are measured against the last scan (``lidar/last_scan.py``).
+
+Chosen on livox_avia_hku_loop, where the basins are small (sparse 70 deg scans, hand-held motion
+at uneven spacing): from the constant-velocity guess LOAM's odometry diverged (6 m) and
+KISS-ICP's reached 3.9 m (0.69 m checked; ``tests/test_loam.py``). The degenerate rule is a
+guess: no recording here has a degenerate stretch.
+"""
+
+from __future__ import annotations
+
+from collections import Counter, deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from slam_app.lidar.keyframes import rotation_angle_deg
+
+HISTORY = 10  # scans whose inlier shares make the "recent" median
+MIN_HISTORY = 3  # fewer: every scan is checked
+MIN_JUMP_M = 0.1
+MIN_JUMP_DEG = 2.0
+DEGENERATE_DROP = 0.2
+SAME_M, SAME_DEG = 0.05, 1.0  # two starts that end this close found the same solution
+KEPT_FIRST = "constant velocity"  # the registration from the prediction, when it stays
+
+
+def weakest_translation(hessian: np.ndarray, matches: int) -> float:
+    """The smallest eigenvalue of the translation information per match: the Schur complement
+    of the rotation block of the 6x6 registration Hessian (rotation first), so that a direction
+    held only through the rotation counts as held. How well the worst-held direction is held."""
+    H = hessian / max(matches, 1)
+    rotation = H[:3, :3] + 1e-12 * np.eye(3)
+    schur = H[3:, 3:] - H[3:, :3] @ np.linalg.solve(rotation, H[:3, 3:])
+    return float(np.linalg.eigvalsh(schur)[0])
+
+
+def motion_jump(T_predicted: np.ndarray, T_correction: np.ndarray, relative: float) -> bool:
+    """Whether the registration's ``T_correction`` of the prediction (4x4) exceeds ``relative``
+    times the predicted step ``T_predicted`` (at least ``MIN_JUMP_M`` / ``MIN_JUMP_DEG``)."""
+    step_m = float(np.linalg.norm(T_predicted[:3, 3]))
+    step_deg = rotation_angle_deg(T_predicted[:3, :3])
+    return (float(np.linalg.norm(T_correction[:3, 3])) > max(MIN_JUMP_M, relative * step_m)
+            or rotation_angle_deg(T_correction[:3, :3]) > max(MIN_JUMP_DEG, relative * step_deg))
+
+
+def same_solution(a: Registered, b: Registered) -> bool:
+    """Whether two registrations ended at the same pose (within ``SAME_M`` / ``SAME_DEG``): then
+    their inlier shares differ by convergence noise, and the prediction's stays."""
+    T = np.linalg.inv(a.T_world_lidar) @ b.T_world_lidar
+    return float(np.linalg.norm(T[:3, 3])) < SAME_M and rotation_angle_deg(T[:3, :3]) < SAME_DEG
+
+
+@dataclass(frozen=True, eq=False)
+class Registered:
+    """One registration as the self-check sees it: the pose it found, its inlier share, its
+    ``weakest_translation`` and whatever the backend keeps of it (``detail``)."""
+
+    T_world_lidar: np.ndarray
+    inlier_share: float
+    weakest: float
+    detail: Any = None
+
+
+@dataclass
+class SelfCheck:
+    """The recent inlier shares and weakest directions, and what the checks did (for
+    ``metrics.json``). ``run`` checks one registration; its outcome is recorded by ``commit``
+    once the backend keeps the scan (a backend whose registration changes no state may still
+    reject it)."""
+
+    inlier_drop: float
+    jump: float
+    recent: deque = field(default_factory=lambda: deque(maxlen=HISTORY))
+    recent_weakest: deque = field(default_factory=lambda: deque(maxlen=HISTORY))
+    reasons: Counter = field(default_factory=Counter)
+    kept: Counter = field(default_factory=Counter)
+    pending: tuple | None = None
+
+    def why(self, inlier_share: float, weakest: float, T_predicted: np.ndarray, T_correction: np.ndarray
+            ) -> list[str]:
+        """The reasons to check this registration (none: keep it), from its inlier share, its
+        ``weakest_translation`` and its correction of the prediction."""
+        reasons = []
+        if len(self.recent) < MIN_HISTORY:
+            reasons.append("first scans")
+        else:
+            if inlier_share < self.inlier_drop * float(np.median(self.recent)):
+                reasons.append("inlier drop")
+            if weakest < DEGENERATE_DROP * float(np.median(self.recent_weakest)):
+                reasons.append("degenerate")
+        if motion_jump(T_predicted, T_correction, self.jump):
+            reasons.append("motion jump")
+        return reasons
+
+    def run(self, first: Registered, T_start: np.ndarray, T_predicted_step: np.ndarray,
+            register: Callable[[np.ndarray], Registered], other_starts: Callable[[], dict[str, np.ndarray]]
+            ) -> Registered:
+        """Check ``first``, the registration from the prediction ``T_start`` (the predicted step:
+        ``T_predicted_step``); when it looks wrong, ``register`` again from each of
+        ``other_starts()`` (name -> start pose, made only then) and keep the one with the most
+        inliers. Pending until ``commit``."""
+        result = first
+        reasons = self.why(first.inlier_share, first.weakest, T_predicted_step,
+                           np.linalg.inv(T_start) @ first.T_world_lidar)
+        kept = None
+        if reasons:
+            kept = KEPT_FIRST
+            for name, start in other_starts().items():
+                other = register(start)
+                if other.inlier_share > result.inlier_share and not same_solution(first, other):
+                    result, kept = other, name
+        self.pending = (result.inlier_share, result.weakest, reasons, kept)
+        return result
+
+    def commit(self) -> None:
+        """Record the pending outcome (if any): the kept inlier share and weakest direction go
+        into the history, the reasons and the start kept into the counts."""
+        if self.pending is None:
+            return
+        inlier_share, weakest, reasons, kept = self.pending
+        self.pending = None
+        self.recent.append(inlier_share)
+        self.recent_weakest.append(weakest)
+        self.reasons.update(reasons)
+        if kept is not None:
+            self.kept[kept] += 1
+
+    def discard(self) -> None:
+        """Forget the pending outcome (the scan was not kept)."""
+        self.pending = None
+
+    def summary(self) -> dict:
+        return {"checked": int(sum(self.kept.values())), "reasons": dict(self.reasons), "kept": dict(self.kept)}
