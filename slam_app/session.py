@@ -48,6 +48,23 @@ WRITE_AHEAD_TRAJECTORIES = ("trajectory_tum.txt", "trajectory_kitti.txt")
 DESCRIPTORS = "descriptors.npy"
 RUN_FORMAT = 1
 
+#: The LOCK files this process holds open. A forked child (the scan reader,
+#: ``pipelines/prefetch.py``) closes its copies at once: an flock lasts while any copy of its file
+#: is open, and a child that outlived a killed run would keep the run looking "running".
+_held_locks: set[int] = set()
+
+
+def _close_held_locks() -> None:
+    for fd in _held_locks:
+        try:
+            os.close(fd)
+        except OSError:
+            pass
+    _held_locks.clear()
+
+
+os.register_at_fork(after_in_child=_close_held_locks)
+
 
 def lock_owner(path: Path) -> tuple[int, bool] | None:
     """The PID written in ``path/LOCK`` and whether a live process holds the lock (an flock the
@@ -339,12 +356,14 @@ class RunDirectory:
         os.ftruncate(fd, 0)
         os.write(fd, f"{os.getpid()}\n".encode())
         self._lock_fd = fd
+        _held_locks.add(fd)
 
     def release(self) -> None:
         """The run is over (complete, failed or interrupted): drop the lock."""
         self.close_write_ahead()
         if self._lock_fd is not None:
             (self.path / LOCK).unlink(missing_ok=True)
+            _held_locks.discard(self._lock_fd)
             os.close(self._lock_fd)
             self._lock_fd = None
 

@@ -306,7 +306,9 @@ def read_las(path: Path) -> RawCloud:
 
     _check_las_header(path)
     try:
-        las = laspy.read(path)
+        # lazrs' single-threaded decoder: its parallel one keeps a thread pool that a forked
+        # reader (pipelines/prefetch.py) inherits without its threads, and waits on forever
+        las = laspy.read(path, laz_backend=laspy.LazBackend.Lazrs)
         columns = {"x": np.asarray(las.x), "y": np.asarray(las.y), "z": np.asarray(las.z)}
         for name in las.point_format.extra_dimension_names:
             columns.setdefault(name, np.asarray(las[name]))

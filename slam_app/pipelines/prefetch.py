@@ -1,15 +1,25 @@
-"""Read ahead: a data set's stream iterated in a background thread, a few records ahead of the
-consumer, so that reading and decompressing the next scan (laspy / lazrs, numpy parsing: both
-release the GIL) overlaps the registration of this one.
+"""Read ahead: a data set's stream iterated a few records ahead of the consumer, so that reading
+and decoding the next scan overlaps the registration of this one.
+
+``read_ahead`` reads in a forked child process where the platform forks (Linux), else in a
+thread. A thread is not enough for LAZ: lazrs decodes holding the GIL, and a reader thread then
+stops the registration while it decodes (a pure-Python loop ran at 11 % of its speed beside one;
+kitti_hdl64_101 takes about 25 ms a scan to decode). The child sends each record pickled (a few
+ms for a 120k-point scan).
 
 The records come out in the stream's order, and an exception the stream raises comes out at the
 place it was raised; closing the generator (the consumer stops early, an error, Ctrl-C) stops the
-reader thread.
+reader.
 """
 
 from __future__ import annotations
 
+import ctypes
+import multiprocessing
+import os
+import pickle
 import queue
+import signal
 import threading
 from collections.abc import Generator, Iterable, Iterator
 from typing import TypeVar
@@ -19,7 +29,86 @@ Item = TypeVar("Item")
 _END = object()
 
 
+READER_NAME = "slam-app-read-ahead"
+PR_SET_PDEATHSIG = 1  # prctl(2)
+
+
 def read_ahead(stream: Iterable[Item], depth: int = 2) -> Iterator[Item]:
+    """The items of ``stream`` (picklable), read up to ``depth`` ahead in a forked child process
+    where the platform forks (and this process may start one), else in a thread."""
+    daemon = multiprocessing.current_process().daemon  # a pool's worker may not start processes
+    if "fork" in multiprocessing.get_all_start_methods() and not daemon:
+        return read_ahead_in_process(stream, depth)
+    return read_ahead_in_thread(stream, depth)
+
+
+def read_ahead_in_process(stream: Iterable[Item], depth: int = 2) -> Iterator[Item]:
+    """The items of ``stream``, read up to ``depth`` ahead in a forked child process (started
+    with the first item asked for)."""
+    context = multiprocessing.get_context("fork")
+    records = context.Queue(maxsize=depth)
+
+    consumer = os.getpid()
+
+    def reader() -> None:
+        signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the consumer's to handle
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)  # not the consumer's handler (the run lifecycle's)
+        _die_with(consumer)
+        try:
+            for item in stream:
+                records.put((False, item))
+        except BaseException as error:  # handed to the consumer, raised there
+            records.put((True, _picklable(error)))
+            return
+        finally:
+            if isinstance(stream, Generator):
+                stream.close()
+        records.put((True, None))  # (ended, the item or the error that ended it)
+
+    process = context.Process(target=reader, name=READER_NAME, daemon=True)
+    process.start()
+    try:
+        while True:
+            try:
+                ended, item = records.get(timeout=1.0)
+            except queue.Empty:
+                if not process.is_alive():
+                    raise RuntimeError(f"the reader process stopped (exit code {process.exitcode}) before "
+                                       "the end of the recording") from None
+                continue
+            if ended:
+                if item is not None:
+                    raise item
+                return
+            yield item
+    finally:
+        if process.is_alive():
+            process.kill()  # it holds nothing to clean up; it may be blocked on a full queue
+        process.join()
+        records.close()
+
+
+def _die_with(parent: int) -> None:
+    """End this (forked) process when ``parent`` ends, however it ends: a consumer killed with
+    SIGKILL leaves no reader behind, holding its inherited files (a run directory's LOCK)."""
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(PR_SET_PDEATHSIG, signal.SIGKILL)
+    except (OSError, AttributeError):  # not Linux
+        pass
+    if os.getppid() != parent:  # it ended before the line above
+        os._exit(0)
+
+
+def _picklable(error: BaseException) -> BaseException:
+    """``error``, or a RuntimeError with its type and message where it cannot be pickled."""
+    try:
+        pickle.dumps(error)
+    except Exception:
+        return RuntimeError(f"{type(error).__name__}: {error}")
+    return error
+
+
+def read_ahead_in_thread(stream: Iterable[Item], depth: int = 2) -> Iterator[Item]:
     """The items of ``stream``, read up to ``depth`` ahead in one background thread."""
     records: queue.Queue = queue.Queue(maxsize=depth)
     stop = threading.Event()
@@ -46,7 +135,7 @@ def read_ahead(stream: Iterable[Item], depth: int = 2) -> Iterator[Item]:
                 stream.close()
         put((_END, None))
 
-    thread = threading.Thread(target=reader, name="slam-app-read-ahead", daemon=True)
+    thread = threading.Thread(target=reader, name=READER_NAME, daemon=True)
     thread.start()
     try:
         while True:
