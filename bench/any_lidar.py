@@ -65,7 +65,9 @@ def derive(name: str, workdir: Path) -> Path:
 
 
 def plain_kiss(folder: Path) -> tuple:
-    """kiss-icp with its own defaults (max range 100 m, voxel 1 m), scans read by our reader."""
+    """kiss-icp with its own defaults (max range 100 m, voxel 1 m), scans read by our reader;
+    its rate counts registration only (the scans are read before the clock starts), where the
+    other variants' counts their whole scan loop: the peer's figure is the kinder one."""
     import numpy as np
     from kiss_icp.config import load_config as kiss_load_config
     from kiss_icp.kiss_icp import KissICP
@@ -78,9 +80,10 @@ def plain_kiss(folder: Path) -> tuple:
     dataset = ScanFolderDataset(folder, DatasetConfig())
     odometry = KissICP(kiss_load_config(None))
     poses = []
+    scans = [read_cloud(path).points for path in dataset.files]
     start = time.perf_counter()
-    for path in dataset.files:
-        odometry.register_frame(read_cloud(path).points, np.empty(0))
+    for points in scans:
+        odometry.register_frame(points, np.empty(0))
         poses.append(odometry.last_pose.copy())
     rate = len(dataset.files) / (time.perf_counter() - start)
     return Trajectory(dataset.stamps.copy(), np.stack(poses)), rate, dataset

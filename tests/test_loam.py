@@ -97,7 +97,7 @@ def test_map_with_loam_on_real_kitti(kitti_scans, tmp_path):
     assert result.returncode == 0, result.stderr
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["frames"]["registered"] == 101
-    assert metrics["evaluation"]["ate"]["rmse"] <= 0.15  # measured 0.058 m (KISS-ICP: 0.122 m)
+    assert metrics["evaluation"]["ate"]["rmse"] <= 0.15  # measured 0.059 m (KISS-ICP: 0.122 m)
     config = (out / "config.yaml").read_text()
     assert "odometry: loam" in config
     # the pose graph and loop search run unchanged on the LOAM poses: no revisit, no loop

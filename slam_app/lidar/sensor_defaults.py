@@ -37,7 +37,7 @@ def sensor_settings(profile: SensorProfile) -> list[DerivedSetting]:
     keyframe_distance_m = 1.0
     if profile.pattern == "multi_beam":
         out.append(DerivedSetting("lidar.odometry", "loam", "a multi-beam sensor: LOAM's edge and plane features "
-                                  "along its rings (kitti_hdl64_101: 0.058 m against KISS-ICP's 0.123 m and "
+                                  "along its rings (kitti_hdl64_101: 0.059 m against KISS-ICP's 0.123 m and "
                                   "GenZ-ICP's 0.098 m, and its 32 / 16 ring and 2 Hz derivations agree; the "
                                   "simulator's 64 beams: 0.005 m against KISS-ICP's 0.023 m)"))
     if profile.pattern == "non_repetitive" and profile.regular_stamps:

@@ -1,0 +1,65 @@
+"""The odometry's self-check on the Livox loop: each backend's odometry alone (no pose graph, the
+sensor profile's other settings), with ``lidar.self_check`` on and off, SE3 ATE against
+optimized_poses.txt, scans/s of the registration loop, and what the check did.
+
+    python bench/self_check.py [--out bench/results]
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import numpy as np
+from bench_json import write_results
+from rich.console import Console
+from rich.table import Table
+
+from slam_app.config import DatasetConfig, load_config
+from slam_app.datasets import open_dataset
+from slam_app.evaluation import ate
+from slam_app.lidar.odometry import make_odometry
+from slam_app.pipelines.profile import profile_config
+from slam_app.trajectory import Trajectory
+from slam_app.types import LidarScan
+
+REPO = Path(__file__).resolve().parents[1]
+LIVOX = REPO.parent / "shared" / "data" / "livox_avia_hku_loop"
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", type=Path, default=REPO / "bench" / "results")
+    args = parser.parse_args()
+    dataset = open_dataset(LIVOX, DatasetConfig(gt_path=str(LIVOX / "optimized_poses.txt")))
+    scans = [item for item in dataset.stream() if isinstance(item, LidarScan)]
+    stamps = np.array([scan.stamp for scan in scans])
+    results: dict[str, dict] = {}
+    for kind in ("kiss", "genz", "loam"):
+        results[kind] = {}
+        for enabled in (True, False):
+            settings = {"lidar.odometry": kind, "lidar.self_check.enabled": enabled}
+            config = profile_config(dataset, load_config(settings=settings)).config
+            odometry = make_odometry(config.lidar)
+            start = time.perf_counter()
+            poses = np.stack([odometry.register(scan).T_world_lidar for scan in scans])
+            rate = len(scans) / (time.perf_counter() - start)
+            error = ate(Trajectory(stamps, poses), dataset.ground_truth, max_diff=0.05).stats.rmse
+            results[kind]["on" if enabled else "off"] = {"ate_rmse_m": error, "scans_per_s": rate,
+                                                         "self_check": odometry.summary().get("self_check")}
+    table = Table(title="Livox loop, odometry only: the self-check on / off")
+    for column in ("odometry", "ATE on", "ATE off", "scans/s on", "scans/s off", "checked", "kept"):
+        table.add_column(column)
+    for kind, r in results.items():
+        check = r["on"]["self_check"]
+        table.add_row(kind, f"{r['on']['ate_rmse_m']:.3f} m", f"{r['off']['ate_rmse_m']:.3f} m",
+                      f"{r['on']['scans_per_s']:.1f}", f"{r['off']['scans_per_s']:.1f}",
+                      f"{check['checked']} of {len(scans)}", ", ".join(f"{k} {v}" for k, v in check["kept"].items()))
+    Console(width=160).print(table)
+    out = write_results(args.out, "self_check", {"command": "python bench/self_check.py", "results": results})
+    print(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main()
