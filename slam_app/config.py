@@ -405,6 +405,24 @@ def _old_key(data: dict[str, Any]) -> str | None:
     return None
 
 
+def _moved_to_now(data: dict[str, Any]) -> dict[str, Any]:
+    """``data`` with each of ``MOVED_KEYS`` it holds moved to its new place."""
+    for old, new in MOVED_KEYS.items():
+        *sections, key = old.split(".")
+        node: Any = data
+        for section in sections:
+            node = node.get(section) if isinstance(node, dict) else None
+        if not (isinstance(node, dict) and key in node):
+            continue
+        value = node.pop(key)
+        *new_sections, new_key = new.split(".")
+        target = data
+        for section in new_sections:
+            target = target.setdefault(section, {})
+        target[new_key] = value
+    return data
+
+
 def list_presets() -> list[str]:
     return sorted(p.stem for p in PRESET_DIR.glob("*.yaml"))
 
@@ -441,8 +459,10 @@ def load_config(path: str | Path | None = None, preset: str | None = None,
                 settings: dict[str, Any] | None = None, base: str | Path | None = None) -> SlamConfig:
     """Defaults, then ``base`` (a YAML file: a map run's config.yaml under ``localize``), the
     preset (if any), the YAML file (if any), then ``settings`` (dotted keys, e.g.
-    ``{"lidar.kiss.mapping.voxel_size": 0.5}``: a batch plan's values)."""
-    data: dict[str, Any] = _read_yaml(Path(base)) if base is not None else {}
+    ``{"lidar.kiss.mapping.voxel_size": 0.5}``: a batch plan's values). ``base`` was written by an
+    earlier run: its moved keys are taken to where they live now; the user's files are refused
+    with the key's new place."""
+    data: dict[str, Any] = _moved_to_now(_read_yaml(Path(base))) if base is not None else {}
     if preset is not None:
         preset_path = PRESET_DIR / f"{preset}.yaml"
         if not preset_path.is_file():

@@ -168,3 +168,24 @@ def test_stopping_early_under_the_clis_sigterm_handler_does_not_hang():
         assert time.monotonic() - started < 5.0 and readers_running() == 0
     finally:
         signal.signal(signal.SIGTERM, previous)
+
+
+def test_a_record_that_cannot_be_sent_is_an_error_not_a_silent_loss():
+    def stream():
+        yield 1
+        yield lambda: None  # as a loader's camera frame once was
+
+    records = read_ahead_in_process(stream())
+    assert next(records) == 1
+    with pytest.raises(RuntimeError, match="a function record cannot be sent from the reader process"):
+        next(records)
+
+
+def test_camera_frames_cross_to_the_consumer_and_load_there(shared_data):
+    """EuRoC's frames load their images lazily: the loader must survive pickling."""
+    from slam_app.datasets import open_dataset
+    from slam_app.types import CameraFrame
+
+    dataset = open_dataset(shared_data / "euroc_v101_micro")
+    frames = [item for item in read_ahead_in_process(dataset.stream(max_frames=2)) if isinstance(item, CameraFrame)]
+    assert len(frames) >= 2 and frames[0].load().shape == (480, 752)

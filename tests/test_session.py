@@ -31,7 +31,7 @@ class _InterruptAfter:
 
 def test_interrupted_run_keeps_partial_outputs_and_resumes(kitti_scans, kitti_run, tmp_path):
     config = load_config()
-    config.run.checkpoint_interval_s = 0.0  # a checkpoint at every keyframe
+    config.run.checkpoint_interval_s = 0.0  # a checkpoint at keyframes (at most a tenth of the time)
     run = RunDirectory.create(tmp_path / "run")
     with pytest.raises(KeyboardInterrupt):
         run_mapping(_InterruptAfter(open_dataset(kitti_scans), 12), config, run)
@@ -43,8 +43,8 @@ def test_interrupted_run_keeps_partial_outputs_and_resumes(kitti_scans, kitti_ru
     assert len(partial.keyframes) >= 5
     assert not (run.path / "map.ply").exists()
     assert not list(run.path.glob(".*.tmp"))
-    # Ctrl-C is a clean stop: --resume goes on from the last keyframe and ends as if never stopped
-    last_keyframe_scan = partial.keyframes[-1]["scan_index"]
+    # Ctrl-C is a clean stop: --resume goes on from the last checkpointed keyframe and ends as if never stopped
+    keyframe_scans = {keyframe["scan_index"] for keyframe in partial.keyframes}
     saved = (run.path / "checkpoint.pkl").read_bytes()
     (run.path / "checkpoint.pkl").write_bytes(saved[: len(saved) // 3])  # damaged: refused, the run kept as it was
     with pytest.raises(InputError, match="checkpoint.pkl: not a readable checkpoint"):
@@ -52,8 +52,8 @@ def test_interrupted_run_keeps_partial_outputs_and_resumes(kitti_scans, kitti_ru
     assert json.loads((run.path / "metrics.json").read_text())["status"] == "interrupted"
     (run.path / "checkpoint.pkl").write_bytes(saved)
     metrics = run_mapping(open_dataset(kitti_scans), config, RunDirectory.reopen(run.path), resume=True)
-    assert metrics["status"] == "complete" and metrics["resumed"] == [{"from_scan": last_keyframe_scan + 1,
-                                                                       "checkpoint": True}]
+    assert metrics["status"] == "complete" and len(metrics["resumed"]) == 1 and metrics["resumed"][0]["checkpoint"]
+    assert metrics["resumed"][0]["from_scan"] - 1 in keyframe_scans - {0}
     reference = read_tum(kitti_run / "trajectory_tum.txt")
     np.testing.assert_allclose(load_run(run.path).trajectory.poses, reference.poses, rtol=0, atol=1e-9)
 

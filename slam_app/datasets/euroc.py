@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Iterator
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -151,8 +152,6 @@ class EurocDataset(Dataset):
     def stream(self, start: int = 0, max_frames: int | None = None) -> Iterator[StreamItem]:
         """Camera frames of the selected range with the IMU samples up to each frame
         (IMU only when there are no cameras)."""
-        import cv2
-
         if "cam0" not in self.cameras:
             if self.imu is not None:
                 yield self.imu
@@ -175,8 +174,7 @@ class EurocDataset(Dataset):
                 if match.size == 0:
                     continue
                 file = files[int(match[0])]
-                yield CameraFrame(stamp=float(stamp), cam_id=cam_id, path=file,
-                                  load=lambda f=file: _read_gray(f, cv2))
+                yield CameraFrame(stamp=float(stamp), cam_id=cam_id, path=file, load=partial(_read_gray, file))
 
     def summary(self) -> dict:
         info = super().summary()
@@ -187,7 +185,9 @@ class EurocDataset(Dataset):
         return info
 
 
-def _read_gray(path: Path, cv2) -> np.ndarray:
+def _read_gray(path: Path) -> np.ndarray:
+    import cv2
+
     image = cv2.imread(str(path), cv2.IMREAD_GRAYSCALE)
     if image is None:
         raise InputError(path, "unreadable image")

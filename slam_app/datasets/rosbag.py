@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Iterator
+from functools import partial
 from pathlib import Path
 
 import numpy as np
@@ -195,8 +196,9 @@ class RosbagDataset(Dataset):
                 else:
                     msg = reader.deserialize(rawdata, connection.msgtype)
                     yield from flush_imu()
+                    # a partial, not a lambda: records cross to the reader process pickled
                     yield CameraFrame(stamp=header_stamp(msg), cam_id=cam_ids[topic], path=None,
-                                      load=lambda m=msg, kind=connection.msgtype: image_to_array(m, kind))
+                                      load=partial(image_to_array, msg, connection.msgtype))
             yield from flush_imu()
 
     def summary(self) -> dict:

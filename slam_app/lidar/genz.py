@@ -32,7 +32,7 @@ from slam_app.lidar.kiss import interpolate_in_sweep, sweep_fraction
 from slam_app.lidar.last_scan import LastScan, checked_against_last_scan
 from slam_app.lidar.plane_icp import align_to_young_map
 from slam_app.lidar.preprocess import check_point_times, check_points_in_range
-from slam_app.lidar.self_check import SelfCheck
+from slam_app.lidar.self_check import make_self_check
 from slam_app.pointcloud import transformed
 from slam_app.types import LidarScan
 
@@ -105,8 +105,7 @@ class GenzOdometry:
         self.first_points: np.ndarray | None = None  # the first scan's, until the second registers
         self.pending_first: LidarScan | None = None  # the first scan with point times, until the second
         self.plane_scans = config.kiss_start.plane_scans  # young-map scans registered point-to-plane
-        self.check = SelfCheck(config.self_check.inlier_drop, config.self_check.jump) if config.self_check.enabled \
-            else None
+        self.check = make_self_check(config.self_check)
         self.last_scan: LastScan | None = None  # the last scan's map points, for the self-check
 
     def __getstate__(self) -> dict:
@@ -203,7 +202,6 @@ class GenzOdometry:
         with _quiet_stdout():
             return np.asarray(self.registration._align_points_to_map(
                 _vectors(source), self.local_map, T_start, 3.0 * sigma, sigma / 3.0))
-
 
     @staticmethod
     def _follows(first: LidarScan, scan: LidarScan) -> bool:

@@ -14,7 +14,7 @@ from slam_app.lidar.interface import OdometryStep
 from slam_app.lidar.last_scan import LastScan, checked_against_last_scan
 from slam_app.lidar.plane_icp import align_to_young_map
 from slam_app.lidar.preprocess import check_point_times, check_points_in_range
-from slam_app.lidar.self_check import SelfCheck
+from slam_app.lidar.self_check import SelfCheck, make_self_check
 from slam_app.pointcloud import transformed
 from slam_app.types import LidarScan
 
@@ -131,8 +131,7 @@ class KissOdometry:
 
     def __init__(self, config: LidarConfig, self_checked: bool = True) -> None:
         self.config = config
-        self.check = (SelfCheck(config.self_check.inlier_drop, config.self_check.jump)
-                      if self_checked and config.self_check.enabled else None)
+        self.check = make_self_check(config.self_check) if self_checked else None
         # young-map scans registered point-to-plane: ground rings come from a spinning lidar,
         # so the first scan decides (a sensor that does not see all around gets none)
         self.plane_scans = config.kiss_start.plane_scans

@@ -5,7 +5,8 @@ The registered source points are matched to their nearest neighbours in the last
 map-resolution points, in the world frame): the share within ``distance`` of one is the inlier
 share, and the point-to-plane Hessian over the points whose ``NEIGHBOURS`` nearest all lie that
 close (the normal of that neighbourhood, from the closed-form 3x3 eigen-decomposition) gives the
-worst-held direction of motion, per match.
+worst-held direction of motion, per inlier: an inlier without such a neighbourhood adds nothing,
+so thin support counts as weakly held (and fewer than three such points as not held at all).
 """
 
 from __future__ import annotations

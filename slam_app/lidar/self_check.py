@@ -29,6 +29,7 @@ from typing import Any
 
 import numpy as np
 
+from slam_app.config import SelfCheckConfig
 from slam_app.lidar.keyframes import rotation_angle_deg
 
 HISTORY = 10  # scans whose inlier shares make the "recent" median
@@ -147,3 +148,8 @@ class SelfCheck:
 
     def summary(self) -> dict:
         return {"checked": int(sum(self.kept.values())), "reasons": dict(self.reasons), "kept": dict(self.kept)}
+
+
+def make_self_check(config: SelfCheckConfig) -> SelfCheck | None:
+    """The self-check ``lidar.self_check`` configures, or None when it is off."""
+    return SelfCheck(config.inlier_drop, config.jump) if config.enabled else None

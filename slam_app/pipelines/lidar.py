@@ -59,7 +59,7 @@ class StageTimer:
 
 
 def timed_records(stream: Iterable[StreamItem], timer: StageTimer) -> Iterator[StreamItem]:
-    """The records of a data set's stream, read ahead in a background thread (``prefetch.py``);
+    """The records of a data set's stream, read ahead (``prefetch.py``: in a forked process);
     the time spent waiting for each added to ``load``."""
     with closing(read_ahead(stream)) as records:
         while True:
