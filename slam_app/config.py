@@ -392,15 +392,22 @@ REMOVED_KEYS: dict[str, str] = {
 }
 
 
+def _holder(data: dict[str, Any], dotted: str) -> tuple[dict[str, Any] | None, str]:
+    """The mapping that holds the dotted key's last part in ``data`` (None where a section is
+    missing), and that part."""
+    *sections, key = dotted.split(".")
+    node: Any = data
+    for section in sections:
+        node = node.get(section) if isinstance(node, dict) else None
+    return (node if isinstance(node, dict) else None), key
+
+
 def _old_key(data: dict[str, Any]) -> str | None:
     """The message for the first key of an earlier version in ``data``, or None."""
     for old, message in [*((o, f"has moved to {n}") for o, n in MOVED_KEYS.items()),
                          *((o, f"is gone: {why}") for o, why in REMOVED_KEYS.items())]:
-        *sections, key = old.split(".")
-        node: Any = data
-        for section in sections:
-            node = node.get(section) if isinstance(node, dict) else None
-        if isinstance(node, dict) and key in node:
+        node, key = _holder(data, old)
+        if node is not None and key in node:
             return f"config key {old} {message}"
     return None
 
@@ -408,11 +415,8 @@ def _old_key(data: dict[str, Any]) -> str | None:
 def _moved_to_now(data: dict[str, Any]) -> dict[str, Any]:
     """``data`` with each of ``MOVED_KEYS`` it holds moved to its new place."""
     for old, new in MOVED_KEYS.items():
-        *sections, key = old.split(".")
-        node: Any = data
-        for section in sections:
-            node = node.get(section) if isinstance(node, dict) else None
-        if not (isinstance(node, dict) and key in node):
+        node, key = _holder(data, old)
+        if node is None or key not in node:
             continue
         value = node.pop(key)
         *new_sections, new_key = new.split(".")

@@ -12,13 +12,14 @@ so thin support counts as weakly held (and fewer than three such points as not h
 from __future__ import annotations
 
 from collections.abc import Callable
+from functools import cached_property
 
 import numpy as np
 from scipy.spatial import cKDTree
 
-from slam_app.lidar.first_motion import first_motion
-from slam_app.lidar.loam.eigen3 import eigenvector, symmetric_eigenvalues
-from slam_app.lidar.self_check import Registered, SelfCheck, weakest_translation
+from slam_app.lidar.loam.eigen3 import eigenvector
+from slam_app.lidar.loam.registration import neighbourhoods
+from slam_app.lidar.self_check import Registered, SelfCheck, other_starts, weakest_translation
 from slam_app.pointcloud import transformed
 
 NEIGHBOURS = 5  # of each match in the last scan, for its normal
@@ -26,28 +27,26 @@ NEIGHBOURS = 5  # of each match in the last scan, for its normal
 
 class LastScan:
     """The last kept scan: its points in its own lidar frame (``points``) and in the world
-    (a k-d tree), and its pose."""
+    (a k-d tree, built when first measured against: young-map scans are not checked), and its
+    pose."""
 
     def __init__(self, points: np.ndarray, T_world_lidar: np.ndarray) -> None:
-        self.points = np.ascontiguousarray(points, dtype=np.float64)
+        self.points = np.array(points, dtype=np.float64)  # its own: the tree is built later
         self.T_world_lidar = np.array(T_world_lidar, dtype=np.float64)
-        self.tree = cKDTree(transformed(self.points, self.T_world_lidar))
+
+    @cached_property
+    def tree(self) -> cKDTree:
+        return cKDTree(transformed(self.points, self.T_world_lidar))
 
     def measure(self, source: np.ndarray, T_world_lidar: np.ndarray, distance: float) -> Registered:
         """``source`` (lidar frame) registered at ``T_world_lidar``, as the self-check sees it."""
         world = transformed(source, T_world_lidar)
-        k = min(NEIGHBOURS, self.tree.n)
-        gaps, neighbours = self.tree.query(world, k=k, distance_upper_bound=distance)
-        gaps, neighbours = gaps.reshape(len(world), k), neighbours.reshape(len(world), k)
+        held, _, covariance, values, gaps = neighbourhoods(self.tree, self.tree.data, world, NEIGHBOURS, distance)
         matches = int(np.isfinite(gaps[:, 0]).sum())
         share = matches / max(len(world), 1)
-        held = np.isfinite(gaps).all(axis=1)  # every neighbour near: a neighbourhood to take a normal from
-        if held.sum() < 3:
+        if held.sum() < 3:  # held: every neighbour near, a neighbourhood to take a normal from
             return Registered(np.array(T_world_lidar), share, 0.0)
-        around = self.tree.data[neighbours[held]]  # (m, k, 3)
-        centred = around - around.mean(axis=1, keepdims=True)
-        covariance = np.einsum("mki,mkj->mij", centred, centred)
-        normals = eigenvector(covariance, symmetric_eigenvalues(covariance)[:, 0])
+        normals = eigenvector(covariance, values[:, 0])
         J = np.concatenate([np.cross(world[held], normals), normals], axis=1)  # rotation first
         return Registered(np.array(T_world_lidar), share, weakest_translation(J.T @ J, matches))
 
@@ -63,11 +62,8 @@ def checked_against_last_scan(check: SelfCheck, last: LastScan, source: np.ndarr
     def register_from(T_start: np.ndarray) -> Registered:
         return last.measure(source, align(T_start), voxel)
 
-    def other_starts() -> dict[str, np.ndarray]:
-        return {"no motion": last.T_world_lidar,
-                "scan to scan": last.T_world_lidar @ first_motion(last.points, scan_points, voxel)}
-
     T_predicted_step = np.linalg.inv(last.T_world_lidar) @ T_guess
-    kept = check.run(last.measure(source, T_found, voxel), T_guess, T_predicted_step, register_from, other_starts)
+    kept = check.run(last.measure(source, T_found, voxel), T_guess, T_predicted_step, register_from,
+                     lambda: other_starts(last.T_world_lidar, last.points, scan_points, voxel))
     check.commit()
     return kept.T_world_lidar

@@ -30,6 +30,7 @@ from typing import Any
 import numpy as np
 
 from slam_app.config import SelfCheckConfig
+from slam_app.lidar.first_motion import first_motion
 from slam_app.lidar.keyframes import rotation_angle_deg
 
 HISTORY = 10  # scans whose inlier shares make the "recent" median
@@ -148,6 +149,17 @@ class SelfCheck:
 
     def summary(self) -> dict:
         return {"checked": int(sum(self.kept.values())), "reasons": dict(self.reasons), "kept": dict(self.kept)}
+
+
+def other_starts(T_world_last: np.ndarray, last_points: np.ndarray, points: np.ndarray, voxel: float,
+                 T_last_to_scan_frame: np.ndarray | None = None) -> dict[str, np.ndarray]:
+    """The starts a checked registration is done again from (name -> pose of the scan's frame):
+    no motion since the last scan (``T_last_to_scan_frame`` moves its pose to the frame the
+    scan's points are in, e.g. the sweep's middle), and the motion a coarse-to-fine
+    point-to-plane ICP of ``points`` against ``last_points`` (the last scan's, in its frame at
+    ``T_world_last``, at half the voxel) finds."""
+    no_motion = T_world_last if T_last_to_scan_frame is None else T_world_last @ T_last_to_scan_frame
+    return {"no motion": no_motion, "scan to scan": T_world_last @ first_motion(last_points, points, voxel)}
 
 
 def make_self_check(config: SelfCheckConfig) -> SelfCheck | None:

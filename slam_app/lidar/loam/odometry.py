@@ -16,7 +16,7 @@ from slam_app.lidar.interface import OdometryStep
 from slam_app.lidar.loam.features import Features, extract_features, resolve_sensor
 from slam_app.lidar.loam.registration import FeatureMap, RegistrationResult, register
 from slam_app.lidar.preprocess import check_point_times, check_points_in_range
-from slam_app.lidar.self_check import Registered, SelfCheck, weakest_translation
+from slam_app.lidar.self_check import Registered, SelfCheck, other_starts, weakest_translation
 from slam_app.pointcloud import transformed
 from slam_app.types import LidarScan
 
@@ -213,13 +213,13 @@ class LoamOdometry:
         def register_from(T_start: np.ndarray) -> Registered:
             return registered(register(features, feature_map, T_start, self.loam))
 
-        def other_starts() -> dict[str, np.ndarray]:
+        def starts() -> dict[str, np.ndarray]:
             voxel = self.config.effective_voxel_size()
-            scan_to_scan = first_motion(first_scan_points(self.last_points, voxel), prepared.points, voxel)
-            return {"no motion": self.T_last @ prepared.T_stamp_middle, "scan to scan": self.T_last @ scan_to_scan}
+            return other_starts(self.T_last, first_scan_points(self.last_points, voxel), prepared.points, voxel,
+                                prepared.T_stamp_middle)
 
         kept = self.check.run(registered(result), T_guess @ prepared.T_stamp_middle,
-                              np.linalg.inv(self.T_last) @ T_guess, register_from, other_starts)
+                              np.linalg.inv(self.T_last) @ T_guess, register_from, starts)
         return kept.detail
 
     def finish(self, scan: LidarScan, prepared: PreparedScan, features: Features,

@@ -29,17 +29,18 @@ class Correspondences:
     axis: np.ndarray  # (n, 3) unit: line direction (edges) or plane normal (planes)
 
 
-def _neighbourhoods(tree: cKDTree, map_points: np.ndarray, query: np.ndarray, k: int, max_distance: float
-                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Mask of queries with k neighbours within ``max_distance``, neighbourhood means, covariances
-    and their ascending eigenvalues."""
+def neighbourhoods(tree: cKDTree, map_points: np.ndarray, query: np.ndarray, k: int, max_distance: float
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Mask of queries with k neighbours within ``max_distance``, those neighbourhoods' means,
+    covariances and ascending eigenvalues, and every query's k neighbour distances (inf beyond
+    ``max_distance``)."""
     distance, index = tree.query(query, k=k, distance_upper_bound=max_distance, workers=-1)
     ok = np.isfinite(distance[:, -1])
     neighbours = map_points[index[ok]]  # (m, k, 3)
     mean = neighbours.mean(axis=1)
     centred = neighbours - mean[:, None, :]
     covariance = np.einsum("mki,mkj->mij", centred, centred) / k
-    return ok, mean, covariance, symmetric_eigenvalues(covariance)
+    return ok, mean, covariance, symmetric_eigenvalues(covariance), distance
 
 
 def _tree(points: np.ndarray, neighbours: int) -> cKDTree | None:
@@ -89,8 +90,8 @@ class FeatureMap:
         if tree is None or len(source) == 0:
             return Correspondences(np.empty((0, 3)), np.empty((0, 3)), np.empty((0, 3)))
         world = transformed(source, T)
-        ok, mean, covariance, values = _neighbourhoods(tree, map_points, world, self.config.neighbours,
-                                                       self.config.max_neighbour_distance)
+        ok, mean, covariance, values, _ = neighbourhoods(tree, map_points, world, self.config.neighbours,
+                                                         self.config.max_neighbour_distance)
         if shape == "line":
             good, which = values[:, 2] > 3.0 * values[:, 1], 2
         else:
