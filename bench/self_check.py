@@ -1,6 +1,7 @@
 """The odometry's self-check on the Livox loop: each backend's odometry alone (no pose graph, the
-sensor profile's other settings), with ``lidar.self_check`` on and off, SE3 ATE against
-optimized_poses.txt, scans/s of the registration loop, and what the check did.
+sensor profile's other settings), with ``lidar.self_check`` on (all its starts), on with the
+first two starts only (no motion, scan to scan) and off: SE3 ATE against optimized_poses.txt,
+scans/s of the registration loop, and what the check did.
 
     python bench/self_check.py [--out bench/results]
 """
@@ -35,28 +36,31 @@ def main() -> None:
     dataset = open_dataset(LIVOX, DatasetConfig(gt_path=str(LIVOX / "optimized_poses.txt")))
     scans = [item for item in dataset.stream() if isinstance(item, LidarScan)]
     stamps = np.array([scan.stamp for scan in scans])
+    variants = {"all starts": {}, "two starts": {"lidar.self_check.starts": ["no motion", "scan to scan"]},
+                "off": {"lidar.self_check.enabled": False}}
     results: dict[str, dict] = {}
     for kind in ("kiss", "genz", "loam"):
         results[kind] = {}
-        for enabled in (True, False):
-            settings = {"lidar.odometry": kind, "lidar.self_check.enabled": enabled}
-            config = profile_config(dataset, load_config(settings=settings)).config
+        for variant, settings in variants.items():
+            config = profile_config(dataset, load_config(settings={"lidar.odometry": kind, **settings})).config
             odometry = make_odometry(config.lidar)
             start = time.perf_counter()
             poses = np.stack([odometry.register(scan).T_world_lidar for scan in scans])
             rate = len(scans) / (time.perf_counter() - start)
             error = ate(Trajectory(stamps, poses), dataset.ground_truth, max_diff=0.05).stats.rmse
-            results[kind]["on" if enabled else "off"] = {"ate_rmse_m": error, "scans_per_s": rate,
-                                                         "self_check": odometry.summary().get("self_check")}
-    table = Table(title="Livox loop, odometry only: the self-check on / off")
-    for column in ("odometry", "ATE on", "ATE off", "scans/s on", "scans/s off", "checked", "kept"):
+            results[kind][variant] = {"ate_rmse_m": error, "scans_per_s": rate,
+                                      "self_check": odometry.summary().get("self_check")}
+            print(f"{kind} {variant}: {error:.3f} m, {rate:.1f} scans/s", flush=True)
+    table = Table(title="Livox loop, odometry only: the self-check with all its starts / two starts / off")
+    for column in ("odometry", *(f"ATE {v}" for v in variants), *(f"scans/s {v}" for v in variants), "checked",
+                   "kept (all starts)"):
         table.add_column(column)
     for kind, r in results.items():
-        check = r["on"]["self_check"]
-        table.add_row(kind, f"{r['on']['ate_rmse_m']:.3f} m", f"{r['off']['ate_rmse_m']:.3f} m",
-                      f"{r['on']['scans_per_s']:.1f}", f"{r['off']['scans_per_s']:.1f}",
-                      f"{check['checked']} of {len(scans)}", ", ".join(f"{k} {v}" for k, v in check["kept"].items()))
-    Console(width=160).print(table)
+        check = r["all starts"]["self_check"]
+        table.add_row(kind, *(f"{r[v]['ate_rmse_m']:.3f} m" for v in variants),
+                      *(f"{r[v]['scans_per_s']:.1f}" for v in variants), f"{check['checked']} of {len(scans)}",
+                      ", ".join(f"{k} {v}" for k, v in check["kept"].items()))
+    Console(width=200).print(table)
     out = write_results(args.out, "self_check", {"command": "python bench/self_check.py", "results": results})
     print(f"wrote {out}")
 

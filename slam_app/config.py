@@ -162,12 +162,20 @@ class GenzConfig(_Strict):
     min_motion_th: float = Field(0.1, gt=0, description="m: motion below which the threshold does not adapt")
 
 
+SelfCheckStart = Literal["no motion", "scan to scan", "other backend", "coarse voxel"]
+
+
 class SelfCheckConfig(_Strict):
     """The odometry's self-check (every backend, ``lidar/self_check.py``)."""
 
     enabled: bool = Field(True, description="register a scan whose inliers collapse, whose Hessian turns degenerate "
-                          "or whose motion jumps again from no motion and from a scan-to-scan ICP, keeping the "
-                          "result with the most inliers")
+                          "or whose motion jumps again from the other starts, keeping the result with the most "
+                          "inliers")
+    starts: list[SelfCheckStart] = Field(
+        ["no motion", "scan to scan", "other backend", "coarse voxel"], min_length=1,
+        description="the starts a checked scan is registered again from: no motion since the last scan; the motion "
+        "a coarse-to-fine ICP of the scan against the last one finds; the other backend's registration on this "
+        "backend's map (GenZ-ICP's for KISS-ICP, KISS-ICP's for the others); the backend's own at twice its voxel")
     inlier_drop: float = Field(0.85, gt=0, le=1, description="check a registration whose inlier share is below this "
                                "fraction of the median of the last 10 scans'")
     jump: float = Field(1.0, gt=0, description="check a registration that moves the predicted pose by more than "

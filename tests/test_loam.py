@@ -184,9 +184,11 @@ def test_loam_deskews_a_moving_sweep_without_feedback():
 def test_the_self_checked_backends_do_not_diverge_on_the_real_livox_loop(shared_data):
     """`--lidar-odometry loam` and `--lidar-odometry kiss` on the Livox loop (the profile's other
     settings) against plain kiss-icp on the same scans (3.9 m: hand-held motion at uneven spacing
-    breaks its constant-velocity guess). LOAM stays below twice kiss-icp's ATE (it diverged to 6 m
-    before its self-check); our KISS-ICP, the same registration self-checked against the last scan,
-    below half of it (0.69 m; 3.89 m, kiss-icp's own figure, with ``lidar.self_check.enabled: false``)."""
+    breaks its constant-velocity guess). LOAM stays below a tenth of kiss-icp's ATE (0.22 m; it
+    diverged to 6 m before its self-check, and reached 0.66 m with the first two starts only, before
+    the other backend's: ``bench/self_check.py``); our KISS-ICP, the same registration self-checked
+    against the last scan, below half of it (0.70 m; 3.89 m, kiss-icp's own figure, with
+    ``lidar.self_check.enabled: false``)."""
     from kiss_icp.config import load_config as kiss_load_config
     from kiss_icp.kiss_icp import KissICP
 
@@ -211,10 +213,11 @@ def test_the_self_checked_backends_do_not_diverge_on_the_real_livox_loop(shared_
         kiss.register_frame(scan.points, np.empty(0))
         kiss_poses.append(kiss.last_pose.copy())
     kiss_ate = odometry_ate(kiss_poses)
-    for kind, bound in (("loam", 2.0), ("kiss", 0.5)):
+    for kind, bound in (("loam", 0.1), ("kiss", 0.5)):
         config = profile_config(dataset, load_config(settings={"lidar.odometry": kind})).config
         odometry = make_odometry(config.lidar)
         ours = odometry_ate([odometry.register(scan).T_world_lidar for scan in scans])
         assert ours < bound * kiss_ate, (kind, ours, kiss_ate)
         checks = odometry.summary()["self_check"]
         assert checks["checked"] > 50 and checks["kept"].get("scan to scan", 0) > 0, (kind, checks)
+        assert checks["kept"].get("other backend", 0) > 0, (kind, checks)

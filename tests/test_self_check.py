@@ -19,25 +19,30 @@ def test_the_self_check_flags_collapsed_inliers_and_motion_jumps():
     still_drift = np.eye(4)
     still_drift[:3, 3] = [0.0, 0.11, 0.0]
     assert motion_jump(np.eye(4), still_drift, 1.0)  # standing still: 0.1 m at least
-    check = SelfCheck(inlier_drop=0.85, jump=1.0)
+    check = SelfCheck(inlier_drop=0.85, jump=1.0, starts=("no motion", "scan to scan"))
     assert check.why(0.6, 1.0, step, small) == ["first scans"]
     for share in (0.60, 0.62, 0.58):  # the first scans are checked whatever they look like
-        check.run(Registered(step, share, 1.0), step, step, lambda T: Registered(T, 0.0, 1.0), lambda: {})
+        check.run(Registered(step, share, 1.0), step, step, lambda T: Registered(T, 0.0, 1.0),
+                  {"no motion": lambda: step, "scan to scan": lambda: step})
         check.commit()
     assert check.why(0.55, 1.0, step, small) == []  # within 85 % of the median 0.60
     assert check.why(0.45, 1.0, step, large) == ["inlier drop", "motion jump"]
     assert check.why(0.60, 0.1, step, small) == ["degenerate"]  # below 20 % of the recent 1.0
-    # a collapsed registration: the other start with more inliers wins; a worse one does not
-    starts = {"no motion": np.eye(4), "scan to scan": large}
+    # a collapsed registration: the other start with more inliers wins; a worse one does not;
+    # a start the check does not use is never made
+    def unused() -> np.ndarray:
+        raise AssertionError("a start the check does not use was made")
+
+    starts = {"no motion": lambda: np.eye(4), "scan to scan": lambda: large, "coarse voxel": unused}
     kept = check.run(Registered(step, 0.45, 1.0), step, step,
-                     lambda T: Registered(T, 0.61 if T is large else 0.30, 1.0), lambda: starts)
+                     lambda T: Registered(T, 0.61 if T is large else 0.30, 1.0), starts)
     assert kept.T_world_lidar is large and kept.inlier_share == 0.61
     check.discard()  # the scan was not kept: nothing recorded
     assert check.summary()["checked"] == 3
-    check.run(Registered(step, 0.45, 1.0), step, step, lambda T: Registered(T, 0.61, 1.0), lambda: starts)
+    check.run(Registered(step, 0.45, 1.0), step, step, lambda T: Registered(T, 0.61, 1.0), starts)
     check.commit()
     assert check.summary() == {"checked": 4, "reasons": {"first scans": 3, "inlier drop": 1},
-                               "kept": {"constant velocity": 3, "no motion": 1}}
+                               "kept": {"prediction": 3, "no motion": 1}}
 
 
 def test_a_corridor_is_degenerate_along_its_axis():

@@ -162,10 +162,10 @@ def test_the_metrics_panel_shows_what_the_odometry_self_check_did():
     from slam_app.viewer.report import metric_rows
 
     check = {"checked": 5, "reasons": {"motion jump": 4, "inlier drop": 2},
-             "kept": {"scan to scan": 3, "constant velocity": 2}}
+             "kept": {"scan to scan": 3, "prediction": 2}}
     metrics = {"status": "complete", "frames": {"registered": 314, "keyframes": 149},
                "odometry": {"kind": "loam", "self_check": check}}
     rows = dict(metric_rows(metrics))
     assert rows["odometry self-check"] == ("5 checked (4 motion jump, 2 inlier drop); "
-                                           "kept: scan to scan 3, constant velocity 2")
+                                           "kept: scan to scan 3, prediction 2")
     assert "odometry self-check" not in dict(metric_rows({"odometry": {"kind": "kiss"}}))

@@ -3,36 +3,29 @@ the local map is planar, point-to-point where it is not, weighted by how structu
 is (made for corridors and other degenerate structure).
 
 The steps are GenZ-ICP's own pipeline (``GenZICP::RegisterFrame``) built from its pybind
-pieces, so that the state lives here: the motion guess can be set (``set_motion_guess``: the
-IMU, the hybrids), the adaptive source voxel is this instance's (the package keeps it in a
-process-wide static, shared by every instance), and a checkpoint restores it exactly.
-genz-icp 0.3.2's registration prints a status screen to stdout on every call, with no switch
-outside its pipeline class: the call runs with stdout (fd 1) pointed at /dev/null. Its linear
-system is summed by TBB threads in whatever order they finish (runs differ at 1e-15), and its
-thread count cannot be set (the pybind wrappers take ``max_num_threads`` and ignore it): TBB
-sizes its thread pool from the CPU affinity of the thread that first uses it, so the first
-registration in the process runs pinned to one CPU (its own statically linked TBB: KISS-ICP's
-is another), and every later one is single-threaded and bit-reproducible.
+pieces (``lidar/genz_binding.py``), so that the state lives here: the motion guess can be set
+(``set_motion_guess``: the IMU, the hybrids), the adaptive source voxel is this instance's (the
+package keeps it in a process-wide static, shared by every instance), and a checkpoint restores
+it exactly.
 """
 
 from __future__ import annotations
 
-import os
-import sys
-from contextlib import contextmanager
+from collections.abc import Callable
 
 import numpy as np
-from genz_icp.pybind import genz_icp_pybind as genz
 
 from slam_app.config import LidarConfig
 from slam_app.lidar.field_of_view import sees_all_around
 from slam_app.lidar.first_motion import first_motion, first_scan_points
+from slam_app.lidar.genz_binding import genz, quiet_stdout, start_single_threaded, vectors
 from slam_app.lidar.interface import OdometryStep
 from slam_app.lidar.kiss import interpolate_in_sweep, sweep_fraction
 from slam_app.lidar.last_scan import LastScan, checked_against_last_scan
+from slam_app.lidar.other_backend import kiss_point_to_point
 from slam_app.lidar.plane_icp import align_to_young_map
 from slam_app.lidar.preprocess import check_point_times, check_points_in_range
-from slam_app.lidar.self_check import make_self_check
+from slam_app.lidar.self_check import COARSE_FACTOR, COARSE_VOXEL, OTHER_BACKEND, make_self_check
 from slam_app.pointcloud import transformed
 from slam_app.types import LidarScan
 
@@ -41,51 +34,11 @@ MOVED_FACTOR = 5.0                     # GenZ-ICP: the threshold adapts once it 
 NO_CROP_M = 1e9
 
 
-@contextmanager
-def _quiet_stdout():
-    sys.stdout.flush()
-    saved = os.dup(1)
-    devnull = os.open(os.devnull, os.O_WRONLY)
-    try:
-        os.dup2(devnull, 1)
-        yield
-    finally:
-        os.dup2(saved, 1)
-        os.close(saved)
-        os.close(devnull)
-
-
-_single_threaded = False
-
-
-def _start_single_threaded() -> None:
-    """Size genz-icp's TBB pool to one thread: one tiny registration with this thread pinned to
-    one CPU, then its affinity restored (see the module docstring)."""
-    global _single_threaded
-    if _single_threaded:
-        return
-    cpus = os.sched_getaffinity(0)
-    os.sched_setaffinity(0, {min(cpus)})
-    try:
-        points = _vectors(np.random.default_rng(0).uniform(-5.0, 5.0, (200, 3)))
-        voxel_map = genz._VoxelHashMap(0.5, 100.0, 100.0, 0.2, 1)
-        voxel_map._update(points, np.eye(4))
-        with _quiet_stdout():
-            genz._Registration(5, 1e-4, 1)._align_points_to_map(points, voxel_map, np.eye(4), 1.0, 0.3)
-    finally:
-        os.sched_setaffinity(0, cpus)
-    _single_threaded = True
-
-
-def _vectors(points: np.ndarray):
-    return genz._Vector3dVector(np.ascontiguousarray(points, dtype=np.float64))
-
-
 class GenzOdometry:
     """GenZ-ICP scan-to-map odometry (``lidar.odometry: genz``, settings in ``lidar.genz``)."""
 
     def __init__(self, config: LidarConfig) -> None:
-        _start_single_threaded()
+        start_single_threaded()
         self.config = config
         g = config.genz
         self.local_map = genz._VoxelHashMap(g.voxel_size, config.max_range, g.map_cleanup_radius,
@@ -119,7 +72,7 @@ class GenzOdometry:
 
     def __setstate__(self, state: dict) -> None:
         self.__init__(state["config"])
-        self.local_map._add_points(_vectors(state["map_points"]))
+        self.local_map._add_points(vectors(state["map_points"]))
         for entry in state["threshold_log"]:
             self._threshold_step(entry)
         self.source_voxel = state["source_voxel"]
@@ -169,25 +122,25 @@ class GenzOdometry:
         """``points`` deskewed with ``motion`` over the sweep (to its middle); as they are without times."""
         if times is None:
             return points
-        return np.asarray(self.preprocessor._preprocess(_vectors(points), times, motion))
+        return np.asarray(self.preprocessor._preprocess(vectors(points), times, motion))
 
     def _downsample(self, frame: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """LOCUS 2.0's adaptive voxel (aiming at desired_num_voxelized_points source points):
         the map's points and the registration's source."""
-        points = _vectors(frame)
+        points = vectors(frame)
         trial = np.asarray(genz._voxel_down_sample(points, self.source_voxel))
         voxel = self.source_voxel * len(trial) / self.config.genz.desired_num_voxelized_points
         voxel = float(np.clip(voxel, MIN_VOXEL_M, MAX_VOXEL_M))
         frame_downsample = np.asarray(genz._voxel_down_sample(points, max(0.5 * voxel, MIN_VOXEL_M)))
         self.source_voxel = voxel
-        return frame_downsample, np.asarray(genz._voxel_down_sample(_vectors(frame_downsample), voxel))
+        return frame_downsample, np.asarray(genz._voxel_down_sample(vectors(frame_downsample), voxel))
 
     def _map_first(self, frame: np.ndarray, T_world_lidar: np.ndarray) -> None:
         """The first scan into the empty map at ``T_world_lidar`` (its registration on an empty
         map returns the guess)."""
         frame_downsample, _ = self._downsample(frame)
         self._threshold_step(np.eye(4))
-        self.local_map._update(_vectors(frame_downsample), T_world_lidar)
+        self.local_map._update(vectors(frame_downsample), T_world_lidar)
         self.remember(frame_downsample, T_world_lidar)
         self.first_pose = self.last_pose = T_world_lidar.copy()
         self.last_delta = np.eye(4)
@@ -198,10 +151,26 @@ class GenzOdometry:
         if self.check is not None:
             self.last_scan = LastScan(frame_downsample, T_world_lidar)
 
+    def _own_starts(self, source: np.ndarray, frame_downsample: np.ndarray, T_guess: np.ndarray, sigma: float
+                    ) -> dict[str, Callable[[], np.ndarray]]:
+        """The self-check's starts GenZ-ICP makes itself: KISS-ICP's registration on this map's
+        points, and its own at a coarse voxel (``self_check.other_starts``)."""
+        coarse_voxel = COARSE_FACTOR * self.source_voxel
+
+        def other_backend() -> np.ndarray:
+            return kiss_point_to_point(source, np.asarray(self.local_map._point_cloud()), T_guess,
+                                       self.config.effective_voxel_size(), self.config.max_range, sigma)
+
+        def coarse() -> np.ndarray:
+            points = np.asarray(genz._voxel_down_sample(vectors(frame_downsample), coarse_voxel))
+            return self._align(points, T_guess, COARSE_FACTOR * sigma)
+
+        return {OTHER_BACKEND: other_backend, COARSE_VOXEL: coarse}
+
     def _align(self, source: np.ndarray, T_start: np.ndarray, sigma: float) -> np.ndarray:
-        with _quiet_stdout():
+        with quiet_stdout():
             return np.asarray(self.registration._align_points_to_map(
-                _vectors(source), self.local_map, T_start, 3.0 * sigma, sigma / 3.0))
+                vectors(source), self.local_map, T_start, 3.0 * sigma, sigma / 3.0))
 
     @staticmethod
     def _follows(first: LidarScan, scan: LidarScan) -> bool:
@@ -261,11 +230,13 @@ class GenzOdometry:
         else:
             new_pose = self._align(source, initial_guess, sigma)
             if self.check is not None and self.last_scan is not None:
-                new_pose = checked_against_last_scan(self.check, self.last_scan, source, frame_downsample, new_pose,
-                                                     initial_guess, lambda T: self._align(source, T, sigma),
-                                                     self.config.effective_voxel_size())
+                new_pose = checked_against_last_scan(
+                    self.check, self.last_scan, source, frame_downsample, new_pose, initial_guess,
+                    lambda T: self._align(source, T, sigma),
+                    self._own_starts(source, frame_downsample, initial_guess, sigma),
+                    self.config.effective_voxel_size())
         self._threshold_step(np.linalg.inv(initial_guess) @ new_pose)
-        self.local_map._update(_vectors(frame_downsample), new_pose)
+        self.local_map._update(vectors(frame_downsample), new_pose)
         self.remember(frame_downsample, new_pose)
         self.last_delta = np.linalg.inv(self.last_pose) @ new_pose
         self.last_pose = new_pose

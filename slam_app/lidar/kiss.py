@@ -2,20 +2,23 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
+
 import gtsam
 import numpy as np
 from kiss_icp.config import KISSConfig
 from kiss_icp.config.config import DataConfig
 from kiss_icp.kiss_icp import KissICP
 
-from slam_app.config import LidarConfig
+from slam_app.config import GenzConfig, LidarConfig
 from slam_app.lidar.field_of_view import sees_all_around
 from slam_app.lidar.interface import OdometryStep
 from slam_app.lidar.last_scan import LastScan, checked_against_last_scan
+from slam_app.lidar.other_backend import KISS_SOURCE_VOXEL, genz_adaptive
 from slam_app.lidar.plane_icp import align_to_young_map
 from slam_app.lidar.preprocess import check_point_times, check_points_in_range
-from slam_app.lidar.self_check import SelfCheck, make_self_check
-from slam_app.pointcloud import transformed
+from slam_app.lidar.self_check import COARSE_FACTOR, COARSE_VOXEL, OTHER_BACKEND, SelfCheck, make_self_check
+from slam_app.pointcloud import transformed, voxel_downsample
 from slam_app.types import LidarScan
 
 
@@ -70,8 +73,9 @@ class _KissICP(KissICP):
 
     last_frame_downsample: np.ndarray | None = None
 
-    def __init__(self, config: KISSConfig, plane_scans: int = 0) -> None:
+    def __init__(self, config: KISSConfig, genz: GenzConfig, plane_scans: int = 0) -> None:
         super().__init__(config)
+        self.genz = genz  # the other backend's settings, for the self-check's start
         self.adaptive_threshold = _RecordedThreshold(self.adaptive_threshold)
         self.plane_scans = plane_scans
         self.scans_mapped = 0
@@ -104,9 +108,10 @@ class _KissICP(KissICP):
         else:
             new_pose = self._align(source, initial_guess, sigma)
             if self.check is not None and self.last_scan is not None:
-                new_pose = checked_against_last_scan(self.check, self.last_scan, source, frame_downsample, new_pose,
-                                                     initial_guess, lambda T: self._align(source, T, sigma),
-                                                     self.config.mapping.voxel_size)
+                new_pose = checked_against_last_scan(
+                    self.check, self.last_scan, source, frame_downsample, new_pose, initial_guess,
+                    lambda T: self._align(source, T, sigma), self._own_starts(source, initial_guess, sigma),
+                    self.config.mapping.voxel_size)
         self.adaptive_threshold.update_model_deviation(np.linalg.inv(initial_guess) @ new_pose)
         self.local_map.update(frame_downsample, new_pose)
         self.last_delta = np.linalg.inv(self.last_pose) @ new_pose
@@ -114,6 +119,15 @@ class _KissICP(KissICP):
         if self.check is not None:
             self.last_scan = LastScan(frame_downsample, new_pose)
         return frame, source
+
+    def _own_starts(self, source: np.ndarray, T_guess: np.ndarray, sigma: float) -> dict[str, Callable[[], np.ndarray]]:
+        """The self-check's starts KISS-ICP makes itself: GenZ-ICP's registration on this map's
+        points, and its own at a coarse voxel (``self_check.other_starts``)."""
+        coarse_voxel = COARSE_FACTOR * KISS_SOURCE_VOXEL * self.config.mapping.voxel_size
+        return {OTHER_BACKEND: lambda: genz_adaptive(source, self.local_map.point_cloud(), T_guess, self.genz,
+                                                     self.config.data.max_range, sigma),
+                COARSE_VOXEL: lambda: self._align(voxel_downsample(source, coarse_voxel), T_guess,
+                                                  COARSE_FACTOR * sigma)}
 
     def _align(self, source: np.ndarray, T_start: np.ndarray, sigma: float) -> np.ndarray:
         return self.registration.align_points_to_map(points=source, voxel_map=self.local_map, initial_guess=T_start,
@@ -144,7 +158,7 @@ class KissOdometry:
         self.first_scan: LidarScan | None = None
 
     def _new_kiss(self, checked: bool = True) -> _KissICP:
-        kiss = _KissICP(kiss_config(self.config), self.plane_scans)
+        kiss = _KissICP(kiss_config(self.config), self.config.genz, self.plane_scans)
         if checked and self.check is not None:
             kiss.start_checking(self.check)
         return kiss

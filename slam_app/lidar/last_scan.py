@@ -53,17 +53,18 @@ class LastScan:
 
 def checked_against_last_scan(check: SelfCheck, last: LastScan, source: np.ndarray, scan_points: np.ndarray,
                               T_found: np.ndarray, T_guess: np.ndarray, align: Callable[[np.ndarray], np.ndarray],
-                              voxel: float) -> np.ndarray:
+                              backend_starts: dict[str, Callable[[], np.ndarray]], voxel: float) -> np.ndarray:
     """The self-check of a registration of ``source`` (the scan's registration points; all
     its map-resolution ones: ``scan_points``) that found ``T_found`` from the prediction
     ``T_guess``, measured against ``last`` (inliers within ``voxel``); ``align(T_start)`` runs
-    the backend's registration from another start. Returns the pose kept; recorded at once."""
+    the backend's registration from another start; ``backend_starts`` are the backend's own
+    (``self_check.other_starts``). Returns the pose kept; recorded at once."""
 
     def register_from(T_start: np.ndarray) -> Registered:
         return last.measure(source, align(T_start), voxel)
 
     T_predicted_step = np.linalg.inv(last.T_world_lidar) @ T_guess
     kept = check.run(last.measure(source, T_found, voxel), T_guess, T_predicted_step, register_from,
-                     lambda: other_starts(last.T_world_lidar, last.points, scan_points, voxel))
+                     other_starts(last.T_world_lidar, lambda: last.points, scan_points, voxel, backend_starts))
     check.commit()
     return kept.T_world_lidar

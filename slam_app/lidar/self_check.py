@@ -5,11 +5,20 @@ share collapses against the recent ones (below ``inlier_drop`` of the median of 
 ``HISTORY`` scans), when its Hessian turns degenerate (the information of its worst-held direction
 of motion below ``DEGENERATE_DROP`` of the recent median: a corridor, an open field), or when it
 moved the constant-velocity prediction by more than the recent motion allows (``jump`` of the
-predicted step, at least ``MIN_JUMP_M`` / ``MIN_JUMP_DEG``). It is then registered again from no
-motion since the last scan and from the motion a coarse-to-fine point-to-plane ICP of the scan
-against the last one finds (``lidar/first_motion.py``), and the result with the most inliers is
-kept (the prediction's when another start ends at the same pose: ``same_solution``). A sensor's
-first checked steps always are: there is no history to trust yet.
+predicted step, at least ``MIN_JUMP_M`` / ``MIN_JUMP_DEG``). It is then registered again from
+other starts, and the result with the most inliers is kept (the prediction's when another start
+ends at the same pose: ``same_solution``). The starts (``other_starts``):
+
+- no motion since the last scan;
+- the motion a coarse-to-fine point-to-plane ICP of the scan against the last one finds
+  (``lidar/first_motion.py``);
+- the other backend's registration from the prediction, against this backend's map points
+  (``lidar/other_backend.py``: GenZ-ICP's for KISS-ICP, KISS-ICP's for GenZ-ICP and LOAM);
+- the backend's own registration from the prediction at ``COARSE_FACTOR`` its voxel and
+  correspondence scale (a wider basin, fewer points).
+
+Each start is a start only: the backend registers again from it, on its own map. A sensor's
+first checked steps always are checked: there is no history to trust yet.
 
 LOAM measures its inliers and Hessian on its own feature matches; KISS-ICP and GenZ-ICP report
 neither, so their registrations are measured against the last scan (``lidar/last_scan.py``).
@@ -39,7 +48,10 @@ MIN_JUMP_M = 0.1
 MIN_JUMP_DEG = 2.0
 DEGENERATE_DROP = 0.2
 SAME_M, SAME_DEG = 0.05, 1.0  # two starts that end this close found the same solution
-KEPT_FIRST = "constant velocity"  # the registration from the prediction, when it stays
+KEPT_FIRST = "prediction"  # the registration from the prediction, when it stays
+NO_MOTION, SCAN_TO_SCAN = "no motion", "scan to scan"
+OTHER_BACKEND, COARSE_VOXEL = "other backend", "coarse voxel"  # the starts each backend makes itself
+COARSE_FACTOR = 2.0  # the coarse-voxel start's voxel and correspondence scale, over the backend's
 
 
 def weakest_translation(hessian: np.ndarray, matches: int) -> float:
@@ -88,6 +100,7 @@ class SelfCheck:
 
     inlier_drop: float
     jump: float
+    starts: tuple[str, ...] = (NO_MOTION, SCAN_TO_SCAN, OTHER_BACKEND, COARSE_VOXEL)
     recent: deque = field(default_factory=lambda: deque(maxlen=HISTORY))
     recent_weakest: deque = field(default_factory=lambda: deque(maxlen=HISTORY))
     reasons: Counter = field(default_factory=Counter)
@@ -111,11 +124,11 @@ class SelfCheck:
         return reasons
 
     def run(self, first: Registered, T_start: np.ndarray, T_predicted_step: np.ndarray,
-            register: Callable[[np.ndarray], Registered], other_starts: Callable[[], dict[str, np.ndarray]]
+            register: Callable[[np.ndarray], Registered], starts: dict[str, Callable[[], np.ndarray]]
             ) -> Registered:
         """Check ``first``, the registration from the prediction ``T_start`` (the predicted step:
-        ``T_predicted_step``); when it looks wrong, ``register`` again from each of
-        ``other_starts()`` (name -> start pose, made only then) and keep the one with the most
+        ``T_predicted_step``); when it looks wrong, ``register`` again from each of ``starts``
+        this check uses (name -> the start pose, made only then) and keep the one with the most
         inliers. Pending until ``commit``."""
         result = first
         reasons = self.why(first.inlier_share, first.weakest, T_predicted_step,
@@ -123,8 +136,8 @@ class SelfCheck:
         kept = None
         if reasons:
             kept = KEPT_FIRST
-            for name, start in other_starts().items():
-                other = register(start)
+            for name in self.starts:
+                other = register(starts[name]())
                 if other.inlier_share > result.inlier_share and not same_solution(first, other):
                     result, kept = other, name
         self.pending = (result.inlier_share, result.weakest, reasons, kept)
@@ -151,17 +164,21 @@ class SelfCheck:
         return {"checked": int(sum(self.kept.values())), "reasons": dict(self.reasons), "kept": dict(self.kept)}
 
 
-def other_starts(T_world_last: np.ndarray, last_points: np.ndarray, points: np.ndarray, voxel: float,
-                 T_last_to_scan_frame: np.ndarray | None = None) -> dict[str, np.ndarray]:
-    """The starts a checked registration is done again from (name -> pose of the scan's frame):
-    no motion since the last scan (``T_last_to_scan_frame`` moves its pose to the frame the
-    scan's points are in, e.g. the sweep's middle), and the motion a coarse-to-fine
-    point-to-plane ICP of ``points`` against ``last_points`` (the last scan's, in its frame at
-    ``T_world_last``, at half the voxel) finds."""
+def other_starts(T_world_last: np.ndarray, last_points: Callable[[], np.ndarray], points: np.ndarray, voxel: float,
+                 backend_starts: dict[str, Callable[[], np.ndarray]], T_last_to_scan_frame: np.ndarray | None = None
+                 ) -> dict[str, Callable[[], np.ndarray]]:
+    """The starts a checked registration may be done again from (name -> a function making the
+    pose of the scan's frame, called only when the start is used): no motion since the last
+    scan (``T_last_to_scan_frame`` moves its pose to the frame the scan's points are in, e.g. the
+    sweep's middle), the motion a coarse-to-fine point-to-plane ICP of ``points`` against
+    ``last_points()`` (the last scan's, in its frame at ``T_world_last``, at half the voxel)
+    finds, and the backend's own (``OTHER_BACKEND``, ``COARSE_VOXEL``)."""
     no_motion = T_world_last if T_last_to_scan_frame is None else T_world_last @ T_last_to_scan_frame
-    return {"no motion": no_motion, "scan to scan": T_world_last @ first_motion(last_points, points, voxel)}
+    return {NO_MOTION: lambda: no_motion,
+            SCAN_TO_SCAN: lambda: T_world_last @ first_motion(last_points(), points, voxel),
+            **backend_starts}
 
 
 def make_self_check(config: SelfCheckConfig) -> SelfCheck | None:
     """The self-check ``lidar.self_check`` configures, or None when it is off."""
-    return SelfCheck(config.inlier_drop, config.jump) if config.enabled else None
+    return SelfCheck(config.inlier_drop, config.jump, tuple(config.starts)) if config.enabled else None

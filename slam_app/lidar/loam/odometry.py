@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
 from dataclasses import dataclass, replace
 
 import gtsam
@@ -15,9 +16,18 @@ from slam_app.lidar.first_motion import first_motion, first_scan_points
 from slam_app.lidar.interface import OdometryStep
 from slam_app.lidar.loam.features import Features, extract_features, resolve_sensor
 from slam_app.lidar.loam.registration import FeatureMap, RegistrationResult, register
+from slam_app.lidar.other_backend import KISS_SOURCE_VOXEL, kiss_point_to_point
 from slam_app.lidar.preprocess import check_point_times, check_points_in_range
-from slam_app.lidar.self_check import Registered, SelfCheck, other_starts, weakest_translation
-from slam_app.pointcloud import transformed
+from slam_app.lidar.self_check import (
+    COARSE_FACTOR,
+    COARSE_VOXEL,
+    OTHER_BACKEND,
+    Registered,
+    SelfCheck,
+    other_starts,
+    weakest_translation,
+)
+from slam_app.pointcloud import transformed, voxel_downsample
 from slam_app.types import LidarScan
 
 log = logging.getLogger(__name__)
@@ -80,7 +90,7 @@ class LoamOdometry:
         self.first_points: np.ndarray | None = None  # the first scan's, until the second registers
         self.first_scan: LidarScan | None = None  # the first scan, with point times, until then
         self.last_points: np.ndarray | None = None  # the last scan's (at its stamp), for the self-check
-        self.check = SelfCheck(config.self_check.inlier_drop, config.self_check.jump)
+        self.check = SelfCheck(config.self_check.inlier_drop, config.self_check.jump, tuple(config.self_check.starts))
         self.pending_still = False  # whether the still start won on the scan being registered
         self.last_step_s: float | None = None  # the time the last motion (``delta``) took
 
@@ -213,14 +223,35 @@ class LoamOdometry:
         def register_from(T_start: np.ndarray) -> Registered:
             return registered(register(features, feature_map, T_start, self.loam))
 
-        def starts() -> dict[str, np.ndarray]:
-            voxel = self.config.effective_voxel_size()
-            return other_starts(self.T_last, first_scan_points(self.last_points, voxel), prepared.points, voxel,
-                                prepared.T_stamp_middle)
-
+        voxel = self.config.effective_voxel_size()
+        own = self.own_starts(features, feature_map, prepared.points, T_guess @ prepared.T_stamp_middle)
+        starts = other_starts(self.T_last, lambda: first_scan_points(self.last_points, voxel), prepared.points, voxel,
+                              own, prepared.T_stamp_middle)
         kept = self.check.run(registered(result), T_guess @ prepared.T_stamp_middle,
                               np.linalg.inv(self.T_last) @ T_guess, register_from, starts)
         return kept.detail
+
+    def own_starts(self, features: Features, feature_map: FeatureMap, points: np.ndarray, T_start: np.ndarray
+                   ) -> dict[str, Callable[[], np.ndarray]]:
+        """The self-check's starts LOAM makes itself from ``T_start`` (the prediction, at the
+        sweep's middle): KISS-ICP's point-to-point registration of ``points`` on the feature
+        map's points, and its own registration of the features at a coarse voxel with a
+        coarse robust scale (``self_check.other_starts``)."""
+        voxel = self.config.effective_voxel_size()
+        loam = self.loam
+
+        def other_backend() -> np.ndarray:
+            map_points = np.vstack([feature_map.edges, feature_map.planes])
+            return kiss_point_to_point(voxel_downsample(points, KISS_SOURCE_VOXEL * voxel), map_points, T_start,
+                                       voxel, self.config.max_range, voxel)
+
+        def coarse_voxel() -> np.ndarray:
+            coarse = Features(voxel_downsample(features.edges, COARSE_FACTOR * loam.edge_voxel),
+                              voxel_downsample(features.planes, COARSE_FACTOR * loam.plane_voxel))
+            coarse_config = loam.model_copy(update={"robust_scale": COARSE_FACTOR * loam.robust_scale})
+            return register(coarse, feature_map, T_start, coarse_config).T_world_lidar
+
+        return {OTHER_BACKEND: other_backend, COARSE_VOXEL: coarse_voxel}
 
     def finish(self, scan: LidarScan, prepared: PreparedScan, features: Features,
                pose: tuple[np.ndarray, np.ndarray | None]) -> OdometryStep:
