@@ -3,7 +3,7 @@ plain kiss-icp baseline: ATE, RPE, scans/s, peak RSS, loops. Writes
 bench/results/<date>.json and .md and prints the table.
 
     python bench/run_all.py [--quick] [--datasets kitti_hdl64_101 livox_avia_hku_loop pose_graphs]
-                            [--pipelines plain-kiss kiss kiss+loops loam hybrid pgo vio]
+                            [--pipelines plain-kiss kiss kiss+loops loam hybrid pgo vio] [--max-scans N]
 """
 
 from __future__ import annotations
@@ -35,9 +35,10 @@ def _peak_rss_mb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
-def _lidar_job(args: tuple[str, str, str]) -> dict:
-    """One pipeline on one data set, in a fresh process (so that peak RSS is its own)."""
-    name, pipeline, workdir = args
+def _lidar_job(args: tuple[str, str, str, int | None]) -> dict:
+    """One pipeline on one data set (its first ``max_scans`` scans, None: all), in a fresh
+    process (so that peak RSS is its own)."""
+    name, pipeline, workdir, max_scans = args
     import numpy as np
 
     from slam_app.config import DatasetConfig, load_config
@@ -49,7 +50,8 @@ def _lidar_job(args: tuple[str, str, str]) -> dict:
     folder = DATA / name
     dataset_config = DatasetConfig(gt_path=str(folder / spec["gt"]) if spec["gt"] else None)
     dataset = open_dataset(folder, dataset_config)
-    row = {"dataset": name, "pipeline": pipeline, "scans": dataset.lidar_count()}
+    scans = dataset.lidar_count() if max_scans is None else min(max_scans, dataset.lidar_count())
+    row = {"dataset": name, "pipeline": pipeline, "scans": scans}
     start = time.perf_counter()
     if pipeline == "plain-kiss":
         from kiss_icp.config import load_config as kiss_load_config
@@ -59,11 +61,11 @@ def _lidar_job(args: tuple[str, str, str]) -> dict:
 
         odometry = KissICP(kiss_load_config(None))
         poses = []
-        for path in dataset.files:
+        for path in dataset.files[:scans]:
             odometry.register_frame(read_cloud(path).points, np.empty(0))
             poses.append(odometry.last_pose.copy())
         elapsed = time.perf_counter() - start
-        trajectory = Trajectory(np.asarray(dataset.stamps), np.stack(poses))
+        trajectory = Trajectory(np.asarray(dataset.stamps[:scans]), np.stack(poses))
         row["scans_per_s"] = len(poses) / elapsed
         row["loops_accepted"] = None
     else:
@@ -76,7 +78,7 @@ def _lidar_job(args: tuple[str, str, str]) -> dict:
         # the odometry each row names (a preset may choose another one): hybrid in the preset's order
         config.lidar.odometry = pipeline if pipeline in ("loam", "hybrid") else "kiss"
         run = RunDirectory.create(Path(workdir) / f"{name}_{pipeline}")
-        metrics = run_mapping(dataset, config, run)
+        metrics = run_mapping(dataset, config, run, max_frames=max_scans)
         trajectory = load_run(run.path).trajectory
         row["scans_per_s"] = metrics["scans_per_s"]
         row["loops_accepted"] = metrics.get("loops", {}).get("accepted")
@@ -172,6 +174,7 @@ def main() -> None:
                         help="skip the slow pose graphs and the KITTI stereo VIO (under 5 minutes)")
     parser.add_argument("--datasets", nargs="*", default=[*LIDAR_SETS, "pose_graphs"])
     parser.add_argument("--pipelines", nargs="*", default=list(PIPELINES))
+    parser.add_argument("--max-scans", type=int, help="map only the first N scans of each lidar data set")
     parser.add_argument("--out", type=Path, default=REPO / "bench" / "results")
     args = parser.parse_args()
     started = time.perf_counter()
@@ -182,7 +185,7 @@ def main() -> None:
             if name in LIDAR_SETS:
                 for pipeline in LIDAR_PIPELINES:
                     if pipeline in args.pipelines:
-                        rows.append(pool.apply(_lidar_job, ((name, pipeline, tmp),)))
+                        rows.append(pool.apply(_lidar_job, ((name, pipeline, tmp, args.max_scans),)))
                         print(f"{name} {pipeline}: done", flush=True)
             elif name == "pose_graphs" and "pgo" in args.pipelines:
                 for graph in QUICK_GRAPHS if args.quick else ALL_GRAPHS:
@@ -195,7 +198,7 @@ def main() -> None:
     print(table)
     args.out.mkdir(parents=True, exist_ok=True)
     stamp = datetime.now(timezone.utc).strftime("%Y%m%dT%H%M%S")
-    (args.out / f"{stamp}.json").write_text(json.dumps({"quick": args.quick, "rows": rows,
+    (args.out / f"{stamp}.json").write_text(json.dumps({"quick": args.quick, "max_scans": args.max_scans, "rows": rows,
                                                         "wall_s": time.perf_counter() - started}, indent=2))
     (args.out / f"{stamp}.md").write_text(table)
     print(f"wrote {args.out / stamp}.json and .md ({time.perf_counter() - started:.0f} s)")

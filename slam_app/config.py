@@ -7,7 +7,7 @@ from typing import Any, Literal
 
 import yaml
 from kiss_icp.config import config as kiss_config
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
 from slam_app.choices import Factorization, Initialization, OdometryKind, RobustKernel
 from slam_app.errors import InputError
@@ -171,15 +171,23 @@ class SelfCheckConfig(_Strict):
     enabled: bool = Field(True, description="register a scan whose inliers collapse, whose Hessian turns degenerate "
                           "or whose motion jumps again from the other starts, keeping the result with the most "
                           "inliers")
-    starts: list[SelfCheckStart] = Field(
-        ["no motion", "scan to scan", "other backend", "coarse voxel"], min_length=1,
-        description="the starts a checked scan is registered again from: no motion since the last scan; the motion "
-        "a coarse-to-fine ICP of the scan against the last one finds; the other backend's registration on this "
-        "backend's map (GenZ-ICP's for KISS-ICP, KISS-ICP's for the others); the backend's own at twice its voxel")
+    starts: list[SelfCheckStart] | None = Field(
+        None, min_length=1, description="the starts a checked scan is registered again from, in this order (a tie "
+        "keeps the earlier): no motion since the last scan; the motion a coarse-to-fine ICP of the scan against the "
+        "last one finds; the other backend's registration on this backend's map (GenZ-ICP's for KISS-ICP, "
+        "KISS-ICP's for the others); the backend's own at twice its voxel. None = the backend's: all four for LOAM "
+        "and KISS-ICP, the first two for GenZ-ICP")
     inlier_drop: float = Field(0.85, gt=0, le=1, description="check a registration whose inlier share is below this "
                                "fraction of the median of the last 10 scans'")
     jump: float = Field(1.0, gt=0, description="check a registration that moves the predicted pose by more than "
                         "this times the predicted step (at least 0.1 m / 2 deg)")
+
+    @field_validator("starts")
+    @classmethod
+    def _unique_starts(cls, starts: list[str] | None) -> list[str] | None:
+        if starts is not None and len(set(starts)) < len(starts):
+            raise ValueError(f"a start is listed twice: {starts}")
+        return starts
 
 
 class LidarConfig(_Strict):

@@ -96,3 +96,33 @@ def test_the_last_scan_measures_inliers_and_the_worst_held_direction():
     # floor and ceiling rows at y + 1 <= 1.75 lie within 0.25 m of them; every wall point is 0.5 m away
     inliers = 2 * len(along) * int(np.sum(across + 1.0 <= 1.75 + 1e-9))
     assert np.isclose(last.measure(corridor, moved, distance=0.3).inlier_share, inliers / len(corridor))
+
+
+def test_each_backend_checks_from_its_own_starts_unless_the_config_names_them():
+    """``lidar.self_check.starts`` unset: all four starts for LOAM and KISS-ICP, the two made from
+    the last scan for GenZ-ICP; set, the same for every backend; a start listed twice is refused.
+    A checkpoint's check keeps its history and takes this run's settings."""
+    import pytest
+
+    from slam_app.config import load_config
+    from slam_app.errors import InputError
+    from slam_app.lidar.genz import GenzOdometry
+    from slam_app.lidar.kiss import KissOdometry
+    from slam_app.lidar.loam.odometry import LoamOdometry
+    from slam_app.lidar.self_check import ALL_STARTS, SCAN_STARTS, Registered, restored_self_check
+
+    lidar = load_config().lidar
+    assert KissOdometry(lidar).check.starts == ALL_STARTS == LoamOdometry(lidar).check.starts
+    assert GenzOdometry(lidar).check.starts == SCAN_STARTS == ("no motion", "scan to scan")
+    named = load_config(settings={"lidar.self_check.starts": ["coarse voxel", "no motion"]}).lidar
+    for odometry in (KissOdometry(named), GenzOdometry(named), LoamOdometry(named)):
+        assert odometry.check.starts == ("coarse voxel", "no motion")
+    with pytest.raises(InputError, match="listed twice"):
+        load_config(settings={"lidar.self_check.starts": ["no motion", "no motion"]})
+    saved = KissOdometry(lidar).check
+    saved.run(Registered(np.eye(4), 0.5, 1.0), np.eye(4), np.eye(4), lambda T: Registered(T, 0.1, 1.0),
+              {name: (lambda: np.eye(4)) for name in ALL_STARTS})
+    saved.commit()
+    restored = restored_self_check(saved, KissOdometry(named).check)
+    assert restored.starts == ("coarse voxel", "no motion") and list(restored.recent) == [0.5]
+    assert restored_self_check(saved, None) is None

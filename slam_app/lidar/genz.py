@@ -25,7 +25,14 @@ from slam_app.lidar.last_scan import LastScan, checked_against_last_scan
 from slam_app.lidar.other_backend import kiss_point_to_point
 from slam_app.lidar.plane_icp import align_to_young_map
 from slam_app.lidar.preprocess import check_point_times, check_points_in_range
-from slam_app.lidar.self_check import COARSE_FACTOR, COARSE_VOXEL, OTHER_BACKEND, make_self_check
+from slam_app.lidar.self_check import (
+    COARSE_FACTOR,
+    COARSE_VOXEL,
+    OTHER_BACKEND,
+    SCAN_STARTS,
+    make_self_check,
+    restored_self_check,
+)
 from slam_app.pointcloud import transformed
 from slam_app.types import LidarScan
 
@@ -58,7 +65,7 @@ class GenzOdometry:
         self.first_points: np.ndarray | None = None  # the first scan's, until the second registers
         self.pending_first: LidarScan | None = None  # the first scan with point times, until the second
         self.plane_scans = config.kiss_start.plane_scans  # young-map scans registered point-to-plane
-        self.check = make_self_check(config.self_check)
+        self.check = make_self_check(config.self_check, SCAN_STARTS)
         self.last_scan: LastScan | None = None  # the last scan's map points, for the self-check
 
     def __getstate__(self) -> dict:
@@ -79,7 +86,7 @@ class GenzOdometry:
         self.first_pose, self.last_pose, self.last_delta = state["first_pose"], state["last_pose"], state["last_delta"]
         self.scans, self.guess_given, self.first_points = state["scans"], state["guess_given"], state["first_points"]
         self.pending_first, self.plane_scans = state["pending_first"], state["plane_scans"]
-        self.check = state.get("check", self.check)
+        self.check = restored_self_check(state.get("check"), self.check)
         if state.get("last_scan") is not None:
             self.last_scan = LastScan(*state["last_scan"])
 
@@ -155,10 +162,11 @@ class GenzOdometry:
                     ) -> dict[str, Callable[[], np.ndarray]]:
         """The self-check's starts GenZ-ICP makes itself: KISS-ICP's registration on this map's
         points, and its own at a coarse voxel (``self_check.other_starts``)."""
-        coarse_voxel = COARSE_FACTOR * self.source_voxel
+        coarse_voxel = min(COARSE_FACTOR * self.source_voxel, MAX_VOXEL_M)
 
         def other_backend() -> np.ndarray:
-            return kiss_point_to_point(source, np.asarray(self.local_map._point_cloud()), T_guess,
+            # GenZ-ICP's own source (its adaptive voxel), not KISS-ICP's
+            return kiss_point_to_point(source, np.asarray(self.local_map._point_cloud()), T_guess, self.config.kiss,
                                        self.config.effective_voxel_size(), self.config.max_range, sigma)
 
         def coarse() -> np.ndarray:

@@ -17,7 +17,15 @@ from slam_app.lidar.last_scan import LastScan, checked_against_last_scan
 from slam_app.lidar.other_backend import KISS_SOURCE_VOXEL, genz_adaptive
 from slam_app.lidar.plane_icp import align_to_young_map
 from slam_app.lidar.preprocess import check_point_times, check_points_in_range
-from slam_app.lidar.self_check import COARSE_FACTOR, COARSE_VOXEL, OTHER_BACKEND, SelfCheck, make_self_check
+from slam_app.lidar.self_check import (
+    ALL_STARTS,
+    COARSE_FACTOR,
+    COARSE_VOXEL,
+    OTHER_BACKEND,
+    SelfCheck,
+    make_self_check,
+    restored_self_check,
+)
 from slam_app.pointcloud import transformed, voxel_downsample
 from slam_app.types import LidarScan
 
@@ -73,9 +81,9 @@ class _KissICP(KissICP):
 
     last_frame_downsample: np.ndarray | None = None
 
-    def __init__(self, config: KISSConfig, genz: GenzConfig, plane_scans: int = 0) -> None:
+    def __init__(self, config: KISSConfig, genz_config: GenzConfig, plane_scans: int = 0) -> None:
         super().__init__(config)
-        self.genz = genz  # the other backend's settings, for the self-check's start
+        self.genz_config = genz_config  # the other backend's settings, for the self-check's start
         self.adaptive_threshold = _RecordedThreshold(self.adaptive_threshold)
         self.plane_scans = plane_scans
         self.scans_mapped = 0
@@ -124,7 +132,7 @@ class _KissICP(KissICP):
         """The self-check's starts KISS-ICP makes itself: GenZ-ICP's registration on this map's
         points, and its own at a coarse voxel (``self_check.other_starts``)."""
         coarse_voxel = COARSE_FACTOR * KISS_SOURCE_VOXEL * self.config.mapping.voxel_size
-        return {OTHER_BACKEND: lambda: genz_adaptive(source, self.local_map.point_cloud(), T_guess, self.genz,
+        return {OTHER_BACKEND: lambda: genz_adaptive(source, self.local_map.point_cloud(), T_guess, self.genz_config,
                                                      self.config.data.max_range, sigma),
                 COARSE_VOXEL: lambda: self._align(voxel_downsample(source, coarse_voxel), T_guess,
                                                   COARSE_FACTOR * sigma)}
@@ -145,7 +153,7 @@ class KissOdometry:
 
     def __init__(self, config: LidarConfig, self_checked: bool = True) -> None:
         self.config = config
-        self.check = make_self_check(config.self_check) if self_checked else None
+        self.check = make_self_check(config.self_check, ALL_STARTS) if self_checked else None
         # young-map scans registered point-to-plane: ground rings come from a spinning lidar,
         # so the first scan decides (a sensor that does not see all around gets none)
         self.plane_scans = config.kiss_start.plane_scans
@@ -177,7 +185,7 @@ class KissOdometry:
         """Rebuild from ``__getstate__``: the same voxels (each voxel's points in their order) and
         threshold, so registrations go on exactly as without the checkpoint."""
         self.__init__(state["config"])
-        self.check = state.get("check", self.check)
+        self.check = restored_self_check(state.get("check"), self.check)
         self.plane_scans = state.get("plane_scans", self.plane_scans)
         self.kiss = kiss = self._new_kiss(checked=False)
         kiss.local_map.add_points(state["map_points"])

@@ -15,30 +15,37 @@ ends at the same pose: ``same_solution``). The starts (``other_starts``):
 - the other backend's registration from the prediction, against this backend's map points
   (``lidar/other_backend.py``: GenZ-ICP's for KISS-ICP, KISS-ICP's for GenZ-ICP and LOAM);
 - the backend's own registration from the prediction at ``COARSE_FACTOR`` its voxel and
-  correspondence scale (a wider basin, fewer points).
+  correspondence threshold (LOAM: its feature voxels and robust scale; a wider basin, fewer
+  points).
 
-Each start is a start only: the backend registers again from it, on its own map. A sensor's
-first checked steps always are checked: there is no history to trust yet.
+Each start is a start only: the backend registers again from it, on its own map. Which starts a
+backend uses is ``lidar.self_check.starts``, else its own default: ``ALL_STARTS`` for LOAM and
+KISS-ICP, ``SCAN_STARTS`` for GenZ-ICP. The two starts made from the prediction took LOAM's
+odometry on the Livox loop from 0.66 to 0.22 m, KISS-ICP's mapped run there from 0.78 to 0.58 m,
+and made GenZ-ICP worse (the simulator's rosette 0.0072 -> 0.0101 m, the Livox loop at half its
+points 1.24 -> 1.46 m; ``bench/self_check.py``, ``bench/any_lidar.py``,
+``bench/sim_solid_state.py``). A sensor's first scans are always checked: there is no history to
+trust yet.
 
 LOAM measures its inliers and Hessian on its own feature matches; KISS-ICP and GenZ-ICP report
 neither, so their registrations are measured against the last scan (``lidar/last_scan.py``).
 
 Chosen on livox_avia_hku_loop, where the basins are small (sparse 70 deg scans, hand-held motion
-at uneven spacing): from the constant-velocity guess LOAM's odometry diverged (6 m) and
-KISS-ICP's reached 3.9 m (0.69 m checked; ``tests/test_loam.py``). The degenerate rule is a
-guess: no recording here has a degenerate stretch.
+at uneven spacing): from the constant-velocity guess LOAM's odometry diverged (6 m; 0.22 m
+checked) and KISS-ICP's reached 3.9 m (0.70 m checked; ``tests/test_loam.py``). The degenerate
+rule is a guess: no recording here has a degenerate stretch.
 """
 
 from __future__ import annotations
 
 from collections import Counter, deque
 from collections.abc import Callable
-from dataclasses import dataclass, field
-from typing import Any
+from dataclasses import dataclass, field, replace
+from typing import Any, get_args
 
 import numpy as np
 
-from slam_app.config import SelfCheckConfig
+from slam_app.config import SelfCheckConfig, SelfCheckStart
 from slam_app.lidar.first_motion import first_motion
 from slam_app.lidar.keyframes import rotation_angle_deg
 
@@ -49,8 +56,9 @@ MIN_JUMP_DEG = 2.0
 DEGENERATE_DROP = 0.2
 SAME_M, SAME_DEG = 0.05, 1.0  # two starts that end this close found the same solution
 KEPT_FIRST = "prediction"  # the registration from the prediction, when it stays
-NO_MOTION, SCAN_TO_SCAN = "no motion", "scan to scan"
-OTHER_BACKEND, COARSE_VOXEL = "other backend", "coarse voxel"  # the starts each backend makes itself
+NO_MOTION, SCAN_TO_SCAN, OTHER_BACKEND, COARSE_VOXEL = get_args(SelfCheckStart)  # the last two: the backend's own
+ALL_STARTS = (NO_MOTION, SCAN_TO_SCAN, OTHER_BACKEND, COARSE_VOXEL)
+SCAN_STARTS = (NO_MOTION, SCAN_TO_SCAN)  # the starts made from the last scan
 COARSE_FACTOR = 2.0  # the coarse-voxel start's voxel and correspondence scale, over the backend's
 
 
@@ -100,7 +108,7 @@ class SelfCheck:
 
     inlier_drop: float
     jump: float
-    starts: tuple[str, ...] = (NO_MOTION, SCAN_TO_SCAN, OTHER_BACKEND, COARSE_VOXEL)
+    starts: tuple[str, ...]  # the names of the starts a checked scan is registered again from, in order
     recent: deque = field(default_factory=lambda: deque(maxlen=HISTORY))
     recent_weakest: deque = field(default_factory=lambda: deque(maxlen=HISTORY))
     reasons: Counter = field(default_factory=Counter)
@@ -179,6 +187,21 @@ def other_starts(T_world_last: np.ndarray, last_points: Callable[[], np.ndarray]
             **backend_starts}
 
 
-def make_self_check(config: SelfCheckConfig) -> SelfCheck | None:
+def build_self_check(config: SelfCheckConfig, backend_starts: tuple[str, ...]) -> SelfCheck:
+    """The self-check ``lidar.self_check`` sets (``backend_starts`` where it names no starts),
+    whether it is enabled or not."""
+    starts = tuple(config.starts) if config.starts is not None else backend_starts
+    return SelfCheck(config.inlier_drop, config.jump, starts)
+
+
+def make_self_check(config: SelfCheckConfig, backend_starts: tuple[str, ...]) -> SelfCheck | None:
     """The self-check ``lidar.self_check`` configures, or None when it is off."""
-    return SelfCheck(config.inlier_drop, config.jump, tuple(config.starts)) if config.enabled else None
+    return build_self_check(config, backend_starts) if config.enabled else None
+
+
+def restored_self_check(saved: SelfCheck | None, fresh: SelfCheck | None) -> SelfCheck | None:
+    """A checkpoint's self-check: the history ``saved`` holds, the settings of this run's
+    (``fresh``, None when the check is off)."""
+    if saved is None or fresh is None:
+        return fresh
+    return replace(saved, inlier_drop=fresh.inlier_drop, jump=fresh.jump, starts=fresh.starts)

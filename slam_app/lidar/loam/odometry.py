@@ -19,11 +19,12 @@ from slam_app.lidar.loam.registration import FeatureMap, RegistrationResult, reg
 from slam_app.lidar.other_backend import KISS_SOURCE_VOXEL, kiss_point_to_point
 from slam_app.lidar.preprocess import check_point_times, check_points_in_range
 from slam_app.lidar.self_check import (
+    ALL_STARTS,
     COARSE_FACTOR,
     COARSE_VOXEL,
     OTHER_BACKEND,
     Registered,
-    SelfCheck,
+    build_self_check,
     other_starts,
     weakest_translation,
 )
@@ -90,7 +91,7 @@ class LoamOdometry:
         self.first_points: np.ndarray | None = None  # the first scan's, until the second registers
         self.first_scan: LidarScan | None = None  # the first scan, with point times, until then
         self.last_points: np.ndarray | None = None  # the last scan's (at its stamp), for the self-check
-        self.check = SelfCheck(config.self_check.inlier_drop, config.self_check.jump, tuple(config.self_check.starts))
+        self.check = build_self_check(config.self_check, ALL_STARTS)  # run only when enabled
         self.pending_still = False  # whether the still start won on the scan being registered
         self.last_step_s: float | None = None  # the time the last motion (``delta``) took
 
@@ -224,26 +225,28 @@ class LoamOdometry:
             return registered(register(features, feature_map, T_start, self.loam))
 
         voxel = self.config.effective_voxel_size()
-        own = self.own_starts(features, feature_map, prepared.points, T_guess @ prepared.T_stamp_middle)
+        own = self._own_starts(features, feature_map, prepared.points, T_guess @ prepared.T_stamp_middle)
         starts = other_starts(self.T_last, lambda: first_scan_points(self.last_points, voxel), prepared.points, voxel,
                               own, prepared.T_stamp_middle)
         kept = self.check.run(registered(result), T_guess @ prepared.T_stamp_middle,
                               np.linalg.inv(self.T_last) @ T_guess, register_from, starts)
         return kept.detail
 
-    def own_starts(self, features: Features, feature_map: FeatureMap, points: np.ndarray, T_start: np.ndarray
+    def _own_starts(self, features: Features, feature_map: FeatureMap, points: np.ndarray, T_start: np.ndarray
                    ) -> dict[str, Callable[[], np.ndarray]]:
         """The self-check's starts LOAM makes itself from ``T_start`` (the prediction, at the
-        sweep's middle): KISS-ICP's point-to-point registration of ``points`` on the feature
-        map's points, and its own registration of the features at a coarse voxel with a
-        coarse robust scale (``self_check.other_starts``)."""
+        sweep's middle): KISS-ICP's point-to-point registration of ``points`` (at KISS-ICP's
+        source voxel) on the feature map's points, its threshold one lidar voxel (LOAM keeps no
+        adaptive one: correspondences within 3 voxels); and its own registration of the
+        features at ``COARSE_FACTOR`` their voxels and robust scale (the map's neighbour
+        distance stays: ``self_check.other_starts``)."""
         voxel = self.config.effective_voxel_size()
         loam = self.loam
 
         def other_backend() -> np.ndarray:
             map_points = np.vstack([feature_map.edges, feature_map.planes])
             return kiss_point_to_point(voxel_downsample(points, KISS_SOURCE_VOXEL * voxel), map_points, T_start,
-                                       voxel, self.config.max_range, voxel)
+                                       self.config.kiss, voxel, self.config.max_range, sigma=voxel)
 
         def coarse_voxel() -> np.ndarray:
             coarse = Features(voxel_downsample(features.edges, COARSE_FACTOR * loam.edge_voxel),
