@@ -1,6 +1,6 @@
 """The odometry's self-check on the Livox loop: each backend's odometry alone (no pose graph, the
-sensor profile's other settings), with ``lidar.self_check`` on (all its starts), on with the
-first two starts only (no motion, scan to scan) and off: SE3 ATE against optimized_poses.txt,
+sensor profile's other settings), with ``lidar.self_check`` on with all four starts, on with the
+first two only (no motion, scan to scan) and off: SE3 ATE against optimized_poses.txt,
 scans/s of the registration loop, and what the check did.
 
     python bench/self_check.py [--out bench/results]
@@ -21,6 +21,7 @@ from slam_app.config import DatasetConfig, load_config
 from slam_app.datasets import open_dataset
 from slam_app.evaluation import ate
 from slam_app.lidar.odometry import make_odometry
+from slam_app.lidar.self_check import ALL_STARTS, SCAN_STARTS
 from slam_app.pipelines.profile import profile_config
 from slam_app.trajectory import Trajectory
 from slam_app.types import LidarScan
@@ -36,7 +37,8 @@ def main() -> None:
     dataset = open_dataset(LIVOX, DatasetConfig(gt_path=str(LIVOX / "optimized_poses.txt")))
     scans = [item for item in dataset.stream() if isinstance(item, LidarScan)]
     stamps = np.array([scan.stamp for scan in scans])
-    variants = {"all starts": {}, "two starts": {"lidar.self_check.starts": ["no motion", "scan to scan"]},
+    variants = {"all starts": {"lidar.self_check.starts": list(ALL_STARTS)},
+                "two starts": {"lidar.self_check.starts": list(SCAN_STARTS)},
                 "off": {"lidar.self_check.enabled": False}}
     results: dict[str, dict] = {}
     for kind in ("kiss", "genz", "loam"):

@@ -78,7 +78,8 @@ def test_a_non_repetitive_sensor_gets_its_odometry_and_a_longer_place_descriptor
     assert profile.pattern == "non_repetitive" and profile.rings is None and not profile.all_around
     assert 70.0 <= profile.azimuth_deg <= 80.0 and profile.regular_stamps
     settings = {s.key: s.value for s in sensor_settings(profile)}
-    assert settings["lidar.odometry"] == "genz"  # its own scans, one period apart
+    assert settings["lidar.odometry"] == "loam"  # its own scans, one period apart: LOAM's kNN features
+    assert settings["lidar.loam.sensor"] == "livox"
     assert settings["keyframes.distance_m"] == 0.5 and settings["loop.submap_keyframes"] == 10
     keyframes = measure_profile([rosette_scan(i, t) for i, t in enumerate([0.0, 0.1, 0.5, 0.6, 1.4])])
     assert not keyframes.regular_stamps and any("spacing varies" in w for w in keyframes.warnings)

@@ -164,4 +164,5 @@ def test_a_rosette_sequence_profiles_as_a_non_repetitive_sensor(tmp_path):
     folder = generate(SimConfig(duration_s=1.0, lidar=LidarModel(pattern="rosette")), tmp_path / "seq")
     profiled = profile_config(open_dataset(folder / "lidar"), SlamConfig())
     assert profiled.profile.pattern == "non_repetitive" and not profiled.profile.all_around
-    assert profiled.config.lidar.odometry == "genz" and profiled.profile.per_point_times
+    assert profiled.config.lidar.odometry == "loam" and profiled.profile.per_point_times
+    assert profiled.config.lidar.loam.sensor == "livox"  # kNN features: no rings

@@ -22,7 +22,7 @@ Each start is a start only: the backend registers again from it, on its own map.
 backend uses is ``lidar.self_check.starts``, else its own default: ``ALL_STARTS`` for LOAM and
 KISS-ICP, ``SCAN_STARTS`` for GenZ-ICP. The two starts made from the prediction took LOAM's
 odometry on the Livox loop from 0.66 to 0.22 m, KISS-ICP's mapped run there from 0.78 to 0.58 m,
-and made GenZ-ICP worse (the simulator's rosette 0.0072 -> 0.0101 m, the Livox loop at half its
+and made GenZ-ICP worse (the simulator's rosette 0.0080 -> 0.0101 m, the Livox loop at half its
 points 1.24 -> 1.46 m; ``bench/self_check.py``, ``bench/any_lidar.py``,
 ``bench/sim_solid_state.py``). A sensor's first scans are always checked: there is no history to
 trust yet.

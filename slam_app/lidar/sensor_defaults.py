@@ -41,9 +41,9 @@ def sensor_settings(profile: SensorProfile) -> list[DerivedSetting]:
                                   "GenZ-ICP's 0.098 m, and its 32 / 16 ring and 2 Hz derivations agree; the "
                                   "simulator's 64 beams: 0.005 m against KISS-ICP's 0.023 m)"))
     if profile.pattern == "non_repetitive" and profile.regular_stamps:
-        out.append(DerivedSetting("lidar.odometry", "genz", "a non-repetitive sensor's own scans, one period apart: "
-                                  "GenZ-ICP (chosen on the simulator's rosette: 0.007 m against the hybrid's 0.067 m "
-                                  "and KISS-ICP's 0.072 m; no such real recording here)"))
+        out.append(DerivedSetting("lidar.odometry", "loam", "a non-repetitive sensor's own scans, one period apart: "
+                                  "LOAM's kNN features, self-checked (chosen on the simulator's rosette: 0.0049 m "
+                                  "against GenZ-ICP's 0.0080 m and KISS-ICP's 0.072 m; no such real recording here)"))
     if profile.pattern == "non_repetitive" and not profile.regular_stamps:
         why = ("a non-repetitive sensor's scans at uneven spacing (keyframes): LOAM's kNN features, self-checked, "
                "seed KISS-ICP (chosen on livox_avia_hku_loop, the one such recording here; GenZ-ICP diverges there)")
