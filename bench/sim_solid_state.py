@@ -1,6 +1,8 @@
 """The simulator's solid-state lidar (a Livox-style 70 deg rosette) against its spinning 64-beam
 one over the same 95 s route (the demo's), both mapped with `slam-app map` defaults (the sensor
-profile chooses): SE3 ATE against the exact truth, odometry-only ATE, loops, scans/s.
+profile chooses): SE3 ATE against the exact truth, odometry-only ATE, loops, scans/s; then the
+rosette with each backend (``lidar.odometry`` kiss / genz / loam, the profile's other settings),
+the alternatives the profile chose among.
 
     python bench/sim_solid_state.py [--duration 95] [--out bench/results]
 
@@ -33,20 +35,25 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=REPO / "bench" / "results")
     args = parser.parse_args()
     results = {}
+    runs = [("spinning 64-beam", LidarModel(), {}), ("rosette 70 deg", LidarModel(pattern="rosette"), {})]
+    runs += [(f"rosette 70 deg, {kind}", LidarModel(pattern="rosette"), {"lidar.odometry": kind})
+             for kind in ("kiss", "genz", "loam")]
     with tempfile.TemporaryDirectory() as tmp:
-        for name, lidar in (("spinning 64-beam", LidarModel()), ("rosette 70 deg", LidarModel(pattern="rosette"))):
+        for name, lidar, settings in runs:
             sequence = cached_sequence(SimConfig(duration_s=args.duration, lidar=lidar))
-            config = load_config()
+            config = load_config(settings=settings)
             metrics = run_mapping(open_dataset(sequence / "lidar", config.dataset), config,
-                                  RunDirectory.create(Path(tmp) / name.replace(" ", "_")))
+                                  RunDirectory.create(Path(tmp) / name.replace(" ", "_").replace(",", "")))
             profile = metrics["sensor_profile"]
-            results[name] = {"sequence": str(sequence), "ate_rmse_m": metrics["evaluation"]["ate"]["rmse"],
+            results[name] = {"sequence": str(sequence), "settings": settings,
+                             "ate_rmse_m": metrics["evaluation"]["ate"]["rmse"],
                              "ate_rmse_odometry_m": metrics["evaluation_odometry"]["ate"]["rmse"],
                              "loops": metrics["loops"]["accepted"], "scans_per_s": metrics["scans_per_s"],
                              "odometry": metrics["odometry"]["kind"],
                              "profile": {k: profile[k] for k in ("pattern", "rings", "azimuth_deg", "points_per_scan")},
                              "profile_settings": [s["key"] for s in profile["settings"]]}
-    table = Table(title=f"simulator, {args.duration:.0f} s route, slam-app map defaults")
+            print(f"{name}: {results[name]['ate_rmse_m']:.4f} m", flush=True)
+    table = Table(title=f"simulator, {args.duration:.0f} s route: slam-app map defaults, then the rosette per backend")
     for column in ("lidar", "profile", "odometry", "ATE m", "odometry-only ATE m", "loops", "scans/s"):
         table.add_column(column)
     for name, r in results.items():
