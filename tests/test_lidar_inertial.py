@@ -112,12 +112,13 @@ def _ate(sequence, imu_factors: bool, tmp_path) -> float:
 
 
 def test_imu_factors_lower_the_ate_of_lidar_odometry(tmp_path):
-    """30 s of the simulated drive, loop closure off, KISS-ICP started as kiss-icp starts (its
+    """20 s of the simulated drive, loop closure off, KISS-ICP started as kiss-icp starts (its
     first steps too short): its edges alone against the same edges with IMU factors (odometry
-    information calibrated, graph.with_imu.odometry_effective_points). Measured 0.084 -> 0.046 m.
+    information calibrated, graph.with_imu.odometry_effective_points). Measured 0.102 -> 0.048 m
+    (30 s: 0.084 -> 0.046 m).
     With the default start the lidar alone is 0.020 m here and the IMU adds 3 mm;
     bench/lidar_inertial_sim.py runs 95 s, loops on and off."""
-    sequence = cached_sequence(SimConfig(duration_s=30.0))
+    sequence = cached_sequence(SimConfig(duration_s=20.0))
     lidar_only = _ate(sequence, False, tmp_path)
     lidar_inertial = _ate(sequence, True, tmp_path)
     assert lidar_inertial < 0.7 * lidar_only

@@ -86,30 +86,6 @@ def test_kitti_imu_readers(shared_data, tmp_path):
         read_imu_table(tmp_path / "imu.txt")
 
 
-def test_stereo_vo_and_vio_on_real_kitti00(shared_data):
-    """The first 60 IMU-covered frames (56 m): stereo VO and VIO both track the ground truth.
-    Measured: ATE 0.21 m (VO) and 0.20 m (VIO), both ~1 % short in scale (the tracks' stereo
-    depth, the same with and without the IMU); Sim3-aligned 0.065 m."""
-    folder = shared_data / "kitti00_imu_gps_gt"
-    recording = read_gtsam_stereo_factors(GTSAM_DATA / "VO_stereo_factors00.txt", GTSAM_DATA / "VO_calibration00.txt")
-    stamps = np.loadtxt(folder / "KITTI_00_gt_times.txt")
-    reference = Trajectory(stamps, read_kitti_poses(folder / "KITTI_00_gt.txt"))
-    imu = read_imu_table(folder / "KittiEquivBiasedImu.txt", time_offset_s=46534.47837579 + 0.51)
-    k0 = first_covered_frame(recording, stamps, imu)
-    assert recording.frames[k0][0] == 17  # the IMU's 1.9 s gap ends 1.41 s into the sequence
-    frames = list(range(k0, k0 + 60))
-    vo, _ = smooth_stereo(recording, stamps, frames, None, None, None)
-    T_imu_cam = np.linalg.inv(T_camrect_imu(folder / "calib_2011_10_03_imu_velo_cam.txt",
-                                            folder / "calib_odometry_seq00.txt"))
-    params = combined_params(read_imu_noise(folder / "KittiEquivBiasedImu_metadata.txt"))
-    vio, _ = smooth_stereo(recording, stamps, frames, imu, T_imu_cam, params)
-    for trajectory in (vo, vio):
-        assert len(trajectory) == 60
-        assert trajectory.path_length() == pytest.approx(_gt_path(reference, stamps, trajectory), rel=0.02)
-        assert ate(trajectory, reference, "se3", max_diff=0.005).stats.rmse < 0.25
-        assert ate(trajectory, reference, "sim3", max_diff=0.005).stats.rmse < 0.10
-
-
 def _gt_path(reference: Trajectory, stamps: np.ndarray, trajectory: Trajectory) -> float:
     index = np.searchsorted(stamps, trajectory.stamps)
     return Trajectory(stamps[index], reference.poses[index]).path_length()
@@ -154,7 +130,7 @@ def test_calibrated_stereo_vio_beats_vo_on_real_kitti00(shared_data):
     the gyro's effective noise measured against the VO (no ground truth) put the offset within
     30 ms of the data README's fit (0.51-0.52 s against the GT) and make the VIO's ATE lower than
     the VO's (bench/vio_kitti_stereo.py: 0.184 m VO, 0.191 m VIO with the data sheet's noise,
-    0.171 m calibrated)."""
+    0.171 m calibrated); both track the truth's path length within 2 % (0.995 of it) and its shape (Sim3 0.118 m)."""
     from slam_app.imu.gyro_alignment import align_gyro, with_measured_gyro_noise
 
     folder = shared_data / "kitti00_imu_gps_gt"
@@ -163,7 +139,9 @@ def test_calibrated_stereo_vio_beats_vo_on_real_kitti00(shared_data):
     reference = Trajectory(stamps, read_kitti_poses(folder / "KITTI_00_gt.txt"))
     readme_offset = 46534.47837579 + 0.51
     imu = read_imu_table(folder / "KittiEquivBiasedImu.txt", time_offset_s=readme_offset)
-    frames = list(range(first_covered_frame(recording, stamps, imu), len(recording.frames)))
+    k0 = first_covered_frame(recording, stamps, imu)
+    assert recording.frames[k0][0] == 17  # the IMU's 1.9 s gap ends 1.41 s into the sequence
+    frames = list(range(k0, len(recording.frames)))
     T_imu_cam = np.linalg.inv(T_camrect_imu(folder / "calib_2011_10_03_imu_velo_cam.txt",
                                             folder / "calib_odometry_seq00.txt"))
     vo, _ = smooth_stereo(recording, stamps, frames, None, None, None)
@@ -175,5 +153,9 @@ def test_calibrated_stereo_vio_beats_vo_on_real_kitti00(shared_data):
                            combined_params(with_measured_gyro_noise(noise, alignment)))
     vo_ate = ate(vo, reference, "se3", max_diff=0.005).stats.rmse
     vio_ate = ate(vio, reference, "se3", max_diff=0.005).stats.rmse
-    assert len(vio) == len(vo)
+    assert len(vio) == len(vo) == len(frames)
     assert vio_ate < 0.95 * vo_ate
+    for trajectory in (vo, vio):  # both track the truth, in scale too (the tracks' stereo depth)
+        assert trajectory.path_length() == pytest.approx(_gt_path(reference, stamps, trajectory), rel=0.02)
+        assert ate(trajectory, reference, "se3", max_diff=0.005).stats.rmse < 0.25
+        assert ate(trajectory, reference, "sim3", max_diff=0.005).stats.rmse < 0.15
