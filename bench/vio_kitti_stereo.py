@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import re
 from pathlib import Path
 
 import gtsam
@@ -28,7 +27,7 @@ import numpy as np
 from rich.console import Console
 from rich.table import Table
 
-from slam_app.datasets.kitti_raw import T_camrect_imu, read_imu_noise, read_imu_table
+from slam_app.datasets.kitti_raw import T_camrect_imu, imu_clock_offset, read_imu_noise, read_imu_table
 from slam_app.datasets.tracks import read_gtsam_stereo_factors
 from slam_app.evaluation import ate
 from slam_app.imu.gyro_alignment import align_gyro, with_measured_gyro_noise
@@ -41,14 +40,6 @@ DATA = REPO.parent / "shared" / "data" / "kitti00_imu_gps_gt"
 GTSAM_DATA = Path(gtsam.__file__).parent / "Data"
 
 
-def clock_offset(raw_calib: Path) -> float:
-    """IMU clock minus KITTI 00 time, from the calibration file's time-alignment line."""
-    match = re.search(r"Time\s*=\s*([0-9.]+)\s*\+\s*([0-9.]+)\s*\+\s*t", raw_calib.read_text())
-    if match is None:
-        raise SystemExit(f"{raw_calib}: no 'Time = A + B + t' time-alignment line")
-    return float(match.group(1)) + float(match.group(2))
-
-
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, required=True)
@@ -57,7 +48,7 @@ def main() -> None:
     stamps = np.loadtxt(DATA / "KITTI_00_gt_times.txt")
     reference = Trajectory(stamps, read_kitti_poses(DATA / "KITTI_00_gt.txt"))
     raw_calib = DATA / "calib_2011_10_03_imu_velo_cam.txt"
-    offset = clock_offset(raw_calib)
+    offset = imu_clock_offset(raw_calib)
     imu = read_imu_table(DATA / "KittiEquivBiasedImu.txt", time_offset_s=offset)
     noise = read_imu_noise(DATA / "KittiEquivBiasedImu_metadata.txt")
     T_imu_cam = np.linalg.inv(T_camrect_imu(raw_calib, DATA / "calib_odometry_seq00.txt"))

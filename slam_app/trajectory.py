@@ -10,7 +10,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from scipy.spatial.transform import Rotation
+from scipy.spatial.transform import Rotation, Slerp
 
 from slam_app.errors import InputError
 
@@ -51,6 +51,20 @@ class Trajectory:
         if T_right is not None:
             poses = poses @ T_right
         return Trajectory(self.stamps.copy(), np.ascontiguousarray(poses))
+
+
+    def interpolated(self, stamps: np.ndarray) -> Trajectory:
+        """The poses at ``stamps`` (inside this trajectory's span): positions linear, rotations
+        slerped between the neighbouring poses."""
+        stamps = np.asarray(stamps, dtype=np.float64)
+        if len(self) < 2 or stamps.min() < self.stamps[0] or stamps.max() > self.stamps[-1]:
+            raise ValueError(f"stamps {stamps.min():.3f}-{stamps.max():.3f} s are outside the trajectory's "
+                             f"{self.stamps[0]:.3f}-{self.stamps[-1]:.3f} s")
+        poses = np.tile(np.eye(4), (len(stamps), 1, 1))
+        for axis in range(3):
+            poses[:, axis, 3] = np.interp(stamps, self.stamps, self.poses[:, axis, 3])
+        poses[:, :3, :3] = Slerp(self.stamps, Rotation.from_matrix(self.poses[:, :3, :3]))(stamps).as_matrix()
+        return Trajectory(stamps.copy(), poses)
 
 
 def poses_from_tum_rows(rows: np.ndarray) -> np.ndarray:

@@ -51,6 +51,18 @@ class ImuBatch:
 
 
 @dataclass(frozen=True, eq=False)
+class GpsFixes:
+    """GPS positions (N, 3) m of the antenna in a local Cartesian frame with z up (``world``)
+    at ``stamps`` (N,) s, increasing."""
+
+    stamps: np.ndarray
+    positions: np.ndarray
+
+    def __len__(self) -> int:
+        return int(self.stamps.shape[0])
+
+
+@dataclass(frozen=True, eq=False)
 class CameraFrame:
     """One image of camera ``cam_id`` (``cam0``, ``cam1``) at ``stamp`` seconds.
 

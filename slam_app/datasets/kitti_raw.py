@@ -3,6 +3,7 @@ metadata) and the raw IMU -> velodyne -> camera calibration."""
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import numpy as np
@@ -77,3 +78,15 @@ def T_camrect_imu(raw_calib_path: str | Path, odometry_calib_path: str | Path) -
     if "Tr" not in calib:
         raise InputError(odometry_calib_path, "no Tr (velodyne -> cam0) line")
     return calib["Tr"] @ T_velo_imu
+
+
+def imu_clock_offset(raw_calib_path: str | Path) -> float:
+    """The IMU / GPS clock minus the odometry sequence's time, from the calibration file's
+    time-alignment line ``IMU/GPS Time = A + B + t_gt`` (A + B s)."""
+    path = Path(raw_calib_path)
+    if not path.is_file():
+        raise InputError(path, "calibration file not found")
+    match = re.search(r"Time\s*=\s*([0-9.]+)\s*\+\s*([0-9.]+)\s*\+\s*t", path.read_text())
+    if match is None:
+        raise InputError(path, "no 'Time = A + B + t' time-alignment line")
+    return float(match.group(1)) + float(match.group(2))
