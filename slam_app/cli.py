@@ -159,6 +159,8 @@ def _map(data: Path, out: Path, cfg, start: int = 0, max_frames: Optional[int] =
                            resume=reopened is not None)
     if plan.pipeline == "lidar":
         _print_summary(out, metrics)
+    elif plan.pipeline == "gps_ins":
+        _print_gps_ins_summary(out, metrics)
     else:
         _print_visual_summary(out, metrics, plan.pipeline)
     if live is not None:
@@ -193,6 +195,21 @@ def _guarded(run, out: Path) -> Iterator[None]:
         signal.signal(signal.SIGTERM, previous)
         run.stop_log()
         run.release()
+
+
+def _print_gps_ins_summary(out: Path, metrics: dict) -> None:
+    console = Console()
+    table = Table(title=f"run {out} (gps_ins)", show_header=False)
+    summary = metrics["gps_ins"]
+    table.add_row("states", f"{summary['states']} (from fix {summary['first_fix']})")
+    table.add_row("fixes gated", str(summary["gated_fixes"]))
+    if metrics.get("bias_walk"):
+        table.add_row("bias walk", f"x{metrics['bias_walk']['factor']:g} the data sheet's")
+    table.add_row("time", f"{summary['ms_per_state']:.2f} ms a state")
+    evaluation = metrics.get("evaluation", {})
+    if "ate" in evaluation:
+        table.add_row("ATE rmse (SE3)", f"{evaluation['ate']['rmse']:.4f} m")
+    console.print(table)
 
 
 def _print_visual_summary(out: Path, metrics: dict, mode: str) -> None:
@@ -595,12 +612,16 @@ def eval_command(
 @app.command("datasets")
 def datasets_command() -> None:
     """List the data set loaders and what each reads."""
-    from slam_app.datasets import LOADERS
+    from slam_app.datasets import LOADERS, manifest
 
     table = Table("name", "reads")
     for name, cls in LOADERS.items():
         table.add_row(name, cls.description)
-    Console().print(table)
+    console = Console()
+    console.print(table)
+    console.print("\n[bold]A recording manifest[/bold] (`slam-app map recording.yaml`; examples/kitti00_*.yaml):",
+                  highlight=False)
+    console.print(manifest.__doc__.split("\n", 2)[2].rstrip(), highlight=False, markup=False, soft_wrap=True)
 
 
 @config_app.command("dump")

@@ -369,6 +369,18 @@ class LocalizeConfig(_Strict):
                                        "outside the map (m)")
 
 
+class GpsInsConfig(_Strict):
+    """IMU + GPS with no lidar (a manifest with imu and gps streams): ``slam_app.graph.gps_ins``."""
+
+    fix_every: int = Field(1, ge=1, description="a state at every fix, a GPS factor at every n-th (1: all)")
+    gps_sigma_m: float = Field(0.3, gt=0, description="a fix's noise per axis (m) when the manifest gives none")
+    huber_k: float = Field(1.345, gt=0, description="the GPS factors' Huber threshold (sigmas)")
+    gate_probability: float = Field(0.9999, gt=0, le=1, description="a fix whose innovation is less likely than "
+                                    "this under the IMU's prediction is left out (1: no gate)")
+    calibrate_bias_walk: bool = Field(True, description="raise the IMU's bias random walks (x1, 3, 10, ...) until "
+                                      "the GPS innovations are consistent with them; off: the data sheet's")
+
+
 class SlamConfig(_Strict):
     dataset: DatasetConfig = DatasetConfig()
     lidar: LidarConfig = LidarConfig()
@@ -378,6 +390,7 @@ class SlamConfig(_Strict):
     camera: CameraConfig = CameraConfig()
     map: MapConfig = MapConfig()
     localize: LocalizeConfig = LocalizeConfig()
+    gps_ins: GpsInsConfig = GpsInsConfig()
     run: RunConfig = RunConfig()
 
 

@@ -119,13 +119,16 @@ class ImuNoise:
 class Calibration:
     """Sensor extrinsics and intrinsics that a data set provides; missing parts are None.
 
-    ``T_base_lidar`` places the lidar in the base frame (the IMU frame when an IMU exists).
+    ``T_base_lidar`` places the lidar in the base frame (the IMU frame when an IMU exists);
+    ``gps_lever_arm`` the GPS antenna in the IMU frame (m), ``gps_sigma_m`` a fix's noise per axis.
     """
 
     T_base_lidar: np.ndarray | None = None
     T_base_imu: np.ndarray | None = None
     cameras: dict[str, CameraCalibration] = field(default_factory=dict)
     imu_noise: ImuNoise | None = None
+    gps_lever_arm: np.ndarray | None = None
+    gps_sigma_m: float | None = None
     source: str = ""
 
 

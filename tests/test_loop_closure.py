@@ -7,16 +7,15 @@ import laspy
 import numpy as np
 import pytest
 
-from slam_app.config import DatasetConfig, load_config
+from slam_app.config import DatasetConfig
 from slam_app.datasets import open_dataset
 from slam_app.evaluation import ate
-from slam_app.graph.pose_graph import Edge
+from slam_app.graph.pose_graph import Edge, PoseGraph
 from slam_app.loop.descriptors import ScanContextParams, scan_context, scan_context_distance, shift_to_yaw
 from slam_app.loop.search import yaw_transform
 from slam_app.loop.verify import VerifyParams, verify_loop
-from slam_app.pipelines.lidar import run_mapping
-from slam_app.session import RunDirectory, load_run
-from slam_app.trajectory import read_tum
+from slam_app.session import load_run
+from slam_app.trajectory import Trajectory, read_tum
 
 
 @pytest.fixture(scope="module")
@@ -65,50 +64,56 @@ def test_kitti_no_revisit_no_loop_and_graph_keeps_odometry(kitti_run):
     assert (kitti_run / "graph.g2o").read_text().count("EDGE_SE3:QUAT") == len(graph["nodes"]) - 1
 
 
-@pytest.fixture(scope="module")
-def livox_runs(shared_data, livox_run, tmp_path_factory):
-    """The real Livox loop mapped twice: as is (the session's ``livox_run``), and with a false
-    loop (5 m off) injected."""
-    folder = shared_data / "livox_avia_hku_loop"
-    dataset_config = DatasetConfig(gt_path=str(folder / "optimized_poses.txt"))
-    runs = {"plain": livox_run}
-    for name in ("false_loop",):
-        config = load_config()
-        config.dataset = dataset_config
-        run = RunDirectory.create(tmp_path_factory.mktemp("livox") / name)
-        inject = None
-        if name == "false_loop":
-            previous = load_run(runs["plain"])
-            kf = previous.keyframes
-            a, b = kf[10], kf[len(kf) // 2]
-            T = np.linalg.inv(np.array(a["T_world_lidar_odometry"])) @ np.array(b["T_world_lidar_odometry"])
-            T[:3, 3] += [5.0, 0.0, 0.0]
-            inject = [Edge(a["id"], b["id"], "loop", T, np.diag([1e4] * 3 + [1e3] * 3), robust="cauchy")]
-        run_mapping(open_dataset(folder, config.dataset), config, run, inject_edges=inject)
-        runs[name] = run.path
-    return runs
+def _rebuilt_graph(run_path) -> tuple[PoseGraph, list[dict]]:
+    """A mapped run's final pose graph rebuilt from its outputs: the keyframes at their odometry
+    poses and graph.json's accepted pose edges (odometry, loops), as the run's last step had it."""
+    keyframes = load_run(run_path).keyframes
+    graph = PoseGraph()
+    for keyframe in keyframes:
+        graph.add_node(keyframe["id"], keyframe["stamp"], np.array(keyframe["T_world_lidar_odometry"]))
+    for e in json.loads((run_path / "graph.json").read_text())["edges"]:
+        if e["accepted"] and e["kind"] in ("odometry", "loop"):
+            graph.add_edge(Edge(e["from"], e["to"], e["kind"], np.array(e["T_from_to"]),
+                                np.array(e["information_rot_trans"]), e["robust_kernel"], e["robust_param"] or 1.0))
+    return graph, keyframes
 
 
-def test_false_loop_does_not_bend_the_livox_map(livox_runs, shared_data):
+def test_false_loop_does_not_bend_the_livox_map(livox_run, shared_data):
+    """The real Livox loop's final graph optimised again (the batch GNC step every run ends
+    with), as is and with a false loop 5 m off injected between keyframe 10 and the middle one."""
     reference = open_dataset(shared_data / "livox_avia_hku_loop",
                              DatasetConfig(gt_path=str(shared_data / "livox_avia_hku_loop" / "optimized_poses.txt")))
     reference = reference.ground_truth
-    plain = ate(read_tum(livox_runs["plain"] / "trajectory_tum.txt"), reference, max_diff=0.05).stats.rmse
-    injected = ate(read_tum(livox_runs["false_loop"] / "trajectory_tum.txt"), reference, max_diff=0.05).stats.rmse
-    assert injected <= 1.1 * plain
-    graph = json.loads((livox_runs["false_loop"] / "graph.json").read_text())
-    rejected = [e for e in graph["edges"] if e["kind"] == "loop" and not e["accepted"]]
-    assert any(e.get("details", {}).get("rejected_by") == "gnc" for e in rejected)
+
+    def keyframe_ate(graph: PoseGraph, keyframes: list[dict]) -> float:
+        poses = graph.optimize_batch()
+        stamps = np.array([k["stamp"] for k in keyframes])
+        trajectory = Trajectory(stamps, np.stack([poses[k["id"]] for k in keyframes]))
+        return ate(trajectory, reference, max_diff=0.05).stats.rmse
+
+    plain_graph, keyframes = _rebuilt_graph(livox_run)
+    assert any(e.kind == "loop" for e in plain_graph.edges)  # the run closed true loops
+    plain = keyframe_ate(plain_graph, keyframes)
+    graph, _ = _rebuilt_graph(livox_run)
+    a, b = keyframes[10], keyframes[len(keyframes) // 2]
+    T = np.linalg.inv(np.array(a["T_world_lidar_odometry"])) @ np.array(b["T_world_lidar_odometry"])
+    T[:3, 3] += [5.0, 0.0, 0.0]
+    false_loop = Edge(a["id"], b["id"], "loop", T, np.diag([1e4] * 3 + [1e3] * 3), robust="cauchy")
+    graph.add_edge(false_loop)
+    injected = keyframe_ate(graph, keyframes)
+    assert injected <= 1.1 * plain, (injected, plain)
+    assert false_loop in graph.rejected and false_loop.info["rejected_by"] == "gnc"
+    assert all(e.kind != "loop" or e.accepted for e in graph.edges)
 
 
-def test_livox_loop_counts_are_recorded(livox_runs):
-    metrics = json.loads((livox_runs["plain"] / "metrics.json").read_text())
+def test_livox_loop_counts_are_recorded(livox_run):
+    metrics = json.loads((livox_run / "metrics.json").read_text())
     loops = metrics["loops"]
     assert loops["candidates"] == loops["verified"] == loops["accepted"] + loops["rejected"]
     assert "evaluation_odometry" in metrics and "evaluation" in metrics
 
 
-def test_livox_loops_join_start_and_end_and_agree_with_the_reference(livox_runs, shared_data):
+def test_livox_loops_join_start_and_end_and_agree_with_the_reference(livox_run, shared_data):
     """Issue 3 on the real Livox loop: a loop joins the last 15 % of the run to its first 15 %;
     every accepted loop's relative pose is within 0.5 m / 2 deg of the reference's (a FAST-LIO2 +
     SC-PGO estimate, decimetre-level); the loops do not make the ATE worse than odometry only.
@@ -119,7 +124,7 @@ def test_livox_loops_join_start_and_end_and_agree_with_the_reference(livox_runs,
     reference = open_dataset(shared_data / "livox_avia_hku_loop",
                              DatasetConfig(gt_path=str(shared_data / "livox_avia_hku_loop" / "optimized_poses.txt")))
     reference = reference.ground_truth
-    graph = json.loads((livox_runs["plain"] / "graph.json").read_text())
+    graph = json.loads((livox_run / "graph.json").read_text())
     stamps = {n["id"]: n["stamp"] for n in graph["nodes"]}
     t0, t1 = min(stamps.values()), max(stamps.values())
 
@@ -140,5 +145,5 @@ def test_livox_loops_join_start_and_end_and_agree_with_the_reference(livox_runs,
         fractions = sorted(((stamps[i] - t0) / (t1 - t0), (stamps[j] - t0) / (t1 - t0)))
         start_to_end += fractions[0] <= 0.15 and fractions[1] >= 0.85
     assert start_to_end >= 1
-    metrics = json.loads((livox_runs["plain"] / "metrics.json").read_text())
+    metrics = json.loads((livox_run / "metrics.json").read_text())
     assert metrics["evaluation"]["ate"]["rmse"] <= 1.05 * metrics["evaluation_odometry"]["ate"]["rmse"]

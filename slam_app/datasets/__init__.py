@@ -9,6 +9,7 @@ from slam_app.datasets.base import Dataset
 from slam_app.datasets.euroc import EurocDataset
 from slam_app.datasets.kitti_images import KittiImagesDataset
 from slam_app.datasets.kitti_odometry import KittiOdometryDataset
+from slam_app.datasets.manifest import ManifestDataset
 from slam_app.datasets.rosbag import RosbagDataset
 from slam_app.datasets.scan_folder import ScanFolderDataset
 from slam_app.datasets.sim_folder import SimDataset
@@ -16,8 +17,8 @@ from slam_app.errors import InputError
 
 #: Tried in this order when guessing: the most specific layouts first.
 LOADERS: dict[str, type[Dataset]] = {
-    cls.name: cls for cls in (SimDataset, KittiOdometryDataset, KittiImagesDataset, EurocDataset, RosbagDataset,
-                              ScanFolderDataset)
+    cls.name: cls for cls in (ManifestDataset, SimDataset, KittiOdometryDataset, KittiImagesDataset, EurocDataset,
+                              RosbagDataset, ScanFolderDataset)
 }
 
 

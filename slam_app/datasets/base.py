@@ -14,7 +14,7 @@ import numpy as np
 from slam_app.config import DatasetConfig
 from slam_app.errors import InputError, ScanError
 from slam_app.trajectory import Trajectory
-from slam_app.types import Calibration, CameraFrame, ImuBatch, LidarScan
+from slam_app.types import Calibration, CameraFrame, GpsFixes, ImuBatch, LidarScan
 
 log = logging.getLogger(__name__)
 
@@ -25,7 +25,7 @@ class Dataset(ABC):
     """A recording: a time-ordered stream of sensor records, and what else it declares.
 
     Every optional stream and fact is declared here and is None when the recording lacks it:
-    ``imu`` (all IMU samples, on the recording's clock), ``gps`` (no loader reads GPS yet),
+    ``imu`` (all IMU samples, on the recording's clock), ``gps`` (GPS fixes; the manifest loader),
     ``calibration`` (extrinsics, intrinsics, IMU noise), ``ground_truth`` (``T_world_lidar`` for
     lidar data sets, ``T_world_base`` (base = IMU) or ``T_world_cam0`` for camera ones;
     ``ground_truth_frame`` says which) and ``ground_truth_source`` (where it came from);
@@ -41,7 +41,7 @@ class Dataset(ABC):
         self.path = Path(path)
         self.config = config
         self.imu: ImuBatch | None = None
-        self.gps: None = None
+        self.gps: GpsFixes | None = None
         self.calibration: Calibration | None = None
         self.ground_truth: Trajectory | None = None
         self.ground_truth_frame = "lidar"
@@ -69,6 +69,11 @@ class Dataset(ABC):
     def camera_count(self) -> int:
         """Number of cam0 images (0 when there is no camera)."""
         return 0
+
+    def lidar_stamps(self) -> np.ndarray | None:
+        """Every scan's stamp without reading the scans, where the loader knows them (None:
+        a bag's, known only as its messages are read)."""
+        return None
 
     def no_lidar_reason(self) -> str:
         """Why ``slam-app map`` cannot run on this recording (when it has no lidar)."""

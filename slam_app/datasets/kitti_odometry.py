@@ -7,6 +7,8 @@ import logging
 from collections.abc import Iterator
 from pathlib import Path
 
+import numpy as np
+
 from slam_app.config import DatasetConfig
 from slam_app.datasets.base import NOMINAL_STAMPS, Dataset, StreamItem, frame_range, natural_key, scan_stamps
 from slam_app.datasets.kitti_calib import load_ground_truth
@@ -62,6 +64,9 @@ class KittiOdometryDataset(Dataset):
 
     def lidar_count(self) -> int:
         return len(self.files)
+
+    def lidar_stamps(self) -> np.ndarray:
+        return self.stamps
 
     def stream(self, start: int = 0, max_frames: int | None = None) -> Iterator[StreamItem]:
         for index in frame_range(len(self.files), start, max_frames):

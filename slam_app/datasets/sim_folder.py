@@ -49,6 +49,9 @@ class SimDataset(Dataset):
     def lidar_count(self) -> int:
         return self.lidar.lidar_count()
 
+    def lidar_stamps(self) -> np.ndarray:
+        return self.lidar.lidar_stamps()
+
     def stream(self, start: int = 0, max_frames: int | None = None) -> Iterator[StreamItem]:
         return self.lidar.stream(start, max_frames)
 

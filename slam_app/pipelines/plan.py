@@ -1,5 +1,6 @@
-"""Which pipeline maps a recording: lidar when it has scans, else the camera pipelines (stereo
-VO, mono VIO, mono VO) by what it has and the config allows."""
+"""Which pipeline maps a recording: lidar when it has scans, else GPS-INS when it has an IMU and
+GPS (a manifest), else the camera pipelines (stereo VO, mono VIO, mono VO) by what it has and the
+config allows."""
 
 from __future__ import annotations
 
@@ -11,6 +12,7 @@ from slam_app.config import SlamConfig
 from slam_app.core.slam import LidarSlam
 from slam_app.datasets.base import Dataset, frame_range
 from slam_app.errors import InputError
+from slam_app.pipelines.gps_ins import can_run_gps_ins, run_gps_ins
 from slam_app.pipelines.lidar import run_mapping
 from slam_app.pipelines.profile import ProfiledConfig, profile_config
 from slam_app.pipelines.visual import choose_mode, run_visual
@@ -19,9 +21,10 @@ from slam_app.session import RunDirectory
 
 @dataclass(frozen=True)
 class MappingPlan:
-    """``pipeline``: lidar | stereo_vo | mono_vio | mono_vo; ``frames``: the scans (lidar) or
-    camera frames it will read; ``config``: what it maps with (for lidar: the sensor profile's
-    settings where the given config leaves them unset, ``profiled``)."""
+    """``pipeline``: lidar | gps_ins | stereo_vo | mono_vio | mono_vo; ``frames``: the scans
+    (lidar), GPS fixes (gps_ins) or camera frames it will read; ``config``: what it maps with
+    (for lidar: the sensor profile's settings where the given config leaves them unset,
+    ``profiled``)."""
 
     pipeline: str
     frames: int
@@ -30,7 +33,7 @@ class MappingPlan:
 
     @property
     def unit(self) -> str:
-        return "scans" if self.pipeline == "lidar" else "frames"
+        return {"lidar": "scans", "gps_ins": "fixes"}.get(self.pipeline, "frames")
 
 
 def plan_mapping(dataset: Dataset, config: SlamConfig, start: int = 0, max_frames: int | None = None) -> MappingPlan:
@@ -40,6 +43,11 @@ def plan_mapping(dataset: Dataset, config: SlamConfig, start: int = 0, max_frame
         raise InputError(None, f"--max-frames must be positive, got {max_frames}")
     if dataset.has_lidar:
         pipeline, total = "lidar", dataset.lidar_count()
+    elif can_run_gps_ins(dataset):
+        if start or max_frames is not None:
+            raise InputError(None, "--start / --max-frames select scans or camera frames; GPS-INS takes the whole "
+                                   "recording")
+        return MappingPlan("gps_ins", len(dataset.gps), config)
     elif dataset.camera_count() > 0:
         pipeline, total = choose_mode(dataset, config), dataset.camera_count()
     else:
@@ -75,4 +83,6 @@ def run_plan(plan: MappingPlan, dataset: Dataset, run: RunDirectory, start: int 
     if resume:
         raise InputError(run.path, f"a {plan.pipeline} run cannot be resumed (only lidar runs keep a checkpoint): "
                                    "map it again with --overwrite")
+    if plan.pipeline == "gps_ins":
+        return run_gps_ins(dataset, plan.config, run, on_state=on_progress)
     return run_visual(dataset, plan.config, run, start, max_frames, on_frame=on_progress)

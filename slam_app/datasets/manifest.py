@@ -1,0 +1,340 @@
+"""A recording manifest: one YAML file that binds streams from separate files to one clock.
+
+    slam_app_recording: 1          # marks the file as a manifest (format version)
+    description: KITTI 00 ...
+    lidar:                         # optional: any lidar loader's path
+      path: ../kitti_hdl64_101     # relative paths are relative to the manifest
+      loader: kitti                # optional (guessed from the path)
+      stamps: times.txt            # optional: scan stamps replacing the loader's (first N lines)
+      clock_offset_s: 0.0          # this stream's clock minus the recording's (s)
+    imu:
+      path: imu.txt
+      format: gtsam_kitti          # gtsam_kitti (Time dt accel gyro) | euroc_csv (ns, gyro, accel)
+      clock_offset_s: 46534.988
+      noise_file: metadata.txt     # gtsam's KITTI metadata; or noise: {gyro_noise_density: ...}
+    gps:
+      path: gps.txt                # Time,X,Y,Z (m, local Cartesian, z up)
+      clock_offset_s: 46534.988
+      lever_arm_m: [0, 0, 0]       # the antenna in the IMU frame
+      sigma_m: 0.3                 # each fix's noise, per axis
+    T_imu_lidar: [[...], ...]      # 4x4, the lidar in the IMU frame
+    ground_truth:
+      path: poses.txt
+      format: kitti                # kitti (12 columns, with stamps:) | tum
+      stamps: times.txt
+      clock_offset_s: 0.0
+      T_pose_imu: [[...], ...]     # the IMU in the frame whose poses the file holds
+
+Every stream is moved onto the recording's clock (``stamp - clock_offset_s``); streams whose
+time ranges do not overlap are an error, as are unknown keys, missing files and transforms that
+are not rigid. An IMU without noise densities gets data-sheet defaults of a MEMS IMU, with a
+warning.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Literal
+
+import numpy as np
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
+
+from slam_app.config import DatasetConfig
+from slam_app.datasets.base import Dataset, StreamItem, check_increasing
+from slam_app.datasets.euroc import read_csv_rows
+from slam_app.datasets.gps_table import read_gps_table
+from slam_app.datasets.kitti_raw import read_imu_noise, read_imu_table
+from slam_app.errors import InputError
+from slam_app.trajectory import Trajectory, read_trajectory
+from slam_app.types import Calibration, ImuBatch, ImuNoise, LidarScan
+
+log = logging.getLogger(__name__)
+
+MARKER = "slam_app_recording"
+#: A consumer-grade MEMS IMU's data sheet (about a BMI088 / ICM-20948 class part), for an IMU
+#: the manifest gives no noise for: continuous-time densities.
+DEFAULT_IMU_NOISE = ImuNoise(gyro_noise_density=2.0e-4, gyro_random_walk=2.0e-5, accel_noise_density=2.0e-3,
+                             accel_random_walk=3.0e-3)
+
+
+class _Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+def _rigid(value: list[list[float]] | None) -> list[list[float]] | None:
+    if value is None:
+        return None
+    T = np.asarray(value, dtype=np.float64)
+    if T.shape != (4, 4):
+        raise ValueError(f"a transform is 4x4, got shape {T.shape}")
+    if not np.isfinite(T).all():
+        raise ValueError("a transform holds a non-finite value")
+    if np.abs(T[3] - [0.0, 0.0, 0.0, 1.0]).max() > 1e-9:
+        raise ValueError(f"a transform's last row is 0 0 0 1, got {T[3].tolist()}")
+    R = T[:3, :3]
+    error = np.abs(R.T @ R - np.eye(3)).max()
+    if error > 1e-4 or np.linalg.det(R) < 0:
+        raise ValueError(f"the upper-left 3x3 is not a rotation (|R^T R - I| = {error:.2g}, "
+                         f"det {np.linalg.det(R):.3f})")
+    return value
+
+
+class _Stream(_Strict):
+    path: str
+    clock_offset_s: float = Field(0.0, description="this stream's clock minus the recording's (s)")
+
+
+class LidarStream(_Stream):
+    loader: str | None = None
+    stamps: str | None = Field(None, description="scan stamps (one a line) replacing the loader's; the first N")
+
+
+class ImuNoiseSpec(_Strict):
+    gyro_noise_density: float = Field(gt=0)
+    gyro_random_walk: float = Field(gt=0)
+    accel_noise_density: float = Field(gt=0)
+    accel_random_walk: float = Field(gt=0)
+
+
+class ImuStream(_Stream):
+    format: Literal["gtsam_kitti", "euroc_csv"]
+    noise: ImuNoiseSpec | None = None
+    noise_file: str | None = Field(None, description="gtsam's KittiEquivBiasedImu_metadata.txt layout")
+
+
+class GpsStream(_Stream):
+    format: Literal["gtsam_csv"] = "gtsam_csv"
+    lever_arm_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    sigma_m: float = Field(0.3, gt=0)
+
+
+class GroundTruthSpec(_Stream):
+    format: Literal["kitti", "tum"]
+    stamps: str | None = None
+    T_pose_imu: list[list[float]] | None = None
+
+    _rigid = field_validator("T_pose_imu")(classmethod(lambda cls, v: _rigid(v)))
+
+
+class ManifestSpec(_Strict):
+    slam_app_recording: Literal[1]
+    description: str = ""
+    lidar: LidarStream | None = None
+    imu: ImuStream | None = None
+    gps: GpsStream | None = None
+    T_imu_lidar: list[list[float]] | None = None
+    ground_truth: GroundTruthSpec | None = None
+
+    _rigid = field_validator("T_imu_lidar")(classmethod(lambda cls, v: _rigid(v)))
+
+
+def read_manifest_spec(path: Path) -> ManifestSpec:
+    """The manifest's YAML, validated: one-line InputErrors naming the key."""
+    try:
+        data = yaml.safe_load(path.read_text())
+    except (OSError, UnicodeDecodeError) as exc:
+        raise InputError(path, f"cannot read: {exc}") from None
+    except yaml.YAMLError as exc:
+        raise InputError(path, f"not YAML: {str(exc).splitlines()[0]}") from None
+    if not isinstance(data, dict) or MARKER not in data:
+        raise InputError(path, f"not a recording manifest (no top-level '{MARKER}: 1')")
+    try:
+        return ManifestSpec.model_validate(data)
+    except ValidationError as exc:
+        first = exc.errors()[0]
+        where = ".".join(str(part) for part in first["loc"])
+        message = "unknown key" if first["type"] == "extra_forbidden" else first["msg"]
+        raise InputError(path, f"{where}: {message}") from None
+
+
+class ManifestDataset(Dataset):
+    name = "manifest"
+    description = ("recording manifest (.yaml with 'slam_app_recording: 1'): a lidar loader's path, IMU and GPS "
+                   "files, stamps, clock offsets, T_imu_lidar, IMU noise, lever arm, ground truth; one clock")
+
+    @classmethod
+    def accepts(cls, path: Path) -> bool:
+        if not (path.is_file() and path.suffix.lower() in (".yaml", ".yml")):
+            return False
+        try:
+            head = path.read_text(errors="replace")[:4096]
+        except OSError:
+            return False
+        return any(line.startswith(f"{MARKER}:") for line in head.splitlines())
+
+    def __init__(self, path: Path, config: DatasetConfig) -> None:
+        super().__init__(path, config)
+        self.spec = read_manifest_spec(self.path)
+        self.root = self.path.parent
+        spec = self.spec
+        if spec.gps is not None and spec.imu is None:
+            raise InputError(self.path, "gps: GPS fixes need an imu stream to fuse with")
+        if spec.lidar is None and spec.imu is None:
+            raise InputError(self.path, "names neither a lidar nor an IMU stream")
+        self.lidar: Dataset | None = None
+        self.scan_stamps: np.ndarray | None = None
+        self.lidar_offset_s = 0.0
+        if spec.lidar is not None:
+            self._open_lidar(spec.lidar)
+        imu_noise = None
+        if spec.imu is not None:
+            self.imu, imu_noise = self._read_imu(spec.imu)
+        if spec.gps is not None:
+            self.gps = read_gps_table(self._file(spec.gps.path, "gps.path"), spec.gps.clock_offset_s)
+        T_imu_lidar = None if spec.T_imu_lidar is None else np.asarray(spec.T_imu_lidar, dtype=np.float64)
+        if self.lidar is not None and self.imu is not None and T_imu_lidar is None:
+            raise InputError(self.path, "T_imu_lidar: needed with both a lidar and an IMU stream")
+        self.calibration = Calibration(
+            T_base_lidar=T_imu_lidar, T_base_imu=np.eye(4) if self.imu is not None else None, imu_noise=imu_noise,
+            gps_lever_arm=None if spec.gps is None else np.asarray(spec.gps.lever_arm_m, dtype=np.float64),
+            gps_sigma_m=None if spec.gps is None else spec.gps.sigma_m, source=str(self.path))
+        self._check_overlap()
+        if spec.ground_truth is not None:
+            self._read_ground_truth(spec.ground_truth, T_imu_lidar)
+        elif self.lidar is not None and self.lidar.ground_truth is not None and spec.lidar.stamps is None \
+                and spec.lidar.clock_offset_s == 0.0:
+            self.ground_truth = self.lidar.ground_truth
+            self.ground_truth_source = self.lidar.ground_truth_source
+
+    # -- streams --------------------------------------------------------------------------
+
+    def _file(self, value: str, key: str) -> Path:
+        path = Path(value).expanduser()
+        path = path if path.is_absolute() else self.root / path
+        if not path.exists():
+            raise InputError(self.path, f"{key}: {path} does not exist")
+        return path
+
+    def _open_lidar(self, stream: LidarStream) -> None:
+        from slam_app.datasets import open_dataset  # (the registry imports this module)
+
+        inner = self.config.model_copy(update={"name": stream.loader})
+        self.lidar = open_dataset(self._file(stream.path, "lidar.path"), inner)
+        self.lidar_offset_s = stream.clock_offset_s
+        count = self.lidar.lidar_count()
+        if count == 0:
+            raise InputError(self.path, f"lidar.path: {stream.path} holds no lidar scans")
+        if stream.stamps is not None:
+            stamps_path = self._file(stream.stamps, "lidar.stamps")
+            try:
+                stamps = np.loadtxt(stamps_path, dtype=np.float64, ndmin=1, comments="#")
+            except ValueError as exc:
+                raise InputError(stamps_path, f"not a list of numbers: {str(exc).splitlines()[0]}") from None
+            if stamps.shape[0] < count:
+                raise InputError(stamps_path, f"{stamps.shape[0]} stamps for {count} scans")
+            stamps = stamps[:count]
+            if not np.isfinite(stamps).all():
+                raise InputError(stamps_path, "contains NaN or inf")
+            check_increasing(stamps, stamps_path)
+            self.scan_stamps = stamps - stream.clock_offset_s
+            self.nominal_stamps = False
+        else:
+            self.nominal_stamps = self.lidar.nominal_stamps
+
+    def _read_imu(self, stream: ImuStream) -> tuple[ImuBatch, ImuNoise]:
+        path = self._file(stream.path, "imu.path")
+        if stream.format == "gtsam_kitti":
+            imu = read_imu_table(path, time_offset_s=stream.clock_offset_s)
+        else:
+            rows = read_csv_rows(path, 7)
+            check_increasing(rows[:, 0], path, "IMU timestamps")
+            imu = ImuBatch(rows[:, 0] * 1e-9 - stream.clock_offset_s, rows[:, 1:4].copy(), rows[:, 4:7].copy())
+        check_increasing(imu.stamps, path, "IMU timestamps")
+        if stream.noise is not None and stream.noise_file is not None:
+            raise InputError(self.path, "imu: give noise or noise_file, not both")
+        if stream.noise is not None:
+            noise = ImuNoise(**stream.noise.model_dump())
+        elif stream.noise_file is not None:
+            noise = read_imu_noise(self._file(stream.noise_file, "imu.noise_file"))
+        else:
+            noise = DEFAULT_IMU_NOISE
+            log.warning("%s: imu has no noise densities; using a MEMS data sheet's (gyro %.1e rad/s/sqrt(Hz), "
+                        "accel %.1e m/s^2/sqrt(Hz)): give imu.noise for yours", self.path,
+                        noise.gyro_noise_density, noise.accel_noise_density)
+        rate = float(1.0 / np.median(np.diff(imu.stamps))) if len(imu) > 1 else None
+        return imu, dataclasses.replace(noise, rate_hz=noise.rate_hz or rate)
+
+    def _time_ranges(self) -> dict[str, tuple[float, float]]:
+        ranges = {}
+        if self.lidar is not None:
+            stamps = self.scan_stamps if self.scan_stamps is not None else self._inner_stamps()
+            if stamps is not None:
+                ranges["lidar"] = (float(stamps[0]), float(stamps[-1]))
+        if self.imu is not None:
+            ranges["imu"] = (float(self.imu.stamps[0]), float(self.imu.stamps[-1]))
+        if self.gps is not None:
+            ranges["gps"] = (float(self.gps.stamps[0]), float(self.gps.stamps[-1]))
+        return ranges
+
+    def _inner_stamps(self) -> np.ndarray | None:
+        stamps = self.lidar.lidar_stamps() if self.lidar is not None else None
+        return None if stamps is None else stamps - self.lidar_offset_s
+
+    def _check_overlap(self) -> None:
+        ranges = self._time_ranges()
+        names = list(ranges)
+        for i, a in enumerate(names):
+            for b in names[i + 1:]:
+                (a0, a1), (b0, b1) = ranges[a], ranges[b]
+                if min(a1, b1) <= max(a0, b0):
+                    raise InputError(self.path, f"the {a} stream ({a0:.3f}-{a1:.3f} s) and the {b} stream "
+                                                f"({b0:.3f}-{b1:.3f} s) do not overlap on the recording's clock: "
+                                                "check their clock_offset_s")
+
+    def _read_ground_truth(self, spec: GroundTruthSpec, T_imu_lidar: np.ndarray | None) -> None:
+        path = self._file(spec.path, "ground_truth.path")
+        stamps = None
+        if spec.format == "kitti":
+            if spec.stamps is None:
+                raise InputError(self.path, "ground_truth.stamps: a KITTI pose file needs its stamps file")
+            stamps_path = self._file(spec.stamps, "ground_truth.stamps")
+            try:
+                stamps = np.loadtxt(stamps_path, dtype=np.float64, ndmin=1, comments="#")
+            except ValueError as exc:
+                raise InputError(stamps_path, f"not a list of numbers: {str(exc).splitlines()[0]}") from None
+        trajectory = read_trajectory(path, stamps=stamps)
+        trajectory = Trajectory(trajectory.stamps - spec.clock_offset_s, trajectory.poses)
+        T_pose_imu = np.eye(4) if spec.T_pose_imu is None else np.asarray(spec.T_pose_imu, dtype=np.float64)
+        if self.lidar is not None:
+            T_pose_body = T_pose_imu @ (T_imu_lidar if T_imu_lidar is not None else np.eye(4))
+            self.ground_truth_frame = "lidar"
+        else:
+            T_pose_body = T_pose_imu
+            self.ground_truth_frame = "base"
+        self.ground_truth = trajectory.transformed(None, T_pose_body)
+        self.ground_truth_source = f"{path} (moved to the {self.ground_truth_frame} frame by the manifest)"
+
+    # -- Dataset --------------------------------------------------------------------------
+
+    def lidar_count(self) -> int:
+        return 0 if self.lidar is None else self.lidar.lidar_count()
+
+    def camera_count(self) -> int:
+        return 0
+
+    def no_lidar_reason(self) -> str:
+        if self.gps is None:
+            return "the manifest names no lidar stream, and an IMU alone cannot be mapped (add gps: for GPS-INS)"
+        return "no lidar stream"
+
+    def stream(self, start: int = 0, max_frames: int | None = None) -> Iterator[StreamItem]:
+        if self.lidar is None:
+            return
+        for item in self.lidar.stream(start, max_frames):
+            if isinstance(item, LidarScan):
+                if self.scan_stamps is not None:
+                    item = dataclasses.replace(item, stamp=float(self.scan_stamps[item.index]))
+                elif self.lidar_offset_s:
+                    item = dataclasses.replace(item, stamp=item.stamp - self.lidar_offset_s)
+            yield item
+
+    def summary(self) -> dict:
+        info = super().summary()
+        info.update(imu_samples=0 if self.imu is None else len(self.imu), gps_fixes=0 if self.gps is None
+                    else len(self.gps), time_ranges_s=self._time_ranges(),
+                    lidar=None if self.lidar is None else self.lidar.summary())
+        return info

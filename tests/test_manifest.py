@@ -1,0 +1,131 @@
+"""The recording manifest: streams from separate files on one clock, validated with one-line
+errors; the shipped KITTI 00 examples open on the real data and map (GPS-INS over the drive)."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from slam_app.config import DatasetConfig
+from slam_app.datasets import open_dataset
+from slam_app.datasets.kitti_calib import load_ground_truth
+from slam_app.datasets.manifest import ManifestDataset
+from slam_app.errors import InputError
+from tests.helpers import run_cli
+
+REPO = Path(__file__).resolve().parents[1]
+EXAMPLES = REPO / "examples"
+
+
+def _streams(folder: Path, imu_start: float = 100.0, gps_start: float = 100.0) -> None:
+    """A 20 s IMU table (gtsam's KITTI layout) and 1 Hz GPS fixes, each on its own clock."""
+    t = imu_start + np.arange(0.0, 20.0, 0.01)
+    rows = np.column_stack([t, np.full_like(t, 0.01), np.zeros((t.size, 2)), np.full(t.size, 9.81),
+                            np.zeros((t.size, 3))])
+    np.savetxt(folder / "imu.txt", rows, header="Time dt accelX accelY accelZ omegaX omegaY omegaZ", comments="")
+    g = gps_start + np.arange(0.0, 20.0, 1.0)
+    np.savetxt(folder / "gps.txt", np.column_stack([g, np.zeros((g.size, 3))]), delimiter=",", header="Time,X,Y,Z",
+               comments="")
+
+
+def _manifest(folder: Path, **changes) -> Path:
+    data = {"slam_app_recording": 1,
+            "imu": {"path": "imu.txt", "format": "gtsam_kitti", "clock_offset_s": 100.0,
+                    "noise": {"gyro_noise_density": 1e-4, "gyro_random_walk": 1e-5, "accel_noise_density": 1e-3,
+                              "accel_random_walk": 1e-4}},
+            "gps": {"path": "gps.txt", "clock_offset_s": 100.0}}
+    for key, value in changes.items():
+        section, _, field = key.partition("__")
+        if field:
+            data[section][field] = value
+        elif value is None:
+            data.pop(section)
+        else:
+            data[section] = value
+    path = folder / "recording.yaml"
+    path.write_text(yaml.safe_dump(data))
+    return path
+
+
+def test_streams_land_on_the_recordings_clock(tmp_path):
+    _streams(tmp_path, imu_start=46534.0, gps_start=46534.5)
+    dataset = open_dataset(_manifest(tmp_path, imu__clock_offset_s=46534.0, gps__clock_offset_s=46534.0))
+    assert isinstance(dataset, ManifestDataset) and not dataset.has_lidar
+    assert dataset.imu.stamps[0] == pytest.approx(0.0) and dataset.gps.stamps[0] == pytest.approx(0.5)
+    assert dataset.calibration.imu_noise.gyro_noise_density == 1e-4
+    assert dataset.calibration.imu_noise.rate_hz == pytest.approx(100.0)
+
+
+@pytest.mark.parametrize(("changes", "message"), [
+    ({"imu__rate": 100}, "imu.rate: unknown key"),
+    ({"imu__path": "nope.txt"}, "imu.path:"),
+    ({"imu__format": "xsens"}, "imu.format:"),
+    ({"gps__clock_offset_s": 150.0}, "do not overlap on the recording's clock"),
+    ({"T_imu_lidar": [[1, 0, 0, 0], [0, 2, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]}, "not a rotation"),
+    ({"T_imu_lidar": [[1, 0, 0], [0, 1, 0], [0, 0, 1]]}, "4x4"),
+    ({"imu": None}, "GPS fixes need an imu stream"),
+    ({"lidar": {"path": "scans"}}, "T_imu_lidar: needed with both a lidar and an IMU stream"),
+])
+def test_bad_manifest_is_one_line_naming_the_file_and_key(tmp_path, changes, message):
+    _streams(tmp_path)
+    if "lidar" in changes:
+        from tests.helpers import scan_room, write_pcd
+
+        (tmp_path / "scans").mkdir()
+        for i in range(3):
+            points, _ = scan_room(beams=8, columns=180)
+            write_pcd(tmp_path / "scans" / f"{i:06d}.pcd", [("x", "<f4", points[:, 0]), ("y", "<f4", points[:, 1]),
+                                                             ("z", "<f4", points[:, 2])], "binary")
+    path = _manifest(tmp_path, **changes)
+    with pytest.raises(InputError, match=message) as caught:
+        ManifestDataset(path, DatasetConfig())
+    assert str(path) in str(caught.value) and "\n" not in str(caught.value)
+
+
+def test_bad_manifest_through_the_cli_exits_2(tmp_path):
+    _streams(tmp_path)
+    result = run_cli("map", _manifest(tmp_path, gps__lever=1), "--out", tmp_path / "run")
+    assert result.returncode == 2 and "Traceback" not in result.stderr
+    assert [line for line in result.stderr.splitlines() if line.startswith("error:")] == [
+        f"error: {tmp_path / 'recording.yaml'}: gps.lever: unknown key"]
+    assert not (tmp_path / "run").exists()
+
+
+def test_kitti00_lidar_manifest_binds_the_real_streams(shared_data):
+    dataset = open_dataset(EXAMPLES / "kitti00_lidar_imu_gps.yaml")
+    assert dataset.lidar_count() == 101 and len(dataset.gps) == 470
+    scans = [item for item in dataset.stream(0, 3)]
+    gt_times = np.loadtxt(shared_data / "kitti00_imu_gps_gt" / "KITTI_00_gt_times.txt")
+    assert [scan.stamp for scan in scans] == pytest.approx(gt_times[:3])
+    # the IMU resumes at frame 14 (the data README): 1.41 s on the recording's clock
+    resumed = dataset.imu.stamps[1]
+    assert 1.3 < resumed < 1.5 and gt_times[13] < resumed <= gt_times[14]
+    # the manifest's ground truth in the lidar frame (T_pose_imu @ T_imu_lidar) is the official
+    # poses moved the way the KITTI loaders move them (inv(Tr) @ P @ Tr): the same relative motion
+    gt = shared_data / "kitti00_imu_gps_gt"
+    official, _ = load_ground_truth(gt / "KITTI_00_gt.txt", gt_times, shared_data / "kitti_hdl64_101" / "calib.txt")
+    ours = dataset.ground_truth
+    for a, b in ((0, 100), (17, 60), (500, 4000)):
+        np.testing.assert_allclose(np.linalg.inv(ours.poses[a]) @ ours.poses[b],
+                                   np.linalg.inv(official.poses[a]) @ official.poses[b], atol=1e-5)
+    assert dataset.ground_truth_frame == "lidar"
+
+
+def test_kitti00_gps_ins_manifest_maps_the_whole_drive(shared_data, tmp_path):
+    out = tmp_path / "run"
+    result = run_cli("map", EXAMPLES / "kitti00_gps_ins.yaml", "--out", out)
+    assert result.returncode == 0, result.stderr[-3000:]
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["status"] == "complete" and metrics["pipeline"] == "gps_ins"
+    assert metrics["gps_ins"]["states"] == 469 and metrics["gps_ins"]["gated_fixes"] <= 4
+    assert metrics["bias_walk"]["factor"] > 1  # the data sheet's walks are inconsistent with the fixes
+    assert metrics["evaluation"]["ate"]["rmse"] < 0.6  # GPS fixes alone: 0.537 m (bench/kitti00_fusion.py)
+    enu = np.loadtxt(out / "trajectory_enu_tum.txt")
+    local = np.loadtxt(out / "trajectory_tum.txt")
+    assert enu.shape == local.shape == (469, 8)
+    assert np.abs(local[0, 1:4]).max() < 1e-9 and np.abs(enu[0, 1:4]).max() > 1.0
+    assert not (out / "INCOMPLETE").exists()
