@@ -283,6 +283,8 @@ class GraphWithImuConfig(GraphSolverConfig):
     odometry_effective_points: float | None = Field(
         1000.0, gt=0, description="odometry edges' information scale against the IMU's (see odometry_effective_points "
         "of graph.lidar_only; None = loop.effective_points)")
+    gravity_window_s: float = Field(10.0, gt=0, description="the IMU chain starts once the keyframes the IMU covers "
+                                    "span this long (s): gravity and the first velocity are fitted to them")
 
 
 class GraphConfig(_Strict):

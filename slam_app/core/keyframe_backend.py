@@ -40,10 +40,11 @@ class KeyframeBackend:
 
     def __init__(self, config: LoopConfig, solver: GraphSolverConfig, odometry_correspondence_m: float,
                  imu: LidarImu | None = None, initialization: Initialization = Initialization.auto,
-                 gnc_inlier_probability: float = 0.99) -> None:
+                 gnc_inlier_probability: float = 0.99, imu_gravity_window_s: float = 10.0) -> None:
         """``solver``: how odometry edges are weighed and the graph solved (``graph.lidar_only``
-        or ``graph.with_imu``); ``imu``: add IMU factors between keyframes; ``initialization``:
-        where the final batch starts (``PoseGraph.global_guess``)."""
+        or ``graph.with_imu``); ``imu``: add IMU factors between keyframes (the chain starts once
+        the keyframes it covers span ``imu_gravity_window_s``); ``initialization``: where the
+        final batch starts (``PoseGraph.global_guess``)."""
         self.config = config
         self.initialization_choice = initialization
         self.initialization: dict = {}
@@ -55,7 +56,7 @@ class KeyframeBackend:
                                           is not None else config.effective_points)
         self.graph = PoseGraph(qr=solver.factorization == Factorization.qr,
                                gnc_inlier_probability=gnc_inlier_probability)
-        self.imu_chain = ImuChain(imu, self.graph) if imu is not None else None
+        self.imu_chain = ImuChain(imu, self.graph, init_window_s=imu_gravity_window_s) if imu is not None else None
         self.odometry_correspondence_m = odometry_correspondence_m
         self.keyframes: list[Keyframe] = []  # T_world_lidar = odometry pose
         self.places = PlaceDatabase(

@@ -85,7 +85,8 @@ class LidarSlam:
             imu_factors = imu if config.graph.imu_factors else None
             solver = config.graph.with_imu if imu_factors is not None else config.graph.lidar_only
             self.backend = KeyframeBackend(config.loop, solver, config.lidar.effective_voxel_size(), imu_factors,
-                                           config.graph.initialization, config.graph.gnc_inlier_probability)
+                                           config.graph.initialization, config.graph.gnc_inlier_probability,
+                                           config.graph.with_imu.gravity_window_s)
         self._stamps: list[float] = []
         self._poses: list[np.ndarray] = []
         self._keyframes: list[Keyframe] = []

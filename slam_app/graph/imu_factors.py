@@ -45,17 +45,21 @@ class LidarImu:
 class ImuChain:
     """Adds V(k), B(k) and the IMU factor k-1 -> k as keyframes arrive.
 
-    The chain starts once the keyframes span ``init_window_s``: gravity in the odometry world is
-    then fitted to the keyframe positions of that window (``gravity_from_positions``), which
-    holds while the platform turns or accelerates; the keyframes of the window get their
+    The chain starts at the first keyframe after which the IMU has no gap over ``max_gap_s``
+    (keyframes before it, recorded before the IMU started or across a gap in it, stay
+    lidar-only), once the keyframes from there span ``init_window_s``: gravity in the odometry
+    world is then fitted to the keyframe positions of that window (``gravity_from_positions``),
+    which holds while the platform turns or accelerates; the keyframes of the window get their
     factors then."""
 
     def __init__(self, link: LidarImu, graph: PoseGraph, velocity_prior_sigma: float = 1.0,
-                 init_window_s: float = 10.0) -> None:
+                 init_window_s: float = 10.0, max_gap_s: float = 0.1) -> None:
         self.link = link
         self.graph = graph
         self.velocity_prior_sigma = velocity_prior_sigma
         self.init_window_s = init_window_s
+        self.max_gap_s = max_gap_s
+        self.first: int | None = None  # the chain's first keyframe (index), once it has started
         self.params: gtsam.PreintegrationCombinedParams | None = None
         self.gravity_world: np.ndarray | None = None
         self._first_velocity: np.ndarray | None = None  # the lidar's, odometry world, from the gravity fit
@@ -86,15 +90,35 @@ class ImuChain:
         log.info("lidar-inertial: gravity in the odometry world %s", np.round(gravity, 3).tolist())
         return params
 
+    def _first_covered(self, keyframes: list[Keyframe]) -> int | None:
+        """The first keyframe from which the samples run to the newest keyframe without a gap."""
+        imu = self.link.imu
+        newest = keyframes[-1].stamp
+        if not len(imu) or imu.stamps[-1] < newest:
+            return None
+        before = imu.stamps[imu.stamps <= newest]
+        gaps = np.flatnonzero(np.diff(before) > self.max_gap_s)
+        resumed = before[gaps[-1] + 1] if gaps.size else before[0]
+        first = next((k for k, keyframe in enumerate(keyframes) if keyframe.stamp >= resumed), None)
+        return first
+
     def add(self, keyframes: list[Keyframe]) -> None:
         """Call after the graph got node ``keyframes[-1]`` (its current estimates are used)."""
         if self.params is None:
-            fit = self._gravity(keyframes)
+            first = self._first_covered(keyframes)
+            if first is None:
+                return
+            fit = self._gravity(keyframes[first:])
             if fit is None:
                 return
+            if first:
+                log.info("lidar-inertial: the IMU chain starts at keyframe %d (%.3f s); the %d before stay lidar-only",
+                         first, keyframes[first].stamp, first)
+            self.first = first
+            self._linked = first
             self.gravity_world = fit.gravity
             self.params = self._make_params(fit.gravity)
-            self._first_velocity = self._lidar_velocity(keyframes[0], fit.velocity)
+            self._first_velocity = self._lidar_velocity(keyframes[first], fit.velocity)
         while self._linked < len(keyframes):
             self._link(keyframes, self._linked)
             self._linked += 1
@@ -109,15 +133,15 @@ class ImuChain:
         return v_world_imu + T_world_imu[:3, :3] @ np.cross(imu.gyro[i], p_imu_lidar)
 
     def _link(self, keyframes: list[Keyframe], k: int) -> None:
-        if k == 0:
+        if k == self.first:
             # from the gravity fit, not from the first odometry step: that is the registration
             # most often wrong (the first scan is not deskewed), and the prior would carry it
             velocity = self._first_velocity
             self.graph.add_factor("imu_prior", gtsam.PriorFactorVector(
-                V(0), velocity, gtsam.noiseModel.Isotropic.Sigma(3, self.velocity_prior_sigma)), {V(0): velocity})
+                V(k), velocity, gtsam.noiseModel.Isotropic.Sigma(3, self.velocity_prior_sigma)), {V(k): velocity})
             bias = gtsam.imuBias.ConstantBias()
-            self.graph.add_factor("imu_prior", gtsam.PriorFactorConstantBias(B(0), bias, bias_prior_noise(0.01, 0.1)),
-                                  {B(0): bias})
+            self.graph.add_factor("imu_prior", gtsam.PriorFactorConstantBias(B(k), bias, bias_prior_noise(0.01, 0.1)),
+                                  {B(k): bias})
             return
         previous, current = keyframes[k - 1], keyframes[k]
         imu = self.link.imu

@@ -27,6 +27,7 @@ from slam_app.evaluation import evaluate
 from slam_app.graph.imu_factors import LidarImu
 from slam_app.graph.io import format_g2o, graph_json
 from slam_app.graph.pose_graph import Edge
+from slam_app.imu.lidar_imu_alignment import align_lidar_imu
 from slam_app.imu.samples import ImuSamples
 from slam_app.jsonio import to_json
 from slam_app.mapping import build_map, write_map_ply
@@ -164,7 +165,35 @@ class LidarMappingJob:
         metrics = self.metrics("complete")
         metrics["map_points"] = int(world_map.shape[0])
         metrics.update(self.evaluate(result))
+        alignment = self.lidar_imu_alignment(result.odometry)
+        if alignment is not None:
+            metrics["lidar_imu_alignment"] = alignment
         return metrics
+
+    def lidar_imu_alignment(self, odometry: Trajectory) -> dict | None:
+        """The lidar-IMU clock offset and rotation measured against the lidar odometry over the
+        stretch the IMU covers without a gap (reported, not applied), for a recording with both."""
+        link = lidar_imu_link(self.dataset)
+        if link is None:
+            return None
+        imu = link.imu
+        before = imu.stamps[imu.stamps <= odometry.stamps[-1]]
+        gaps = np.flatnonzero(np.diff(before) > 0.1)
+        resumed = before[gaps[-1] + 1] if gaps.size else before[0]
+        inside = (odometry.stamps >= resumed + 0.2) & (odometry.stamps <= imu.stamps[-1] - 0.2)
+        if inside.sum() < 20:
+            return {"skipped": f"only {int(inside.sum())} poses inside the IMU's gap-free span"}
+        stretch = Trajectory(odometry.stamps[inside], odometry.poses[inside])
+        R_imu_lidar = np.linalg.inv(link.T_lidar_imu)[:3, :3]
+        try:
+            found = align_lidar_imu(stretch, imu, R_imu_lidar)
+        except ValueError as exc:
+            return {"skipped": str(exc)}
+        return {"clock_offset_s": found.offset_s, "R_imu_lidar": found.R_imu_lidar.tolist(),
+                "rotation_change_deg": found.rotation_change_deg,
+                "unobserved_axes_imu": found.unobserved_axes.tolist(), "poses": int(inside.sum()),
+                "span_s": [float(stretch.stamps[0]), float(stretch.stamps[-1])],
+                "note": "imu.shifted(clock_offset_s) puts the IMU on the lidar clock; reported, not applied"}
 
     def write_ground_truth(self) -> None:
         """The reference in the lidar frame beside the run, first (a partial run has it too)."""

@@ -1,0 +1,106 @@
+"""The lidar-IMU clock offset and rotation from the data: the gyro's rotation over each interval
+between lidar poses against the lidar odometry's own rotation over it (the gyro-alignment idea of
+``gyro_alignment``, now against lidar odometry, and a hand-eye fit of the rotation).
+
+Rotation model: ``Log(R_gyro_k) = R_imu_lidar Log(R_lidar_k)`` for the rotation of interval k
+(``R_lidar_k`` in the lidar frame, the gyro integrated with zero bias). Linearised about the
+current estimate, ``R = Exp(d) R_0``: ``w_k - q_k = -[q_k]x d`` with ``q_k = R_0 Log(R_lidar_k)``,
+least squares over the intervals. Rotations about one axis only (a car on flat ground turns about
+its vertical) leave the rotation about that axis unobservable: directions of ``d`` whose standard
+deviation (the fit's residual over its information) exceeds ``max_sigma_rad`` are not updated
+(the given rotation is kept there) and are reported. The offset and the rotation are fitted in turn.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass
+
+import gtsam
+import numpy as np
+
+from slam_app.imu.gyro_alignment import GyroAlignment, align_gyro
+from slam_app.imu.preintegration import integrate_rotation
+from slam_app.trajectory import Trajectory
+from slam_app.types import ImuBatch
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True)
+class LidarImuAlignment:
+    """``offset_s``: as :class:`GyroAlignment`'s (``imu.shifted(offset_s)`` puts the IMU on the
+    lidar clock); ``R_imu_lidar``: the fitted rotation; ``rotation_change_deg``: its angle from
+    the given one; ``unobserved_axes``: (M, 3) unit axes (IMU frame) about which the data did not
+    determine the rotation (kept as given); ``gyro``: the final offset search."""
+
+    offset_s: float
+    R_imu_lidar: np.ndarray
+    rotation_change_deg: float
+    unobserved_axes: np.ndarray
+    gyro: GyroAlignment
+
+
+def _lidar_rotation_vectors(trajectory: Trajectory) -> np.ndarray:
+    R = trajectory.poses[:, :3, :3]
+    steps = np.einsum("nji,njk->nik", R[:-1], R[1:])  # R_k^T R_k+1, lidar frame
+    return np.array([gtsam.Rot3.Logmap(gtsam.Rot3(step)) for step in steps])
+
+
+def _gyro_rotation_vectors(trajectory: Trajectory, imu: ImuBatch) -> np.ndarray:
+    stamps = trajectory.stamps
+    return np.array([gtsam.Rot3.Logmap(gtsam.Rot3(integrate_rotation(imu, float(stamps[k]), float(stamps[k + 1]))))
+                     for k in range(len(stamps) - 1)])
+
+
+def fit_rotation(w_imu: np.ndarray, w_lidar: np.ndarray, dt: np.ndarray, R_initial: np.ndarray,
+                 max_sigma_rad: float = 0.005, iterations: int = 5) -> tuple[np.ndarray, np.ndarray]:
+    """``R_imu_lidar`` from paired rotation vectors (N, 3) over intervals ``dt`` (N,), with a
+    constant gyro bias fitted beside it (``w_imu = R w_lidar + bias dt``); returns the rotation
+    and the unobserved axes."""
+    R = R_initial.copy()
+    weak = np.zeros((0, 3))
+    for _ in range(iterations):
+        q = w_lidar @ R.T
+        A = np.concatenate([-np.stack([np.cross(np.eye(3), q_k) for q_k in q]),  # d -> d x q_k
+                            dt[:, None, None] * np.eye(3)[None]], axis=2)  # bias
+        b = w_imu - q
+        normal = np.einsum("nji,njk->ik", A, A)
+        rhs = np.einsum("nji,nj->i", A, b)
+        # the rotation's information once the bias is eliminated (Schur complement)
+        rotation_info = normal[:3, :3] - normal[:3, 3:] @ np.linalg.solve(normal[3:, 3:], normal[3:, :3])
+        values, vectors = np.linalg.eigh(rotation_info)
+        full = np.linalg.lstsq(A.reshape(-1, 6), b.ravel(), rcond=None)
+        residual = b.ravel() - A.reshape(-1, 6) @ full[0]
+        variance = float(residual @ residual) / max(residual.size - 6, 1)
+        strong = np.sqrt(variance / np.maximum(values, 1e-300)) <= max_sigma_rad
+        weak = vectors[:, ~strong].T
+        # solve with the weak rotation directions held: parametrise d in the strong subspace
+        basis = np.zeros((6, int(strong.sum()) + 3))
+        basis[:3, :strong.sum()] = vectors[:, strong]
+        basis[3:, strong.sum():] = np.eye(3)
+        reduced = np.linalg.solve(basis.T @ normal @ basis, basis.T @ rhs)
+        delta = (basis @ reduced)[:3]
+        R = gtsam.Rot3.Expmap(delta).matrix() @ R
+        if np.linalg.norm(delta) < 1e-9:
+            break
+    return R, weak
+
+
+def align_lidar_imu(trajectory: Trajectory, imu: ImuBatch, R_imu_lidar: np.ndarray, search_s: float = 0.1,
+                    rounds: int = 2) -> LidarImuAlignment:
+    """Offset and rotation from lidar odometry poses ``T_world_lidar`` (``trajectory``, on the
+    lidar clock) and the IMU (on the same clock up to the offset sought); ``R_imu_lidar`` is the
+    starting rotation (the calibration's, or identity)."""
+    R = np.asarray(R_imu_lidar, dtype=np.float64)
+    w_lidar = _lidar_rotation_vectors(trajectory)
+    weak = np.zeros((0, 3))
+    gyro = None
+    for _ in range(rounds):
+        gyro = align_gyro(trajectory, imu, R, search_s=search_s)  # (R_imu_cam: any sensor's rotation)
+        w_imu = _gyro_rotation_vectors(trajectory, imu.shifted(gyro.offset_s))
+        R, weak = fit_rotation(w_imu, w_lidar, np.diff(trajectory.stamps), R)
+    change = float(np.degrees(np.linalg.norm(gtsam.Rot3.Logmap(gtsam.Rot3(R @ np.asarray(R_imu_lidar).T)))))
+    log.info("lidar-IMU alignment: offset %+.4f s, rotation changed by %.3f deg, %d unobserved axis(es)",
+             gyro.offset_s, change, len(weak))
+    return LidarImuAlignment(gyro.offset_s, R, change, weak, gyro)

@@ -1,0 +1,52 @@
+"""The lidar-IMU clock offset and rotation measured against lidar odometry: the simulator's exact
+motion with a known injected offset and rotation, and the real KITTI 00 frames 14-100."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from slam_app.imu.lidar_imu_alignment import align_lidar_imu
+from slam_app.sim.sensors import ImuModel, simulate_imu
+from slam_app.sim.world import RoadLoop
+from slam_app.trajectory import Trajectory
+from slam_app.types import ImuBatch
+from tests.helpers import run_cli
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def test_an_injected_offset_and_rotation_are_recovered_on_the_simulator():
+    road = RoadLoop(period_s=30.0)  # yaw rate changing fast enough to time it (the 80 s loop barely does)
+    R_body_imu = Rotation.from_euler("zyx", [90.0, 0.0, 180.0], degrees=True).as_matrix()  # IMU mounted turned
+    samples = simulate_imu(road, R_body_imu, 60.0, ImuModel(), np.random.default_rng(3))
+    offset = 0.030  # the IMU's clock runs 30 ms behind: its stamps are late
+    imu = ImuBatch(samples["stamps"] + offset, samples["gyro"], samples["accel"])
+    stamps = np.arange(1.0, 55.0, 0.1)
+    T_world_lidar = road.T_world_body(stamps)  # the lidar at the body frame
+    noise = Rotation.from_rotvec(np.random.default_rng(4).normal(scale=2e-4, size=(stamps.size, 3))).as_matrix()
+    T_world_lidar[:, :3, :3] = T_world_lidar[:, :3, :3] @ noise  # lidar odometry's rotation error, 0.2 mrad
+    R_imu_lidar = R_body_imu.T
+    # the calibration we are given is 2 deg off about a horizontal axis of the IMU
+    given = Rotation.from_rotvec(np.radians(2.0) * np.array([0.6, 0.8, 0.0])).as_matrix() @ R_imu_lidar
+    found = align_lidar_imu(Trajectory(stamps, T_world_lidar), imu, given)
+    assert abs(found.offset_s - offset) < 0.003, found.offset_s
+    error_deg = np.degrees(Rotation.from_matrix(found.R_imu_lidar @ R_imu_lidar.T).magnitude())
+    assert error_deg < 0.3, error_deg
+    # a flat road turns about the vertical only: the rotation about it is not observable, and kept
+    vertical_in_imu = R_imu_lidar @ np.array([0.0, 0.0, 1.0])
+    assert len(found.unobserved_axes) == 1 and abs(found.unobserved_axes[0] @ vertical_in_imu) > 0.99
+
+
+def test_kitti00_lidar_imu_offset_against_the_lidar_odometry(shared_data, tmp_path):
+    """Frames 14-100 (the IMU's gap-free part): the measured offset is within 10 ms of the 21 ms
+    found against visual rotations (bench/vio_kitti_stereo.py, on top of the README's 0.51 s)."""
+    out = tmp_path / "run"
+    result = run_cli("map", REPO / "examples" / "kitti00_lidar_imu_gps.yaml", "--out", out, "--start", "14")
+    assert result.returncode == 0, result.stderr[-3000:]
+    alignment = json.loads((out / "metrics.json").read_text())["lidar_imu_alignment"]
+    assert abs(alignment["clock_offset_s"] - 0.021) < 0.010, alignment
+    assert alignment["poses"] >= 80
