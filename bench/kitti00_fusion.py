@@ -1,8 +1,18 @@
 """Real KITTI 00 fusion (``../shared/data/kitti00_imu_gps_gt``): GPS-INS with no lidar over the
 whole drive (470 s, 3.7 km, 100 Hz IMU, 1 Hz GPS) beside gtsam's own IMUKittiExampleGPS run on
-the same files, against the official KITTI 00 ground truth.
+the same files, against the official KITTI 00 ground truth; then the lidar (kitti_hdl64_101 =
+frames 0-100) with the same drive's IMU over frames 14-100, where the IMU has no gap.
 
-    python bench/kitti00_fusion.py [--out bench/results]
+    python bench/kitti00_fusion.py [--out bench/results] [--part gps_ins|lidar|all]
+
+Lidar rows (``examples/kitti00_lidar_imu_gps.yaml``, ``slam-app map`` defaults, ``--start 14``;
+SE3 ATE and RPE over one frame against the official GT in the lidar frame): lidar only; + IMU
+factors (``graph.with_imu.gravity_window_s: 5``: 8.9 s of IMU is less than the default 10 s
+window); + IMU factors with the clock offset measured against the lidar odometry
+(``metrics.json`` ``lidar_imu_alignment``, no reference used) and the gyro's effective noise
+measured the same way; and, as a diagnosis, the same with the accelerometer's noise x10 and the
+odometry edges' effective points x10 (tried on this recording only). IMU deskewing and GPS
+factors in the lidar graph are not built yet.
 
 Reference: the GT cam0 poses times ``T_cam_imu`` (raw calibration IMU -> velo -> rectified cam0),
 stamped on the IMU clock (the calibration file's ``46534.47837579 + 0.51 + t_gt``), slerped onto
@@ -22,22 +32,27 @@ at x21 with gtsam 4.3.0 (the wheel's own example fails as shipped); here the pre
 from __future__ import annotations
 
 import argparse
+import tempfile
 import time
 from pathlib import Path
 
 import gtsam
 import gtsam.examples.IMUKittiExampleGPS as gtsam_example
 import numpy as np
+import yaml
 from bench_json import write_results
 from gtsam.symbol_shorthand import X
 from rich.console import Console
 from rich.table import Table
 
+from slam_app.config import load_config
+from slam_app.datasets import open_dataset
 from slam_app.datasets.gps_table import read_gps_table
 from slam_app.datasets.kitti_raw import T_camrect_imu, imu_clock_offset, read_imu_noise, read_imu_table
 from slam_app.evaluation import ate, rpe
 from slam_app.graph.gps_ins import GpsInsSettings, calibrate_bias_walk, gps_ins
 from slam_app.lidar.genz_binding import quiet_stdout
+from slam_app.pipelines.plan import create_run, plan_mapping, run_plan
 from slam_app.trajectory import Trajectory, read_kitti_poses
 
 REPO = Path(__file__).resolve().parents[1]
@@ -82,10 +97,107 @@ def run_gtsam_example(gps_skip: int) -> tuple[Trajectory, float]:
     return trajectory, 1000.0 * seconds / len(keys)
 
 
+def _manifest_with(folder: Path, clock_extra_s: float = 0.0, gyro_noise_density: float | None = None,
+                   accel_factor: float = 1.0) -> Path:
+    """The shipped lidar manifest with absolute paths, the IMU clock moved by ``clock_extra_s``
+    and, given one, the gyro's white noise replaced, the accelerometer's noise and walk times
+    ``accel_factor`` (derived at bench time, in ``folder``)."""
+    source = REPO / "examples" / "kitti00_lidar_imu_gps.yaml"
+    data = yaml.safe_load(source.read_text())
+    for section in ("lidar", "imu", "gps", "ground_truth"):
+        for key in ("path", "stamps", "noise_file"):
+            if key in data[section]:
+                data[section][key] = str((source.parent / data[section][key]).resolve())
+    data["imu"]["clock_offset_s"] += float(clock_extra_s)
+    if gyro_noise_density is not None:
+        noise = read_imu_noise(data["imu"].pop("noise_file"))
+        data["imu"]["noise"] = {"gyro_noise_density": float(gyro_noise_density),
+                                "gyro_random_walk": noise.gyro_random_walk,
+                                "accel_noise_density": noise.accel_noise_density * accel_factor,
+                                "accel_random_walk": noise.accel_random_walk * accel_factor}
+    path = folder / f"kitti00_{clock_extra_s:+.4f}_{gyro_noise_density}_{accel_factor}.yaml"
+    path.write_text(yaml.safe_dump(data))
+    return path
+
+
+def map_lidar(manifest: Path, out: Path, settings: dict | None = None) -> dict:
+    """``slam-app map MANIFEST --start 14`` (with ``settings``) through the library; metrics.json."""
+    config = load_config(settings=settings)
+    dataset = open_dataset(manifest, config.dataset)
+    plan = plan_mapping(dataset, config, start=14)
+    run = create_run(manifest, out, plan, start=14)
+    return run_plan(plan, dataset, run, start=14)
+
+
+def lidar_rows(console: Console) -> dict:
+    window = {"graph.with_imu.gravity_window_s": 5.0}
+    rows: dict[str, dict] = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        folder = Path(tmp)
+        plain = _manifest_with(folder)
+        runs = {"lidar only": (plain, {"graph.imu_factors": False}),
+                "+ IMU factors (data sheet, README offset)": (plain, window)}
+        metrics = {name: map_lidar(path, folder / f"run{i}", settings) for i, (name, (path, settings))
+                   in enumerate(runs.items())}
+        alignment = metrics["lidar only"]["lidar_imu_alignment"]
+        sheet = read_imu_noise(DATA / "KittiEquivBiasedImu_metadata.txt").gyro_noise_density
+        density = max(sheet, alignment["gyro_noise_density"])  # never below the data sheet's
+        calibrated = _manifest_with(folder, alignment["clock_offset_s"], density)
+        metrics["+ IMU factors (offset and gyro noise measured)"] = map_lidar(calibrated, folder / "run_cal", window)
+        # a diagnosis, not a default: the accelerometer trusted 10x less and the odometry 10x
+        # more (values tried on this recording only)
+        diagnosis = _manifest_with(folder, alignment["clock_offset_s"], density, accel_factor=10.0)
+        metrics["+ IMU factors (measured; accel noise x10, odometry points x10: tried here)"] = map_lidar(
+            diagnosis, folder / "run_diag", {**window, "graph.with_imu.odometry_effective_points": 10000.0})
+    for name, m in metrics.items():
+        evaluation = m["evaluation"]
+        rows[name] = {"ate_rmse_m": evaluation["ate"]["rmse"],
+                      "rpe_trans_rmse_m": evaluation["rpe"]["translation_m"]["rmse"],
+                      "rpe_rot_rmse_deg": evaluation["rpe"]["rotation_deg"]["rmse"],
+                      "imu_factors": m.get("graph", {}).get("imu_factors", 0), "scans": m["frames"]["registered"],
+                      "scans_per_s": m["scans_per_s"]}
+    rows["lidar_imu_alignment"] = alignment
+    table = Table(title="KITTI 00 frames 14-100, lidar (+ IMU); against the official GT in the lidar frame (SE3)")
+    for column in ("run", "ATE rmse m", "RPE trans m (1 frame)", "RPE rot deg (1 frame)", "IMU factors", "scans/s"):
+        table.add_column(column)
+    for name, row in rows.items():
+        if name in ("lidar_imu_alignment", "checks"):
+            continue
+        table.add_row(name, f"{row['ate_rmse_m']:.4f}", f"{row['rpe_trans_rmse_m']:.4f}",
+                      f"{row['rpe_rot_rmse_deg']:.4f}", str(row["imu_factors"]), f"{row['scans_per_s']:.1f}")
+    console.print(table)
+    console.print(f"lidar-IMU clock offset against the lidar odometry: {1e3 * alignment['clock_offset_s']:+.1f} ms "
+                  f"(on top of the README's 0.51 s; the visual gyro alignment found +21 ms)")
+    # the issue's checks, kept whether or not they hold (a failing one is a finding)
+    lidar = rows["lidar only"]
+    checks = {"offset within 10 ms of the visual 21 ms": abs(alignment["clock_offset_s"] - 0.021) <= 0.010}
+    for name in [n for n in rows if n.startswith("+ IMU")]:
+        row = rows[name]
+        checks[f"{name}: ATE within 5 % of lidar only"] = row["ate_rmse_m"] <= 1.05 * lidar["ate_rmse_m"]
+        checks[f"{name}: RPE rotation below lidar only"] = row["rpe_rot_rmse_deg"] < lidar["rpe_rot_rmse_deg"]
+    checks = {name: bool(ok) for name, ok in checks.items()}
+    for name, ok in checks.items():
+        console.print(f"{'PASS' if ok else 'FAIL'}  {name}", highlight=False)
+    rows["checks"] = checks
+    return rows
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, default=REPO / "bench" / "results")
+    parser.add_argument("--part", choices=("gps_ins", "lidar", "all"), default="all")
     args = parser.parse_args()
+    console = Console(width=160)
+    results: dict = {}
+    if args.part in ("lidar", "all"):
+        results["lidar"] = lidar_rows(console)
+    if args.part in ("gps_ins", "all"):
+        results.update(gps_ins_rows(console))
+    out = write_results(args.out, "kitti00_fusion", results)
+    console.print(f"wrote {out}")
+
+
+def gps_ins_rows(console: Console) -> dict:
     reference = reference_imu_poses()
     imu = read_imu_table(DATA / "KittiEquivBiasedImu.txt")
     noise = read_imu_noise(DATA / "KittiEquivBiasedImu_metadata.txt")
@@ -125,12 +237,10 @@ def main() -> None:
                       str(row["states"]), f"{row['ms_per_state']:.2f}", str(row.get("gated", "")),
                       f"{row['bias_walk_factor']:g}" if "bias_walk_factor" in row else "",
                       f"{row['mean_nis']:.2f}" if "mean_nis" in row else "")
-    console = Console(width=160)
     console.print(table)
     ours = rows["ours, every 10th fix"]["ate_rmse_m"] / rows["gtsam IMUKittiExampleGPS, every 10th fix"]["ate_rmse_m"]
     console.print(f"ours / gtsam's example, every 10th fix: {ours:.3f}x ATE")
-    out = write_results(args.out, "kitti00_fusion", {"gps_ins": rows, "ours_over_gtsam_every_10th": ours})
-    console.print(f"wrote {out}")
+    return {"gps_ins": rows, "ours_over_gtsam_every_10th": ours}
 
 
 if __name__ == "__main__":
