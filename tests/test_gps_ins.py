@@ -143,7 +143,8 @@ def test_gps_table_bad_input_is_one_line_naming_the_file(tmp_path, text, message
 
 
 def test_gps_ins_over_kitti00_is_no_worse_than_gtsams_example(shared_data, tmp_path):
-    result = subprocess.run([sys.executable, str(REPO / "bench" / "kitti00_fusion.py"), "--out", str(tmp_path)],
+    result = subprocess.run([sys.executable, str(REPO / "bench" / "kitti00_fusion.py"), "--part", "gps_ins", "--out",
+                             str(tmp_path)],
                             capture_output=True, text=True, timeout=600)
     assert result.returncode == 0, result.stderr[-2000:]
     rows = json.loads(next(tmp_path.glob("kitti00_fusion_*.json")).read_text())["gps_ins"]

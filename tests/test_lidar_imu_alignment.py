@@ -9,10 +9,12 @@ from pathlib import Path
 import numpy as np
 from scipy.spatial.transform import Rotation
 
+from slam_app.datasets import open_dataset
+from slam_app.graph.gps_ins import calibrate_bias_walk
 from slam_app.imu.lidar_imu_alignment import align_lidar_imu
 from slam_app.sim.sensors import ImuModel, simulate_imu
 from slam_app.sim.world import RoadLoop
-from slam_app.trajectory import Trajectory
+from slam_app.trajectory import Trajectory, read_tum
 from slam_app.types import ImuBatch
 from tests.helpers import run_cli
 
@@ -47,6 +49,18 @@ def test_kitti00_lidar_imu_offset_against_the_lidar_odometry(shared_data, tmp_pa
     out = tmp_path / "run"
     result = run_cli("map", REPO / "examples" / "kitti00_lidar_imu_gps.yaml", "--out", out, "--start", "14")
     assert result.returncode == 0, result.stderr[-3000:]
-    alignment = json.loads((out / "metrics.json").read_text())["lidar_imu_alignment"]
+    metrics = json.loads((out / "metrics.json").read_text())
+    alignment = metrics["lidar_imu_alignment"]
     assert abs(alignment["clock_offset_s"] - 0.021) < 0.010, alignment
     assert alignment["poses"] >= 80
+    # georeferenced: the lidar trajectory carried into the GPS frame by its 8 fixes agrees with
+    # the GPS-INS estimate of the whole drive (IMU + GPS, no lidar) moved to the lidar
+    placed = metrics["georeference"]
+    assert placed["fixes_used"] == 8 and placed["residual_rms_m"] < 0.3, placed
+    dataset = open_dataset(REPO / "examples" / "kitti00_lidar_imu_gps.yaml")
+    _, fused = calibrate_bias_walk(dataset.imu, dataset.gps, dataset.calibration.imu_noise)
+    enu = read_tum(out / "trajectory_enu_tum.txt")
+    inside = (fused.stamps > enu.stamps[0]) & (fused.stamps < enu.stamps[-1])
+    lidar_from_ins = fused.T_world_imu[inside] @ dataset.calibration.T_base_lidar
+    difference = np.linalg.norm(enu.interpolated(fused.stamps[inside]).positions - lidar_from_ins[:, :3, 3], axis=1)
+    assert inside.sum() >= 8 and np.sqrt(np.mean(difference**2)) < 0.5, difference

@@ -95,6 +95,47 @@ def test_bad_manifest_through_the_cli_exits_2(tmp_path):
     assert not (tmp_path / "run").exists()
 
 
+def test_too_few_fixes_through_the_cli_are_one_line_and_exit_2(tmp_path):
+    _streams(tmp_path)
+    lines = (tmp_path / "gps.txt").read_text().splitlines()
+    (tmp_path / "gps.txt").write_text("\n".join(lines[:3]) + "\n")  # two fixes: nothing to align the IMU to
+    result = run_cli("map", _manifest(tmp_path), "--out", tmp_path / "run")
+    assert result.returncode == 2 and "Traceback" not in result.stderr, result.stderr[-2000:]
+    errors = [line for line in result.stderr.splitlines() if line.startswith("error:")]
+    assert len(errors) == 1 and "could not align the IMU to the GPS" in errors[0], errors
+    assert (tmp_path / "run" / "INCOMPLETE").exists()
+
+
+def test_a_parked_start_is_skipped_until_the_attitude_is_observable(tmp_path):
+    """20 s parked, then a drive that turns: GPS-INS starts once the fixes make the attitude
+    observable instead of refusing the recording."""
+    from slam_app.graph.gps_ins import gps_ins
+    from slam_app.sim.sensors import ImuModel, simulate_imu
+    from slam_app.sim.world import RoadLoop
+    from slam_app.types import GpsFixes, ImuBatch, ImuNoise
+
+    road, model = RoadLoop(period_s=30.0), ImuModel()
+    moving = simulate_imu(road, np.eye(3), 60.0, model, np.random.default_rng(0))
+    parked_t = np.arange(0.0, 20.0, 1.0 / model.rate_hz)
+    at_rest = np.column_stack([np.zeros((parked_t.size, 2)), np.full(parked_t.size, 9.81)])
+    R0 = road.T_world_body(np.array([0.0]))[0, :3, :3]
+    imu = ImuBatch(np.concatenate([parked_t, 20.0 + moving["stamps"]]),
+                   np.concatenate([np.zeros((parked_t.size, 3)), moving["gyro"]]),
+                   np.concatenate([at_rest @ R0, moving["accel"]]))
+    stamps = np.arange(0.5, 79.0, 1.0)
+    positions = np.where(stamps[:, None] < 20.0, road.position(np.zeros(1))[0],
+                         road.position(np.maximum(stamps - 20.0, 0.0)))
+    positions = positions + np.random.default_rng(1).normal(scale=0.3, size=positions.shape)
+    noise = ImuNoise(model.gyro_noise_density, model.gyro_random_walk, model.accel_noise_density,
+                     model.accel_random_walk, model.rate_hz)
+    result = gps_ins(imu, GpsFixes(stamps, positions), noise)
+    assert 5 <= result.first_fix <= 25, result.first_fix
+    truth = road.position(result.stamps - 20.0)
+    moving_states = result.stamps > 21.0
+    error = np.linalg.norm(result.T_world_imu[moving_states, :3, 3] - truth[moving_states], axis=1)
+    assert np.sqrt(np.mean(error**2)) < 0.3
+
+
 def test_kitti00_lidar_manifest_binds_the_real_streams(shared_data):
     dataset = open_dataset(EXAMPLES / "kitti00_lidar_imu_gps.yaml")
     assert dataset.lidar_count() == 101 and len(dataset.gps) == 470

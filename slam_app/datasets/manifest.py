@@ -109,7 +109,7 @@ class ImuStream(_Stream):
 class GpsStream(_Stream):
     format: Literal["gtsam_csv"] = "gtsam_csv"
     lever_arm_m: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    sigma_m: float = Field(0.3, gt=0)
+    sigma_m: float | None = Field(None, gt=0, description="a fix's noise per axis (m); None: gps_ins.gps_sigma_m")
 
 
 class GroundTruthSpec(_Stream):
@@ -184,7 +184,10 @@ class ManifestDataset(Dataset):
         if spec.imu is not None:
             self.imu, imu_noise = self._read_imu(spec.imu)
         if spec.gps is not None:
-            self.gps = read_gps_table(self._file(spec.gps.path, "gps.path"), spec.gps.clock_offset_s)
+            gps_path = self._file(spec.gps.path, "gps.path")
+            self.gps = read_gps_table(gps_path, spec.gps.clock_offset_s)
+            if len(self.gps) < 2:
+                raise InputError(gps_path, f"{len(self.gps)} GPS fix: at least 2 are needed")
         T_imu_lidar = None if spec.T_imu_lidar is None else np.asarray(spec.T_imu_lidar, dtype=np.float64)
         if self.lidar is not None and self.imu is not None and T_imu_lidar is None:
             raise InputError(self.path, "T_imu_lidar: needed with both a lidar and an IMU stream")
@@ -195,9 +198,9 @@ class ManifestDataset(Dataset):
         self._check_overlap()
         if spec.ground_truth is not None:
             self._read_ground_truth(spec.ground_truth, T_imu_lidar)
-        elif self.lidar is not None and self.lidar.ground_truth is not None and spec.lidar.stamps is None \
-                and spec.lidar.clock_offset_s == 0.0:
-            self.ground_truth = self.lidar.ground_truth
+        elif self.lidar is not None and self.lidar.ground_truth is not None and spec.lidar.stamps is None:
+            inner = self.lidar.ground_truth  # on the lidar loader's clock, as its scans
+            self.ground_truth = Trajectory(inner.stamps - spec.lidar.clock_offset_s, inner.poses)
             self.ground_truth_source = self.lidar.ground_truth_source
 
     # -- streams --------------------------------------------------------------------------
@@ -224,6 +227,8 @@ class ManifestDataset(Dataset):
                 stamps = np.loadtxt(stamps_path, dtype=np.float64, ndmin=1, comments="#")
             except ValueError as exc:
                 raise InputError(stamps_path, f"not a list of numbers: {str(exc).splitlines()[0]}") from None
+            if stamps.ndim != 1:
+                raise InputError(stamps_path, f"expected one stamp a line, got {stamps.shape[1]} columns")
             if stamps.shape[0] < count:
                 raise InputError(stamps_path, f"{stamps.shape[0]} stamps for {count} scans")
             stamps = stamps[:count]
@@ -244,6 +249,8 @@ class ManifestDataset(Dataset):
             check_increasing(rows[:, 0], path, "IMU timestamps")
             imu = ImuBatch(rows[:, 0] * 1e-9 - stream.clock_offset_s, rows[:, 1:4].copy(), rows[:, 4:7].copy())
         check_increasing(imu.stamps, path, "IMU timestamps")
+        if len(imu) < 2:
+            raise InputError(path, f"{len(imu)} IMU sample: at least 2 are needed")
         if stream.noise is not None and stream.noise_file is not None:
             raise InputError(self.path, "imu: give noise or noise_file, not both")
         if stream.noise is not None:

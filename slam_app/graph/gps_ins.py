@@ -103,7 +103,11 @@ def gps_ins(imu: ImuBatch, fixes: GpsFixes, noise: ImuNoise, settings: GpsInsSet
     if every < 1:
         raise ValueError(f"fix_every must be >= 1, got {every}")
     first, alignment, window_end = _aligned_start(imu, fixes, every, settings, max_imu_gap_s)
-    states = np.arange(first, len(fixes))
+    end = int(np.searchsorted(fixes.stamps, imu.stamps[-1], side="right"))  # fixes after the IMU: no states
+    if end < len(fixes):
+        log.warning("GPS-INS: %d fixes after the IMU's last sample (%.3f s) are left out", len(fixes) - end,
+                    imu.stamps[-1])
+    states = np.arange(first, end)
     params = combined_params(noise)
     lever = np.asarray(settings.lever_arm, dtype=np.float64)
     gps_noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(settings.huber_k),
@@ -114,7 +118,7 @@ def gps_ins(imu: ImuBatch, fixes: GpsFixes, noise: ImuNoise, settings: GpsInsSet
     isam = gtsam.ISAM2(isam_params)
     factors, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
 
-    pose = gtsam.Pose3(gtsam.Rot3(alignment.R_world_imu), alignment.position - alignment.R_world_imu @ lever)
+    pose = gtsam.Pose3(gtsam.Rot3(alignment.R_world_imu), alignment.position)
     velocity, bias = alignment.velocity, gtsam.imuBias.ConstantBias()
     prior = np.zeros((6, 6))  # gtsam's Pose3 tangent: body-frame rotation, then translation
     R0 = alignment.R_world_imu
@@ -217,28 +221,41 @@ def _predicted_position_covariance(isam: gtsam.ISAM2, previous: int, pose: gtsam
 
 def _aligned_start(imu: ImuBatch, fixes: GpsFixes, every: int, settings: GpsInsSettings,
                    max_imu_gap_s: float) -> tuple[int, GpsImuAlignment, int]:
-    """The first fix whose alignment window (every ``every``-th fix from it) the IMU covers,
-    its alignment and the window's last fix (the window grows until the heading is observable)."""
-    for first in range(len(fixes)):
+    """The first fix whose alignment window (every ``every``-th fix from it) the IMU covers and
+    makes the attitude observable, its alignment and the window's last fix (the window grows up
+    to ``max_align_fixes``; a start that fails moves on: one fix after an IMU gap or a poor fit,
+    half a window when the attitude stays unobservable, as in a parked start)."""
+    if not 3 <= settings.align_fixes <= settings.max_align_fixes:
+        raise ValueError(f"GPS-INS: align_fixes ({settings.align_fixes}) must be >= 3 and <= max_align_fixes "
+                         f"({settings.max_align_fixes})")
+    lever = np.asarray(settings.lever_arm, dtype=np.float64)
+    reason = "no stretch of fixes covered by the IMU without a gap"
+    first = 0
+    while first < len(fixes):
         candidates = np.arange(first, len(fixes), every)
+        step = 1
         for count in range(settings.align_fixes, settings.max_align_fixes + 1):
             window = candidates[:count]
             if len(window) < count:
-                raise ValueError(f"GPS-INS: {len(candidates)} fixes from fix {first} are too few to align the IMU to")
+                raise ValueError(f"GPS-INS: could not align the IMU to the GPS ({reason}); "
+                                 f"{len(candidates)} fixes are left from fix {first}")
             if not imu_covered(imu, fixes.stamps[window[0]], fixes.stamps[window[-1]], max_imu_gap_s):
-                break  # try from the next fix
+                break
             alignment = align_to_gps(GpsFixes(fixes.stamps[window], fixes.positions[window]), imu,
-                                     position_sigma_m=settings.gps_sigma_m)
+                                     position_sigma_m=settings.gps_sigma_m, lever_arm=lever)
             if alignment.rms_m > settings.max_align_rms_m:
-                break  # the zero-bias model no longer holds over this window: try from the next fix
+                reason = f"fit residual {alignment.rms_m:.2f} m over fixes {window[0]}-{window[-1]}"
+                break  # the zero-bias model no longer holds over this window
             if alignment.attitude_sigma_rad <= settings.max_attitude_sigma_rad:
                 log.info("GPS-INS: aligned on fixes %d-%d (attitude sigma %.2f deg, rms %.2f m)", window[0],
                          window[-1], np.degrees(alignment.attitude_sigma_rad), alignment.rms_m)
                 return first, alignment, int(window[-1])
         else:
-            raise ValueError(f"GPS-INS: the attitude is not observable over fixes {first}-{window[-1]} "
-                             f"(sigma {np.degrees(alignment.attitude_sigma_rad):.1f} deg; straight at constant speed?)")
-    raise ValueError("GPS-INS: no stretch of fixes covered by the IMU without a gap")
+            reason = (f"the attitude is not observable over fixes {first}-{window[-1]} (sigma "
+                      f"{np.degrees(alignment.attitude_sigma_rad):.1f} deg; straight at constant speed, or parked?)")
+            step = max(1, settings.max_align_fixes * every // 2)
+        first += step
+    raise ValueError(f"GPS-INS: could not align the IMU to the GPS ({reason})")
 
 
 @dataclass(frozen=True)

@@ -22,7 +22,7 @@ from slam_app.graph.factor_edges import imu_edges, velocity_bias_covariances
 from slam_app.graph.pose_graph import Edge, PoseGraph
 from slam_app.imu.gravity import GravityFit, gravity_from_positions
 from slam_app.imu.preintegration import bias_prior_noise, combined_params, preintegrate
-from slam_app.imu.samples import ImuSamples
+from slam_app.imu.samples import ImuSamples, gap_free_since
 from slam_app.types import ImuBatch, ImuNoise, Keyframe
 
 log = logging.getLogger(__name__)
@@ -92,15 +92,10 @@ class ImuChain:
 
     def _first_covered(self, keyframes: list[Keyframe]) -> int | None:
         """The first keyframe from which the samples run to the newest keyframe without a gap."""
-        imu = self.link.imu
-        newest = keyframes[-1].stamp
-        if not len(imu) or imu.stamps[-1] < newest:
+        resumed = gap_free_since(self.link.imu.stamps, keyframes[-1].stamp, self.max_gap_s)
+        if resumed is None:
             return None
-        before = imu.stamps[imu.stamps <= newest]
-        gaps = np.flatnonzero(np.diff(before) > self.max_gap_s)
-        resumed = before[gaps[-1] + 1] if gaps.size else before[0]
-        first = next((k for k, keyframe in enumerate(keyframes) if keyframe.stamp >= resumed), None)
-        return first
+        return next((k for k, keyframe in enumerate(keyframes) if keyframe.stamp >= resumed), None)
 
     def add(self, keyframes: list[Keyframe]) -> None:
         """Call after the graph got node ``keyframes[-1]`` (its current estimates are used)."""
@@ -151,7 +146,7 @@ class ImuChain:
         gaps = np.diff(np.concatenate([[previous.stamp], inside, [current.stamp]]))
         bias = self.graph.extra_value(B(k - 1))
         velocity = (self.graph.pose(k)[:3, 3] - self.graph.pose(k - 1)[:3, 3]) / dt
-        if not covered or gaps.max() > 0.1:
+        if not covered or gaps.max() > self.max_gap_s:
             # no IMU over the step: keep the chain (velocity and bias random walk) without it
             self.skipped += 1
             log.warning("keyframes %d-%d: IMU does not cover %.3f-%.3f s; no IMU factor", k - 1, k,

@@ -47,19 +47,22 @@ class GpsImuAlignment:
 
 
 def align_to_gps(fixes: GpsFixes, imu: ImuBatch, position_sigma_m: float = 0.3, huber_m: float = 0.5,
-                 iterations: int = 10) -> GpsImuAlignment:
+                 iterations: int = 10, lever_arm: np.ndarray | None = None) -> GpsImuAlignment:
     """Fit over all ``fixes`` (at least three; the IMU must cover them), each of noise
-    ``position_sigma_m`` per axis."""
+    ``position_sigma_m`` per axis, of an antenna at ``lever_arm`` in the IMU frame (the
+    displacement becomes ``dp_k + dR_k lever``: the fitted position and velocity are the IMU's)."""
     if len(fixes) < 3:
         raise ValueError(f"the alignment needs at least 3 GPS fixes, got {len(fixes)}")
     tau = fixes.stamps - float(fixes.stamps[0])
     params = gtsam.PreintegrationCombinedParams.MakeSharedU(GRAVITY)  # noise unused
     zero = gtsam.imuBias.ConstantBias()
+    lever = np.zeros(3) if lever_arm is None else np.asarray(lever_arm, dtype=np.float64)
     dp = np.zeros((len(fixes), 3))
+    dp[0] = lever
     pim = None
     for k in range(1, len(fixes)):
         pim = preintegrate(imu, fixes.stamps[k - 1], fixes.stamps[k], zero, params, into=pim)
-        dp[k] = pim.deltaPij()
+        dp[k] = pim.deltaPij() + pim.deltaRij().matrix() @ lever
     gravity = np.array([0.0, 0.0, -GRAVITY])
     c = fixes.positions - 0.5 * tau[:, None] ** 2 * gravity
     basis = np.column_stack([np.ones_like(tau), tau])

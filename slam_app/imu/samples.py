@@ -59,3 +59,15 @@ def _grown(values: np.ndarray, capacity: int) -> np.ndarray:
     out = np.empty((capacity, *values.shape[1:]), dtype=np.float64)
     out[:values.shape[0]] = values
     return out
+
+
+def gap_free_since(stamps: np.ndarray, t_end: float, max_gap_s: float) -> float | None:
+    """The first sample stamp from which the samples run to ``t_end`` with no gap over
+    ``max_gap_s`` (None: no sample at or before ``t_end``, or none after it to cover it)."""
+    if not stamps.size or stamps[-1] < t_end:
+        return None
+    before = stamps[stamps <= t_end]
+    if not before.size:
+        return None
+    gaps = np.flatnonzero(np.diff(before) > max_gap_s)
+    return float(before[gaps[-1] + 1]) if gaps.size else float(before[0])

@@ -54,10 +54,13 @@ class GpsInsJob:
                                   gate_probability=options.gate_probability, huber_k=options.huber_k)
         started = time.perf_counter()
         walk = None
-        if options.calibrate_bias_walk:
-            walk, self.result = calibrate_bias_walk(dataset.imu, dataset.gps, calibration.imu_noise, settings)
-        else:
-            self.result = gps_ins(dataset.imu, dataset.gps, calibration.imu_noise, settings)
+        try:
+            if options.calibrate_bias_walk:
+                walk, self.result = calibrate_bias_walk(dataset.imu, dataset.gps, calibration.imu_noise, settings)
+            else:
+                self.result = gps_ins(dataset.imu, dataset.gps, calibration.imu_noise, settings)
+        except ValueError as exc:  # too few fixes, an attitude the data leave unobservable, no IMU under them
+            raise InputError(dataset.path, str(exc)) from None
         seconds = time.perf_counter() - started
         if self.on_state is not None:
             self.on_state(len(dataset.gps))

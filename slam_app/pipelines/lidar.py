@@ -24,11 +24,12 @@ from slam_app.core.slam import LidarSlam, SlamResult
 from slam_app.datasets.base import Dataset, StreamItem
 from slam_app.errors import InputError, ScanError
 from slam_app.evaluation import evaluate
+from slam_app.graph.georeference import georeference
 from slam_app.graph.imu_factors import LidarImu
 from slam_app.graph.io import format_g2o, graph_json
 from slam_app.graph.pose_graph import Edge
 from slam_app.imu.lidar_imu_alignment import align_lidar_imu
-from slam_app.imu.samples import ImuSamples
+from slam_app.imu.samples import ImuSamples, gap_free_since
 from slam_app.jsonio import to_json
 from slam_app.mapping import build_map, write_map_ply
 from slam_app.pipelines.lifecycle import run_lifecycle
@@ -168,7 +169,31 @@ class LidarMappingJob:
         alignment = self.lidar_imu_alignment(result.odometry)
         if alignment is not None:
             metrics["lidar_imu_alignment"] = alignment
+        placed = self.write_georeferenced(result.trajectory)
+        if placed is not None:
+            metrics["georeference"] = placed
         return metrics
+
+    def write_georeferenced(self, trajectory: Trajectory) -> dict | None:
+        """``trajectory_enu_tum.txt``: the trajectory carried into the GPS frame by the rigid
+        transform that best fits its antenna track to the fixes (a recording with GPS; the fixes
+        do not change the trajectory itself)."""
+        dataset = self.dataset
+        calibration = dataset.calibration
+        if dataset.gps is None or calibration is None or calibration.T_base_lidar is None:
+            return None
+        lever = np.zeros(3) if calibration.gps_lever_arm is None else calibration.gps_lever_arm
+        T_lidar_base = np.linalg.inv(calibration.T_base_lidar)  # base: the IMU, whose frame the lever arm is in
+        p_lidar_antenna = T_lidar_base[:3, :3] @ lever + T_lidar_base[:3, 3]
+        try:
+            placed = georeference(trajectory, dataset.gps, p_lidar_antenna, calibration.gps_sigma_m or 0.3)
+        except ValueError as exc:
+            log.warning("no georeferenced trajectory: %s", exc)
+            return {"skipped": str(exc)}
+        self.run.write_trajectory(trajectory.transformed(placed.T_gps_world), prefix="trajectory_enu")
+        log.info("georeferenced with %d GPS fixes (%d gated), residual rms %.3f m", placed.used.size,
+                 placed.gated.size, placed.summary()["residual_rms_m"])
+        return placed.summary()
 
     def lidar_imu_alignment(self, odometry: Trajectory) -> dict | None:
         """The lidar-IMU clock offset and rotation measured against the lidar odometry over the
@@ -177,9 +202,9 @@ class LidarMappingJob:
         if link is None:
             return None
         imu = link.imu
-        before = imu.stamps[imu.stamps <= odometry.stamps[-1]]
-        gaps = np.flatnonzero(np.diff(before) > 0.1)
-        resumed = before[gaps[-1] + 1] if gaps.size else before[0]
+        resumed = gap_free_since(imu.stamps, float(odometry.stamps[-1]), max_gap_s=0.1)
+        if resumed is None:
+            return {"skipped": "the IMU does not cover the end of the lidar odometry"}
         inside = (odometry.stamps >= resumed + 0.2) & (odometry.stamps <= imu.stamps[-1] - 0.2)
         if inside.sum() < 20:
             return {"skipped": f"only {int(inside.sum())} poses inside the IMU's gap-free span"}
@@ -192,6 +217,8 @@ class LidarMappingJob:
         return {"clock_offset_s": found.offset_s, "R_imu_lidar": found.R_imu_lidar.tolist(),
                 "rotation_change_deg": found.rotation_change_deg,
                 "unobserved_axes_imu": found.unobserved_axes.tolist(), "poses": int(inside.sum()),
+                "gyro_residual_mrad": (1e3 * found.gyro.residual_rad).tolist(),
+                "gyro_noise_density": found.gyro.gyro_noise_density,
                 "span_s": [float(stretch.stamps[0]), float(stretch.stamps[-1])],
                 "note": "imu.shifted(clock_offset_s) puts the IMU on the lidar clock; reported, not applied"}
 
