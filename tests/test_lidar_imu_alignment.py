@@ -7,6 +7,7 @@ import json
 from pathlib import Path
 
 import numpy as np
+import pytest
 from scipy.spatial.transform import Rotation
 
 from slam_app.datasets import open_dataset
@@ -21,6 +22,7 @@ from tests.helpers import run_cli
 REPO = Path(__file__).resolve().parents[1]
 
 
+@pytest.mark.sim
 def test_an_injected_offset_and_rotation_are_recovered_on_the_simulator():
     road = RoadLoop(period_s=30.0)  # yaw rate changing fast enough to time it (the 80 s loop barely does)
     R_body_imu = Rotation.from_euler("zyx", [90.0, 0.0, 180.0], degrees=True).as_matrix()  # IMU mounted turned

@@ -90,7 +90,7 @@ def test_gravity_fit_ignores_one_bad_registration(sim):
     assert np.linalg.norm(fit.velocity - v_imu0) < 0.1
 
 
-def _ate(sequence, imu_factors: bool, tmp_path) -> float:
+def _ate(dataset, imu_factors: bool, tmp_path) -> float:
     from slam_app.config import load_config
     from slam_app.pipelines.lidar import run_mapping
     from slam_app.session import RunDirectory
@@ -103,24 +103,25 @@ def _ate(sequence, imu_factors: bool, tmp_path) -> float:
     config.lidar.kiss_start.plane_scans = 0
     config.lidar.kiss_start.search_first_motion = False
     config.graph.imu_factors = imu_factors
+    config.graph.with_imu.gravity_window_s = 5.0  # (the chain starts after 5 of the 12 s)
     run = RunDirectory.create(tmp_path / ("imu" if imu_factors else "lidar"))
-    metrics = run_mapping(open_dataset(sequence, config.dataset), config, run)
+    metrics = run_mapping(dataset, config, run)
     edges = [e for e in json.loads((run.path / "graph.json").read_text())["edges"] if e["kind"] == "imu"]
     assert len(edges) == (metrics["graph"]["imu_factors"] if imu_factors else 0)
     assert all(np.all(np.linalg.eigvalsh(np.array(e["information_rot_trans"])) > 0) for e in edges)
     return metrics["evaluation"]["ate"]["rmse"]
 
 
-def test_imu_factors_lower_the_ate_of_lidar_odometry(tmp_path):
-    """20 s of the simulated drive, loop closure off, KISS-ICP started as kiss-icp starts (its
-    first steps too short): its edges alone against the same edges with IMU factors (odometry
-    information calibrated, graph.with_imu.odometry_effective_points). Measured 0.102 -> 0.048 m
-    (30 s: 0.084 -> 0.046 m).
-    With the default start the lidar alone is 0.020 m here and the IMU adds 3 mm;
+def test_imu_factors_lower_the_ate_of_lidar_odometry(sim, tmp_path):
+    """The module's 12 s of the simulated drive, loop closure off, KISS-ICP started as kiss-icp
+    starts (its first steps too short): its edges alone against the same edges with IMU factors
+    from 5 s on (odometry information calibrated, graph.with_imu.odometry_effective_points).
+    Measured 0.131 -> 0.062 m (20 s with the chain from 10 s: 0.102 -> 0.048 m; 30 s: 0.084 ->
+    0.046 m). With the default start the lidar alone is 0.020 m here and the IMU adds 3 mm;
     bench/lidar_inertial_sim.py runs 95 s, loops on and off."""
-    sequence = cached_sequence(SimConfig(duration_s=20.0))
-    lidar_only = _ate(sequence, False, tmp_path)
-    lidar_inertial = _ate(sequence, True, tmp_path)
+    _, dataset = sim
+    lidar_only = _ate(dataset, False, tmp_path)
+    lidar_inertial = _ate(dataset, True, tmp_path)
     assert lidar_inertial < 0.7 * lidar_only
 
 

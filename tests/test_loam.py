@@ -181,6 +181,11 @@ def test_loam_deskews_a_moving_sweep_without_feedback():
     assert np.ptp(step_lengths[1:]) < 0.02, step_lengths
 
 
+#: plain kiss-icp (pip package, defaults) on the same Livox scans: python bench/any_lidar.py
+#: (its "kiss-icp" row; 3.888 m measured again on 2026-12-22), deterministic: not re-run here
+PLAIN_KISS_ICP_LIVOX_ATE_M = 3.89
+
+
 def test_the_self_checked_backends_do_not_diverge_on_the_real_livox_loop(shared_data):
     """`--lidar-odometry loam` and `--lidar-odometry kiss` on the Livox loop (the profile's other
     settings) against plain kiss-icp on the same scans (3.9 m: hand-held motion at uneven spacing
@@ -189,9 +194,6 @@ def test_the_self_checked_backends_do_not_diverge_on_the_real_livox_loop(shared_
     the other backend's: ``bench/self_check.py``); our KISS-ICP, the same registration self-checked
     against the last scan, below half of it (0.70 m; 3.89 m, kiss-icp's own figure, with
     ``lidar.self_check.enabled: false``)."""
-    from kiss_icp.config import load_config as kiss_load_config
-    from kiss_icp.kiss_icp import KissICP
-
     from slam_app.config import DatasetConfig, load_config
     from slam_app.datasets import open_dataset
     from slam_app.evaluation import ate
@@ -207,12 +209,7 @@ def test_the_self_checked_backends_do_not_diverge_on_the_real_livox_loop(shared_
     def odometry_ate(poses) -> float:
         return ate(Trajectory(stamps, np.stack(poses)), dataset.ground_truth, max_diff=0.05).stats.rmse
 
-    kiss = KissICP(kiss_load_config(None))
-    kiss_poses = []
-    for scan in scans:
-        kiss.register_frame(scan.points, np.empty(0))
-        kiss_poses.append(kiss.last_pose.copy())
-    kiss_ate = odometry_ate(kiss_poses)
+    kiss_ate = PLAIN_KISS_ICP_LIVOX_ATE_M
     for kind, bound in (("loam", 0.1), ("kiss", 0.5)):
         config = profile_config(dataset, load_config(settings={"lidar.odometry": kind})).config
         odometry = make_odometry(config.lidar)
