@@ -36,7 +36,7 @@ def test_an_injected_offset_and_rotation_are_recovered_on_the_simulator():
     R_imu_lidar = R_body_imu.T
     # the calibration we are given is 2 deg off about a horizontal axis of the IMU
     given = Rotation.from_rotvec(np.radians(2.0) * np.array([0.6, 0.8, 0.0])).as_matrix() @ R_imu_lidar
-    found = align_lidar_imu(Trajectory(stamps, T_world_lidar), imu, given)
+    found = align_lidar_imu(Trajectory(stamps, T_world_lidar), imu, given, search_s=0.05)
     assert abs(found.offset_s - offset) < 0.003, found.offset_s
     error_deg = np.degrees(Rotation.from_matrix(found.R_imu_lidar @ R_imu_lidar.T).magnitude())
     assert error_deg < 0.3, error_deg

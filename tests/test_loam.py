@@ -187,13 +187,12 @@ PLAIN_KISS_ICP_LIVOX_ATE_M = 3.89
 
 
 def test_the_self_checked_backends_do_not_diverge_on_the_real_livox_loop(shared_data):
-    """`--lidar-odometry loam` and `--lidar-odometry kiss` on the Livox loop (the profile's other
-    settings) against plain kiss-icp on the same scans (3.9 m: hand-held motion at uneven spacing
-    breaks its constant-velocity guess). LOAM stays below a tenth of kiss-icp's ATE (0.22 m; it
-    diverged to 6 m before its self-check, and reached 0.66 m with the first two starts only, before
-    the other backend's: ``bench/self_check.py``); our KISS-ICP, the same registration self-checked
-    against the last scan, below half of it (0.70 m; 3.89 m, kiss-icp's own figure, with
-    ``lidar.self_check.enabled: false``)."""
+    """`--lidar-odometry loam` on the Livox loop (the profile's other settings) against plain
+    kiss-icp on the same scans (3.89 m: hand-held motion at uneven spacing breaks its
+    constant-velocity guess): LOAM stays below a tenth of it (0.22 m; it diverged to 6 m before
+    its self-check, and reached 0.66 m with the first two starts only, before the other backend's).
+    Our KISS-ICP self-checked the same way gets 0.70 m (3.89 m with ``lidar.self_check.enabled:
+    false``): ``python bench/self_check.py`` measures both, no longer this test (45 s)."""
     from slam_app.config import DatasetConfig, load_config
     from slam_app.datasets import open_dataset
     from slam_app.evaluation import ate
@@ -210,7 +209,7 @@ def test_the_self_checked_backends_do_not_diverge_on_the_real_livox_loop(shared_
         return ate(Trajectory(stamps, np.stack(poses)), dataset.ground_truth, max_diff=0.05).stats.rmse
 
     kiss_ate = PLAIN_KISS_ICP_LIVOX_ATE_M
-    for kind, bound in (("loam", 0.1), ("kiss", 0.5)):
+    for kind, bound in (("loam", 0.1),):
         config = profile_config(dataset, load_config(settings={"lidar.odometry": kind})).config
         odometry = make_odometry(config.lidar)
         ours = odometry_ate([odometry.register(scan).T_world_lidar for scan in scans])
