@@ -106,6 +106,11 @@ def _ate(dataset, imu_factors: bool, tmp_path) -> float:
     config.graph.with_imu.gravity_window_s = 5.0  # (the chain starts after 5 of the 12 s)
     run = RunDirectory.create(tmp_path / ("imu" if imu_factors else "lidar"))
     metrics = run_mapping(dataset, config, run)
+    if imu_factors:  # gravity reported in the odometry world (the first lidar frame), against the truth
+        R_world_lidar0 = dataset.ground_truth.poses[0, :3, :3]
+        gravity = np.array(metrics["graph"]["imu"]["gravity_world"])
+        assert np.linalg.norm(gravity - R_world_lidar0.T @ [0.0, 0.0, -9.81]) < 0.1, gravity
+        assert np.abs(metrics["graph"]["imu"]["last_bias"]["gyro"]).max() < 0.01
     edges = [e for e in json.loads((run.path / "graph.json").read_text())["edges"] if e["kind"] == "imu"]
     assert len(edges) == (metrics["graph"]["imu_factors"] if imu_factors else 0)
     assert all(np.all(np.linalg.eigvalsh(np.array(e["information_rot_trans"])) > 0) for e in edges)

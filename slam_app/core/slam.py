@@ -214,6 +214,13 @@ class LidarSlam:
             if chain is not None:
                 data["graph"]["imu_factors"] = chain.factors
                 data["graph"]["imu_steps_without_imu"] = chain.skipped
+                if chain.params is not None and self._keyframes:
+                    bias = chain.latest_bias(len(self._keyframes) - 1)
+                    data["graph"]["imu"] = {
+                        "first_keyframe": chain.first,
+                        "gravity_world": np.asarray(chain.gravity_world).tolist(),  # odometry world, m/s^2
+                        "last_bias": {"accel": np.asarray(bias.accelerometer()).tolist(),
+                                      "gyro": np.asarray(bias.gyroscope()).tolist()}}
         return data
 
     # inside ------------------------------------------------------------------------------
