@@ -1,5 +1,7 @@
 """rosbag1 and rosbag2 (mcap, sqlite3) written from real KITTI scans load and map like the folder."""
 
+import json
+
 import laspy
 import numpy as np
 import pytest
@@ -56,6 +58,10 @@ def test_bag_maps_like_the_folder(kind, kitti_folder_slice, tmp_path):
     np.testing.assert_allclose(lidar[3].points, scans[3][1], atol=1e-5)  # float32 in the bag
     from_bag = _map(bag, tmp_path, "bag")
     from_folder = _map(folder, tmp_path, "folder")
+    # the bag's IMU has no calibration: the run says it went unused, and how to bind it
+    frames = json.loads((tmp_path / "bag" / "metrics.json").read_text())["frames"]
+    assert "no calibration" in frames["imu_unused"] and "manifest" in frames["imu_unused"]
+    assert json.loads((tmp_path / "folder" / "metrics.json").read_text())["frames"]["imu_unused"] is None
     np.testing.assert_allclose(from_bag.stamps, from_folder.stamps, atol=1e-6)
     # the bag's points are float32: LOAM's features move by their rounding (2.1 mm once, of 36)
     np.testing.assert_allclose(from_bag.positions, from_folder.positions, atol=5e-3)

@@ -37,7 +37,7 @@ from slam_app.pipelines.prefetch import read_ahead
 from slam_app.pipelines.profile import ProfiledConfig, profile_config
 from slam_app.session import CHECKPOINT, RunDirectory
 from slam_app.trajectory import Trajectory
-from slam_app.types import LidarScan
+from slam_app.types import ImuBatch, LidarScan
 
 log = logging.getLogger(__name__)
 
@@ -110,6 +110,8 @@ class LidarMappingJob:
         self.skipped: list[dict] = []
         self.deskewed_scans = 0
         self.other_records = 0
+        self.imu_unused: str | None = None  # why streamed IMU records went unused, once seen
+        self.imu_linked = lidar_imu_link(dataset) is not None
         self.scans_seen = 0
         self.resumed: list[dict] = []
         self.timer = StageTimer()
@@ -242,6 +244,10 @@ class LidarMappingJob:
                     self.process(item)
                 else:  # camera frames; IMU records (the core has the declared ``dataset.imu`` already)
                     self.other_records += 1
+                    if isinstance(item, ImuBatch) and self.imu_unused is None and not self.imu_linked:
+                        self.imu_unused = ("IMU samples with no calibration to use them (T_imu_lidar, noise): "
+                                           "mapped lidar-only; bind them in a recording manifest (slam-app datasets)")
+                        log.warning("%s: %s", self.dataset.path, self.imu_unused)
                     continue
                 if self.on_scan is not None:
                     self.on_scan(self.scans_seen)
@@ -379,6 +385,7 @@ class LidarMappingJob:
                 "deskewed": self.deskewed_scans,
                 "keyframes": len(self.slam.keyframes),
                 "non_lidar_records_ignored": self.other_records,
+                "imu_unused": self.imu_unused,
             },
             "skipped_scans": self.skipped,
             "resumed": self.resumed,
