@@ -47,33 +47,23 @@ from rich.table import Table
 
 from slam_app.config import load_config
 from slam_app.datasets import open_dataset
-from slam_app.datasets.gps_table import read_gps_table
-from slam_app.datasets.kitti_raw import T_camrect_imu, imu_clock_offset, read_imu_noise, read_imu_table
-from slam_app.evaluation import ate, rpe
+from slam_app.datasets.kitti_raw import imu_clock_offset, read_imu_noise
+from slam_app.evaluation import evaluate_interpolated
 from slam_app.graph.gps_ins import GpsInsSettings, calibrate_bias_walk, gps_ins
 from slam_app.lidar.genz_binding import quiet_stdout
 from slam_app.pipelines.plan import create_run, plan_mapping, run_plan
-from slam_app.trajectory import Trajectory, read_kitti_poses
+from slam_app.trajectory import Trajectory
 
 REPO = Path(__file__).resolve().parents[1]
 DATA = (REPO.parent / "shared" / "data" / "kitti00_imu_gps_gt").resolve()
 
 
-def reference_imu_poses() -> Trajectory:
-    """The official GT as IMU poses on the IMU clock."""
-    T_cam_imu = T_camrect_imu(DATA / "calib_2011_10_03_imu_velo_cam.txt", DATA / "calib_odometry_seq00.txt")
-    stamps = np.loadtxt(DATA / "KITTI_00_gt_times.txt") + imu_clock_offset(DATA / "calib_2011_10_03_imu_velo_cam.txt")
-    return Trajectory(stamps, read_kitti_poses(DATA / "KITTI_00_gt.txt") @ T_cam_imu)
-
-
 def scores(estimate: Trajectory, reference: Trajectory) -> dict:
-    inside = (estimate.stamps >= reference.stamps[0]) & (estimate.stamps <= reference.stamps[-1])
-    estimate = Trajectory(estimate.stamps[inside], estimate.poses[inside])
-    truth = reference.interpolated(estimate.stamps)
-    result = ate(estimate, truth, "se3", max_diff=1e-6)
-    rotation = rpe(estimate, truth, delta=1, max_diff=1e-6)["rotation_deg"]
-    return {"ate_rmse_m": result.stats.rmse, "ate_max_m": result.stats.max, "rpe_rot_rmse_deg": rotation["rmse"],
-            "rpe_rot_median_deg": rotation["median"], "states": int(len(estimate))}
+    result = evaluate_interpolated(estimate, reference)
+    rotation = result["rpe"]["rotation_deg"]
+    return {"ate_rmse_m": result["ate"]["rmse"], "ate_max_m": result["ate"]["max"],
+            "rpe_rot_rmse_deg": rotation["rmse"], "rpe_rot_median_deg": rotation["median"],
+            "states": int(result["ate"]["pairs"])}
 
 
 def run_gtsam_example(gps_skip: int) -> tuple[Trajectory, float]:
@@ -198,17 +188,18 @@ def main() -> None:
 
 
 def gps_ins_rows(console: Console) -> dict:
-    reference = reference_imu_poses()
-    imu = read_imu_table(DATA / "KittiEquivBiasedImu.txt")
-    noise = read_imu_noise(DATA / "KittiEquivBiasedImu_metadata.txt")
-    fixes = read_gps_table(DATA / "KittiGps_converted.txt")
+    """The drive through the shipped manifest (the streams and the reference on KITTI 00's clock)."""
+    drive = open_dataset(REPO / "examples" / "kitti00_gps_ins.yaml")
+    reference, imu, fixes, noise = drive.ground_truth, drive.imu, drive.gps, drive.calibration.imu_noise
     rows: dict[str, dict] = {}
 
     gps_alone = Trajectory(fixes.stamps, np.tile(np.eye(4), (len(fixes), 1, 1)))
     gps_alone.poses[:, :3, 3] = fixes.positions
     rows["GPS fixes alone"] = {**scores(gps_alone, reference), "ms_per_state": 0.0}
     rows["GPS fixes alone"]["rpe_rot_rmse_deg"] = None  # (no attitude)
-    gtsam_trajectory, gtsam_ms = run_gtsam_example(gps_skip=10)
+    gtsam_trajectory, gtsam_ms = run_gtsam_example(gps_skip=10)  # (on the IMU clock: moved to the drive's)
+    offset = imu_clock_offset(DATA / "calib_2011_10_03_imu_velo_cam.txt")
+    gtsam_trajectory = Trajectory(gtsam_trajectory.stamps - offset, gtsam_trajectory.poses)
     rows["gtsam IMUKittiExampleGPS, every 10th fix"] = {**scores(gtsam_trajectory, reference), "ms_per_state": gtsam_ms}
     for every in (10, 1):
         settings = GpsInsSettings(fix_every=every)

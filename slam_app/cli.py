@@ -197,46 +197,45 @@ def _guarded(run, out: Path) -> Iterator[None]:
         run.release()
 
 
+def _print_table(title: str, rows: list[tuple[str, str]]) -> None:
+    table = Table(title=title, show_header=False)
+    for name, value in rows:
+        table.add_row(name, value)
+    Console().print(table)
+
+
+def _ate_rows(metrics: dict) -> list[tuple[str, str]]:
+    ate = metrics.get("evaluation", {}).get("ate")
+    if ate is None:
+        return []
+    label = {"se3": "SE3", "sim3": "Sim3"}.get(ate["alignment"], ate["alignment"])
+    return [(f"ATE rmse ({label})", f"{ate['rmse']:.4f} m")]
+
+
 def _print_gps_ins_summary(out: Path, metrics: dict) -> None:
-    console = Console()
-    table = Table(title=f"run {out} (gps_ins)", show_header=False)
-    summary = metrics["gps_ins"]
-    table.add_row("states", f"{summary['states']} (from fix {summary['first_fix']})")
-    table.add_row("fixes gated", str(summary["gated_fixes"]))
-    if metrics.get("bias_walk"):
-        table.add_row("bias walk", f"x{metrics['bias_walk']['factor']:g} the data sheet's")
-    table.add_row("time", f"{summary['ms_per_state']:.2f} ms a state")
-    evaluation = metrics.get("evaluation", {})
-    if "ate" in evaluation:
-        table.add_row("ATE rmse (SE3)", f"{evaluation['ate']['rmse']:.4f} m")
-    console.print(table)
+    summary, walk = metrics["gps_ins"], metrics.get("bias_walk")
+    _print_table(f"run {out} (gps_ins)", [
+        ("states", f"{summary['states']} (from fix {summary['first_fix']})"),
+        ("fixes gated", str(summary["gated_fixes"])),
+        *([("bias walk", f"x{walk['factor']:g} the data sheet's")] if walk else []),
+        ("time", f"{summary['ms_per_state']:.2f} ms a state"), *_ate_rows(metrics)])
 
 
 def _print_visual_summary(out: Path, metrics: dict, mode: str) -> None:
-    console = Console()
-    table = Table(title=f"run {out} ({mode})", show_header=False)
-    table.add_row("camera frames", str(metrics["frames"]["camera_frames"]))
-    table.add_row("tracks per frame", f"{metrics['tracks']['mean_per_frame']:.0f}")
-    evaluation = metrics.get("evaluation", {})
-    if "ate" in evaluation:
-        table.add_row(f"ATE rmse ({evaluation['ate']['alignment']})", f"{evaluation['ate']['rmse']:.4f} m")
-    console.print(table)
+    _print_table(f"run {out} ({mode})", [
+        ("camera frames", str(metrics["frames"]["camera_frames"])),
+        ("tracks per frame", f"{metrics['tracks']['mean_per_frame']:.0f}"), *_ate_rows(metrics)])
 
 
 def _print_summary(out: Path, metrics: dict) -> None:
-    console = Console()
-    table = Table(title=f"run {out}", show_header=False)
-    frames = metrics["frames"]
-    table.add_row("scans registered", f"{frames['registered']} (skipped {frames['skipped']})")
-    table.add_row("keyframes", str(frames["keyframes"]))
-    rate = metrics.get("scans_per_s")
-    table.add_row("throughput", f"{rate:.1f} scans/s" if rate else "-")
-    table.add_row("map points", str(metrics.get("map_points", "-")))
-    evaluation = metrics.get("evaluation", {})
-    if "ate" in evaluation:
-        table.add_row("ATE rmse (SE3)", f"{evaluation['ate']['rmse']:.4f} m")
-        table.add_row("RPE rmse (1 frame)", f"{evaluation['rpe']['translation_m']['rmse']:.4f} m")
-    console.print(table)
+    frames, rate = metrics["frames"], metrics.get("scans_per_s")
+    rpe = metrics.get("evaluation", {}).get("rpe")
+    _print_table(f"run {out}", [
+        ("scans registered", f"{frames['registered']} (skipped {frames['skipped']})"),
+        ("keyframes", str(frames["keyframes"])),
+        ("throughput", f"{rate:.1f} scans/s" if rate else "-"),
+        ("map points", str(metrics.get("map_points", "-"))), *_ate_rows(metrics),
+        *([("RPE rmse (1 frame)", f"{rpe['translation_m']['rmse']:.4f} m")] if rpe else [])])
 
 
 @app.command("localize")

@@ -187,6 +187,17 @@ def evaluate(estimate: Trajectory, reference: Trajectory, max_diff: float = 0.01
     return evaluate_with_ate(estimate, reference, max_diff, alignment, n_align, rpe_delta, rpe_unit)[0]
 
 
+def evaluate_interpolated(estimate: Trajectory, reference: Trajectory, alignment: str = "se3") -> dict:
+    """:func:`evaluate` with the reference slerped onto the estimate's stamps inside its span
+    (for an estimate at other instants than the reference's: GPS fixes, say)."""
+    inside = (estimate.stamps >= reference.stamps[0]) & (estimate.stamps <= reference.stamps[-1])
+    if inside.sum() < 3:
+        raise ValueError(f"only {int(inside.sum())} poses inside the reference's "
+                         f"{reference.stamps[0]:.3f}-{reference.stamps[-1]:.3f} s")
+    estimate = Trajectory(estimate.stamps[inside], estimate.poses[inside])
+    return evaluate(estimate, reference.interpolated(estimate.stamps), max_diff=1e-6, alignment=alignment)
+
+
 def evaluate_with_ate(estimate: Trajectory, reference: Trajectory, max_diff: float = 0.01, alignment: str = "se3",
                       n_align: int | None = None, rpe_delta: float = 1, rpe_unit: str = "frames"
                       ) -> tuple[dict, AteResult]:

@@ -17,6 +17,16 @@ FLOAT32, FLOAT64 = 7, 8
 ROOM = np.array([5.0, 4.0, 1.5])  # half extents (m) of a box room around the sensor
 
 
+def example_manifest(name: str, shared_data: Path, folder: Path) -> Path:
+    """A shipped ``examples/`` manifest with its data paths on the ``shared_data`` fixture's
+    folder (which ``$SLAM_APP_DATA`` may move), written into ``folder``."""
+    text = (Path(__file__).resolve().parents[1] / "examples" / name).read_text()
+    assert "../../shared/data" in text, name
+    out = folder / name
+    out.write_text(text.replace("../../shared/data", str(shared_data)))
+    return out
+
+
 def run_cli(*args: str, timeout: float = 600) -> subprocess.CompletedProcess:
     """Run ``slam-app`` in a fresh interpreter (exit codes, aborts and tracebacks are real)."""
     return subprocess.run([sys.executable, "-m", "slam_app.cli", *map(str, args)], capture_output=True,

@@ -4,7 +4,6 @@ motion with a known injected offset and rotation, and the real KITTI 00 frames 1
 from __future__ import annotations
 
 import json
-from pathlib import Path
 
 import numpy as np
 import pytest
@@ -17,9 +16,7 @@ from slam_app.sim.sensors import ImuModel, simulate_imu
 from slam_app.sim.world import RoadLoop
 from slam_app.trajectory import Trajectory, read_tum
 from slam_app.types import ImuBatch
-from tests.helpers import run_cli
-
-REPO = Path(__file__).resolve().parents[1]
+from tests.helpers import example_manifest, run_cli
 
 
 @pytest.mark.sim
@@ -49,7 +46,8 @@ def test_kitti00_lidar_imu_offset_against_the_lidar_odometry(shared_data, tmp_pa
     """Frames 14-100 (the IMU's gap-free part): the measured offset is within 10 ms of the 21 ms
     found against visual rotations (bench/vio_kitti_stereo.py, on top of the README's 0.51 s)."""
     out = tmp_path / "run"
-    result = run_cli("map", REPO / "examples" / "kitti00_lidar_imu_gps.yaml", "--out", out, "--start", "14")
+    manifest = example_manifest("kitti00_lidar_imu_gps.yaml", shared_data, tmp_path)
+    result = run_cli("map", manifest, "--out", out, "--start", "14")
     assert result.returncode == 0, result.stderr[-3000:]
     metrics = json.loads((out / "metrics.json").read_text())
     alignment = metrics["lidar_imu_alignment"]
@@ -59,7 +57,7 @@ def test_kitti00_lidar_imu_offset_against_the_lidar_odometry(shared_data, tmp_pa
     # the GPS-INS estimate of the whole drive (IMU + GPS, no lidar) moved to the lidar
     placed = metrics["georeference"]
     assert placed["fixes_used"] == 8 and placed["residual_rms_m"] < 0.3, placed
-    dataset = open_dataset(REPO / "examples" / "kitti00_lidar_imu_gps.yaml")
+    dataset = open_dataset(manifest)
     _, fused = calibrate_bias_walk(dataset.imu, dataset.gps, dataset.calibration.imu_noise)
     enu = read_tum(out / "trajectory_enu_tum.txt")
     inside = (fused.stamps > enu.stamps[0]) & (fused.stamps < enu.stamps[-1])

@@ -15,10 +15,7 @@ from slam_app.datasets import open_dataset
 from slam_app.datasets.kitti_calib import load_ground_truth
 from slam_app.datasets.manifest import ManifestDataset
 from slam_app.errors import InputError
-from tests.helpers import run_cli
-
-REPO = Path(__file__).resolve().parents[1]
-EXAMPLES = REPO / "examples"
+from tests.helpers import example_manifest, run_cli
 
 
 def _streams(folder: Path, imu_start: float = 100.0, gps_start: float = 100.0) -> None:
@@ -136,8 +133,8 @@ def test_a_parked_start_is_skipped_until_the_attitude_is_observable(tmp_path):
     assert np.sqrt(np.mean(error**2)) < 0.3
 
 
-def test_kitti00_lidar_manifest_binds_the_real_streams(shared_data):
-    dataset = open_dataset(EXAMPLES / "kitti00_lidar_imu_gps.yaml")
+def test_kitti00_lidar_manifest_binds_the_real_streams(shared_data, tmp_path):
+    dataset = open_dataset(example_manifest("kitti00_lidar_imu_gps.yaml", shared_data, tmp_path))
     assert dataset.lidar_count() == 101 and len(dataset.gps) == 470
     scans = [item for item in dataset.stream(0, 3)]
     gt_times = np.loadtxt(shared_data / "kitti00_imu_gps_gt" / "KITTI_00_gt_times.txt")
@@ -158,7 +155,7 @@ def test_kitti00_lidar_manifest_binds_the_real_streams(shared_data):
 
 def test_kitti00_gps_ins_manifest_maps_the_whole_drive(shared_data, tmp_path):
     out = tmp_path / "run"
-    result = run_cli("map", EXAMPLES / "kitti00_gps_ins.yaml", "--out", out)
+    result = run_cli("map", example_manifest("kitti00_gps_ins.yaml", shared_data, tmp_path), "--out", out)
     assert result.returncode == 0, result.stderr[-3000:]
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["status"] == "complete" and metrics["pipeline"] == "gps_ins"

@@ -122,8 +122,8 @@ def scan_stamps(times_path: Path | None, count: int, nominal_period_s: float, wh
             f"{NOMINAL_STAMPS}: frame index x {nominal_period_s} s (no times.txt)")
 
 
-def read_times_file(path: Path, expected: int) -> np.ndarray:
-    """One stamp per line (s); must match the number of scans and increase."""
+def read_stamp_list(path: Path) -> np.ndarray:
+    """One stamp per line (s; the first column where there are more), finite."""
     try:
         stamps = np.loadtxt(path, dtype=np.float64, ndmin=1, comments="#")
     except ValueError as exc:
@@ -132,6 +132,12 @@ def read_times_file(path: Path, expected: int) -> np.ndarray:
         stamps = stamps[:, 0]
     if not np.isfinite(stamps).all():
         raise InputError(path, "contains NaN or inf")
+    return stamps
+
+
+def read_times_file(path: Path, expected: int) -> np.ndarray:
+    """One stamp per line (s); must match the number of scans and increase."""
+    stamps = read_stamp_list(path)
     if stamps.shape[0] != expected:
         raise InputError(path, f"{stamps.shape[0]} stamps for {expected} scans")
     check_increasing(stamps, path)

@@ -55,6 +55,14 @@ def read_csv_rows(path: Path, min_columns: int) -> np.ndarray:
     return data
 
 
+def read_imu_csv(path: Path, time_offset_s: float = 0.0) -> ImuBatch:
+    """EuRoC ``imu0/data.csv``: ``timestamp [ns], w_x, w_y, w_z [rad/s], a_x, a_y, a_z [m/s^2]``,
+    stamped ``t - time_offset_s`` (s)."""
+    data = read_csv_rows(path, 7)
+    check_increasing(data[:, 0], path, "IMU timestamps")
+    return ImuBatch(stamps=data[:, 0] * NS - time_offset_s, gyro=data[:, 1:4].copy(), accel=data[:, 4:7].copy())
+
+
 def _read_stamps_ns(path: Path) -> tuple[np.ndarray, list[str]]:
     """cam data.csv: ``timestamp [ns],filename`` -> int64 ns and file names."""
     if not path.is_file():
@@ -115,10 +123,7 @@ class EurocDataset(Dataset):
                 )
             except KeyError as exc:
                 raise InputError(imu_yaml, f"missing IMU noise parameter {exc.args[0]}") from None
-            data = read_csv_rows(imu_dir / "data.csv", 7)
-            stamps = data[:, 0] * NS
-            check_increasing(data[:, 0], imu_dir / "data.csv", "IMU timestamps")
-            self.imu = ImuBatch(stamps=stamps, gyro=data[:, 1:4].copy(), accel=data[:, 4:7].copy())
+            self.imu = read_imu_csv(imu_dir / "data.csv")
         if not self.cameras and self.imu is None:
             raise InputError(self.root, "neither cam0 nor imu0 found")
         self.calibration = Calibration(T_base_imu=T_base_imu, cameras=cameras, imu_noise=imu_noise,

@@ -44,8 +44,8 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator
 
 from slam_app.config import DatasetConfig
-from slam_app.datasets.base import Dataset, StreamItem, check_increasing
-from slam_app.datasets.euroc import read_csv_rows
+from slam_app.datasets.base import Dataset, StreamItem, check_increasing, read_stamp_list
+from slam_app.datasets.euroc import read_imu_csv
 from slam_app.datasets.gps_table import read_gps_table
 from slam_app.datasets.kitti_raw import read_imu_noise, read_imu_table
 from slam_app.errors import InputError
@@ -223,17 +223,10 @@ class ManifestDataset(Dataset):
             raise InputError(self.path, f"lidar.path: {stream.path} holds no lidar scans")
         if stream.stamps is not None:
             stamps_path = self._file(stream.stamps, "lidar.stamps")
-            try:
-                stamps = np.loadtxt(stamps_path, dtype=np.float64, ndmin=1, comments="#")
-            except ValueError as exc:
-                raise InputError(stamps_path, f"not a list of numbers: {str(exc).splitlines()[0]}") from None
-            if stamps.ndim != 1:
-                raise InputError(stamps_path, f"expected one stamp a line, got {stamps.shape[1]} columns")
+            stamps = read_stamp_list(stamps_path)
             if stamps.shape[0] < count:
                 raise InputError(stamps_path, f"{stamps.shape[0]} stamps for {count} scans")
             stamps = stamps[:count]
-            if not np.isfinite(stamps).all():
-                raise InputError(stamps_path, "contains NaN or inf")
             check_increasing(stamps, stamps_path)
             self.scan_stamps = stamps - stream.clock_offset_s
             self.nominal_stamps = False
@@ -244,11 +237,9 @@ class ManifestDataset(Dataset):
         path = self._file(stream.path, "imu.path")
         if stream.format == "gtsam_kitti":
             imu = read_imu_table(path, time_offset_s=stream.clock_offset_s)
+            check_increasing(imu.stamps, path, "IMU timestamps")
         else:
-            rows = read_csv_rows(path, 7)
-            check_increasing(rows[:, 0], path, "IMU timestamps")
-            imu = ImuBatch(rows[:, 0] * 1e-9 - stream.clock_offset_s, rows[:, 1:4].copy(), rows[:, 4:7].copy())
-        check_increasing(imu.stamps, path, "IMU timestamps")
+            imu = read_imu_csv(path, time_offset_s=stream.clock_offset_s)
         if len(imu) < 2:
             raise InputError(path, f"{len(imu)} IMU sample: at least 2 are needed")
         if stream.noise is not None and stream.noise_file is not None:
@@ -262,24 +253,18 @@ class ManifestDataset(Dataset):
             log.warning("%s: imu has no noise densities; using a MEMS data sheet's (gyro %.1e rad/s/sqrt(Hz), "
                         "accel %.1e m/s^2/sqrt(Hz)): give imu.noise for yours", self.path,
                         noise.gyro_noise_density, noise.accel_noise_density)
-        rate = float(1.0 / np.median(np.diff(imu.stamps))) if len(imu) > 1 else None
-        return imu, dataclasses.replace(noise, rate_hz=noise.rate_hz or rate)
+        return imu, dataclasses.replace(noise, rate_hz=noise.rate_hz or float(1.0 / np.median(np.diff(imu.stamps))))
 
     def _time_ranges(self) -> dict[str, tuple[float, float]]:
         ranges = {}
-        if self.lidar is not None:
-            stamps = self.scan_stamps if self.scan_stamps is not None else self._inner_stamps()
-            if stamps is not None:
-                ranges["lidar"] = (float(stamps[0]), float(stamps[-1]))
+        stamps = self.lidar_stamps()
+        if stamps is not None:
+            ranges["lidar"] = (float(stamps[0]), float(stamps[-1]))
         if self.imu is not None:
             ranges["imu"] = (float(self.imu.stamps[0]), float(self.imu.stamps[-1]))
         if self.gps is not None:
             ranges["gps"] = (float(self.gps.stamps[0]), float(self.gps.stamps[-1]))
         return ranges
-
-    def _inner_stamps(self) -> np.ndarray | None:
-        stamps = self.lidar.lidar_stamps() if self.lidar is not None else None
-        return None if stamps is None else stamps - self.lidar_offset_s
 
     def _check_overlap(self) -> None:
         ranges = self._time_ranges()
@@ -299,10 +284,7 @@ class ManifestDataset(Dataset):
             if spec.stamps is None:
                 raise InputError(self.path, "ground_truth.stamps: a KITTI pose file needs its stamps file")
             stamps_path = self._file(spec.stamps, "ground_truth.stamps")
-            try:
-                stamps = np.loadtxt(stamps_path, dtype=np.float64, ndmin=1, comments="#")
-            except ValueError as exc:
-                raise InputError(stamps_path, f"not a list of numbers: {str(exc).splitlines()[0]}") from None
+            stamps = read_stamp_list(stamps_path)
         trajectory = read_trajectory(path, stamps=stamps)
         trajectory = Trajectory(trajectory.stamps - spec.clock_offset_s, trajectory.poses)
         T_pose_imu = np.eye(4) if spec.T_pose_imu is None else np.asarray(spec.T_pose_imu, dtype=np.float64)
@@ -319,6 +301,13 @@ class ManifestDataset(Dataset):
 
     def lidar_count(self) -> int:
         return 0 if self.lidar is None else self.lidar.lidar_count()
+
+    def lidar_stamps(self) -> np.ndarray | None:
+        """On the recording's clock: the manifest's stamps file, else the loader's moved by the offset."""
+        if self.scan_stamps is not None:
+            return self.scan_stamps
+        inner = None if self.lidar is None else self.lidar.lidar_stamps()
+        return None if inner is None else inner - self.lidar_offset_s
 
     def camera_count(self) -> int:
         return 0

@@ -47,7 +47,7 @@ def georeference(trajectory: Trajectory, fixes: GpsFixes, p_body_antenna: np.nda
     antenna = poses[:, :3, :3] @ np.asarray(p_body_antenna, dtype=np.float64) + poses[:, :3, 3]
     measured = fixes.positions[inside]
     spread = np.linalg.svd(antenna - antenna.mean(axis=0), compute_uv=False)
-    if spread[1] < 1e-3 * max(spread[0], 1e-12) and spread[0] > 0:
+    if spread[1] <= 1e-3 * spread[0]:  # (all at one point too: 0 <= 0)
         raise ValueError("the GPS fixes inside the trajectory lie on one line: the rotation about it is free")
     gate = np.sqrt(chi2.ppf(gate_probability, 3)) * sigma_m
     keep = np.ones(inside.size, dtype=bool)

@@ -22,6 +22,7 @@ from scipy.stats import chi2
 
 from slam_app.imu.gps_alignment import GpsImuAlignment, align_to_gps
 from slam_app.imu.preintegration import bias_prior_noise, combined_params, preintegrate
+from slam_app.imu.samples import covered_without_gap
 from slam_app.types import GpsFixes, ImuBatch, ImuNoise
 
 log = logging.getLogger(__name__)
@@ -86,14 +87,6 @@ class GpsInsResult:
                                "gyro": self.bias[-1, 3:].round(6).tolist()}}
 
 
-def imu_covered(imu: ImuBatch, t0: float, t1: float, max_gap_s: float) -> bool:
-    """Whether samples span ``[t0, t1]`` with no gap over ``max_gap_s``."""
-    if not len(imu) or imu.stamps[0] > t0 or imu.stamps[-1] < t1:
-        return False
-    inside = imu.stamps[(imu.stamps > t0) & (imu.stamps < t1)]
-    return bool(np.diff(np.concatenate([[t0], inside, [t1]])).max() <= max_gap_s)
-
-
 def gps_ins(imu: ImuBatch, fixes: GpsFixes, noise: ImuNoise, settings: GpsInsSettings = GpsInsSettings(),
             max_imu_gap_s: float = 0.1) -> GpsInsResult:
     """Fuse the whole of ``imu`` and ``fixes`` (one clock). States start at the first fix from
@@ -137,7 +130,7 @@ def gps_ins(imu: ImuBatch, fixes: GpsFixes, noise: ImuNoise, settings: GpsInsSet
     for k in range(1, len(states)):
         fix_index = int(states[k])
         t0, t1 = fixes.stamps[fix_index - 1], fixes.stamps[fix_index]
-        if not imu_covered(imu, t0, t1, max_imu_gap_s):
+        if not covered_without_gap(imu.stamps, t0, t1, max_imu_gap_s):
             log.warning("GPS-INS: IMU gap between fixes at %.3f and %.3f s (bridged by zero-order hold)", t0, t1)
         step = preintegrate(imu, t0, t1, bias, params)
         predicted = step.predict(gtsam.NavState(pose, velocity), bias)
@@ -239,7 +232,7 @@ def _aligned_start(imu: ImuBatch, fixes: GpsFixes, every: int, settings: GpsInsS
             if len(window) < count:
                 raise ValueError(f"GPS-INS: could not align the IMU to the GPS ({reason}); "
                                  f"{len(candidates)} fixes are left from fix {first}")
-            if not imu_covered(imu, fixes.stamps[window[0]], fixes.stamps[window[-1]], max_imu_gap_s):
+            if not covered_without_gap(imu.stamps, fixes.stamps[window[0]], fixes.stamps[window[-1]], max_imu_gap_s):
                 break
             alignment = align_to_gps(GpsFixes(fixes.stamps[window], fixes.positions[window]), imu,
                                      position_sigma_m=settings.gps_sigma_m, lever_arm=lever)

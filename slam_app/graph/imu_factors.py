@@ -22,7 +22,7 @@ from slam_app.graph.factor_edges import imu_edges, velocity_bias_covariances
 from slam_app.graph.pose_graph import Edge, PoseGraph
 from slam_app.imu.gravity import GravityFit, gravity_from_positions
 from slam_app.imu.preintegration import bias_prior_noise, combined_params, preintegrate
-from slam_app.imu.samples import ImuSamples, gap_free_since
+from slam_app.imu.samples import ImuSamples, covered_without_gap, gap_free_since
 from slam_app.types import ImuBatch, ImuNoise, Keyframe
 
 log = logging.getLogger(__name__)
@@ -141,12 +141,9 @@ class ImuChain:
         previous, current = keyframes[k - 1], keyframes[k]
         imu = self.link.imu
         dt = current.stamp - previous.stamp
-        covered = self.link.samples.covers(previous.stamp, current.stamp)
-        inside = imu.stamps[(imu.stamps > previous.stamp) & (imu.stamps < current.stamp)]
-        gaps = np.diff(np.concatenate([[previous.stamp], inside, [current.stamp]]))
         bias = self.graph.extra_value(B(k - 1))
         velocity = (self.graph.pose(k)[:3, 3] - self.graph.pose(k - 1)[:3, 3]) / dt
-        if not covered or gaps.max() > self.max_gap_s:
+        if not covered_without_gap(imu.stamps, previous.stamp, current.stamp, self.max_gap_s):
             # no IMU over the step: keep the chain (velocity and bias random walk) without it
             self.skipped += 1
             log.warning("keyframes %d-%d: IMU does not cover %.3f-%.3f s; no IMU factor", k - 1, k,

@@ -24,17 +24,14 @@ from slam_app.types import GpsFixes, ImuBatch
 
 @dataclass(frozen=True)
 class GpsImuAlignment:
-    """``R_world_imu`` and ``velocity`` (m/s) at the first fix; ``observability``: the square
-    root of the Kabsch problem's second singular value over its first, about the rms of the
-    acceleration's changes across the window over gravity (0: the heading is not observable, as
-    in straight driving at constant speed); ``rms_m``: the fit's position residual;
+    """``R_world_imu`` and ``velocity`` (m/s) at the first fix; ``rms_m``: the fit's position
+    residual;
     ``attitude_covariance``: (3, 3) rad^2 of a world-frame rotation error (``R_true = Exp(e) R``)
     for fixes of the noise given to the fit (infinite where it is not observable)."""
 
     R_world_imu: np.ndarray
     velocity: np.ndarray
     position: np.ndarray
-    observability: float
     rms_m: float
     attitude_covariance: np.ndarray
 
@@ -70,12 +67,11 @@ def align_to_gps(fixes: GpsFixes, imu: ImuBatch, position_sigma_m: float = 0.3, 
     for _ in range(iterations):
         w = np.sqrt(weights)[:, None]
         cross = _detrended(c, basis, w).T @ _detrended(dp, basis, w)  # sum of P(c)_k P(dp)_k^T
-        U, S, Vt = np.linalg.svd(cross)
+        U, _, Vt = np.linalg.svd(cross)
         R = U @ np.diag([1.0, 1.0, np.linalg.det(U @ Vt)]) @ Vt
         linear = np.linalg.lstsq(basis * w, (c - dp @ R.T) * w, rcond=None)[0]  # rows: p_0, v_0
         residual = np.linalg.norm(c - dp @ R.T - basis @ linear, axis=1)
         weights = np.where(residual <= huber_m, 1.0, huber_m / np.maximum(residual, 1e-12))
-    observability = float(np.sqrt(S[1] / S[0])) if S[0] > 0 else 0.0
     q = _detrended(dp, basis, np.sqrt(weights)[:, None]) @ R.T
     information = (q * q).sum() * np.eye(3) - q.T @ q
     eigenvalues = np.linalg.eigvalsh(information)
@@ -83,7 +79,7 @@ def align_to_gps(fixes: GpsFixes, imu: ImuBatch, position_sigma_m: float = 0.3, 
         covariance = position_sigma_m**2 * np.linalg.inv(information)
     else:  # a rotation about some axis leaves the fit unchanged
         covariance = np.diag([np.inf] * 3)
-    return GpsImuAlignment(R, linear[1], linear[0], observability, float(np.sqrt(np.mean(residual**2))), covariance)
+    return GpsImuAlignment(R, linear[1], linear[0], float(np.sqrt(np.mean(residual**2))), covariance)
 
 
 def _detrended(values: np.ndarray, basis: np.ndarray, w: np.ndarray) -> np.ndarray:

@@ -21,6 +21,7 @@ import numpy as np
 
 from slam_app.imu.gyro_alignment import GyroAlignment, align_gyro
 from slam_app.imu.preintegration import integrate_rotation
+from slam_app.imu.samples import gap_free_since
 from slam_app.trajectory import Trajectory
 from slam_app.types import ImuBatch
 
@@ -70,8 +71,7 @@ def fit_rotation(w_imu: np.ndarray, w_lidar: np.ndarray, dt: np.ndarray, R_initi
         # the rotation's information once the bias is eliminated (Schur complement)
         rotation_info = normal[:3, :3] - normal[:3, 3:] @ np.linalg.solve(normal[3:, 3:], normal[3:, :3])
         values, vectors = np.linalg.eigh(rotation_info)
-        full = np.linalg.lstsq(A.reshape(-1, 6), b.ravel(), rcond=None)
-        residual = b.ravel() - A.reshape(-1, 6) @ full[0]
+        residual = b.ravel() - A.reshape(-1, 6) @ np.linalg.lstsq(normal, rhs, rcond=None)[0]
         variance = float(residual @ residual) / max(residual.size - 6, 1)
         strong = np.sqrt(variance / np.maximum(values, 1e-300)) <= max_sigma_rad
         weak = vectors[:, ~strong].T
@@ -104,3 +104,18 @@ def align_lidar_imu(trajectory: Trajectory, imu: ImuBatch, R_imu_lidar: np.ndarr
     log.info("lidar-IMU alignment: offset %+.4f s, rotation changed by %.3f deg, %d unobserved axis(es)",
              gyro.offset_s, change, len(weak))
     return LidarImuAlignment(gyro.offset_s, R, change, weak, gyro)
+
+
+def align_over_gap_free_span(odometry: Trajectory, imu: ImuBatch, R_imu_lidar: np.ndarray, max_gap_s: float = 0.1,
+                             margin_s: float = 0.2, min_poses: int = 20) -> tuple[LidarImuAlignment, Trajectory]:
+    """:func:`align_lidar_imu` over the poses of ``odometry`` the IMU covers without a gap up to
+    its last pose (``margin_s`` inside either end, for the offset search); returns the alignment
+    and the poses used. Raises ValueError when fewer than ``min_poses`` are left."""
+    resumed = gap_free_since(imu.stamps, float(odometry.stamps[-1]), max_gap_s)
+    if resumed is None:
+        raise ValueError("the IMU does not cover the end of the lidar odometry")
+    inside = (odometry.stamps >= resumed + margin_s) & (odometry.stamps <= imu.stamps[-1] - margin_s)
+    if inside.sum() < min_poses:
+        raise ValueError(f"only {int(inside.sum())} poses inside the IMU's gap-free span")
+    span = Trajectory(odometry.stamps[inside], odometry.poses[inside])
+    return align_lidar_imu(span, imu, R_imu_lidar), span

@@ -71,3 +71,11 @@ def gap_free_since(stamps: np.ndarray, t_end: float, max_gap_s: float) -> float 
         return None
     gaps = np.flatnonzero(np.diff(before) > max_gap_s)
     return float(before[gaps[-1] + 1]) if gaps.size else float(before[0])
+
+
+def covered_without_gap(stamps: np.ndarray, t0: float, t1: float, max_gap_s: float) -> bool:
+    """Whether samples at ``stamps`` span ``[t0, t1]`` with no gap over ``max_gap_s``."""
+    if not stamps.size or stamps[0] > t0 or stamps[-1] < t1:
+        return False
+    inside = stamps[(stamps > t0) & (stamps < t1)]
+    return bool(np.diff(np.concatenate([[t0], inside, [t1]])).max() <= max_gap_s)

@@ -17,7 +17,7 @@ from slam_app import __version__
 from slam_app.config import SlamConfig
 from slam_app.datasets.base import Dataset
 from slam_app.errors import InputError
-from slam_app.evaluation import evaluate
+from slam_app.evaluation import evaluate_interpolated
 from slam_app.graph.gps_ins import GpsInsResult, GpsInsSettings, calibrate_bias_walk, gps_ins
 from slam_app.imu.preintegration import check_imu
 from slam_app.pipelines.lifecycle import run_lifecycle
@@ -71,8 +71,11 @@ class GpsInsJob:
                    "bias_walk": None if walk is None else
                    {"factor": walk.factor, "mean_nis_tried": {str(k): v for k, v in walk.mean_nis.items()}}}
         if dataset.ground_truth is not None:
-            metrics["evaluation"] = _evaluate(enu, dataset.ground_truth)
-            metrics["evaluation"]["frame"] = dataset.ground_truth_frame
+            try:
+                metrics["evaluation"] = {**evaluate_interpolated(enu, dataset.ground_truth),
+                                         "frame": dataset.ground_truth_frame}
+            except ValueError as exc:
+                metrics["evaluation"] = {"skipped": str(exc)}
         return metrics
 
     def write_partial(self) -> None:
@@ -84,16 +87,6 @@ class GpsInsJob:
         if error is not None:
             data["error"] = error
         return data
-
-
-def _evaluate(estimate: Trajectory, reference: Trajectory) -> dict:
-    """ATE / RPE with the reference slerped onto the states inside its span."""
-    inside = (estimate.stamps >= reference.stamps[0]) & (estimate.stamps <= reference.stamps[-1])
-    if inside.sum() < 3:
-        return {"skipped": f"only {int(inside.sum())} states inside the ground truth's "
-                           f"{reference.stamps[0]:.3f}-{reference.stamps[-1]:.3f} s"}
-    estimate = Trajectory(estimate.stamps[inside], estimate.poses[inside])
-    return evaluate(estimate, reference.interpolated(estimate.stamps), max_diff=1e-6, alignment="se3")
 
 
 def run_gps_ins(dataset: Dataset, config: SlamConfig, run: RunDirectory,

@@ -28,8 +28,8 @@ from slam_app.graph.georeference import georeference
 from slam_app.graph.imu_factors import LidarImu
 from slam_app.graph.io import format_g2o, graph_json
 from slam_app.graph.pose_graph import Edge
-from slam_app.imu.lidar_imu_alignment import align_lidar_imu
-from slam_app.imu.samples import ImuSamples, gap_free_since
+from slam_app.imu.lidar_imu_alignment import align_over_gap_free_span
+from slam_app.imu.samples import ImuSamples
 from slam_app.jsonio import to_json
 from slam_app.mapping import build_map, write_map_ply
 from slam_app.pipelines.lifecycle import run_lifecycle
@@ -203,25 +203,16 @@ class LidarMappingJob:
         link = lidar_imu_link(self.dataset)
         if link is None:
             return None
-        imu = link.imu
-        resumed = gap_free_since(imu.stamps, float(odometry.stamps[-1]), max_gap_s=0.1)
-        if resumed is None:
-            return {"skipped": "the IMU does not cover the end of the lidar odometry"}
-        inside = (odometry.stamps >= resumed + 0.2) & (odometry.stamps <= imu.stamps[-1] - 0.2)
-        if inside.sum() < 20:
-            return {"skipped": f"only {int(inside.sum())} poses inside the IMU's gap-free span"}
-        stretch = Trajectory(odometry.stamps[inside], odometry.poses[inside])
-        R_imu_lidar = np.linalg.inv(link.T_lidar_imu)[:3, :3]
         try:
-            found = align_lidar_imu(stretch, imu, R_imu_lidar)
+            found, span = align_over_gap_free_span(odometry, link.imu, np.linalg.inv(link.T_lidar_imu)[:3, :3])
         except ValueError as exc:
             return {"skipped": str(exc)}
         return {"clock_offset_s": found.offset_s, "R_imu_lidar": found.R_imu_lidar.tolist(),
                 "rotation_change_deg": found.rotation_change_deg,
-                "unobserved_axes_imu": found.unobserved_axes.tolist(), "poses": int(inside.sum()),
+                "unobserved_axes_imu": found.unobserved_axes.tolist(), "poses": len(span),
                 "gyro_residual_mrad": (1e3 * found.gyro.residual_rad).tolist(),
                 "gyro_noise_density": found.gyro.gyro_noise_density,
-                "span_s": [float(stretch.stamps[0]), float(stretch.stamps[-1])],
+                "span_s": [float(span.stamps[0]), float(span.stamps[-1])],
                 "note": "imu.shifted(clock_offset_s) puts the IMU on the lidar clock; reported, not applied"}
 
     def write_ground_truth(self) -> None:
