@@ -5,14 +5,16 @@ frames 0-100) with the same drive's IMU over frames 14-100, where the IMU has no
 
     python bench/kitti00_fusion.py [--out bench/results] [--part gps_ins|lidar|all]
 
-Lidar rows (``examples/kitti00_lidar_imu_gps.yaml``, ``slam-app map`` defaults, ``--start 14``;
-SE3 ATE and RPE over one frame against the official GT in the lidar frame): lidar only; + IMU
-factors (``graph.with_imu.gravity_window_s: 5``: 8.9 s of IMU is less than the default 10 s
-window); + IMU factors with the clock offset measured against the lidar odometry
-(``metrics.json`` ``lidar_imu_alignment``, no reference used) and the gyro's effective noise
-measured the same way; and, as a diagnosis, the same with the accelerometer's noise x10 and the
-odometry edges' effective points x10 (tried on this recording only). IMU deskewing and GPS
-factors in the lidar graph are not built yet.
+Lidar rows (``examples/kitti00_lidar_imu_gps.yaml``, ``slam-app map`` defaults, ``--start 14``,
+the settings of ``LIDAR_RUNS`` over them; SE3 ATE and RPE over one frame against the official GT
+in the lidar frame): lidar only, with no deskewing (KITTI's files have no point times) and with
+the odometry's constant-velocity deskewing (times from azimuth, as the kitti preset); + IMU
+deskewing (the gyro's rotation within each sweep); + IMU factors (``graph.with_imu.gravity_window_s:
+5``: 8.6 s of IMU is less than the default 10 s window), their noise measured by the run itself
+(the gyro's white noise and clock offset against the window's lidar rotations, the bias walks by
+GPS-INS over the drive's IMU and GPS; no reference used); + GPS factors in the final batch; and
+the IMU factors with the data sheet's noise (the default before), for the reason. Each IMU row is
+checked against the lidar-only run with the same deskewing.
 
 Reference: the GT cam0 poses times ``T_cam_imu`` (raw calibration IMU -> velo -> rectified cam0),
 stamped on the IMU clock (the calibration file's ``46534.47837579 + 0.51 + t_gt``), slerped onto
@@ -47,7 +49,7 @@ from rich.table import Table
 
 from slam_app.config import load_config
 from slam_app.datasets import open_dataset
-from slam_app.datasets.kitti_raw import imu_clock_offset, read_imu_noise
+from slam_app.datasets.kitti_raw import imu_clock_offset
 from slam_app.evaluation import evaluate_interpolated
 from slam_app.graph.gps_ins import GpsInsSettings, calibrate_bias_walk, gps_ins
 from slam_app.lidar.genz_binding import quiet_stdout
@@ -87,25 +89,15 @@ def run_gtsam_example(gps_skip: int) -> tuple[Trajectory, float]:
     return trajectory, 1000.0 * seconds / len(keys)
 
 
-def _manifest_with(folder: Path, clock_extra_s: float = 0.0, gyro_noise_density: float | None = None,
-                   accel_factor: float = 1.0) -> Path:
-    """The shipped lidar manifest with absolute paths, the IMU clock moved by ``clock_extra_s``
-    and, given one, the gyro's white noise replaced, the accelerometer's noise and walk times
-    ``accel_factor`` (derived at bench time, in ``folder``)."""
+def _manifest_with(folder: Path) -> Path:
+    """The shipped lidar manifest with absolute paths (derived at bench time, in ``folder``)."""
     source = REPO / "examples" / "kitti00_lidar_imu_gps.yaml"
     data = yaml.safe_load(source.read_text())
     for section in ("lidar", "imu", "gps", "ground_truth"):
         for key in ("path", "stamps", "noise_file"):
             if key in data[section]:
                 data[section][key] = str((source.parent / data[section][key]).resolve())
-    data["imu"]["clock_offset_s"] += float(clock_extra_s)
-    if gyro_noise_density is not None:
-        noise = read_imu_noise(data["imu"].pop("noise_file"))
-        data["imu"]["noise"] = {"gyro_noise_density": float(gyro_noise_density),
-                                "gyro_random_walk": noise.gyro_random_walk,
-                                "accel_noise_density": noise.accel_noise_density * accel_factor,
-                                "accel_random_walk": noise.accel_random_walk * accel_factor}
-    path = folder / f"kitti00_{clock_extra_s:+.4f}_{gyro_noise_density}_{accel_factor}.yaml"
+    path = folder / "kitti00_lidar_imu_gps.yaml"
     path.write_text(yaml.safe_dump(data))
     return path
 
@@ -119,57 +111,76 @@ def map_lidar(manifest: Path, out: Path, settings: dict | None = None) -> dict:
     return run_plan(plan, dataset, run, start=14)
 
 
+# (run, settings over the defaults, the lidar-only run it is checked against or None)
+_NO_IMU, _NO_GPS = {"graph.imu_factors": False}, {"graph.gps_factors": False}
+_WINDOW = {"graph.with_imu.gravity_window_s": 5.0}  # 8.6 s of IMU is less than the default 10 s window
+_SWEEP = {"lidar.sweep_times.enabled": True}  # the kitti preset's per-point times from azimuth
+LIDAR_RUNS = [
+    ("lidar only", {**_NO_IMU, **_NO_GPS, "lidar.imu_deskew": False}, None),
+    ("lidar only, constant-velocity deskewing", {**_NO_IMU, **_NO_GPS, **_SWEEP, "lidar.imu_deskew": False}, None),
+    ("+ IMU deskewing", {**_NO_IMU, **_NO_GPS, **_SWEEP}, "lidar only, constant-velocity deskewing"),
+    ("+ IMU factors", {**_WINDOW, **_NO_GPS}, "lidar only"),
+    ("+ IMU deskewing + IMU factors", {**_WINDOW, **_NO_GPS, **_SWEEP}, "lidar only, constant-velocity deskewing"),
+    ("+ IMU factors + GPS factors", _WINDOW, "lidar only"),
+    ("+ IMU deskewing + IMU factors + GPS factors", {**_WINDOW, **_SWEEP}, "lidar only, constant-velocity deskewing"),
+    ("lidar + GPS factors (no IMU)", _NO_IMU, None),
+    ("+ IMU factors, data-sheet noise and the README's offset (the earlier default)",
+     {**_WINDOW, **_NO_GPS, "graph.with_imu.measure_gyro": False, "graph.with_imu.bias_walk_from_gps": False}, None),
+]
+
+
 def lidar_rows(console: Console) -> dict:
-    window = {"graph.with_imu.gravity_window_s": 5.0}
     rows: dict[str, dict] = {}
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp)
-        plain = _manifest_with(folder)
-        runs = {"lidar only": (plain, {"graph.imu_factors": False}),
-                "+ IMU factors (data sheet, README offset)": (plain, window)}
-        metrics = {name: map_lidar(path, folder / f"run{i}", settings) for i, (name, (path, settings))
-                   in enumerate(runs.items())}
-        alignment = metrics["lidar only"]["lidar_imu_alignment"]
-        sheet = read_imu_noise(DATA / "KittiEquivBiasedImu_metadata.txt").gyro_noise_density
-        density = max(sheet, alignment["gyro_noise_density"])  # never below the data sheet's
-        calibrated = _manifest_with(folder, alignment["clock_offset_s"], density)
-        metrics["+ IMU factors (offset and gyro noise measured)"] = map_lidar(calibrated, folder / "run_cal", window)
-        # a diagnosis, not a default: the accelerometer trusted 10x less and the odometry 10x
-        # more (values tried on this recording only)
-        diagnosis = _manifest_with(folder, alignment["clock_offset_s"], density, accel_factor=10.0)
-        metrics["+ IMU factors (measured; accel noise x10, odometry points x10: tried here)"] = map_lidar(
-            diagnosis, folder / "run_diag", {**window, "graph.with_imu.odometry_effective_points": 10000.0})
+        manifest = _manifest_with(folder)
+        metrics = {name: map_lidar(manifest, folder / f"run{i}", settings)
+                   for i, (name, settings, _) in enumerate(LIDAR_RUNS)}
+    alignment = metrics["lidar only"]["lidar_imu_alignment"]
     for name, m in metrics.items():
         evaluation = m["evaluation"]
+        graph = m.get("graph", {})
         rows[name] = {"ate_rmse_m": evaluation["ate"]["rmse"],
                       "rpe_trans_rmse_m": evaluation["rpe"]["translation_m"]["rmse"],
                       "rpe_rot_rmse_deg": evaluation["rpe"]["rotation_deg"]["rmse"],
-                      "imu_factors": m.get("graph", {}).get("imu_factors", 0), "scans": m["frames"]["registered"],
-                      "scans_per_s": m["scans_per_s"]}
-    rows["lidar_imu_alignment"] = alignment
-    table = Table(title="KITTI 00 frames 14-100, lidar (+ IMU); against the official GT in the lidar frame (SE3)")
-    for column in ("run", "ATE rmse m", "RPE trans m (1 frame)", "RPE rot deg (1 frame)", "IMU factors", "scans/s"):
+                      "imu_factors": graph.get("imu_factors", 0), "gps": graph.get("gps"),
+                      "deskewed": m["frames"]["deskewed"], "imu_deskewed": m["odometry"].get("imu_deskewed", 0),
+                      "scans": m["frames"]["registered"], "scans_per_s": m["scans_per_s"],
+                      "imu_noise": m.get("imu_noise"), "gyro_calibration": graph.get("imu", {}).get("gyro_calibration")}
+    table = Table(title="KITTI 00 frames 14-100, lidar (+ IMU, + GPS); official GT in the lidar frame (SE3)")
+    for column in ("run", "ATE rmse m", "RPE trans m (1 frame)", "RPE rot deg (1 frame)", "deskewed (IMU)",
+                   "IMU factors", "GPS factors", "scans/s"):
         table.add_column(column)
     for name, row in rows.items():
-        if name in ("lidar_imu_alignment", "checks"):
-            continue
+        gps = "" if row["gps"] is None else f"{row['gps'].get('factors', 0)} ({row['gps'].get('gated', 0)} gated)"
         table.add_row(name, f"{row['ate_rmse_m']:.4f}", f"{row['rpe_trans_rmse_m']:.4f}",
-                      f"{row['rpe_rot_rmse_deg']:.4f}", str(row["imu_factors"]), f"{row['scans_per_s']:.1f}")
+                      f"{row['rpe_rot_rmse_deg']:.4f}", f"{row['deskewed']} ({row['imu_deskewed']})",
+                      str(row["imu_factors"]), gps, f"{row['scans_per_s']:.1f}")
     console.print(table)
-    console.print(f"lidar-IMU clock offset against the lidar odometry: {1e3 * alignment['clock_offset_s']:+.1f} ms "
-                  f"(on top of the README's 0.51 s; the visual gyro alignment found +21 ms)")
-    # the issue's checks, kept whether or not they hold (a failing one is a finding)
-    lidar = rows["lidar only"]
+    console.print(f"lidar-IMU clock offset against the whole span's lidar odometry: "
+                  f"{1e3 * alignment['clock_offset_s']:+.1f} ms (on top of the README's 0.51 s; the visual gyro "
+                  f"alignment found +21 ms)")
+    default = rows["+ IMU factors"]
+    gyro, walk = default["gyro_calibration"], default["imu_noise"]
+    console.print(f"the IMU factors' noise, measured by the run before it adds them: gyro white noise "
+                  f"{gyro['gyro_noise_density_used']:.2e} rad/s/sqrt(Hz) "
+                  f"({gyro['gyro_noise_density_used'] / gyro['gyro_noise_density_sheet']:.1f}x the data sheet's; "
+                  f"clock offset {1e3 * gyro['clock_offset_s']:+.1f} ms over its {gyro['keyframes']} window "
+                  f"keyframes, {'applied' if gyro['clock_offset_applied'] else 'not applied'}), bias walks "
+                  f"x{walk['bias_walk_factor']:g} (GPS-INS over the drive)")
+    # the issue's checks, kept whether or not they hold (a failing one is a finding): each IMU
+    # row against the lidar-only run with the same deskewing
     checks = {"offset within 10 ms of the visual 21 ms": abs(alignment["clock_offset_s"] - 0.021) <= 0.010}
-    for name in [n for n in rows if n.startswith("+ IMU")]:
-        row = rows[name]
-        checks[f"{name}: ATE within 5 % of lidar only"] = row["ate_rmse_m"] <= 1.05 * lidar["ate_rmse_m"]
-        checks[f"{name}: RPE rotation below lidar only"] = row["rpe_rot_rmse_deg"] < lidar["rpe_rot_rmse_deg"]
+    for name, _, baseline in LIDAR_RUNS:
+        if baseline is None:
+            continue
+        row, lidar = rows[name], rows[baseline]
+        checks[f"{name}: ATE within 5 % of {baseline}"] = row["ate_rmse_m"] <= 1.05 * lidar["ate_rmse_m"]
+        checks[f"{name}: RPE rotation below {baseline}"] = row["rpe_rot_rmse_deg"] < lidar["rpe_rot_rmse_deg"]
     checks = {name: bool(ok) for name, ok in checks.items()}
     for name, ok in checks.items():
         console.print(f"{'PASS' if ok else 'FAIL'}  {name}", highlight=False)
-    rows["checks"] = checks
-    return rows
+    return {"runs": rows, "lidar_imu_alignment": alignment, "checks": checks}
 
 
 def main() -> None:

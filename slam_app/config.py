@@ -205,6 +205,9 @@ class LidarConfig(_Strict):
     min_range: float = Field(0.0, ge=0, description="m; points closer are dropped")
     deskew: bool = Field(True, description="correct each point for the motion during the sweep when the scan has "
                          "per-point times")
+    imu_deskew: bool = Field(True, description="with deskewing, an IMU and its calibration: each point's rotation "
+                             "from the gyro between the stamp and its time, its translation from the odometry's "
+                             "constant velocity (lidar/imu_deskew.py), in place of the odometry's own deskewing")
     gap_scaled_guess: bool = Field(True, description="a scan after a frame gap (and the one after it), in a "
                                    "recording with regular scan steps, starts from the motion guess scaled to its "
                                    "own step (lidar/scan_gaps.py); not for scans with per-point times")
@@ -285,6 +288,14 @@ class GraphWithImuConfig(GraphSolverConfig):
         "of graph.lidar_only; None = loop.effective_points)")
     gravity_window_s: float = Field(10.0, gt=0, description="the IMU chain starts once the keyframes the IMU covers "
                                     "span this long (s): gravity and the first velocity are fitted to them")
+    measure_gyro: bool = Field(True, description="at the IMU chain's start, align the gyro with those keyframes' "
+                               "rotations: apply the clock offset found (when they turned enough to fix it) and raise "
+                               "the gyro's white noise to the RMS of its rotations against the lidar's (never below "
+                               "the data sheet's); metrics.json graph.imu.gyro_calibration")
+    bias_walk_from_gps: bool = Field(True, description="with GPS fixes in the recording: scale the IMU's bias random "
+                                     "walks by the factor its GPS-INS innovations are consistent with "
+                                     "(gps_ins.calibrate_bias_walk over the recording's IMU and GPS) before the IMU "
+                                     "factors use them; metrics.json imu_noise")
 
 
 class GraphConfig(_Strict):
@@ -293,6 +304,10 @@ class GraphConfig(_Strict):
     enabled: bool = Field(True, description="keep a pose graph and optimise it; false = odometry only, no loops")
     imu_factors: bool = Field(True, description="with an IMU and its calibration: IMU preintegration factors between "
                               "keyframes")
+    gps_factors: bool = Field(True, description="with GPS fixes and the lidar's place in the IMU frame: the final "
+                              "batch is solved again with a position factor per fix (the antenna interpolated between "
+                              "the keyframes around its stamp, a Huber kernel, the georeference fit's gate) and "
+                              "the odometry world's pose in the GPS frame; metrics.json graph.gps")
     initialization: Initialization = Field(
         Initialization.auto, description="where the final batch starts: file = the iSAM2 estimate; chordal / shonan "
         "= a global guess from the pose edges alone; auto = the chordal guess when its error is lower")

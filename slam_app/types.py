@@ -115,6 +115,12 @@ class ImuNoise:
     rate_hz: float | None = None
 
 
+#: A consumer-grade MEMS IMU's data sheet (about a BMI088 / ICM-20948 class part), for an IMU
+#: nothing gives the noise of (a manifest without it, a bag): continuous-time densities.
+MEMS_DATASHEET_NOISE = ImuNoise(gyro_noise_density=2.0e-4, gyro_random_walk=2.0e-5, accel_noise_density=2.0e-3,
+                                accel_random_walk=3.0e-3)
+
+
 @dataclass(frozen=True, eq=False)
 class Calibration:
     """Sensor extrinsics and intrinsics that a data set provides; missing parts are None.

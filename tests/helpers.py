@@ -105,7 +105,7 @@ def _pointcloud2(types, ros1: bool, stamp: float, points: np.ndarray, times: np.
         data=np.frombuffer(table.tobytes(), dtype=np.uint8), is_dense=True)
 
 
-def _imu(types, ros1: bool, stamp: float, seq: int):
+def _imu(types, ros1: bool, stamp: float, seq: int, gyro=(0.0, 0.0, 0.01), accel=(0.0, 0.0, 9.81)):
     sec = int(np.floor(stamp))
     time = types["builtin_interfaces/msg/Time"](sec=sec, nanosec=int(round((stamp - sec) * 1e9)))
     header_type = types["std_msgs/msg/Header"]
@@ -114,14 +114,17 @@ def _imu(types, ros1: bool, stamp: float, seq: int):
     quat = types["geometry_msgs/msg/Quaternion"](x=0.0, y=0.0, z=0.0, w=1.0)
     return types["sensor_msgs/msg/Imu"](
         header=header, orientation=quat, orientation_covariance=np.zeros(9),
-        angular_velocity=vec(x=0.0, y=0.0, z=0.01), angular_velocity_covariance=np.zeros(9),
-        linear_acceleration=vec(x=0.0, y=0.0, z=9.81), linear_acceleration_covariance=np.zeros(9))
+        angular_velocity=vec(x=float(gyro[0]), y=float(gyro[1]), z=float(gyro[2])),
+        angular_velocity_covariance=np.zeros(9),
+        linear_acceleration=vec(x=float(accel[0]), y=float(accel[1]), z=float(accel[2])),
+        linear_acceleration_covariance=np.zeros(9))
 
 
 def write_bag(path: Path, kind: str, scans: list[tuple[float, np.ndarray, np.ndarray | None]],
-              lidar_topic: str | None = "/velodyne_points", imu_rate_hz: float = 0.0) -> Path:
+              lidar_topic: str | None = "/velodyne_points", imu_rate_hz: float = 0.0, imu=None) -> Path:
     """kind: 'ros1' (path.bag), 'sqlite3' or 'mcap' (rosbag2 folder). Receive time = header
-    stamp + 5 ms, so that a loader using receive time would be caught."""
+    stamp + 5 ms, so that a loader using receive time would be caught. IMU messages: ``imu``'s
+    samples (an ImuBatch), else a still placeholder at ``imu_rate_hz``."""
     ros1 = kind == "ros1"
     typestore = get_typestore(Stores.ROS1_NOETIC if ros1 else Stores.ROS2_HUMBLE)
     types = typestore.types
@@ -130,7 +133,11 @@ def write_bag(path: Path, kind: str, scans: list[tuple[float, np.ndarray, np.nda
         if lidar_topic is not None:
             messages.append((stamp, lidar_topic, "sensor_msgs/msg/PointCloud2",
                              _pointcloud2(types, ros1, stamp, points, times, seq)))
-    if imu_rate_hz > 0:
+    if imu is not None:
+        for seq, (stamp, gyro, accel) in enumerate(zip(imu.stamps, imu.gyro, imu.accel)):
+            messages.append((float(stamp), "/imu", "sensor_msgs/msg/Imu",
+                             _imu(types, ros1, float(stamp), seq, gyro, accel)))
+    elif imu_rate_hz > 0:
         t0, t1 = scans[0][0], scans[-1][0]
         for seq, stamp in enumerate(np.arange(t0, t1, 1.0 / imu_rate_hz)):
             messages.append((float(stamp), "/imu", "sensor_msgs/msg/Imu", _imu(types, ros1, float(stamp), seq)))

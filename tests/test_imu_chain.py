@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
 
 from slam_app.graph.imu_factors import ImuChain, LidarImu
 from slam_app.graph.pose_graph import PoseGraph
@@ -19,9 +20,9 @@ NOISE = ImuNoise(MODEL.gyro_noise_density, MODEL.gyro_random_walk, MODEL.accel_n
                  MODEL.accel_random_walk, MODEL.rate_hz)
 
 
-def _chain_over(imu: ImuBatch, until_s: float = 20.0) -> tuple[ImuChain, list[Keyframe]]:
+def _chain_over(imu: ImuBatch, until_s: float = 20.0, calibrated: bool = True) -> tuple[ImuChain, list[Keyframe]]:
     graph = PoseGraph(qr=True)
-    chain = ImuChain(LidarImu(NOISE, np.eye(4), ImuSamples(imu)), graph, init_window_s=5.0)
+    chain = ImuChain(LidarImu(NOISE, np.eye(4), ImuSamples(imu), calibrated), graph, init_window_s=5.0)
     keyframes: list[Keyframe] = []
     for k, stamp in enumerate(np.arange(0.0, until_s, 0.5)):
         T = ROAD.T_world_body(np.array([stamp]))[0]
@@ -52,3 +53,36 @@ def test_the_chain_starts_at_the_first_keyframe_the_imu_covers(keep, first_stamp
 def test_no_chain_while_the_imu_has_not_started():
     chain, _ = _chain_over(_imu(lambda t: t >= 30.0), until_s=10.0)
     assert chain.first is None and chain.factors == 0
+
+
+def test_a_calibrated_imu_keeps_its_clock_and_the_data_sheet_gyro_on_exact_motion():
+    """The IMU's clock 30 ms ahead of the lidar's (a sample for time t stamped t + 0.03): the
+    chain finds the offset against the keyframe rotations and reports it, but a calibrated IMU
+    keeps its clock; the exact gyro's residual (only the keyframes' zero-order hold) leaves the
+    data sheet's white noise as it is."""
+    exact = _imu(lambda t: t >= 0.0)
+    chain, keyframes = _chain_over(ImuBatch(exact.stamps + 0.03, exact.gyro, exact.accel))
+    found = chain.calibration
+    assert found["clock_offset_determined"] and abs(found["clock_offset_s"] - 0.03) < 0.003
+    assert not found["clock_offset_applied"] and chain.clock_offset_s == 0.0
+    assert found["gyro_noise_density_used"] < 3 * NOISE.gyro_noise_density
+
+
+def test_an_uncalibrated_imu_gets_its_rotation_and_clock_from_the_lidar():
+    """An IMU mounted 25 deg off the lidar's axes, its clock 30 ms ahead, given to the chain
+    with no calibration (identity): the rotation and the offset come out of the window's
+    keyframe rotations, and the chain then runs on them (gravity found in the lidar's world)."""
+    exact = _imu(lambda t: t >= 0.0)
+    R_imu_lidar = Rotation.from_rotvec(np.radians(25.0) * np.array([0.6, -0.3, 0.74]) / np.linalg.norm(
+        [0.6, -0.3, 0.74])).as_matrix()
+    mounted = ImuBatch(exact.stamps + 0.03, exact.gyro @ R_imu_lidar.T, exact.accel @ R_imu_lidar.T)
+    chain, keyframes = _chain_over(mounted, calibrated=False)
+    found = chain.calibration
+    assert found["clock_offset_applied"] and abs(chain.clock_offset_s - 0.03) < 0.003, found
+    estimated = np.array(found["R_imu_lidar"])
+    # the road turns about its vertical only: the rotation about the axes it leaves unobserved
+    # is held at the closed-form start; the vertical itself maps exactly
+    up = np.array([0.0, 0.0, 1.0])
+    assert np.degrees(np.arccos(np.clip((estimated @ up) @ (R_imu_lidar @ up), -1, 1))) < 0.3
+    assert np.allclose(chain.T_lidar_imu[:3, :3], estimated.T)
+    assert chain.first is not None and chain.factors == len(keyframes) - 1 - chain.first

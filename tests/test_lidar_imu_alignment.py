@@ -47,9 +47,32 @@ def test_kitti00_lidar_imu_offset_against_the_lidar_odometry(shared_data, tmp_pa
     found against visual rotations (bench/vio_kitti_stereo.py, on top of the README's 0.51 s)."""
     out = tmp_path / "run"
     manifest = example_manifest("kitti00_lidar_imu_gps.yaml", shared_data, tmp_path)
-    result = run_cli("map", manifest, "--out", out, "--start", "14")
+    config = tmp_path / "window.yaml"  # the IMU's 8.6 s gap-free span is shorter than the default window
+    config.write_text("graph:\n  with_imu:\n    gravity_window_s: 5.0\n")
+    result = run_cli("map", manifest, "--out", out, "--start", "14", "--config", config)
     assert result.returncode == 0, result.stderr[-3000:]
     metrics = json.loads((out / "metrics.json").read_text())
+    # the IMU factors' noise measured, not the data sheet's: the bias walks by GPS-INS over the
+    # drive, the gyro's white noise and clock offset against the window's lidar rotations
+    assert metrics["imu_noise"]["bias_walk_factor"] == 30.0, metrics["imu_noise"]
+    gyro = metrics["graph"]["imu"]["gyro_calibration"]
+    assert gyro["gyro_noise_density_used"] > 5 * gyro["gyro_noise_density_sheet"], gyro
+    assert abs(gyro["clock_offset_s"]) < 0.05, gyro
+    # GPS factors in the final batch: all 8 fixes, none gated, the antenna within 0.3 m of them
+    assert metrics["graph"]["gps"]["factors"] == 8 and metrics["graph"]["gps"]["gated"] == 0, metrics["graph"]
+    assert metrics["graph"]["gps"]["residual_rms_m"] < 0.3
+    # against the lidar alone (no IMU or GPS factors), official GT: the ATE no worse than 5 %
+    # and the rotation error between frames lower (0.1880 against 0.1801 m and 0.0721 against
+    # 0.0749 deg with the IMU alone: python bench/kitti00_fusion.py --part lidar)
+    alone = tmp_path / "alone.yaml"
+    alone.write_text("graph:\n  imu_factors: false\n  gps_factors: false\n")
+    result = run_cli("map", manifest, "--out", tmp_path / "alone", "--start", "14", "--config", alone)
+    assert result.returncode == 0, result.stderr[-3000:]
+    lidar = json.loads((tmp_path / "alone" / "metrics.json").read_text())["evaluation"]
+    fused = metrics["evaluation"]
+    assert metrics["graph"]["imu_factors"] >= 20
+    assert fused["ate"]["rmse"] <= 1.05 * lidar["ate"]["rmse"], (fused["ate"], lidar["ate"])
+    assert fused["rpe"]["rotation_deg"]["rmse"] < lidar["rpe"]["rotation_deg"]["rmse"]
     alignment = metrics["lidar_imu_alignment"]
     assert abs(alignment["clock_offset_s"] - 0.021) < 0.010, alignment
     assert alignment["poses"] >= 80

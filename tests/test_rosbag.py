@@ -58,10 +58,11 @@ def test_bag_maps_like_the_folder(kind, kitti_folder_slice, tmp_path):
     np.testing.assert_allclose(lidar[3].points, scans[3][1], atol=1e-5)  # float32 in the bag
     from_bag = _map(bag, tmp_path, "bag")
     from_folder = _map(folder, tmp_path, "folder")
-    # the bag's IMU has no calibration: the run says it went unused, and how to bind it
-    frames = json.loads((tmp_path / "bag" / "metrics.json").read_text())["frames"]
-    assert "no calibration" in frames["imu_unused"] and "manifest" in frames["imu_unused"]
-    assert json.loads((tmp_path / "folder" / "metrics.json").read_text())["frames"]["imu_unused"] is None
+    # the bag's IMU has no calibration: the run says so (its 1.2 s are too short for the IMU
+    # chain to estimate the rotation and start, so the trajectory is the lidar's alone)
+    bag_metrics = json.loads((tmp_path / "bag" / "metrics.json").read_text())
+    assert "no calibration" in bag_metrics["imu_noise"]["source"] and bag_metrics["graph"]["imu_factors"] == 0
+    assert json.loads((tmp_path / "folder" / "metrics.json").read_text())["imu_noise"] is None
     np.testing.assert_allclose(from_bag.stamps, from_folder.stamps, atol=1e-6)
     # the bag's points are float32: LOAM's features move by their rounding (2.1 mm once, of 36)
     np.testing.assert_allclose(from_bag.positions, from_folder.positions, atol=5e-3)
@@ -156,3 +157,45 @@ def test_pointcloud2_ring_time_and_intensity_fields(kitti_folder_slice, tmp_path
         np.testing.assert_array_equal(scan.intensity, table["intensity"].astype(np.float64))
         np.testing.assert_array_equal(scan.rings, table["ring"].astype(np.int64))
         np.testing.assert_array_equal(scan.times, table["t"].astype(np.float64) * 1e-9)
+
+
+@pytest.mark.sim
+def test_a_bag_with_an_uncalibrated_imu_maps_with_it(tmp_path):
+    """The simulator's 12 s drive written to a bag with its IMU mounted 20 deg off the lidar's
+    axes and stamped 20 ms late, and no calibration anywhere: the run says so, estimates the
+    IMU's rotation to the lidar from the window's keyframes (the vertical from the rotations
+    within 0.5 deg; the heading about it from the turn's acceleration, within 6 deg: 5 s of
+    0.5 m/s^2 against the lidar's positions), leaves the clock alone (this drive turns at a
+    constant rate: nothing fixes the offset) and maps with the IMU: deskewing and IMU factors,
+    the ATE within 1.5x of the same drive mapped with its exact calibration."""
+    from scipy.spatial.transform import Rotation
+
+    from slam_app.evaluation import evaluate
+    from slam_app.sim.sequence import SimConfig, cached_sequence
+    from slam_app.trajectory import read_tum
+
+    simulated = open_dataset(cached_sequence(SimConfig(duration_s=12.0)))
+    R_imu_base = Rotation.from_rotvec(np.radians(20.0) * np.array([0.0, 0.6, 0.8])).as_matrix()
+    imu = simulated.imu  # the base (= IMU) frame; the lidar sits 0.3 m ahead, 0.4 m up, no rotation
+    mounted = ImuBatch(imu.stamps + 0.02, imu.gyro @ R_imu_base.T, imu.accel @ R_imu_base.T)
+    scans = [(s.stamp, s.points[::2], s.times[::2]) for s in simulated.stream() if isinstance(s, LidarScan)]
+    bag = write_bag(tmp_path / "sim.bag", "ros1", scans, imu=mounted)
+    window = tmp_path / "window.yaml"
+    window.write_text("graph:\n  with_imu:\n    gravity_window_s: 5.0\n")
+    result = run_cli("map", bag, "--out", tmp_path / "imu", "--config", window)
+    assert result.returncode == 0, result.stderr[-3000:]
+    assert "no calibration" in result.stderr
+    metrics = json.loads((tmp_path / "imu" / "metrics.json").read_text())
+    found = metrics["graph"]["imu"]["gyro_calibration"]
+    assert not found["calibrated"] and metrics["graph"]["imu_factors"] >= 30, metrics["graph"]
+    estimated = np.array(found["R_imu_lidar"])
+    up = np.array([0.0, 0.0, 1.0])
+    assert np.degrees(np.arccos(np.clip((estimated @ up) @ (R_imu_base @ up), -1.0, 1.0))) < 0.5, found
+    assert np.degrees(Rotation.from_matrix(estimated @ R_imu_base.T).magnitude()) < 6.0, found
+    assert not found["clock_offset_applied"] and found["clock_offset_sigma_s"] > 0.005, found
+    assert metrics["odometry"]["imu_deskewed"] > 0 and metrics["frames"]["imu_unused"] is None
+    config = load_config(settings={"graph.with_imu.gravity_window_s": 5.0})
+    calibrated = run_mapping(simulated, config, RunDirectory.create(tmp_path / "calibrated"))
+    assert calibrated["graph"]["imu_factors"] >= 30
+    from_bag = evaluate(read_tum(tmp_path / "imu" / "trajectory_tum.txt"), simulated.ground_truth)["ate"]["rmse"]
+    assert from_bag <= 1.5 * calibrated["evaluation"]["ate"]["rmse"], (from_bag, calibrated["evaluation"]["ate"])

@@ -6,10 +6,12 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass, field
 
+import gtsam
 import numpy as np
 
 from slam_app.choices import Factorization, Initialization, RobustKernel
 from slam_app.config import GraphSolverConfig, LoopConfig
+from slam_app.graph.gps_factors import T_GPS_WORLD, GpsLink, gps_factors
 from slam_app.graph.imu_factors import ImuChain, LidarImu
 from slam_app.graph.pose_graph import Edge, PoseGraph
 from slam_app.lidar.information import registration_information
@@ -40,11 +42,14 @@ class KeyframeBackend:
 
     def __init__(self, config: LoopConfig, solver: GraphSolverConfig, odometry_correspondence_m: float,
                  imu: LidarImu | None = None, initialization: Initialization = Initialization.auto,
-                 gnc_inlier_probability: float = 0.99, imu_gravity_window_s: float = 10.0) -> None:
+                 gnc_inlier_probability: float = 0.99, imu_gravity_window_s: float = 10.0,
+                 imu_measure_gyro: bool = True, gps: GpsLink | None = None) -> None:
         """``solver``: how odometry edges are weighed and the graph solved (``graph.lidar_only``
         or ``graph.with_imu``); ``imu``: add IMU factors between keyframes (the chain starts once
-        the keyframes it covers span ``imu_gravity_window_s``); ``initialization``: where the
-        final batch starts (``PoseGraph.global_guess``)."""
+        the keyframes it covers span ``imu_gravity_window_s``, with the gyro measured against
+        them when ``imu_measure_gyro``: ``ImuChain``); ``initialization``: where the
+        final batch starts (``PoseGraph.global_guess``); ``gps``: the final batch is solved
+        again with GPS factors (``graph/gps_factors.py``) and ``T_gps_world``."""
         self.config = config
         self.initialization_choice = initialization
         self.initialization: dict = {}
@@ -56,8 +61,12 @@ class KeyframeBackend:
                                           is not None else config.effective_points)
         self.graph = PoseGraph(qr=solver.factorization == Factorization.qr,
                                gnc_inlier_probability=gnc_inlier_probability)
-        self.imu_chain = ImuChain(imu, self.graph, init_window_s=imu_gravity_window_s) if imu is not None else None
+        self.imu_chain = (ImuChain(imu, self.graph, init_window_s=imu_gravity_window_s, measure_gyro=imu_measure_gyro)
+                          if imu is not None else None)
         self.odometry_correspondence_m = odometry_correspondence_m
+        self.gps = gps
+        self.gps_summary: dict | None = None
+        self.T_gps_world: np.ndarray | None = None
         self.keyframes: list[Keyframe] = []  # T_world_lidar = odometry pose
         self.places = PlaceDatabase(
             scan_context_params(config),
@@ -158,5 +167,31 @@ class KeyframeBackend:
         """Batch LM over the whole graph; optimised ``T_world_lidar`` per keyframe id."""
         if not self.keyframes:
             return {}
+        if self.imu_chain is not None:
+            self.imu_chain.add(self.keyframes, final=True)  # the keyframes a streamed IMU had not reached yet
         self.initialization = self.graph.global_guess(self.initialization_choice.value)
-        return self.graph.optimize_batch(self.solver.final_iterations)
+        poses = self.graph.optimize_batch(self.solver.final_iterations)
+        return poses if self.gps is None else self._with_gps(poses)
+
+    def _with_gps(self, poses: dict[int, np.ndarray]) -> dict[int, np.ndarray]:
+        """The batch solved again with the GPS factors of the fixes inside the keyframes' span."""
+        stamps = np.array([k.stamp for k in self.keyframes])
+        ids = [k.id for k in self.keyframes]
+        try:
+            made = gps_factors(stamps, ids, np.stack([poses[i] for i in ids]), self.gps)
+        except ValueError as exc:
+            log.warning("no GPS factors: %s", exc)
+            self.gps_summary = {"skipped": str(exc)}
+            return poses
+        for n, factor in enumerate(made.factors):
+            self.graph.add_factor("gps", factor, {} if n else {T_GPS_WORLD: gtsam.Pose3(made.T_gps_world)})
+        poses = self.graph.optimize_batch(self.solver.final_iterations)
+        self.T_gps_world = self.graph.extra_value(T_GPS_WORLD).matrix()
+        values = self.graph.values()
+        residual = np.array([np.linalg.norm(f.unwhitenedError(values)) for f in made.factors])
+        self.gps_summary = {"factors": len(made.factors), "gated": int(made.gated.size),
+                            "residual_rms_m": float(np.sqrt(np.mean(residual**2))),
+                            "residual_max_m": float(residual.max()), "T_gps_world": self.T_gps_world.tolist()}
+        log.info("GPS factors: %d fixes (%d gated), residual rms %.3f m", len(made.factors), made.gated.size,
+                 self.gps_summary["residual_rms_m"])
+        return poses

@@ -18,16 +18,18 @@ from slam_app.choices import OdometryKind
 from slam_app.config import SlamConfig
 from slam_app.core.keyframe_backend import KeyframeBackend
 from slam_app.errors import InputError, ScanError
+from slam_app.graph.gps_factors import GpsLink
 from slam_app.graph.imu_factors import LidarImu
 from slam_app.graph.pose_graph import Edge, PoseGraph
 from slam_app.imu.preintegration import integrate_rotation
+from slam_app.lidar.imu_deskew import ImuDeskewed, imu_deskewed
 from slam_app.lidar.interface import OdometryStep
 from slam_app.lidar.keyframes import KeyframeSelector
 from slam_app.lidar.odometry import make_odometry
 from slam_app.lidar.scan_gaps import gap_scale, scaled_motion
 from slam_app.lidar.sweep_times import with_sweep_times
 from slam_app.loop.descriptors import scan_context, scan_context_params
-from slam_app.pointcloud import voxel_downsample
+from slam_app.pointcloud import transformed, voxel_downsample
 from slam_app.trajectory import Trajectory
 from slam_app.types import ImuBatch, Keyframe, LidarScan
 
@@ -74,8 +76,9 @@ class LidarSlam:
     """
 
     _gap_scans = 0  # scans whose motion guess was scaled (a class default: checkpoints from before it)
+    _imu_deskewed = 0  # scans deskewed with the IMU's rotation (the same)
 
-    def __init__(self, config: SlamConfig, imu: LidarImu | None = None) -> None:
+    def __init__(self, config: SlamConfig, imu: LidarImu | None = None, gps: GpsLink | None = None) -> None:
         self.config = config
         self.imu = imu
         self.odometry = make_odometry(config.lidar)
@@ -86,7 +89,9 @@ class LidarSlam:
             solver = config.graph.with_imu if imu_factors is not None else config.graph.lidar_only
             self.backend = KeyframeBackend(config.loop, solver, config.lidar.effective_voxel_size(), imu_factors,
                                            config.graph.initialization, config.graph.gnc_inlier_probability,
-                                           config.graph.with_imu.gravity_window_s)
+                                           config.graph.with_imu.gravity_window_s,
+                                           config.graph.with_imu.measure_gyro,
+                                           gps if config.graph.gps_factors else None)
         self._stamps: list[float] = []
         self._poses: list[np.ndarray] = []
         self._keyframes: list[Keyframe] = []
@@ -126,11 +131,14 @@ class LidarSlam:
                                           f"scan's {float(self._stamps[-1])!r} (timestamps go backwards)")
         scan = with_sweep_times(scan, self.config.lidar.sweep_times)
         guess = self.odometry.motion_guess()
+        by_imu = self._deskewed_with_imu(scan, guess) if self.config.lidar.deskew else None
+        if by_imu is not None:
+            scan = by_imu.scan  # at the sweep's middle: the odometry registers the middle's pose
         changed = False
         # a frame gap (or the step after one): the guess over this scan's own step; not for a
         # scan with point times, which KISS-ICP and GenZ-ICP deskew with that same motion (a
         # sweep still lasts one period)
-        deskewed = self.config.lidar.deskew and scan.times is not None
+        deskewed = self.config.lidar.deskew and (scan.times is not None or by_imu is not None)
         scale = gap_scale(self._stamps, scan.stamp) if self.config.lidar.gap_scaled_guess and not deskewed else None
         if scale is not None:
             self.odometry.set_motion_guess(scaled_motion(guess, scale))
@@ -145,6 +153,13 @@ class LidarSlam:
                 self.odometry.set_motion_guess(guess)
             raise
         self._gap_scans += scale is not None
+        if by_imu is not None:  # the pose and points carried back from the sweep's middle to the stamp
+            self._imu_deskewed += 1
+            T = by_imu.T_stamp_middle
+            step = replace(step, T_world_lidar=step.T_world_lidar @ np.linalg.inv(T), deskewed=True,
+                           points=transformed(step.points, T),
+                           points_downsampled=None if step.points_downsampled is None else
+                           transformed(step.points_downsampled, T))
         return step
 
     def commit(self, scan: LidarScan, registration: OdometryStep) -> SlamStep:
@@ -200,7 +215,8 @@ class LidarSlam:
 
     def summary(self) -> dict:
         """The odometry's, the loops' and the graph's counters (for metrics.json)."""
-        data = {"odometry": {**self.odometry.summary(), "gap_scaled_guesses": self._gap_scans}}
+        data = {"odometry": {**self.odometry.summary(), "gap_scaled_guesses": self._gap_scans,
+                             "imu_deskewed": self._imu_deskewed}}
         if self.backend is not None:
             graph = self.backend.graph
             edges_by_kind: dict[str, int] = {}
@@ -210,14 +226,16 @@ class LidarSlam:
             data["graph"] = {"nodes": len(graph.nodes), "edges": edges_by_kind, "solver_failures": graph.failures}
             if self.backend.initialization:
                 data["graph"]["final_batch_start"] = self.backend.initialization
+            if self.backend.gps_summary is not None:
+                data["graph"]["gps"] = self.backend.gps_summary
             chain = self.backend.imu_chain
             if chain is not None:
                 data["graph"]["imu_factors"] = chain.factors
                 data["graph"]["imu_steps_without_imu"] = chain.skipped
                 if chain.params is not None and self._keyframes:
-                    bias = chain.latest_bias(len(self._keyframes) - 1)
+                    bias = chain.latest_bias()
                     data["graph"]["imu"] = {
-                        "first_keyframe": chain.first,
+                        "first_keyframe": chain.first, "gyro_calibration": chain.calibration,
                         "gravity_world": np.asarray(chain.gravity_world).tolist(),  # odometry world, m/s^2
                         "last_bias": {"accel": np.asarray(bias.accelerometer()).tolist(),
                                       "gyro": np.asarray(bias.gyroscope()).tolist()}}
@@ -242,17 +260,44 @@ class LidarSlam:
             self.backend.replace_first_keyframe(keyframe)
         return keyframe
 
+    def _imu_state(self) -> tuple[np.ndarray, np.ndarray | None, float] | None:
+        """What the IMU's own rotations need: ``R_lidar_imu``, the gyro bias (None before the
+        IMU chain starts) and the clock offset the chain uses; None for an uncalibrated IMU whose
+        rotation the chain has not estimated yet."""
+        chain = self.backend.imu_chain if self.backend is not None else None
+        if chain is None:
+            return (self.imu.T_lidar_imu[:3, :3], None, 0.0) if self.imu.calibrated else None
+        if not self.imu.calibrated and chain.params is None:
+            return None
+        bias = chain.latest_bias().gyroscope() if chain.params is not None else None
+        return chain.T_lidar_imu[:3, :3], bias, chain.clock_offset_s
+
+    def _deskewed_with_imu(self, scan: LidarScan, guess: np.ndarray) -> ImuDeskewed | None:
+        """``lidar.imu_deskew``: the scan deskewed with the gyro's rotation and the odometry's
+        constant velocity over the coming step; None without an IMU (or its rotation), point
+        times or samples over the sweep, and for the first two scans: the odometry deskews those
+        itself, the first again once the second gives the motion (with no velocity yet, the
+        first scan's map would keep a sweep's worth of the motion: 0.20 m ATE against 0.002 m
+        on the simulator's 12 s)."""
+        if self.imu is None or not self.config.lidar.imu_deskew or scan.times is None or len(self._stamps) < 2:
+            return None
+        state = self._imu_state()
+        if state is None:
+            return None
+        R_lidar_imu, bias, offset = state
+        velocity = guess[:3, :3].T @ guess[:3, 3] / max(scan.stamp - self._stamps[-1], 1e-3)
+        return imu_deskewed(scan, self.imu.imu, R_lidar_imu, velocity, bias, offset)
+
     def _seed_rotation_from_imu(self, t0: float, t1: float) -> bool:
         """Replace the odometry's rotation guess over [t0, t1] by the gyro's (bias from the pose
         graph's IMU chain once it has one); whether it did (the samples cover the step)."""
-        if not self.imu.samples.covers(t0, t1):
+        state = self._imu_state()
+        if state is None:
             return False
-        bias = None
-        chain = self.backend.imu_chain if self.backend is not None else None
-        if chain is not None and chain.params is not None and self._keyframes:
-            bias = chain.latest_bias(len(self._keyframes) - 1).gyroscope()
-        R_imu = integrate_rotation(self.imu.imu, t0, t1, bias)
-        R_li = self.imu.T_lidar_imu[:3, :3]
+        R_li, bias, offset = state
+        if not self.imu.samples.covers(t0 + offset, t1 + offset):
+            return False
+        R_imu = integrate_rotation(self.imu.imu, t0 + offset, t1 + offset, bias)
         guess = self.odometry.motion_guess()
         guess[:3, :3] = R_li @ R_imu @ R_li.T
         self.odometry.set_motion_guess(guess)

@@ -29,7 +29,8 @@ class Dataset(ABC):
     ``calibration`` (extrinsics, intrinsics, IMU noise), ``ground_truth`` (``T_world_lidar`` for
     lidar data sets, ``T_world_base`` (base = IMU) or ``T_world_cam0`` for camera ones;
     ``ground_truth_frame`` says which) and ``ground_truth_source`` (where it came from);
-    ``nominal_stamps`` is True when the scan stamps are frame index x a nominal period.
+    ``nominal_stamps`` is True when the scan stamps are frame index x a nominal period;
+    ``streams_imu`` is True when IMU samples come through :meth:`stream` instead (a bag).
     A scan that cannot be read comes out of :meth:`stream` as a ScanError record, so that
     the caller decides whether to skip it.
     """
@@ -47,6 +48,7 @@ class Dataset(ABC):
         self.ground_truth_frame = "lidar"
         self.ground_truth_source: str | None = None
         self.nominal_stamps = False
+        self.streams_imu = False
 
     @classmethod
     @abstractmethod

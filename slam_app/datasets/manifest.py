@@ -50,15 +50,11 @@ from slam_app.datasets.gps_table import read_gps_table
 from slam_app.datasets.kitti_raw import read_imu_noise, read_imu_table
 from slam_app.errors import InputError
 from slam_app.trajectory import Trajectory, read_trajectory
-from slam_app.types import Calibration, ImuBatch, ImuNoise, LidarScan
+from slam_app.types import MEMS_DATASHEET_NOISE, Calibration, ImuBatch, ImuNoise, LidarScan
 
 log = logging.getLogger(__name__)
 
 MARKER = "slam_app_recording"
-#: A consumer-grade MEMS IMU's data sheet (about a BMI088 / ICM-20948 class part), for an IMU
-#: the manifest gives no noise for: continuous-time densities.
-DEFAULT_IMU_NOISE = ImuNoise(gyro_noise_density=2.0e-4, gyro_random_walk=2.0e-5, accel_noise_density=2.0e-3,
-                             accel_random_walk=3.0e-3)
 
 
 class _Strict(BaseModel):
@@ -249,7 +245,7 @@ class ManifestDataset(Dataset):
         elif stream.noise_file is not None:
             noise = read_imu_noise(self._file(stream.noise_file, "imu.noise_file"))
         else:
-            noise = DEFAULT_IMU_NOISE
+            noise = MEMS_DATASHEET_NOISE
             log.warning("%s: imu has no noise densities; using a MEMS data sheet's (gyro %.1e rad/s/sqrt(Hz), "
                         "accel %.1e m/s^2/sqrt(Hz)): give imu.noise for yours", self.path,
                         noise.gyro_noise_density, noise.accel_noise_density)

@@ -117,6 +117,7 @@ class RosbagDataset(Dataset):
             raise InputError(self.path, f"cannot open bag: {exc}".splitlines()[0]) from None
         self.lidar_topic = self._choose(POINTCLOUD2, config.lidar_topic, "lidar")
         self.imu_topic = self._choose(IMU, config.imu_topic, "IMU")
+        self.streams_imu = self.imu_topic is not None
         self.image_topics = sorted(t for t, (kind, _) in self.topics.items() if kind in IMAGE_TYPES)
         if self.lidar_topic is None and self.imu_topic is None and not self.image_topics:
             raise InputError(self.path, f"no PointCloud2, Imu or Image topic; topics: {self._topic_list()}")

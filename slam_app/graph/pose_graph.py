@@ -145,7 +145,7 @@ class PoseGraph:
 
     def add_factor(self, kind: str, factor: gtsam.NonlinearFactor, new_values: dict[int, object]) -> None:
         """A non-edge factor (``kind`` e.g. ``imu``) and initial values of the variables it adds
-        (gtsam keys -> numpy vectors or imuBias.ConstantBias)."""
+        (gtsam keys -> numpy vectors, imuBias.ConstantBias or Pose3)."""
         self.extra_factors.append((kind, factor))
         self._pending_factors.add(factor)
         for key, value in new_values.items():
@@ -183,8 +183,12 @@ class PoseGraph:
     def _read(self, values: gtsam.Values) -> dict[int, np.ndarray]:
         for key, value in list(self._extra_estimate.items()):
             if values.exists(key):
-                self._extra_estimate[key] = (values.atConstantBias(key) if isinstance(value, gtsam.imuBias.ConstantBias)
-                                             else values.atVector(key))
+                if isinstance(value, gtsam.imuBias.ConstantBias):
+                    self._extra_estimate[key] = values.atConstantBias(key)
+                elif isinstance(value, gtsam.Pose3):
+                    self._extra_estimate[key] = values.atPose3(key)
+                else:
+                    self._extra_estimate[key] = values.atVector(key)
         return {node_id: values.atPose3(X(node_id)).matrix() for node_id in self.nodes}
 
     def update(self) -> None:
@@ -350,7 +354,7 @@ class PoseGraph:
 
 
 def _insert(values: gtsam.Values, key: int, value: object) -> None:
-    if isinstance(value, gtsam.imuBias.ConstantBias):
+    if isinstance(value, (gtsam.imuBias.ConstantBias, gtsam.Pose3)):
         values.insert(key, value)
     else:
         values.insert(key, np.asarray(value, dtype=np.float64))

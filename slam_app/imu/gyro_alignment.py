@@ -33,6 +33,9 @@ class GyroAlignment:
     robust per-axis std (rad, IMU frame) of the gyro-minus-VO rotation per interval at that
     offset, constant bias removed. ``gyro_noise_density``: that residual as a white-noise
     density, rad/s/sqrt(Hz) (rms over axes, divided by the square root of the median interval).
+    ``rms_noise_density``: the same from the residuals' plain RMS (median removed): what a
+    Gaussian factor with no robust kernel must carry, since the tails count there in full.
+    ``offset_sigma_s``: how well the data fix the offset (:func:`_offset_sigma`).
     ``offsets_s`` / ``costs``: the searched grid and its robust residual (rad^2)."""
 
     offset_s: float
@@ -40,6 +43,35 @@ class GyroAlignment:
     gyro_noise_density: float
     offsets_s: np.ndarray
     costs: np.ndarray
+    rms_noise_density: float
+
+    offset_sigma_s: float = float("inf")
+
+    def offset_determined(self, precision_s: float = 0.005) -> bool:
+        """Whether the data fix the offset to ``precision_s`` (``offset_sigma_s``)."""
+        return self.offset_sigma_s <= precision_s
+
+
+def _offset_sigma(stamps: np.ndarray, imu: ImuBatch, offset_s: float, residual_rad: np.ndarray,
+                  smooth_s: float = 0.05) -> float:
+    """The offset's standard deviation, linearised: shifting the intervals by ``d`` changes
+    each interval's gyro rotation by ``d (omega(t1) - omega(t0))``, so the offset's information
+    is ``sum |omega(t1) - omega(t0)|^2 / sigma^2`` (``sigma``: the residual per axis). A path
+    that turns at a constant rate (or not at all) has none, however small its residual.
+    ``omega`` at a time: the gyro's mean over +-``smooth_s``, and the share its white noise adds
+    to the sum (each sample's variance from consecutive differences) taken off."""
+    t = stamps + offset_s
+    hi = np.minimum(np.searchsorted(imu.stamps, t + smooth_s), len(imu))
+    lo = np.minimum(np.searchsorted(imu.stamps, t - smooth_s), hi - 1)
+    count = (hi - lo).astype(np.float64)
+    cumulative = np.vstack([np.zeros((1, 3)), np.cumsum(imu.gyro, axis=0)])
+    rate = (cumulative[hi] - cumulative[lo]) / count[:, None]
+    span = slice(int(lo.min()), int(hi.max()))
+    sample_variance = np.sum(np.mean(np.diff(imu.gyro[span], axis=0) ** 2, axis=0) / 2.0)  # summed over axes
+    noise = sample_variance * float(np.sum(1.0 / count[1:] + 1.0 / count[:-1]))
+    change = float(np.sum(np.diff(rate, axis=0) ** 2)) - noise
+    variance = float(np.mean(residual_rad**2))
+    return float(np.sqrt(variance / change)) if change > 0 else float("inf")
 
 
 def _vo_rotations(trajectory: Trajectory, R_imu_cam: np.ndarray) -> np.ndarray:
@@ -93,12 +125,15 @@ def align_gyro(trajectory: Trajectory, imu: ImuBatch, R_imu_cam: np.ndarray, sea
         log.warning("gyro alignment: best offset at the edge of the +-%.3f s search", search_s)
     if costs.max() < 1.1 * costs.min():
         log.warning("gyro alignment: the residual hardly depends on the offset (no turns?)")
-    residual = _robust_std(_residuals(trajectory.stamps, R_vo, imu, offset))
+    residuals = _residuals(trajectory.stamps, R_vo, imu, offset)
+    residual = _robust_std(residuals)
     interval = float(np.median(np.diff(trajectory.stamps)))
     density = float(np.sqrt(np.mean(residual**2)) / np.sqrt(interval))
+    rms = float(np.sqrt(np.mean((residuals - np.median(residuals, axis=0)) ** 2)) / np.sqrt(interval))
     log.info("gyro alignment: offset %+.4f s, residual %s mrad per %.3f s interval, density %.2e rad/s/sqrt(Hz)",
              offset, np.round(1e3 * residual, 3).tolist(), interval, density)
-    return GyroAlignment(offset, residual, density, offsets, costs)
+    sigma = _offset_sigma(trajectory.stamps, imu, offset, residual)
+    return GyroAlignment(offset, residual, density, offsets, costs, rms, sigma)
 
 
 def with_measured_gyro_noise(noise: ImuNoise, alignment: GyroAlignment) -> ImuNoise:

@@ -18,9 +18,10 @@ from dataclasses import dataclass
 
 import gtsam
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from slam_app.imu.gyro_alignment import GyroAlignment, align_gyro
-from slam_app.imu.preintegration import integrate_rotation
+from slam_app.imu.preintegration import GRAVITY, integrate_rotation
 from slam_app.imu.samples import gap_free_since
 from slam_app.trajectory import Trajectory
 from slam_app.types import ImuBatch
@@ -52,6 +53,91 @@ def _gyro_rotation_vectors(trajectory: Trajectory, imu: ImuBatch) -> np.ndarray:
     stamps = trajectory.stamps
     return np.array([gtsam.Rot3.Logmap(gtsam.Rot3(integrate_rotation(imu, float(stamps[k]), float(stamps[k + 1]))))
                      for k in range(len(stamps) - 1)])
+
+
+def _accelerations(trajectory: Trajectory, imu: ImuBatch, baseline_s: float = 1.0
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """At poses ``j`` of ``trajectory`` (``T_world_lidar``) with a pose ``baseline_s`` before
+    and after: the acceleration in the world (the second difference of the positions over the
+    baseline: a lidar's millimetres of position noise are 0.01 m/s^2 there, 1 m/s^2 over 0.1 s)
+    and the accelerometer's specific force over the same span in the IMU frame at ``j`` (its
+    samples rotated there by the gyro, weighted as the second difference weighs the
+    acceleration: a triangle); and the indices ``j``. The lever arm's share (omega x (omega x
+    r), a few mm/s^2 on a car) is left out."""
+    t, p = trajectory.stamps, trajectory.positions
+    rows, accel, force = [], [], []
+    for j in range(len(t)):
+        i = int(np.searchsorted(t, t[j] - baseline_s, side="right")) - 1
+        k = int(np.searchsorted(t, t[j] + baseline_s))
+        if i < 0 or k >= len(t):
+            continue
+        h1, h2 = t[j] - t[i], t[k] - t[j]
+        accel.append(2.0 * ((p[k] - p[j]) / h2 - (p[j] - p[i]) / h1) / (h1 + h2))
+        inside = np.flatnonzero((imu.stamps >= t[i]) & (imu.stamps <= t[k]))
+        s = imu.stamps[inside]
+        weight = np.where(s <= t[j], (s - t[i]) / h1, (t[k] - s) / h2)
+        # each sample's frame relative to the frame at t[j], by the gyro (zero-order hold)
+        steps = gtsam_exp(imu.gyro[inside[:-1]] * np.diff(s)[:, None])
+        R_first = np.empty((len(inside), 3, 3))
+        R_first[0] = np.eye(3)
+        for n, step in enumerate(steps):
+            R_first[n + 1] = R_first[n] @ step
+        R_j = R_first[int(np.searchsorted(s, t[j]))]
+        rotated = np.einsum("ji,njk,nk->ni", R_j, R_first, imu.accel[inside])
+        force.append(weight @ rotated / max(weight.sum(), 1e-12))
+        rows.append(j)
+    return np.array(accel).reshape(-1, 3), np.array(force).reshape(-1, 3), np.array(rows, dtype=int)
+
+
+def gtsam_exp(rotation_vectors: np.ndarray) -> np.ndarray:
+    """(N, 3, 3) rotation matrices of (N, 3) rotation vectors."""
+    return Rotation.from_rotvec(rotation_vectors).as_matrix() if len(rotation_vectors) else np.zeros((0, 3, 3))
+
+
+def gravity_from_accelerations(accel_world: np.ndarray, down_hint: np.ndarray, min_spread: float = 0.1
+                               ) -> np.ndarray | None:
+    """Gravity in the trajectory's world with no lidar-IMU rotation, for a vehicle on the
+    ground: its accelerations (turns, speed changes) lie in the horizontal plane, so gravity is
+    that plane's normal (the least direction of the accelerations), 9.81 m/s^2 on the side of
+    ``down_hint``. A road's grade tilts it by as much. None when the accelerations do not span
+    a plane (the second direction under ``min_spread`` of the first: a straight line at constant
+    speed)."""
+    _, spread, Vt = np.linalg.svd(accel_world, full_matrices=True)
+    if len(spread) < 2 or spread[0] <= 0 or spread[1] < min_spread * spread[0]:
+        return None
+    normal = Vt[2] * GRAVITY
+    return normal if normal @ down_hint >= 0 else -normal
+
+
+def hand_eye_rotation(trajectory: Trajectory, imu: ImuBatch, rotation_sigma_rad: float = 1e-3,
+                      force_sigma: float = 0.1) -> np.ndarray:
+    """A closed-form ``R_imu_lidar`` from no prior guess (Kabsch, no bias, the clocks taken as
+    one), a start for :func:`align_lidar_imu` however the IMU is mounted: the rotation that best
+    carries the lidar's rotation vectors onto the gyro's over the same intervals and, once
+    gravity is found in the lidar's world (:func:`gravity_from_accelerations`), the specific
+    forces the lidar's motion implies onto the accelerometer's, each pair weighted by its sigma.
+    A vehicle that only turns about its vertical fixes no more than that axis by its rotations;
+    gravity fixes it too and the accelerations of its turns and speed changes the heading."""
+    w_lidar = _lidar_rotation_vectors(trajectory)
+    w_imu = _gyro_rotation_vectors(trajectory, imu)
+
+    def kabsch(M: np.ndarray) -> np.ndarray:
+        U, _, Vt = np.linalg.svd(M)
+        return U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))]) @ Vt
+
+    M = w_imu.T @ w_lidar / rotation_sigma_rad**2
+    R = kabsch(M)
+    accel_world, f_imu, rows = _accelerations(trajectory, imu)
+    if len(rows) < 4:
+        return R
+    R_world_lidar = trajectory.poses[rows, :3, :3]
+    # the lidar's "down" as the rotations alone map it: the accelerometer's mean, pointed down
+    down_world = np.einsum("nij,j->ni", R_world_lidar, -(R.T @ f_imu.mean(axis=0))).mean(axis=0)
+    gravity = gravity_from_accelerations(accel_world, down_world)
+    if gravity is None:
+        return R
+    f_lidar = np.einsum("nji,nj->ni", R_world_lidar, accel_world - gravity)
+    return kabsch(M + f_imu.T @ f_lidar / force_sigma**2)
 
 
 def fit_rotation(w_imu: np.ndarray, w_lidar: np.ndarray, dt: np.ndarray, R_initial: np.ndarray,

@@ -14,7 +14,7 @@ from collections.abc import Callable
 import numpy as np
 
 from slam_app import __version__
-from slam_app.config import SlamConfig
+from slam_app.config import GpsInsConfig, SlamConfig
 from slam_app.datasets.base import Dataset
 from slam_app.errors import InputError
 from slam_app.evaluation import evaluate_interpolated
@@ -23,6 +23,7 @@ from slam_app.imu.preintegration import check_imu
 from slam_app.pipelines.lifecycle import run_lifecycle
 from slam_app.session import RunDirectory
 from slam_app.trajectory import Trajectory
+from slam_app.types import Calibration
 
 log = logging.getLogger(__name__)
 
@@ -31,6 +32,14 @@ def can_run_gps_ins(dataset: Dataset) -> bool:
     """An IMU with its noise and GPS fixes (the manifest loader declares both)."""
     return (dataset.imu is not None and dataset.gps is not None and dataset.calibration is not None
             and dataset.calibration.imu_noise is not None)
+
+
+def gps_ins_settings(calibration: Calibration, options: GpsInsConfig) -> GpsInsSettings:
+    """The GPS-INS settings of a recording: its lever arm and fix sigma (else the config's)."""
+    lever_arm = np.zeros(3) if calibration.gps_lever_arm is None else calibration.gps_lever_arm
+    return GpsInsSettings(gps_sigma_m=calibration.gps_sigma_m or options.gps_sigma_m,
+                          lever_arm=tuple(float(v) for v in lever_arm), fix_every=options.fix_every,
+                          gate_probability=options.gate_probability, huber_k=options.huber_k)
 
 
 class GpsInsJob:
@@ -48,10 +57,7 @@ class GpsInsJob:
         dataset, options = self.dataset, self.config.gps_ins
         check_imu(dataset.imu, str(dataset.path))
         calibration = dataset.calibration
-        lever_arm = np.zeros(3) if calibration.gps_lever_arm is None else calibration.gps_lever_arm
-        settings = GpsInsSettings(gps_sigma_m=calibration.gps_sigma_m or options.gps_sigma_m,
-                                  lever_arm=tuple(float(v) for v in lever_arm), fix_every=options.fix_every,
-                                  gate_probability=options.gate_probability, huber_k=options.huber_k)
+        settings = gps_ins_settings(calibration, options)
         started = time.perf_counter()
         walk = None
         try:

@@ -11,9 +11,10 @@ from __future__ import annotations
 import logging
 import resource
 import time
+from collections import deque
 from collections.abc import Callable, Iterable, Iterator
 from contextlib import closing
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -25,6 +26,8 @@ from slam_app.datasets.base import Dataset, StreamItem
 from slam_app.errors import InputError, ScanError
 from slam_app.evaluation import evaluate
 from slam_app.graph.georeference import georeference
+from slam_app.graph.gps_factors import GpsLink
+from slam_app.graph.gps_ins import calibrate_bias_walk
 from slam_app.graph.imu_factors import LidarImu
 from slam_app.graph.io import format_g2o, graph_json
 from slam_app.graph.pose_graph import Edge
@@ -32,12 +35,13 @@ from slam_app.imu.lidar_imu_alignment import align_over_gap_free_span
 from slam_app.imu.samples import ImuSamples
 from slam_app.jsonio import to_json
 from slam_app.mapping import build_map, write_map_ply
+from slam_app.pipelines.gps_ins import gps_ins_settings
 from slam_app.pipelines.lifecycle import run_lifecycle
 from slam_app.pipelines.prefetch import read_ahead
 from slam_app.pipelines.profile import ProfiledConfig, profile_config
 from slam_app.session import CHECKPOINT, RunDirectory
 from slam_app.trajectory import Trajectory
-from slam_app.types import ImuBatch, LidarScan
+from slam_app.types import MEMS_DATASHEET_NOISE, ImuBatch, LidarScan
 
 log = logging.getLogger(__name__)
 
@@ -75,13 +79,70 @@ def timed_records(stream: Iterable[StreamItem], timer: StageTimer) -> Iterator[S
 
 def lidar_imu_link(dataset: Dataset) -> LidarImu | None:
     """The recording's IMU samples with what lidar-inertial needs (noise, T_base_lidar), else
-    None. (A loader that only streams its IMU, a bag, has no IMU calibration to use yet.)"""
+    None; for a recording that streams an IMU it has no calibration for (a bag), an
+    uncalibrated link (``LidarImu.calibrated``: data-sheet noise, the rotation and clock offset
+    estimated by the IMU chain) that the stream's samples fill."""
     calibration = dataset.calibration
     if dataset.imu is None or calibration is None or calibration.imu_noise is None or calibration.T_base_lidar is None:
+        if dataset.streams_imu and dataset.imu is None:
+            return LidarImu(MEMS_DATASHEET_NOISE, np.eye(4), ImuSamples(), calibrated=False)
         return None
     T_base_imu = calibration.T_base_imu if calibration.T_base_imu is not None else np.eye(4)
     return LidarImu(calibration.imu_noise, np.linalg.inv(calibration.T_base_lidar) @ T_base_imu,
                     ImuSamples(dataset.imu))
+
+
+def gps_link(dataset: Dataset, default_sigma_m: float) -> GpsLink | None:
+    """The recording's GPS fixes with the antenna in the lidar frame (its lever arm is in the
+    IMU's, the calibration's base) and their sigma (the manifest's, else ``default_sigma_m``), else None."""
+    calibration = dataset.calibration
+    if dataset.gps is None or calibration is None or calibration.T_base_lidar is None:
+        return None
+    lever = np.zeros(3) if calibration.gps_lever_arm is None else calibration.gps_lever_arm
+    T_lidar_base = np.linalg.inv(calibration.T_base_lidar)
+    return GpsLink(dataset.gps, T_lidar_base[:3, :3] @ lever + T_lidar_base[:3, 3],
+                   calibration.gps_sigma_m or default_sigma_m)
+
+
+def calibrated_imu_link(dataset: Dataset, config: SlamConfig) -> tuple[LidarImu | None, dict | None]:
+    """:func:`lidar_imu_link`, with the IMU's bias random walks scaled to what its GPS-INS
+    innovations are consistent with when the recording has GPS (``graph.with_imu.bias_walk_from_gps``,
+    :func:`calibrate_bias_walk` over the recording's whole IMU and GPS); and what was done, for
+    metrics.json (None: nothing to report)."""
+    link = lidar_imu_link(dataset)
+    if link is None or not config.graph.imu_factors:
+        return link, None
+    if not link.calibrated:
+        log.warning("%s: the IMU has no calibration: its noise is a MEMS data sheet's, its rotation to "
+                    "the lidar and its clock offset are estimated from the data, its lever arm taken as zero; "
+                    "bind a calibration in a recording manifest (slam-app datasets)", dataset.path)
+        return link, {"source": "no calibration: a MEMS data sheet's noise, rotation and clock estimated"}
+    if dataset.gps is None or not config.graph.with_imu.bias_walk_from_gps:
+        return link, {"source": "calibration (data sheet)"}
+    started = time.perf_counter()
+    try:
+        walk, _ = calibrate_bias_walk(link.imu, dataset.gps, link.noise, gps_ins_settings(dataset.calibration,
+                                                                                            config.gps_ins))
+    except ValueError as exc:  # too few fixes, or an attitude they leave unobservable
+        log.warning("%s: the IMU's bias walk stays the data sheet's: GPS-INS could not calibrate it: %s",
+                    dataset.path, exc)
+        return link, {"source": "calibration (data sheet)", "gps_ins_skipped": str(exc)}
+    noise = replace(link.noise, gyro_random_walk=link.noise.gyro_random_walk * walk.factor,
+                    accel_random_walk=link.noise.accel_random_walk * walk.factor)
+    log.info("IMU bias random walks x%g of the data sheet's (GPS-INS innovations over %d fixes, %.1f s)",
+             walk.factor, len(dataset.gps), time.perf_counter() - started)
+    return replace(link, noise=noise), {
+        "source": "calibration, bias walks scaled by GPS-INS", "bias_walk_factor": walk.factor,
+        "mean_nis_tried": {str(k): v for k, v in walk.mean_nis.items()},
+        "accel_random_walk": noise.accel_random_walk, "gyro_random_walk": noise.gyro_random_walk}
+
+
+IMU_WAIT_S = 0.1  # a scan waits for streamed IMU samples this far past its sweep's end
+MAX_WAITING_SCANS = 20  # ... unless this many scans wait (the IMU stopped): then they go on without
+
+
+def _sweep_end(scan: LidarScan) -> float:
+    return scan.stamp + (float(scan.times.max()) if scan.times is not None and len(scan.times) else 0.0)
 
 
 class LidarMappingJob:
@@ -112,6 +173,7 @@ class LidarMappingJob:
         self.other_records = 0
         self.imu_unused: str | None = None  # why streamed IMU records went unused, once seen
         self.imu_linked = lidar_imu_link(dataset) is not None
+        self.imu_noise: dict | None = None  # where the IMU factors' noise came from
         self.scans_seen = 0
         self.resumed: list[dict] = []
         self.timer = StageTimer()
@@ -120,7 +182,8 @@ class LidarMappingJob:
         self.checkpoint_s = 0.0
         saved = run.read_checkpoint() if resume else None
         if saved is None:
-            self.slam = LidarSlam(config, lidar_imu_link(dataset))
+            link, self.imu_noise = calibrated_imu_link(dataset, config)
+            self.slam = LidarSlam(config, link, gps_link(dataset, config.gps_ins.gps_sigma_m))
             if resume:
                 log.warning("%s: no checkpoint was written; mapping again from the first scan", run.path)
                 run.rewind(0, 0)
@@ -139,7 +202,7 @@ class LidarMappingJob:
         if self.slam.config != self.config:
             raise InputError(self.run.path / "config.yaml", "differs from the configuration of the checkpoint")
         for name in ("scans_seen", "scan_indices", "register_ms", "skipped", "deskewed_scans", "other_records",
-                     "resumed"):
+                     "resumed", "imu_noise"):
             setattr(self, name, progress[name])
         self.timer.total_s.update(progress["stage_s"])
         self.started -= progress["wall_s"]
@@ -152,7 +215,8 @@ class LidarMappingJob:
         """The counters a resumed run needs beside the core's state."""
         return {"version": __version__, "scans_seen": self.scans_seen, "scan_indices": self.scan_indices,
                 "register_ms": self.register_ms, "skipped": self.skipped, "deskewed_scans": self.deskewed_scans,
-                "other_records": self.other_records, "resumed": self.resumed, "stage_s": dict(self.timer.total_s),
+                "other_records": self.other_records, "resumed": self.resumed, "imu_noise": self.imu_noise,
+                "stage_s": dict(self.timer.total_s),
                 "wall_s": time.perf_counter() - self.started}
 
     # the steps ----------------------------------------------------------------------------
@@ -180,15 +244,11 @@ class LidarMappingJob:
         """``trajectory_enu_tum.txt``: the trajectory carried into the GPS frame by the rigid
         transform that best fits its antenna track to the fixes (a recording with GPS; the fixes
         do not change the trajectory itself)."""
-        dataset = self.dataset
-        calibration = dataset.calibration
-        if dataset.gps is None or calibration is None or calibration.T_base_lidar is None:
+        link = gps_link(self.dataset, self.config.gps_ins.gps_sigma_m)
+        if link is None:
             return None
-        lever = np.zeros(3) if calibration.gps_lever_arm is None else calibration.gps_lever_arm
-        T_lidar_base = np.linalg.inv(calibration.T_base_lidar)  # base: the IMU, whose frame the lever arm is in
-        p_lidar_antenna = T_lidar_base[:3, :3] @ lever + T_lidar_base[:3, 3]
         try:
-            placed = georeference(trajectory, dataset.gps, p_lidar_antenna, calibration.gps_sigma_m or 0.3)
+            placed = georeference(trajectory, link.fixes, link.p_lidar_antenna, link.sigma_m)
         except ValueError as exc:
             log.warning("no georeferenced trajectory: %s", exc)
             return {"skipped": str(exc)}
@@ -222,28 +282,47 @@ class LidarMappingJob:
 
     def stream(self) -> None:
         """Every record of the data set through the core, in time order (from the first scan not
-        seen yet); bad scans skipped."""
+        seen yet); bad scans skipped. With an IMU streamed beside the scans (a bag), each scan
+        waits until the samples reach past its sweep (``IMU_WAIT_S`` more, the clock offset
+        search), so that its deskewing and its keyframe's IMU factor have them."""
         remaining = None if self.max_frames is None else self.max_frames - self.scans_seen
         stream = self.dataset.stream(self.start + self.scans_seen, remaining) if remaining != 0 else iter(())
+        streamed = self.dataset.streams_imu and self.imu_linked
+        pending: deque[LidarScan | ScanError] = deque()
+        last_imu = -np.inf
         with closing(timed_records(stream, self.timer)) as records:  # an error here stops the reader
             for item in records:
-                if isinstance(item, ScanError):
-                    self.scans_seen += 1
-                    self.skip(item)
-                elif isinstance(item, LidarScan):
-                    self.scans_seen += 1
-                    self.process(item)
-                else:  # camera frames; IMU records (the core has the declared ``dataset.imu`` already)
+                if isinstance(item, (ScanError, LidarScan)):
+                    pending.append(item)
+                elif isinstance(item, ImuBatch) and streamed:
+                    if len(item) and item.stamps[-1] > last_imu:  # (a resumed stream repeats some)
+                        fresh = item.stamps > last_imu
+                        self.slam.add_imu(ImuBatch(item.stamps[fresh], item.gyro[fresh], item.accel[fresh]))
+                        last_imu = float(item.stamps[-1])
+                else:  # camera frames; IMU records with nothing to use them
                     self.other_records += 1
                     if isinstance(item, ImuBatch) and self.imu_unused is None and not self.imu_linked:
                         self.imu_unused = ("IMU samples with no calibration to use them (T_imu_lidar, noise): "
                                            "mapped lidar-only; bind them in a recording manifest (slam-app datasets)")
                         log.warning("%s: %s", self.dataset.path, self.imu_unused)
-                    continue
-                if self.on_scan is not None:
-                    self.on_scan(self.scans_seen)
-                if self.on_update is not None:
-                    self.on_update(self.slam)
+                while pending and (not streamed or len(pending) > MAX_WAITING_SCANS
+                                   or not isinstance(pending[0], LidarScan) or _sweep_end(pending[0]) + IMU_WAIT_S
+                                   <= last_imu):
+                    self.take(pending.popleft())
+            while pending:
+                self.take(pending.popleft())
+
+    def take(self, item: LidarScan | ScanError) -> None:
+        """One scan (or a scan that could not be read) through the core, and the callbacks."""
+        self.scans_seen += 1
+        if isinstance(item, ScanError):
+            self.skip(item)
+        else:
+            self.process(item)
+        if self.on_scan is not None:
+            self.on_scan(self.scans_seen)
+        if self.on_update is not None:
+            self.on_update(self.slam)
 
     def process(self, scan: LidarScan) -> None:
         t0 = time.perf_counter()
@@ -380,6 +459,7 @@ class LidarMappingJob:
             },
             "skipped_scans": self.skipped,
             "resumed": self.resumed,
+            "imu_noise": self.imu_noise,
             "wall_time_s": wall,
             "odometry": summary["odometry"],
             "scans_per_s": processed / loop_time if loop_time > 0 else None,
