@@ -57,6 +57,28 @@ def test_streams_land_on_the_recordings_clock(tmp_path):
     assert dataset.calibration.imu_noise.rate_hz == pytest.approx(100.0)
 
 
+def test_an_imu_topic_of_a_bag_lands_on_the_recordings_clock(tmp_path):
+    """The IMU from a bag's sensor_msgs/Imu topic (header stamps, the stream's clock offset
+    taken off), beside GPS from its table; a topic not in the bag is one line naming both."""
+    from slam_app.types import ImuBatch
+    from tests.helpers import write_bag
+
+    _streams(tmp_path)
+    t = 100.0 + np.arange(0.0, 20.0, 0.01)
+    gyro = np.column_stack([np.sin(t), np.cos(t), 0.1 * t])
+    accel = np.column_stack([np.zeros_like(t), 0.5 * np.ones_like(t), np.full_like(t, 9.81)])
+    write_bag(tmp_path / "imu.bag", "ros1", [(100.0, np.zeros((1, 3)), None)], lidar_topic=None,
+              imu=ImuBatch(t, gyro, accel))
+    dataset = open_dataset(_manifest(tmp_path, imu__path="imu.bag", imu__format="rosbag", imu__topic="/imu"))
+    np.testing.assert_allclose(dataset.imu.stamps, t - 100.0, atol=1e-9)
+    np.testing.assert_allclose(dataset.imu.gyro, gyro)
+    np.testing.assert_allclose(dataset.imu.accel, accel)
+    with pytest.raises(InputError, match="'/imu0' not in the bag; topics: /imu"):
+        open_dataset(_manifest(tmp_path, imu__path="imu.bag", imu__format="rosbag", imu__topic="/imu0"))
+    with pytest.raises(InputError, match="imu.topic is for format rosbag"):
+        open_dataset(_manifest(tmp_path, imu__topic="/imu"))
+
+
 @pytest.mark.parametrize(("changes", "message"), [
     ({"imu__rate": 100}, "imu.rate: unknown key"),
     ({"imu__path": "nope.txt"}, "imu.path:"),

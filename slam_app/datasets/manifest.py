@@ -10,6 +10,7 @@
     imu:
       path: imu.txt
       format: gtsam_kitti          # gtsam_kitti (Time dt accel gyro) | euroc_csv (ns, gyro, accel)
+                                   # | rosbag (a bag's sensor_msgs/Imu messages; topic: /imu)
       clock_offset_s: 46534.988
       noise_file: metadata.txt     # gtsam's KITTI metadata; or noise: {gyro_noise_density: ...}
     gps:
@@ -48,6 +49,7 @@ from slam_app.datasets.base import Dataset, StreamItem, check_increasing, read_s
 from slam_app.datasets.euroc import read_imu_csv
 from slam_app.datasets.gps_table import read_gps_table
 from slam_app.datasets.kitti_raw import read_imu_noise, read_imu_table
+from slam_app.datasets.rosbag import read_imu_topic
 from slam_app.errors import InputError
 from slam_app.trajectory import Trajectory, read_trajectory
 from slam_app.types import MEMS_DATASHEET_NOISE, Calibration, ImuBatch, ImuNoise, LidarScan
@@ -97,7 +99,8 @@ class ImuNoiseSpec(_Strict):
 
 
 class ImuStream(_Stream):
-    format: Literal["gtsam_kitti", "euroc_csv"]
+    format: Literal["gtsam_kitti", "euroc_csv", "rosbag"]
+    topic: str | None = Field(None, description="rosbag: the sensor_msgs/Imu topic (None: the one with most messages)")
     noise: ImuNoiseSpec | None = None
     noise_file: str | None = Field(None, description="gtsam's KittiEquivBiasedImu_metadata.txt layout")
 
@@ -231,9 +234,14 @@ class ManifestDataset(Dataset):
 
     def _read_imu(self, stream: ImuStream) -> tuple[ImuBatch, ImuNoise]:
         path = self._file(stream.path, "imu.path")
+        if stream.topic is not None and stream.format != "rosbag":
+            raise InputError(self.path, f"imu.topic is for format rosbag, not {stream.format}")
         if stream.format == "gtsam_kitti":
             imu = read_imu_table(path, time_offset_s=stream.clock_offset_s)
             check_increasing(imu.stamps, path, "IMU timestamps")
+        elif stream.format == "rosbag":
+            imu, _ = read_imu_topic(path, stream.topic)
+            imu = imu.shifted(stream.clock_offset_s)
         else:
             imu = read_imu_csv(path, time_offset_s=stream.clock_offset_s)
         if len(imu) < 2:

@@ -42,6 +42,43 @@ def header_stamp(msg) -> float:
     return float(msg.header.stamp.sec) + float(msg.header.stamp.nanosec) * 1e-9
 
 
+def read_imu_topic(path: Path, topic: str | None = None) -> tuple[ImuBatch, str]:
+    """Every ``sensor_msgs/Imu`` message of ``topic`` in the bag at ``path`` (the topic with the
+    most IMU messages when None) as one batch, header stamps; and the topic read. InputError
+    for a bag that cannot be read, a missing or mistyped topic, stamps that go backwards."""
+    from rosbags.highlevel import AnyReader
+    from rosbags.typesys import Stores, get_typestore
+
+    try:
+        with AnyReader(_bag_paths(Path(path)), default_typestore=get_typestore(Stores.ROS2_HUMBLE)) as reader:
+            topics = {c.topic: (c.msgtype, c.msgcount) for c in reader.connections}
+            listed = ", ".join(f"{t} ({k})" for t, (k, _) in sorted(topics.items())) or "none"
+            if topic is None:
+                imu_topics = {t: n for t, (kind, n) in topics.items() if kind == IMU}
+                if not imu_topics:
+                    raise InputError(path, f"no sensor_msgs/Imu topic in the bag; topics: {listed}")
+                topic = max(sorted(imu_topics), key=lambda t: imu_topics[t])
+            elif topic not in topics:
+                raise InputError(path, f"IMU topic {topic!r} not in the bag; topics: {listed}")
+            elif topics[topic][0] != IMU:
+                raise InputError(path, f"topic {topic!r} is {topics[topic][0]}, not {IMU}")
+            rows = []
+            connections = [c for c in reader.connections if c.topic == topic]
+            for connection, _, rawdata in reader.messages(connections=connections):
+                msg = reader.deserialize(rawdata, connection.msgtype)
+                w, a = msg.angular_velocity, msg.linear_acceleration
+                rows.append((header_stamp(msg), w.x, w.y, w.z, a.x, a.y, a.z))
+    except InputError:
+        raise
+    except Exception as exc:  # rosbags raises ReaderError, AnyReaderError, OSError...
+        raise InputError(path, f"cannot read bag: {exc}".splitlines()[0]) from None
+    table = np.array(rows, dtype=np.float64).reshape(-1, 7)
+    bad = np.flatnonzero(np.diff(table[:, 0]) <= 0)
+    if bad.size:
+        raise InputError(path, f"{topic}: IMU header stamps go backwards or repeat at message {int(bad[0]) + 1}")
+    return ImuBatch(table[:, 0], table[:, 1:4], table[:, 4:7]), topic
+
+
 def pointcloud2_to_raw(msg, source: str) -> RawCloud:
     """sensor_msgs/PointCloud2 -> RawCloud (x, y, z; intensity, time and ring fields if present,
     picked by :func:`~slam_app.datasets.pointcloud_io.raw_cloud_from_fields`)."""
