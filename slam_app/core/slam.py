@@ -54,13 +54,15 @@ class SlamStep:
 class SlamResult:
     """The end of a run: the odometry and the optimised (per scan, corrected with its keyframe)
     trajectories, the optimised keyframe poses, the pose graph (None when ``graph.enabled`` is
-    off) and the IMU factors as ``imu`` edges."""
+    off), the IMU factors as ``imu`` edges and, when GPS factors were in the final batch, the
+    odometry world's pose in the GPS frame they estimated with it."""
 
     odometry: Trajectory
     trajectory: Trajectory
     keyframe_poses: dict[int, np.ndarray]
     graph: PoseGraph | None
     imu_edges: list[Edge]
+    T_gps_world: np.ndarray | None = None
 
 
 class LidarSlam:
@@ -200,7 +202,7 @@ class LidarSlam:
         chain = self.backend.imu_chain
         imu_edges = chain.export_edges() if chain is not None else []
         return SlamResult(odometry, self._corrected(odometry, keyframe_poses), keyframe_poses, self.backend.graph,
-                          imu_edges)
+                          imu_edges, self.backend.T_gps_world)
 
     def place_descriptors(self) -> np.ndarray:
         """One Scan Context descriptor per keyframe (K, rings, sectors): the loop search's (of

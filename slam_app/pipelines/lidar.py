@@ -235,15 +235,16 @@ class LidarMappingJob:
         alignment = self.lidar_imu_alignment(result.odometry)
         if alignment is not None:
             metrics["lidar_imu_alignment"] = alignment
-        placed = self.write_georeferenced(result.trajectory)
+        placed = self.write_georeferenced(result.trajectory, result.T_gps_world)
         if placed is not None:
             metrics["georeference"] = placed
         return metrics
 
-    def write_georeferenced(self, trajectory: Trajectory) -> dict | None:
-        """``trajectory_enu_tum.txt``: the trajectory carried into the GPS frame by the rigid
-        transform that best fits its antenna track to the fixes (a recording with GPS; the fixes
-        do not change the trajectory itself)."""
+    def write_georeferenced(self, trajectory: Trajectory, T_gps_world: np.ndarray | None) -> dict | None:
+        """``trajectory_enu_tum.txt``: the trajectory in the GPS frame (a recording with GPS), by
+        the ``T_gps_world`` the final batch estimated with its GPS factors, else by the rigid
+        transform that best fits the trajectory's antenna track to the fixes (the fixes then do
+        not change the trajectory itself); with the fit's residuals either way."""
         link = gps_link(self.dataset, self.config.gps_ins.gps_sigma_m)
         if link is None:
             return None
@@ -252,10 +253,13 @@ class LidarMappingJob:
         except ValueError as exc:
             log.warning("no georeferenced trajectory: %s", exc)
             return {"skipped": str(exc)}
-        self.run.write_trajectory(trajectory.transformed(placed.T_gps_world), prefix="trajectory_enu")
+        summary = {**placed.summary(), "T_gps_world_from": "rigid fit"}
+        if T_gps_world is not None:
+            summary.update(T_gps_world=T_gps_world.tolist(), T_gps_world_from="the graph's GPS factors")
+        self.run.write_trajectory(trajectory.transformed(np.array(summary["T_gps_world"])), prefix="trajectory_enu")
         log.info("georeferenced with %d GPS fixes (%d gated), residual rms %.3f m", placed.used.size,
-                 placed.gated.size, placed.summary()["residual_rms_m"])
-        return placed.summary()
+                 placed.gated.size, summary["residual_rms_m"])
+        return summary
 
     def lidar_imu_alignment(self, odometry: Trajectory) -> dict | None:
         """The lidar-IMU clock offset and rotation measured against the lidar odometry over the
