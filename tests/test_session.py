@@ -152,7 +152,7 @@ def test_kill_9_at_several_points_then_resume_gives_the_uninterrupted_run(kitti_
     config = tmp_path / "checkpoints.yaml"
     config.write_text("run:\n  checkpoint_interval_s: 1.0\n")
     options = ["--config", config]
-    for kill_after in (8, 45, 85):
+    for kill_after in (8, 40, 70):  # (the last with 31 scans and the final batch to go: more than 1 s)
         process = _start_map(kitti_scans, out, *options)
         _wait_for_scans(out, kill_after)
         written = _lines_written(out)
