@@ -289,9 +289,9 @@ class GraphWithImuConfig(GraphSolverConfig):
     gravity_window_s: float = Field(10.0, gt=0, description="the IMU chain starts once the keyframes the IMU covers "
                                     "span this long (s): gravity and the first velocity are fitted to them")
     measure_gyro: bool = Field(True, description="at the IMU chain's start, align the gyro with those keyframes' "
-                               "rotations: apply the clock offset found (when they turned enough to fix it) and raise "
-                               "the gyro's white noise to the RMS of its rotations against the lidar's (never below "
-                               "the data sheet's); metrics.json graph.imu.gyro_calibration")
+                               "rotations and raise its white noise to the RMS of its rotations against the lidar's "
+                               "(never below the data sheet's); the clock offset found is reported (applied only for "
+                               "an IMU with no calibration); metrics.json graph.imu.gyro_calibration")
     bias_walk_from_gps: bool = Field(True, description="with GPS fixes in the recording: scale the IMU's bias random "
                                      "walks by the factor its GPS-INS innovations are consistent with "
                                      "(gps_ins.calibrate_bias_walk over the recording's IMU and GPS) before the IMU "

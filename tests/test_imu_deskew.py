@@ -40,13 +40,30 @@ def test_each_point_comes_back_to_the_stamp():
 
 
 def test_the_clock_offset_is_applied_and_an_uncovered_sweep_is_refused():
-    imu, scan, world, velocity = _sweep(offset_s=0.03)
-    out = imu_deskewed(scan, imu, R_LIDAR_IMU, velocity, clock_offset_s=0.03)
-    at_stamp = out.scan.points @ out.T_stamp_middle[:3, :3].T + out.T_stamp_middle[:3, 3]
-    assert np.abs(at_stamp - world).max() < 1e-9
-    late = LidarScan(0, 5.0, scan.points, times=scan.times)
-    assert imu_deskewed(late, imu, R_LIDAR_IMU, velocity) is None
-    assert imu_deskewed(LidarScan(0, 1.0, scan.points), imu, R_LIDAR_IMU, velocity) is None
+    """A changing rate on an IMU clock 30 ms ahead: with the offset the points come back to the
+    stamp, without it they do not; a sweep the samples do not cover, or no times, get None."""
+    from slam_app.imu.preintegration import integrate_rotation
+
+    stamps = np.arange(0.0, 2.0, 0.005) + 0.03
+    gyro = np.column_stack([0.3 * np.sin(7 * stamps), 0.2 * np.cos(5 * stamps), 1.0 + 2.0 * np.sin(11 * stamps)])
+    imu = ImuBatch(stamps, gyro, np.zeros_like(gyro))
+    rng = np.random.default_rng(2)
+    world = rng.normal(size=(200, 3)) * 10.0
+    times = rng.uniform(-0.05, 0.05, 200)
+    R_stamp = integrate_rotation(imu, 0.5, 1.03)
+    measured = np.stack([R_LIDAR_IMU @ (R_stamp.T @ integrate_rotation(imu, 0.5, 1.03 + t)).T @ R_LIDAR_IMU.T @ p
+                         for p, t in zip(world, times)])
+    scan = LidarScan(0, 1.0, measured, times=times)
+
+    def error(offset: float) -> float:
+        out = imu_deskewed(scan, imu, R_LIDAR_IMU, np.zeros(3), clock_offset_s=offset)
+        at_stamp = out.scan.points @ out.T_stamp_middle[:3, :3].T + out.T_stamp_middle[:3, 3]
+        return float(np.abs(at_stamp - world).max())
+
+    assert error(0.03) < 1e-9
+    assert error(0.0) > 1e-3 and error(-0.03) > 1e-3
+    assert imu_deskewed(LidarScan(0, 5.0, measured, times=times), imu, R_LIDAR_IMU, np.zeros(3)) is None
+    assert imu_deskewed(LidarScan(0, 1.0, measured), imu, R_LIDAR_IMU, np.zeros(3)) is None
 
 
 def test_a_changing_rate_is_followed_sample_by_sample():

@@ -73,7 +73,7 @@ def test_an_imu_topic_of_a_bag_lands_on_the_recordings_clock(tmp_path):
     np.testing.assert_allclose(dataset.imu.stamps, t - 100.0, atol=1e-9)
     np.testing.assert_allclose(dataset.imu.gyro, gyro)
     np.testing.assert_allclose(dataset.imu.accel, accel)
-    with pytest.raises(InputError, match="'/imu0' not in the bag; topics: /imu"):
+    with pytest.raises(InputError, match=r"'/imu0' not in bag; topics: /imu \(sensor_msgs/msg/Imu"):
         open_dataset(_manifest(tmp_path, imu__path="imu.bag", imu__format="rosbag", imu__topic="/imu0"))
     with pytest.raises(InputError, match="imu.topic is for format rosbag"):
         open_dataset(_manifest(tmp_path, imu__topic="/imu"))

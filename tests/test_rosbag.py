@@ -199,3 +199,28 @@ def test_a_bag_with_an_uncalibrated_imu_maps_with_it(tmp_path):
     assert calibrated["graph"]["imu_factors"] >= 30
     from_bag = evaluate(read_tum(tmp_path / "imu" / "trajectory_tum.txt"), simulated.ground_truth)["ate"]["rmse"]
     assert from_bag <= 1.5 * calibrated["evaluation"]["ate"]["rmse"], (from_bag, calibrated["evaluation"]["ate"])
+
+
+def test_a_bag_run_with_its_imu_resumes_like_the_uninterrupted_run(kitti_folder_slice, tmp_path):
+    """Stopped after 8 of the 12 scans and resumed: the core's IMU samples already reach past
+    the scans it took (they wait for the streamed IMU), the stream repeats some, and the run
+    goes on to the uninterrupted run's trajectory."""
+    from slam_app.session import load_run
+
+    _, scans = kitti_folder_slice
+    bag = write_bag(tmp_path / "kitti.bag", "ros1", scans, imu_rate_hz=100)
+    config = load_config(settings={"run.checkpoint_interval_s": 0.0})
+
+    def stop_after_8(count: int) -> None:
+        if count == 8:
+            raise KeyboardInterrupt
+
+    run = RunDirectory.create(tmp_path / "stopped")
+    with pytest.raises(KeyboardInterrupt):
+        run_mapping(open_dataset(bag), config, run, on_scan=stop_after_8)
+    metrics = run_mapping(open_dataset(bag), config, RunDirectory.reopen(run.path), resume=True)
+    assert metrics["resumed"][-1]["checkpoint"] and metrics["frames"]["imu_samples_dropped"] == 0
+    straight = RunDirectory.create(tmp_path / "straight")
+    run_mapping(open_dataset(bag), config, straight)
+    np.testing.assert_allclose(load_run(run.path).trajectory.poses, load_run(straight.path).trajectory.poses,
+                               rtol=0, atol=1e-9)

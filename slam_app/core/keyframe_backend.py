@@ -19,6 +19,7 @@ from slam_app.loop.descriptors import scan_context_params
 from slam_app.loop.search import Candidate, PlaceDatabase
 from slam_app.loop.submap import submap_points
 from slam_app.loop.verify import VerifyParams, verify_loop
+from slam_app.trajectory import Trajectory
 from slam_app.types import Keyframe
 
 log = logging.getLogger(__name__)
@@ -163,22 +164,25 @@ class KeyframeBackend:
         self.graph.add_edge(edge)
         self.graph.update()
 
-    def finish(self) -> dict[int, np.ndarray]:
-        """Batch LM over the whole graph; optimised ``T_world_lidar`` per keyframe id."""
+    def finish(self, odometry: Trajectory) -> dict[int, np.ndarray]:
+        """The final batch over the whole graph (``PoseGraph.optimize_batch``), solved again with
+        the GPS factors when there are fixes (``odometry``: every scan's odometry pose, which
+        carries each fix onto a keyframe); optimised ``T_world_lidar`` per keyframe id."""
         if not self.keyframes:
             return {}
         if self.imu_chain is not None:
             self.imu_chain.add(self.keyframes, final=True)  # the keyframes a streamed IMU had not reached yet
         self.initialization = self.graph.global_guess(self.initialization_choice.value)
         poses = self.graph.optimize_batch(self.solver.final_iterations)
-        return poses if self.gps is None else self._with_gps(poses)
+        return poses if self.gps is None else self._with_gps(poses, odometry)
 
-    def _with_gps(self, poses: dict[int, np.ndarray]) -> dict[int, np.ndarray]:
+    def _with_gps(self, poses: dict[int, np.ndarray], odometry: Trajectory) -> dict[int, np.ndarray]:
         """The batch solved again with the GPS factors of the fixes inside the keyframes' span."""
         stamps = np.array([k.stamp for k in self.keyframes])
         ids = [k.id for k in self.keyframes]
         try:
-            made = gps_factors(stamps, ids, np.stack([poses[i] for i in ids]), self.gps)
+            made = gps_factors(stamps, ids, np.stack([k.T_world_lidar for k in self.keyframes]),
+                               np.stack([poses[i] for i in ids]), odometry, self.gps)
         except ValueError as exc:
             log.warning("no GPS factors: %s", exc)
             self.gps_summary = {"skipped": str(exc)}

@@ -79,6 +79,9 @@ class LidarSlam:
 
     _gap_scans = 0  # scans whose motion guess was scaled (a class default: checkpoints from before it)
     _imu_deskewed = 0  # scans deskewed with the IMU's rotation (the same)
+    # (time, pose) of the frame the last two registrations measured, for IMU deskewing (the same)
+    _registered_frames: tuple = ()
+    _registered_frame: tuple | None = None  # the one ``register`` made, until ``commit`` keeps it
 
     def __init__(self, config: SlamConfig, imu: LidarImu | None = None, gps: GpsLink | None = None) -> None:
         self.config = config
@@ -133,14 +136,14 @@ class LidarSlam:
                                           f"scan's {float(self._stamps[-1])!r} (timestamps go backwards)")
         scan = with_sweep_times(scan, self.config.lidar.sweep_times)
         guess = self.odometry.motion_guess()
-        by_imu = self._deskewed_with_imu(scan, guess) if self.config.lidar.deskew else None
+        by_imu = self._deskewed_with_imu(scan) if self.config.lidar.deskew else None
         if by_imu is not None:
             scan = by_imu.scan  # at the sweep's middle: the odometry registers the middle's pose
         changed = False
         # a frame gap (or the step after one): the guess over this scan's own step; not for a
         # scan with point times, which KISS-ICP and GenZ-ICP deskew with that same motion (a
         # sweep still lasts one period)
-        deskewed = self.config.lidar.deskew and (scan.times is not None or by_imu is not None)
+        deskewed = self.config.lidar.deskew and scan.times is not None
         scale = gap_scale(self._stamps, scan.stamp) if self.config.lidar.gap_scaled_guess and not deskewed else None
         if scale is not None:
             self.odometry.set_motion_guess(scaled_motion(guess, scale))
@@ -155,19 +158,25 @@ class LidarSlam:
                 self.odometry.set_motion_guess(guess)
             raise
         self._gap_scans += scale is not None
+        registered = (step.stamp, step.T_world_lidar)
         if by_imu is not None:  # the pose and points carried back from the sweep's middle to the stamp
             self._imu_deskewed += 1
+            registered = (step.stamp + by_imu.middle_s, step.T_world_lidar)
             T = by_imu.T_stamp_middle
             step = replace(step, T_world_lidar=step.T_world_lidar @ np.linalg.inv(T), deskewed=True,
                            points=transformed(step.points, T),
                            points_downsampled=None if step.points_downsampled is None else
                            transformed(step.points_downsampled, T))
+        self._registered_frame = registered
         return step
 
     def commit(self, scan: LidarScan, registration: OdometryStep) -> SlamStep:
         """The second half of ``process``: the keyframe decision and, for a keyframe, the pose graph."""
         self._stamps.append(registration.stamp)
         self._poses.append(registration.T_world_lidar)
+        frame = self._registered_frame or (registration.stamp, registration.T_world_lidar)
+        self._registered_frames = (*self._registered_frames, frame)[-2:]
+        self._registered_frame = None
         first_again = None
         if registration.first_scan_again is not None:
             first_again = self._first_keyframe_again(registration.first_scan_again)
@@ -198,7 +207,7 @@ class LidarSlam:
         odometry = self.trajectory()
         if self.backend is None:
             return SlamResult(odometry, odometry, {k.id: k.T_world_lidar for k in self._keyframes}, None, [])
-        keyframe_poses = self.backend.finish()
+        keyframe_poses = self.backend.finish(odometry)
         chain = self.backend.imu_chain
         imu_edges = chain.export_edges() if chain is not None else []
         return SlamResult(odometry, self._corrected(odometry, keyframe_poses), keyframe_poses, self.backend.graph,
@@ -262,6 +271,16 @@ class LidarSlam:
             self.backend.replace_first_keyframe(keyframe)
         return keyframe
 
+    def T_lidar_imu(self) -> np.ndarray | None:
+        """The IMU's pose in the lidar frame in use: the calibration's, or for an uncalibrated
+        IMU the IMU chain's estimate (None before it has one, or without an IMU)."""
+        if self.imu is None:
+            return None
+        chain = self.backend.imu_chain if self.backend is not None else None
+        if chain is not None and (self.imu.calibrated or chain.params is not None):
+            return chain.T_lidar_imu.copy()
+        return self.imu.T_lidar_imu.copy() if self.imu.calibrated else None
+
     def _imu_state(self) -> tuple[np.ndarray, np.ndarray | None, float] | None:
         """What the IMU's own rotations need: ``R_lidar_imu``, the gyro bias (None before the
         IMU chain starts) and the clock offset the chain uses; None for an uncalibrated IMU whose
@@ -274,20 +293,26 @@ class LidarSlam:
         bias = chain.latest_bias().gyroscope() if chain.params is not None else None
         return chain.T_lidar_imu[:3, :3], bias, chain.clock_offset_s
 
-    def _deskewed_with_imu(self, scan: LidarScan, guess: np.ndarray) -> ImuDeskewed | None:
-        """``lidar.imu_deskew``: the scan deskewed with the gyro's rotation and the odometry's
-        constant velocity over the coming step; None without an IMU (or its rotation), point
+    def _deskewed_with_imu(self, scan: LidarScan) -> ImuDeskewed | None:
+        """``lidar.imu_deskew``: the scan deskewed with the gyro's rotation and the last step's
+        velocity; None without an IMU (or its rotation), point
         times or samples over the sweep, and for the first two scans: the odometry deskews those
         itself, the first again once the second gives the motion (with no velocity yet, the
         first scan's map would keep a sweep's worth of the motion: 0.20 m ATE against 0.002 m
         on the simulator's 12 s)."""
-        if self.imu is None or not self.config.lidar.imu_deskew or scan.times is None or len(self._stamps) < 2:
+        if (self.imu is None or not self.config.lidar.imu_deskew or scan.times is None or len(self._stamps) < 2
+                or len(self._registered_frames) < 2):
             return None
         state = self._imu_state()
         if state is None:
             return None
         R_lidar_imu, bias, offset = state
-        velocity = guess[:3, :3].T @ guess[:3, 3] / max(scan.stamp - self._stamps[-1], 1e-3)
+        # the velocity between the frames the last two registrations measured (a sweep's middle
+        # where the IMU deskewed it), in the last lidar frame: not the stamp poses, which the
+        # velocity itself carried back from the middles (fed back, it would oscillate), nor the
+        # odometry's motion guess, whose span moves with where a backend holds its pose
+        (t_a, T_a), (t_b, T_b) = self._registered_frames
+        velocity = self._poses[-1][:3, :3].T @ (T_b[:3, 3] - T_a[:3, 3]) / max(t_b - t_a, 1e-3)
         return imu_deskewed(scan, self.imu.imu, R_lidar_imu, velocity, bias, offset)
 
     def _seed_rotation_from_imu(self, t0: float, t1: float) -> bool:

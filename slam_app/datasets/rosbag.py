@@ -42,6 +42,37 @@ def header_stamp(msg) -> float:
     return float(msg.header.stamp.sec) + float(msg.header.stamp.nanosec) * 1e-9
 
 
+def topic_list(topics: dict[str, tuple[str, int]]) -> str:
+    """``topic (type, messages), ...`` for an error message."""
+    return ", ".join(f"{t} ({k}, {n})" for t, (k, n) in sorted(topics.items())) or "none"
+
+
+def choose_topic(path: Path, topics: dict[str, tuple[str, int]], msgtype: str, wanted: str | None,
+                 what: str) -> str | None:
+    """``wanted`` when the bag has it with ``msgtype`` (InputError otherwise), else the topic of
+    that type with the most messages (None: there is none)."""
+    candidates = {t: n for t, (k, n) in topics.items() if k == msgtype}
+    if wanted is not None:
+        if wanted not in topics:
+            raise InputError(path, f"{what} topic {wanted!r} not in bag; topics: {topic_list(topics)}")
+        if topics[wanted][0] != msgtype:
+            raise InputError(path, f"topic {wanted!r} is {topics[wanted][0]}, not {msgtype}")
+        return wanted
+    if not candidates:
+        return None
+    chosen = max(sorted(candidates), key=lambda t: candidates[t])
+    if len(candidates) > 1:
+        log.info("%s: %d %s topics, using %s (most messages); choose with the topic option",
+                 path, len(candidates), what, chosen)
+    return chosen
+
+
+def imu_sample(msg) -> tuple[float, np.ndarray, np.ndarray]:
+    """A ``sensor_msgs/Imu`` message as (header stamp, gyro, accel)."""
+    w, a = msg.angular_velocity, msg.linear_acceleration
+    return header_stamp(msg), np.array([w.x, w.y, w.z]), np.array([a.x, a.y, a.z])
+
+
 def read_imu_topic(path: Path, topic: str | None = None) -> tuple[ImuBatch, str]:
     """Every ``sensor_msgs/Imu`` message of ``topic`` in the bag at ``path`` (the topic with the
     most IMU messages when None) as one batch, header stamps; and the topic read. InputError
@@ -52,31 +83,22 @@ def read_imu_topic(path: Path, topic: str | None = None) -> tuple[ImuBatch, str]
     try:
         with AnyReader(_bag_paths(Path(path)), default_typestore=get_typestore(Stores.ROS2_HUMBLE)) as reader:
             topics = {c.topic: (c.msgtype, c.msgcount) for c in reader.connections}
-            listed = ", ".join(f"{t} ({k})" for t, (k, _) in sorted(topics.items())) or "none"
+            topic = choose_topic(path, topics, IMU, topic, "IMU")
             if topic is None:
-                imu_topics = {t: n for t, (kind, n) in topics.items() if kind == IMU}
-                if not imu_topics:
-                    raise InputError(path, f"no sensor_msgs/Imu topic in the bag; topics: {listed}")
-                topic = max(sorted(imu_topics), key=lambda t: imu_topics[t])
-            elif topic not in topics:
-                raise InputError(path, f"IMU topic {topic!r} not in the bag; topics: {listed}")
-            elif topics[topic][0] != IMU:
-                raise InputError(path, f"topic {topic!r} is {topics[topic][0]}, not {IMU}")
-            rows = []
+                raise InputError(path, f"no sensor_msgs/Imu topic in the bag; topics: {topic_list(topics)}")
             connections = [c for c in reader.connections if c.topic == topic]
-            for connection, _, rawdata in reader.messages(connections=connections):
-                msg = reader.deserialize(rawdata, connection.msgtype)
-                w, a = msg.angular_velocity, msg.linear_acceleration
-                rows.append((header_stamp(msg), w.x, w.y, w.z, a.x, a.y, a.z))
+            samples = [imu_sample(reader.deserialize(rawdata, connection.msgtype))
+                       for connection, _, rawdata in reader.messages(connections=connections)]
     except InputError:
         raise
     except Exception as exc:  # rosbags raises ReaderError, AnyReaderError, OSError...
         raise InputError(path, f"cannot read bag: {exc}".splitlines()[0]) from None
-    table = np.array(rows, dtype=np.float64).reshape(-1, 7)
-    bad = np.flatnonzero(np.diff(table[:, 0]) <= 0)
+    stamps = np.array([stamp for stamp, _, _ in samples], dtype=np.float64)
+    bad = np.flatnonzero(np.diff(stamps) <= 0)
     if bad.size:
         raise InputError(path, f"{topic}: IMU header stamps go backwards or repeat at message {int(bad[0]) + 1}")
-    return ImuBatch(table[:, 0], table[:, 1:4], table[:, 4:7]), topic
+    return ImuBatch(stamps, np.array([g for _, g, _ in samples]).reshape(-1, 3),
+                    np.array([a for _, _, a in samples]).reshape(-1, 3)), topic
 
 
 def pointcloud2_to_raw(msg, source: str) -> RawCloud:
@@ -160,23 +182,10 @@ class RosbagDataset(Dataset):
             raise InputError(self.path, f"no PointCloud2, Imu or Image topic; topics: {self._topic_list()}")
 
     def _topic_list(self) -> str:
-        return ", ".join(f"{t} ({k}, {n})" for t, (k, n) in sorted(self.topics.items())) or "none"
+        return topic_list(self.topics)
 
     def _choose(self, msgtype: str, wanted: str | None, what: str) -> str | None:
-        candidates = {t: n for t, (k, n) in self.topics.items() if k == msgtype}
-        if wanted is not None:
-            if wanted not in self.topics:
-                raise InputError(self.path, f"{what} topic {wanted!r} not in bag; topics: {self._topic_list()}")
-            if self.topics[wanted][0] != msgtype:
-                raise InputError(self.path, f"topic {wanted!r} is {self.topics[wanted][0]}, not {msgtype}")
-            return wanted
-        if not candidates:
-            return None
-        chosen = max(sorted(candidates), key=lambda t: candidates[t])
-        if len(candidates) > 1:
-            log.info("%s: %d %s topics, using %s (most messages); choose with the topic option",
-                     self.path, len(candidates), what, chosen)
-        return chosen
+        return choose_topic(self.path, self.topics, msgtype, wanted, what)
 
     def lidar_count(self) -> int:
         return 0 if self.lidar_topic is None else int(self.topics[self.lidar_topic][1])
@@ -228,9 +237,7 @@ class RosbagDataset(Dataset):
                 elif lidar_index < start and self.lidar_topic is not None:
                     continue
                 elif topic == self.imu_topic:
-                    msg = reader.deserialize(rawdata, connection.msgtype)
-                    w, a = msg.angular_velocity, msg.linear_acceleration
-                    imu_buffer.append((header_stamp(msg), np.array([w.x, w.y, w.z]), np.array([a.x, a.y, a.z])))
+                    imu_buffer.append(imu_sample(reader.deserialize(rawdata, connection.msgtype)))
                 else:
                     msg = reader.deserialize(rawdata, connection.msgtype)
                     yield from flush_imu()

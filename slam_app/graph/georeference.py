@@ -2,8 +2,8 @@
 carries the GPS antenna's track (the trajectory slerped onto each fix's stamp, the lever arm
 applied) onto the fixes, fitted by Umeyama (SE3) again without the fixes whose residual exceeds
 both the chi-square gate of ``sigma_m`` and 3x the median residual (an outlier, not the
-trajectory's own drift), until the set stops changing. The trajectory itself is not changed by
-the fixes (no GPS factors in the graph): this is the georeferenced copy of it."""
+trajectory's own drift), until the set stops changing. The fit does not change the trajectory;
+the lidar graph's GPS factors (``gps_factors``) start from it and gate with it."""
 
 from __future__ import annotations
 
@@ -45,12 +45,18 @@ def georeference(trajectory: Trajectory, fixes: GpsFixes, p_body_antenna: np.nda
                          f"{trajectory.stamps[-1]:.3f} s: at least 3 are needed to georeference it")
     poses = trajectory.interpolated(fixes.stamps[inside]).poses
     antenna = poses[:, :3, :3] @ np.asarray(p_body_antenna, dtype=np.float64) + poses[:, :3, 3]
-    measured = fixes.positions[inside]
+    return fit_antenna_track(antenna, fixes.positions[inside], inside, sigma_m, gate_probability, iterations)
+
+
+def fit_antenna_track(antenna: np.ndarray, measured: np.ndarray, indices: np.ndarray, sigma_m: float = 0.3,
+                      gate_probability: float = 0.9999, iterations: int = 10) -> Georeference:
+    """:func:`georeference`'s fit from the antenna's positions in ``world`` (N, 3) at the fixes
+    ``indices`` and those fixes' positions (N, 3)."""
     spread = np.linalg.svd(antenna - antenna.mean(axis=0), compute_uv=False)
     if spread[1] <= 1e-3 * spread[0]:  # (all at one point too: 0 <= 0)
         raise ValueError("the GPS fixes inside the trajectory lie on one line: the rotation about it is free")
     gate = np.sqrt(chi2.ppf(gate_probability, 3)) * sigma_m
-    keep = np.ones(inside.size, dtype=bool)
+    keep = np.ones(len(indices), dtype=bool)
     T = np.eye(4)
     for _ in range(iterations):
         T, _ = align_umeyama(antenna[keep], measured[keep])
@@ -60,4 +66,4 @@ def georeference(trajectory: Trajectory, fixes: GpsFixes, p_body_antenna: np.nda
             break
         keep = new_keep
     residual = np.linalg.norm(antenna @ T[:3, :3].T + T[:3, 3] - measured, axis=1)
-    return Georeference(T, inside[keep], inside[~keep], residual[keep])
+    return Georeference(T, indices[keep], indices[~keep], residual[keep])

@@ -1,11 +1,14 @@
 """GPS position factors in the keyframe pose graph's final batch: each fix ties the antenna, at
-the fix's stamp interpolated between the two keyframes around it, to the fix, through one more
-variable, ``T_gps_world`` (the odometry world in the GPS frame), so that the graph and its
-georeference are estimated together. Each factor has a Huber kernel; fixes the rigid fit of the
-trajectory's antenna track rejects (:func:`georeference`'s chi-square and 3x-median gate) get none.
+the fix's stamp, to the fix through one more variable, ``T_gps_world`` (the odometry world in the
+GPS frame), so that the graph and its georeference are estimated together. A fix between
+keyframes is carried onto the keyframe before it by the lidar odometry between the two (the
+per-scan poses: keyframes come by distance, so time says nothing about where a vehicle that
+stopped is between them). Each factor has a Huber kernel; fixes the rigid fit of the antenna
+track rejects (:func:`fit_antenna_track`'s chi-square and 3x-median gate) get none.
 
-Error of a fix ``z`` at ``alpha`` between keyframes i and j (antenna ``a = R l + t`` of each,
-``l`` its place in the lidar frame): ``e = R_G ((1 - alpha) a_i + alpha a_j) + t_G - z``.
+Error of a fix ``z`` tied to keyframe i, the antenna at ``l_i`` in that keyframe's frame (the
+lever arm moved by the odometry from the keyframe to the fix's stamp):
+``e = R_G (R_i l_i + t_i) + t_G - z``.
 """
 
 from __future__ import annotations
@@ -16,7 +19,7 @@ import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import G, X
 
-from slam_app.graph.georeference import georeference
+from slam_app.graph.georeference import fit_antenna_track
 from slam_app.trajectory import Trajectory
 from slam_app.types import GpsFixes
 
@@ -32,34 +35,23 @@ class GpsLink:
     sigma_m: float
 
 
-def _skew(v: np.ndarray) -> np.ndarray:
-    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
-
-
-def _antenna(T: gtsam.Pose3, lever: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """The antenna's position and its Jacobian in the pose's local coordinates (rotation, translation)."""
-    R = T.rotation().matrix()
-    return R @ lever + T.translation(), np.hstack([-R @ _skew(lever), R])
-
-
-def interpolated_fix_factor(i: int, j: int, alpha: float, z: np.ndarray, lever: np.ndarray,
-                            noise: gtsam.noiseModel.Base) -> gtsam.CustomFactor:
-    """The factor of one fix between keyframe nodes ``i`` and ``j`` (keys X(i), X(j), G(0))."""
+def fix_factor(i: int, z: np.ndarray, lever: np.ndarray, noise: gtsam.noiseModel.Base) -> gtsam.CustomFactor:
+    """The factor of one fix on keyframe node ``i`` (keys X(i), G(0)), the antenna at ``lever`` in
+    that keyframe's lidar frame."""
     z = np.asarray(z, dtype=np.float64)
+    lever = np.asarray(lever, dtype=np.float64)
 
     def error(this: gtsam.CustomFactor, values: gtsam.Values, H: list[np.ndarray] | None) -> np.ndarray:
-        a_i, J_i = _antenna(values.atPose3(this.keys()[0]), lever)
-        a_j, J_j = _antenna(values.atPose3(this.keys()[1]), lever)
-        T_G = values.atPose3(this.keys()[2])
-        R_G = T_G.rotation().matrix()
-        c = (1.0 - alpha) * a_i + alpha * a_j
+        T_i = values.atPose3(this.keys()[0])
+        T_G = values.atPose3(this.keys()[1])
+        R_i, R_G = T_i.rotation().matrix(), T_G.rotation().matrix()
+        antenna = R_i @ lever + T_i.translation()
         if H is not None:
-            H[0] = (1.0 - alpha) * R_G @ J_i
-            H[1] = alpha * R_G @ J_j
-            H[2] = np.hstack([-R_G @ _skew(c), R_G])
-        return R_G @ c + T_G.translation() - z
+            H[0] = R_G @ np.hstack([-R_i @ gtsam.SO3.Hat(lever), R_i])  # local coordinates: rotation, translation
+            H[1] = np.hstack([-R_G @ gtsam.SO3.Hat(antenna), R_G])
+        return R_G @ antenna + T_G.translation() - z
 
-    return gtsam.CustomFactor(noise, [X(i), X(j), T_GPS_WORLD], error)
+    return gtsam.CustomFactor(noise, [X(i), T_GPS_WORLD], error)
 
 
 @dataclass(frozen=True)
@@ -72,20 +64,30 @@ class GpsFactors:
     gated: np.ndarray
 
 
-def gps_factors(stamps: np.ndarray, node_ids: list[int], T_world_lidar: np.ndarray, link: GpsLink,
+def gps_factors(keyframe_stamps: np.ndarray, node_ids: list[int], T_odometry_keyframes: np.ndarray,
+                T_estimate_keyframes: np.ndarray, odometry: Trajectory, link: GpsLink,
                 huber_k: float = 1.345) -> GpsFactors:
-    """Factors for the fixes inside the keyframes' span (``stamps`` increasing, one per node,
-    poses the current estimate). Raises ValueError when the fixes cannot place the trajectory
-    (fewer than three inside, or all on one line)."""
-    placed = georeference(Trajectory(stamps, T_world_lidar), link.fixes, link.p_lidar_antenna, link.sigma_m)
+    """Factors for the fixes inside the keyframes' span (``keyframe_stamps`` increasing, one per
+    node; their odometry poses and their current estimates, ``T_world_lidar``), each on the
+    keyframe before it, carried there by ``odometry`` (every scan's odometry pose). Raises
+    ValueError when the fixes cannot place the trajectory (fewer than three inside, or all on one
+    line)."""
+    fixes = link.fixes
+    first, last = max(keyframe_stamps[0], odometry.stamps[0]), min(keyframe_stamps[-1], odometry.stamps[-1])
+    inside = np.flatnonzero((fixes.stamps >= first) & (fixes.stamps <= last))
+    if inside.size < 3:
+        raise ValueError(f"{inside.size} GPS fixes inside the keyframes' {first:.3f}-{last:.3f} s: at least 3 are "
+                         f"needed to place them")
+    stamps = fixes.stamps[inside]
+    keyframe = np.clip(np.searchsorted(keyframe_stamps, stamps, side="right") - 1, 0, len(keyframe_stamps) - 1)
+    T_keyframe_fix = np.linalg.inv(T_odometry_keyframes[keyframe]) @ odometry.interpolated(stamps).poses
+    levers = T_keyframe_fix[:, :3, :3] @ np.asarray(link.p_lidar_antenna, dtype=np.float64) + T_keyframe_fix[:, :3, 3]
+    estimate = T_estimate_keyframes[keyframe]
+    antenna = np.einsum("nij,nj->ni", estimate[:, :3, :3], levers) + estimate[:, :3, 3]
+    placed = fit_antenna_track(antenna, fixes.positions[inside], inside, link.sigma_m)
     noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(huber_k),
                                            gtsam.noiseModel.Isotropic.Sigma(3, link.sigma_m))
-    factors = []
-    for f in placed.used:
-        t = float(link.fixes.stamps[f])
-        j = int(np.clip(np.searchsorted(stamps, t, side="right"), 1, len(stamps) - 1))
-        i = j - 1
-        alpha = float(np.clip((t - stamps[i]) / max(stamps[j] - stamps[i], 1e-9), 0.0, 1.0))
-        factors.append(interpolated_fix_factor(node_ids[i], node_ids[j], alpha, link.fixes.positions[f],
-                                               np.asarray(link.p_lidar_antenna, dtype=np.float64), noise))
+    row = {int(f): n for n, f in enumerate(inside)}
+    factors = [fix_factor(node_ids[keyframe[row[int(f)]]], fixes.positions[f], levers[row[int(f)]], noise)
+               for f in placed.used]
     return GpsFactors(factors, placed.T_gps_world, placed.used, placed.gated)

@@ -184,6 +184,7 @@ class ImuChain:
         if self.params is None:
             if not reached or not self._start(reached):
                 return
+            reached = keyframes if final else self._reached(keyframes)  # (the clock offset found moves it)
         while self._linked < len(reached):
             self._link(reached, self._linked)
             self._linked += 1
@@ -208,6 +209,8 @@ class ImuChain:
             if first is None:
                 return False
             window = keyframes[first:]
+            if len(window) < 6:
+                return False
         fit = self._gravity(window)
         if first:
             log.info("lidar-inertial: the IMU chain starts at keyframe %d (%.3f s); the %d before stay lidar-only",

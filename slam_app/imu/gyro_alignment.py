@@ -28,8 +28,9 @@ log = logging.getLogger(__name__)
 
 @dataclass(frozen=True)
 class GyroAlignment:
-    """``offset_s``: add it to the IMU stamps already on the camera clock (the gyro over camera
-    interval [t0, t1] is read over [t0 + offset, t1 + offset] before the shift). ``residual_rad``:
+    """``offset_s``: the IMU's clock ahead of the camera's (or lidar's): the gyro over the camera
+    interval [t0, t1] is read over [t0 + offset, t1 + offset], and ``imu.shifted(offset_s)``
+    puts the IMU on the camera clock. ``residual_rad``:
     robust per-axis std (rad, IMU frame) of the gyro-minus-VO rotation per interval at that
     offset, constant bias removed. ``gyro_noise_density``: that residual as a white-noise
     density, rad/s/sqrt(Hz) (rms over axes, divided by the square root of the median interval).

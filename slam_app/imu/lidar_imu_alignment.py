@@ -77,7 +77,7 @@ def _accelerations(trajectory: Trajectory, imu: ImuBatch, baseline_s: float = 1.
         s = imu.stamps[inside]
         weight = np.where(s <= t[j], (s - t[i]) / h1, (t[k] - s) / h2)
         # each sample's frame relative to the frame at t[j], by the gyro (zero-order hold)
-        steps = gtsam_exp(imu.gyro[inside[:-1]] * np.diff(s)[:, None])
+        steps = _exp(imu.gyro[inside[:-1]] * np.diff(s)[:, None])
         R_first = np.empty((len(inside), 3, 3))
         R_first[0] = np.eye(3)
         for n, step in enumerate(steps):
@@ -89,7 +89,7 @@ def _accelerations(trajectory: Trajectory, imu: ImuBatch, baseline_s: float = 1.
     return np.array(accel).reshape(-1, 3), np.array(force).reshape(-1, 3), np.array(rows, dtype=int)
 
 
-def gtsam_exp(rotation_vectors: np.ndarray) -> np.ndarray:
+def _exp(rotation_vectors: np.ndarray) -> np.ndarray:
     """(N, 3, 3) rotation matrices of (N, 3) rotation vectors."""
     return Rotation.from_rotvec(rotation_vectors).as_matrix() if len(rotation_vectors) else np.zeros((0, 3, 3))
 

@@ -47,6 +47,11 @@ class ImuSamples:
         return self._size
 
     @property
+    def newest(self) -> float | None:
+        """The last sample's stamp (None: no samples yet)."""
+        return float(self._stamps[self._size - 1]) if self._size else None
+
+    @property
     def batch(self) -> ImuBatch:
         return self._batch
 

@@ -1,11 +1,12 @@
-"""Deskewing with the IMU: each point of a sweep moved to the scan stamp by the gyro's rotation
-between the stamp and the point's time and a constant velocity (the lidar's, from the odometry),
-instead of the odometry's constant-velocity twist for the rotation too. A car's yaw rate changes
-within a sweep, and a handheld sensor's much more; the gyro sees that, a constant twist cannot.
+"""Deskewing with the IMU: each point of a sweep moved to the sweep's middle by the gyro's
+rotation between the two times and a constant velocity (the lidar's, from the last registrations),
+instead of the odometry's constant-velocity twist for the rotation too; the registered pose and
+points are then carried back to the scan stamp. A car's yaw rate changes within a sweep, and a
+handheld sensor's much more; the gyro sees that, a constant twist cannot.
 
-Frames: points and the velocity in the lidar frame at the scan stamp; the gyro in the IMU frame,
-conjugated into the lidar's by ``R_lidar_imu`` (the lever arm's share of the motion, omega x r,
-is left out: a few mm over a sweep at a car's yaw rate).
+Frames: points and the velocity in the lidar frame; the gyro in the IMU frame, conjugated into
+the lidar's by ``R_lidar_imu`` (the lever arm's share of the motion, omega x r, is left out: a few
+mm over a sweep at a car's yaw rate).
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ from __future__ import annotations
 from dataclasses import dataclass, replace
 
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from slam_app.imu.preintegration import integrate_rotation
 from slam_app.types import ImuBatch, LidarScan
@@ -26,6 +28,7 @@ class ImuDeskewed:
 
     scan: LidarScan
     T_stamp_middle: np.ndarray
+    middle_s: float  # the middle's time after the stamp
 
 
 def imu_deskewed(scan: LidarScan, imu: ImuBatch, R_lidar_imu: np.ndarray, v_lidar: np.ndarray,
@@ -46,16 +49,24 @@ def imu_deskewed(scan: LidarScan, imu: ImuBatch, R_lidar_imu: np.ndarray, v_lida
     if not len(imu) or imu.stamps[0] > base or imu.stamps[-1] < top:
         return None
     # knots: the sweep's start and every sample inside it; between knots the rotation turns at
-    # the rate of the sample held there (zero-order hold, as ``integrate_rotation``)
+    # the rate of the sample held there (zero-order hold, as ``integrate_rotation``): the
+    # rotation at each knot is the one before it times that piece's turn
     inside = imu.stamps[(imu.stamps > stamp + t_first) & (imu.stamps < stamp + t_last)] - stamp
     knots = np.concatenate([[t_first], inside])
-    R_base_stamp = integrate_rotation(imu, base, stamp, gyro_bias)
-    R_knots = np.einsum("ji,njk->nik", R_base_stamp,
-                        np.stack([integrate_rotation(imu, base, stamp + t, gyro_bias) for t in knots]))
-    R_knots = np.einsum("ij,njk,lk->nil", R_lidar_imu, R_knots, R_lidar_imu)  # R_stamp_knot, lidar frame
     held = np.maximum(np.searchsorted(imu.stamps, stamp + knots, side="right") - 1, 0)
     bias = np.zeros(3) if gyro_bias is None else np.asarray(gyro_bias, dtype=np.float64)
-    rates = (imu.gyro[held] - bias) @ R_lidar_imu.T  # rad/s, lidar frame
+    rates_imu = imu.gyro[held] - bias  # rad/s, IMU frame
+    if t_first >= 0.0:
+        R_first = integrate_rotation(imu, stamp, stamp + t_first, gyro_bias)
+    else:
+        R_first = integrate_rotation(imu, stamp + t_first, stamp, gyro_bias).T
+    turns = Rotation.from_rotvec(rates_imu[:-1] * np.diff(knots)[:, None]).as_matrix() if len(knots) > 1 else []
+    R_knots = np.empty((len(knots), 3, 3))  # R_stamp_knot, IMU frame
+    R_knots[0] = R_first
+    for j, turn in enumerate(turns):
+        R_knots[j + 1] = R_knots[j] @ turn
+    R_knots = np.einsum("ij,njk,lk->nil", R_lidar_imu, R_knots, R_lidar_imu)  # lidar frame
+    rates = rates_imu @ R_lidar_imu.T  # rad/s, lidar frame
 
     def rotated(times: np.ndarray, points: np.ndarray) -> np.ndarray:
         """``R_stamp_t p`` for each time and point: the knot's rotation, then the rest of the way."""
@@ -69,7 +80,7 @@ def imu_deskewed(scan: LidarScan, imu: ImuBatch, R_lidar_imu: np.ndarray, v_lida
     T_stamp_middle[:3, :3] = rotated(np.full(3, middle), np.eye(3)).T  # the columns: R applied to each axis
     T_stamp_middle[:3, 3] = v * middle
     at_middle = (at_stamp - T_stamp_middle[:3, 3]) @ T_stamp_middle[:3, :3]  # inv(T_stamp_middle) p
-    return ImuDeskewed(replace(scan, points=at_middle, times=None), T_stamp_middle)
+    return ImuDeskewed(replace(scan, points=at_middle, times=None), T_stamp_middle, middle)
 
 
 def _rodrigues(rotation_vectors: np.ndarray, points: np.ndarray) -> np.ndarray:

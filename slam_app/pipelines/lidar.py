@@ -108,8 +108,11 @@ def calibrated_imu_link(dataset: Dataset, config: SlamConfig) -> tuple[LidarImu 
     """:func:`lidar_imu_link`, with the IMU's bias random walks scaled to what its GPS-INS
     innovations are consistent with when the recording has GPS (``graph.with_imu.bias_walk_from_gps``,
     :func:`calibrate_bias_walk` over the recording's whole IMU and GPS); and what was done, for
-    metrics.json (None: nothing to report)."""
+    metrics.json (None: nothing to report). An uncalibrated IMU is left out (None) when no IMU
+    chain would estimate its rotation (``graph.enabled`` or ``graph.imu_factors`` off)."""
     link = lidar_imu_link(dataset)
+    if link is not None and not link.calibrated and not (config.graph.enabled and config.graph.imu_factors):
+        return None, None
     if link is None or not config.graph.imu_factors:
         return link, None
     if not link.calibrated:
@@ -139,6 +142,13 @@ def calibrated_imu_link(dataset: Dataset, config: SlamConfig) -> tuple[LidarImu 
 
 IMU_WAIT_S = 0.1  # a scan waits for streamed IMU samples this far past its sweep's end
 MAX_WAITING_SCANS = 20  # ... unless this many scans wait (the IMU stopped): then they go on without
+
+
+def _increasing_after(stamps: np.ndarray, last: float) -> np.ndarray:
+    """Indices of the samples that keep the stamps increasing after ``last``: each kept sample
+    is later than every one before it (a repeat, or header jitter back in time, is dropped)."""
+    before = np.maximum.accumulate(np.concatenate([[last], stamps]))[:-1]
+    return np.flatnonzero(stamps > before)
 
 
 def _sweep_end(scan: LidarScan) -> float:
@@ -172,7 +182,7 @@ class LidarMappingJob:
         self.deskewed_scans = 0
         self.other_records = 0
         self.imu_unused: str | None = None  # why streamed IMU records went unused, once seen
-        self.imu_linked = lidar_imu_link(dataset) is not None
+        self.imu_disordered = 0  # streamed IMU samples dropped for going back in time
         self.imu_noise: dict | None = None  # where the IMU factors' noise came from
         self.scans_seen = 0
         self.resumed: list[dict] = []
@@ -202,7 +212,7 @@ class LidarMappingJob:
         if self.slam.config != self.config:
             raise InputError(self.run.path / "config.yaml", "differs from the configuration of the checkpoint")
         for name in ("scans_seen", "scan_indices", "register_ms", "skipped", "deskewed_scans", "other_records",
-                     "resumed", "imu_noise"):
+                     "resumed", "imu_noise", "imu_disordered"):
             setattr(self, name, progress[name])
         self.timer.total_s.update(progress["stage_s"])
         self.started -= progress["wall_s"]
@@ -216,6 +226,7 @@ class LidarMappingJob:
         return {"version": __version__, "scans_seen": self.scans_seen, "scan_indices": self.scan_indices,
                 "register_ms": self.register_ms, "skipped": self.skipped, "deskewed_scans": self.deskewed_scans,
                 "other_records": self.other_records, "resumed": self.resumed, "imu_noise": self.imu_noise,
+                "imu_disordered": self.imu_disordered,
                 "stage_s": dict(self.timer.total_s),
                 "wall_s": time.perf_counter() - self.started}
 
@@ -253,7 +264,7 @@ class LidarMappingJob:
         except ValueError as exc:
             log.warning("no georeferenced trajectory: %s", exc)
             return {"skipped": str(exc)}
-        summary = {**placed.summary(), "T_gps_world_from": "rigid fit"}
+        summary = {**placed.summary(), "T_gps_world_from": "rigid fit", "residuals_of": "the rigid fit"}
         if T_gps_world is not None:
             summary.update(T_gps_world=T_gps_world.tolist(), T_gps_world_from="the graph's GPS factors")
         self.run.write_trajectory(trajectory.transformed(np.array(summary["T_gps_world"])), prefix="trajectory_enu")
@@ -263,12 +274,15 @@ class LidarMappingJob:
 
     def lidar_imu_alignment(self, odometry: Trajectory) -> dict | None:
         """The lidar-IMU clock offset and rotation measured against the lidar odometry over the
-        stretch the IMU covers without a gap (reported, not applied), for a recording with both."""
-        link = lidar_imu_link(self.dataset)
+        stretch the IMU covers without a gap (reported, not applied), for a recording with both
+        (the samples the core holds: a bag streams them; from the rotation the core uses)."""
+        link, T_lidar_imu = self.slam.imu, self.slam.T_lidar_imu()
         if link is None:
             return None
+        if T_lidar_imu is None:
+            return {"skipped": "the uncalibrated IMU's rotation was never estimated (the IMU chain did not start)"}
         try:
-            found, span = align_over_gap_free_span(odometry, link.imu, np.linalg.inv(link.T_lidar_imu)[:3, :3])
+            found, span = align_over_gap_free_span(odometry, link.imu, np.linalg.inv(T_lidar_imu)[:3, :3])
         except ValueError as exc:
             return {"skipped": str(exc)}
         return {"clock_offset_s": found.offset_s, "R_imu_lidar": found.R_imu_lidar.tolist(),
@@ -291,21 +305,26 @@ class LidarMappingJob:
         search), so that its deskewing and its keyframe's IMU factor have them."""
         remaining = None if self.max_frames is None else self.max_frames - self.scans_seen
         stream = self.dataset.stream(self.start + self.scans_seen, remaining) if remaining != 0 else iter(())
-        streamed = self.dataset.streams_imu and self.imu_linked
+        link = self.slam.imu
+        streamed = self.dataset.streams_imu and link is not None
         pending: deque[LidarScan | ScanError] = deque()
-        last_imu = -np.inf
+        # a resumed run's core holds the samples it had: the stream repeats those from its scan on
+        last_imu = -np.inf if link is None or link.samples.newest is None else link.samples.newest
+        resumed_until = last_imu
         with closing(timed_records(stream, self.timer)) as records:  # an error here stops the reader
             for item in records:
                 if isinstance(item, (ScanError, LidarScan)):
                     pending.append(item)
                 elif isinstance(item, ImuBatch) and streamed:
-                    if len(item) and item.stamps[-1] > last_imu:  # (a resumed stream repeats some)
-                        fresh = item.stamps > last_imu
+                    fresh = _increasing_after(item.stamps, last_imu)
+                    if fresh.size < len(item):
+                        self._drop_disordered(item.stamps, fresh, resumed_until)
+                    if fresh.size:
                         self.slam.add_imu(ImuBatch(item.stamps[fresh], item.gyro[fresh], item.accel[fresh]))
-                        last_imu = float(item.stamps[-1])
+                        last_imu = float(item.stamps[fresh[-1]])
                 else:  # camera frames; IMU records with nothing to use them
                     self.other_records += 1
-                    if isinstance(item, ImuBatch) and self.imu_unused is None and not self.imu_linked:
+                    if isinstance(item, ImuBatch) and self.imu_unused is None and link is None:
                         self.imu_unused = ("IMU samples with no calibration to use them (T_imu_lidar, noise): "
                                            "mapped lidar-only; bind them in a recording manifest (slam-app datasets)")
                         log.warning("%s: %s", self.dataset.path, self.imu_unused)
@@ -315,6 +334,16 @@ class LidarMappingJob:
                     self.take(pending.popleft())
             while pending:
                 self.take(pending.popleft())
+
+    def _drop_disordered(self, stamps: np.ndarray, kept: np.ndarray, resumed_until: float) -> None:
+        """Count (and say once) the streamed IMU samples dropped for going back in time; those
+        up to where a resumed run's samples reach are its stream repeating them, not disorder."""
+        dropped = np.setdiff1d(np.arange(len(stamps)), kept)
+        disordered = int(np.sum(stamps[dropped] > resumed_until))
+        if disordered and not self.imu_disordered:
+            log.warning("%s: IMU header stamps go back in time; %d sample(s) dropped (counted in metrics.json "
+                        "frames.imu_samples_dropped)", self.dataset.path, disordered)
+        self.imu_disordered += disordered
 
     def take(self, item: LidarScan | ScanError) -> None:
         """One scan (or a scan that could not be read) through the core, and the callbacks."""
@@ -460,6 +489,7 @@ class LidarMappingJob:
                 "keyframes": len(self.slam.keyframes),
                 "non_lidar_records_ignored": self.other_records,
                 "imu_unused": self.imu_unused,
+                "imu_samples_dropped": self.imu_disordered,
             },
             "skipped_scans": self.skipped,
             "resumed": self.resumed,
