@@ -5,6 +5,8 @@ frames 0-100) with the same drive's IMU over frames 14-100, where the IMU has no
 
     python bench/kitti00_fusion.py [--out bench/results] [--part gps_ins|lidar|all]
 
+(``--part lidar`` also maps the frames as a bag with no calibration: ``bag_rows``.)
+
 Lidar rows (``examples/kitti00_lidar_imu_gps.yaml``, ``slam-app map`` defaults, ``--start 14``,
 the settings of ``LIDAR_RUNS`` over them; SE3 ATE and RPE over one frame against the official GT
 in the lidar frame): lidar only, with no deskewing (KITTI's files have no point times) and with
@@ -34,6 +36,7 @@ at x21 with gtsam 4.3.0 (the wheel's own example fails as shipped); here the pre
 from __future__ import annotations
 
 import argparse
+import sys
 import tempfile
 import time
 from pathlib import Path
@@ -54,7 +57,7 @@ from slam_app.evaluation import evaluate_interpolated
 from slam_app.graph.gps_ins import GpsInsSettings, calibrate_bias_walk, gps_ins
 from slam_app.lidar.genz_binding import quiet_stdout
 from slam_app.pipelines.plan import create_run, plan_mapping, run_plan
-from slam_app.trajectory import Trajectory
+from slam_app.trajectory import Trajectory, read_tum
 
 REPO = Path(__file__).resolve().parents[1]
 DATA = (REPO.parent / "shared" / "data" / "kitti00_imu_gps_gt").resolve()
@@ -183,6 +186,53 @@ def lidar_rows(console: Console) -> dict:
     return {"runs": rows, "lidar_imu_alignment": alignment, "checks": checks}
 
 
+def bag_rows(console: Console) -> dict:
+    """The same frames 14-100 as a bag with no calibration: the real scans (every 3rd point, to
+    keep the bag small) and the real IMU turned by a known 20 deg mount, written at bench time.
+    The run estimates the IMU's rotation to the lidar (against the calibration's times the mount)
+    and its clock; ATE against the lidar alone from the same bag."""
+    from scipy.spatial.transform import Rotation
+
+    sys.path.insert(0, str(REPO))
+    from slam_app.types import ImuBatch, LidarScan
+    from tests.helpers import write_bag
+
+    runs = {"bag, lidar only": {"graph.imu_factors": False},
+            "bag, IMU with no calibration": {"graph.with_imu.gravity_window_s": 5.0}}
+    rows: dict[str, dict] = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        folder = Path(tmp)
+        drive = open_dataset(_manifest_with(folder))
+        R_mount = Rotation.from_rotvec(np.radians(20.0) * np.array([0.0, 0.6, 0.8])).as_matrix()
+        inside = (drive.imu.stamps > 1.0) & (drive.imu.stamps < 10.5)
+        imu = ImuBatch(drive.imu.stamps[inside], drive.imu.gyro[inside] @ R_mount.T,
+                       drive.imu.accel[inside] @ R_mount.T)
+        scans = [(s.stamp, s.points[::3], None) for s in drive.stream(14) if isinstance(s, LidarScan)]
+        bag = write_bag(folder / "kitti00.bag", "ros1", scans, imu=imu)
+        for i, (name, settings) in enumerate(runs.items()):
+            config = load_config(settings=settings)
+            dataset = open_dataset(bag, config.dataset)
+            plan = plan_mapping(dataset, config)
+            metrics = run_plan(plan, dataset, create_run(bag, folder / f"run{i}", plan))
+            evaluation = evaluate_interpolated(read_tum(folder / f"run{i}" / "trajectory_tum.txt"), drive.ground_truth)
+            graph = metrics["graph"]
+            rows[name] = {"ate_rmse_m": evaluation["ate"]["rmse"], "imu_factors": graph.get("imu_factors", 0),
+                          "gyro_calibration": graph.get("imu", {}).get("gyro_calibration")}
+    found = rows["bag, IMU with no calibration"]["gyro_calibration"]
+    R_true = R_mount @ drive.calibration.T_base_lidar[:3, :3]  # R_imu'_lidar (the IMU is the base)
+    estimated = np.array(found["R_imu_lidar"])
+    up = np.array([0.0, 0.0, 1.0])
+    rotation = {"error_deg": float(np.degrees(Rotation.from_matrix(estimated @ R_true.T).magnitude())),
+                "vertical_error_deg": float(np.degrees(np.arccos(np.clip((estimated @ up) @ (R_true @ up), -1, 1))))}
+    alone, fused = rows["bag, lidar only"]["ate_rmse_m"], rows["bag, IMU with no calibration"]["ate_rmse_m"]
+    console.print(f"bag with no calibration (IMU mounted 20 deg off): ATE lidar only {alone:.4f} m, with the IMU "
+                  f"{fused:.4f} m ({fused / alone:.3f}x); rotation estimated {rotation['error_deg']:.2f} deg off "
+                  f"(vertical {rotation['vertical_error_deg']:.2f}); clock offset {1e3 * found['clock_offset_s']:+.1f} "
+                  f"ms, sigma {1e3 * found['clock_offset_sigma_s']:.1f} ms, "
+                  f"{'applied' if found['clock_offset_applied'] else 'not applied'}")
+    return {**rows, "rotation": rotation, "ratio": fused / alone}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, default=REPO / "bench" / "results")
@@ -192,6 +242,7 @@ def main() -> None:
     results: dict = {}
     if args.part in ("lidar", "all"):
         results["lidar"] = lidar_rows(console)
+        results["bag"] = bag_rows(console)
     if args.part in ("gps_ins", "all"):
         results.update(gps_ins_rows(console))
     out = write_results(args.out, "kitti00_fusion", results)

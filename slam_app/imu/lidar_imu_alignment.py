@@ -94,14 +94,9 @@ def _exp(rotation_vectors: np.ndarray) -> np.ndarray:
     return Rotation.from_rotvec(rotation_vectors).as_matrix() if len(rotation_vectors) else np.zeros((0, 3, 3))
 
 
-def gravity_from_accelerations(accel_world: np.ndarray, down_hint: np.ndarray, min_spread: float = 0.1
-                               ) -> np.ndarray | None:
-    """Gravity in the trajectory's world with no lidar-IMU rotation, for a vehicle on the
-    ground: its accelerations (turns, speed changes) lie in the horizontal plane, so gravity is
-    that plane's normal (the least direction of the accelerations), 9.81 m/s^2 on the side of
-    ``down_hint``. A road's grade tilts it by as much. None when the accelerations do not span
-    a plane (the second direction under ``min_spread`` of the first: a straight line at constant
-    speed)."""
+def _plane_normal_gravity(accel_world: np.ndarray, down_hint: np.ndarray, min_spread: float = 0.1) -> np.ndarray | None:
+    """Gravity as the normal of the plane the accelerations span (a ground vehicle's lie in the
+    horizontal), 9.81 m/s^2 on the side of ``down_hint``; None when they span no plane."""
     _, spread, Vt = np.linalg.svd(accel_world, full_matrices=True)
     if len(spread) < 2 or spread[0] <= 0 or spread[1] < min_spread * spread[0]:
         return None
@@ -110,14 +105,17 @@ def gravity_from_accelerations(accel_world: np.ndarray, down_hint: np.ndarray, m
 
 
 def hand_eye_rotation(trajectory: Trajectory, imu: ImuBatch, rotation_sigma_rad: float = 1e-3,
-                      force_sigma: float = 0.1) -> np.ndarray:
-    """A closed-form ``R_imu_lidar`` from no prior guess (Kabsch, no bias, the clocks taken as
-    one), a start for :func:`align_lidar_imu` however the IMU is mounted: the rotation that best
-    carries the lidar's rotation vectors onto the gyro's over the same intervals and, once
-    gravity is found in the lidar's world (:func:`gravity_from_accelerations`), the specific
-    forces the lidar's motion implies onto the accelerometer's, each pair weighted by its sigma.
-    A vehicle that only turns about its vertical fixes no more than that axis by its rotations;
-    gravity fixes it too and the accelerations of its turns and speed changes the heading."""
+                      force_sigma: float = 0.1, iterations: int = 500) -> np.ndarray:
+    """A closed-form start for :func:`align_lidar_imu` with no prior guess, however the IMU is
+    mounted (Kabsch, no bias, the clocks taken as one): ``R_imu_lidar`` carrying the lidar's
+    rotation vectors onto the gyro's over the same intervals and the specific forces the lidar's
+    motion implies onto the accelerometer's (:func:`_accelerations`), each pair weighted by its
+    sigma. The forces need gravity in the lidar's world, which needs the rotation: the two are
+    fitted in turn, gravity as the mean of ``a_k - R_world_lidar_k R^T f_k`` (9.81 m/s^2 long),
+    starting from the normal of the accelerations' plane where they span one (the turn in turn
+    converges slowly along the heading: hundreds of rounds on a steady turn). A vehicle that only
+    turns about its vertical fixes that axis by its rotations; gravity fixes it too, and the
+    accelerations of its turns and speed changes the heading about it."""
     w_lidar = _lidar_rotation_vectors(trajectory)
     w_imu = _gyro_rotation_vectors(trajectory, imu)
 
@@ -125,19 +123,25 @@ def hand_eye_rotation(trajectory: Trajectory, imu: ImuBatch, rotation_sigma_rad:
         U, _, Vt = np.linalg.svd(M)
         return U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))]) @ Vt
 
-    M = w_imu.T @ w_lidar / rotation_sigma_rad**2
-    R = kabsch(M)
+    M_rotations = w_imu.T @ w_lidar / rotation_sigma_rad**2
+    R = kabsch(M_rotations)
     accel_world, f_imu, rows = _accelerations(trajectory, imu)
     if len(rows) < 4:
         return R
     R_world_lidar = trajectory.poses[rows, :3, :3]
-    # the lidar's "down" as the rotations alone map it: the accelerometer's mean, pointed down
-    down_world = np.einsum("nij,j->ni", R_world_lidar, -(R.T @ f_imu.mean(axis=0))).mean(axis=0)
-    gravity = gravity_from_accelerations(accel_world, down_world)
-    if gravity is None:
-        return R
-    f_lidar = np.einsum("nji,nj->ni", R_world_lidar, accel_world - gravity)
-    return kabsch(M + f_imu.T @ f_lidar / force_sigma**2)
+    gravity = _plane_normal_gravity(accel_world, np.mean(accel_world - np.einsum("nij,nj->ni", R_world_lidar,
+                                                                                 f_imu @ R), axis=0))
+    for n in range(iterations):
+        if n or gravity is None:
+            gravity = np.mean(accel_world - np.einsum("nij,nj->ni", R_world_lidar, f_imu @ R), axis=0)
+            gravity *= GRAVITY / max(np.linalg.norm(gravity), 1e-9)
+        f_lidar = np.einsum("nji,nj->ni", R_world_lidar, accel_world - gravity)
+        R_next = kabsch(M_rotations + f_imu.T @ f_lidar / force_sigma**2)
+        change = np.linalg.norm(gtsam.Rot3.Logmap(gtsam.Rot3(R_next @ R.T)))
+        R = R_next
+        if change < 1e-7:
+            break
+    return R
 
 
 def fit_rotation(w_imu: np.ndarray, w_lidar: np.ndarray, dt: np.ndarray, R_initial: np.ndarray,
