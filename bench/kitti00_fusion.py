@@ -3,7 +3,7 @@ whole drive (470 s, 3.7 km, 100 Hz IMU, 1 Hz GPS) beside gtsam's own IMUKittiExa
 the same files, against the official KITTI 00 ground truth; then the lidar (kitti_hdl64_101 =
 frames 0-100) with the same drive's IMU over frames 14-100, where the IMU has no gap.
 
-    python bench/kitti00_fusion.py [--out bench/results] [--part gps_ins|lidar|all]
+    python bench/kitti00_fusion.py [--out bench/results] [--part gps_ins|lidar|diagnosis|all]
 
 (``--part lidar`` also maps the frames as a bag with no calibration: ``bag_rows``.)
 
@@ -233,16 +233,122 @@ def bag_rows(console: Console) -> dict:
     return {**rows, "rotation": rotation, "ratio": fused / alone}
 
 
+def accelerometer_noise(odometry: Trajectory, imu, T_lidar_imu: np.ndarray,
+                        spans: tuple[int, ...] = (2, 4, 8)) -> dict:
+    """The accelerometer's effective white noise against the lidar odometry, with no reference:
+    for poses (i, i + m, i + 2m) the IMU position's second difference against the specific force
+    double integrated over the same span (gtsam preintegration, the rotations from the lidar,
+    a constant bias and gravity fitted by least squares). The residual's variance per axis is
+    ``sigma_a^2 h^2 (h1 + h2) / 3`` from the accelerometer plus a constant share from the lidar's
+    position noise; fitted over the spans (0.2-0.8 s), nonnegative."""
+    from scipy.optimize import nnls
+
+    from slam_app.imu.preintegration import GRAVITY, preintegrate
+
+    T = odometry.poses @ T_lidar_imu
+    t = odometry.stamps
+    params = gtsam.PreintegrationCombinedParams.MakeSharedU(GRAVITY)
+
+    def residual(i0: int, i1: int, i2: int, bias: np.ndarray) -> tuple[np.ndarray, float]:
+        h1, h2 = t[i1] - t[i0], t[i2] - t[i1]
+        b = gtsam.imuBias.ConstantBias(bias, np.zeros(3))
+        first, second = preintegrate(imu, t[i0], t[i1], b, params), preintegrate(imu, t[i1], t[i2], b, params)
+        v0 = (T[i1, :3, 3] - T[i0, :3, 3] - T[i0, :3, :3] @ first.deltaPij()) / h1
+        v1 = v0 + T[i0, :3, :3] @ first.deltaVij()
+        predicted = T[i1, :3, 3] + v1 * h2 + T[i1, :3, :3] @ second.deltaPij()
+        return T[i2, :3, 3] - predicted, (h1 / 2) * h2 + h2**2 / 2  # (gravity's coefficient)
+
+    triples = [(m, i, i + m, i + 2 * m) for m in spans for i in range(len(t) - 2 * m)]
+    base = [residual(a, b, c, np.zeros(3)) for _, a, b, c in triples]
+    r0 = np.array([r for r, _ in base])
+    gravity_coefficient = np.array([c for _, c in base])
+    J = np.stack([np.array([residual(a, b, c, e)[0] for _, a, b, c in triples]) - r0 for e in np.eye(3)], axis=2)
+    A = np.concatenate([-gravity_coefficient[:, None, None] * np.eye(3)[None], J], axis=2).reshape(-1, 6)
+    x = np.linalg.lstsq(A, -r0.reshape(-1), rcond=None)[0]
+    left = (r0.reshape(-1) + A @ x).reshape(-1, 3)
+    span_of = np.array([m for m, *_ in triples])
+    h = np.array([t[b] - t[a] for _, a, b, _ in triples])
+    design, variance = [], []
+    for m in spans:
+        rows = span_of == m
+        design.append([np.mean(h[rows] ** 2 * (2 * h[rows]) / 3), 1.0])
+        variance.append(float(np.median(left[rows] ** 2) / 0.455))  # robust, per axis
+    (accel, lidar), _ = nnls(np.array(design), np.array(variance))
+    return {"accel_noise_density": float(np.sqrt(accel)), "lidar_residual_m": float(np.sqrt(lidar)),
+            "residual_rms_m_per_span": {str(m): float(np.sqrt(v)) for m, v in zip(spans, variance)}}
+
+
+def diagnosis_rows(console: Console) -> dict:
+    """Why the IMU factors cost ATE here: the accelerometer's white noise measured against the
+    lidar odometry; the IMU deskewing + IMU factors run with other windows, weights and gyro
+    noise; and the factors' chi-square per degree of freedom after the final batch."""
+    from slam_app.datasets.kitti_raw import read_imu_noise
+    from slam_app.graph.pose_graph import between_factor
+    from slam_app.pipelines.lidar import lidar_imu_link, run_mapping
+    from slam_app.session import RunDirectory
+
+    sweep = {"lidar.sweep_times.enabled": True, "graph.gps_factors": False}
+    variants = {"constant-velocity deskewing, lidar only": {**sweep, "graph.imu_factors": False,
+                                                            "lidar.imu_deskew": False},
+                "IMU deskewing + IMU factors, window 5 s (the bench's)": {
+                    **sweep, "graph.with_imu.gravity_window_s": 5.0},
+                "the same, window 4 s": {**sweep, "graph.with_imu.gravity_window_s": 4.0},
+                "the same, window 7 s": {**sweep, "graph.with_imu.gravity_window_s": 7.0},
+                "the same, odometry edges' points x3": {**sweep, "graph.with_imu.gravity_window_s": 5.0,
+                                                        "graph.with_imu.odometry_effective_points": 3000.0},
+                "the same, the data sheet's gyro": {**sweep, "graph.with_imu.gravity_window_s": 5.0,
+                                                    "graph.with_imu.measure_gyro": False}}
+    rows: dict[str, dict] = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        folder = Path(tmp)
+        manifest = _manifest_with(folder)
+        for i, (name, settings) in enumerate(variants.items()):
+            config = load_config(settings=settings)
+            dataset = open_dataset(manifest, config.dataset)
+            held = {}
+            metrics = run_mapping(dataset, config, RunDirectory.create(folder / f"run{i}"), start=14,
+                                  on_update=lambda slam, held=held: held.__setitem__("slam", slam))
+            row = {"ate_rmse_m": metrics["evaluation"]["ate"]["rmse"],
+                   "rpe_rot_rmse_deg": metrics["evaluation"]["rpe"]["rotation_deg"]["rmse"]}
+            graph = held["slam"].backend.graph
+            values = graph.values()
+            imu = [2.0 * f.error(values) / 15.0 for kind, f in graph.extra_factors if kind == "imu"]
+            if imu:
+                odometry = [2.0 * between_factor(e).error(values) / 6.0 for e in graph.edges if e.kind == "odometry"]
+                row.update(imu_chi2_per_dof=float(np.mean(imu)), odometry_chi2_per_dof=float(np.mean(odometry)))
+            rows[name] = row
+            if i == 0:
+                link = lidar_imu_link(dataset)
+                odometry_trajectory = read_tum(folder / "run0" / "trajectory_odometry_tum.txt")
+        noise = accelerometer_noise(odometry_trajectory, link.imu, link.T_lidar_imu)
+    baseline = rows["constant-velocity deskewing, lidar only"]["ate_rmse_m"]
+    table = Table(title="KITTI 00 frames 14-100: why the IMU factors cost ATE (official GT, SE3)")
+    for column in ("run", "ATE m", "x lidar only", "RPE rot deg", "IMU chi2/dof", "odometry chi2/dof"):
+        table.add_column(column)
+    for name, row in rows.items():
+        table.add_row(name, f"{row['ate_rmse_m']:.4f}", f"{row['ate_rmse_m'] / baseline:.3f}",
+                      f"{row['rpe_rot_rmse_deg']:.4f}", f"{row.get('imu_chi2_per_dof', float('nan')):.3f}",
+                      f"{row.get('odometry_chi2_per_dof', float('nan')):.3f}")
+    console.print(table)
+    sheet = read_imu_noise(DATA / "KittiEquivBiasedImu_metadata.txt").accel_noise_density
+    console.print(f"accelerometer white noise against the lidar odometry: {noise['accel_noise_density']:.4f} "
+                  f"m/s^2/sqrt(Hz) (data sheet {sheet}); the lidar's share of the residual "
+                  f"{noise['lidar_residual_m']:.4f} m; residual per span {noise['residual_rms_m_per_span']}")
+    return {"runs": rows, "accelerometer": {**noise, "data_sheet": sheet}}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, default=REPO / "bench" / "results")
-    parser.add_argument("--part", choices=("gps_ins", "lidar", "all"), default="all")
+    parser.add_argument("--part", choices=("gps_ins", "lidar", "diagnosis", "all"), default="all")
     args = parser.parse_args()
     console = Console(width=160)
     results: dict = {}
     if args.part in ("lidar", "all"):
         results["lidar"] = lidar_rows(console)
         results["bag"] = bag_rows(console)
+    if args.part in ("diagnosis", "all"):
+        results["diagnosis"] = diagnosis_rows(console)
     if args.part in ("gps_ins", "all"):
         results.update(gps_ins_rows(console))
     out = write_results(args.out, "kitti00_fusion", results)
