@@ -205,9 +205,9 @@ class LidarConfig(_Strict):
     min_range: float = Field(0.0, ge=0, description="m; points closer are dropped")
     deskew: bool = Field(True, description="correct each point for the motion during the sweep when the scan has "
                          "per-point times")
-    imu_deskew: bool = Field(True, description="with deskewing, an IMU and its calibration: each point's rotation "
-                             "from the gyro between the stamp and its time, its translation from the odometry's "
-                             "constant velocity (lidar/imu_deskew.py), in place of the odometry's own deskewing")
+    imu_deskew: bool = Field(True, description="with deskewing and an IMU whose rotation to the lidar is known: each "
+                             "point moved to the sweep's middle by the gyro's rotation and the velocity of the last "
+                             "two registrations (lidar/imu_deskew.py), in place of the odometry's own deskewing")
     gap_scaled_guess: bool = Field(True, description="a scan after a frame gap (and the one after it), in a "
                                    "recording with regular scan steps, starts from the motion guess scaled to its "
                                    "own step (lidar/scan_gaps.py); not for scans with per-point times")
@@ -305,9 +305,9 @@ class GraphConfig(_Strict):
     imu_factors: bool = Field(True, description="with an IMU and its calibration: IMU preintegration factors between "
                               "keyframes")
     gps_factors: bool = Field(True, description="with GPS fixes and the lidar's place in the IMU frame: the final "
-                              "batch is solved again with a position factor per fix (the antenna interpolated between "
-                              "the keyframes around its stamp, a Huber kernel, the georeference fit's gate) and "
-                              "the odometry world's pose in the GPS frame; metrics.json graph.gps")
+                              "batch is solved again with a position factor per fix (on the keyframe before it, "
+                              "carried there by the lidar odometry; a Huber kernel, the georeference fit's gate) "
+                              "and the odometry world's pose in the GPS frame; metrics.json graph.gps")
     initialization: Initialization = Field(
         Initialization.auto, description="where the final batch starts: file = the iSAM2 estimate; chordal / shonan "
         "= a global guess from the pose edges alone; auto = the chordal guess when its error is lower")

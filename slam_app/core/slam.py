@@ -282,26 +282,26 @@ class LidarSlam:
         return self.imu.T_lidar_imu.copy() if self.imu.calibrated else None
 
     def _imu_state(self) -> tuple[np.ndarray, np.ndarray | None, float] | None:
-        """What the IMU's own rotations need: ``R_lidar_imu``, the gyro bias (None before the
-        IMU chain starts) and the clock offset the chain uses; None for an uncalibrated IMU whose
-        rotation the chain has not estimated yet."""
+        """What the IMU's own rotations need: ``R_lidar_imu`` (:meth:`T_lidar_imu`), the gyro
+        bias (None before the IMU chain starts) and the clock offset the chain uses; None while
+        there is no rotation to use."""
+        T_lidar_imu = self.T_lidar_imu()
+        if T_lidar_imu is None:
+            return None
         chain = self.backend.imu_chain if self.backend is not None else None
         if chain is None:
-            return (self.imu.T_lidar_imu[:3, :3], None, 0.0) if self.imu.calibrated else None
-        if not self.imu.calibrated and chain.params is None:
-            return None
+            return T_lidar_imu[:3, :3], None, 0.0
         bias = chain.latest_bias().gyroscope() if chain.params is not None else None
-        return chain.T_lidar_imu[:3, :3], bias, chain.clock_offset_s
+        return T_lidar_imu[:3, :3], bias, chain.clock_offset_s
 
     def _deskewed_with_imu(self, scan: LidarScan) -> ImuDeskewed | None:
         """``lidar.imu_deskew``: the scan deskewed with the gyro's rotation and the last step's
-        velocity; None without an IMU (or its rotation), point
-        times or samples over the sweep, and for the first two scans: the odometry deskews those
-        itself, the first again once the second gives the motion (with no velocity yet, the
-        first scan's map would keep a sweep's worth of the motion: 0.20 m ATE against 0.002 m
-        on the simulator's 12 s)."""
-        if (self.imu is None or not self.config.lidar.imu_deskew or scan.times is None or len(self._stamps) < 2
-                or len(self._registered_frames) < 2):
+        velocity; None without an IMU (or its rotation), point times or samples over the sweep,
+        and for the first two scans: the odometry deskews those itself, the first again once the
+        second gives the motion (with no velocity yet, the first scan's map would keep a sweep's
+        worth of the motion)."""
+        if self.imu is None or not self.config.lidar.imu_deskew or scan.times is None \
+                or len(self._registered_frames) < 2:
             return None
         state = self._imu_state()
         if state is None:

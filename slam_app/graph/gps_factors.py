@@ -87,7 +87,6 @@ def gps_factors(keyframe_stamps: np.ndarray, node_ids: list[int], T_odometry_key
     placed = fit_antenna_track(antenna, fixes.positions[inside], inside, link.sigma_m)
     noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(huber_k),
                                            gtsam.noiseModel.Isotropic.Sigma(3, link.sigma_m))
-    row = {int(f): n for n, f in enumerate(inside)}
-    factors = [fix_factor(node_ids[keyframe[row[int(f)]]], fixes.positions[f], levers[row[int(f)]], noise)
-               for f in placed.used]
+    factors = [fix_factor(node_ids[keyframe[n]], fixes.positions[inside[n]], levers[n], noise)
+               for n in np.searchsorted(inside, placed.used)]
     return GpsFactors(factors, placed.T_gps_world, placed.used, placed.gated)

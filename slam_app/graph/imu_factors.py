@@ -112,10 +112,9 @@ class ImuChain:
             self.calibration = {"skipped": f"{len(inside)} keyframes inside the IMU's span (10 needed)"}
             return False
         trajectory = Trajectory(np.array([k.stamp for k in inside]), np.stack([self.graph.pose(k.id) for k in inside]))
-        R_imu_lidar = np.linalg.inv(self.T_lidar_imu)[:3, :3]
         report: dict = {}
         if self.link.calibrated:
-            found = align_gyro(trajectory, imu, R_imu_lidar, self.offset_search_s)
+            found = align_gyro(trajectory, imu, self.T_lidar_imu[:3, :3].T, self.offset_search_s)
         else:
             start = hand_eye_rotation(trajectory, imu)
             aligned = align_lidar_imu(trajectory, imu, start, self.offset_search_s)
@@ -124,9 +123,8 @@ class ImuChain:
             self.T_lidar_imu[:3, :3] = aligned.R_imu_lidar.T
             report = {"R_imu_lidar": aligned.R_imu_lidar.tolist(),
                       "unobserved_axes_imu": aligned.unobserved_axes.tolist()}
-            log.warning("lidar-inertial: the IMU has no calibration: its rotation to the lidar estimated from the "
-                        "data (%d axis(es) unobserved), its lever arm taken as zero and its noise the data sheet "
-                        "defaults'; bind a calibration with a recording manifest", len(aligned.unobserved_axes))
+            log.info("lidar-inertial: the uncalibrated IMU's rotation to the lidar estimated over %d keyframes "
+                     "(%d axis(es) the refinement could not improve)", len(inside), len(aligned.unobserved_axes))
         determined = found.offset_determined()
         applied = determined and not self.link.calibrated
         if applied:

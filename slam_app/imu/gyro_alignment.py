@@ -45,8 +45,7 @@ class GyroAlignment:
     offsets_s: np.ndarray
     costs: np.ndarray
     rms_noise_density: float
-
-    offset_sigma_s: float = float("inf")
+    offset_sigma_s: float
 
     def offset_determined(self, precision_s: float = 0.005) -> bool:
         """Whether the data fix the offset to ``precision_s`` (``offset_sigma_s``)."""

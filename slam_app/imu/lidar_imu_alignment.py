@@ -65,6 +65,15 @@ def _accelerations(trajectory: Trajectory, imu: ImuBatch, baseline_s: float = 1.
     acceleration: a triangle); and the indices ``j``. The lever arm's share (omega x (omega x
     r), a few mm/s^2 on a car) is left out."""
     t, p = trajectory.stamps, trajectory.positions
+    span = np.flatnonzero((imu.stamps >= t[0]) & (imu.stamps <= t[-1]))
+    stamps, gyro, accel_imu = imu.stamps[span], imu.gyro[span], imu.accel[span]
+    # each sample's frame in the first one's, by the gyro (zero-order hold), once for all windows
+    turns = Rotation.from_rotvec(gyro[:-1] * np.diff(stamps)[:, None]).as_matrix() if len(span) > 1 else []
+    R_first = np.empty((len(span), 3, 3))
+    if len(span):
+        R_first[0] = np.eye(3)
+    for n, turn in enumerate(turns):
+        R_first[n + 1] = R_first[n] @ turn
     rows, accel, force = [], [], []
     for j in range(len(t)):
         i = int(np.searchsorted(t, t[j] - baseline_s, side="right")) - 1
@@ -73,25 +82,14 @@ def _accelerations(trajectory: Trajectory, imu: ImuBatch, baseline_s: float = 1.
             continue
         h1, h2 = t[j] - t[i], t[k] - t[j]
         accel.append(2.0 * ((p[k] - p[j]) / h2 - (p[j] - p[i]) / h1) / (h1 + h2))
-        inside = np.flatnonzero((imu.stamps >= t[i]) & (imu.stamps <= t[k]))
-        s = imu.stamps[inside]
+        inside = np.flatnonzero((stamps >= t[i]) & (stamps <= t[k]))
+        s = stamps[inside]
         weight = np.where(s <= t[j], (s - t[i]) / h1, (t[k] - s) / h2)
-        # each sample's frame relative to the frame at t[j], by the gyro (zero-order hold)
-        steps = _exp(imu.gyro[inside[:-1]] * np.diff(s)[:, None])
-        R_first = np.empty((len(inside), 3, 3))
-        R_first[0] = np.eye(3)
-        for n, step in enumerate(steps):
-            R_first[n + 1] = R_first[n] @ step
-        R_j = R_first[int(np.searchsorted(s, t[j]))]
-        rotated = np.einsum("ji,njk,nk->ni", R_j, R_first, imu.accel[inside])
+        R_j = R_first[inside[min(int(np.searchsorted(s, t[j])), len(inside) - 1)]]  # the frame at t[j]
+        rotated = np.einsum("ji,njk,nk->ni", R_j, R_first[inside], accel_imu[inside])
         force.append(weight @ rotated / max(weight.sum(), 1e-12))
         rows.append(j)
     return np.array(accel).reshape(-1, 3), np.array(force).reshape(-1, 3), np.array(rows, dtype=int)
-
-
-def _exp(rotation_vectors: np.ndarray) -> np.ndarray:
-    """(N, 3, 3) rotation matrices of (N, 3) rotation vectors."""
-    return Rotation.from_rotvec(rotation_vectors).as_matrix() if len(rotation_vectors) else np.zeros((0, 3, 3))
 
 
 def _plane_normal_gravity(accel_world: np.ndarray, down_hint: np.ndarray, min_spread: float = 0.1) -> np.ndarray | None:
@@ -129,11 +127,15 @@ def hand_eye_rotation(trajectory: Trajectory, imu: ImuBatch, rotation_sigma_rad:
     if len(rows) < 4:
         return R
     R_world_lidar = trajectory.poses[rows, :3, :3]
-    gravity = _plane_normal_gravity(accel_world, np.mean(accel_world - np.einsum("nij,nj->ni", R_world_lidar,
-                                                                                 f_imu @ R), axis=0))
+
+    def gravity_given(R: np.ndarray) -> np.ndarray:
+        """The mean of ``a_k - R_world_lidar_k R^T f_k``: gravity in the world, given the rotation."""
+        return np.mean(accel_world - np.einsum("nij,nj->ni", R_world_lidar, f_imu @ R), axis=0)
+
+    gravity = _plane_normal_gravity(accel_world, gravity_given(R))
     for n in range(iterations):
         if n or gravity is None:
-            gravity = np.mean(accel_world - np.einsum("nij,nj->ni", R_world_lidar, f_imu @ R), axis=0)
+            gravity = gravity_given(R)
             gravity *= GRAVITY / max(np.linalg.norm(gravity), 1e-9)
         f_lidar = np.einsum("nji,nj->ni", R_world_lidar, accel_world - gravity)
         R_next = kabsch(M_rotations + f_imu.T @ f_lidar / force_sigma**2)

@@ -151,8 +151,14 @@ def _increasing_after(stamps: np.ndarray, last: float) -> np.ndarray:
     return np.flatnonzero(stamps > before)
 
 
-def _sweep_end(scan: LidarScan) -> float:
-    return scan.stamp + (float(scan.times.max()) if scan.times is not None and len(scan.times) else 0.0)
+def _waits_for_imu(pending: deque[LidarScan | ScanError], newest_imu: float) -> bool:
+    """Whether the oldest waiting scan still waits for streamed IMU samples: until they reach
+    ``IMU_WAIT_S`` past its sweep's end, unless ``MAX_WAITING_SCANS`` wait (the IMU stopped)."""
+    scan = pending[0]
+    if not isinstance(scan, LidarScan) or len(pending) > MAX_WAITING_SCANS:
+        return False
+    sweep_end = scan.stamp + (float(scan.times.max()) if scan.times is not None and len(scan.times) else 0.0)
+    return sweep_end + IMU_WAIT_S > newest_imu
 
 
 class LidarMappingJob:
@@ -328,9 +334,7 @@ class LidarMappingJob:
                         self.imu_unused = ("IMU samples with no calibration to use them (T_imu_lidar, noise): "
                                            "mapped lidar-only; bind them in a recording manifest (slam-app datasets)")
                         log.warning("%s: %s", self.dataset.path, self.imu_unused)
-                while pending and (not streamed or len(pending) > MAX_WAITING_SCANS
-                                   or not isinstance(pending[0], LidarScan) or _sweep_end(pending[0]) + IMU_WAIT_S
-                                   <= last_imu):
+                while pending and not (streamed and _waits_for_imu(pending, last_imu)):
                     self.take(pending.popleft())
             while pending:
                 self.take(pending.popleft())
