@@ -11,7 +11,8 @@ kitti (kitti_hdl64_101 = KITTI 00 frames 0-100, default config):
 - merge: sessions 0-60 and 40-100 (each from its own origin); SE3 ATE of the merged trajectory
   against the reference beside the single run's.
 livox (livox_avia_hku_loop, livox preset): map all 314 scans; localise every 2nd scan from scan
-150, half of each scan's points dropped, --global, with the preset's voxel (1 m) and with
+150, half of each scan's points dropped, --global, with the preset's voxel (1 m), the same with
+localize.local_search_step_m 0 (no coordinate search after a poor motion guess), and with
 lidar.kiss.mapping.voxel_size 0.5. "floor": each of those scans registered against the map from
 the mapping run's own pose: how far the map itself moves it (the reference's own disagreement
 with its map, which no localiser can go below), and the share of those scans that, started 0.5 m
@@ -169,18 +170,20 @@ def livox(work: Path) -> list[dict]:
     half = derive_scan_folder(scans, work / "livox_half", indices, drop_fraction=0.5, seed=7,
                               poses_file="optimized_poses.txt")
     rows = []
-    for voxel in (None, 0.5):
+    cases = (("voxel 1.0 m", 1.0, ""), ("voxel 1.0 m, local search off", 1.0, "localize:\n  local_search_step_m: 0\n"),
+             ("voxel 0.5 m", 0.5, "lidar:\n  kiss:\n    mapping:\n      voxel_size: 0.5\n"))
+    for number, (case, voxel, yaml) in enumerate(cases):
         extra = []
-        if voxel is not None:
-            config = work / "livox_voxel.yaml"
-            config.write_text(f"lidar:\n  kiss:\n    mapping:\n      voxel_size: {voxel}\n")
+        if yaml:
+            config = work / f"livox_case_{number}.yaml"
+            config.write_text(yaml)
             extra = ["--config", config]
-        out = work / f"livox_loc_{voxel}"
+        out = work / f"livox_loc_{number}"
         wall = cli("localize", map_run, half, "--out", out, "--global", *extra)
         rmse, n = rmse_against_run(map_run, out)
         m = metrics(out)
-        floor, ambiguous = registration_floor(map_run, scans, indices, voxel or 1.0)
-        rows.append(row("livox", f"every 2nd scan from 150, --global, voxel {voxel or 1.0} m",
+        floor, ambiguous = registration_floor(map_run, scans, indices, voxel)
+        rows.append(row("livox", f"every 2nd scan from 150, --global, {case}",
                         rmse_vs_map_run_m=rmse, scans_compared=n, floor_m=floor,
                         side_start_not_pulled_back=ambiguous, status=status_counts(out),
                         scans_until_localised=m["localization"]["scans_until_localised"],

@@ -361,6 +361,17 @@ class LocalizeConfig(_Strict):
         "registration (m); None = half the lidar voxel size (the spacing of the stored keyframe points)")
     min_fitness: float = Field(0.85, gt=0, le=1, description="share of the scan's points the map must explain for "
                                "a scan to count as localised")
+    refine_correspondence_m: float | None = Field(
+        None, gt=0, description="each tracked scan's registration ends with one alignment at this correspondence "
+        "distance (m; its kernel a third of it); None = the lidar voxel size")
+    local_search_step_m: float = Field(
+        0.3, ge=0, description="after a constant-velocity guess more than odometry_guess_above_m off, the scan's "
+        "best registration is tried again from this far to either side along each map axis (m), and the one whose "
+        "points lie closest to the map's kept; 0 = off")
+    score_resolution: float = Field(
+        0.1, gt=0, le=1, description="registrations of a scan from different starts are compared by the mean "
+        "distance of its points to the map's, cut at inlier_distance_m; the map's points for that at this share "
+        "of the lidar voxel size")
     odometry_guess_above_m: float = Field(
         0.1, ge=0, description="when the last constant-velocity guess was further off than this (m), the next scan "
         "is registered against the recording's own recent scans first and against the map from there")

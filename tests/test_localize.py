@@ -1,5 +1,6 @@
 """`slam-app localize` and `slam-app merge` on real KITTI scans (kitti_hdl64_101 = KITTI 00
-frames 0-100), the localiser's exact geometry, and the bad inputs they refuse."""
+frames 0-100) and the real Livox loop (livox_avia_hku_loop), the localiser's exact geometry, and
+the bad inputs they refuse."""
 
 from __future__ import annotations
 
@@ -11,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from slam_app.core.localizer import distance_past_path
+from slam_app.core.localizer import MapPoints, distance_past_path
 from slam_app.core.merge import Session, consensus_alignment, moved_with_keyframes
 from slam_app.datasets.derived import derive_scan_folder
 from slam_app.errors import InputError
@@ -42,6 +43,18 @@ def test_distance_past_path_ends_and_sides() -> None:
     standing = np.array([[0.0, 0, 0], [0, 0, 0], [1, 0, 0], [1, 0, 0]])  # zero-length steps at both ends
     assert distance_past_path(standing, np.array([1.5, 0, 0])) == pytest.approx((0.5, 0.5))
     assert distance_past_path(standing[:2], np.array([0.0, 2, 0])) == pytest.approx((2.0, 2.0))
+
+
+def test_map_points_score_is_the_cut_mean_distance_and_the_inlier_share() -> None:
+    grid = np.stack(np.meshgrid(np.arange(10.0), np.arange(10.0), [0.0]), axis=-1).reshape(-1, 3)
+    points = MapPoints(grid)
+    up = np.eye(4)
+    up[2, 3] = 0.1
+    np.testing.assert_allclose(points.score(grid, up, 0.5), (0.1, 1.0))
+    up[2, 3] = 0.7  # every point beyond the inlier distance: each counts as that distance
+    np.testing.assert_allclose(points.score(grid, up, 0.5), (0.5, 0.0))
+    points.extend(grid + [0.0, 0.0, 0.7])  # an extended map's points count as the map's
+    np.testing.assert_allclose(points.score(grid, up, 0.5), (0.0, 1.0), atol=1e-12)
 
 
 def test_initial_pose_parsing() -> None:
@@ -198,20 +211,34 @@ def test_localize_global_from_scan_50(map_0_70: Path, scans_30_100_half: Path, r
     assert _rmse_against(map_0_70, out, stamps[20], stamps[40]) <= 0.05
 
 
-def test_localize_extend_maps_the_new_part(map_0_70: Path, scans_30_100_half: Path, kitti_scans: Path,
+def test_localize_livox_every_second_scan_from_150_global(livox_run: Path, shared_data: Path,
+                                                          tmp_path: Path) -> None:
+    """The issue's Livox check: the whole loop mapped, every 2nd scan from 150 with half of
+    its points dropped (seeded), found with --global and tracked hand-held: within 0.10 m RMSE
+    of the mapping run's own poses, in the map's frame."""
+    scans = shared_data / "livox_avia_hku_loop"
+    half = derive_scan_folder(scans, tmp_path / "half", range(150, 314, 2), drop_fraction=0.5, seed=7,
+                              poses_file="optimized_poses.txt")
+    out = tmp_path / "loc"
+    result = run_cli("localize", livox_run, half, "--out", out, "--global")
+    assert result.returncode == 0, result.stderr
+    scans_out, metrics = _localization(out)
+    assert metrics["localization"]["scans_until_localised"] <= 5
+    assert sum(s["status"] == "localised" for s in scans_out) >= 0.95 * len(scans_out)
+    stamps = np.loadtxt(half / "times.txt")
+    assert _rmse_against(livox_run, out, stamps[0], stamps[-1]) <= 0.10
+
+
+def test_localize_extend_maps_the_new_part(map_0_70: Path, scans_30_100_half: Path, kitti_run: Path,
                                            runs: Path) -> None:
     """With --extend the scans past the map are mapped (keyframes, map.ply) and the whole
-    trajectory's ATE is within 1.2x that of mapping all 101 scans in one run with the
-    registration the extension uses (KISS-ICP's). Against the default run (LOAM, 0.059 m) the
-    extension is 0.080 m, 1.35x: bench/localize_merge.py reports both."""
+    trajectory's ATE is within 1.2x that of the default run over all 101 scans (the map
+    run's odometry carries the scans past the map)."""
     out = runs / "loc_extend"
     result = run_cli("localize", map_0_70, scans_30_100_half, "--out", out, "--extend")
     assert result.returncode == 0, result.stderr
     metrics = json.loads((out / "metrics.json").read_text())
-    single_run = runs / "single_kiss"
-    result = run_cli("map", kitti_scans, "--out", single_run, "--lidar-odometry", "kiss")
-    assert result.returncode == 0, result.stderr
-    single = json.loads((single_run / "metrics.json").read_text())["evaluation"]["ate"]["rmse"]
+    single = json.loads((kitti_run / "metrics.json").read_text())["evaluation"]["ate"]["rmse"]
     assert metrics["evaluation"]["ate"]["rmse"] <= 1.2 * single
     assert metrics["frames"]["keyframes"] > 5 and (out / "map.ply").is_file()
     index = json.loads((out / "keyframes" / "index.json").read_text())["keyframes"]

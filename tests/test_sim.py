@@ -1,5 +1,6 @@
 """The built-in simulator: deterministic, IMU consistent with the trajectory, and the demo
-maps it end to end (loop closed, ATE < 0.10 m, the first poses of its moving start within 0.1 m)."""
+maps it end to end (loop closed, ATE < 0.10 m, the first poses of its moving start within 0.1 m),
+and a second drive localises in the demo's map and merges with it."""
 
 import hashlib
 import json
@@ -11,7 +12,7 @@ import pytest
 from slam_app.config import DatasetConfig
 from slam_app.datasets import open_dataset
 from slam_app.sim.sensors import ImuModel, simulate_imu
-from slam_app.sim.sequence import SimConfig, generate
+from slam_app.sim.sequence import SimConfig, cached_sequence, generate
 from slam_app.sim.world import RoadLoop
 from slam_app.trajectory import read_tum
 from tests.helpers import edge_chi2, run_cli
@@ -84,12 +85,19 @@ def test_imu_integrates_to_the_true_trajectory():
     np.testing.assert_allclose(np.mean(clean["accel"][:, 2]), 9.81, atol=0.05)
 
 
+@pytest.fixture(scope="module")
+def demo(tmp_path_factory):
+    """`slam-app demo` once per module: its run directory, command result and sequence cache."""
+    root = tmp_path_factory.mktemp("demo")
+    result = run_cli("demo", "--no-view", "--out", root / "demo", "--cache-dir", root / "cache", timeout=900)
+    assert result.returncode == 0, result.stderr
+    return root / "demo", result, root / "cache"
+
+
 @pytest.mark.slow
 @pytest.mark.sim
-def test_demo_closes_the_loop_under_ten_centimetres(tmp_path):
-    out = tmp_path / "demo"
-    result = run_cli("demo", "--no-view", "--out", out, "--cache-dir", tmp_path / "cache", timeout=900)
-    assert result.returncode == 0, result.stderr
+def test_demo_closes_the_loop_under_ten_centimetres(demo):
+    out, result, _ = demo
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["status"] == "complete"
     assert metrics["loops"]["accepted"] >= 1
@@ -111,6 +119,41 @@ def test_demo_closes_the_loop_under_ten_centimetres(tmp_path):
         chi2 = np.sort(edge_chi2(graph, truth, kind))
         trimmed = chi2[: int(round(0.95 * len(chi2)))].mean()
         assert (1.0 if kind == "loop" else 0.0) <= trimmed <= 12.0, (kind, trimmed)  # loops measure 1.5
+
+
+@pytest.mark.slow
+@pytest.mark.sim
+def test_a_second_drive_localises_in_the_demo_map_and_merges_with_it(demo, tmp_path):
+    """A second drive of the town (another noise seed, half a lap on, the other way round):
+    found with --global and within 0.10 m RMSE of the exact truth in the demo map's frame (no
+    alignment); merged with the demo run, the first session's frame is kept and inter-session
+    edges join the two."""
+    map_run, _, cache = demo
+    first = SimConfig()
+    second = SimConfig(seed=1, world_seed=0, duration_s=12.0, road=RoadLoop(start_s=40.0, direction=-1))
+    drive_2 = cached_sequence(second, cache)
+    out = tmp_path / "loc"
+    result = run_cli("localize", map_run, drive_2, "--out", out, "--global")
+    assert result.returncode == 0, result.stderr
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["localization"]["scans_until_localised"] <= 5
+    localised = read_tum(out / "trajectory_tum.txt")
+    T_world_map = first.road.T_world_body(np.array([0.0]))[0] @ first.T_body_lidar()
+    truth = np.linalg.inv(T_world_map) @ second.road.T_world_body(localised.stamps) @ second.T_body_lidar()
+    errors = np.linalg.norm(truth[:, :3, 3] - localised.poses[:, :3, 3], axis=1)
+    assert len(errors) >= 100 and np.sqrt(np.mean(errors**2)) <= 0.10, np.sqrt(np.mean(errors**2))
+    # merge: drive 2 mapped on its own, then joined to the demo run in the demo's frame
+    map_2, merged = tmp_path / "map_2", tmp_path / "merged"
+    assert run_cli("map", drive_2, "--out", map_2).returncode == 0
+    result = run_cli("merge", map_run, map_2, "--out", merged)
+    assert result.returncode == 0, result.stderr
+    graph = json.loads((merged / "graph.json").read_text())
+    assert sum(e["kind"] == "inter_session" and e["accepted"] for e in graph["edges"]) >= 5
+    own_first = json.loads((map_run / "keyframes" / "index.json").read_text())["keyframes"][0]["T_world_lidar"]
+    np.testing.assert_allclose(graph["nodes"][0]["T_world_node"], own_first, atol=1e-6)
+    b = read_tum(merged / "trajectory_session_b_tum.txt")
+    truth_b = np.linalg.inv(T_world_map) @ second.road.T_world_body(b.stamps) @ second.T_body_lidar()
+    assert np.sqrt(np.mean(np.sum((truth_b[:, :3, 3] - b.poses[:, :3, 3]) ** 2, axis=1))) <= 0.10
 
 
 @pytest.mark.sim

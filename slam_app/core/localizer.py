@@ -4,14 +4,18 @@ unless ``extend`` maps what lies outside it.
 
 Per scan: a motion guess (constant velocity, scaled by the stamp gap), KISS-ICP's
 point-to-point alignment against the prior map's voxels (its adaptive threshold: how far off the
-guesses have been) and the share of the scan the map explains (its fitness). Before the first pose, and after
+guesses have been), one more alignment at a fixed, tight correspondence distance, and the share
+of the scan the map explains (its fitness). After a poor motion guess (a hand-held sensor) the
+scan is registered from more starts, and the pose whose points lie closest to the map's points
+wins (the fitness cannot tell a sparse scan's nearby basins apart). Before the first pose, and after
 ``localize.relocalize_after_lost`` lost scans, the map is searched: the initial guess first
 (when there is one), then Scan Context against every map keyframe, the nearest verified by the
 same registration; a found pose is trusted when it explains enough of the scan and no distinct
 hypothesis comes close. Until then the scan has no pose. Where a scan is past either end of
 the path the map run drove (or far from it) it is ``outside map`` and followed by odometry
-against its own recent scans (KISS-ICP's local map), or, with ``extend``, against the prior map
-that it then grows.
+against its own recent scans (KISS-ICP's local map), or, with ``extend``, by the map run's
+odometry backend (run over every scan) from where the first such scan registered against the
+map's edge, and it grows the map.
 
 Pure: records in, steps out; the run directory is the pipeline's (``pipelines/localize.py``).
 """
@@ -32,15 +36,18 @@ from scipy.spatial import cKDTree
 
 from slam_app.config import KeyframeConfig, LidarConfig, LocalizeConfig
 from slam_app.errors import InputError
-from slam_app.lidar.information import inlier_fraction
+from slam_app.lidar.interface import Odometry
 from slam_app.lidar.keyframes import KeyframeSelector
 from slam_app.lidar.kiss import KissOdometry, kiss_config
+from slam_app.lidar.odometry import make_odometry
 from slam_app.lidar.preprocess import check_points_in_range
 from slam_app.lidar.sweep_times import with_sweep_times
 from slam_app.loop.descriptors import ScanContextParams, scan_context, shift_to_yaw
 from slam_app.loop.search import nearest_places, yaw_transform
 from slam_app.pointcloud import voxel_downsample
 from slam_app.types import Keyframe, LidarScan
+
+LOCAL_SEARCH_ROUNDS = 3
 
 
 class Status(str, Enum):
@@ -85,6 +92,22 @@ class _Hypothesis:
     source: str
 
 
+@dataclass(frozen=True)
+class _Fit:
+    """A registration's pose, the mean distance of the scan's points to the map's (cut at the
+    inlier distance) and the share within it."""
+
+    T_map_lidar: np.ndarray
+    residual: float
+    fitness: float
+
+
+def _translated(T: np.ndarray, offset: np.ndarray) -> np.ndarray:
+    moved = T.copy()
+    moved[:3, 3] += offset
+    return moved
+
+
 def _compressed_path(path: np.ndarray, min_step_m: float = 0.05) -> np.ndarray:
     """The path without steps shorter than ``min_step_m`` (a vehicle standing still): the
     first point, then each point at least that far from the last one kept."""
@@ -120,6 +143,36 @@ def distance_past_path(path: np.ndarray, position: np.ndarray) -> tuple[float, f
     return float(distances[i]), max(past, 0.0)
 
 
+class MapPoints:
+    """The prior map's points for scoring a registration (a k-d tree), and the points an
+    extended map gained since (a second, small tree, rebuilt as it grows)."""
+
+    def __init__(self, points: np.ndarray) -> None:
+        self.tree = cKDTree(points)
+        self.added: list[np.ndarray] = []
+        self.added_tree: cKDTree | None = None
+
+    def extend(self, points: np.ndarray) -> None:
+        self.added.append(points)
+        self.added_tree = cKDTree(np.vstack(self.added))
+
+    def score(self, points: np.ndarray, T_map_points: np.ndarray, inlier_distance: float,
+              max_points: int = 4000) -> tuple[float, float]:
+        """``points`` moved by ``T_map_points``: the mean distance to the nearest map point,
+        each distance cut at ``inlier_distance`` (m: lower is a closer fit), and the share
+        within it (the fitness). At most ``max_points`` of them, a regular subsample."""
+        if len(points) > max_points:
+            points = points[:: int(np.ceil(len(points) / max_points))]
+        if len(points) == 0:
+            return inlier_distance, 0.0
+        moved = points @ T_map_points[:3, :3].T + T_map_points[:3, 3]
+        distances, _ = self.tree.query(moved, distance_upper_bound=inlier_distance)
+        if self.added_tree is not None:
+            distances = np.minimum(distances, self.added_tree.query(moved, distance_upper_bound=inlier_distance)[0])
+        inside = np.isfinite(distances)
+        return float(np.where(inside, distances, inlier_distance).mean()), float(inside.mean())
+
+
 def _scaled_motion(delta: np.ndarray, scale: float) -> np.ndarray:
     return gtsam.Pose3.Expmap(scale * gtsam.Pose3.Logmap(gtsam.Pose3(delta))).matrix()
 
@@ -150,10 +203,9 @@ class Localizer:
                                          kiss.registration.max_num_threads)
         points = kiss.mapping.max_points_per_voxel
         self.prior_voxels = VoxelHashMap(self.voxel, 1e9, points)
-        world = [scan @ T[:3, :3].T + T[:3, 3] for T, scan in zip(prior.T_world_lidar, prior.scans)]
-        self._map_parts = [voxel_downsample(np.vstack(world), self.voxel / 2)]
-        self.prior_voxels.add_points(self._map_parts[0])
-        self._tree: cKDTree | None = None
+        world = np.vstack([scan @ T[:3, :3].T + T[:3, 3] for T, scan in zip(prior.T_world_lidar, prior.scans)])
+        self.prior_voxels.add_points(world)  # every stored point: a sparse scan needs them all
+        self.map_points = MapPoints(voxel_downsample(world, self.voxel * config.score_resolution))
         self.T_keyframes = np.asarray(prior.T_world_lidar)
         self.descriptors = np.asarray(prior.descriptors)
         self.ring_keys = self.descriptors.mean(axis=2)
@@ -168,6 +220,10 @@ class Localizer:
         self.guess_given = initial_pose is not None  # a user's guess that registers is taken as it is
         self.selector = KeyframeSelector(keyframes.distance_m, keyframes.angle_deg)
         self.extension: list[Keyframe] = []
+        # with extend: the map run's odometry over every scan, and where it puts its world in the map
+        self.extension_odometry: Odometry | None = make_odometry(lidar) if extend else None
+        self.T_extension_odometry = np.eye(4)
+        self.extension_anchor: np.ndarray | None = None
         self.T_last: np.ndarray | None = None
         self.delta = np.eye(4)
         self.delta_dt: float | None = None
@@ -184,6 +240,8 @@ class Localizer:
                                           f"{float(self.last_stamp)!r} (timestamps go backwards)")
         scan = with_sweep_times(scan, self.lidar.sweep_times)
         keep = check_points_in_range(scan, self.lidar.min_range, self.lidar.max_range)
+        if self.extension_odometry is not None:
+            self.T_extension_odometry = self.extension_odometry.register(scan).T_world_lidar
         if self.lidar.deskew and scan.times is not None:
             frame, prediction = self._deskewed_by_odometry(scan)
         else:
@@ -200,7 +258,7 @@ class Localizer:
                 return LocalizationStep(scan.index, scan.stamp, Status.lost, None, None, event)
             T, fitness, status = found.T_map_lidar, found.fitness, Status.localised
         elif self._outside(prediction[:3, 3]):
-            T, status = self._odometry(source, prediction, self.prior_voxels if self.extend else None), Status.outside
+            T, status = self._outside_pose(source, prediction), Status.outside
         else:
             T, fitness = self._track(source, frame_ds, prediction)
             status = Status.localised
@@ -221,6 +279,10 @@ class Localizer:
                 status = Status.outside
         if status == Status.outside:
             self.lost_in_a_row = 0
+            if self.extension_odometry is not None and self.extension_anchor is None:
+                self.extension_anchor = T @ np.linalg.inv(self.T_extension_odometry)
+        else:
+            self.extension_anchor = None
         if prediction is not None:
             deviation = np.linalg.inv(prediction) @ T
             self.threshold.update_model_deviation(deviation)
@@ -291,30 +353,62 @@ class Localizer:
         sigma = self.threshold.get_threshold()
         return np.asarray(self.registration.align_points_to_map(source, voxels, prediction, 3.0 * sigma, sigma))
 
+    def _outside_pose(self, source: np.ndarray, prediction: np.ndarray) -> np.ndarray:
+        """Outside the map: KISS-ICP odometry from the motion guess against the recording's own
+        recent scans, or with ``extend`` against the map it grows. With ``extend``, from the
+        second scan out on, the recording's own odometry (the map run's backend) carries the
+        first one's pose instead: registration against the map's edge as it grows drifts like
+        odometry, and the configured backend drifts less."""
+        if self.extension_anchor is not None:
+            return self.extension_anchor @ self.T_extension_odometry
+        return self._odometry(source, prediction, self.prior_voxels if self.extend else None)
+
     def _track(self, source: np.ndarray, frame_ds: np.ndarray, prediction: np.ndarray) -> tuple[np.ndarray, float]:
         """Against the prior map from the motion guess, or, when the last constant-velocity
         guess was more than ``localize.odometry_guess_above_m`` off (a hand-held sensor), from
-        odometry against the recording's own recent scans first; when the map explains less
-        of the scan than ``localize.retry_below_fitness``, again coarse to fine from that guess
-        and from the last pose (no motion: a stop, a jerk); the best of them."""
+        odometry against the recording's own recent scans first. When the map explains less
+        of the scan than ``localize.retry_below_fitness``, or the motion guess was that far
+        off, again coarse to fine from that guess and from the last pose (no motion: a stop, a
+        jerk). Each result is aligned once more at ``localize.refine_correspondence_m`` and
+        the one whose points lie closest to the map's is kept; after a guess that far off,
+        that one is tried again from ``localize.local_search_step_m`` to either side along
+        each axis (a sparse scan's registration stops in the first basin it reaches)."""
         guess = prediction
-        if self.motion_model_error_m > self.config.odometry_guess_above_m and not self.odometry_motion:
+        uncertain_motion = self.motion_model_error_m > self.config.odometry_guess_above_m and not self.odometry_motion
+        if uncertain_motion:
             guess = self._odometry(source, prediction)  # the recording's own recent scans first
-        T = self._odometry(source, guess, self.prior_voxels)
-        best = (T, self._fitness(frame_ds, T))
-        if best[1] >= self.config.retry_below_fitness:
-            return best
-        for start in (guess, self.T_last):
-            T = self._align(source, self.prior_voxels, start, self.config.search_correspondence_schedule_m)
-            fitness = self._fitness(frame_ds, T)
-            if fitness > best[1]:
-                best = (T, fitness)
+        results = [self._odometry(source, guess, self.prior_voxels)]
+        if uncertain_motion or self._fitness(frame_ds, results[0]) < self.config.retry_below_fitness:
+            results += [self._align(source, self.prior_voxels, start, self.config.search_correspondence_schedule_m)
+                        for start in (guess, self.T_last)]
+        best = min((self._refined(source, frame_ds, T) for T in results), key=lambda fit: fit.residual)
+        if uncertain_motion and self.config.local_search_step_m > 0:
+            best = self._local_search(source, frame_ds, best)
+        return best.T_map_lidar, best.fitness
+
+    def _local_search(self, source: np.ndarray, frame_ds: np.ndarray, best: _Fit) -> _Fit:
+        """Coordinate descent over starts: from ``local_search_step_m`` to either side of the
+        best pose along each map axis in turn, each start registered and taken when its points
+        lie closer to the map's; rounds until none is, at most ``LOCAL_SEARCH_ROUNDS``."""
+        step = self.config.local_search_step_m
+        for _ in range(LOCAL_SEARCH_ROUNDS):
+            improved = False
+            for offset in (sign * step * axis for axis in np.eye(3) for sign in (-1.0, 1.0)):
+                fit = self._refined(source, frame_ds, _translated(best.T_map_lidar, offset))
+                if fit.residual < best.residual:
+                    best, improved = fit, True
+            if not improved:
+                break
         return best
 
+    def _refined(self, source: np.ndarray, frame_ds: np.ndarray, T: np.ndarray) -> _Fit:
+        distance = self.config.refine_correspondence_m or self.voxel
+        T = np.asarray(self.registration.align_points_to_map(source, self.prior_voxels, T, distance, distance / 3.0))
+        residual, fitness = self.map_points.score(frame_ds, T, self.inlier_distance)
+        return _Fit(T, residual, fitness)
+
     def _fitness(self, frame_ds: np.ndarray, T: np.ndarray) -> float:
-        if self._tree is None:
-            self._tree = cKDTree(np.vstack(self._map_parts))
-        return inlier_fraction(frame_ds, self._tree, T, self.inlier_distance)
+        return self.map_points.score(frame_ds, T, self.inlier_distance)[1]
 
     def _outside(self, position: np.ndarray) -> bool:
         """Past either end of every drive of the map (or too far from all of them)."""
@@ -375,8 +469,7 @@ class Localizer:
         points = frame_ds.astype(np.float32).astype(np.float64)
         keyframe = Keyframe(len(self.extension), scan.index, scan.stamp, T, points)
         self.extension.append(keyframe)
-        self._map_parts.append(points @ T[:3, :3].T + T[:3, 3])
-        self._tree = None
+        self.map_points.extend(points @ T[:3, :3].T + T[:3, 3])
         if self.extending:  # the stretch outside the map so far is one more drive of it
             self.paths[-1] = np.vstack([self.paths[-1], T[:3, 3]])
         else:

@@ -42,14 +42,6 @@ def _correspondences(source: np.ndarray, target: np.ndarray | cKDTree, T_target_
     return source, distances
 
 
-def inlier_fraction(source: np.ndarray, target: np.ndarray | cKDTree, T_target_source: np.ndarray,
-                    max_correspondence: float, max_points: int = 4000) -> float:
-    """The share of ``source`` points with a target point within ``max_correspondence`` once
-    moved by ``T_target_source`` (the fitness of ``registration_information``, without its Hessian)."""
-    _, distances = _correspondences(source, target, T_target_source, max_correspondence, max_points)
-    return float(np.isfinite(distances).mean()) if len(distances) else 0.0
-
-
 def registration_information(
     source: np.ndarray,
     target: np.ndarray | cKDTree,
