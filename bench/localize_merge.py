@@ -14,9 +14,10 @@ livox (livox_avia_hku_loop, livox preset): map all 314 scans; localise every 2nd
 150, half of each scan's points dropped, --global, with the preset's voxel (1 m), the same with
 localize.local_search_step_m 0 (no coordinate search after a poor motion guess), and with
 lidar.kiss.mapping.voxel_size 0.5. "floor": each of those scans registered against the map from
-the mapping run's own pose: how far the map itself moves it (the reference's own disagreement
-with its map, which no localiser can go below), and the share of those scans that, started 0.5 m
-to the side, are not pulled back (the map cannot tell the two poses apart).
+the mapping run's own pose: how far the map itself moves it (that registration's spread from
+the reference; the localiser, which ends each scan at the pose whose points lie closest to the
+map's, can go below it), and the share of those scans that, started 0.5 m to the side, are not
+pulled back by that registration alone.
 sim (the simulator's town, 64 beams, lidar + IMU): drive 1 = the demo's 95 s; drive 2 = another
 noise seed in the same town, starting half a lap later and going the other way round, 40 s,
 localised with --global against the exact truth (in the map's frame: raw, and after the map

@@ -368,16 +368,18 @@ class LocalizeConfig(_Strict):
         0.3, ge=0, description="after a constant-velocity guess more than odometry_guess_above_m off, the scan's "
         "best registration is tried again from this far to either side along each map axis (m), and the one whose "
         "points lie closest to the map's kept; 0 = off")
-    score_resolution: float = Field(
-        0.1, gt=0, le=1, description="registrations of a scan from different starts are compared by the mean "
-        "distance of its points to the map's, cut at inlier_distance_m; the map's points for that at this share "
-        "of the lidar voxel size")
+    score_voxel_fraction: float = Field(
+        0.1, gt=0, le=1, description="registrations of one scan from several starts are compared by the mean "
+        "distance of its points to the map's points, each cut at inlier_distance_m, the map thinned to this "
+        "fraction of the lidar voxel size (the fitness uses the map at half a voxel)")
     odometry_guess_above_m: float = Field(
         0.1, ge=0, description="when the last constant-velocity guess was further off than this (m), the next scan "
-        "is registered against the recording's own recent scans first and against the map from there")
+        "is registered against the recording's own recent scans first and against the map from there, then "
+        "again coarse to fine from that guess and from no motion, and searched around (local_search_step_m); "
+        "not for scans the recording's odometry deskews, whose guess is that odometry's")
     retry_below_fitness: float = Field(0.9, gt=0, le=1, description="a tracked scan the map explains less of is "
                                        "registered again, coarse to fine, from the motion guess and from no motion; "
-                                       "the best of the three is kept")
+                                       "of the results, the one whose points lie closest to the map's is kept")
     relocalize_min_fitness: float = Field(0.85, gt=0, le=1, description="share of the scan's points the map must "
                                           "explain for a pose found by place recognition (or a given initial pose)")
     relocalize_ambiguity_margin: float = Field(

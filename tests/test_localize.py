@@ -45,16 +45,17 @@ def test_distance_past_path_ends_and_sides() -> None:
     assert distance_past_path(standing[:2], np.array([0.0, 2, 0])) == pytest.approx((2.0, 2.0))
 
 
-def test_map_points_score_is_the_cut_mean_distance_and_the_inlier_share() -> None:
+def test_map_points_give_the_cut_mean_distance_and_the_inlier_share() -> None:
     grid = np.stack(np.meshgrid(np.arange(10.0), np.arange(10.0), [0.0]), axis=-1).reshape(-1, 3)
     points = MapPoints(grid)
     up = np.eye(4)
     up[2, 3] = 0.1
-    np.testing.assert_allclose(points.score(grid, up, 0.5), (0.1, 1.0))
+    assert points.mean_distance(grid, up, 0.5) == pytest.approx(0.1) and points.inlier_share(grid, up, 0.5) == 1.0
     up[2, 3] = 0.7  # every point beyond the inlier distance: each counts as that distance
-    np.testing.assert_allclose(points.score(grid, up, 0.5), (0.5, 0.0))
+    assert points.mean_distance(grid, up, 0.5) == 0.5 and points.inlier_share(grid, up, 0.5) == 0.0
     points.extend(grid + [0.0, 0.0, 0.7])  # an extended map's points count as the map's
-    np.testing.assert_allclose(points.score(grid, up, 0.5), (0.0, 1.0), atol=1e-12)
+    assert points.mean_distance(grid, up, 0.5) == pytest.approx(0.0, abs=1e-12)
+    assert points.inlier_share(grid, up, 0.5) == 1.0
 
 
 def test_initial_pose_parsing() -> None:
@@ -226,7 +227,8 @@ def test_localize_livox_every_second_scan_from_150_global(livox_run: Path, share
     assert metrics["localization"]["scans_until_localised"] <= 5
     assert sum(s["status"] == "localised" for s in scans_out) >= 0.95 * len(scans_out)
     stamps = np.loadtxt(half / "times.txt")
-    assert _rmse_against(livox_run, out, stamps[0], stamps[-1]) <= 0.10
+    # 0.10 m is the bound; 0.050 m measured, 0.099 m without the local search (bench)
+    assert _rmse_against(livox_run, out, stamps[0], stamps[-1]) <= 0.07
 
 
 def test_localize_extend_maps_the_new_part(map_0_70: Path, scans_30_100_half: Path, kitti_run: Path,

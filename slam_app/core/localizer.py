@@ -35,7 +35,8 @@ from kiss_icp.voxelization import voxel_down_sample
 from scipy.spatial import cKDTree
 
 from slam_app.config import KeyframeConfig, LidarConfig, LocalizeConfig
-from slam_app.errors import InputError
+from slam_app.errors import InputError, ScanError
+from slam_app.lidar.information import nearest_distances
 from slam_app.lidar.interface import Odometry
 from slam_app.lidar.keyframes import KeyframeSelector
 from slam_app.lidar.kiss import KissOdometry, kiss_config
@@ -98,7 +99,7 @@ class _Fit:
     inlier distance) and the share within it."""
 
     T_map_lidar: np.ndarray
-    residual: float
+    mean_distance: float
     fitness: float
 
 
@@ -144,8 +145,8 @@ def distance_past_path(path: np.ndarray, position: np.ndarray) -> tuple[float, f
 
 
 class MapPoints:
-    """The prior map's points for scoring a registration (a k-d tree), and the points an
-    extended map gained since (a second, small tree, rebuilt as it grows)."""
+    """Map points for scoring a registration (a k-d tree), and the points an extended map
+    gained since (a second, small tree, rebuilt as it grows)."""
 
     def __init__(self, points: np.ndarray) -> None:
         self.tree = cKDTree(points)
@@ -156,21 +157,25 @@ class MapPoints:
         self.added.append(points)
         self.added_tree = cKDTree(np.vstack(self.added))
 
-    def score(self, points: np.ndarray, T_map_points: np.ndarray, inlier_distance: float,
-              max_points: int = 4000) -> tuple[float, float]:
-        """``points`` moved by ``T_map_points``: the mean distance to the nearest map point,
-        each distance cut at ``inlier_distance`` (m: lower is a closer fit), and the share
-        within it (the fitness). At most ``max_points`` of them, a regular subsample."""
-        if len(points) > max_points:
-            points = points[:: int(np.ceil(len(points) / max_points))]
-        if len(points) == 0:
-            return inlier_distance, 0.0
-        moved = points @ T_map_points[:3, :3].T + T_map_points[:3, 3]
-        distances, _ = self.tree.query(moved, distance_upper_bound=inlier_distance)
+    def distances(self, points: np.ndarray, T_map_points: np.ndarray, inlier_distance: float) -> np.ndarray:
+        """Each of ``points`` (a regular subsample of at most 4000) moved by ``T_map_points``:
+        its distance to the nearest map point, inf beyond ``inlier_distance``."""
+        _, distances = nearest_distances(points, self.tree, T_map_points, inlier_distance)
         if self.added_tree is not None:
-            distances = np.minimum(distances, self.added_tree.query(moved, distance_upper_bound=inlier_distance)[0])
-        inside = np.isfinite(distances)
-        return float(np.where(inside, distances, inlier_distance).mean()), float(inside.mean())
+            distances = np.minimum(distances, nearest_distances(points, self.added_tree, T_map_points,
+                                                                inlier_distance)[1])
+        return distances
+
+    def inlier_share(self, points: np.ndarray, T_map_points: np.ndarray, inlier_distance: float) -> float:
+        """The share of ``points`` with a map point within ``inlier_distance`` (the fitness)."""
+        distances = self.distances(points, T_map_points, inlier_distance)
+        return float(np.isfinite(distances).mean()) if len(distances) else 0.0
+
+    def mean_distance(self, points: np.ndarray, T_map_points: np.ndarray, inlier_distance: float) -> float:
+        """The mean distance of ``points`` to the nearest map point, each cut at
+        ``inlier_distance`` (m: lower is a closer fit)."""
+        distances = self.distances(points, T_map_points, inlier_distance)
+        return float(np.minimum(distances, inlier_distance).mean()) if len(distances) else inlier_distance
 
 
 def _scaled_motion(delta: np.ndarray, scale: float) -> np.ndarray:
@@ -204,8 +209,10 @@ class Localizer:
         points = kiss.mapping.max_points_per_voxel
         self.prior_voxels = VoxelHashMap(self.voxel, 1e9, points)
         world = np.vstack([scan @ T[:3, :3].T + T[:3, 3] for T, scan in zip(prior.T_world_lidar, prior.scans)])
-        self.prior_voxels.add_points(world)  # every stored point: a sparse scan needs them all
-        self.map_points = MapPoints(voxel_downsample(world, self.voxel * config.score_resolution))
+        self.prior_voxels.add_points(world)  # the stored points themselves (up to the voxel's cap)
+        self.fitness_points = MapPoints(voxel_downsample(world, self.voxel / 2))
+        self.fine_voxel = self.voxel * config.score_voxel_fraction
+        self.distance_points = MapPoints(voxel_downsample(world, self.fine_voxel))
         self.T_keyframes = np.asarray(prior.T_world_lidar)
         self.descriptors = np.asarray(prior.descriptors)
         self.ring_keys = self.descriptors.mean(axis=2)
@@ -220,10 +227,12 @@ class Localizer:
         self.guess_given = initial_pose is not None  # a user's guess that registers is taken as it is
         self.selector = KeyframeSelector(keyframes.distance_m, keyframes.angle_deg)
         self.extension: list[Keyframe] = []
-        # with extend: the map run's odometry over every scan, and where it puts its world in the map
-        self.extension_odometry: Odometry | None = make_odometry(lidar) if extend else None
-        self.T_extension_odometry = np.eye(4)
-        self.extension_anchor: np.ndarray | None = None
+        # with extend: the map run's odometry backend over every scan, its pose of the last scan
+        # (None when the backend could not register it) and where its world lies in the map
+        self.backend: Odometry | None = make_odometry(lidar) if extend else None
+        self.T_backend_world_lidar: np.ndarray | None = None
+        self.T_map_backend_world: np.ndarray | None = None
+        self.prior_drives = len(self.paths)  # the prior map's own drives come first in ``paths``
         self.T_last: np.ndarray | None = None
         self.delta = np.eye(4)
         self.delta_dt: float | None = None
@@ -240,13 +249,13 @@ class Localizer:
                                           f"{float(self.last_stamp)!r} (timestamps go backwards)")
         scan = with_sweep_times(scan, self.lidar.sweep_times)
         keep = check_points_in_range(scan, self.lidar.min_range, self.lidar.max_range)
-        if self.extension_odometry is not None:
-            self.T_extension_odometry = self.extension_odometry.register(scan).T_world_lidar
         if self.lidar.deskew and scan.times is not None:
             frame, prediction = self._deskewed_by_odometry(scan)
         else:
             frame, prediction = scan.points[keep], self._predict(scan.stamp)
             self.odometry_motion = False
+        if self.backend is not None:
+            self._register_with_backend(scan)
         frame_ds = voxel_down_sample(frame, self.voxel * 0.5)
         source = voxel_down_sample(frame_ds, self.voxel * 1.5)
         event = None
@@ -277,20 +286,21 @@ class Localizer:
             self.lost_in_a_row = 0
             if self._outside(T[:3, 3]):
                 status = Status.outside
+        in_prior_map = not self._outside(T[:3, 3], self.paths[: self.prior_drives])
         if status == Status.outside:
             self.lost_in_a_row = 0
-            if self.extension_odometry is not None and self.extension_anchor is None:
-                self.extension_anchor = T @ np.linalg.inv(self.T_extension_odometry)
-        else:
-            self.extension_anchor = None
+            if self.T_map_backend_world is None and self.T_backend_world_lidar is not None:
+                self.T_map_backend_world = T @ np.linalg.inv(self.T_backend_world_lidar)
+        elif in_prior_map:  # back in the prior map: a later exit is placed from where it leaves
+            self.T_map_backend_world = None
         if prediction is not None:
             deviation = np.linalg.inv(prediction) @ T
             self.threshold.update_model_deviation(deviation)
             self.motion_model_error_m = float(np.linalg.norm(deviation[:3, 3]))
         keyframe = None
         if self.extend and status == Status.outside:
-            keyframe = self._grow(scan, T, frame_ds)
-        else:
+            keyframe = self._grow(scan, T, frame, frame_ds)
+        elif in_prior_map:  # a scan tracked in the part extend mapped goes on with that drive
             self.extending = False
         if not self.odometry_motion:  # with point times the odometry keeps its own local map
             self.local_map.update(frame_ds, T)
@@ -353,14 +363,24 @@ class Localizer:
         sigma = self.threshold.get_threshold()
         return np.asarray(self.registration.align_points_to_map(source, voxels, prediction, 3.0 * sigma, sigma))
 
+    def _register_with_backend(self, scan: LidarScan) -> None:
+        """``extend``: the map run's odometry backend registers the scan (last, so that a scan
+        refused before leaves it untouched). A scan it cannot register is tracked without it,
+        and the next scan outside the map is placed from the map again."""
+        try:
+            self.T_backend_world_lidar = self.backend.register(scan).T_world_lidar
+        except ScanError:
+            self.T_backend_world_lidar = None
+            self.T_map_backend_world = None
+
     def _outside_pose(self, source: np.ndarray, prediction: np.ndarray) -> np.ndarray:
         """Outside the map: KISS-ICP odometry from the motion guess against the recording's own
         recent scans, or with ``extend`` against the map it grows. With ``extend``, from the
-        second scan out on, the recording's own odometry (the map run's backend) carries the
-        first one's pose instead: registration against the map's edge as it grows drifts like
-        odometry, and the configured backend drifts less."""
-        if self.extension_anchor is not None:
-            return self.extension_anchor @ self.T_extension_odometry
+        second scan out on, the map run's odometry backend carries the first one's pose
+        instead: registration against the map's edge as it grows drifts like odometry, and
+        the configured backend drifts less."""
+        if self.T_map_backend_world is not None and self.T_backend_world_lidar is not None:
+            return self.T_map_backend_world @ self.T_backend_world_lidar
         return self._odometry(source, prediction, self.prior_voxels if self.extend else None)
 
     def _track(self, source: np.ndarray, frame_ds: np.ndarray, prediction: np.ndarray) -> tuple[np.ndarray, float]:
@@ -381,7 +401,7 @@ class Localizer:
         if uncertain_motion or self._fitness(frame_ds, results[0]) < self.config.retry_below_fitness:
             results += [self._align(source, self.prior_voxels, start, self.config.search_correspondence_schedule_m)
                         for start in (guess, self.T_last)]
-        best = min((self._refined(source, frame_ds, T) for T in results), key=lambda fit: fit.residual)
+        best = min((self._refined(source, frame_ds, T) for T in results), key=lambda fit: fit.mean_distance)
         if uncertain_motion and self.config.local_search_step_m > 0:
             best = self._local_search(source, frame_ds, best)
         return best.T_map_lidar, best.fitness
@@ -395,24 +415,24 @@ class Localizer:
             improved = False
             for offset in (sign * step * axis for axis in np.eye(3) for sign in (-1.0, 1.0)):
                 fit = self._refined(source, frame_ds, _translated(best.T_map_lidar, offset))
-                if fit.residual < best.residual:
+                if fit.mean_distance < best.mean_distance:
                     best, improved = fit, True
             if not improved:
                 break
         return best
 
     def _refined(self, source: np.ndarray, frame_ds: np.ndarray, T: np.ndarray) -> _Fit:
-        distance = self.config.refine_correspondence_m or self.voxel
-        T = np.asarray(self.registration.align_points_to_map(source, self.prior_voxels, T, distance, distance / 3.0))
-        residual, fitness = self.map_points.score(frame_ds, T, self.inlier_distance)
-        return _Fit(T, residual, fitness)
+        """One more alignment at ``localize.refine_correspondence_m``, and how well it fits."""
+        T = self._align(source, self.prior_voxels, T, [self.config.refine_correspondence_m or self.voxel])
+        return _Fit(T, self.distance_points.mean_distance(frame_ds, T, self.inlier_distance),
+                    self._fitness(frame_ds, T))
 
     def _fitness(self, frame_ds: np.ndarray, T: np.ndarray) -> float:
-        return self.map_points.score(frame_ds, T, self.inlier_distance)[1]
+        return self.fitness_points.inlier_share(frame_ds, T, self.inlier_distance)
 
-    def _outside(self, position: np.ndarray) -> bool:
-        """Past either end of every drive of the map (or too far from all of them)."""
-        for path in self.paths:
+    def _outside(self, position: np.ndarray, paths: Sequence[np.ndarray] | None = None) -> bool:
+        """Past either end of every drive of the map (or of ``paths``), or too far from all."""
+        for path in self.paths if paths is None else paths:
             distance, past = distance_past_path(path, position)
             if distance <= self.config.max_path_distance_m and past <= self.config.end_margin_m:
                 return False
@@ -444,7 +464,9 @@ class Localizer:
         if rival > best.fitness - config.relocalize_ambiguity_margin:
             return None, (f"ambiguous: {best.source} explains {best.fitness:.2f} of the scan, a place "
                           f"{config.relocalize_distinct_m} m or more away {rival:.2f}: trying the next scan")
-        return best, f"localised at {best.source} (fitness {best.fitness:.2f}; next distinct place {rival:.2f})"
+        refined = self._refined(source, frame_ds, best.T_map_lidar)
+        return (_Hypothesis(refined.T_map_lidar, refined.fitness, best.source),
+                f"localised at {best.source} (fitness {best.fitness:.2f}; next distinct place {rival:.2f})")
 
     def _hypotheses(self, source: np.ndarray, frame_ds: np.ndarray) -> list[_Hypothesis]:
         config = self.config
@@ -461,15 +483,16 @@ class Localizer:
                                                                          f"{distance:.2f})"))
         return hypotheses
 
-    def _grow(self, scan: LidarScan, T: np.ndarray, frame_ds: np.ndarray) -> Keyframe | None:
+    def _grow(self, scan: LidarScan, T: np.ndarray, frame: np.ndarray, frame_ds: np.ndarray) -> Keyframe | None:
         """``extend``: the scan's points into the prior map; a keyframe when it is one."""
         self.prior_voxels.add_points(frame_ds @ T[:3, :3].T + T[:3, 3])
+        self.distance_points.extend(voxel_downsample(frame, self.fine_voxel) @ T[:3, :3].T + T[:3, 3])
         if not self.selector.is_keyframe(T):
             return None
         points = frame_ds.astype(np.float32).astype(np.float64)
         keyframe = Keyframe(len(self.extension), scan.index, scan.stamp, T, points)
         self.extension.append(keyframe)
-        self.map_points.extend(points @ T[:3, :3].T + T[:3, 3])
+        self.fitness_points.extend(points @ T[:3, :3].T + T[:3, 3])
         if self.extending:  # the stretch outside the map so far is one more drive of it
             self.paths[-1] = np.vstack([self.paths[-1], T[:3, 3]])
         else:

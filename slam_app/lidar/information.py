@@ -29,8 +29,8 @@ def skew(v: np.ndarray) -> np.ndarray:
     return out
 
 
-def _correspondences(source: np.ndarray, target: np.ndarray | cKDTree, T_target_source: np.ndarray,
-                     max_correspondence: float, max_points: int) -> tuple[np.ndarray, np.ndarray]:
+def nearest_distances(source: np.ndarray, target: np.ndarray | cKDTree, T_target_source: np.ndarray,
+                     max_correspondence: float, max_points: int = 4000) -> tuple[np.ndarray, np.ndarray]:
     """A regular subsample of ``source`` (at most ``max_points``: the statistics keep their
     shape) and each point's distance to its nearest target point once moved (inf beyond
     ``max_correspondence``)."""
@@ -59,7 +59,7 @@ def registration_information(
     the residuals, and neighbouring points are not counted as independent measurements.
     """
     # the Hessian is normalised by N: a regular subsample keeps its shape
-    source, distances = _correspondences(source, target, T_target_source, max_correspondence, max_points)
+    source, distances = nearest_distances(source, target, T_target_source, max_correspondence, max_points)
     inlier = np.isfinite(distances)
     n = int(inlier.sum())
     if n < 6:
