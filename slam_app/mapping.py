@@ -11,13 +11,24 @@ from slam_app.errors import InputError
 from slam_app.pointcloud import voxel_downsample
 
 
-def build_map(T_world_lidar: Sequence[np.ndarray], scans_lidar: Sequence[np.ndarray], voxel_size: float) -> np.ndarray:
-    """Transform each keyframe scan (lidar frame) by its pose and voxel-downsample the union.
-    Returns (N, 3) float64 points in the world frame."""
-    if not scans_lidar:
-        return np.empty((0, 3))
-    world = [pts @ T[:3, :3].T + T[:3, 3] for T, pts in zip(T_world_lidar, scans_lidar)]
-    return voxel_downsample(np.vstack(world), voxel_size)
+def build_map(T_world_lidar: Sequence[np.ndarray], scans_lidar: Sequence[np.ndarray], voxel_size: float,
+              chunk_points: int = 2_000_000) -> np.ndarray:
+    """Transform each keyframe scan (lidar frame) by its pose and voxel-downsample the union
+    (the first point in a voxel stays). Returns (N, 3) float64 points in the world frame.
+
+    Streamed: the map so far and the next keyframes' points, about ``chunk_points`` of them,
+    are downsampled together, so memory holds the map and one chunk, not every scan at once;
+    the same points as downsampling the union in one go (their order may differ)."""
+    world_map = np.empty((0, 3))
+    chunk: list[np.ndarray] = []
+    in_chunk = 0
+    for i, (T, points) in enumerate(zip(T_world_lidar, scans_lidar)):
+        chunk.append(points @ T[:3, :3].T + T[:3, 3])
+        in_chunk += len(points)
+        if in_chunk >= chunk_points or i == len(scans_lidar) - 1:
+            world_map = voxel_downsample(np.vstack([world_map, *chunk]), voxel_size)
+            chunk, in_chunk = [], 0
+    return world_map
 
 
 def read_map(path: str | Path) -> np.ndarray:

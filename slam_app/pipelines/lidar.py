@@ -9,7 +9,6 @@ Owns no math: the estimate is the core's, the map is ``mapping.py``'s, metrics a
 from __future__ import annotations
 
 import logging
-import resource
 import time
 from collections import deque
 from collections.abc import Callable, Iterable, Iterator
@@ -37,6 +36,7 @@ from slam_app.jsonio import to_json
 from slam_app.mapping import build_map, write_map_ply
 from slam_app.pipelines.gps_ins import gps_ins_settings
 from slam_app.pipelines.lifecycle import run_lifecycle
+from slam_app.pipelines.memory import MemoryLog, peak_rss_mb
 from slam_app.pipelines.prefetch import read_ahead
 from slam_app.pipelines.profile import ProfiledConfig, profile_config
 from slam_app.session import CHECKPOINT, RunDirectory
@@ -46,10 +46,6 @@ from slam_app.types import MEMS_DATASHEET_NOISE, ImuBatch, LidarScan
 log = logging.getLogger(__name__)
 
 ProgressCallback = Callable[[int], None]
-
-
-def peak_rss_mb() -> float:
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
 @dataclass
@@ -184,6 +180,8 @@ class LidarMappingJob:
         self.inject_edges = inject_edges or []
         self.scan_indices: list[int] = []
         self.register_ms: list[float] = []
+        self.keyframe_ms: list[float] = []  # per scan: keyframe decision, pose graph and loops
+        self.memory = MemoryLog()
         self.skipped: list[dict] = []
         self.deskewed_scans = 0
         self.other_records = 0
@@ -217,8 +215,8 @@ class LidarMappingJob:
                                                          f"{__version__}: map again with --overwrite")
         if self.slam.config != self.config:
             raise InputError(self.run.path / "config.yaml", "differs from the configuration of the checkpoint")
-        for name in ("scans_seen", "scan_indices", "register_ms", "skipped", "deskewed_scans", "other_records",
-                     "resumed", "imu_noise", "imu_disordered"):
+        for name in ("scans_seen", "scan_indices", "register_ms", "keyframe_ms", "skipped", "deskewed_scans",
+                     "other_records", "resumed", "imu_noise", "imu_disordered"):
             setattr(self, name, progress[name])
         self.timer.total_s.update(progress["stage_s"])
         self.started -= progress["wall_s"]
@@ -230,7 +228,8 @@ class LidarMappingJob:
     def progress(self) -> dict:
         """The counters a resumed run needs beside the core's state."""
         return {"version": __version__, "scans_seen": self.scans_seen, "scan_indices": self.scan_indices,
-                "register_ms": self.register_ms, "skipped": self.skipped, "deskewed_scans": self.deskewed_scans,
+                "register_ms": self.register_ms, "keyframe_ms": self.keyframe_ms, "skipped": self.skipped,
+                "deskewed_scans": self.deskewed_scans,
                 "other_records": self.other_records, "resumed": self.resumed, "imu_noise": self.imu_noise,
                 "imu_disordered": self.imu_disordered,
                 "stage_s": dict(self.timer.total_s),
@@ -240,12 +239,15 @@ class LidarMappingJob:
     def execute(self) -> dict:
         self.write_ground_truth()
         self.stream()
+        self.memory.stream_ended(len(self.slam.keyframes))
         self.check_bad_scans()
         self.write_odometry()
         result = self.optimise()
         self.write_graph(result)
         self.write_descriptors()
+        self.memory.phase_ended("optimise")
         world_map = self.write_map(result)
+        self.memory.phase_ended("map")
         metrics = self.metrics("complete")
         metrics["map_points"] = int(world_map.shape[0])
         metrics.update(self.evaluate(result))
@@ -374,6 +376,7 @@ class LidarMappingJob:
         step = self.slam.commit(scan, registration)  # keyframe decision and pose graph
         t2 = time.perf_counter()
         self.timer.add("keyframe", t2 - t1)
+        self.keyframe_ms.append(1e3 * (t2 - t1))
         self.deskewed_scans += int(step.deskewed)
         self.scan_indices.append(scan.index)
         self.run.append_pose(step.stamp, step.T_world_lidar)
@@ -381,6 +384,7 @@ class LidarMappingJob:
             self.run.replace_keyframe_scan(step.first_keyframe_again)
         if step.keyframe is not None:
             self.run.add_keyframe(step.keyframe)
+            self.memory.first_keyframe()
         self.timer.add("write", time.perf_counter() - t2)
         if step.keyframe is not None:
             self.maybe_checkpoint()
@@ -416,8 +420,9 @@ class LidarMappingJob:
     def write_odometry(self) -> None:
         self.write_partial()
         self.run.write_trajectory(self.slam.trajectory(), prefix="trajectory_odometry")
-        self.run.write_text("scan_timing.csv", "scan_index,stamp,register_ms\n" + "".join(
-            f"{i},{s!r},{ms:.3f}\n" for i, s, ms in zip(self.scan_indices, self.slam.stamps, self.register_ms)))
+        self.run.write_text("scan_timing.csv", "scan_index,stamp,register_ms,keyframe_ms\n" + "".join(
+            f"{i},{s!r},{ms:.3f},{kf:.3f}\n"
+            for i, s, ms, kf in zip(self.scan_indices, self.slam.stamps, self.register_ms, self.keyframe_ms)))
 
     def optimise(self) -> SlamResult:
         t0 = time.perf_counter()
@@ -503,6 +508,7 @@ class LidarMappingJob:
             "scans_per_s": processed / loop_time if loop_time > 0 else None,
             "stages": self.timer.as_ms(processed),
             "peak_rss_mb": peak_rss_mb(),
+            "memory": self.memory.summary(),
         }
         for key in ("loops", "graph"):
             if key in summary:

@@ -31,8 +31,9 @@ from slam_app.jsonio import to_json
 from slam_app.lidar.field_of_view import FieldOfView, field_of_view, sensor_mismatch
 from slam_app.loop.descriptors import scan_context, scan_context_params
 from slam_app.mapping import build_map, write_map_ply
-from slam_app.pipelines.lidar import StageTimer, peak_rss_mb, timed_records
+from slam_app.pipelines.lidar import StageTimer, timed_records
 from slam_app.pipelines.lifecycle import run_lifecycle
+from slam_app.pipelines.memory import peak_rss_mb
 from slam_app.pointcloud import voxel_downsample
 from slam_app.session import (
     DESCRIPTORS,

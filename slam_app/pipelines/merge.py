@@ -28,9 +28,9 @@ from slam_app.graph.io import format_g2o, graph_json
 from slam_app.graph.pose_graph import Edge
 from slam_app.jsonio import to_json
 from slam_app.mapping import build_map, write_map_ply
-from slam_app.pipelines.lidar import peak_rss_mb
 from slam_app.pipelines.lifecycle import run_lifecycle
 from slam_app.pipelines.localize import read_map_run
+from slam_app.pipelines.memory import peak_rss_mb
 from slam_app.session import RunDirectory
 from slam_app.trajectory import Trajectory, read_tum
 from slam_app.types import Keyframe

@@ -1,0 +1,57 @@
+"""What a run holds in memory, measured by the run itself: the resident set size (RSS) when
+the first keyframe is made and when the scans end (its growth per keyframe is what the
+live estimate costs), and the peak RSS after each phase (streaming, final optimisation, map),
+so that ``metrics.json`` says which phase set the peak."""
+
+from __future__ import annotations
+
+import os
+import resource
+from dataclasses import dataclass, field
+
+
+def peak_rss_mb() -> float:
+    """The process's peak RSS so far (MB)."""
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def current_rss_mb() -> float:
+    """The process's RSS now (MB): Linux's /proc/self/statm, else the peak so far."""
+    try:
+        with open("/proc/self/statm") as statm:
+            return int(statm.read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+    except (OSError, ValueError, IndexError):
+        return peak_rss_mb()
+
+
+@dataclass
+class MemoryLog:
+    """RSS at the first keyframe and at the end of the scans, and the peak after each phase."""
+
+    first_keyframe_rss_mb: float | None = None
+    stream_end_rss_mb: float | None = None
+    keyframes_after_first: int = 0
+    peak_after_mb: dict[str, float] = field(default_factory=dict)
+
+    def first_keyframe(self) -> None:
+        if self.first_keyframe_rss_mb is None:
+            self.first_keyframe_rss_mb = current_rss_mb()
+
+    def stream_ended(self, keyframes: int) -> None:
+        self.stream_end_rss_mb = current_rss_mb()
+        self.keyframes_after_first = max(keyframes - 1, 0)
+        self.phase_ended("stream")
+
+    def phase_ended(self, phase: str) -> None:
+        self.peak_after_mb[phase] = peak_rss_mb()
+
+    def summary(self) -> dict:
+        """``rss_per_keyframe_mb``: the RSS growth from the first keyframe to the end of the
+        scans over the keyframes made meanwhile (None before two keyframes; a resumed run
+        counts from its first keyframe after the restart)."""
+        per_keyframe = None
+        if self.first_keyframe_rss_mb is not None and self.stream_end_rss_mb is not None \
+                and self.keyframes_after_first > 0:
+            per_keyframe = (self.stream_end_rss_mb - self.first_keyframe_rss_mb) / self.keyframes_after_first
+        return {"first_keyframe_rss_mb": self.first_keyframe_rss_mb, "stream_end_rss_mb": self.stream_end_rss_mb,
+                "rss_per_keyframe_mb": per_keyframe, "peak_rss_mb_after": dict(self.peak_after_mb)}
