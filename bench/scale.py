@@ -15,6 +15,7 @@ about 30 and 70 minutes of mapping here.
 the size of the 400 s run's (1,471 keyframes of 12,000 points drawn from one 900,000-point
 town, float32-rounded as stored): the peak RSS it adds, built in one go (every scan moved and
 stacked at once, as before 2026-12-24) and streamed (``mapping.build_map``'s chunks).
+`--durations --map-build` (no durations) runs the map build alone.
 """
 
 from __future__ import annotations
@@ -87,7 +88,9 @@ def map_build_child(chunk_points: int) -> None:
 
 def map_build_rows() -> list[dict]:
     rows = []
-    for mode, chunk in (("one go", 10**12), ("streamed (default chunk)", 2_000_000)):
+    from slam_app.mapping import MAP_CHUNK_POINTS
+
+    for mode, chunk in (("one go", 10**12), ("streamed (default chunk)", MAP_CHUNK_POINTS)):
         result = subprocess.run([sys.executable, __file__, "--map-build-child", str(chunk)], capture_output=True,
                                 text=True, check=True)
         rows.append({"mode": mode, "chunk_points": chunk, **json.loads(result.stdout.splitlines()[-1])})

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Iterable, Iterator
 from pathlib import Path
 
 import numpy as np
@@ -10,25 +10,58 @@ import numpy as np
 from slam_app.errors import InputError
 from slam_app.pointcloud import voxel_downsample
 
+MAP_CHUNK_POINTS = 1_000_000
+_KEY_HALF_RANGE = 2**20  # voxel indices in (-2**20, 2**20) per axis pack into one int64 key
 
-def build_map(T_world_lidar: Sequence[np.ndarray], scans_lidar: Sequence[np.ndarray], voxel_size: float,
-              chunk_points: int = 2_000_000) -> np.ndarray:
+
+def _voxel_keys(points: np.ndarray, voxel_size: float) -> np.ndarray | None:
+    """One int64 per point naming its voxel (KISS-ICP's: the floor of each coordinate over the
+    voxel size), or None when an index is beyond what a key packs (21 bits per axis)."""
+    voxels = np.floor(points / voxel_size).astype(np.int64)
+    if voxels.size and np.abs(voxels).max() >= _KEY_HALF_RANGE:
+        return None
+    voxels += _KEY_HALF_RANGE
+    return (voxels[:, 0] << 42) | (voxels[:, 1] << 21) | voxels[:, 2]
+
+
+def _world_chunks(T_world_lidar: Iterable[np.ndarray], scans_lidar: Iterable[np.ndarray],
+                  chunk_points: int) -> Iterator[np.ndarray]:
+    """The scans moved into the world frame, stacked about ``chunk_points`` at a time."""
+    chunk: list[np.ndarray] = []
+    in_chunk = 0
+    for T, points in zip(T_world_lidar, scans_lidar, strict=True):
+        chunk.append(points @ T[:3, :3].T + T[:3, 3])
+        in_chunk += len(points)
+        if in_chunk >= chunk_points:
+            yield np.vstack(chunk)
+            chunk, in_chunk = [], 0
+    if chunk:
+        yield np.vstack(chunk)
+
+
+def build_map(T_world_lidar: Iterable[np.ndarray], scans_lidar: Iterable[np.ndarray], voxel_size: float,
+              chunk_points: int = MAP_CHUNK_POINTS) -> np.ndarray:
     """Transform each keyframe scan (lidar frame) by its pose and voxel-downsample the union
     (the first point in a voxel stays). Returns (N, 3) float64 points in the world frame.
 
-    Streamed: the map so far and the next keyframes' points, about ``chunk_points`` of them,
-    are downsampled together, so memory holds the map and one chunk, not every scan at once;
-    the same points as downsampling the union in one go (their order may differ)."""
-    world_map = np.empty((0, 3))
-    chunk: list[np.ndarray] = []
-    in_chunk = 0
-    for i, (T, points) in enumerate(zip(T_world_lidar, scans_lidar)):
-        chunk.append(points @ T[:3, :3].T + T[:3, 3])
-        in_chunk += len(points)
-        if in_chunk >= chunk_points or i == len(scans_lidar) - 1:
-            world_map = voxel_downsample(np.vstack([world_map, *chunk]), voxel_size)
-            chunk, in_chunk = [], 0
-    return world_map
+    Streamed (the scans may come from a generator): about ``chunk_points`` at a time are
+    downsampled and only their points in voxels the map does not have yet are kept (by voxel
+    key), so memory holds the map, its keys and one chunk, never every scan at once; the same
+    points as downsampling the union in one go (their order may differ)."""
+    parts: list[np.ndarray] = []
+    map_keys = np.empty(0, dtype=np.int64)  # sorted, one per voxel of the map
+    keyed = True
+    for chunk in _world_chunks(T_world_lidar, scans_lidar, chunk_points):
+        points = voxel_downsample(chunk, voxel_size)
+        keys = _voxel_keys(points, voxel_size) if keyed else None
+        if keys is None:  # too wide for the keys: the map so far and the chunk downsampled together
+            keyed = False
+            parts = [voxel_downsample(np.vstack([*parts, points]), voxel_size)]
+            continue
+        new = ~np.isin(keys, map_keys, assume_unique=True)
+        parts.append(points[new])
+        map_keys = np.union1d(map_keys, keys[new])
+    return np.vstack(parts) if parts else np.empty((0, 3))
 
 
 def read_map(path: str | Path) -> np.ndarray:

@@ -4,6 +4,7 @@ import json
 
 import numpy as np
 import open3d as o3d
+import pytest
 
 from slam_app.lidar.keyframes import rotation_angle_deg
 from slam_app.session import INCOMPLETE, load_run
@@ -27,12 +28,12 @@ def test_kitti_ate_and_run_directory(kitti_run, kitti_scans):
     for stage in ("load", "register", "keyframe", "map"):
         assert metrics["stages"][stage]["total_ms"] > 0
     assert metrics["peak_rss_mb"] > 50 and metrics["scans_per_s"] > 0
-    # the RAM the live estimate holds per keyframe, measured by the run (0.60 MB on 2026-12-24:
-    # about half of it the keyframe's points): a regression towards the 3.5 MB of issue 24 fails
+    # the RAM the live estimate holds per keyframe, measured by the run (0.60 MB on 2026-12-24,
+    # a third of it the keyframe's points): a regression towards the 3.5 MB of issue 24 fails
     memory = metrics["memory"]
     assert 0 < memory["rss_per_keyframe_mb"] < 1.0, memory
     assert set(memory["peak_rss_mb_after"]) == {"stream", "optimise", "map"}
-    assert max(memory["peak_rss_mb_after"].values()) == metrics["peak_rss_mb"]
+    assert max(memory["peak_rss_mb_after"].values()) == pytest.approx(metrics["peak_rss_mb"], abs=1.0)
     tum = read_trajectory(kitti_run / "trajectory_tum.txt")
     kitti = read_trajectory(kitti_run / "trajectory_kitti.txt", stamps=tum.stamps)
     assert len(tum) == 101

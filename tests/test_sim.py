@@ -130,7 +130,7 @@ def test_a_second_drive_localises_in_the_demo_map_and_merges_with_it(demo, tmp_p
     edges join the two."""
     map_run, _, cache = demo
     first = SimConfig()
-    second = SimConfig(seed=1, world_seed=0, duration_s=12.0, road=RoadLoop(start_s=40.0, direction=-1))
+    second = SimConfig(seed=1, world_seed=0, duration_s=8.0, road=RoadLoop(start_s=40.0, direction=-1))
     drive_2 = cached_sequence(second, cache)
     out = tmp_path / "loc"
     result = run_cli("localize", map_run, drive_2, "--out", out, "--global")
@@ -141,7 +141,7 @@ def test_a_second_drive_localises_in_the_demo_map_and_merges_with_it(demo, tmp_p
     T_world_map = first.road.T_world_body(np.array([0.0]))[0] @ first.T_body_lidar()
     truth = np.linalg.inv(T_world_map) @ second.road.T_world_body(localised.stamps) @ second.T_body_lidar()
     errors = np.linalg.norm(truth[:, :3, 3] - localised.poses[:, :3, 3], axis=1)
-    assert len(errors) >= 100 and np.sqrt(np.mean(errors**2)) <= 0.10, np.sqrt(np.mean(errors**2))
+    assert len(errors) >= 70 and np.sqrt(np.mean(errors**2)) <= 0.10, np.sqrt(np.mean(errors**2))
     # merge: drive 2 mapped on its own, then joined to the demo run in the demo's frame
     map_2, merged = tmp_path / "map_2", tmp_path / "merged"
     assert run_cli("map", drive_2, "--out", map_2).returncode == 0

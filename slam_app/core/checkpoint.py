@@ -22,7 +22,7 @@ from slam_app.core.slam import LidarSlam
 from slam_app.errors import InputError
 from slam_app.types import Keyframe
 
-FORMAT = 1
+FORMAT = 2  # 2: the pipeline's progress has each scan's keyframe-stage ms
 
 
 class _Pickler(pickle.Pickler):

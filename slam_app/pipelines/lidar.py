@@ -384,7 +384,7 @@ class LidarMappingJob:
             self.run.replace_keyframe_scan(step.first_keyframe_again)
         if step.keyframe is not None:
             self.run.add_keyframe(step.keyframe)
-            self.memory.first_keyframe()
+            self.memory.keyframe_made(len(self.slam.keyframes))
         self.timer.add("write", time.perf_counter() - t2)
         if step.keyframe is not None:
             self.maybe_checkpoint()

@@ -1,18 +1,20 @@
 """What a run holds in memory, measured by the run itself: the resident set size (RSS) when
 the first keyframe is made and when the scans end (its growth per keyframe is what the
-live estimate costs), and the peak RSS after each phase (streaming, final optimisation, map),
-so that ``metrics.json`` says which phase set the peak."""
+live estimate costs), and the peak RSS reached by the end of each phase (streaming, final
+optimisation, map), so that ``metrics.json`` says which phase set the peak. MB: MiB."""
 
 from __future__ import annotations
 
 import os
 import resource
+import sys
 from dataclasses import dataclass, field
 
 
 def peak_rss_mb() -> float:
-    """The process's peak RSS so far (MB)."""
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+    """The process's peak RSS so far (MB; getrusage gives KiB on Linux, bytes on macOS)."""
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return peak / 2**20 if sys.platform == "darwin" else peak / 1024.0
 
 
 def current_rss_mb() -> float:
@@ -26,32 +28,36 @@ def current_rss_mb() -> float:
 
 @dataclass
 class MemoryLog:
-    """RSS at the first keyframe and at the end of the scans, and the peak after each phase."""
+    """RSS at the first keyframe and at the end of the scans, and the peak reached by the end
+    of each phase (this process only: a forked reader's is not counted)."""
 
     first_keyframe_rss_mb: float | None = None
+    keyframes_at_first: int = 0
     stream_end_rss_mb: float | None = None
-    keyframes_after_first: int = 0
+    keyframes_since_first: int = 0
     peak_after_mb: dict[str, float] = field(default_factory=dict)
 
-    def first_keyframe(self) -> None:
+    def keyframe_made(self, keyframes: int) -> None:
+        """After each keyframe, ``keyframes`` held in all: the first call (of this process,
+        for a resumed run) takes the reading the growth is measured from."""
         if self.first_keyframe_rss_mb is None:
             self.first_keyframe_rss_mb = current_rss_mb()
+            self.keyframes_at_first = keyframes
 
     def stream_ended(self, keyframes: int) -> None:
         self.stream_end_rss_mb = current_rss_mb()
-        self.keyframes_after_first = max(keyframes - 1, 0)
+        self.keyframes_since_first = max(keyframes - self.keyframes_at_first, 0)
         self.phase_ended("stream")
 
     def phase_ended(self, phase: str) -> None:
-        self.peak_after_mb[phase] = peak_rss_mb()
+        self.peak_after_mb[phase] = max(peak_rss_mb(), current_rss_mb())
 
     def summary(self) -> dict:
         """``rss_per_keyframe_mb``: the RSS growth from the first keyframe to the end of the
-        scans over the keyframes made meanwhile (None before two keyframes; a resumed run
-        counts from its first keyframe after the restart)."""
+        scans over the keyframes made meanwhile (None before two keyframes)."""
         per_keyframe = None
         if self.first_keyframe_rss_mb is not None and self.stream_end_rss_mb is not None \
-                and self.keyframes_after_first > 0:
-            per_keyframe = (self.stream_end_rss_mb - self.first_keyframe_rss_mb) / self.keyframes_after_first
+                and self.keyframes_since_first > 0:
+            per_keyframe = (self.stream_end_rss_mb - self.first_keyframe_rss_mb) / self.keyframes_since_first
         return {"first_keyframe_rss_mb": self.first_keyframe_rss_mb, "stream_end_rss_mb": self.stream_end_rss_mb,
                 "rss_per_keyframe_mb": per_keyframe, "peak_rss_mb_after": dict(self.peak_after_mb)}
