@@ -58,9 +58,13 @@ def build_map(T_world_lidar: Iterable[np.ndarray], scans_lidar: Iterable[np.ndar
             keyed = False
             parts = [voxel_downsample(np.vstack([*parts, points]), voxel_size)]
             continue
-        new = ~np.isin(keys, map_keys, assume_unique=True)
+        new = np.ones(len(keys), dtype=bool)
+        if len(map_keys):
+            found = np.minimum(np.searchsorted(map_keys, keys), len(map_keys) - 1)
+            new = map_keys[found] != keys
         parts.append(points[new])
-        map_keys = np.union1d(map_keys, keys[new])
+        # two sorted runs: the stable sort (timsort) merges them in linear time
+        map_keys = np.sort(np.concatenate([map_keys, np.sort(keys[new])]), kind="stable")
     return np.vstack(parts) if parts else np.empty((0, 3))
 
 

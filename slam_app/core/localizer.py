@@ -286,7 +286,9 @@ class Localizer:
             self.lost_in_a_row = 0
             if self._outside(T[:3, 3]):
                 status = Status.outside
-        in_prior_map = not self._outside(T[:3, 3], self.paths[: self.prior_drives])
+        # without extend every drive is the prior map's, and the status above already says where the scan is
+        in_prior_map = (not self._outside(T[:3, 3], self.paths[: self.prior_drives]) if self.extend
+                        else status != Status.outside)
         if status == Status.outside:
             self.lost_in_a_row = 0
             if self.T_map_backend_world is None and self.T_backend_world_lidar is not None:
