@@ -6,8 +6,9 @@ Each duration is simulated once (cached), then mapped by `slam-app map` in a fre
 Per run: scans/s end to end (scans over the wall time of the whole command, finish included),
 the loop's scans/s (metrics.json), peak RSS and which phase set it (the run's own memory log:
 streaming, final optimisation, map), the RSS growth per keyframe while streaming, the
-registration's median ms and the keyframe stage's mean ms (pose graph and loops; most scans
-make no keyframe) in each quarter of the scans (scan_timing.csv), ATE against the exact truth
+registration's median ms, the keyframe stage's mean ms (pose graph and loops; most scans
+make no keyframe) and the mean of their sum (the per-scan time) in each quarter of the scans
+(scan_timing.csv), the checkpoints' ms per scan, ATE against the exact truth
 and accepted loops. 1600 s and 3600 s are optional rows (`--durations 95 400 1600 3600`):
 about 30 and 70 minutes of mapping here.
 
@@ -16,6 +17,11 @@ the size of the 400 s run's (1,471 keyframes of 12,000 points drawn from one 900
 town, float32-rounded as stored): the peak RSS it adds, built in one go (every scan moved and
 stacked at once, as before 2026-12-24) and streamed (``mapping.build_map``'s chunks).
 `--durations --map-build` (no durations) runs the map build alone.
+
+`--memory-profile DURATION_S SCANS`: where the memory goes, in a fresh process: the core alone
+over the first SCANS scans of that drive (keyframe scans stored and read back as in a run),
+tracemalloc from keyframe 100 on (Python's allocations by file) beside the RSS growth, and each
+subsystem's state as pickled bytes (what iSAM2 and the libraries hold in C++ is the rest).
 """
 
 from __future__ import annotations
@@ -64,6 +70,8 @@ def run(duration: float, work: Path) -> dict:
             "first_keyframe_rss_mb": memory["first_keyframe_rss_mb"], "stream_end_rss_mb": memory["stream_end_rss_mb"],
             "rss_per_keyframe_mb": memory["rss_per_keyframe_mb"],
             "register_ms_quarters": quarters(timing[:, 2]), "keyframe_ms_quarters": quarters(timing[:, 3], np.mean),
+            "per_scan_ms_quarters": quarters(timing[:, 2] + timing[:, 3], np.mean),
+            "keyframe_scans": metrics.get("keyframe_scans"),
             "stages_ms_per_scan": {k: v["per_scan_ms"] for k, v in metrics["stages"].items()},
             "ate_m": metrics["evaluation"]["ate"]["rmse"], "loops_accepted": metrics["loops"]["accepted"],
             "map_points": metrics["map_points"]}
@@ -86,6 +94,60 @@ def map_build_child(chunk_points: int) -> None:
                       "build_s": time.perf_counter() - t0}))
 
 
+def memory_profile_child(duration: float, scans: int, warm_keyframes: int = 100) -> None:
+    """In this (fresh) process: the core over the first ``scans`` scans of the drive, keyframe
+    scans stored in a temporary folder and read back as a map run does; from keyframe
+    ``warm_keyframes`` on, tracemalloc (Python's allocations, by file) beside the RSS; at the end
+    each subsystem's state as pickled bytes. Prints one JSON line."""
+    import pickle
+    import tracemalloc
+
+    from slam_app.config import SlamConfig
+    from slam_app.core.slam import LidarSlam
+    from slam_app.datasets import open_dataset
+    from slam_app.pipelines.lidar import calibrated_imu_link, gps_link
+    from slam_app.pipelines.memory import current_rss_mb
+    from slam_app.pipelines.profile import profile_config
+    from slam_app.sim.sequence import SimConfig, cached_sequence
+    from slam_app.types import ImuBatch, LidarScan
+
+    dataset = open_dataset(cached_sequence(SimConfig(duration_s=duration)))
+    config = profile_config(dataset, SlamConfig(), 0).config
+    link, _ = calibrated_imu_link(dataset, config)
+    slam = LidarSlam(config, link, gps_link(dataset, config.gps_ins.gps_sigma_m))
+    with tempfile.TemporaryDirectory() as tmp:
+        folder = Path(tmp)
+        slam.read_keyframe_scans_back(lambda k: np.load(folder / f"{k:06d}.npy"))
+        start = None
+        for item in dataset.stream(0, scans):
+            if isinstance(item, ImuBatch) and dataset.streams_imu:
+                slam.add_imu(item)
+            if not isinstance(item, LidarScan):
+                continue
+            step = slam.process(item)
+            if step.keyframe is not None:
+                np.save(folder / f"{step.keyframe.id:06d}.npy", step.keyframe.points.astype(np.float32))
+                if step.keyframe.id == warm_keyframes:
+                    tracemalloc.start()
+                    start = (current_rss_mb(), step.keyframe.id)
+        if start is None:
+            raise SystemExit(f"fewer than {warm_keyframes} keyframes in {scans} scans")
+        snapshot = tracemalloc.take_snapshot()
+        traced_mb = tracemalloc.get_traced_memory()[0] / 2**20
+        tracemalloc.stop()
+    added = len(slam.keyframes) - 1 - start[1]
+    by_file = [{"file": str(stat.traceback[0].filename).split("site-packages/")[-1].split("/work/main/")[-1],
+                "mb": stat.size / 2**20} for stat in snapshot.statistics("filename")[:12]]
+    backend = slam.backend
+    parts = {"odometry": slam.odometry, "pose graph (no iSAM2)": backend.graph, "place database": backend.places,
+             "scan poses and stamps": (slam.poses, slam.stamps)}
+    pickled = {name: len(pickle.dumps(part, protocol=pickle.HIGHEST_PROTOCOL)) / 2**20 for name, part in parts.items()}
+    print(json.dumps({"duration_s": duration, "scans": scans, "keyframes": len(slam.keyframes),
+                      "from_keyframe": start[1], "rss_growth_mb": current_rss_mb() - start[0],
+                      "keyframes_added": added, "traced_growth_mb": traced_mb, "traced_by_file_mb": by_file,
+                      "pickled_mb": pickled, "keyframe_scans_in_ram": slam.scans.in_ram()}))
+
+
 def map_build_rows() -> list[dict]:
     rows = []
     from slam_app.mapping import MAP_CHUNK_POINTS
@@ -102,18 +164,29 @@ def main() -> None:
     parser.add_argument("--durations", type=float, nargs="*", default=[95.0, 400.0])
     parser.add_argument("--map-build", action="store_true", help="also the map build alone, one go vs streamed")
     parser.add_argument("--map-build-child", type=int, help=argparse.SUPPRESS)
+    parser.add_argument("--memory-profile", type=float, nargs=2, metavar=("DURATION_S", "SCANS"),
+                        help="also where the memory goes: the core over the first SCANS scans of that drive")
+    parser.add_argument("--memory-profile-child", type=float, nargs=2, help=argparse.SUPPRESS)
     parser.add_argument("--out", type=Path, default=REPO / "bench" / "results")
     args = parser.parse_args()
     if args.map_build_child is not None:
         map_build_child(args.map_build_child)
         return
+    if args.memory_profile_child is not None:
+        memory_profile_child(args.memory_profile_child[0], int(args.memory_profile_child[1]))
+        return
     with tempfile.TemporaryDirectory() as tmp:
         rows = [run(duration, Path(tmp)) for duration in args.durations]
     builds = map_build_rows() if args.map_build else []
+    profile = None
+    if args.memory_profile:
+        result = subprocess.run([sys.executable, __file__, "--memory-profile-child",
+                                 *map(str, args.memory_profile)], capture_output=True, text=True, check=True)
+        profile = json.loads(result.stdout.splitlines()[-1])
     table = Table(title="scale: the simulator's town, defaults (one run each, this machine)")
     for column in ("s", "scans", "keyframes", "scans/s (end to end / loop)", "peak RSS MB (phase)",
                    "RSS MB / keyframe", "register ms by quarter (median)", "keyframe ms by quarter (mean)",
-                   "ATE m", "loops"):
+                   "register + keyframe ms by quarter (mean; last / first)", "checkpoint ms / scan", "ATE m", "loops"):
         table.add_column(column)
     for r in rows:
         table.add_row(f"{r['duration_s']:.0f}", str(r["scans"]), str(r["keyframes"]),
@@ -121,6 +194,9 @@ def main() -> None:
                       f"{r['peak_rss_mb']:.0f} ({r['peak_phase']})", f"{r['rss_per_keyframe_mb']:.3f}",
                       " ".join(f"{v:.0f}" for v in r["register_ms_quarters"]),
                       " ".join(f"{v:.1f}" for v in r["keyframe_ms_quarters"]),
+                      " ".join(f"{v:.0f}" for v in r["per_scan_ms_quarters"])
+                      + f" ({r['per_scan_ms_quarters'][-1] / r['per_scan_ms_quarters'][0]:.2f}x)",
+                      f"{r['stages_ms_per_scan'].get('checkpoint', 0.0):.1f}",
                       f"{r['ate_m']:.4f}", str(r["loops_accepted"]))
     Console(width=200).print(table)
     if builds:
@@ -131,8 +207,17 @@ def main() -> None:
             table.add_row(b["mode"], f"{b['held_by_scans_mb']:.0f}", f"{b['added_peak_mb']:.0f}", str(b["map_points"]),
                           f"{b['build_s']:.1f}")
         Console(width=200).print(table)
+    if profile is not None:
+        per = profile["keyframes_added"]
+        Console(width=200).print(
+            f"memory, {profile['duration_s']:.0f} s drive, keyframes {profile['from_keyframe']}-"
+            f"{profile['keyframes']}: RSS +{profile['rss_growth_mb']:.0f} MB "
+            f"({profile['rss_growth_mb'] / per:.3f} MB per keyframe), Python's allocations "
+            f"+{profile['traced_growth_mb']:.0f} MB; by file: "
+            + ", ".join(f"{f['file']} {f['mb']:.1f}" for f in profile["traced_by_file_mb"][:6])
+            + "; state pickled (MB): " + ", ".join(f"{k} {v:.1f}" for k, v in profile["pickled_mb"].items()))
     path = write_results(args.out, "scale", {"command": "bench/scale.py " + " ".join(sys.argv[1:]), "rows": rows,
-                                             "map_build": builds})
+                                             "map_build": builds, "memory_profile": profile})
     print(f"wrote {path}")
 
 

@@ -344,7 +344,7 @@ class RunConfig(_Strict):
     )
     checkpoint_interval_s: float | None = Field(
         2.0, ge=0, description="write the state `map --resume` goes on from at a keyframe at most this often (s), "
-        "and never more than a tenth of the time; a resumed run redoes the scans since the last one. None: no "
+        "and never more than 2 % of the time; a resumed run redoes the scans since the last one. None: no "
         "checkpoints (a resumed run starts from the first scan). The trajectory and keyframe index are written as "
         "scans are registered, whatever this is")
 

@@ -141,10 +141,11 @@ class Calibration:
 @dataclass(frozen=True, eq=False)
 class Keyframe:
     """A lidar keyframe: the scan index, its stamp, its pose ``T_world_lidar`` and the
-    downsampled (deskewed) scan in the lidar frame."""
+    downsampled (deskewed) scan in the lidar frame; ``points`` None where the keyframe's scan is
+    kept apart (the SLAM core's keyframes: ``LidarSlam.keyframe_points``)."""
 
     id: int
     scan_index: int
     stamp: float
     T_world_lidar: np.ndarray
-    points: np.ndarray
+    points: np.ndarray | None

@@ -85,7 +85,7 @@ def test_a_checkpointed_core_goes_on_exactly_as_the_uninterrupted_one(odometry):
     straight = LidarSlam(config)
     for scan in scans[:12]:
         straight.process(scan)
-    stored = {k.id: k.points.astype(np.float32) for k in straight.keyframes}  # what the run directory keeps
+    stored = {k.id: straight.keyframe_points(k.id).astype(np.float32) for k in straight.keyframes}  # the run's files
     data = checkpoint.dumps(straight, {"scans_seen": 12})
     resumed, progress = checkpoint.loads(data, stored.__getitem__)
     assert progress == {"scans_seen": 12} and len(resumed.keyframes) == len(straight.keyframes) >= 3
@@ -99,6 +99,59 @@ def test_a_checkpointed_core_goes_on_exactly_as_the_uninterrupted_one(odometry):
     assert straight.summary() == resumed.summary()
     with pytest.raises(ValueError, match="not a readable checkpoint"):
         checkpoint.loads(data[: len(data) // 2], stored.__getitem__)
+
+
+def test_a_core_that_reads_its_keyframe_scans_back_maps_as_one_that_holds_them_all():
+    """With ``read_keyframe_scans_back`` the core keeps only the newest scans (a checkpoint
+    refers to them by id) and reads the others back: the same poses, map scans and descriptors."""
+    from slam_app.core import checkpoint
+
+    config = SlamConfig()
+    config.lidar.max_range = 20.0
+    config.keyframes.distance_m = 0.3
+    scans = [_room_scan(k, _pose(0.1 * k, 0.5 * k)) for k in range(24)]
+    held, stored = LidarSlam(config), {}
+    reading = LidarSlam(config)
+    reading.read_keyframe_scans_back(lambda k: stored[k])
+    for scan in scans[:12]:
+        a, b = held.process(scan), reading.process(scan)
+        if b.keyframe is not None:
+            stored[b.keyframe.id] = b.keyframe.points.astype(np.float32)  # as the run directory writes it
+    assert reading.scans.in_ram() == config.loop.submap_keyframes + 1 < len(reading.keyframes)
+    resumed, _ = checkpoint.loads(checkpoint.dumps(reading, {}), stored.__getitem__)
+    resumed.read_keyframe_scans_back(lambda k: stored[k])
+    for scan in scans[12:]:
+        a, b = held.process(scan), resumed.process(scan)
+        np.testing.assert_array_equal(a.T_world_lidar, b.T_world_lidar)
+        if b.keyframe is not None:
+            stored[b.keyframe.id] = b.keyframe.points.astype(np.float32)
+    for ours, theirs in zip(held.keyframe_scans(), resumed.keyframe_scans(), strict=True):
+        np.testing.assert_array_equal(ours, theirs)
+    np.testing.assert_array_equal(held.place_descriptors(), resumed.place_descriptors())
+    assert resumed.scans.reads >= len(resumed.keyframes) - resumed.scans.newest_held
+    np.testing.assert_allclose(held.finish().trajectory.poses, resumed.finish().trajectory.poses, rtol=0, atol=1e-12)
+
+
+def test_keyframe_scans_hold_the_newest_and_cache_the_last_read():
+    from slam_app.core.keyframe_scans import KeyframeScans
+
+    scans = KeyframeScans(newest_held=2, cached=2)
+    files = {k: np.full((3, 3), k, dtype=np.float32) for k in range(6)}
+    for k in range(6):
+        scans.add(k, files[k].astype(np.float64))
+    assert scans.in_ram() == 6  # no reader: every scan stays
+    with pytest.raises(KeyError, match="keyframe 9"):
+        scans.points(9)
+    read: list[int] = []
+    scans.read_back_with(lambda k: read.append(k) or files[k])
+    assert scans.in_ram() == 2 and scans.points(5)[0, 0] == 5 and read == []
+    for k in (0, 1, 0, 2):  # 2 pushes out the least recently used: 1
+        assert scans.points(k)[0, 0] == k
+    assert read == [0, 1, 2] and scans.reads == 3
+    assert scans.points(0)[0, 0] == 0 and read == [0, 1, 2]
+    assert scans.points(1)[0, 0] == 1 and read == [0, 1, 2, 1]  # and pushes out 2
+    assert [p[0, 0] for p in scans.each(list(range(6)))] == list(range(6))
+    assert read == [0, 1, 2, 1, 2, 3] and scans.in_ram() == 4  # the map's pass fills no cache
 
 
 def test_the_core_refuses_stamps_that_go_backwards():

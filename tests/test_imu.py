@@ -59,3 +59,30 @@ def test_out_of_order_samples_are_an_error_and_gaps_are_reported():
     bad = ImuBatch(stamps[[0, 2, 1, 3, 4]], np.zeros((5, 3)), np.zeros((5, 3)))
     with pytest.raises(InputError, match="out of order"):
         check_imu(bad, "imu0")
+
+
+def test_rotations_over_many_intervals_at_once_follow_the_samples_zero_order_hold():
+    """``integrate_rotations`` against the product of each held sample's exponential, interval
+    by interval: inside the samples, before the first, past the last, across a repeated stamp,
+    and an empty interval (identity)."""
+    from slam_app.imu.preintegration import held_samples, integrate_rotation, integrate_rotations
+
+    rng = np.random.default_rng(3)
+    stamps = np.sort(rng.uniform(0.0, 10.0, 400))
+    stamps[100] = stamps[99]
+    imu = ImuBatch(stamps, rng.normal(0.0, 1.0, (400, 3)), rng.normal(0.0, 1.0, (400, 3)))
+    bias = np.array([0.1, -0.2, 0.05])
+    t0 = np.concatenate([[-2.0, -1.0, stamps[10], stamps[399], 12.0, 5.0], rng.uniform(-1.0, 11.0, 300)])
+    t1 = np.concatenate([[-1.5, stamps[0], stamps[20], 13.0, 13.0, 5.0], t0[6:] + rng.uniform(0.0, 0.5, 300)])
+
+    def reference(a: float, b: float) -> np.ndarray:
+        R = np.eye(3)
+        for i, dt in held_samples(imu, a, b):
+            R = R @ gtsam.Rot3.Expmap((imu.gyro[i] - bias) * dt).matrix()
+        return R
+
+    together = integrate_rotations(imu, t0, t1, bias)
+    for k in range(len(t0)):
+        np.testing.assert_allclose(together[k], reference(t0[k], t1[k]), rtol=0, atol=1e-12)
+    np.testing.assert_array_equal(together[5], np.eye(3))
+    np.testing.assert_allclose(integrate_rotation(imu, 1.0, 2.0, bias), reference(1.0, 2.0), rtol=0, atol=1e-12)

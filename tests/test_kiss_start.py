@@ -83,9 +83,10 @@ def test_the_first_keyframe_is_deskewed_with_the_searched_motion(moving_start):
     scans, truth = moving_start
     slam = LidarSlam(SlamConfig())
     first = slam.process(scans[0])
-    skewed = slam.keyframes[0].points
+    skewed = first.keyframe.points
     second = slam.process(scans[1])
-    assert first.keyframe is not None and second.first_keyframe_again is slam.keyframes[0]
+    assert first.keyframe is not None and second.first_keyframe_again.id == 0
+    np.testing.assert_array_equal(slam.keyframe_points(0), second.first_keyframe_again.points)
     np.testing.assert_array_equal(slam.keyframes[0].T_world_lidar, np.eye(4))
     # the first scan moved to its stamp with the true motion (times from the stamp, constant velocity)
     scan = scans[0]

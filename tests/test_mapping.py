@@ -33,6 +33,12 @@ def test_kitti_ate_and_run_directory(kitti_run, kitti_scans):
     memory = metrics["memory"]
     assert 0 < memory["rss_per_keyframe_mb"] < 1.0, memory
     assert set(memory["peak_rss_mb_after"]) == {"stream", "optimise", "map"}
+    # the keyframe scans: the newest two and a bounded cache in RAM, the rest read back from keyframes/
+    from slam_app.core.slam import KEYFRAME_SCANS_CACHED
+
+    scans = metrics["keyframe_scans"]
+    assert scans["in_ram"] <= 2 + KEYFRAME_SCANS_CACHED
+    assert scans["read_back"] >= metrics["frames"]["keyframes"] - 2, scans  # the map read them all
     assert max(memory["peak_rss_mb_after"].values()) == pytest.approx(metrics["peak_rss_mb"], abs=1.0)
     tum = read_trajectory(kitti_run / "trajectory_tum.txt")
     kitti = read_trajectory(kitti_run / "trajectory_kitti.txt", stamps=tum.stamps)

@@ -31,7 +31,7 @@ class _InterruptAfter:
 
 def test_interrupted_run_keeps_partial_outputs_and_resumes(kitti_scans, kitti_run, tmp_path):
     config = load_config()
-    config.run.checkpoint_interval_s = 0.0  # a checkpoint at keyframes (at most a tenth of the time)
+    config.run.checkpoint_interval_s = 0.0  # a checkpoint at keyframes (at most 2 % of the time)
     run = RunDirectory.create(tmp_path / "run")
     with pytest.raises(KeyboardInterrupt):
         run_mapping(_InterruptAfter(open_dataset(kitti_scans), 12), config, run)

@@ -3,8 +3,8 @@ last checkpoint with the same result as a run that was never stopped.
 
 Everything the core holds is pickled (the KISS-ICP map and threshold and the iSAM2 solver
 through their own ``__getstate__``) except the keyframe scans: the run directory stores those
-already, so a keyframe is written as its id, scan index, stamp and pose, and its points come
-back from ``keyframe_points(id)``. Keyframe points are float32 values (``LidarSlam`` rounds
+already, so a scan the core holds is written as its keyframe's id, and its points come back from
+``keyframe_points(id)``. Keyframe points are float32 values (``LidarSlam`` rounds
 them so), so the float32 files give them back exactly. No files are read or written here.
 
 The bytes are a pickle: load only checkpoints this program wrote (a run directory you own).
@@ -18,17 +18,17 @@ from collections.abc import Callable
 
 import numpy as np
 
+from slam_app.core.keyframe_scans import KeyframeScan
 from slam_app.core.slam import LidarSlam
 from slam_app.errors import InputError
-from slam_app.types import Keyframe
 
-FORMAT = 2  # 2: the pipeline's progress has each scan's keyframe-stage ms
+FORMAT = 3  # 2: the pipeline's progress has each scan's keyframe-stage ms; 3: keyframe scans by id
 
 
 class _Pickler(pickle.Pickler):
     def persistent_id(self, obj: object) -> tuple | None:
-        if isinstance(obj, Keyframe):
-            return ("keyframe", obj.id, obj.scan_index, obj.stamp, obj.T_world_lidar)
+        if isinstance(obj, KeyframeScan):
+            return ("keyframe_scan", obj.id)
         return None
 
 
@@ -36,16 +36,13 @@ class _Unpickler(pickle.Unpickler):
     def __init__(self, data: bytes, keyframe_points: Callable[[int], np.ndarray]) -> None:
         super().__init__(io.BytesIO(data))
         self.keyframe_points = keyframe_points
-        self.keyframes: dict[int, Keyframe] = {}  # one object per keyframe, shared as before
 
-    def persistent_load(self, pid: tuple) -> Keyframe:
-        kind, keyframe_id, scan_index, stamp, T_world_lidar = pid
-        if kind != "keyframe":
+    def persistent_load(self, pid: tuple) -> KeyframeScan:
+        kind, keyframe_id = pid
+        if kind != "keyframe_scan":
             raise pickle.UnpicklingError(f"unknown persistent id {kind!r}")
-        if keyframe_id not in self.keyframes:
-            points = np.asarray(self.keyframe_points(keyframe_id), dtype=np.float32).astype(np.float64)
-            self.keyframes[keyframe_id] = Keyframe(keyframe_id, scan_index, stamp, T_world_lidar, points)
-        return self.keyframes[keyframe_id]
+        return KeyframeScan(keyframe_id, np.asarray(self.keyframe_points(keyframe_id), dtype=np.float32)
+                            .astype(np.float64))
 
 
 def dumps(slam: LidarSlam, progress: dict) -> bytes:

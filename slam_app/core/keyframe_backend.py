@@ -11,6 +11,7 @@ import numpy as np
 
 from slam_app.choices import Factorization, Initialization, RobustKernel
 from slam_app.config import GraphSolverConfig, LoopConfig
+from slam_app.core.keyframe_scans import KeyframeScans
 from slam_app.graph.gps_factors import T_GPS_WORLD, GpsLink, gps_factors
 from slam_app.graph.imu_factors import ImuChain, LidarImu
 from slam_app.graph.pose_graph import Edge, PoseGraph
@@ -23,6 +24,10 @@ from slam_app.trajectory import Trajectory
 from slam_app.types import Keyframe
 
 log = logging.getLogger(__name__)
+
+#: Keyframes between full reads of the graph's estimate for the radius search (the newest
+#: keyframes' positions are read one by one in between; a full read costs the whole graph).
+POSITIONS_FULL_READ_KEYFRAMES = 25
 
 
 @dataclass
@@ -41,12 +46,14 @@ class LoopStats:
 class KeyframeBackend:
     """Owns the pose graph and the place database; called once per keyframe."""
 
-    def __init__(self, config: LoopConfig, solver: GraphSolverConfig, odometry_correspondence_m: float,
+    def __init__(self, config: LoopConfig, solver: GraphSolverConfig, scans: KeyframeScans,
+                 odometry_correspondence_m: float,
                  imu: LidarImu | None = None, initialization: Initialization = Initialization.auto,
                  gnc_inlier_probability: float = 0.99, imu_gravity_window_s: float = 10.0,
                  imu_measure_gyro: bool = True, gps: GpsLink | None = None) -> None:
         """``solver``: how odometry edges are weighed and the graph solved (``graph.lidar_only``
-        or ``graph.with_imu``); ``imu``: add IMU factors between keyframes (the chain starts once
+        or ``graph.with_imu``); ``scans``: the keyframes' points (the caller adds each keyframe's
+        before ``add_keyframe``); ``imu``: add IMU factors between keyframes (the chain starts once
         the keyframes it covers span ``imu_gravity_window_s``, with the gyro measured against
         them when ``imu_measure_gyro``: ``ImuChain``); ``initialization``: where the
         final batch starts (``PoseGraph.global_guess``); ``gps``: the final batch is solved
@@ -68,7 +75,8 @@ class KeyframeBackend:
         self.gps = gps
         self.gps_summary: dict | None = None
         self.T_gps_world: np.ndarray | None = None
-        self.keyframes: list[Keyframe] = []  # T_world_lidar = odometry pose
+        self.scans = scans
+        self.keyframes: list[Keyframe] = []  # T_world_lidar = odometry pose; points in ``scans``
         self.places = PlaceDatabase(
             scan_context_params(config),
             config.min_path_gap_m, config.ring_key_candidates, config.max_descriptor_distance, config.radius_m)
@@ -76,6 +84,8 @@ class KeyframeBackend:
                                           config.max_rmse_m, effective_points=config.effective_points,
                                           voxel_size=config.icp_voxel_m)
         self._last_loop_keyframe = -10**9
+        self._positions = np.empty((0, 3))  # keyframe positions for the radius search
+        self._positions_read_at = -10**9  # the keyframe of the last full read
         self.stats = LoopStats()
         self.path_length = 0.0
 
@@ -83,13 +93,13 @@ class KeyframeBackend:
         """Keyframe scans around ``center`` in its lidar frame (odometry poses: locally consistent)."""
         low, high = max(0, center - before), min(len(self.keyframes), center + after + 1)
         near = self.keyframes[low:high]
-        return submap_points([k.T_world_lidar for k in near], [k.points for k in near], center - low, before, after)
+        return submap_points([k.T_world_lidar for k in near], [self.scans.points(k.id) for k in near], center - low,
+                             before, after)
 
-    def replace_first_keyframe(self, keyframe: Keyframe) -> None:
-        """Keyframe 0, while it is the only one, with new points (its pose unchanged)."""
-        if len(self.keyframes) != 1 or keyframe.id != 0:
+    def replace_first_keyframe(self) -> None:
+        """Keyframe 0, while it is the only one, got new points in ``scans`` (its pose unchanged)."""
+        if len(self.keyframes) != 1:
             raise ValueError("only keyframe 0, while it is the only one, can be replaced")
-        self.keyframes[0] = keyframe
         if self.config.enabled:
             self.places.replace(0, self._submap(0, self.config.submap_keyframes - 1, 0))
 
@@ -104,7 +114,7 @@ class KeyframeBackend:
         else:
             previous = self.keyframes[k - 1]
             T_prev_k = np.linalg.inv(previous.T_world_lidar) @ keyframe.T_world_lidar
-            quality = registration_information(keyframe.points, previous.points, T_prev_k,
+            quality = registration_information(self.scans.points(k), self.scans.points(k - 1), T_prev_k,
                                                self.odometry_correspondence_m, self.odometry_effective_points)
             self.path_length += float(np.linalg.norm(T_prev_k[:3, 3]))
             self.graph.add_node(k, keyframe.stamp, self.graph.predict(T_prev_k, k - 1))
@@ -126,11 +136,19 @@ class KeyframeBackend:
         return [edge for edge in accepted if edge.accepted]  # a solver failure may have dropped it
 
     def _candidates(self, k: int) -> list[Candidate]:
-        estimate = self.graph.estimate()
-        for node_id in range(len(self.keyframes)):  # new node not solved yet: use its prediction
-            estimate.setdefault(node_id, self.graph.initial[node_id])
-        positions = np.stack([estimate[i][:3, 3] for i in range(len(self.keyframes))])
-        return self.places.candidates(k, positions, estimate)
+        return self.places.candidates(k, self._keyframe_positions(k), self.graph.pose)
+
+    def _keyframe_positions(self, k: int) -> np.ndarray:
+        """Positions of keyframes 0..k in the graph's estimate (k: not solved yet, its
+        prediction), all read again every ``POSITIONS_FULL_READ_KEYFRAMES`` keyframes."""
+        if k - self._positions_read_at >= POSITIONS_FULL_READ_KEYFRAMES:
+            estimate = self.graph.estimate()
+            self._positions = np.stack([estimate[i][:3, 3] for i in range(k + 1)])
+            self._positions_read_at = k
+        elif len(self._positions) <= k:
+            newest = [self.graph.pose(i)[:3, 3] for i in range(len(self._positions), k + 1)]
+            self._positions = np.vstack([self._positions, newest])
+        return self._positions
 
     def _try_loop(self, candidate: Candidate) -> Edge:
         """Verify a candidate; the edge goes into the graph when accepted, else into ``rejected``."""

@@ -10,6 +10,7 @@ does both; ``finish`` runs the final batch optimisation.
 
 from __future__ import annotations
 
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field, replace
 
 import numpy as np
@@ -17,6 +18,7 @@ import numpy as np
 from slam_app.choices import OdometryKind
 from slam_app.config import SlamConfig
 from slam_app.core.keyframe_backend import KeyframeBackend
+from slam_app.core.keyframe_scans import KeyframeScans
 from slam_app.errors import InputError, ScanError
 from slam_app.graph.gps_factors import GpsLink
 from slam_app.graph.imu_factors import LidarImu
@@ -33,11 +35,15 @@ from slam_app.pointcloud import transformed, voxel_downsample
 from slam_app.trajectory import Trajectory
 from slam_app.types import ImuBatch, Keyframe, LidarScan
 
+#: Older keyframe scans read back and kept in RAM (loop candidates revisit their neighbours).
+KEYFRAME_SCANS_CACHED = 64
+
 
 @dataclass(frozen=True, eq=False)
 class SlamStep:
     """What one scan did: its odometry pose at the scan stamp, whether per-point times deskewed
-    it, the keyframe it became (or None) and the loop edges accepted with that keyframe;
+    it, the keyframe it became (or None; with its points, for the caller to store) and the loop
+    edges accepted with that keyframe;
     ``first_keyframe_again``: keyframe 0 with the points the odometry deskewed again (see
     ``OdometryStep.first_scan_again``), to store in its place."""
 
@@ -86,13 +92,16 @@ class LidarSlam:
     def __init__(self, config: SlamConfig, imu: LidarImu | None = None, gps: GpsLink | None = None) -> None:
         self.config = config
         self.imu = imu
+        # the newest keyframes' scans for the odometry edge and the place descriptor's submap
+        self.scans = KeyframeScans(newest_held=config.loop.submap_keyframes + 1, cached=KEYFRAME_SCANS_CACHED)
         self.odometry = make_odometry(config.lidar)
         self.selector = KeyframeSelector(config.keyframes.distance_m, config.keyframes.angle_deg)
         self.backend: KeyframeBackend | None = None
         if config.graph.enabled:
             imu_factors = imu if config.graph.imu_factors else None
             solver = config.graph.with_imu if imu_factors is not None else config.graph.lidar_only
-            self.backend = KeyframeBackend(config.loop, solver, config.lidar.effective_voxel_size(), imu_factors,
+            self.backend = KeyframeBackend(config.loop, solver, self.scans, config.lidar.effective_voxel_size(),
+                                           imu_factors,
                                            config.graph.initialization, config.graph.gnc_inlier_probability,
                                            config.graph.with_imu.gravity_window_s,
                                            config.graph.with_imu.measure_gyro,
@@ -114,7 +123,22 @@ class LidarSlam:
 
     @property
     def keyframes(self) -> list[Keyframe]:
+        """The keyframes so far, without their points (``keyframe_points``)."""
         return self._keyframes
+
+    def keyframe_points(self, keyframe_id: int) -> np.ndarray:
+        """A keyframe's points in its lidar frame (do not modify)."""
+        return self.scans.points(keyframe_id)
+
+    def keyframe_scans(self) -> Iterator[np.ndarray]:
+        """Every keyframe's points in order, one at a time (the final map)."""
+        return self.scans.each([k.id for k in self._keyframes])
+
+    def read_keyframe_scans_back(self, read: Callable[[int], np.ndarray]) -> None:
+        """The caller stores every keyframe's scan (``SlamStep.keyframe``, before the next
+        keyframe) and ``read(id)`` gives it back: from now on the core keeps only the newest in
+        RAM and reads an older one back when a loop candidate or the final map needs it."""
+        self.scans.read_back_with(read)
 
     def trajectory(self) -> Trajectory:
         """The odometry trajectory so far."""
@@ -185,9 +209,10 @@ class LidarSlam:
         if self.selector.is_keyframe(registration.T_world_lidar):
             keyframe = Keyframe(len(self._keyframes), scan.index, registration.stamp, registration.T_world_lidar,
                                 self._keyframe_points(registration))
-            self._keyframes.append(keyframe)
+            self.scans.add(keyframe.id, keyframe.points)
+            self._keyframes.append(replace(keyframe, points=None))
             if self.backend is not None:
-                loops = self.backend.add_keyframe(keyframe)
+                loops = self.backend.add_keyframe(self._keyframes[-1])
         self._keyframe_of_scan.append(len(self._keyframes) - 1)
         return SlamStep(scan.index, registration.stamp, registration.T_world_lidar, registration.deskewed,
                         keyframe, loops, first_again)
@@ -220,7 +245,7 @@ class LidarSlam:
             descriptors = self.backend.places.descriptors
         else:
             params = scan_context_params(self.config.loop)
-            descriptors = [scan_context(k.points, params) for k in self._keyframes]
+            descriptors = [scan_context(points, params) for points in self.keyframe_scans()]
         loop = self.config.loop
         return np.stack(descriptors) if descriptors else np.empty((0, loop.sc_rings, loop.sc_sectors))
 
@@ -265,11 +290,11 @@ class LidarSlam:
         """Keyframe 0 (the first scan's; the only one so far) with the points of ``first``."""
         if len(self._keyframes) != 1 or not np.array_equal(first.T_world_lidar, self._keyframes[0].T_world_lidar):
             raise ValueError("the first scan again comes with the second scan, while keyframe 0 is the only one")
-        keyframe = replace(self._keyframes[0], points=self._keyframe_points(first))
-        self._keyframes[0] = keyframe
+        points = self._keyframe_points(first)
+        self.scans.replace(0, points)
         if self.backend is not None:
-            self.backend.replace_first_keyframe(keyframe)
-        return keyframe
+            self.backend.replace_first_keyframe()
+        return replace(self._keyframes[0], points=points)
 
     def T_lidar_imu(self) -> np.ndarray | None:
         """The IMU's pose in the lidar frame in use: the calibration's, or for an uncalibrated

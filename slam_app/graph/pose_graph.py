@@ -80,7 +80,12 @@ class PoseGraph:
         self._isam_calls: list[tuple[bool, gtsam.NonlinearFactorGraph, gtsam.Values]] = []
         self._pending_factors = gtsam.NonlinearFactorGraph()
         self._pending_values = gtsam.Values()
+        # the node poses and extra variables as of the last full read of the solver, and since
+        # then (``_stale``) the single reads of :meth:`pose` / :meth:`extra_value` after the last
+        # update: a full read costs the whole graph, which a new keyframe does not need
         self._estimate: dict[int, np.ndarray] = {}
+        self._stale = False
+        self._read_since_update: dict[int, object] = {}  # gtsam key -> value
         self.failures: list[str] = []
         self.gnc_inlier_probability = gnc_inlier_probability
         # factors that are not pose-to-pose edges (IMU preintegration), with the extra variables
@@ -128,6 +133,7 @@ class PoseGraph:
         self.nodes[node_id] = stamp
         self.initial[node_id] = T_world_node.copy()
         self._estimate[node_id] = T_world_node.copy()
+        self._read_since_update[X(node_id)] = self._estimate[node_id]
         self._pending_values.insert(X(node_id), gtsam.Pose3(T_world_node))
         if self._prior is None:
             self._prior = (node_id, T_world_node.copy())
@@ -150,15 +156,28 @@ class PoseGraph:
         self._pending_factors.add(factor)
         for key, value in new_values.items():
             self._extra_estimate[key] = value
+            self._read_since_update[key] = value
             _insert(self._pending_values, key, value)
 
     def extra_value(self, key: int) -> object:
-        return self._extra_estimate[key]
+        """The current estimate of an extra variable."""
+        if not self._stale:
+            return self._extra_estimate[key]
+        if key not in self._read_since_update:
+            kind = self._extra_estimate[key]
+            if isinstance(kind, gtsam.imuBias.ConstantBias):
+                value = self.isam.calculateEstimateConstantBias(key)
+            elif isinstance(kind, gtsam.Pose3):
+                value = self.isam.calculateEstimatePose3(key)
+            else:
+                value = self.isam.calculateEstimateVector(key)
+            self._read_since_update[key] = value
+        return self._read_since_update[key]
 
     def predict(self, T_prev_node: np.ndarray, prev_id: int) -> np.ndarray:
         """Initial guess for a new node: the current estimate of ``prev_id`` composed with
         the odometry step."""
-        return self._estimate[prev_id] @ T_prev_node
+        return self.pose(prev_id) @ T_prev_node
 
     # solving --------------------------------------------------------------------------
     def full_graph(self, edges: list[Edge] | None = None) -> gtsam.NonlinearFactorGraph:
@@ -181,6 +200,7 @@ class PoseGraph:
         return values
 
     def _read(self, values: gtsam.Values) -> dict[int, np.ndarray]:
+        """The node poses in ``values`` (the extra variables' estimates updated too)."""
         for key, value in list(self._extra_estimate.items()):
             if values.exists(key):
                 if isinstance(value, gtsam.imuBias.ConstantBias):
@@ -189,14 +209,31 @@ class PoseGraph:
                     self._extra_estimate[key] = values.atPose3(key)
                 else:
                     self._extra_estimate[key] = values.atVector(key)
-        return {node_id: values.atPose3(X(node_id)).matrix() for node_id in self.nodes}
+        poses = gtsam.utilities.allPose3s(values)
+        keys = np.array(poses.keys(), dtype=np.uint64)
+        rows = gtsam.utilities.extractPose3(poses)  # key order: R row-major, then t
+        T = np.zeros((len(rows), 4, 4))
+        T[:, :3, :3] = rows[:, :9].reshape(-1, 3, 3)
+        T[:, :3, 3] = rows[:, 9:]
+        T[:, 3, 3] = 1.0
+        node_rows = dict(zip(keys.tolist(), T))
+        # a node added since the last update is not in the solver yet: its initial guess
+        return {node_id: node_rows.get(X(node_id), self._estimate.get(node_id)) for node_id in self.nodes}
+
+    def _current(self) -> dict[int, np.ndarray]:
+        """Every node's current estimate (a full read of the solver when it was updated since)."""
+        if self._stale:
+            self._estimate = self._read(self.isam.calculateEstimate())
+            self._stale = False
+        return self._estimate
 
     def update(self) -> None:
         """Feed new nodes and edges to iSAM2. A failure (e.g. IndeterminantLinearSystem) drops
         the newest loop edges and rebuilds the solver from the remaining graph; never raises."""
         try:
             self._isam_update(self._pending_factors, self._pending_values)
-            self._estimate = self._read(self.isam.calculateEstimate())
+            self._stale = True
+            self._read_since_update = {}
         except RuntimeError as exc:
             self._recover(f"iSAM2 update failed: {exc}".splitlines()[0])
         self._pending_factors = gtsam.NonlinearFactorGraph()
@@ -216,7 +253,8 @@ class PoseGraph:
     def _recover(self, message: str) -> None:
         log.warning("%s; falling back", message)
         self.failures.append(message)
-        guess = {**self._estimate}
+        guess = {**self._estimate}  # the last full read and the nodes added since: a starting point
+        self._stale = False
         while True:
             try:
                 self._isam_update(self.full_graph(), self.values_at(guess), fresh=True)
@@ -231,7 +269,12 @@ class PoseGraph:
 
     def pose(self, node_id: int) -> np.ndarray:
         """Current estimate of one node (not a copy: do not modify)."""
-        return self._estimate[node_id]
+        if not self._stale:
+            return self._estimate[node_id]
+        key = X(node_id)
+        if key not in self._read_since_update:
+            self._read_since_update[key] = self.isam.calculateEstimatePose3(key).matrix()
+        return self._read_since_update[key]
 
     def marginal_covariance(self, key: int) -> np.ndarray | None:
         """iSAM2's marginal covariance of one variable (its own factorization), None on failure."""
@@ -242,13 +285,15 @@ class PoseGraph:
 
     def values(self) -> gtsam.Values:
         """The current estimate as gtsam Values (poses and the extra variables)."""
-        return self.values_at(self._estimate)
+        return self.values_at(self._current())
 
     def estimate(self) -> dict[int, np.ndarray]:
-        return {k: v.copy() for k, v in self._estimate.items()}
+        """Every node's current estimate (a copy); a full read of the solver."""
+        return {k: v.copy() for k, v in self._current().items()}
 
     def error(self, poses: dict[int, np.ndarray] | None = None) -> float:
-        return float(self.full_graph().error(self.values_at(poses or self._estimate)))
+        current = self._current()
+        return float(self.full_graph().error(self.values_at(poses or current)))
 
     def global_guess(self, initialization: str = "auto") -> dict:
         """Replace the iSAM2 estimate by a global guess of the node poses before the batch:
@@ -262,7 +307,7 @@ class PoseGraph:
         for edge in self.edges:  # Gaussian: the guess must not depend on kernel weights
             graph.add(between_factor(Edge(edge.i, edge.j, edge.kind, edge.T_i_j, edge.information)))
         values = gtsam.Values()
-        for node_id, T in self._estimate.items():
+        for node_id, T in self._current().items():
             values.insert(X(node_id), gtsam.Pose3(T))
         try:
             guess = shonan(graph, values) if initialization == "shonan" else chordal(graph, values, True)
@@ -290,6 +335,7 @@ class PoseGraph:
         ``rejected``. With extra (IMU) factors an LM pass over the kept loops follows, since
         GNC's own LM stops short there. A solver failure drops the newest loop and retries.
         """
+        self._current()
         while True:
             try:
                 if any(e.kind in UNCERTAIN_KINDS for e in self.edges):
@@ -311,6 +357,7 @@ class PoseGraph:
     def gnc_estimate(self, max_iterations: int = 100) -> dict[int, np.ndarray]:
         """GNC alone over the whole graph: loops it rejects move to ``rejected``; returns its
         estimate of the node poses (the extra variables' estimates are updated)."""
+        self._current()
         return self._read(self._gnc(max_iterations))
 
     def _lm_params(self, max_iterations: int) -> gtsam.LevenbergMarquardtParams:

@@ -16,10 +16,10 @@ from __future__ import annotations
 import logging
 from dataclasses import dataclass, replace
 
-import gtsam
 import numpy as np
+from scipy.spatial.transform import Rotation
 
-from slam_app.imu.preintegration import integrate_rotation
+from slam_app.imu.preintegration import integrate_rotations
 from slam_app.trajectory import Trajectory
 from slam_app.types import ImuBatch, ImuNoise
 
@@ -82,12 +82,8 @@ def _vo_rotations(trajectory: Trajectory, R_imu_cam: np.ndarray) -> np.ndarray:
 
 
 def _residuals(stamps: np.ndarray, R_vo: np.ndarray, imu: ImuBatch, offset_s: float) -> np.ndarray:
-    shifted = imu.shifted(offset_s)
-    out = np.zeros((len(R_vo), 3))
-    for k in range(len(R_vo)):
-        R_gyro = integrate_rotation(shifted, float(stamps[k]), float(stamps[k + 1]), None)
-        out[k] = gtsam.Rot3.Logmap(gtsam.Rot3(R_gyro.T @ R_vo[k]))
-    return out
+    R_gyro = integrate_rotations(imu.shifted(offset_s), stamps[:-1], stamps[1:])
+    return Rotation.from_matrix(np.einsum("nji,njk->nik", R_gyro, R_vo)).as_rotvec()
 
 
 def rotation_residuals(trajectory: Trajectory, imu: ImuBatch, R_imu_cam: np.ndarray,

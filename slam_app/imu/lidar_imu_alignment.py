@@ -21,7 +21,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 from slam_app.imu.gyro_alignment import GyroAlignment, align_gyro
-from slam_app.imu.preintegration import GRAVITY, integrate_rotation
+from slam_app.imu.preintegration import GRAVITY, integrate_rotations
 from slam_app.imu.samples import gap_free_since
 from slam_app.trajectory import Trajectory
 from slam_app.types import ImuBatch
@@ -46,13 +46,12 @@ class LidarImuAlignment:
 def _lidar_rotation_vectors(trajectory: Trajectory) -> np.ndarray:
     R = trajectory.poses[:, :3, :3]
     steps = np.einsum("nji,njk->nik", R[:-1], R[1:])  # R_k^T R_k+1, lidar frame
-    return np.array([gtsam.Rot3.Logmap(gtsam.Rot3(step)) for step in steps])
+    return Rotation.from_matrix(steps).as_rotvec()
 
 
 def _gyro_rotation_vectors(trajectory: Trajectory, imu: ImuBatch) -> np.ndarray:
     stamps = trajectory.stamps
-    return np.array([gtsam.Rot3.Logmap(gtsam.Rot3(integrate_rotation(imu, float(stamps[k]), float(stamps[k + 1]))))
-                     for k in range(len(stamps) - 1)])
+    return Rotation.from_matrix(integrate_rotations(imu, stamps[:-1], stamps[1:])).as_rotvec()
 
 
 def _accelerations(trajectory: Trajectory, imu: ImuBatch, baseline_s: float = 1.0

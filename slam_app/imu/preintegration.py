@@ -12,6 +12,7 @@ from dataclasses import dataclass
 
 import gtsam
 import numpy as np
+from scipy.spatial.transform import Rotation
 
 from slam_app.errors import InputError
 from slam_app.types import ImuBatch, ImuNoise
@@ -150,8 +151,29 @@ def preintegrate(imu: ImuBatch, t0: float, t1: float, bias: gtsam.imuBias.Consta
 
 def integrate_rotation(imu: ImuBatch, t0: float, t1: float, gyro_bias: np.ndarray | None = None) -> np.ndarray:
     """``R_imu(t0)_imu(t1)`` from the gyro (zero-order hold, as :func:`preintegrate`)."""
-    R = np.eye(3)
-    bias = np.zeros(3) if gyro_bias is None else np.asarray(gyro_bias, float)
-    for i, dt in held_samples(imu, t0, t1):
-        R = R @ gtsam.Rot3.Expmap((imu.gyro[i] - bias) * dt).matrix()
+    return integrate_rotations(imu, np.array([t0]), np.array([t1]), gyro_bias)[0]
+
+
+def integrate_rotations(imu: ImuBatch, t0: np.ndarray, t1: np.ndarray, gyro_bias: np.ndarray | None = None
+                        ) -> np.ndarray:
+    """(N, 3, 3) ``R_imu(t0_n)_imu(t1_n)`` for N intervals at once, each as :func:`integrate_rotation`:
+    the pieces of :func:`held_samples` (identity for an interval with ``t1 <= t0``)."""
+    t0, t1 = np.asarray(t0, dtype=np.float64), np.asarray(t1, dtype=np.float64)
+    stamps, samples = imu.stamps, len(imu)
+    R = np.tile(np.eye(3), (len(t0), 1, 1))
+    if samples == 0 or len(t0) == 0:
+        return R
+    first = np.maximum(np.searchsorted(stamps, t0, side="right") - 1, 0)
+    last = np.clip(np.searchsorted(stamps, t1, side="left") - 1, first, samples - 1)
+    count = np.where(t0 < t1 - 1e-12, last - first + 1, 0)
+    offsets = np.concatenate([[0], np.cumsum(count)])
+    interval = np.repeat(np.arange(len(t0)), count)
+    sample = first[interval] + np.arange(offsets[-1]) - offsets[interval]
+    start = np.where(sample == first[interval], t0[interval], stamps[sample])
+    end = np.where(sample == last[interval], t1[interval], stamps[np.minimum(sample + 1, samples - 1)])
+    bias = np.zeros(3) if gyro_bias is None else np.asarray(gyro_bias, dtype=np.float64)
+    turns = Rotation.from_rotvec((imu.gyro[sample] - bias) * np.maximum(end - start, 0.0)[:, None]).as_matrix()
+    for piece in range(int(count.max())):  # the pieces in time order, all intervals together
+        live = np.flatnonzero(count > piece)
+        R[live] = R[live] @ turns[offsets[live] + piece]
     return R

@@ -3,7 +3,7 @@ and by radius in the current estimate, both skipping the most recent stretch of 
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -71,8 +71,9 @@ class PlaceDatabase:
         lengths = np.asarray(self.path_length[:new])
         return np.flatnonzero(lengths <= self.path_length[new] - self.min_path_gap_m)
 
-    def candidates(self, new: int, positions: np.ndarray, T_world: dict[int, np.ndarray]) -> list[Candidate]:
-        """At most one descriptor candidate and one radius candidate for keyframe ``new``."""
+    def candidates(self, new: int, positions: np.ndarray, T_world: Callable[[int], np.ndarray]) -> list[Candidate]:
+        """At most one descriptor candidate and one radius candidate for keyframe ``new``
+        (``positions`` of keyframes 0..new for the radius, ``T_world(id)`` the pose estimate)."""
         eligible = self._eligible(new)
         if eligible.size == 0:
             return []
@@ -88,5 +89,5 @@ class PlaceDatabase:
         if near.size:
             i = int(near[np.argmin(np.linalg.norm(positions[near] - positions[new], axis=1))])
             if not found or found[0].old != i:
-                found.append(Candidate(i, new, "radius", np.linalg.inv(T_world[i]) @ T_world[new]))
+                found.append(Candidate(i, new, "radius", np.linalg.inv(T_world(i)) @ T_world(new)))
         return found

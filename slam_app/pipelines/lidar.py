@@ -44,6 +44,8 @@ from slam_app.trajectory import Trajectory
 from slam_app.types import MEMS_DATASHEET_NOISE, ImuBatch, LidarScan
 
 log = logging.getLogger(__name__)
+#: The largest share of the run's time that checkpoints may take (see ``maybe_checkpoint``).
+CHECKPOINT_MAX_SHARE = 0.02
 
 ProgressCallback = Callable[[int], None]
 
@@ -204,6 +206,7 @@ class LidarMappingJob:
                 self.resumed.append({"from_scan": 0, "checkpoint": False})
         else:
             self.restore(saved)
+        self.slam.read_keyframe_scans_back(run.keyframe_scan)  # the run directory stores them
 
     def restore(self, saved: bytes) -> None:
         try:
@@ -391,10 +394,11 @@ class LidarMappingJob:
 
     def maybe_checkpoint(self) -> None:
         """The state ``map --resume`` goes on from, after a keyframe: at most every
-        ``run.checkpoint_interval_s`` and never more than a tenth of the time."""
+        ``run.checkpoint_interval_s`` and never more than ``CHECKPOINT_MAX_SHARE`` of the time
+        (a checkpoint's cost grows with the run: the whole pose graph)."""
         interval = self.config.run.checkpoint_interval_s
         now = time.perf_counter()
-        if interval is None or now - self.last_checkpoint < max(interval, 10 * self.checkpoint_s):
+        if interval is None or now - self.last_checkpoint < max(interval, self.checkpoint_s / CHECKPOINT_MAX_SHARE):
             return
         self.run.write_checkpoint(checkpoint.dumps(self.slam, self.progress()))
         self.last_checkpoint = time.perf_counter()
@@ -455,7 +459,7 @@ class LidarMappingJob:
     def write_map(self, result: SlamResult) -> np.ndarray:
         t0 = time.perf_counter()
         keyframes = self.slam.keyframes
-        world_map = build_map([result.keyframe_poses[k.id] for k in keyframes], [k.points for k in keyframes],
+        world_map = build_map([result.keyframe_poses[k.id] for k in keyframes], self.slam.keyframe_scans(),
                               self.config.map.voxel_size)
         write_map_ply(self.run.path, world_map)
         self.timer.add("map", time.perf_counter() - t0)
@@ -509,6 +513,7 @@ class LidarMappingJob:
             "stages": self.timer.as_ms(processed),
             "peak_rss_mb": peak_rss_mb(),
             "memory": self.memory.summary(),
+            "keyframe_scans": {"in_ram": self.slam.scans.in_ram(), "read_back": self.slam.scans.reads},
         }
         for key in ("loops", "graph"):
             if key in summary:

@@ -47,6 +47,7 @@ class SimConfig:
         """Hash of the parameters; the parameters added later are left out at their defaults,
         so that sequences made before them keep their key."""
         params = asdict(self)
+        params["duration_s"] = float(params["duration_s"])  # 400 and 400.0: one sequence
         if params["world_seed"] is None:
             del params["world_seed"]
         for name, default in (("start_s", 0.0), ("direction", 1)):

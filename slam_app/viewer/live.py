@@ -43,7 +43,8 @@ class LiveViewer:
         new = mapper.keyframes[self._keyframes_shown:]
         if new and self._points_sent < self.point_budget:
             # only the new keyframes go out, as one more chunk: the map is never re-sent
-            chunk = np.vstack([k.points @ k.T_world_lidar[:3, :3].T + k.T_world_lidar[:3, 3] for k in new])
+            chunk = np.vstack([mapper.keyframe_points(k.id) @ k.T_world_lidar[:3, :3].T + k.T_world_lidar[:3, 3]
+                               for k in new])
             chunk = voxel_downsample(chunk, self.map_voxel)
             self._points_sent += len(chunk)
             scene.add_point_cloud(f"/live/map/{len(self._map_parts)}", (chunk - self._origin).astype(np.float32),
@@ -53,7 +54,7 @@ class LiveViewer:
             latest = mapper.keyframes[-1]
             self._keyframes_shown = len(mapper.keyframes)
             T = latest.T_world_lidar
-            scan = latest.points @ T[:3, :3].T + T[:3, 3] - self._origin
+            scan = mapper.keyframe_points(latest.id) @ T[:3, :3].T + T[:3, 3] - self._origin
             scene.add_point_cloud("/live/current_scan", scan.astype(np.float32), (255, 0, 200), point_size=0.1,
                                   precision="float32")
         self.status.value = f"{len(mapper.poses)} scans, {len(mapper.keyframes)} keyframes"
