@@ -125,6 +125,8 @@ def memory_profile_child(duration: float, scans: int, warm_keyframes: int = 100)
             if not isinstance(item, LidarScan):
                 continue
             step = slam.process(item)
+            if step.first_keyframe_again is not None:
+                np.save(folder / "000000.npy", step.first_keyframe_again.points.astype(np.float32))
             if step.keyframe is not None:
                 np.save(folder / f"{step.keyframe.id:06d}.npy", step.keyframe.points.astype(np.float32))
                 if step.keyframe.id == warm_keyframes:

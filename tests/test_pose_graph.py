@@ -122,6 +122,24 @@ def test_true_loop_corrects_drift_and_false_loop_is_downweighted():
     assert shift < 0.1
 
 
+def test_single_reads_after_an_update_are_the_solvers_estimate():
+    """``pose`` after an update reads iSAM2 itself (the whole estimate is read only when asked),
+    a node added since gives its prediction, and the full read agrees with both."""
+    graph, truth = _chain_graph()
+    n = len(truth)
+    graph.add_edge(Edge(0, n - 1, "loop", np.linalg.inv(truth[0]) @ truth[n - 1], np.diag([1e4] * 3 + [1e3] * 3)))
+    graph.update()
+    single = {k: graph.pose(k).copy() for k in (0, n // 2, n - 1)}
+    prediction = graph.predict(np.eye(4), n - 1)
+    graph.add_node(n, float(n), prediction)
+    np.testing.assert_array_equal(graph.pose(n), prediction)
+    full = graph.estimate()
+    for k, T in single.items():
+        np.testing.assert_array_equal(full[k], T)
+    np.testing.assert_array_equal(full[n], prediction)
+    assert np.linalg.norm(single[n - 1][:3, 3] - truth[n - 1][:3, 3]) < 1.0  # the loop pulled it in
+
+
 def test_solver_failure_drops_the_offending_loop():
     graph, _ = _chain_graph(6)
     graph.add_edge(Edge(0, 99, "loop", np.eye(4), np.eye(6), robust="cauchy"))  # node 99 does not exist

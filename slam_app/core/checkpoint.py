@@ -25,6 +25,10 @@ from slam_app.errors import InputError
 FORMAT = 3  # 2: the pipeline's progress has each scan's keyframe-stage ms; 3: keyframe scans by id
 
 
+class _OtherFormat(Exception):
+    """A reference this format does not write."""
+
+
 class _Pickler(pickle.Pickler):
     def persistent_id(self, obj: object) -> tuple | None:
         if isinstance(obj, KeyframeScan):
@@ -38,9 +42,9 @@ class _Unpickler(pickle.Unpickler):
         self.keyframe_points = keyframe_points
 
     def persistent_load(self, pid: tuple) -> KeyframeScan:
-        kind, keyframe_id = pid
-        if kind != "keyframe_scan":
-            raise pickle.UnpicklingError(f"unknown persistent id {kind!r}")
+        if len(pid) != 2 or pid[0] != "keyframe_scan":  # format 2 wrote whole keyframes
+            raise _OtherFormat
+        _, keyframe_id = pid
         return KeyframeScan(keyframe_id, np.asarray(self.keyframe_points(keyframe_id), dtype=np.float32)
                             .astype(np.float64))
 
@@ -59,6 +63,8 @@ def loads(data: bytes, keyframe_points: Callable[[int], np.ndarray]) -> tuple[Li
         state = _Unpickler(data, keyframe_points).load()
     except InputError:
         raise  # a keyframe scan it needs is missing or unreadable: that file's own message
+    except _OtherFormat:
+        raise ValueError(f"not a checkpoint of format {FORMAT}") from None
     except Exception as exc:  # a damaged pickle fails anywhere: in pickle, numpy, gtsam's deserialiser
         message = f"{type(exc).__name__}: {exc}".splitlines()[0][:200]
         raise ValueError(f"not a readable checkpoint ({message})") from None

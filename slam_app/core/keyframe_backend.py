@@ -140,12 +140,15 @@ class KeyframeBackend:
 
     def _keyframe_positions(self, k: int) -> np.ndarray:
         """Positions of keyframes 0..k in the graph's estimate (k: not solved yet, its
-        prediction), all read again every ``POSITIONS_FULL_READ_KEYFRAMES`` keyframes."""
+        prediction), all read again every ``POSITIONS_FULL_READ_KEYFRAMES`` keyframes. In between
+        a loop's correction reaches the older ones only at the next full read (the radius search
+        backs up the descriptors: 1 of the 400 s simulator drive's 295 candidates)."""
         if k - self._positions_read_at >= POSITIONS_FULL_READ_KEYFRAMES:
             estimate = self.graph.estimate()
             self._positions = np.stack([estimate[i][:3, 3] for i in range(k + 1)])
             self._positions_read_at = k
         elif len(self._positions) <= k:
+            self._positions[-1] = self.graph.pose(len(self._positions) - 1)[:3, 3]  # solved since its prediction
             newest = [self.graph.pose(i)[:3, 3] for i in range(len(self._positions), k + 1)]
             self._positions = np.vstack([self._positions, newest])
         return self._positions

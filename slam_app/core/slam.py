@@ -130,9 +130,10 @@ class LidarSlam:
         """A keyframe's points in its lidar frame (do not modify)."""
         return self.scans.points(keyframe_id)
 
-    def keyframe_scans(self) -> Iterator[np.ndarray]:
-        """Every keyframe's points in order, one at a time (the final map)."""
-        return self.scans.each([k.id for k in self._keyframes])
+    def keyframe_scans(self, keyframe_ids: list[int] | None = None) -> Iterator[np.ndarray]:
+        """The points of ``keyframe_ids`` (default: every keyframe) in order, one at a time,
+        without filling the read-back cache (the final map, the live viewer)."""
+        return self.scans.each([k.id for k in self._keyframes] if keyframe_ids is None else keyframe_ids)
 
     def read_keyframe_scans_back(self, read: Callable[[int], np.ndarray]) -> None:
         """The caller stores every keyframe's scan (``SlamStep.keyframe``, before the next

@@ -253,7 +253,11 @@ class PoseGraph:
     def _recover(self, message: str) -> None:
         log.warning("%s; falling back", message)
         self.failures.append(message)
-        guess = {**self._estimate}  # the last full read and the nodes added since: a starting point
+        guess = {**self._estimate}  # the last full read and the nodes added since
+        try:  # better: the solver's linearisation point, within the relinearisation threshold of its estimate
+            guess = self._read(self.isam.getLinearizationPoint())
+        except RuntimeError:
+            pass
         self._stale = False
         while True:
             try:

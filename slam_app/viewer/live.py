@@ -43,8 +43,8 @@ class LiveViewer:
         new = mapper.keyframes[self._keyframes_shown:]
         if new and self._points_sent < self.point_budget:
             # only the new keyframes go out, as one more chunk: the map is never re-sent
-            chunk = np.vstack([mapper.keyframe_points(k.id) @ k.T_world_lidar[:3, :3].T + k.T_world_lidar[:3, 3]
-                               for k in new])
+            chunk = np.vstack([points @ k.T_world_lidar[:3, :3].T + k.T_world_lidar[:3, 3]
+                               for k, points in zip(new, mapper.keyframe_scans([k.id for k in new]))])
             chunk = voxel_downsample(chunk, self.map_voxel)
             self._points_sent += len(chunk)
             scene.add_point_cloud(f"/live/map/{len(self._map_parts)}", (chunk - self._origin).astype(np.float32),
