@@ -21,6 +21,7 @@ import numpy as np
 from slam_app.core.keyframe_scans import KeyframeScan
 from slam_app.core.slam import LidarSlam
 from slam_app.errors import InputError
+from slam_app.pointcloud import as_stored
 
 FORMAT = 3  # 2: the pipeline's progress has each scan's keyframe-stage ms; 3: keyframe scans by id
 
@@ -45,8 +46,7 @@ class _Unpickler(pickle.Unpickler):
         if len(pid) != 2 or pid[0] != "keyframe_scan":  # format 2 wrote whole keyframes
             raise _OtherFormat
         _, keyframe_id = pid
-        return KeyframeScan(keyframe_id, np.asarray(self.keyframe_points(keyframe_id), dtype=np.float32)
-                            .astype(np.float64))
+        return KeyframeScan(keyframe_id, as_stored(self.keyframe_points(keyframe_id)))
 
 
 def dumps(slam: LidarSlam, progress: dict) -> bytes:

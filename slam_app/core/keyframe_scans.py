@@ -15,6 +15,8 @@ from collections.abc import Callable, Iterator
 
 import numpy as np
 
+from slam_app.pointcloud import as_stored
+
 
 class KeyframeScan:
     """One keyframe's points; a checkpoint writes it as a reference to the stored file."""
@@ -46,10 +48,6 @@ class KeyframeScans:
         state.update(_read=None, _cache=OrderedDict())
         return state
 
-    @property
-    def reads_back(self) -> bool:
-        return self._read is not None
-
     def read_back_with(self, read: Callable[[int], np.ndarray]) -> None:
         """From now on ``read(id)`` gives back a keyframe's scan: keep only the newest
         ``newest_held`` in RAM. The caller stores each keyframe's scan before the next keyframe."""
@@ -76,10 +74,7 @@ class KeyframeScans:
         if scan is not None:
             self._cache.move_to_end(keyframe_id)
             return scan.points
-        if self._read is None:
-            raise KeyError(f"keyframe {keyframe_id} has no scan")
-        points = np.asarray(self._read(keyframe_id), dtype=np.float32).astype(np.float64)
-        self.reads += 1
+        points = self._read_back(keyframe_id)
         if self.cached:
             self._cache[keyframe_id] = KeyframeScan(keyframe_id, points)
             while len(self._cache) > self.cached:
@@ -91,17 +86,17 @@ class KeyframeScans:
         (the final map reads them all once)."""
         for keyframe_id in keyframe_ids:
             held = self._held.get(keyframe_id) or self._cache.get(keyframe_id)
-            if held is not None:
-                yield held.points
-            elif self._read is None:
-                raise KeyError(f"keyframe {keyframe_id} has no scan")
-            else:
-                self.reads += 1
-                yield np.asarray(self._read(keyframe_id), dtype=np.float32).astype(np.float64)
+            yield held.points if held is not None else self._read_back(keyframe_id)
 
     def in_ram(self) -> int:
         """How many scans are in RAM now (held and cached)."""
         return len(self._held) + len(self._cache)
+
+    def _read_back(self, keyframe_id: int) -> np.ndarray:
+        if self._read is None:
+            raise KeyError(f"keyframe {keyframe_id} has no scan")
+        self.reads += 1
+        return as_stored(self._read(keyframe_id))
 
     def _drop_old(self) -> None:
         if self._read is None:

@@ -45,7 +45,7 @@ from slam_app.lidar.preprocess import check_points_in_range
 from slam_app.lidar.sweep_times import with_sweep_times
 from slam_app.loop.descriptors import ScanContextParams, scan_context, shift_to_yaw
 from slam_app.loop.search import nearest_places, yaw_transform
-from slam_app.pointcloud import voxel_downsample
+from slam_app.pointcloud import as_stored, voxel_downsample
 from slam_app.types import Keyframe, LidarScan
 
 LOCAL_SEARCH_ROUNDS = 3
@@ -491,7 +491,7 @@ class Localizer:
         self.distance_points.extend(voxel_downsample(frame, self.fine_voxel) @ T[:3, :3].T + T[:3, 3])
         if not self.selector.is_keyframe(T):
             return None
-        points = frame_ds.astype(np.float32).astype(np.float64)
+        points = as_stored(frame_ds)
         keyframe = Keyframe(len(self.extension), scan.index, scan.stamp, T, points)
         self.extension.append(keyframe)
         self.fitness_points.extend(points @ T[:3, :3].T + T[:3, 3])

@@ -31,7 +31,7 @@ from slam_app.lidar.odometry import make_odometry
 from slam_app.lidar.scan_gaps import gap_scale, scaled_motion
 from slam_app.lidar.sweep_times import with_sweep_times
 from slam_app.loop.descriptors import scan_context, scan_context_params
-from slam_app.pointcloud import transformed, voxel_downsample
+from slam_app.pointcloud import as_stored, transformed, voxel_downsample
 from slam_app.trajectory import Trajectory
 from slam_app.types import ImuBatch, Keyframe, LidarScan
 
@@ -285,7 +285,7 @@ class LidarSlam:
             points = registration.points_downsampled
         else:
             points = voxel_downsample(registration.points, voxel or self.config.lidar.effective_voxel_size() / 2)
-        return points.astype(np.float32).astype(np.float64)  # as stored: map == rebuilt map
+        return as_stored(points)  # map == rebuilt map
 
     def _first_keyframe_again(self, first: OdometryStep) -> Keyframe:
         """Keyframe 0 (the first scan's; the only one so far) with the points of ``first``."""
