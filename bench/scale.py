@@ -2,7 +2,9 @@
 
     python bench/scale.py [--durations 95 400] [--out bench/results]
 
-Each duration is simulated once (cached), then mapped by `slam-app map` in a fresh process.
+Each duration is simulated once (cached), then mapped by `slam-app map` in a fresh process
+(`--runs-dir DIR` keeps the run directories). The JSON is written after each row (`complete`
+false until the last), so a stopped run keeps the rows it finished.
 Per run: scans/s end to end (scans over the wall time of the whole command, finish included),
 the loop's scans/s (metrics.json), peak RSS and which phase set it (the run's own memory log:
 streaming, final optimisation, map), the RSS growth per keyframe while streaming, the
@@ -22,6 +24,13 @@ stacked at once, as before 2026-12-24) and streamed (``mapping.build_map``'s chu
 over the first SCANS scans of that drive (keyframe scans stored and read back as in a run),
 tracemalloc from keyframe 100 on (Python's allocations by file) beside the RSS growth, and each
 subsystem's state as pickled bytes (what iSAM2 and the libraries hold in C++ is the rest).
+
+`--isam-replay DURATION_S SCANS`: iSAM2's update cost alone, side by side: the core (defaults)
+over the first SCANS scans of that drive records the pose graph's calls into iSAM2
+(``PoseGraph.isam_calls``: the keyframes' factors and values, loops included), which are then
+made again on a fresh solver under each setting (factorisation x relinearisation threshold;
+QR at 0.01 was the default before 2026-12-24, Cholesky at 0.1 is now), timing every update:
+the mean ms by quarter of the updates, and the updates a setting found indeterminate.
 """
 
 from __future__ import annotations
@@ -35,7 +44,7 @@ import time
 from pathlib import Path
 
 import numpy as np
-from bench_json import write_results
+from bench_json import results_path, write_results
 from rich.console import Console
 from rich.table import Table
 
@@ -52,6 +61,8 @@ def run(duration: float, work: Path) -> dict:
 
     sequence = cached_sequence(SimConfig(duration_s=duration))
     out = work / f"map_{int(duration)}"
+    if out.exists():
+        raise SystemExit(f"{out} exists: choose another --runs-dir")
     t0 = time.perf_counter()
     result = subprocess.run([sys.executable, "-m", "slam_app.cli", "map", str(sequence), "--out", str(out)],
                             capture_output=True, text=True)
@@ -150,6 +161,60 @@ def memory_profile_child(duration: float, scans: int, warm_keyframes: int = 100)
                       "pickled_mb": pickled, "keyframe_scans_in_ram": slam.scans.in_ram()}))
 
 
+ISAM_SETTINGS = (("QR", 0.01), ("QR", 0.1), ("CHOLESKY", 0.01), ("CHOLESKY", 0.1))
+
+
+def replay_isam(calls: tuple, factorization: str, threshold: float) -> dict:
+    """Make the recorded iSAM2 calls again on a solver with this factorisation and threshold (a
+    recorded fresh QR solver stays QR); each update's ms."""
+    import gtsam
+
+    def solver(qr: bool | None = None) -> gtsam.ISAM2:
+        params = gtsam.ISAM2Params()
+        params.setRelinearizeThreshold(threshold)
+        params.setFactorization("QR" if qr else factorization)
+        return gtsam.ISAM2(params)
+
+    isam, ms, failed = solver(), [], 0
+    for fresh_qr, factors, values in calls:
+        if fresh_qr is not None:
+            isam = solver(fresh_qr)
+        t0 = time.perf_counter()
+        try:
+            isam.update(factors, values)
+        except RuntimeError:
+            failed += 1
+        ms.append(1e3 * (time.perf_counter() - t0))
+    return {"factorization": factorization, "relinearize_threshold": threshold,
+            "update_ms_quarters": quarters(np.array(ms), np.mean), "total_s": sum(ms) / 1e3, "failed_updates": failed}
+
+
+def isam_replay_child(duration: float, scans: int) -> None:
+    """In this (fresh) process: record the core's iSAM2 calls over the first ``scans`` scans,
+    replay them under each of ``ISAM_SETTINGS``; prints one JSON line."""
+    from slam_app.config import SlamConfig
+    from slam_app.core.slam import LidarSlam
+    from slam_app.datasets import open_dataset
+    from slam_app.pipelines.lidar import calibrated_imu_link, gps_link
+    from slam_app.pipelines.profile import profile_config
+    from slam_app.sim.sequence import SimConfig, cached_sequence
+    from slam_app.types import ImuBatch, LidarScan
+
+    dataset = open_dataset(cached_sequence(SimConfig(duration_s=duration)))
+    config = profile_config(dataset, SlamConfig(), 0).config
+    link, _ = calibrated_imu_link(dataset, config)
+    slam = LidarSlam(config, link, gps_link(dataset, config.gps_ins.gps_sigma_m))
+    for item in dataset.stream(0, scans):
+        if isinstance(item, ImuBatch) and dataset.streams_imu:
+            slam.add_imu(item)
+        if isinstance(item, LidarScan):
+            slam.process(item)
+    calls = slam.backend.graph.isam_calls
+    rows = [replay_isam(calls, factorization, threshold) for factorization, threshold in ISAM_SETTINGS]
+    print(json.dumps({"duration_s": duration, "scans": scans, "keyframes": len(slam.keyframes),
+                      "updates": len(calls), "loops": slam.backend.stats.accepted, "settings": rows}))
+
+
 def map_build_rows() -> list[dict]:
     rows = []
     from slam_app.mapping import MAP_CHUNK_POINTS
@@ -169,7 +234,12 @@ def main() -> None:
     parser.add_argument("--memory-profile", type=float, nargs=2, metavar=("DURATION_S", "SCANS"),
                         help="also where the memory goes: the core over the first SCANS scans of that drive")
     parser.add_argument("--memory-profile-child", type=float, nargs=2, help=argparse.SUPPRESS)
+    parser.add_argument("--isam-replay", type=float, nargs=2, metavar=("DURATION_S", "SCANS"),
+                        help="also iSAM2's update cost under each setting, over the calls the core made on that drive")
+    parser.add_argument("--isam-replay-child", type=float, nargs=2, help=argparse.SUPPRESS)
     parser.add_argument("--out", type=Path, default=REPO / "bench" / "results")
+    parser.add_argument("--runs-dir", type=Path, help="keep each run's directory here (map_<s>; default: a "
+                        "temporary folder, removed at the end)")
     args = parser.parse_args()
     if args.map_build_child is not None:
         map_build_child(args.map_build_child)
@@ -177,14 +247,27 @@ def main() -> None:
     if args.memory_profile_child is not None:
         memory_profile_child(args.memory_profile_child[0], int(args.memory_profile_child[1]))
         return
+    if args.isam_replay_child is not None:
+        isam_replay_child(args.isam_replay_child[0], int(args.isam_replay_child[1]))
+        return
+    path = results_path(args.out, "scale")
+    command = "bench/scale.py " + " ".join(sys.argv[1:])
+    rows: list[dict] = []
     with tempfile.TemporaryDirectory() as tmp:
-        rows = [run(duration, Path(tmp)) for duration in args.durations]
+        for duration in args.durations:  # each row written as it completes: a stopped run keeps them
+            rows.append(run(duration, args.runs_dir or Path(tmp)))
+            write_results(args.out, "scale", {"command": command, "rows": rows, "complete": False}, path)
     builds = map_build_rows() if args.map_build else []
     profile = None
     if args.memory_profile:
         result = subprocess.run([sys.executable, __file__, "--memory-profile-child",
                                  *map(str, args.memory_profile)], capture_output=True, text=True, check=True)
         profile = json.loads(result.stdout.splitlines()[-1])
+    replay = None
+    if args.isam_replay:
+        result = subprocess.run([sys.executable, __file__, "--isam-replay-child", *map(str, args.isam_replay)],
+                                capture_output=True, text=True, check=True)
+        replay = json.loads(result.stdout.splitlines()[-1])
     table = Table(title="scale: the simulator's town, defaults (one run each, this machine)")
     for column in ("s", "scans", "keyframes", "scans/s (end to end / loop)", "peak RSS MB (phase)",
                    "RSS MB / keyframe", "register ms by quarter (median)", "keyframe ms by quarter (mean)",
@@ -218,8 +301,21 @@ def main() -> None:
             f"+{profile['traced_growth_mb']:.0f} MB; by file: "
             + ", ".join(f"{f['file']} {f['mb']:.1f}" for f in profile["traced_by_file_mb"][:6])
             + "; state pickled (MB): " + ", ".join(f"{k} {v:.1f}" for k, v in profile["pickled_mb"].items()))
-    path = write_results(args.out, "scale", {"command": "bench/scale.py " + " ".join(sys.argv[1:]), "rows": rows,
-                                             "map_build": builds, "memory_profile": profile})
+    if replay is not None:
+        table = Table(title=f"iSAM2's update alone: the calls of the core over {replay['scans']} scans of the "
+                      f"{replay['duration_s']:.0f} s drive ({replay['keyframes']} keyframes, {replay['loops']} loops), "
+                      "made again under each setting")
+        for column in ("factorisation", "relinearise at", "update ms by quarter (mean; last / first)", "total s",
+                       "updates failed"):
+            table.add_column(column)
+        for r in replay["settings"]:
+            q = r["update_ms_quarters"]
+            table.add_row(r["factorization"], f"{r['relinearize_threshold']:g}",
+                          " ".join(f"{v:.1f}" for v in q) + f" ({q[-1] / q[0]:.1f}x)", f"{r['total_s']:.1f}",
+                          str(r["failed_updates"]))
+        Console(width=200).print(table)
+    write_results(args.out, "scale", {"command": command, "rows": rows, "map_build": builds,
+                                      "memory_profile": profile, "isam_replay": replay, "complete": True}, path)
     print(f"wrote {path}")
 
 

@@ -263,10 +263,16 @@ class LoopConfig(_Strict):
 class GraphSolverConfig(_Strict):
     """How the pose graph weighs and solves its odometry edges (a graph without IMU factors)."""
 
-    factorization: Factorization = Field(Factorization.cholesky, description="linear solver of iSAM2 and the final "
-                                         "batch; qr for graphs with IMU factors, whose bias random-walk information "
-                                         "Cholesky calls indeterminate")
+    factorization: Factorization = Field(Factorization.cholesky, description="linear solver of the final batch; qr "
+                                         "for graphs with IMU factors, whose bias random-walk information Cholesky "
+                                         "can call indeterminate")
+    isam_factorization: Factorization = Field(
+        Factorization.cholesky, description="linear solver of iSAM2 while mapping; cholesky goes on with qr after "
+        "an update it calls indeterminate (metrics.json graph.isam_switched_to_qr: the keyframe count then)")
     final_iterations: int = Field(100, ge=1, description="iterations of the final batch optimisation (GNC / LM)")
+    relinearize_threshold: float = Field(0.1, gt=0, description="iSAM2 relinearises a variable once its estimate "
+                                         "moved this far from its linearisation point (rad, m, m/s: the tangent "
+                                         "vector's largest element)")
     odometry_kernel: RobustKernel = Field(RobustKernel.none, description="robust kernel on odometry edges")
     odometry_kernel_param: float = Field(3.0, gt=0, description="the odometry kernel's scale (whitened units)")
     odometry_effective_points: float | None = Field(
@@ -279,8 +285,8 @@ class GraphWithImuConfig(GraphSolverConfig):
     """The same, once IMU factors are in the graph: robust odometry edges so that the IMU can
     outvote one bad registration, and their information calibrated against the IMU's."""
 
-    factorization: Factorization = Field(Factorization.qr, description="linear solver of iSAM2 and the final batch "
-                                         "(Cholesky calls the IMU bias random walk indeterminate)")
+    factorization: Factorization = Field(Factorization.qr, description="linear solver of the final batch (Cholesky "
+                                         "can call the IMU bias random walk indeterminate)")
     final_iterations: int = Field(500, ge=1, description="iterations of the final batch optimisation (GNC / LM)")
     odometry_kernel: RobustKernel = Field(RobustKernel.cauchy, description="robust kernel on odometry edges")
     odometry_effective_points: float | None = Field(

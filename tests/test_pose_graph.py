@@ -1,10 +1,12 @@
 """Pose-graph optimisation and g2o I/O on the SE-Sync benchmark graphs, and the graph's
 robustness to a false loop."""
 
+import pickle
+
 import gtsam
 import numpy as np
 import pytest
-from gtsam.symbol_shorthand import X
+from gtsam.symbol_shorthand import B, X
 
 from slam_app.graph.io import graph_to_edges, info_g2o_to_gtsam, info_gtsam_to_g2o, values_to_poses, write_g2o
 from slam_app.graph.optimize import PRIOR_SIGMA, load_g2o, optimize_g2o
@@ -76,8 +78,9 @@ def test_information_order_conversion():
     np.testing.assert_array_equal(info_g2o_to_gtsam(g2o), info)
 
 
-def _chain_graph(n: int = 20) -> tuple[PoseGraph, list[np.ndarray]]:
-    """A square-ish loop with exact odometry; node 0 and node n-1 coincide."""
+def _chain_graph(n: int = 20, **options) -> tuple[PoseGraph, list[np.ndarray]]:
+    """A square-ish loop with exact odometry; node 0 and node n-1 coincide (``options``: the
+    PoseGraph's)."""
     truth = []
     for k in range(n):
         T = np.eye(4)
@@ -86,7 +89,7 @@ def _chain_graph(n: int = 20) -> tuple[PoseGraph, list[np.ndarray]]:
         c, s = np.cos(angle + np.pi / 2), np.sin(angle + np.pi / 2)
         T[:2, :2] = [[c, -s], [s, c]]
         truth.append(T)
-    graph = PoseGraph()
+    graph = PoseGraph(**options)
     info = np.diag([1e4] * 3 + [1e2] * 3)
     for k, T in enumerate(truth):
         if k == 0:
@@ -138,6 +141,41 @@ def test_single_reads_after_an_update_are_the_solvers_estimate():
         np.testing.assert_array_equal(full[k], T)
     np.testing.assert_array_equal(full[n], prediction)
     assert np.linalg.norm(single[n - 1][:3, 3] - truth[n - 1][:3, 3]) < 1.0  # the loop pulled it in
+
+
+def _add_tight_bias_walk(graph: PoseGraph, n: int) -> None:
+    """Bias variables on every node, their random walk as tight as an IMU's over a keyframe."""
+    bias = gtsam.imuBias.ConstantBias()
+    graph.add_factor("imu_prior", gtsam.PriorFactorConstantBias(B(0), bias, gtsam.noiseModel.Isotropic.Sigma(6, 1.0)),
+                     {B(0): bias})
+    walk = gtsam.noiseModel.Isotropic.Sigma(6, 1e-5)
+    for k in range(1, n):
+        graph.add_factor("imu", gtsam.BetweenFactorConstantBias(B(k - 1), B(k), bias, walk), {B(k): bias})
+    graph.update()
+
+
+def test_an_update_cholesky_calls_indeterminate_goes_on_with_qr_and_keeps_the_loop():
+    """A bias walk of sigma 1e-5 against a prior of 1 is indeterminate to iSAM2's Cholesky, not
+    to its QR: the graph goes on with QR, its loop kept, to the estimate of a graph that used QR
+    from the start; a checkpoint's rebuilt solver (the recorded calls) is that solver."""
+    graphs = []
+    for isam_qr in (False, True):
+        graph, truth = _chain_graph(isam_qr=isam_qr)
+        n = len(truth)
+        graph.add_edge(Edge(0, n - 1, "loop", np.linalg.inv(truth[0]) @ truth[n - 1], np.diag([1e4] * 3 + [1e3] * 3)))
+        graph.update()
+        _add_tight_bias_walk(graph, n)
+        graphs.append(graph)
+    switched, qr = graphs
+    assert (switched.isam_switched_to_qr, qr.isam_switched_to_qr) == (n, None)
+    assert len(switched.failures) == 1 and "QR from here on" in switched.failures[0] and not qr.failures
+    assert [e.kind for e in switched.edges].count("loop") == 1
+    for k in range(n):
+        np.testing.assert_allclose(switched.pose(k), qr.pose(k), atol=1e-9)
+    restored = pickle.loads(pickle.dumps(switched))
+    assert restored.isam_qr
+    for k, T in switched.estimate().items():
+        np.testing.assert_array_equal(restored.estimate()[k], T)
 
 
 def test_solver_failure_drops_the_offending_loop():

@@ -68,6 +68,8 @@ class KeyframeBackend:
         self.odometry_effective_points = (solver.odometry_effective_points if solver.odometry_effective_points
                                           is not None else config.effective_points)
         self.graph = PoseGraph(qr=solver.factorization == Factorization.qr,
+                               isam_qr=solver.isam_factorization == Factorization.qr,
+                               relinearize_threshold=solver.relinearize_threshold,
                                gnc_inlier_probability=gnc_inlier_probability)
         self.imu_chain = (ImuChain(imu, self.graph, init_window_s=imu_gravity_window_s, measure_gyro=imu_measure_gyro)
                           if imu is not None else None)

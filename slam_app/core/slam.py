@@ -260,7 +260,8 @@ class LidarSlam:
             for edge in graph.edges:
                 edges_by_kind[edge.kind] = edges_by_kind.get(edge.kind, 0) + 1
             data["loops"] = self.backend.stats.as_dict()
-            data["graph"] = {"nodes": len(graph.nodes), "edges": edges_by_kind, "solver_failures": graph.failures}
+            data["graph"] = {"nodes": len(graph.nodes), "edges": edges_by_kind, "solver_failures": graph.failures,
+                             "isam_switched_to_qr": graph.isam_switched_to_qr}
             if self.backend.initialization:
                 data["graph"]["final_batch_start"] = self.backend.initialization
             if self.backend.gps_summary is not None:

@@ -60,9 +60,14 @@ class PoseGraph:
     """Keyframe pose graph: nodes, a prior on the first, odometry / loop / ... edges."""
 
     def __init__(self, prior_sigma_rot: float = 1e-4, prior_sigma_trans: float = 1e-4,
-                 relinearize_threshold: float = 0.01, qr: bool = False, gnc_inlier_probability: float = 0.99) -> None:
-        """``qr``: QR factorisation in iSAM2 and in the batch solver, for graphs with IMU
-        factors, whose bias random-walk information (~1e10) Cholesky calls indeterminate;
+                 relinearize_threshold: float = 0.1, qr: bool = False, isam_qr: bool = False,
+                 gnc_inlier_probability: float = 0.99) -> None:
+        """``qr``: QR factorisation in the batch solver, for graphs with IMU factors, whose bias
+        random-walk information (~1e10) Cholesky can call indeterminate; ``isam_qr``: QR in
+        iSAM2 from the start, else Cholesky (several times faster on a long graph) until an
+        update finds the system indeterminate, then QR for the rest of the run
+        (``isam_switched_to_qr``: the node count then); ``relinearize_threshold``: iSAM2
+        relinearises a variable whose delta's largest element exceeds it;
         ``gnc_inlier_probability``: GNC keeps a loop whose cost is below this quantile of the
         chi-square distribution (its dimension)."""
         self.prior_sigmas = np.array([prior_sigma_rot] * 3 + [prior_sigma_trans] * 3)
@@ -73,11 +78,13 @@ class PoseGraph:
         self._prior: tuple[int, np.ndarray] | None = None
         self.relinearize_threshold = relinearize_threshold
         self.qr = qr
-        self._isam_params = self._make_isam_params()
-        self.isam = gtsam.ISAM2(self._isam_params)
-        # every call into iSAM2 (fresh solver or not, factors, values), so that a checkpoint can
-        # rebuild the solver exactly by making them again
-        self._isam_calls: list[tuple[bool, gtsam.NonlinearFactorGraph, gtsam.Values]] = []
+        self.isam_qr = isam_qr
+        self._isam_first_qr = isam_qr
+        self.isam_switched_to_qr: int | None = None
+        self.isam = gtsam.ISAM2(self._make_isam_params(isam_qr))
+        # every call into iSAM2 (None: on the solver as it is, else a fresh solver, QR or not;
+        # factors, values), so that a checkpoint can rebuild the solver exactly by making them again
+        self._isam_calls: list[tuple[bool | None, gtsam.NonlinearFactorGraph, gtsam.Values]] = []
         self._pending_factors = gtsam.NonlinearFactorGraph()
         self._pending_values = gtsam.Values()
         # the node poses and extra variables as of the last full read of the solver, and since
@@ -93,38 +100,43 @@ class PoseGraph:
         self.extra_factors: list[tuple[str, gtsam.NonlinearFactor]] = []
         self._extra_estimate: dict[int, object] = {}
 
-    def _make_isam_params(self) -> gtsam.ISAM2Params:
+    def _make_isam_params(self, qr: bool) -> gtsam.ISAM2Params:
         params = gtsam.ISAM2Params()
         params.setRelinearizeThreshold(self.relinearize_threshold)
-        if self.qr:
-            params.setFactorization("QR")
+        params.setFactorization("QR" if qr else "CHOLESKY")
         return params
 
     def __getstate__(self) -> dict:
         """For a checkpoint: everything but the solver, which ``__setstate__`` rebuilds."""
         state = dict(self.__dict__)
-        del state["isam"], state["_isam_params"]
+        del state["isam"]
         return state
 
     def __setstate__(self, state: dict) -> None:
         """iSAM2 rebuilt by repeating every call made into it, in order: the same solver state
         (linearisation points, estimate) as before the checkpoint."""
         self.__dict__.update(state)
-        self._isam_params = self._make_isam_params()
-        self.isam = gtsam.ISAM2(self._isam_params)
-        for fresh, factors, values in self._isam_calls:
-            if fresh:
-                self.isam = gtsam.ISAM2(self._isam_params)
+        self.isam = gtsam.ISAM2(self._make_isam_params(self._isam_first_qr))
+        for fresh_qr, factors, values in self._isam_calls:
+            if fresh_qr is not None:
+                self.isam = gtsam.ISAM2(self._make_isam_params(fresh_qr))
             try:
                 self.isam.update(factors, values)
             except RuntimeError:
                 pass  # it failed the first time too; what followed is in the calls after it
 
+    @property
+    def isam_calls(self) -> tuple[tuple[bool | None, gtsam.NonlinearFactorGraph, gtsam.Values], ...]:
+        """Every call made into iSAM2, in order: (None, or a fresh solver's QR flag; factors;
+        values). What a checkpoint makes again; a bench replays them under other settings."""
+        return tuple(self._isam_calls)
+
     def _isam_update(self, factors: gtsam.NonlinearFactorGraph, values: gtsam.Values, fresh: bool = False) -> None:
-        """``isam.update`` (on a new solver when ``fresh``), recorded for ``__setstate__``."""
-        self._isam_calls.append((fresh, factors, values))
+        """``isam.update`` (on a new solver, QR or not as ``isam_qr`` says, when ``fresh``),
+        recorded for ``__setstate__``."""
+        self._isam_calls.append((self.isam_qr if fresh else None, factors, values))
         if fresh:
-            self.isam = gtsam.ISAM2(self._isam_params)
+            self.isam = gtsam.ISAM2(self._make_isam_params(self.isam_qr))
         self.isam.update(factors, values)
 
     # building -------------------------------------------------------------------------
@@ -235,7 +247,12 @@ class PoseGraph:
             self._stale = True
             self._read_since_update = {}
         except RuntimeError as exc:
-            self._recover(f"iSAM2 update failed: {exc}".splitlines()[0])
+            message = f"iSAM2 update failed: {exc}".splitlines()[0]
+            if not self.isam_qr:  # Cholesky's indeterminate system: QR from here on, the loops kept
+                self.isam_qr = True
+                self.isam_switched_to_qr = len(self.nodes)
+                message += " (Cholesky; QR from here on)"
+            self._recover(message)
         self._pending_factors = gtsam.NonlinearFactorGraph()
         self._pending_values = gtsam.Values()
 
