@@ -168,7 +168,9 @@ def test_an_update_cholesky_calls_indeterminate_goes_on_with_qr_and_keeps_the_lo
         graphs.append(graph)
     switched, qr = graphs
     assert (switched.isam_switched_to_qr, qr.isam_switched_to_qr) == (n, None)
-    assert len(switched.failures) == 1 and "QR from here on" in switched.failures[0] and not qr.failures
+    assert len(switched.failures) == 1 and not qr.failures
+    assert switched.failures[0].startswith("iSAM2 update failed: Indeterminate linear system")
+    assert switched.failures[0].endswith("(Cholesky; QR from here on)")
     assert [e.kind for e in switched.edges].count("loop") == 1
     for k in range(n):
         np.testing.assert_allclose(switched.pose(k), qr.pose(k), atol=1e-9)
@@ -183,6 +185,7 @@ def test_solver_failure_drops_the_offending_loop():
     graph.add_edge(Edge(0, 99, "loop", np.eye(4), np.eye(6), robust="cauchy"))  # node 99 does not exist
     graph.update()
     assert graph.failures and not any(e.kind == "loop" for e in graph.edges)
+    assert graph.isam_switched_to_qr is None  # not an indeterminate system: Cholesky goes on
     assert len(graph.estimate()) == 6
     assert np.isfinite(graph.error())
 

@@ -22,6 +22,7 @@ log = logging.getLogger(__name__)
 EDGE_KINDS = ("odometry", "loop", "imu", "vio", "inter_session")
 #: Edge kinds that may be wrong (place recognition): GNC decides them, a solver failure drops them.
 UNCERTAIN_KINDS = ("loop", "inter_session")
+INDETERMINATE = "Indeterminate linear system"  # in the message of the error gtsam raises for one
 
 
 @dataclass
@@ -247,8 +248,8 @@ class PoseGraph:
             self._stale = True
             self._read_since_update = {}
         except RuntimeError as exc:
-            message = f"iSAM2 update failed: {exc}".splitlines()[0]
-            if not self.isam_qr:  # Cholesky's indeterminate system: QR from here on, the loops kept
+            message = f"iSAM2 update failed: {_first_line(exc)}"
+            if not self.isam_qr and INDETERMINATE in str(exc):  # QR from here on, the loops kept
                 self.isam_qr = True
                 self.isam_switched_to_qr = len(self.nodes)
                 message += " (Cholesky; QR from here on)"
@@ -282,7 +283,7 @@ class PoseGraph:
                 self._estimate = self._read(self.isam.calculateEstimate())
                 return
             except RuntimeError as exc:
-                self.failures.append(f"rebuild failed: {exc}".splitlines()[0])
+                self.failures.append(f"rebuild failed: {_first_line(exc)}")
                 if not self._drop_newest_loop():
                     log.error("pose graph unsolvable without loops; keeping the odometry estimate")
                     self._estimate = guess
@@ -369,7 +370,7 @@ class PoseGraph:
                     self.full_graph(), self.values_at(self._estimate), self._lm_params(max_iterations)).optimize())
                 return self.estimate()
             except RuntimeError as exc:
-                message = f"batch optimisation failed: {exc}".splitlines()[0]
+                message = f"batch optimisation failed: {_first_line(exc)}"
                 log.warning("%s", message)
                 self.failures.append(message)
                 if not self._drop_newest_loop():
@@ -419,6 +420,11 @@ class PoseGraph:
                 self.rejected.append(edge)
                 log.info("GNC rejected %s edge %d-%d", edge.kind, edge.i, edge.j)
         return result
+
+
+def _first_line(exc: Exception) -> str:
+    """An exception's first non-empty line (gtsam's messages start with a newline)."""
+    return next((line.strip() for line in str(exc).splitlines() if line.strip()), type(exc).__name__)
 
 
 def _insert(values: gtsam.Values, key: int, value: object) -> None:
