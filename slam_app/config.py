@@ -271,8 +271,8 @@ class GraphSolverConfig(_Strict):
         "an update it calls indeterminate (metrics.json graph.isam_switched_to_qr: the keyframe count then)")
     final_iterations: int = Field(100, ge=1, description="iterations of the final batch optimisation (GNC / LM)")
     relinearize_threshold: float = Field(0.1, gt=0, description="iSAM2 relinearises a variable once its estimate "
-                                         "moved this far from its linearisation point (rad, m, m/s: the tangent "
-                                         "vector's largest element)")
+                                         "moved this far from its linearisation point (the tangent vector's largest "
+                                         "element: rad, m, m/s; IMU biases, in rad/s and m/s^2, stay below it)")
     odometry_kernel: RobustKernel = Field(RobustKernel.none, description="robust kernel on odometry edges")
     odometry_kernel_param: float = Field(3.0, gt=0, description="the odometry kernel's scale (whitened units)")
     odometry_effective_points: float | None = Field(

@@ -175,9 +175,25 @@ def test_an_update_cholesky_calls_indeterminate_goes_on_with_qr_and_keeps_the_lo
     for k in range(n):
         np.testing.assert_allclose(switched.pose(k), qr.pose(k), atol=1e-9)
     restored = pickle.loads(pickle.dumps(switched))
-    assert restored.isam_qr
-    for k, T in switched.estimate().items():
-        np.testing.assert_array_equal(restored.estimate()[k], T)
+    assert restored.isam.params().getFactorization() == "QR"
+    solved = switched.isam.calculateEstimate()
+    rebuilt = restored.isam.calculateEstimate()  # the solver itself, not the pickled estimate
+    for k in range(n):
+        np.testing.assert_array_equal(rebuilt.atPose3(X(k)).matrix(), solved.atPose3(X(k)).matrix())
+
+
+def test_a_rebuild_cholesky_calls_indeterminate_goes_on_with_qr_and_drops_only_the_bad_loop():
+    """A loop to a node that does not exist fails the update; the rebuild without it meets the
+    tight bias walk that came in the same update: QR from there, the true loop kept."""
+    graph, truth = _chain_graph()
+    n = len(truth)
+    graph.add_edge(Edge(0, n - 1, "loop", np.linalg.inv(truth[0]) @ truth[n - 1], np.diag([1e4] * 3 + [1e3] * 3)))
+    graph.add_edge(Edge(0, 99, "loop", np.eye(4), np.eye(6)))  # node 99 does not exist
+    _add_tight_bias_walk(graph, n)
+    assert graph.isam_switched_to_qr == n
+    assert [(e.i, e.j) for e in graph.edges if e.kind == "loop"] == [(0, n - 1)]
+    assert [(e.i, e.j) for e in graph.rejected] == [(0, 99)]
+    assert np.linalg.norm(graph.estimate()[n - 1][:3, 3] - truth[n - 1][:3, 3]) < 1.0
 
 
 def test_solver_failure_drops_the_offending_loop():

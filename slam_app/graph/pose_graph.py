@@ -66,7 +66,7 @@ class PoseGraph:
         """``qr``: QR factorisation in the batch solver, for graphs with IMU factors, whose bias
         random-walk information (~1e10) Cholesky can call indeterminate; ``isam_qr``: QR in
         iSAM2 from the start, else Cholesky (several times faster on a long graph) until an
-        update finds the system indeterminate, then QR for the rest of the run
+        update finds a graph with extra (IMU) factors indeterminate, then QR for the rest of the run
         (``isam_switched_to_qr``: the node count then); ``relinearize_threshold``: iSAM2
         relinearises a variable whose delta's largest element exceeds it;
         ``gnc_inlier_probability``: GNC keeps a loop whose cost is below this quantile of the
@@ -241,21 +241,31 @@ class PoseGraph:
         return self._estimate
 
     def update(self) -> None:
-        """Feed new nodes and edges to iSAM2. A failure (e.g. IndeterminantLinearSystem) drops
-        the newest loop edges and rebuilds the solver from the remaining graph; never raises."""
+        """Feed new nodes and edges to iSAM2; never raises. A failure rebuilds the solver from
+        the whole graph: with QR from then on when Cholesky called a graph with extra (IMU)
+        factors indeterminate (``_switch_to_qr``), else (or when the rebuild fails too) without
+        the newest loop edges."""
         try:
             self._isam_update(self._pending_factors, self._pending_values)
             self._stale = True
             self._read_since_update = {}
         except RuntimeError as exc:
             message = f"iSAM2 update failed: {_first_line(exc)}"
-            if not self.isam_qr and INDETERMINATE in str(exc):  # QR from here on, the loops kept
-                self.isam_qr = True
-                self.isam_switched_to_qr = len(self.nodes)
+            if self._switch_to_qr(exc):
                 message += " (Cholesky; QR from here on)"
             self._recover(message)
         self._pending_factors = gtsam.NonlinearFactorGraph()
         self._pending_values = gtsam.Values()
+
+    def _switch_to_qr(self, exc: RuntimeError) -> bool:
+        """Whether ``exc`` is Cholesky's indeterminate system on a graph with extra (IMU)
+        factors, whose bias walks QR takes: then iSAM2 goes on with QR. A lidar-only graph made
+        indeterminate by a loop drops that loop instead, as it did before."""
+        if self.isam_qr or not self.extra_factors or INDETERMINATE not in str(exc):
+            return False
+        self.isam_qr = True
+        self.isam_switched_to_qr = len(self.nodes)
+        return True
 
     def _drop_newest_loop(self) -> bool:
         for index in range(len(self.edges) - 1, -1, -1):
@@ -283,8 +293,10 @@ class PoseGraph:
                 self._estimate = self._read(self.isam.calculateEstimate())
                 return
             except RuntimeError as exc:
-                self.failures.append(f"rebuild failed: {_first_line(exc)}")
-                if not self._drop_newest_loop():
+                switched = self._switch_to_qr(exc)
+                self.failures.append(f"rebuild failed: {_first_line(exc)}"
+                                     + (" (Cholesky; QR from here on)" if switched else ""))
+                if not switched and not self._drop_newest_loop():
                     log.error("pose graph unsolvable without loops; keeping the odometry estimate")
                     self._estimate = guess
                     return
