@@ -79,9 +79,8 @@ class PoseGraph:
         self._prior: tuple[int, np.ndarray] | None = None
         self.relinearize_threshold = relinearize_threshold
         self.qr = qr
-        self.isam_qr = isam_qr
         self._isam_first_qr = isam_qr
-        self.isam_switched_to_qr: int | None = None
+        self.isam_switched_to_qr: int | None = None  # the node count when iSAM2 went on with QR
         self.isam = gtsam.ISAM2(self._make_isam_params(isam_qr))
         # every call into iSAM2 (None: on the solver as it is, else a fresh solver, QR or not;
         # factors, values), so that a checkpoint can rebuild the solver exactly by making them again
@@ -125,6 +124,11 @@ class PoseGraph:
                 self.isam.update(factors, values)
             except RuntimeError:
                 pass  # it failed the first time too; what followed is in the calls after it
+
+    @property
+    def isam_qr(self) -> bool:
+        """Whether iSAM2 uses QR now: from the start, or since it switched."""
+        return self._isam_first_qr or self.isam_switched_to_qr is not None
 
     @property
     def isam_calls(self) -> tuple[tuple[bool | None, gtsam.NonlinearFactorGraph, gtsam.Values], ...]:
@@ -263,7 +267,6 @@ class PoseGraph:
         indeterminate by a loop drops that loop instead, as it did before."""
         if self.isam_qr or not self.extra_factors or INDETERMINATE not in str(exc):
             return False
-        self.isam_qr = True
         self.isam_switched_to_qr = len(self.nodes)
         return True
 
