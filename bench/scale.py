@@ -31,6 +31,12 @@ over the first SCANS scans of that drive records the pose graph's calls into iSA
 made again on a fresh solver under each setting (factorisation x relinearisation threshold;
 QR at 0.01 was the default before 2026-12-24, Cholesky at 0.1 is now), timing every update:
 the mean ms by quarter of the updates, and the updates a setting found indeterminate.
+
+`--batch-compare DURATION_S SCANS`: the final batch alone, side by side: the core (defaults)
+over the first SCANS scans of that drive, then ``LidarSlam.finish`` on a copy of its state under
+each variant: QR throughout (the default with IMU factors before 2026-12-24) and Cholesky in GNC
+with QR in the LM pass that follows it (now): seconds, ATE against the exact truth, loops kept,
+the graph's error, and how far apart the two put the keyframes.
 """
 
 from __future__ import annotations
@@ -192,6 +198,46 @@ def replay_isam(calls: tuple, factorization: str, threshold: float) -> dict:
 def isam_replay_child(duration: float, scans: int) -> None:
     """In this (fresh) process: record the core's iSAM2 calls over the first ``scans`` scans,
     replay them under each of ``ISAM_SETTINGS``; prints one JSON line."""
+    _, slam = _core_over(duration, scans)
+    calls = slam.backend.graph.isam_calls
+    rows = [replay_isam(calls, factorization, threshold) for factorization, threshold in ISAM_SETTINGS]
+    print(json.dumps({"duration_s": duration, "scans": scans, "keyframes": len(slam.keyframes),
+                      "updates": len(calls), "loops": slam.backend.stats.accepted, "settings": rows}))
+
+
+BATCH_VARIANTS = (("QR throughout (before 2026-12-24)", True), ("Cholesky GNC, QR LM pass (now)", False))
+
+
+def batch_compare_child(duration: float, scans: int) -> None:
+    """In this (fresh) process: the core (defaults) over the first ``scans`` scans, then its final
+    batch (``LidarSlam.finish``) on a copy of that state under each of ``BATCH_VARIANTS``: time,
+    ATE against the exact truth, loops kept, and how far the variants' keyframes lie apart;
+    prints one JSON line."""
+    import pickle
+
+    from slam_app.evaluation import ate
+
+    dataset, slam = _core_over(duration, scans)
+    state = pickle.dumps(slam, protocol=pickle.HIGHEST_PROTOCOL)
+    rows, keyframes = [], []
+    for name, qr in BATCH_VARIANTS:
+        copy = pickle.loads(state)
+        copy.backend.graph.qr = qr
+        t0 = time.perf_counter()
+        result = copy.finish()
+        seconds = time.perf_counter() - t0
+        keyframes.append(np.stack([result.keyframe_poses[k][:3, 3] for k in sorted(result.keyframe_poses)]))
+        rows.append({"variant": name, "qr": qr, "final_s": seconds, "ate_m": ate(result.trajectory,
+                     dataset.ground_truth).stats.rmse, "loops_kept": sum(e.kind == "loop" for e in result.graph.edges),
+                     "graph_error": result.graph.error(), "failures": result.graph.failures})
+    apart = np.linalg.norm(keyframes[0] - keyframes[1], axis=1)
+    print(json.dumps({"duration_s": duration, "scans": scans, "keyframes": len(slam.keyframes),
+                      "keyframes_apart_m": {"median": float(np.median(apart)), "max": float(apart.max())},
+                      "variants": rows}))
+
+
+def _core_over(duration: float, scans: int):
+    """The simulator's drive and the core (defaults) after its first ``scans`` scans."""
     from slam_app.config import SlamConfig
     from slam_app.core.slam import LidarSlam
     from slam_app.datasets import open_dataset
@@ -209,10 +255,7 @@ def isam_replay_child(duration: float, scans: int) -> None:
             slam.add_imu(item)
         if isinstance(item, LidarScan):
             slam.process(item)
-    calls = slam.backend.graph.isam_calls
-    rows = [replay_isam(calls, factorization, threshold) for factorization, threshold in ISAM_SETTINGS]
-    print(json.dumps({"duration_s": duration, "scans": scans, "keyframes": len(slam.keyframes),
-                      "updates": len(calls), "loops": slam.backend.stats.accepted, "settings": rows}))
+    return dataset, slam
 
 
 def map_build_rows() -> list[dict]:
@@ -237,6 +280,9 @@ def main() -> None:
     parser.add_argument("--isam-replay", type=float, nargs=2, metavar=("DURATION_S", "SCANS"),
                         help="also iSAM2's update cost under each setting, over the calls the core made on that drive")
     parser.add_argument("--isam-replay-child", type=float, nargs=2, help=argparse.SUPPRESS)
+    parser.add_argument("--batch-compare", type=float, nargs=2, metavar=("DURATION_S", "SCANS"),
+                        help="also the final batch under each factorisation, on the core's state after that drive")
+    parser.add_argument("--batch-compare-child", type=float, nargs=2, help=argparse.SUPPRESS)
     parser.add_argument("--out", type=Path, default=REPO / "bench" / "results")
     parser.add_argument("--runs-dir", type=Path, help="keep each run's directory here (map_<s>; default: a "
                         "temporary folder, removed at the end)")
@@ -249,6 +295,9 @@ def main() -> None:
         return
     if args.isam_replay_child is not None:
         isam_replay_child(args.isam_replay_child[0], int(args.isam_replay_child[1]))
+        return
+    if args.batch_compare_child is not None:
+        batch_compare_child(args.batch_compare_child[0], int(args.batch_compare_child[1]))
         return
     path = results_path(args.out, "scale")
     command = "bench/scale.py " + " ".join(sys.argv[1:])
@@ -268,6 +317,11 @@ def main() -> None:
         result = subprocess.run([sys.executable, __file__, "--isam-replay-child", *map(str, args.isam_replay)],
                                 capture_output=True, text=True, check=True)
         replay = json.loads(result.stdout.splitlines()[-1])
+    batch = None
+    if args.batch_compare:
+        result = subprocess.run([sys.executable, __file__, "--batch-compare-child", *map(str, args.batch_compare)],
+                                capture_output=True, text=True, check=True)
+        batch = json.loads(result.stdout.splitlines()[-1])
     table = Table(title="scale: the simulator's town, defaults (one run each, this machine)")
     for column in ("s", "scans", "keyframes", "scans/s (end to end / loop)", "peak RSS MB (phase)",
                    "RSS MB / keyframe", "register ms by quarter (median)", "keyframe ms by quarter (mean)",
@@ -314,8 +368,20 @@ def main() -> None:
                           " ".join(f"{v:.1f}" for v in q) + f" ({q[-1] / q[0]:.1f}x)", f"{r['total_s']:.1f}",
                           str(r["failed_updates"]))
         Console(width=200).print(table)
+    if batch is not None:
+        apart = batch["keyframes_apart_m"]
+        table = Table(title=f"the final batch alone: the core's state after {batch['scans']} scans of the "
+                      f"{batch['duration_s']:.0f} s drive ({batch['keyframes']} keyframes), finished under each "
+                      f"variant (keyframes apart: median {apart['median']:.4f} m, max {apart['max']:.4f} m)")
+        for column in ("variant", "final s", "ATE m", "loops kept", "graph error", "failures"):
+            table.add_column(column)
+        for r in batch["variants"]:
+            table.add_row(r["variant"], f"{r['final_s']:.1f}", f"{r['ate_m']:.4f}", str(r["loops_kept"]),
+                          f"{r['graph_error']:.6g}", str(len(r["failures"])))
+        Console(width=200).print(table)
     write_results(args.out, "scale", {"command": command, "rows": rows, "map_build": builds,
-                                      "memory_profile": profile, "isam_replay": replay, "complete": True}, path)
+                                      "memory_profile": profile, "isam_replay": replay, "batch_compare": batch,
+                                      "complete": True}, path)
     print(f"wrote {path}")
 
 

@@ -263,9 +263,9 @@ class LoopConfig(_Strict):
 class GraphSolverConfig(_Strict):
     """How the pose graph weighs and solves its odometry edges (a graph without IMU factors)."""
 
-    factorization: Factorization = Field(Factorization.cholesky, description="linear solver of the final batch; qr "
-                                         "for graphs with IMU factors, whose bias random-walk information Cholesky "
-                                         "can call indeterminate")
+    factorization: Factorization = Field(Factorization.cholesky, description="linear solver of the final batch "
+                                         "(GNC and LM); with IMU factors the LM pass that ends it is QR either way: "
+                                         "their bias random walks stop Cholesky's LM short of the optimum")
     isam_factorization: Factorization = Field(
         Factorization.cholesky, description="linear solver of iSAM2 while mapping; cholesky goes on with qr after "
         "an update it calls indeterminate (metrics.json graph.isam_switched_to_qr: the keyframe count then)")
@@ -285,8 +285,6 @@ class GraphWithImuConfig(GraphSolverConfig):
     """The same, once IMU factors are in the graph: robust odometry edges so that the IMU can
     outvote one bad registration, and their information calibrated against the IMU's."""
 
-    factorization: Factorization = Field(Factorization.qr, description="linear solver of the final batch (Cholesky "
-                                         "can call the IMU bias random walk indeterminate)")
     final_iterations: int = Field(500, ge=1, description="iterations of the final batch optimisation (GNC / LM)")
     odometry_kernel: RobustKernel = Field(RobustKernel.cauchy, description="robust kernel on odometry edges")
     odometry_effective_points: float | None = Field(

@@ -230,7 +230,7 @@ def test_graph_sections_keep_their_own_defaults_when_partly_set():
                                         "loop": {"effective_points": 250.0}})
     with_imu = config.graph.with_imu
     assert (with_imu.final_iterations, with_imu.factorization, with_imu.odometry_kernel,
-            with_imu.odometry_effective_points) == (300, "qr", "cauchy", 1000.0)
+            with_imu.odometry_effective_points) == (300, "cholesky", "cauchy", 1000.0)
     # a lidar-only graph scales odometry edges like loop edges unless told otherwise
     slam = LidarSlam(config)
     assert slam.backend.odometry_effective_points == 250.0 and slam.backend.graph.qr is False

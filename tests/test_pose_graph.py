@@ -196,6 +196,26 @@ def test_a_rebuild_cholesky_calls_indeterminate_goes_on_with_qr_and_drops_only_t
     assert np.linalg.norm(graph.estimate()[n - 1][:3, 3] - truth[n - 1][:3, 3]) < 1.0
 
 
+def test_a_batch_cholesky_would_stop_short_on_a_tight_bias_walk_ends_at_the_optimum():
+    """The same bias walk stops a Cholesky LM short of the optimum (graph error 6.88649 against
+    6.88476, without failing): a batch whose GNC runs with Cholesky ends with a QR LM pass and
+    reaches the optimum of a batch that used QR throughout, and of the graph without the walk."""
+    errors, poses = [], []
+    for qr, walk in ((False, True), (True, True), (False, False)):
+        graph, truth = _chain_graph(isam_qr=True, qr=qr)
+        n = len(truth)
+        graph.add_edge(Edge(0, n - 1, "loop", np.linalg.inv(truth[0]) @ truth[n - 1], np.diag([1e4] * 3 + [1e3] * 3)))
+        graph.update()
+        if walk:
+            _add_tight_bias_walk(graph, n)
+        poses.append(graph.optimize_batch())
+        errors.append(graph.error())
+        assert not graph.failures and [e.kind for e in graph.edges].count("loop") == 1
+    np.testing.assert_allclose(errors[0], errors[1:], rtol=1e-9)
+    for k in range(n):
+        np.testing.assert_allclose(poses[0][k], poses[1][k], atol=1e-9)
+
+
 def test_solver_failure_drops_the_offending_loop():
     graph, _ = _chain_graph(6)
     graph.add_edge(Edge(0, 99, "loop", np.eye(4), np.eye(6), robust="cauchy"))  # node 99 does not exist

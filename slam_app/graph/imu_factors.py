@@ -171,8 +171,10 @@ class ImuChain:
         imu = self.link.imu
         if not len(imu):
             return []
-        stamps = np.array([k.stamp for k in keyframes]) + self.clock_offset_s
-        return keyframes[:int(np.searchsorted(stamps, imu.stamps[-1], side="right"))]
+        end = len(keyframes)  # from the newest back: the samples reach all but the last few
+        while end and keyframes[end - 1].stamp + self.clock_offset_s > imu.stamps[-1]:
+            end -= 1
+        return keyframes[:end]
 
     def add(self, keyframes: list[Keyframe], final: bool = False) -> None:
         """Call after the graph got node ``keyframes[-1]`` (its current estimates are used).

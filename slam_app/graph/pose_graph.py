@@ -63,8 +63,9 @@ class PoseGraph:
     def __init__(self, prior_sigma_rot: float = 1e-4, prior_sigma_trans: float = 1e-4,
                  relinearize_threshold: float = 0.1, qr: bool = False, isam_qr: bool = False,
                  gnc_inlier_probability: float = 0.99) -> None:
-        """``qr``: QR factorisation in the batch solver, for graphs with IMU factors, whose bias
-        random-walk information (~1e10) Cholesky can call indeterminate; ``isam_qr``: QR in
+        """``qr``: QR factorisation in the whole batch, else Cholesky (many times faster on a long
+        graph), and with extra (IMU) factors a QR LM pass from where Cholesky's stopped, since
+        their bias random-walk information (~1e10) can stop it short (``_polish``); ``isam_qr``: QR in
         iSAM2 from the start, else Cholesky (several times faster on a long graph) until an
         update finds a graph with extra (IMU) factors indeterminate, then QR for the rest of the run
         (``isam_switched_to_qr``: the node count then); ``relinearize_threshold``: iSAM2
@@ -381,8 +382,7 @@ class PoseGraph:
                         return self.estimate()
                     # with IMU factors GNC's LM stops short of the optimum (measured on the
                     # simulator: keyframes left 0.35 m off): GNC decides the loops, LM polishes
-                self._estimate = self._read(gtsam.LevenbergMarquardtOptimizer(
-                    self.full_graph(), self.values_at(self._estimate), self._lm_params(max_iterations)).optimize())
+                self._estimate = self._read(self._polish(max_iterations))
                 return self.estimate()
             except RuntimeError as exc:
                 message = f"batch optimisation failed: {_first_line(exc)}"
@@ -391,16 +391,29 @@ class PoseGraph:
                 if not self._drop_newest_loop():
                     return self.estimate()
 
+    def _polish(self, max_iterations: int) -> gtsam.Values:
+        """LM over the whole graph from the current estimate. With extra (IMU) factors a Cholesky
+        LM is followed by a QR LM from where it stopped: on their bias walks' conditioning
+        (~1e10) Cholesky's LM can stop short of the optimum without failing (it raises its
+        damping at each step it finds indeterminate); QR then goes on, and where Cholesky
+        reached the optimum QR stops after one iteration."""
+        graph, values = self.full_graph(), self.values_at(self._estimate)
+        if not self.qr:
+            values = gtsam.LevenbergMarquardtOptimizer(graph, values, self._lm_params(max_iterations, False)).optimize()
+        if self.qr or self.extra_factors:
+            values = gtsam.LevenbergMarquardtOptimizer(graph, values, self._lm_params(max_iterations, True)).optimize()
+        return values
+
     def gnc_estimate(self, max_iterations: int = 100) -> dict[int, np.ndarray]:
         """GNC alone over the whole graph: loops it rejects move to ``rejected``; returns its
         estimate of the node poses (the extra variables' estimates are updated)."""
         self._current()
         return self._read(self._gnc(max_iterations))
 
-    def _lm_params(self, max_iterations: int) -> gtsam.LevenbergMarquardtParams:
+    def _lm_params(self, max_iterations: int, qr: bool) -> gtsam.LevenbergMarquardtParams:
         params = gtsam.LevenbergMarquardtParams()
         params.setMaxIterations(max_iterations)
-        if self.qr:
+        if qr:
             params.setLinearSolverType("MULTIFRONTAL_QR")
         return params
 
@@ -419,7 +432,7 @@ class PoseGraph:
         for _, factor in self.extra_factors:
             known_inliers.append(graph.size())
             graph.add(factor)
-        params = gtsam.GncLMParams(self._lm_params(max_iterations))
+        params = gtsam.GncLMParams(self._lm_params(max_iterations, self.qr))
         params.setLossType(gtsam.GncLossType.TLS)
         params.setKnownInliers(known_inliers)
         optimizer = gtsam.GncLMOptimizer(graph, self.values_at(self._estimate), params)
