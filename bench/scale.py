@@ -35,7 +35,8 @@ the mean ms by quarter of the updates, and the updates a setting found indetermi
 `--batch-compare DURATION_S SCANS`: the final batch alone, side by side: the core (defaults)
 over the first SCANS scans of that drive, then ``LidarSlam.finish`` on a copy of its state under
 each variant: QR throughout (the default with IMU factors before 2026-12-24) and Cholesky in GNC
-with QR in the LM pass that follows it (now): seconds, ATE against the exact truth, loops kept,
+and LM, then a QR LM from where Cholesky stopped (now); ``finish`` includes the IMU edges'
+marginals. Reported: seconds, ATE against the exact truth, loops kept,
 the graph's error, and how far apart the two put the keyframes.
 """
 
@@ -205,7 +206,8 @@ def isam_replay_child(duration: float, scans: int) -> None:
                       "updates": len(calls), "loops": slam.backend.stats.accepted, "settings": rows}))
 
 
-BATCH_VARIANTS = (("QR throughout (before 2026-12-24)", True), ("Cholesky GNC, QR LM pass (now)", False))
+BATCH_VARIANTS = (("QR throughout (before 2026-12-24)", True),
+                  ("Cholesky GNC and LM, then a QR LM from there (now)", False))
 
 
 def batch_compare_child(duration: float, scans: int) -> None:
