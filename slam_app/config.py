@@ -256,12 +256,6 @@ class LoopConfig(_Strict):
     max_rmse_m: float = Field(0.3, gt=0, description="inlier RMSE at the last ICP stage (m)")
     icp_voxel_m: float = Field(0.4, gt=0, description="submap downsampling before verification ICP (m)")
     cooldown_keyframes: int = Field(3, ge=0, description="keyframes without loop search after an accepted loop")
-    isam_loop_batch: int = Field(5, ge=1, description="accepted loops enter iSAM2 together once this many wait: on a "
-                                 "drive that revisits its places many times, each loop's update re-eliminates the "
-                                 "graph's whole top, so one update for several costs about what one for each does; 1 "
-                                 "= each loop at once")
-    isam_loop_wait_keyframes: int = Field(10, ge=0, description="a loop waits at most this many keyframes for the "
-                                          "others of its batch (the live estimate lags it that long)")
     robust_kernel: RobustKernel = Field(RobustKernel.cauchy, description="robust kernel on loop edges in iSAM2")
     robust_param: float = Field(1.0, gt=0, description="the loop kernel's scale (whitened units)")
 

@@ -23,8 +23,8 @@ from slam_app.core.slam import LidarSlam
 from slam_app.errors import InputError
 from slam_app.pointcloud import as_stored
 
-FORMAT = 5  # 2: the pipeline's progress has each scan's keyframe-stage ms; 3: keyframe scans by id; 4: a
-# fresh iSAM2 solver in the pose graph's recorded calls names its factorisation; 5: the loops waiting for iSAM2
+FORMAT = 4  # 2: the pipeline's progress has each scan's keyframe-stage ms; 3: keyframe scans by id; 4: a
+# fresh iSAM2 solver in the pose graph's recorded calls names its factorisation
 
 
 class _OtherFormat(Exception):

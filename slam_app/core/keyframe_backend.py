@@ -86,7 +86,6 @@ class KeyframeBackend:
                                           config.max_rmse_m, effective_points=config.effective_points,
                                           voxel_size=config.icp_voxel_m)
         self._last_loop_keyframe = -10**9
-        self._waiting_loops: list[Edge] = []  # accepted, not in the graph yet (``_feed_loops``)
         self._positions = np.empty((0, 3))  # keyframe positions for the radius search
         self._positions_read_at = -10**9  # the keyframe of the last full read
         self.stats = LoopStats()
@@ -135,20 +134,8 @@ class KeyframeBackend:
                         self._last_loop_keyframe = k
                         accepted.append(edge)
                         break
-        self._feed_loops(k)
         self.graph.update()
         return [edge for edge in accepted if edge.accepted]  # a solver failure may have dropped it
-
-    def _feed_loops(self, k: int, now: bool = False) -> None:
-        """The waiting loops into the graph, once ``isam_loop_batch`` wait or the oldest has
-        waited ``isam_loop_wait_keyframes`` (``now``: whatever waits)."""
-        waiting = self._waiting_loops
-        if not waiting or not now and (len(waiting) < self.config.isam_loop_batch
-                                       and k - waiting[0].j < self.config.isam_loop_wait_keyframes):
-            return
-        for edge in waiting:
-            self.graph.add_edge(edge)
-        self._waiting_loops = []
 
     def _candidates(self, k: int) -> list[Candidate]:
         return self.places.candidates(k, self._keyframe_positions(k), self.graph.pose)
@@ -169,8 +156,7 @@ class KeyframeBackend:
         return self._positions
 
     def _try_loop(self, candidate: Candidate) -> Edge:
-        """Verify a candidate; the edge waits for the graph when accepted (``_feed_loops``), else goes into
-        ``rejected``."""
+        """Verify a candidate; the edge goes into the graph when accepted, else into ``rejected``."""
         self.stats.candidates += 1
         self.stats.by_source[candidate.source] += 1
         half = self.config.submap_keyframes // 2
@@ -187,7 +173,7 @@ class KeyframeBackend:
                     accepted=result.accepted, info=details)
         if result.accepted:
             self.stats.accepted += 1
-            self._waiting_loops.append(edge)
+            self.graph.add_edge(edge)
             log.info("loop %d -> %d accepted (%s, fitness %.2f, rmse %.3f m)", candidate.old, candidate.new,
                      candidate.source, result.quality.fitness, result.quality.inlier_rmse)
         else:
@@ -207,9 +193,6 @@ class KeyframeBackend:
         carries each fix onto a keyframe); optimised ``T_world_lidar`` per keyframe id."""
         if not self.keyframes:
             return {}
-        if self._waiting_loops:
-            self._feed_loops(len(self.keyframes) - 1, now=True)
-            self.graph.update()
         if self.imu_chain is not None:
             self.imu_chain.add(self.keyframes, final=True)  # the keyframes a streamed IMU had not reached yet
         self.initialization = self.graph.global_guess(self.initialization_choice.value)
