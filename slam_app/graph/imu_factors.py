@@ -11,6 +11,7 @@ the first half second.
 from __future__ import annotations
 
 import logging
+from bisect import bisect_right
 from dataclasses import dataclass, field, replace
 
 import gtsam
@@ -165,28 +166,25 @@ class ImuChain:
             return None
         return next((k for k, keyframe in enumerate(keyframes) if keyframe.stamp + shift >= resumed), None)
 
-    def _reached(self, keyframes: list[Keyframe]) -> list[Keyframe]:
-        """The keyframes up to the newest sample (on the IMU's clock): a streamed IMU (a bag)
-        delivers a keyframe's samples after its scan."""
+    def _reached_count(self, keyframes: list[Keyframe]) -> int:
+        """How many keyframes the samples reach (stamps up to the newest sample's, on the IMU's
+        clock): a streamed IMU (a bag) delivers a keyframe's samples after its scan."""
         imu = self.link.imu
         if not len(imu):
-            return []
-        end = len(keyframes)  # from the newest back: the samples reach all but the last few
-        while end and keyframes[end - 1].stamp + self.clock_offset_s > imu.stamps[-1]:
-            end -= 1
-        return keyframes[:end]
+            return 0
+        return bisect_right(keyframes, imu.stamps[-1], key=lambda k: k.stamp + self.clock_offset_s)
 
     def add(self, keyframes: list[Keyframe], final: bool = False) -> None:
         """Call after the graph got node ``keyframes[-1]`` (its current estimates are used).
         Keyframes the samples do not reach yet are linked on a later call; ``final`` (the end of
         the recording) links them all, those the samples never reached without an IMU factor."""
-        reached = keyframes if final else self._reached(keyframes)
+        reached = len(keyframes) if final else self._reached_count(keyframes)
         if self.params is None:
-            if not reached or not self._start(reached):
+            if not reached or not self._start(keyframes[:reached]):
                 return
-            reached = keyframes if final else self._reached(keyframes)  # (the clock offset found moves it)
-        while self._linked < len(reached):
-            self._link(reached, self._linked)
+            reached = len(keyframes) if final else self._reached_count(keyframes)  # (the clock offset found moves it)
+        while self._linked < reached:
+            self._link(keyframes, self._linked)
             self._linked += 1
 
     def _start(self, keyframes: list[Keyframe]) -> bool:
@@ -204,7 +202,7 @@ class ImuChain:
             resumed = gap_free_since(self.link.imu.stamps, keyframes[-1].stamp, self.max_gap_s)
             if not self._measure(window, resumed) and not self.link.calibrated:
                 return False  # an uncalibrated IMU waits until its rotation is estimated
-            keyframes = self._reached(keyframes)  # the offset found moves the IMU's clock
+            keyframes = keyframes[:self._reached_count(keyframes)]  # the offset found moves the IMU's clock
             first = self._first_covered(keyframes) if keyframes else None
             if first is None:
                 return False
