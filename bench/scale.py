@@ -13,6 +13,10 @@ make no keyframe) and the mean of their sum (the per-scan time) in each quarter 
 (scan_timing.csv), the checkpoints' ms per scan, ATE against the exact truth
 and accepted loops. 1600 s and 3600 s are optional rows (`--durations 95 400 1600 3600`):
 about 30 and 70 minutes of mapping here.
+`--variants defaults glibc-malloc no-checkpoints ... [--repeats N]`: each duration mapped under
+each of these configs, interleaved (glibc-malloc: glibc's own moving malloc thresholds instead of
+the fixed ones, ``run.malloc_thresholds_mb: null``; no-checkpoints: ``run.checkpoint_interval_s:
+null``); the registration's last / first quarter is the figure the allocator moves.
 
 `--map-build`: the final map's build alone, in a fresh process each, on synthetic keyframes
 the size of the 400 s run's (1,471 keyframes of 12,000 points drawn from one 900,000-point
@@ -63,16 +67,29 @@ def quarters(values: np.ndarray, statistic=np.median) -> list[float]:
     return [float(statistic(part)) for part in np.array_split(values, 4)]
 
 
-def run(duration: float, work: Path) -> dict:
+VARIANTS = {  # name: the config the run is given beside the defaults
+    "defaults": "",
+    "glibc-malloc": "run: {malloc_thresholds_mb: null}\n",
+    "no-checkpoints": "run: {checkpoint_interval_s: null}\n",
+    "glibc-malloc-no-checkpoints": "run: {malloc_thresholds_mb: null, checkpoint_interval_s: null}\n",
+}
+
+
+def run(duration: float, work: Path, variant: str = "defaults", repeat: int = 0) -> dict:
     from slam_app.sim.sequence import SimConfig, cached_sequence
 
     sequence = cached_sequence(SimConfig(duration_s=duration))
-    out = work / f"map_{int(duration)}"
+    name = f"map_{int(duration)}" + ("" if variant == "defaults" else f"_{variant}") + (f"_{repeat}" if repeat else "")
+    out = work / name
     if out.exists():
         raise SystemExit(f"{out} exists: choose another --runs-dir")
+    command = [sys.executable, "-m", "slam_app.cli", "map", str(sequence), "--out", str(out)]
+    if VARIANTS[variant]:
+        config = work / f"{name}.yaml"
+        config.write_text(VARIANTS[variant])
+        command += ["--config", str(config)]
     t0 = time.perf_counter()
-    result = subprocess.run([sys.executable, "-m", "slam_app.cli", "map", str(sequence), "--out", str(out)],
-                            capture_output=True, text=True)
+    result = subprocess.run(command, capture_output=True, text=True)
     wall = time.perf_counter() - t0
     if result.returncode != 0:
         raise RuntimeError(f"map {sequence}: {result.stderr[-2000:]}")
@@ -82,12 +99,16 @@ def run(duration: float, work: Path) -> dict:
     peaks = memory["peak_rss_mb_after"]
     phase = next(name for name, peak in peaks.items() if peak >= metrics["peak_rss_mb"] - 0.5)
     scans = metrics["frames"]["registered"]
-    return {"duration_s": duration, "scans": scans, "keyframes": metrics["frames"]["keyframes"],
+    register_quarters = quarters(timing[:, 2])
+    return {"duration_s": duration, "variant": variant, "allocator": metrics.get("allocator"), "scans": scans,
+            "keyframes": metrics["frames"]["keyframes"],
             "scans_per_s_end_to_end": scans / wall, "scans_per_s_loop": metrics["scans_per_s"], "wall_s": wall,
             "peak_rss_mb": metrics["peak_rss_mb"], "peak_phase": phase, "peak_rss_mb_after": peaks,
             "first_keyframe_rss_mb": memory["first_keyframe_rss_mb"], "stream_end_rss_mb": memory["stream_end_rss_mb"],
             "rss_per_keyframe_mb": memory["rss_per_keyframe_mb"],
-            "register_ms_quarters": quarters(timing[:, 2]), "keyframe_ms_quarters": quarters(timing[:, 3], np.mean),
+            "register_ms_quarters": register_quarters,
+            "register_last_over_first": register_quarters[-1] / register_quarters[0],
+            "keyframe_ms_quarters": quarters(timing[:, 3], np.mean),
             "per_scan_ms_quarters": quarters(timing[:, 2] + timing[:, 3], np.mean),
             "keyframe_scans": metrics.get("keyframe_scans"),
             "stages_ms_per_scan": {k: v["per_scan_ms"] for k, v in metrics["stages"].items()},
@@ -285,6 +306,11 @@ def main() -> None:
     parser.add_argument("--batch-compare", type=float, nargs=2, metavar=("DURATION_S", "SCANS"),
                         help="also the final batch under each factorisation, on the core's state after that drive")
     parser.add_argument("--batch-compare-child", type=float, nargs=2, help=argparse.SUPPRESS)
+    parser.add_argument("--variants", nargs="+", choices=list(VARIANTS), default=["defaults"],
+                        help="map each duration under each of these configs, side by side (glibc-malloc: glibc's "
+                        "own moving malloc thresholds, run.malloc_thresholds_mb null; no-checkpoints: "
+                        "run.checkpoint_interval_s null)")
+    parser.add_argument("--repeats", type=int, default=1, help="each variant this many times, interleaved")
     parser.add_argument("--out", type=Path, default=REPO / "bench" / "results")
     parser.add_argument("--runs-dir", type=Path, help="keep each run's directory here (map_<s>; default: a "
                         "temporary folder, removed at the end)")
@@ -306,8 +332,10 @@ def main() -> None:
     rows: list[dict] = []
     with tempfile.TemporaryDirectory() as tmp:
         for duration in args.durations:  # each row written as it completes: a stopped run keeps them
-            rows.append(run(duration, args.runs_dir or Path(tmp)))
-            write_results(args.out, "scale", {"command": command, "rows": rows, "complete": False}, path)
+            for repeat in range(args.repeats):
+                for variant in args.variants:
+                    rows.append(run(duration, args.runs_dir or Path(tmp), variant, repeat))
+                    write_results(args.out, "scale", {"command": command, "rows": rows, "complete": False}, path)
     builds = map_build_rows() if args.map_build else []
     profile = None
     if args.memory_profile:
@@ -324,16 +352,18 @@ def main() -> None:
         result = subprocess.run([sys.executable, __file__, "--batch-compare-child", *map(str, args.batch_compare)],
                                 capture_output=True, text=True, check=True)
         batch = json.loads(result.stdout.splitlines()[-1])
-    table = Table(title="scale: the simulator's town, defaults (one run each, this machine)")
-    for column in ("s", "scans", "keyframes", "scans/s (end to end / loop)", "peak RSS MB (phase)",
-                   "RSS MB / keyframe", "register ms by quarter (median)", "keyframe ms by quarter (mean)",
+    table = Table(title="scale: the simulator's town, defaults unless the variant says (one run a row, this machine)")
+    for column in ("s", "variant", "scans", "keyframes", "scans/s (end to end / loop)", "peak RSS MB (phase)",
+                   "RSS MB / keyframe", "register ms by quarter (median; last / first)",
+                   "keyframe ms by quarter (mean)",
                    "register + keyframe ms by quarter (mean; last / first)", "checkpoint ms / scan", "ATE m", "loops"):
         table.add_column(column)
     for r in rows:
-        table.add_row(f"{r['duration_s']:.0f}", str(r["scans"]), str(r["keyframes"]),
+        table.add_row(f"{r['duration_s']:.0f}", r["variant"], str(r["scans"]), str(r["keyframes"]),
                       f"{r['scans_per_s_end_to_end']:.1f} / {r['scans_per_s_loop']:.1f}",
                       f"{r['peak_rss_mb']:.0f} ({r['peak_phase']})", f"{r['rss_per_keyframe_mb']:.3f}",
-                      " ".join(f"{v:.0f}" for v in r["register_ms_quarters"]),
+                      " ".join(f"{v:.0f}" for v in r["register_ms_quarters"])
+                      + f" ({r['register_last_over_first']:.2f}x)",
                       " ".join(f"{v:.1f}" for v in r["keyframe_ms_quarters"]),
                       " ".join(f"{v:.0f}" for v in r["per_scan_ms_quarters"])
                       + f" ({r['per_scan_ms_quarters'][-1] / r['per_scan_ms_quarters'][0]:.2f}x)",

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 import yaml
 from kiss_icp.config import config as kiss_config
@@ -342,6 +342,9 @@ class MapConfig(_Strict):
     voxel_size: float = Field(0.2, gt=0, description="voxel of the global map.ply (m)")
 
 
+MallocMiB = Annotated[int, Field(gt=0, lt=2048)]  # mallopt takes an int of bytes
+
+
 class RunConfig(_Strict):
     max_bad_scan_fraction: float = Field(
         0.2, ge=0, le=1, description="fail the run when more scans than this are unusable"
@@ -351,6 +354,10 @@ class RunConfig(_Strict):
         "and never more than 2 % of the time; a resumed run redoes the scans since the last one. None: no "
         "checkpoints (a resumed run starts from the first scan). The trajectory and keyframe index are written as "
         "scans are registered, whatever this is")
+    malloc_thresholds_mb: tuple[MallocMiB, MallocMiB] | None = Field(
+        (64, 1024), description="glibc only: malloc's mmap and trim thresholds (MiB) fixed for the process when a "
+        "mapping run starts, instead of glibc's, which move with the largest block freed (a checkpoint's "
+        "buffers); None leaves malloc as it is, and so does an environment that sets it (MALLOC_*_, GLIBC_TUNABLES)")
 
 
 class LocalizeConfig(_Strict):

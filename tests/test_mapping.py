@@ -1,12 +1,15 @@
 """`slam-app map` end to end on real lidar data."""
 
 import json
+import os
+import platform
 
 import numpy as np
 import open3d as o3d
 import pytest
 
 from slam_app.lidar.keyframes import rotation_angle_deg
+from slam_app.pipelines.allocator import environment_sets_malloc
 from slam_app.session import INCOMPLETE, load_run
 from slam_app.trajectory import read_trajectory, read_tum
 from tests.helpers import edge_chi2
@@ -33,6 +36,10 @@ def test_kitti_ate_and_run_directory(kitti_run, kitti_scans):
     memory = metrics["memory"]
     assert 0 < memory["rss_per_keyframe_mb"] < 1.0, memory
     assert set(memory["peak_rss_mb_after"]) == {"stream", "optimise", "map"}
+    # glibc's malloc thresholds fixed for the run (pipelines/allocator.py), and said so
+    if platform.libc_ver()[0] == "glibc" and environment_sets_malloc(os.environ) is None:
+        assert metrics["allocator"] == {"fixed": True, "mmap_threshold_bytes": 64 * 2**20,
+                                        "trim_threshold_bytes": 2**30}
     # the keyframe scans: the newest two and a bounded cache in RAM, the rest read back from keyframes/
     from slam_app.core.slam import KEYFRAME_SCANS_CACHED
 

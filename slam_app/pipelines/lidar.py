@@ -34,6 +34,7 @@ from slam_app.imu.lidar_imu_alignment import align_over_gap_free_span
 from slam_app.imu.samples import ImuSamples
 from slam_app.jsonio import to_json
 from slam_app.mapping import build_map, write_map_ply
+from slam_app.pipelines.allocator import fix_malloc_thresholds
 from slam_app.pipelines.gps_ins import gps_ins_settings
 from slam_app.pipelines.lifecycle import run_lifecycle
 from slam_app.pipelines.memory import MemoryLog, peak_rss_mb
@@ -184,6 +185,9 @@ class LidarMappingJob:
         self.register_ms: list[float] = []
         self.keyframe_ms: list[float] = []  # per scan: keyframe decision, pose graph and loops
         self.memory = MemoryLog()
+        thresholds = config.run.malloc_thresholds_mb
+        self.allocator = (fix_malloc_thresholds(thresholds[0] * 2**20, thresholds[1] * 2**20) if thresholds
+                          else {"fixed": False, "reason": "run.malloc_thresholds_mb is None"})
         self.skipped: list[dict] = []
         self.deskewed_scans = 0
         self.other_records = 0
@@ -513,6 +517,7 @@ class LidarMappingJob:
             "stages": self.timer.as_ms(processed),
             "peak_rss_mb": peak_rss_mb(),
             "memory": self.memory.summary(),
+            "allocator": self.allocator,
             "keyframe_scans": {"in_ram": self.slam.scans.in_ram(), "read_back": self.slam.scans.reads},
         }
         for key in ("loops", "graph"):
