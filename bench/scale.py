@@ -42,6 +42,12 @@ each variant: QR throughout (the default with IMU factors before 2026-12-24) and
 and LM, then a QR LM from where Cholesky stopped (now); ``finish`` includes the IMU edges'
 marginals. Reported: seconds, ATE against the exact truth, loops kept,
 the graph's error, and how far apart the two put the keyframes.
+
+`--imu-edges-compare DURATION_S SCANS`: the IMU factors as edges alone, side by side on the
+core's state after SCANS scans and its final batch: each step's velocity / bias uncertainty from
+the whole graph's joint marginals (before 2026-12-25), from each variable's own marginal (now),
+given the poses along the chain (tried), and none; seconds, how far each way's edge information
+lies from the joint marginals', and the edges' chi2 against the exact truth.
 """
 
 from __future__ import annotations
@@ -259,6 +265,135 @@ def batch_compare_child(duration: float, scans: int) -> None:
                       "variants": rows}))
 
 
+def block_tridiagonal_covariances(diagonal: np.ndarray, upper: np.ndarray) -> np.ndarray:
+    """The diagonal blocks of the inverse of a symmetric positive-definite block-tridiagonal
+    matrix (``diagonal[m]`` = H[m, m], ``upper[m]`` = H[m, m + 1]): eliminated from the first
+    block on, then a smoother's pass back, each block a sum of positive semi-definite terms.
+    Raises ``numpy.linalg.LinAlgError`` for a singular matrix."""
+    schur_inverse = np.empty_like(diagonal)
+    for m in range(len(diagonal)):
+        schur = diagonal[m] - (upper[m - 1].T @ schur_inverse[m - 1] @ upper[m - 1] if m else 0.0)
+        inverse = np.linalg.inv(0.5 * (schur + schur.T))
+        schur_inverse[m] = 0.5 * (inverse + inverse.T)
+    out = np.empty_like(diagonal)
+    out[-1] = schur_inverse[-1]
+    for m in range(len(diagonal) - 2, -1, -1):
+        gain = schur_inverse[m] @ upper[m]
+        out[m] = schur_inverse[m] + gain @ out[m + 1] @ gain.T
+    return out
+
+
+KEY_DIMS = {"x": 6, "v": 3, "b": 6}  # Pose3, velocity, ConstantBias
+
+
+def velocity_bias_covariances_given_poses(factors, values, keyframes: list[int]) -> dict[int, np.ndarray]:
+    """9x9 covariance of (V(k), B(k)) per keyframe k of an IMU chain (consecutive ``keyframes``)
+    given the poses: every X held at its estimate, so only the factors on velocities and biases
+    count, and they link neighbours in the chain (IMU steps, bias walks, priors). That makes the
+    information over the chain's velocities and biases block-tridiagonal: linearised at
+    ``values`` and inverted in one pass each way, O(keyframes), where the joint marginals of the
+    whole graph eliminate every loop's span. Tried for the export on 2026-12-25 and not taken:
+    without the poses' own uncertainty the edges are far too confident (``--imu-edges-compare``). Raises ValueError
+    for a factor on velocities / biases outside that shape, ``numpy.linalg.LinAlgError`` where
+    the poses leave them unconstrained."""
+    import gtsam
+    from gtsam.symbol_shorthand import B, V
+
+    slot = {}
+    for m, k in enumerate(keyframes):
+        slot[V(k)] = (m, 0)
+        slot[B(k)] = (m, 3)
+    diagonal = np.zeros((len(keyframes), 9, 9))
+    upper = np.zeros((max(len(keyframes) - 1, 0), 9, 9))
+    for f in range(factors.size()):
+        factor = factors.at(f)
+        keys = list(factor.keys()) if factor is not None else []
+        if not any(key in slot for key in keys):
+            continue
+        spans, start = [], 0
+        for key in keys:
+            kind = chr(gtsam.Symbol(key).chr())
+            if key not in slot and kind != "x":
+                raise ValueError(f"a factor on the IMU chain's velocities / biases also has "
+                                 f"{gtsam.DefaultKeyFormatter(key)}")
+            if key in slot:
+                spans.append((*slot[key], start, KEY_DIMS[kind]))
+            start += KEY_DIMS[kind]
+        information = factor.linearize(values).information()
+        for m_a, offset_a, start_a, dim_a in spans:
+            for m_b, offset_b, start_b, dim_b in spans:
+                block = information[start_a:start_a + dim_a, start_b:start_b + dim_b]
+                if m_a == m_b:
+                    diagonal[m_a, offset_a:offset_a + dim_a, offset_b:offset_b + dim_b] += block
+                elif m_b == m_a + 1:
+                    upper[m_a, offset_a:offset_a + dim_a, offset_b:offset_b + dim_b] += block
+                elif m_a != m_b + 1:
+                    raise ValueError("a factor links the velocities / biases of keyframes not next to each "
+                                     "other in the IMU chain")
+    covariances = block_tridiagonal_covariances(diagonal, upper) if keyframes else diagonal
+    return {k: covariances[m] for m, k in enumerate(keyframes)}
+
+
+
+def imu_edges_compare_child(duration: float, scans: int) -> None:
+    """In this (fresh) process: the core (defaults) over the first ``scans`` scans and its final
+    batch, then the IMU factors as edges four ways, timed: the velocity / bias uncertainty from
+    the whole graph's joint marginals (before 2026-12-25), from each variable's marginal (now),
+    given the poses (along the chain; tried), and none; how far each edge's information lies from
+    the joint marginals' (relative Frobenius norm) and each way's chi2 against the truth. Prints
+    one JSON line."""
+    import gtsam
+
+    from slam_app.graph.factor_edges import imu_edges, velocity_bias_covariances, velocity_bias_marginal_covariances
+
+    dataset, slam = _core_over(duration, scans)
+    t0 = time.perf_counter()
+    slam.finish()
+    final_s = time.perf_counter() - t0
+    chain = slam.backend.imu_chain
+    values, factors = chain.graph.values(), chain.graph.full_graph()
+    keyframes = [i for i, _, _ in chain.steps]
+    t0 = time.perf_counter()
+    given = imu_edges(chain.steps, values, velocity_bias_covariances_given_poses(factors, values, chain.linked))
+    given_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    joint = imu_edges(chain.steps, values, velocity_bias_covariances(gtsam.Marginals(factors, values), keyframes))
+    joint_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    per_variable = imu_edges(chain.steps, values,
+                             velocity_bias_marginal_covariances(gtsam.Marginals(factors, values), keyframes))
+    per_variable_s = time.perf_counter() - t0
+    none = imu_edges(chain.steps, values, {})
+
+    def apart(edges: list) -> dict:
+        rel = np.array([np.linalg.norm(e.information - j.information) / np.linalg.norm(j.information)
+                        for e, j in zip(edges, joint)])
+        return {"median": float(np.median(rel)), "p95": float(np.percentile(rel, 95)), "max": float(rel.max())}
+
+    truth = dataset.ground_truth
+    stamps = {k.id: k.stamp for k in slam.keyframes}
+
+    def true_pose(node: int) -> np.ndarray:
+        return truth.poses[int(np.argmin(np.abs(truth.stamps - stamps[node])))]
+
+    def chi2(edges: list) -> dict:
+        """``r^T I r`` per edge, r = Log(Z^-1 T_i^-1 T_j) at the true poses (6 on average if the
+        information is right)."""
+        values = []
+        for e in edges:
+            r = gtsam.Pose3.Logmap(gtsam.Pose3(np.linalg.inv(e.T_i_j) @ np.linalg.inv(true_pose(e.i))
+                                               @ true_pose(e.j)))
+            values.append(float(r @ e.information @ r))
+        return {"mean": float(np.mean(values)), "median": float(np.median(values))}
+
+    print(json.dumps({"duration_s": duration, "scans": scans, "keyframes": len(slam.keyframes),
+                      "chi2_against_truth": {"joint": chi2(joint), "per_variable": chi2(per_variable),
+                                             "given_poses": chi2(given), "none": chi2(none)},
+                      "per_variable_s": per_variable_s, "per_variable_vs_joint": apart(per_variable),
+                      "imu_edges": len(joint), "final_s": final_s, "joint_marginals_s": joint_s,
+                      "given_poses_s": given_s, "given_poses_vs_joint": apart(given), "none_vs_joint": apart(none)}))
+
+
 def _core_over(duration: float, scans: int):
     """The simulator's drive and the core (defaults) after its first ``scans`` scans."""
     from slam_app.config import SlamConfig
@@ -311,6 +446,9 @@ def main() -> None:
                         "own moving malloc thresholds, run.malloc_thresholds_mb null; no-checkpoints: "
                         "run.checkpoint_interval_s null)")
     parser.add_argument("--repeats", type=int, default=1, help="each variant this many times, interleaved")
+    parser.add_argument("--imu-edges-compare", type=float, nargs=2, metavar=("DURATION_S", "SCANS"),
+                        help="the IMU factors as edges alone: joint marginals vs given the poses, side by side")
+    parser.add_argument("--imu-edges-compare-child", type=float, nargs=2, help=argparse.SUPPRESS)
     parser.add_argument("--out", type=Path, default=REPO / "bench" / "results")
     parser.add_argument("--runs-dir", type=Path, help="keep each run's directory here (map_<s>; default: a "
                         "temporary folder, removed at the end)")
@@ -326,6 +464,9 @@ def main() -> None:
         return
     if args.batch_compare_child is not None:
         batch_compare_child(args.batch_compare_child[0], int(args.batch_compare_child[1]))
+        return
+    if args.imu_edges_compare_child is not None:
+        imu_edges_compare_child(args.imu_edges_compare_child[0], int(args.imu_edges_compare_child[1]))
         return
     path = results_path(args.out, "scale")
     command = "bench/scale.py " + " ".join(sys.argv[1:])
@@ -352,6 +493,11 @@ def main() -> None:
         result = subprocess.run([sys.executable, __file__, "--batch-compare-child", *map(str, args.batch_compare)],
                                 capture_output=True, text=True, check=True)
         batch = json.loads(result.stdout.splitlines()[-1])
+    edges_compare = None
+    if args.imu_edges_compare:
+        result = subprocess.run([sys.executable, __file__, "--imu-edges-compare-child",
+                                 *map(str, args.imu_edges_compare)], capture_output=True, text=True, check=True)
+        edges_compare = json.loads(result.stdout.splitlines()[-1])
     table = Table(title="scale: the simulator's town, defaults unless the variant says (one run a row, this machine)")
     for column in ("s", "variant", "scans", "keyframes", "scans/s (end to end / loop)", "peak RSS MB (phase)",
                    "RSS MB / keyframe", "register ms by quarter (median; last / first)",
@@ -411,9 +557,29 @@ def main() -> None:
             table.add_row(r["variant"], f"{r['final_s']:.1f}", f"{r['ate_m']:.4f}", str(r["loops_kept"]),
                           f"{r['graph_error']:.6g}", str(len(r["failures"])))
         Console(width=200).print(table)
+    if edges_compare is not None:
+        c = edges_compare
+        table = Table(title=f"the IMU factors as edges alone: the core's state after {c['scans']} scans of the "
+                      f"{c['duration_s']:.0f} s drive ({c['keyframes']} keyframes, {c['imu_edges']} IMU edges), its "
+                      f"final batch done ({c['final_s']:.1f} s)")
+        for column in ("velocity / bias uncertainty", "s", "information vs joint marginals' (median / p95 / max)",
+                       "chi2 against the truth (mean / median; 6 if right)"):
+            table.add_column(column)
+        truth = c["chi2_against_truth"]
+        table.add_row("joint marginals of the whole graph (before)", f"{c['joint_marginals_s']:.2f}", "-",
+                      f"{truth['joint']['mean']:.2f} / {truth['joint']['median']:.2f}")
+        for name, key, seconds, way in (("each variable's marginal, no V-B cross term (now)", "per_variable_vs_joint",
+                                         f"{c['per_variable_s']:.2f}", "per_variable"),
+                                        ("given the poses, along the chain (tried)", "given_poses_vs_joint",
+                                         f"{c['given_poses_s']:.2f}", "given_poses"),
+                                        ("none (preintegration noise alone)", "none_vs_joint", "-", "none")):
+            a = c[key]
+            table.add_row(name, seconds, f"{a['median']:.2%} / {a['p95']:.2%} / {a['max']:.2%}",
+                          f"{truth[way]['mean']:.2f} / {truth[way]['median']:.2f}")
+        Console(width=200).print(table)
     write_results(args.out, "scale", {"command": command, "rows": rows, "map_build": builds,
                                       "memory_profile": profile, "isam_replay": replay, "batch_compare": batch,
-                                      "complete": True}, path)
+                                      "imu_edges_compare": edges_compare, "complete": True}, path)
     print(f"wrote {path}")
 
 

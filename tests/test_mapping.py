@@ -35,7 +35,7 @@ def test_kitti_ate_and_run_directory(kitti_run, kitti_scans):
     # a third of it the keyframe's points): a regression towards the 3.5 MB of issue 24 fails
     memory = metrics["memory"]
     assert 0 < memory["rss_per_keyframe_mb"] < 1.0, memory
-    assert set(memory["peak_rss_mb_after"]) == {"stream", "optimise", "map"}
+    assert set(memory["peak_rss_mb_after"]) == {"stream", "batch", "optimise", "map"}
     # glibc's malloc thresholds fixed for the run (pipelines/allocator.py), and said so
     if platform.libc_ver()[0] == "glibc" and environment_sets_malloc(os.environ) is None:
         assert metrics["allocator"] == {"fixed": True, "mmap_threshold_bytes": 64 * 2**20,

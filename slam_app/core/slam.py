@@ -228,12 +228,15 @@ class LidarSlam:
         self.backend.add_loop_edge(edge)
 
     # estimates out ------------------------------------------------------------------------
-    def finish(self) -> SlamResult:
-        """The final batch optimisation (when there is a graph) and every scan's corrected pose."""
+    def finish(self, batch_done: Callable[[], None] | None = None) -> SlamResult:
+        """The final batch optimisation (when there is a graph), the IMU factors as edges and every
+        scan's corrected pose; ``batch_done()`` is called between the batch and the IMU edges."""
         odometry = self.trajectory()
         if self.backend is None:
             return SlamResult(odometry, odometry, {k.id: k.T_world_lidar for k in self._keyframes}, None, [])
         keyframe_poses = self.backend.finish(odometry)
+        if batch_done is not None:
+            batch_done()
         chain = self.backend.imu_chain
         imu_edges = chain.export_edges() if chain is not None else []
         return SlamResult(odometry, self._corrected(odometry, keyframe_poses), keyframe_poses, self.backend.graph,

@@ -19,7 +19,7 @@ import numpy as np
 from gtsam.symbol_shorthand import B, V, X
 from scipy.linalg import block_diag
 
-from slam_app.graph.factor_edges import imu_edges, velocity_bias_covariances
+from slam_app.graph.factor_edges import imu_edges, velocity_bias_marginal_covariances
 from slam_app.graph.pose_graph import Edge, PoseGraph
 from slam_app.imu.gravity import GravityFit, gravity_from_positions
 from slam_app.imu.gyro_alignment import align_gyro
@@ -263,25 +263,30 @@ class ImuChain:
         self.steps.append((k - 1, k, pim))
         self.factors += 1
 
+    @property
+    def linked(self) -> list[int]:
+        """The keyframes in the chain (each with a velocity and a bias), in order."""
+        return list(range(self.first, self._linked)) if self.first is not None else []
+
     def export_edges(self) -> list[Edge]:
         """The IMU factors as ``imu`` relative-pose edges from the graph's current estimate, with
-        each step's velocity and bias uncertainty: from the joint marginals, or (when Cholesky
-        calls this graph indeterminate: it needs QR) from iSAM2's per-variable marginals, or
-        without it (logged)."""
+        each step's velocity and bias uncertainty from their marginals in the whole graph
+        (``velocity_bias_marginal_covariances``); where Cholesky calls the graph indeterminate (it
+        needs QR), from iSAM2's, or else without it (logged)."""
         values = self.graph.values()
-        return imu_edges(self.steps, values, self._velocity_bias_covariances(values))
-
-    def _velocity_bias_covariances(self, values: gtsam.Values) -> dict[int, np.ndarray]:
         keyframes = [i for i, _, _ in self.steps]
+        if not keyframes:
+            return []
         try:
-            return velocity_bias_covariances(gtsam.Marginals(self.graph.full_graph(), values), keyframes)
+            marginals = gtsam.Marginals(self.graph.full_graph(), values)
+            return imu_edges(self.steps, values, velocity_bias_marginal_covariances(marginals, keyframes))
         except RuntimeError:
-            log.info("lidar-inertial: joint marginals indeterminate, using iSAM2's per-variable ones")
-        out = {}
+            log.info("lidar-inertial: the graph's marginals indeterminate, using iSAM2's")
+        covariances = {}
         for k in keyframes:
             velocity, bias = self.graph.marginal_covariance(V(k)), self.graph.marginal_covariance(B(k))
             if velocity is None or bias is None:
                 log.warning("lidar-inertial: no marginals; imu edges without state uncertainty")
-                return {}
-            out[k] = block_diag(velocity, bias)
-        return out
+                return imu_edges(self.steps, values, {})
+            covariances[k] = block_diag(velocity, bias)
+        return imu_edges(self.steps, values, covariances)

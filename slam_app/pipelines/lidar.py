@@ -436,8 +436,17 @@ class LidarMappingJob:
         t0 = time.perf_counter()
         for edge in self.inject_edges:
             self.slam.add_loop_edge(edge)
-        result = self.slam.finish()
-        self.timer.add("optimize", time.perf_counter() - t0)
+        batch_s: list[float] = []
+
+        def batch_done() -> None:
+            batch_s.append(time.perf_counter() - t0)
+            self.memory.phase_ended("batch")
+
+        result = self.slam.finish(batch_done)
+        total = time.perf_counter() - t0
+        self.timer.add("optimize", batch_s[0] if batch_s else total)
+        if batch_s:
+            self.timer.add("imu_edges", total - batch_s[0])  # the IMU factors as edges (none: 0)
         return result
 
     def write_graph(self, result: SlamResult) -> None:
