@@ -45,7 +45,7 @@ the graph's error, and how far apart the two put the keyframes.
 
 `--imu-edges-compare DURATION_S SCANS`: the IMU factors as edges alone, side by side on the
 core's state after SCANS scans and its final batch: each step's velocity / bias uncertainty from
-the whole graph's joint marginals (before 2026-12-25), from each variable's own marginal (now),
+the whole graph's joint marginals (the export's), from each variable's own marginal (tried),
 given the poses along the chain (tried), and none; seconds, how far each way's edge information
 lies from the joint marginals', and the edges' chi2 against the exact truth.
 """
@@ -118,6 +118,8 @@ def run(duration: float, work: Path, variant: str = "defaults", repeat: int = 0)
             "per_scan_ms_quarters": quarters(timing[:, 2] + timing[:, 3], np.mean),
             "keyframe_scans": metrics.get("keyframe_scans"),
             "stages_ms_per_scan": {k: v["per_scan_ms"] for k, v in metrics["stages"].items()},
+            "final_stage_s": sum(metrics["stages"].get(k, {}).get("total_ms", 0.0) for k in ("optimize", "imu_edges"))
+            / 1e3,
             "ate_m": metrics["evaluation"]["ate"]["rmse"], "loops_accepted": metrics["loops"]["accepted"],
             "map_points": metrics["map_points"]}
 
@@ -338,13 +340,22 @@ def velocity_bias_covariances_given_poses(factors, values, keyframes: list[int])
 def imu_edges_compare_child(duration: float, scans: int) -> None:
     """In this (fresh) process: the core (defaults) over the first ``scans`` scans and its final
     batch, then the IMU factors as edges four ways, timed: the velocity / bias uncertainty from
-    the whole graph's joint marginals (before 2026-12-25), from each variable's marginal (now),
+    the whole graph's joint marginals (the export's), from each variable's marginal (tried),
     given the poses (along the chain; tried), and none; how far each edge's information lies from
     the joint marginals' (relative Frobenius norm) and each way's chi2 against the truth. Prints
     one JSON line."""
     import gtsam
+    from scipy.linalg import block_diag
 
-    from slam_app.graph.factor_edges import imu_edges, velocity_bias_covariances, velocity_bias_marginal_covariances
+    from slam_app.graph.factor_edges import imu_edges, velocity_bias_covariances
+
+    def velocity_bias_marginal_covariances(marginals, keyframes: list[int]) -> dict[int, np.ndarray]:
+        """Each variable's own marginal, no cross term (the export's for a sitting on 2026-12-25:
+        slower than the joint marginals, 1.94 s against 1.47 s on the 400 s drive)."""
+        from gtsam.symbol_shorthand import B, V
+
+        return {k: block_diag(marginals.marginalCovariance(V(k)), marginals.marginalCovariance(B(k)))
+                for k in keyframes}
 
     dataset, slam = _core_over(duration, scans)
     t0 = time.perf_counter()
@@ -379,12 +390,12 @@ def imu_edges_compare_child(duration: float, scans: int) -> None:
     def chi2(edges: list) -> dict:
         """``r^T I r`` per edge, r = Log(Z^-1 T_i^-1 T_j) at the true poses (6 on average if the
         information is right)."""
-        values = []
+        out = []
         for e in edges:
             r = gtsam.Pose3.Logmap(gtsam.Pose3(np.linalg.inv(e.T_i_j) @ np.linalg.inv(true_pose(e.i))
                                                @ true_pose(e.j)))
-            values.append(float(r @ e.information @ r))
-        return {"mean": float(np.mean(values)), "median": float(np.median(values))}
+            out.append(float(r @ e.information @ r))
+        return {"mean": float(np.mean(out)), "median": float(np.median(out))}
 
     print(json.dumps({"duration_s": duration, "scans": scans, "keyframes": len(slam.keyframes),
                       "chi2_against_truth": {"joint": chi2(joint), "per_variable": chi2(per_variable),
@@ -447,12 +458,15 @@ def main() -> None:
                         "run.checkpoint_interval_s null)")
     parser.add_argument("--repeats", type=int, default=1, help="each variant this many times, interleaved")
     parser.add_argument("--imu-edges-compare", type=float, nargs=2, metavar=("DURATION_S", "SCANS"),
-                        help="the IMU factors as edges alone: joint marginals vs given the poses, side by side")
+                        help="the IMU factors as edges alone, side by side: joint marginals (the export's), "
+                        "per-variable marginals, given the poses, none")
     parser.add_argument("--imu-edges-compare-child", type=float, nargs=2, help=argparse.SUPPRESS)
     parser.add_argument("--out", type=Path, default=REPO / "bench" / "results")
     parser.add_argument("--runs-dir", type=Path, help="keep each run's directory here (map_<s>; default: a "
                         "temporary folder, removed at the end)")
     args = parser.parse_args()
+    if args.repeats < 1:
+        parser.error("--repeats must be at least 1")
     if args.map_build_child is not None:
         map_build_child(args.map_build_child)
         return
@@ -502,7 +516,8 @@ def main() -> None:
     for column in ("s", "variant", "scans", "keyframes", "scans/s (end to end / loop)", "peak RSS MB (phase)",
                    "RSS MB / keyframe", "register ms by quarter (median; last / first)",
                    "keyframe ms by quarter (mean)",
-                   "register + keyframe ms by quarter (mean; last / first)", "checkpoint ms / scan", "ATE m", "loops"):
+                   "register + keyframe ms by quarter (mean; last / first)", "checkpoint ms / scan",
+                   "final stage s (batch + IMU edges)", "ATE m", "loops"):
         table.add_column(column)
     for r in rows:
         table.add_row(f"{r['duration_s']:.0f}", r["variant"], str(r["scans"]), str(r["keyframes"]),
@@ -513,7 +528,7 @@ def main() -> None:
                       " ".join(f"{v:.1f}" for v in r["keyframe_ms_quarters"]),
                       " ".join(f"{v:.0f}" for v in r["per_scan_ms_quarters"])
                       + f" ({r['per_scan_ms_quarters'][-1] / r['per_scan_ms_quarters'][0]:.2f}x)",
-                      f"{r['stages_ms_per_scan'].get('checkpoint', 0.0):.1f}",
+                      f"{r['stages_ms_per_scan'].get('checkpoint', 0.0):.1f}", f"{r['final_stage_s']:.1f}",
                       f"{r['ate_m']:.4f}", str(r["loops_accepted"]))
     Console(width=200).print(table)
     if builds:
@@ -560,15 +575,15 @@ def main() -> None:
     if edges_compare is not None:
         c = edges_compare
         table = Table(title=f"the IMU factors as edges alone: the core's state after {c['scans']} scans of the "
-                      f"{c['duration_s']:.0f} s drive ({c['keyframes']} keyframes, {c['imu_edges']} IMU edges), its "
-                      f"final batch done ({c['final_s']:.1f} s)")
+                      f"{c['duration_s']:.0f} s drive ({c['keyframes']} keyframes, {c['imu_edges']} IMU edges) "
+                      f"after its finish (batch and IMU edges, {c['final_s']:.1f} s)")
         for column in ("velocity / bias uncertainty", "s", "information vs joint marginals' (median / p95 / max)",
                        "chi2 against the truth (mean / median; 6 if right)"):
             table.add_column(column)
         truth = c["chi2_against_truth"]
-        table.add_row("joint marginals of the whole graph (before)", f"{c['joint_marginals_s']:.2f}", "-",
+        table.add_row("joint marginals of the whole graph (the export's)", f"{c['joint_marginals_s']:.2f}", "-",
                       f"{truth['joint']['mean']:.2f} / {truth['joint']['median']:.2f}")
-        for name, key, seconds, way in (("each variable's marginal, no V-B cross term (now)", "per_variable_vs_joint",
+        for name, key, seconds, way in (("each variable's marginal, no V-B cross term (tried)", "per_variable_vs_joint",
                                          f"{c['per_variable_s']:.2f}", "per_variable"),
                                         ("given the poses, along the chain (tried)", "given_poses_vs_joint",
                                          f"{c['given_poses_s']:.2f}", "given_poses"),

@@ -357,7 +357,8 @@ class RunConfig(_Strict):
     malloc_thresholds_mb: tuple[MallocMiB, MallocMiB] | None = Field(
         (64, 1024), description="glibc only: malloc's mmap and trim thresholds (MiB) fixed for the process when a "
         "mapping run starts, instead of glibc's, which move with the largest block freed (a checkpoint's "
-        "buffers); None leaves malloc as it is, and so does an environment that sets it (MALLOC_*_, GLIBC_TUNABLES)")
+        "buffers); for the whole process (mallopt cannot be undone). None leaves malloc as it is, and so does an "
+        "environment that chooses it (a MALLOC_* variable, GLIBC_TUNABLES' malloc settings, a preloaded allocator)")
 
 
 class LocalizeConfig(_Strict):

@@ -63,4 +63,22 @@ def test_environment_settings_of_malloc_are_recognised():
     assert environment_sets_malloc({"GLIBC_TUNABLES": "glibc.malloc.trim_threshold=1"}) == "GLIBC_TUNABLES"
     assert environment_sets_malloc({"GLIBC_TUNABLES": "glibc.cpu.hwcaps=-AVX"}) is None
     assert environment_sets_malloc({"MALLOC_ARENA_MAX": "2"}) == "MALLOC_ARENA_MAX"
-    assert environment_sets_malloc({"PATH": "/bin"}) is None
+    assert environment_sets_malloc({"MALLOC_PERTURB_": "165"}) == "MALLOC_PERTURB_"
+    assert environment_sets_malloc({"LD_PRELOAD": "/usr/lib/libjemalloc.so.2"}) == "LD_PRELOAD"
+    assert environment_sets_malloc({"PATH": "/bin", "LD_PRELOAD": "libfaketime.so"}) is None
+
+
+def test_a_run_that_leaves_malloc_as_it_is_says_an_earlier_run_fixed_it():
+    """mallopt cannot be undone: in a process where a run fixed the thresholds, a later run with
+    ``run.malloc_thresholds_mb: null`` reports them fixed, by that run; a fresh process, not."""
+    import os
+
+    clean = {k: v for k, v in os.environ.items() if environment_sets_malloc({k: v}) is None}
+    code = ("import json; from slam_app.pipelines.allocator import fix_malloc_thresholds, fixed_earlier; "
+            "before = fixed_earlier(); fix_malloc_thresholds(2**25, 2**28); "
+            "print(json.dumps([before, fixed_earlier()]))")
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True, env=clean)
+    before, after = json.loads(result.stdout)
+    assert before is None
+    assert after == {"fixed": True, "mmap_threshold_bytes": 2**25, "trim_threshold_bytes": 2**28,
+                     "by": "an earlier run in this process"}

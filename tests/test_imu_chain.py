@@ -8,7 +8,7 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from slam_app.graph.imu_factors import ImuChain, LidarImu
-from slam_app.graph.pose_graph import PoseGraph
+from slam_app.graph.pose_graph import Edge, PoseGraph
 from slam_app.imu.samples import ImuSamples
 from slam_app.sim.sensors import ImuModel, simulate_imu
 from slam_app.sim.world import RoadLoop
@@ -86,3 +86,63 @@ def test_an_uncalibrated_imu_gets_its_rotation_and_clock_from_the_lidar():
     assert np.degrees(np.arccos(np.clip((estimated @ up) @ (R_imu_lidar @ up), -1, 1))) < 0.3
     assert np.allclose(chain.T_lidar_imu[:3, :3], estimated.T)
     assert chain.first is not None and chain.factors == len(keyframes) - 1 - chain.first
+
+
+def _chain_with_odometry() -> ImuChain:
+    """The IMU chain over exact motion, the keyframes tied by exact odometry edges (so that the
+    whole graph is determinate: before the chain starts, the poses have nothing else)."""
+    chain, keyframes = _chain_over(_imu(lambda t: t >= 0.0))
+    for a, b in zip(keyframes, keyframes[1:]):
+        chain.graph.add_edge(Edge(a.id, b.id, "odometry", np.linalg.inv(a.T_world_lidar) @ b.T_world_lidar,
+                                  np.diag([1e4] * 3 + [1e3] * 3)))
+    chain.graph.update()
+    return chain
+
+
+def test_the_imu_edges_carry_each_step_s_velocity_and_bias_joint_marginal():
+    """The edges' state uncertainty is the velocity and bias's joint marginal in the whole graph:
+    each edge is less certain than the preintegration noise alone makes it, by what that
+    marginal adds."""
+    import gtsam
+
+    from slam_app.graph.factor_edges import imu_edges, velocity_bias_covariances
+
+    chain = _chain_with_odometry()
+    values = chain.graph.values()
+    keyframes = [i for i, _, _ in chain.steps]
+    assert len(keyframes) > 20
+    joint = velocity_bias_covariances(gtsam.Marginals(chain.graph.full_graph(), values), keyframes)
+    exported = chain.export_edges()
+    np.testing.assert_allclose([e.information for e in exported],
+                               [e.information for e in imu_edges(chain.steps, values, joint)], rtol=1e-12)
+    for edge, alone in zip(exported, imu_edges(chain.steps, values, {})):
+        wider = np.linalg.eigvalsh(alone.information - edge.information)
+        assert wider.min() > -1e-9 * wider.max() and wider.max() > 1e-3 * np.abs(alone.information).max()
+
+
+def test_imu_edges_fall_back_on_isam2_s_marginals_where_the_batch_calls_the_graph_indeterminate(monkeypatch):
+    """Where gtsam's batch marginals fail (Cholesky on a graph that needs QR), the edges take
+    iSAM2's per-variable marginals: nearly the edges the batch's per-variable marginals give (the
+    joint marginal's cross term is left out), not edges without state uncertainty."""
+    import gtsam
+    from gtsam.symbol_shorthand import B, V
+    from scipy.linalg import block_diag
+
+    from slam_app.graph.factor_edges import imu_edges
+
+    chain = _chain_with_odometry()
+    values = chain.graph.values()
+    batch = gtsam.Marginals(chain.graph.full_graph(), values)
+    per_variable = {i: block_diag(batch.marginalCovariance(V(i)), batch.marginalCovariance(B(i)))
+                    for i, _, _ in chain.steps}
+    expected = imu_edges(chain.steps, values, per_variable)
+
+    def indeterminate(*args):
+        raise RuntimeError("Indeterminate linear system detected while working near variable 1")
+
+    monkeypatch.setattr(gtsam, "Marginals", indeterminate)
+    fallback = chain.export_edges()
+    assert len(fallback) == len(expected)
+    apart = [np.linalg.norm(a.information - b.information) / np.linalg.norm(b.information)
+             for a, b in zip(fallback, expected)]
+    assert max(apart) < 1e-2  # iSAM2's marginals are at its own linearisation point (0.6 % apart here)

@@ -37,7 +37,11 @@ def test_kitti_ate_and_run_directory(kitti_run, kitti_scans):
     assert 0 < memory["rss_per_keyframe_mb"] < 1.0, memory
     assert set(memory["peak_rss_mb_after"]) == {"stream", "batch", "optimise", "map"}
     # glibc's malloc thresholds fixed for the run (pipelines/allocator.py), and said so
-    if platform.libc_ver()[0] == "glibc" and environment_sets_malloc(os.environ) is None:
+    if platform.libc_ver()[0] != "glibc":
+        assert metrics["allocator"]["reason"].startswith("not glibc")
+    elif environment_sets_malloc(os.environ) is not None:
+        assert metrics["allocator"]["reason"].startswith("the environment sets malloc")
+    else:
         assert metrics["allocator"] == {"fixed": True, "mmap_threshold_bytes": 64 * 2**20,
                                         "trim_threshold_bytes": 2**30}
     # the keyframe scans: the newest two and a bounded cache in RAM, the rest read back from keyframes/

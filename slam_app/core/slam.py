@@ -229,18 +229,20 @@ class LidarSlam:
 
     # estimates out ------------------------------------------------------------------------
     def finish(self, batch_done: Callable[[], None] | None = None) -> SlamResult:
-        """The final batch optimisation (when there is a graph), the IMU factors as edges and every
-        scan's corrected pose; ``batch_done()`` is called between the batch and the IMU edges."""
+        """The final batch optimisation (when there is a graph) and every scan's corrected pose,
+        then the IMU factors as edges; ``batch_done()`` is called before the IMU edges (when there
+        is a graph: else there is neither)."""
         odometry = self.trajectory()
         if self.backend is None:
             return SlamResult(odometry, odometry, {k.id: k.T_world_lidar for k in self._keyframes}, None, [])
         keyframe_poses = self.backend.finish(odometry)
+        corrected = self._corrected(odometry, keyframe_poses)
         if batch_done is not None:
             batch_done()
         chain = self.backend.imu_chain
         imu_edges = chain.export_edges() if chain is not None else []
-        return SlamResult(odometry, self._corrected(odometry, keyframe_poses), keyframe_poses, self.backend.graph,
-                          imu_edges, self.backend.T_gps_world)
+        return SlamResult(odometry, corrected, keyframe_poses, self.backend.graph, imu_edges,
+                          self.backend.T_gps_world)
 
     def place_descriptors(self) -> np.ndarray:
         """One Scan Context descriptor per keyframe (K, rings, sectors): the loop search's (of

@@ -11,7 +11,6 @@ from __future__ import annotations
 import gtsam
 import numpy as np
 from gtsam.symbol_shorthand import B, V, X
-from scipy.linalg import block_diag
 
 from slam_app.graph.pose_graph import Edge
 
@@ -70,14 +69,6 @@ def joint_covariance(marginals: gtsam.Marginals, key_a: int, key_b: int) -> np.n
 def velocity_bias_covariances(marginals: gtsam.Marginals, keyframes: list[int]) -> dict[int, np.ndarray]:
     """9x9 joint covariance of (V(k), B(k)) per keyframe k, as ``imu_edge`` takes it."""
     return {k: joint_covariance(marginals, V(k), B(k)) for k in keyframes}
-
-
-def velocity_bias_marginal_covariances(marginals: gtsam.Marginals, keyframes: list[int]) -> dict[int, np.ndarray]:
-    """9x9 covariance of (V(k), B(k)) per keyframe k from the two variables' own marginals,
-    without their cross term: ``velocity_bias_covariances`` walks the Bayes tree to the pair's
-    common ancestor afresh for every keyframe, while a single variable's marginal uses the
-    separator marginals gtsam caches, which is what a long drive's thousands of keyframes need."""
-    return {k: block_diag(marginals.marginalCovariance(V(k)), marginals.marginalCovariance(B(k))) for k in keyframes}
 
 
 def relative_pose_covariance(T_i: np.ndarray, T_j: np.ndarray, joint: np.ndarray) -> np.ndarray:

@@ -19,7 +19,7 @@ import numpy as np
 from gtsam.symbol_shorthand import B, V, X
 from scipy.linalg import block_diag
 
-from slam_app.graph.factor_edges import imu_edges, velocity_bias_marginal_covariances
+from slam_app.graph.factor_edges import imu_edges, velocity_bias_covariances
 from slam_app.graph.pose_graph import Edge, PoseGraph
 from slam_app.imu.gravity import GravityFit, gravity_from_positions
 from slam_app.imu.gyro_alignment import align_gyro
@@ -270,23 +270,26 @@ class ImuChain:
 
     def export_edges(self) -> list[Edge]:
         """The IMU factors as ``imu`` relative-pose edges from the graph's current estimate, with
-        each step's velocity and bias uncertainty from their marginals in the whole graph
-        (``velocity_bias_marginal_covariances``); where Cholesky calls the graph indeterminate (it
-        needs QR), from iSAM2's, or else without it (logged)."""
+        each step's velocity and bias uncertainty from their joint marginal in the whole graph;
+        where Cholesky calls the graph indeterminate (it needs QR), from iSAM2's per-variable
+        marginals, or else without it (logged)."""
         values = self.graph.values()
         keyframes = [i for i, _, _ in self.steps]
         if not keyframes:
             return []
         try:
-            marginals = gtsam.Marginals(self.graph.full_graph(), values)
-            return imu_edges(self.steps, values, velocity_bias_marginal_covariances(marginals, keyframes))
+            covariances = velocity_bias_covariances(gtsam.Marginals(self.graph.full_graph(), values), keyframes)
         except RuntimeError:
             log.info("lidar-inertial: the graph's marginals indeterminate, using iSAM2's")
+            covariances = self._isam_velocity_bias_covariances(keyframes)
+        return imu_edges(self.steps, values, covariances)
+
+    def _isam_velocity_bias_covariances(self, keyframes: list[int]) -> dict[int, np.ndarray]:
         covariances = {}
         for k in keyframes:
             velocity, bias = self.graph.marginal_covariance(V(k)), self.graph.marginal_covariance(B(k))
             if velocity is None or bias is None:
                 log.warning("lidar-inertial: no marginals; imu edges without state uncertainty")
-                return imu_edges(self.steps, values, {})
+                return {}
             covariances[k] = block_diag(velocity, bias)
-        return imu_edges(self.steps, values, covariances)
+        return covariances

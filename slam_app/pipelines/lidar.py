@@ -34,7 +34,7 @@ from slam_app.imu.lidar_imu_alignment import align_over_gap_free_span
 from slam_app.imu.samples import ImuSamples
 from slam_app.jsonio import to_json
 from slam_app.mapping import build_map, write_map_ply
-from slam_app.pipelines.allocator import fix_malloc_thresholds
+from slam_app.pipelines.allocator import fix_malloc_thresholds, fixed_earlier
 from slam_app.pipelines.gps_ins import gps_ins_settings
 from slam_app.pipelines.lifecycle import run_lifecycle
 from slam_app.pipelines.memory import MemoryLog, peak_rss_mb
@@ -187,7 +187,7 @@ class LidarMappingJob:
         self.memory = MemoryLog()
         thresholds = config.run.malloc_thresholds_mb
         self.allocator = (fix_malloc_thresholds(thresholds[0] * 2**20, thresholds[1] * 2**20) if thresholds
-                          else {"fixed": False, "reason": "run.malloc_thresholds_mb is None"})
+                          else fixed_earlier() or {"fixed": False, "reason": "run.malloc_thresholds_mb is None"})
         self.skipped: list[dict] = []
         self.deskewed_scans = 0
         self.other_records = 0
