@@ -295,9 +295,9 @@ def velocity_bias_covariances_given_poses(factors, values, keyframes: list[int])
     information over the chain's velocities and biases block-tridiagonal: linearised at
     ``values`` and inverted in one pass each way, O(keyframes), where the joint marginals of the
     whole graph eliminate every loop's span. Tried for the export on 2026-12-25 and not taken:
-    without the poses' own uncertainty the edges are far too confident (``--imu-edges-compare``). Raises ValueError
-    for a factor on velocities / biases outside that shape, ``numpy.linalg.LinAlgError`` where
-    the poses leave them unconstrained."""
+    without the poses' own uncertainty the edges are far too confident (``--imu-edges-compare``).
+    Raises ValueError for a factor on velocities / biases outside that shape,
+    ``numpy.linalg.LinAlgError`` where the poses leave them unconstrained."""
     import gtsam
     from gtsam.symbol_shorthand import B, V
 
@@ -336,7 +336,6 @@ def velocity_bias_covariances_given_poses(factors, values, keyframes: list[int])
     return {k: covariances[m] for m, k in enumerate(keyframes)}
 
 
-
 def imu_edges_compare_child(duration: float, scans: int) -> None:
     """In this (fresh) process: the core (defaults) over the first ``scans`` scans and its final
     batch, then the IMU factors as edges four ways, timed: the velocity / bias uncertainty from
@@ -345,15 +344,16 @@ def imu_edges_compare_child(duration: float, scans: int) -> None:
     the joint marginals' (relative Frobenius norm) and each way's chi2 against the truth. Prints
     one JSON line."""
     import gtsam
+    from edge_consistency import edge_chi2
+    from gtsam.symbol_shorthand import B, V
     from scipy.linalg import block_diag
 
     from slam_app.graph.factor_edges import imu_edges, velocity_bias_covariances
+    from slam_app.graph.io import graph_json
 
     def velocity_bias_marginal_covariances(marginals, keyframes: list[int]) -> dict[int, np.ndarray]:
-        """Each variable's own marginal, no cross term (the export's for a sitting on 2026-12-25:
-        slower than the joint marginals, 1.94 s against 1.47 s on the 400 s drive)."""
-        from gtsam.symbol_shorthand import B, V
-
+        """Each variable's own marginal, no cross term (the export's in c2a5300, undone: slower
+        than the joint marginals on real graphs)."""
         return {k: block_diag(marginals.marginalCovariance(V(k)), marginals.marginalCovariance(B(k)))
                 for k in keyframes}
 
@@ -365,7 +365,8 @@ def imu_edges_compare_child(duration: float, scans: int) -> None:
     values, factors = chain.graph.values(), chain.graph.full_graph()
     keyframes = [i for i, _, _ in chain.steps]
     t0 = time.perf_counter()
-    given = imu_edges(chain.steps, values, velocity_bias_covariances_given_poses(factors, values, chain.linked))
+    in_chain = sorted(gtsam.Symbol(key).index() for key in values.keys() if gtsam.Symbol(key).chr() == ord("v"))
+    given = imu_edges(chain.steps, values, velocity_bias_covariances_given_poses(factors, values, in_chain))
     given_s = time.perf_counter() - t0
     t0 = time.perf_counter()
     joint = imu_edges(chain.steps, values, velocity_bias_covariances(gtsam.Marginals(factors, values), keyframes))
@@ -383,18 +384,11 @@ def imu_edges_compare_child(duration: float, scans: int) -> None:
 
     truth = dataset.ground_truth
     stamps = {k.id: k.stamp for k in slam.keyframes}
-
-    def true_pose(node: int) -> np.ndarray:
-        return truth.poses[int(np.argmin(np.abs(truth.stamps - stamps[node])))]
+    poses = {k.id: k.T_world_lidar for k in slam.keyframes}
 
     def chi2(edges: list) -> dict:
-        """``r^T I r`` per edge, r = Log(Z^-1 T_i^-1 T_j) at the true poses (6 on average if the
-        information is right)."""
-        out = []
-        for e in edges:
-            r = gtsam.Pose3.Logmap(gtsam.Pose3(np.linalg.inv(e.T_i_j) @ np.linalg.inv(true_pose(e.i))
-                                               @ true_pose(e.j)))
-            out.append(float(r @ e.information @ r))
+        """The edges' chi2 at the true poses (6 on average if the information is right)."""
+        out = edge_chi2(graph_json(poses, stamps, edges), truth.stamps, truth.poses, "imu")
         return {"mean": float(np.mean(out)), "median": float(np.median(out))}
 
     print(json.dumps({"duration_s": duration, "scans": scans, "keyframes": len(slam.keyframes),

@@ -263,11 +263,6 @@ class ImuChain:
         self.steps.append((k - 1, k, pim))
         self.factors += 1
 
-    @property
-    def linked(self) -> list[int]:
-        """The keyframes in the chain (each with a velocity and a bias), in order."""
-        return list(range(self.first, self._linked)) if self.first is not None else []
-
     def export_edges(self) -> list[Edge]:
         """The IMU factors as ``imu`` relative-pose edges from the graph's current estimate, with
         each step's velocity and bias uncertainty from their joint marginal in the whole graph;

@@ -436,17 +436,18 @@ class LidarMappingJob:
         t0 = time.perf_counter()
         for edge in self.inject_edges:
             self.slam.add_loop_edge(edge)
-        batch_s: list[float] = []
+        batch_ended: list[float] = []  # when the batch ended (there is none without a pose graph)
 
         def batch_done() -> None:
-            batch_s.append(time.perf_counter() - t0)
+            batch_ended.append(time.perf_counter())
             self.memory.phase_ended("batch")
 
         result = self.slam.finish(batch_done)
-        total = time.perf_counter() - t0
-        self.timer.add("optimize", batch_s[0] if batch_s else total)
-        if batch_s:
-            self.timer.add("imu_edges", total - batch_s[0])  # the IMU factors as edges (none: 0)
+        end = time.perf_counter()
+        split = batch_ended[0] if batch_ended else end
+        self.timer.add("optimize", split - t0)
+        if batch_ended:
+            self.timer.add("imu_edges", end - split)  # the IMU factors as edges (no IMU chain: about 0)
         return result
 
     def write_graph(self, result: SlamResult) -> None:
