@@ -2,6 +2,7 @@
 as downsampling every scan at once)."""
 
 import gc
+import mmap
 
 import numpy as np
 import pytest
@@ -14,14 +15,17 @@ def test_the_memory_log_measures_what_is_held_per_keyframe() -> None:
     gc.collect()
     log = MemoryLog()
     log.keyframe_made(5)  # a resumed run: 4 keyframes came back with the checkpoint
-    held = np.ones(25 * 2**20)  # 200 MiB, every page written
+    # 200 MiB mapped afresh, every page written: not from malloc, which may hand back pages an
+    # earlier test in this process freed (they stay resident below the fixed trim threshold)
+    held = mmap.mmap(-1, 200 * 2**20)
+    np.frombuffer(held, dtype=np.uint8)[::4096] = 1
     log.keyframe_made(6)  # only the first call takes the reading
     log.stream_ended(keyframes=15)  # 10 keyframes after the first reading
     summary = log.summary()
     assert summary["rss_per_keyframe_mb"] == pytest.approx(20.0, abs=2.0)
     assert summary["peak_rss_mb_after"]["stream"] >= summary["stream_end_rss_mb"]
     assert current_rss_mb() <= peak_rss_mb() + 5.0
-    del held
+    held.close()
     assert MemoryLog().summary()["rss_per_keyframe_mb"] is None
 
 
