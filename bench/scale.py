@@ -81,6 +81,21 @@ VARIANTS = {  # name: the config the run is given beside the defaults
 }
 
 
+def keyframe_stage_by_loop(run_dir: Path, timing: np.ndarray) -> tuple[list[float], list[float]]:
+    """The keyframe stage's median ms by quarter of the keyframes, on the keyframes that closed a
+    loop (search, ICP verification and the iSAM2 update with the loop) and on the others."""
+    stamps = np.array([k["stamp"] for k in json.loads((run_dir / "keyframes" / "index.json").read_text())["keyframes"]])
+    keyframe_ms = timing[np.isin(np.round(timing[:, 1], 6), np.round(stamps, 6)), 3]
+    graph = json.loads((run_dir / "graph.json").read_text())
+    closed = np.zeros(len(keyframe_ms), dtype=bool)
+    closed[[e["to"] for e in graph["edges"] if e["kind"] == "loop" and e["accepted"]]] = True
+    rows = []
+    for chosen in (closed, ~closed):
+        rows.append([float(np.median(part[mask])) if mask.any() else float("nan")
+                     for part, mask in zip(np.array_split(keyframe_ms, 4), np.array_split(chosen, 4))])
+    return rows[0], rows[1]
+
+
 def run(duration: float, work: Path, variant: str = "defaults", repeat: int = 0) -> dict:
     from slam_app.sim.sequence import SimConfig, cached_sequence
 
@@ -106,6 +121,7 @@ def run(duration: float, work: Path, variant: str = "defaults", repeat: int = 0)
     phase = next(name for name, peak in peaks.items() if peak >= metrics["peak_rss_mb"] - 0.5)
     scans = metrics["frames"]["registered"]
     register_quarters = quarters(timing[:, 2])
+    loop_ms, other_ms = keyframe_stage_by_loop(out, timing)
     return {"duration_s": duration, "variant": variant, "allocator": metrics.get("allocator"), "scans": scans,
             "keyframes": metrics["frames"]["keyframes"],
             "scans_per_s_end_to_end": scans / wall, "scans_per_s_loop": metrics["scans_per_s"], "wall_s": wall,
@@ -116,7 +132,10 @@ def run(duration: float, work: Path, variant: str = "defaults", repeat: int = 0)
             "register_last_over_first": register_quarters[-1] / register_quarters[0],
             "keyframe_ms_quarters": quarters(timing[:, 3], np.mean),
             "per_scan_ms_quarters": quarters(timing[:, 2] + timing[:, 3], np.mean),
+            "loop_keyframe_ms_quarters": loop_ms, "other_keyframe_ms_quarters": other_ms,
             "keyframe_scans": metrics.get("keyframe_scans"),
+            "final_batch_steps_s": metrics.get("final_batch_steps_s"),
+            "batch_steps": metrics.get("graph", {}).get("batch_steps"),
             "stages_ms_per_scan": {k: v["per_scan_ms"] for k, v in metrics["stages"].items()},
             "final_stage_s": sum(metrics["stages"].get(k, {}).get("total_ms", 0.0) for k in ("optimize", "imu_edges"))
             / 1e3,
@@ -510,6 +529,7 @@ def main() -> None:
     for column in ("s", "variant", "scans", "keyframes", "scans/s (end to end / loop)", "peak RSS MB (phase)",
                    "RSS MB / keyframe", "register ms by quarter (median; last / first)",
                    "keyframe ms by quarter (mean)",
+                   "keyframe ms, loop / other keyframes (median, first -> last quarter)",
                    "register + keyframe ms by quarter (mean; last / first)", "checkpoint ms / scan",
                    "final stage s (batch + IMU edges)", "ATE m", "loops"):
         table.add_column(column)
@@ -520,11 +540,19 @@ def main() -> None:
                       " ".join(f"{v:.0f}" for v in r["register_ms_quarters"])
                       + f" ({r['register_last_over_first']:.2f}x)",
                       " ".join(f"{v:.1f}" for v in r["keyframe_ms_quarters"]),
+                      f"{r['loop_keyframe_ms_quarters'][0]:.0f} -> {r['loop_keyframe_ms_quarters'][-1]:.0f} / "
+                      f"{r['other_keyframe_ms_quarters'][0]:.1f} -> {r['other_keyframe_ms_quarters'][-1]:.1f}",
                       " ".join(f"{v:.0f}" for v in r["per_scan_ms_quarters"])
                       + f" ({r['per_scan_ms_quarters'][-1] / r['per_scan_ms_quarters'][0]:.2f}x)",
                       f"{r['stages_ms_per_scan'].get('checkpoint', 0.0):.1f}", f"{r['final_stage_s']:.1f}",
                       f"{r['ate_m']:.4f}", str(r["loops_accepted"]))
     Console(width=200).print(table)
+    for r in rows:
+        if r["final_batch_steps_s"]:
+            Console(width=200).print(f"{r['duration_s']:.0f} s {r['variant']}: final batch steps " + ", ".join(
+                f"{name} {seconds:.1f} s (peak after {r['peak_rss_mb_after'].get(name, float('nan')):.0f} MB)"
+                for name, seconds in r["final_batch_steps_s"].items()) + "; " + ", ".join(
+                f"{step['step']} {step.get('iterations', '-')} iterations" for step in r["batch_steps"] or []))
     if builds:
         table = Table(title="the map build alone: synthetic keyframes the size of the 400 s run's")
         for column in ("mode", "scans held MB", "peak RSS added MB", "map points", "s"):

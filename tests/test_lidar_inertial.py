@@ -167,7 +167,11 @@ def test_batch_with_imu_and_a_loop_reaches_the_optimum(sim):
     graph.add_edge(Edge(0, last, "loop", np.linalg.inv(truth[0]) @ truth[last], information, robust="cauchy"))
     graph.update()
     gnc_only = graph.gnc_estimate(500)
-    result = graph.optimize_batch(500)
+    done: list[str] = []
+    result = graph.optimize_batch(500, done.append)
+    # the batch's steps, each logged and reported as it ends (a QR graph: no Cholesky pass)
+    assert done == [step["step"] for step in graph.batch_steps[-2:]] == ["gnc", "lm_qr"]
+    assert graph.batch_steps[-1]["error"] == pytest.approx(graph.error(result), rel=1e-6)
     assert all(e.accepted for e in graph.edges if e.kind == "loop")
     assert graph.error(result) < 0.5 * graph.error(gnc_only)  # measured: 3.2 against 118.6
 

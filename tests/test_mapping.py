@@ -35,7 +35,15 @@ def test_kitti_ate_and_run_directory(kitti_run, kitti_scans):
     # a third of it the keyframe's points): a regression towards the 3.5 MB of issue 24 fails
     memory = metrics["memory"]
     assert 0 < memory["rss_per_keyframe_mb"] < 1.0, memory
-    assert set(memory["peak_rss_mb_after"]) == {"stream", "batch", "optimise", "map"}
+    # the peak after each phase, the final batch's steps among them (101 scans of a drive that
+    # does not come back: no loops, so no GNC; no IMU, so no QR pass), and each step's own log
+    steps = [step["step"] for step in metrics["graph"]["batch_steps"]]
+    assert steps == ["lm_cholesky"], metrics["graph"]["batch_steps"]
+    assert list(memory["peak_rss_mb_after"]) == ["stream", "batch_lm_cholesky", "batch", "optimise", "map"]
+    step = metrics["graph"]["batch_steps"][0]
+    assert 1 <= step["iterations"] <= 100 and step["error"] >= 0
+    assert list(metrics["final_batch_steps_s"]) == ["batch_lm_cholesky"]
+    assert 0 < metrics["final_batch_steps_s"]["batch_lm_cholesky"] <= metrics["stages"]["optimize"]["total_ms"] / 1e3
     # glibc's malloc thresholds fixed for the run (pipelines/allocator.py), and said so
     if platform.libc_ver()[0] != "glibc":
         assert metrics["allocator"]["reason"].startswith("not glibc")

@@ -4,6 +4,7 @@ loops (Scan Context candidates, ICP verification)."""
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import gtsam
@@ -187,19 +188,24 @@ class KeyframeBackend:
         self.graph.add_edge(edge)
         self.graph.update()
 
-    def finish(self, odometry: Trajectory) -> dict[int, np.ndarray]:
+    def finish(self, odometry: Trajectory,
+               step_done: Callable[[str], None] | None = None) -> dict[int, np.ndarray]:
         """The final batch over the whole graph (``PoseGraph.optimize_batch``), solved again with
         the GPS factors when there are fixes (``odometry``: every scan's odometry pose, which
-        carries each fix onto a keyframe); optimised ``T_world_lidar`` per keyframe id."""
+        carries each fix onto a keyframe); optimised ``T_world_lidar`` per keyframe id.
+        ``step_done(name)`` after each of the batch's steps (``gps_`` before the second's)."""
         if not self.keyframes:
             return {}
         if self.imu_chain is not None:
             self.imu_chain.add(self.keyframes, final=True)  # the keyframes a streamed IMU had not reached yet
         self.initialization = self.graph.global_guess(self.initialization_choice.value)
-        poses = self.graph.optimize_batch(self.solver.final_iterations)
-        return poses if self.gps is None else self._with_gps(poses, odometry)
+        poses = self.graph.optimize_batch(self.solver.final_iterations, step_done)
+        if self.gps is None:
+            return poses
+        return self._with_gps(poses, odometry, None if step_done is None else lambda name: step_done(f"gps_{name}"))
 
-    def _with_gps(self, poses: dict[int, np.ndarray], odometry: Trajectory) -> dict[int, np.ndarray]:
+    def _with_gps(self, poses: dict[int, np.ndarray], odometry: Trajectory,
+                  step_done: Callable[[str], None] | None) -> dict[int, np.ndarray]:
         """The batch solved again with the GPS factors of the fixes inside the keyframes' span."""
         stamps = np.array([k.stamp for k in self.keyframes])
         ids = [k.id for k in self.keyframes]
@@ -212,7 +218,7 @@ class KeyframeBackend:
             return poses
         for n, factor in enumerate(made.factors):
             self.graph.add_factor("gps", factor, {} if n else {T_GPS_WORLD: gtsam.Pose3(made.T_gps_world)})
-        poses = self.graph.optimize_batch(self.solver.final_iterations)
+        poses = self.graph.optimize_batch(self.solver.final_iterations, step_done)
         self.T_gps_world = self.graph.extra_value(T_GPS_WORLD).matrix()
         values = self.graph.values()
         residual = np.array([np.linalg.norm(f.unwhitenedError(values)) for f in made.factors])

@@ -228,17 +228,21 @@ class LidarSlam:
         self.backend.add_loop_edge(edge)
 
     # estimates out ------------------------------------------------------------------------
-    def finish(self, batch_done: Callable[[], None] | None = None) -> SlamResult:
+    def finish(self, step_done: Callable[[str], None] | None = None) -> SlamResult:
         """The final batch optimisation (when there is a graph) and every scan's corrected pose,
-        then the IMU factors as edges; ``batch_done()`` is called before the IMU edges (when there
-        is a graph: else there is neither)."""
+        then the IMU factors as edges. ``step_done(name)`` is called after each of the batch's
+        steps (``batch_gnc``, ``batch_lm_cholesky``, ``batch_lm_qr``: those that ran,
+        ``PoseGraph.optimize_batch``; ``batch_gps_...`` for the second batch with GPS factors),
+        then with ``batch`` once the corrected poses are made too, before the IMU edges (when
+        there is a graph: else there is none of them)."""
         odometry = self.trajectory()
         if self.backend is None:
             return SlamResult(odometry, odometry, {k.id: k.T_world_lidar for k in self._keyframes}, None, [])
-        keyframe_poses = self.backend.finish(odometry)
+        keyframe_poses = self.backend.finish(odometry, None if step_done is None else
+                                             lambda name: step_done(f"batch_{name}"))
         corrected = self._corrected(odometry, keyframe_poses)
-        if batch_done is not None:
-            batch_done()
+        if step_done is not None:
+            step_done("batch")
         chain = self.backend.imu_chain
         imu_edges = chain.export_edges() if chain is not None else []
         return SlamResult(odometry, corrected, keyframe_poses, self.backend.graph, imu_edges,
@@ -266,7 +270,7 @@ class LidarSlam:
                 edges_by_kind[edge.kind] = edges_by_kind.get(edge.kind, 0) + 1
             data["loops"] = self.backend.stats.as_dict()
             data["graph"] = {"nodes": len(graph.nodes), "edges": edges_by_kind, "solver_failures": graph.failures,
-                             "isam_switched_to_qr": graph.isam_switched_to_qr}
+                             "isam_switched_to_qr": graph.isam_switched_to_qr, "batch_steps": graph.batch_steps}
             if self.backend.initialization:
                 data["graph"]["final_batch_start"] = self.backend.initialization
             if self.backend.gps_summary is not None:

@@ -9,6 +9,7 @@ VIO) add their own keys to the same graph.
 from __future__ import annotations
 
 import logging
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import gtsam
@@ -95,6 +96,9 @@ class PoseGraph:
         self._stale = False
         self._read_since_update: dict[int, object] = {}  # gtsam key -> value
         self.failures: list[str] = []
+        # the final batch's steps as they ran (``optimize_batch``): name, and for an LM step its
+        # iterations, final damping and error
+        self.batch_steps: list[dict] = []
         self.gnc_inlier_probability = gnc_inlier_probability
         # factors that are not pose-to-pose edges (IMU preintegration), with the extra variables
         # (velocities, biases) they bring: always inliers, kept whole like the edges
@@ -116,6 +120,7 @@ class PoseGraph:
     def __setstate__(self, state: dict) -> None:
         """iSAM2 rebuilt by repeating every call made into it, in order: the same solver state
         (linearisation points, estimate) as before the checkpoint."""
+        self.batch_steps = []  # a checkpoint from before the log of the batch's steps
         self.__dict__.update(state)
         self.isam = gtsam.ISAM2(self._make_isam_params(self._isam_first_qr))
         for fresh_qr, factors, values in self._isam_calls:
@@ -362,7 +367,8 @@ class PoseGraph:
         report["used"] = guess.method
         return report
 
-    def optimize_batch(self, max_iterations: int = 100) -> dict[int, np.ndarray]:
+    def optimize_batch(self, max_iterations: int = 100,
+                       step_done: Callable[[str], None] | None = None) -> dict[int, np.ndarray]:
         """Batch optimisation of the whole graph from the current estimate (iSAM2's, or the
         guess ``global_guess`` put there).
 
@@ -372,17 +378,20 @@ class PoseGraph:
         kernel would, while a false one is switched off. Loops GNC rejects move to
         ``rejected``. With extra (IMU) factors an LM pass over the kept loops follows, since
         GNC's own LM stops short there. A solver failure drops the newest loop and retries.
+        Each step is logged in ``batch_steps``, and ``step_done(name)``, when given, is called
+        after it (``gnc``, ``lm_cholesky``, ``lm_qr``), so that the caller can measure each.
         """
         self._current()
         while True:
             try:
                 if any(e.kind in UNCERTAIN_KINDS for e in self.edges):
-                    self._estimate = self.gnc_estimate(max_iterations)
+                    gnc = self._step("gnc", lambda: (self._gnc(max_iterations), None), step_done)
+                    self._estimate = self._read(gnc)
                     if not self.extra_factors:
                         return self.estimate()
                     # with IMU factors GNC's LM stops short of the optimum (measured on the
                     # simulator: keyframes left 0.35 m off): GNC decides the loops, LM polishes
-                self._estimate = self._read(self._polish(max_iterations))
+                self._estimate = self._read(self._polish(max_iterations, step_done))
                 return self.estimate()
             except RuntimeError as exc:
                 message = f"batch optimisation failed: {_first_line(exc)}"
@@ -391,17 +400,37 @@ class PoseGraph:
                 if not self._drop_newest_loop():
                     return self.estimate()
 
-    def _polish(self, max_iterations: int) -> gtsam.Values:
+    def _step(self, name: str, solve: Callable[[], tuple[gtsam.Values, object]],
+              step_done: Callable[[str], None] | None) -> gtsam.Values:
+        """``solve()`` (the values, and the LM optimiser that made them or None) logged in
+        ``batch_steps`` (the optimiser's iterations, final damping and error), then
+        ``step_done(name)``."""
+        values, optimizer = solve()
+        step: dict = {"step": name}
+        if optimizer is not None:
+            step.update(iterations=int(optimizer.iterations()), final_lambda=float(optimizer.lambda_()),
+                        error=float(optimizer.error()))
+        self.batch_steps.append(step)
+        if step_done is not None:
+            step_done(name)
+        return values
+
+    def _polish(self, max_iterations: int, step_done: Callable[[str], None] | None = None) -> gtsam.Values:
         """LM over the whole graph from the current estimate. With extra (IMU) factors a Cholesky
         LM is followed by a QR LM from where it stopped: on their bias walks' conditioning
         (~1e10) Cholesky's LM can stop short of the optimum without failing (it raises its
         damping at each step it finds indeterminate); QR then goes on, and where Cholesky
         reached the optimum QR stops after one iteration."""
         graph, values = self.full_graph(), self.values_at(self._estimate)
+
+        def lm(qr: bool, start: gtsam.Values) -> tuple[gtsam.Values, gtsam.LevenbergMarquardtOptimizer]:
+            optimizer = gtsam.LevenbergMarquardtOptimizer(graph, start, self._lm_params(max_iterations, qr))
+            return optimizer.optimize(), optimizer
+
         if not self.qr:
-            values = gtsam.LevenbergMarquardtOptimizer(graph, values, self._lm_params(max_iterations, False)).optimize()
+            values = self._step("lm_cholesky", lambda: lm(False, values), step_done)
         if self.qr or self.extra_factors:
-            values = gtsam.LevenbergMarquardtOptimizer(graph, values, self._lm_params(max_iterations, True)).optimize()
+            values = self._step("lm_qr", lambda: lm(True, values), step_done)
         return values
 
     def gnc_estimate(self, max_iterations: int = 100) -> dict[int, np.ndarray]:

@@ -185,6 +185,7 @@ class LidarMappingJob:
         self.register_ms: list[float] = []
         self.keyframe_ms: list[float] = []  # per scan: keyframe decision, pose graph and loops
         self.memory = MemoryLog()
+        self.batch_steps_s: dict[str, float] = {}  # the final batch's steps (LidarSlam.finish), seconds each
         thresholds = config.run.malloc_thresholds_mb
         self.allocator = (fix_malloc_thresholds(thresholds[0] * 2**20, thresholds[1] * 2**20) if thresholds
                           else fixed_earlier() or {"fixed": False, "reason": "run.malloc_thresholds_mb is None"})
@@ -438,11 +439,15 @@ class LidarMappingJob:
             self.slam.add_loop_edge(edge)
         batch_ended: list[float] = []  # when the batch ended (there is none without a pose graph)
 
-        def batch_done() -> None:
-            batch_ended.append(time.perf_counter())
-            self.memory.phase_ended("batch")
+        def step_done(name: str) -> None:  # the batch's steps, then the whole batch
+            now = time.perf_counter()
+            if name == "batch":
+                batch_ended.append(now)
+            else:  # from the previous step's end (the first: the global guess included)
+                self.batch_steps_s[name] = now - (t0 + sum(self.batch_steps_s.values()))
+            self.memory.phase_ended(name)
 
-        result = self.slam.finish(batch_done)
+        result = self.slam.finish(step_done)
         end = time.perf_counter()
         split = batch_ended[0] if batch_ended else end
         self.timer.add("optimize", split - t0)
@@ -527,6 +532,7 @@ class LidarMappingJob:
             "stages": self.timer.as_ms(processed),
             "peak_rss_mb": peak_rss_mb(),
             "memory": self.memory.summary(),
+            "final_batch_steps_s": self.batch_steps_s,
             "allocator": self.allocator,
             "keyframe_scans": {"in_ram": self.slam.scans.in_ram(), "read_back": self.slam.scans.reads},
         }

@@ -1,7 +1,8 @@
 """What a run holds in memory, measured by the run itself: the resident set size (RSS) when
 the first keyframe is made and when the scans end (its growth per keyframe is what the
-live estimate costs), and the peak RSS reached by the end of each phase (``stream``; ``batch``,
-the final optimisation and the scans' corrected poses, where there is a pose graph;
+live estimate costs), and the peak RSS reached by the end of each phase (``stream``; each step
+of the final batch that ran, ``batch_gnc``, ``batch_lm_cholesky``, ``batch_lm_qr``, then
+``batch``, the whole batch and the scans' corrected poses, where there is a pose graph;
 ``optimise``, up to the graph and descriptor files written, the IMU factors as edges included;
 ``map``), so that ``metrics.json`` says which phase set the peak. MB: MiB."""
 
