@@ -552,7 +552,8 @@ def main() -> None:
             Console(width=200).print(f"{r['duration_s']:.0f} s {r['variant']}: final batch steps " + ", ".join(
                 f"{name} {seconds:.1f} s (peak after {r['peak_rss_mb_after'].get(name, float('nan')):.0f} MB)"
                 for name, seconds in r["final_batch_steps_s"].items()) + "; " + ", ".join(
-                f"{step['step']} {step.get('iterations', '-')} iterations" for step in r["batch_steps"] or []))
+                f"{step.get('step', 'failed')} {step.get('iterations', '-')} iterations"
+                for step in r["batch_steps"] or []))
     if builds:
         table = Table(title="the map build alone: synthetic keyframes the size of the 400 s run's")
         for column in ("mode", "scans held MB", "peak RSS added MB", "map points", "s"):

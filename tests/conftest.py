@@ -18,31 +18,33 @@ REPO = Path(__file__).resolve().parents[1]
 
 
 #: Session fixtures too costly to make on both xdist workers: the modules that use one run on
-#: one worker, as one group.
+#: one worker, as one group. (``kitti_run``, 101 KITTI scans mapped in about 14 s, is made on
+#: both: its users span eight modules, which as one group would leave one worker most of the suite.)
 COSTLY_SESSION_FIXTURES = ("livox_run",)
 
 
 def pytest_collection_modifyitems(config, items) -> None:
-    """Marks ``data``; groups the tests for ``pytest -n 2 --dist loadgroup`` (the README's
-    command): each module is a group (its module fixtures are made once), the modules that share
-    a costly session fixture one group; the groups holding a ``slow`` test are handed out first,
-    then those sharing a costly fixture (the longest work starts first, not last on one worker)."""
+    """Marks ``data``; groups the tests for ``pytest -n 2 --dist loadgroup
+    --no-loadscope-reorder`` (the README's command): each module is a group (its module
+    fixtures are made once), the modules that share a costly session fixture one group; the
+    groups holding a ``slow`` test are handed out first, then those sharing a costly fixture,
+    so that the longest work starts first rather than last on one worker."""
     modules: dict[str, list] = {}
     for item in items:
         if "shared_data" in item.fixturenames:
             item.add_marker(pytest.mark.data)
+        if item.get_closest_marker("xdist_group") is not None:
+            raise pytest.UsageError(f"{item.nodeid}: tests/conftest.py sets each test's xdist_group; set none")
         modules.setdefault(str(item.path), []).append(item)
-    slow_groups = set()
+    rank: dict[str, tuple[bool, bool]] = {}  # node id -> sort key (False first)
     for path, module_items in modules.items():
         fixtures = {name for item in module_items for name in item.fixturenames}
         group = next((name for name in COSTLY_SESSION_FIXTURES if name in fixtures), Path(path).stem)
+        slow = any(item.get_closest_marker("slow") for item in module_items)
         for item in module_items:
             item.add_marker(pytest.mark.xdist_group(group))
-        if any(item.get_closest_marker("slow") for item in module_items):
-            slow_groups.add(group)
-    group_of = {item.nodeid: item.get_closest_marker("xdist_group").args[0] for item in items}
-    items.sort(key=lambda item: (group_of[item.nodeid] not in slow_groups,  # stable: order kept within
-                                 group_of[item.nodeid] not in COSTLY_SESSION_FIXTURES))
+            rank[item.nodeid] = (not slow, group not in COSTLY_SESSION_FIXTURES)
+    items.sort(key=lambda item: rank[item.nodeid])  # stable: the order within a group is kept
 
 
 def _data_root() -> Path:

@@ -211,9 +211,35 @@ def test_a_batch_cholesky_would_stop_short_on_a_tight_bias_walk_ends_at_the_opti
         poses.append(graph.optimize_batch())
         errors.append(graph.error())
         assert not graph.failures and [e.kind for e in graph.edges].count("loop") == 1
+        if walk and not qr:  # the Cholesky LM stopped short on the walk (it raised its damping): QR went on
+            assert [step["step"] for step in graph.batch_steps] == ["gnc", "lm_cholesky", "lm_qr"]
+            assert graph.batch_steps[1]["converged"] is False
     np.testing.assert_allclose(errors[0], errors[1:], rtol=1e-9)
     for k in range(n):
         np.testing.assert_allclose(poses[0][k], poses[1][k], atol=1e-9)
+
+
+def test_a_batch_whose_cholesky_lm_converged_leaves_the_qr_pass_out():
+    """With extra factors the Cholesky LM is followed by a QR LM only where it stopped short: on
+    a loose bias walk it converges (damping lowered), no QR pass runs, and the estimate is a
+    QR-throughout batch's."""
+    poses = []
+    for qr in (False, True):
+        graph, truth = _chain_graph(isam_qr=True, qr=qr)
+        n = len(truth)
+        graph.add_edge(Edge(0, n - 1, "loop", np.linalg.inv(truth[0]) @ truth[n - 1], np.diag([1e4] * 3 + [1e3] * 3)))
+        bias, prior, walk = gtsam.imuBias.ConstantBias(), gtsam.noiseModel.Isotropic.Sigma(6, 1.0), \
+            gtsam.noiseModel.Isotropic.Sigma(6, 0.1)
+        graph.add_factor("imu_prior", gtsam.PriorFactorConstantBias(B(0), bias, prior), {B(0): bias})
+        for k in range(1, n):
+            graph.add_factor("imu", gtsam.BetweenFactorConstantBias(B(k - 1), B(k), bias, walk), {B(k): bias})
+        graph.update()
+        poses.append(graph.optimize_batch())
+        assert not graph.failures
+        assert [step["step"] for step in graph.batch_steps] == (["gnc", "lm_qr"] if qr else ["gnc", "lm_cholesky"])
+        assert qr or graph.batch_steps[1]["converged"] is True
+    for k in range(n):
+        np.testing.assert_allclose(poses[0][k], poses[1][k], atol=1e-6)
 
 
 def test_solver_failure_drops_the_offending_loop():
@@ -224,6 +250,22 @@ def test_solver_failure_drops_the_offending_loop():
     assert graph.isam_switched_to_qr is None  # not an indeterminate system: Cholesky goes on
     assert len(graph.estimate()) == 6
     assert np.isfinite(graph.error())
+
+
+def test_a_batch_retried_after_a_failure_logs_each_attempt():
+    """A loop to a node the batch does not have fails the first attempt; the retry without it is
+    logged as attempt 2 and reported under its own name, so a caller's per-step figures do not
+    mix the attempts."""
+    graph, _ = _chain_graph(6)
+    graph.add_edge(Edge(0, 99, "loop", np.eye(4), np.eye(6)))  # not in iSAM2 yet: the batch meets it first
+    done: list[str] = []
+    graph.optimize_batch(step_done=done.append)
+    assert done == ["lm_cholesky_attempt2"]
+    failed, solved = graph.batch_steps
+    assert failed["failed"].startswith("batch optimisation failed") and (failed["batch"], failed["attempt"]) == (1, 1)
+    assert (solved["step"], solved["batch"], solved["attempt"]) == ("lm_cholesky", 1, 2)
+    graph.optimize_batch(step_done=done.append)  # a second batch (as with GPS factors) counts on
+    assert done[-1] == "lm_cholesky" and graph.batch_steps[-1]["batch"] == 2
 
 
 def test_key_naming():

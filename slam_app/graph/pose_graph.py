@@ -378,27 +378,39 @@ class PoseGraph:
         kernel would, while a false one is switched off. Loops GNC rejects move to
         ``rejected``. With extra (IMU) factors an LM pass over the kept loops follows, since
         GNC's own LM stops short there. A solver failure drops the newest loop and retries.
-        Each step is logged in ``batch_steps``, and ``step_done(name)``, when given, is called
-        after it (``gnc``, ``lm_cholesky``, ``lm_qr``), so that the caller can measure each.
+        Each step is logged in ``batch_steps`` (with this batch's number, from 1, and the
+        attempt's; a failed attempt as ``failed``), and ``step_done(name)``, when given, is
+        called after it (``gnc``, ``lm_cholesky``, ``lm_qr``; ``_attempt<n>`` appended after a
+        retry), so that the caller can measure each.
         """
         self._current()
+        batch = 1 + max((step["batch"] for step in self.batch_steps), default=0)
+        attempt = 0
         while True:
+            attempt += 1
+            first = len(self.batch_steps)
+            done = step_done if step_done is None or attempt == 1 else \
+                (lambda name, suffix=f"_attempt{attempt}": step_done(name + suffix))
             try:
                 if any(e.kind in UNCERTAIN_KINDS for e in self.edges):
-                    gnc = self._step("gnc", lambda: (self._gnc(max_iterations), None), step_done)
+                    gnc = self._step("gnc", lambda: (self._gnc(max_iterations), None), done)
                     self._estimate = self._read(gnc)
                     if not self.extra_factors:
                         return self.estimate()
                     # with IMU factors GNC's LM stops short of the optimum (measured on the
                     # simulator: keyframes left 0.35 m off): GNC decides the loops, LM polishes
-                self._estimate = self._read(self._polish(max_iterations, step_done))
+                self._estimate = self._read(self._polish(max_iterations, done))
                 return self.estimate()
             except RuntimeError as exc:
                 message = f"batch optimisation failed: {_first_line(exc)}"
                 log.warning("%s", message)
                 self.failures.append(message)
+                self.batch_steps.append({"failed": message})
                 if not self._drop_newest_loop():
                     return self.estimate()
+            finally:
+                for step in self.batch_steps[first:]:
+                    step.update(batch=batch, attempt=attempt)
 
     def _step(self, name: str, solve: Callable[[], tuple[gtsam.Values, object]],
               step_done: Callable[[str], None] | None) -> gtsam.Values:
@@ -420,7 +432,9 @@ class PoseGraph:
         LM is followed by a QR LM from where it stopped: on their bias walks' conditioning
         (~1e10) Cholesky's LM can stop short of the optimum without failing (it raises its
         damping at each step it finds indeterminate); QR then goes on, and where Cholesky
-        reached the optimum QR stops after one iteration."""
+        reached the optimum QR stops after one iteration, so it is left out where the Cholesky
+        LM shows it converged: within its iterations with its damping back at or below where it
+        started (each indeterminate step it met raised the damping tenfold)."""
         graph, values = self.full_graph(), self.values_at(self._estimate)
 
         def lm(qr: bool, start: gtsam.Values) -> tuple[gtsam.Values, gtsam.LevenbergMarquardtOptimizer]:
@@ -429,6 +443,11 @@ class PoseGraph:
 
         if not self.qr:
             values = self._step("lm_cholesky", lambda: lm(False, values), step_done)
+            cholesky = self.batch_steps[-1]
+            cholesky["converged"] = (cholesky["iterations"] < max_iterations and cholesky["final_lambda"]
+                                     <= self._lm_params(max_iterations, False).getlambdaInitial())
+            if cholesky["converged"]:
+                return values
         if self.qr or self.extra_factors:
             values = self._step("lm_qr", lambda: lm(True, values), step_done)
         return values

@@ -439,12 +439,16 @@ class LidarMappingJob:
             self.slam.add_loop_edge(edge)
         batch_ended: list[float] = []  # when the batch ended (there is none without a pose graph)
 
+        last_step_end = [t0]
+
         def step_done(name: str) -> None:  # the batch's steps, then the whole batch
             now = time.perf_counter()
             if name == "batch":
                 batch_ended.append(now)
-            else:  # from the previous step's end (the first: the global guess included)
-                self.batch_steps_s[name] = now - (t0 + sum(self.batch_steps_s.values()))
+            else:  # from the previous step's end (the first: the global guess included; a failed
+                # attempt's time goes with the step after it)
+                self.batch_steps_s[name] = self.batch_steps_s.get(name, 0.0) + now - last_step_end[0]
+            last_step_end[0] = now
             self.memory.phase_ended(name)
 
         result = self.slam.finish(step_done)

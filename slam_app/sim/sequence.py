@@ -4,6 +4,7 @@ as TUM in the first lidar frame) and ``mav0/`` (EuRoC IMU + ground truth)."""
 
 from __future__ import annotations
 
+import fcntl
 import hashlib
 import json
 import logging
@@ -180,10 +181,16 @@ def _write_stereo(out: Path, world, config: SimConfig, rng: np.random.Generator)
 
 def cached_sequence(config: SimConfig, cache_dir: Path | None = None,
                     on_scan: Callable[[int, int], None] | None = None) -> Path:
-    """The sequence for ``config``, generated once per parameter set."""
+    """The sequence for ``config``, generated once per parameter set: processes that ask for
+    the same one at once (test workers, benches) wait for the first to write it, through a lock
+    file beside it (POSIX ``flock``)."""
     folder = (cache_dir or default_cache_dir()) / config.key()
     if (folder / "sim.json").is_file():
         return folder
     folder.parent.mkdir(parents=True, exist_ok=True)
-    log.info("simulating sequence %s into %s", config.key(), folder)
-    return generate(config, folder, on_scan)
+    with open(folder.with_name(f".{folder.name}.lock"), "a") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)  # released when the file closes
+        if (folder / "sim.json").is_file():  # another process wrote it meanwhile
+            return folder
+        log.info("simulating sequence %s into %s", config.key(), folder)
+        return generate(config, folder, on_scan)
