@@ -209,3 +209,32 @@ def test_a_rosette_sequence_profiles_as_a_non_repetitive_sensor(tmp_path):
     assert profiled.profile.pattern == "non_repetitive" and not profiled.profile.all_around
     assert profiled.config.lidar.odometry == "loam" and profiled.profile.per_point_times
     assert profiled.config.lidar.loam.sensor == "livox"  # kNN features: no rings
+
+
+@pytest.mark.sim
+def test_a_process_asking_for_a_sequence_being_written_waits_for_it(tmp_path):
+    """While one process holds the cache's lock (writing the sequence), another asking for the
+    same sequence waits and then reads it, without simulating it a second time."""
+    import fcntl
+    import subprocess
+    import sys
+    import time
+
+    config = SimConfig(duration_s=0.3)
+    folder = tmp_path / "cache" / config.key()
+    folder.parent.mkdir()
+    child = subprocess.Popen(
+        [sys.executable, "-c",
+         "from pathlib import Path; from slam_app.sim.sequence import SimConfig, cached_sequence\n"
+         "scans = []\nprint('ready', flush=True)\n"
+         f"out = cached_sequence(SimConfig(duration_s=0.3), Path({str(folder.parent)!r}),\n"
+         "                      lambda i, n: scans.append(i))\n"
+         "print(out, len(scans))"], stdout=subprocess.PIPE, text=True)
+    with open(folder.with_name(f".{folder.name}.lock"), "a") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        assert child.stdout.readline().strip() == "ready"
+        time.sleep(1.0)  # the child is at the lock by now; without it, it would be simulating
+        assert child.poll() is None  # still waiting
+        generate(config, folder)
+    out, simulated = child.communicate(timeout=60)[0].split()
+    assert child.returncode == 0 and out == str(folder) and simulated == "0"
