@@ -393,8 +393,8 @@ class PoseGraph:
                 (lambda name, suffix=f"_attempt{attempt}": step_done(name + suffix))
             try:
                 if any(e.kind in UNCERTAIN_KINDS for e in self.edges):
-                    gnc = self._step("gnc", lambda: (self._gnc(max_iterations), None), done)
-                    self._estimate = self._read(gnc)
+                    self._estimate = self._read(self._gnc(max_iterations))
+                    self._log_step("gnc", done)
                     if not self.extra_factors:
                         return self.estimate()
                     # with IMU factors GNC's LM stops short of the optimum (measured on the
@@ -412,12 +412,10 @@ class PoseGraph:
                 for step in self.batch_steps[first:]:
                     step.update(batch=batch, attempt=attempt)
 
-    def _step(self, name: str, solve: Callable[[], tuple[gtsam.Values, object]],
-              step_done: Callable[[str], None] | None) -> gtsam.Values:
-        """``solve()`` (the values, and the LM optimiser that made them or None) logged in
-        ``batch_steps`` (the optimiser's iterations, final damping and error), then
-        ``step_done(name)``."""
-        values, optimizer = solve()
+    def _log_step(self, name: str, step_done: Callable[[str], None] | None,
+                  optimizer: gtsam.LevenbergMarquardtOptimizer | None = None) -> dict:
+        """A step that just ended, logged in ``batch_steps`` (an LM step with its optimiser's
+        iterations, final damping and error), then ``step_done(name)``; the log's entry."""
         step: dict = {"step": name}
         if optimizer is not None:
             step.update(iterations=int(optimizer.iterations()), final_lambda=float(optimizer.lambda_()),
@@ -425,7 +423,7 @@ class PoseGraph:
         self.batch_steps.append(step)
         if step_done is not None:
             step_done(name)
-        return values
+        return step
 
     def _polish(self, max_iterations: int, step_done: Callable[[str], None] | None = None) -> gtsam.Values:
         """LM over the whole graph from the current estimate. With extra (IMU) factors a Cholesky
@@ -436,20 +434,19 @@ class PoseGraph:
         LM shows it converged: within its iterations with its damping back at or below where it
         started (each indeterminate step it met raised the damping tenfold)."""
         graph, values = self.full_graph(), self.values_at(self._estimate)
-
-        def lm(qr: bool, start: gtsam.Values) -> tuple[gtsam.Values, gtsam.LevenbergMarquardtOptimizer]:
-            optimizer = gtsam.LevenbergMarquardtOptimizer(graph, start, self._lm_params(max_iterations, qr))
-            return optimizer.optimize(), optimizer
-
         if not self.qr:
-            values = self._step("lm_cholesky", lambda: lm(False, values), step_done)
-            cholesky = self.batch_steps[-1]
-            cholesky["converged"] = (cholesky["iterations"] < max_iterations and cholesky["final_lambda"]
-                                     <= self._lm_params(max_iterations, False).getlambdaInitial())
-            if cholesky["converged"]:
+            params = self._lm_params(max_iterations, False)
+            optimizer = gtsam.LevenbergMarquardtOptimizer(graph, values, params)
+            values = optimizer.optimize()
+            step = self._log_step("lm_cholesky", step_done, optimizer)
+            step["converged"] = (step["iterations"] < max_iterations
+                                 and step["final_lambda"] <= params.getlambdaInitial())
+            if step["converged"]:
                 return values
         if self.qr or self.extra_factors:
-            values = self._step("lm_qr", lambda: lm(True, values), step_done)
+            optimizer = gtsam.LevenbergMarquardtOptimizer(graph, values, self._lm_params(max_iterations, True))
+            values = optimizer.optimize()
+            self._log_step("lm_qr", step_done, optimizer)
         return values
 
     def gnc_estimate(self, max_iterations: int = 100) -> dict[int, np.ndarray]:

@@ -437,26 +437,22 @@ class LidarMappingJob:
         t0 = time.perf_counter()
         for edge in self.inject_edges:
             self.slam.add_loop_edge(edge)
-        batch_ended: list[float] = []  # when the batch ended (there is none without a pose graph)
+        marks = [("start", t0)]  # (step, when it ended): the batch's steps, then "batch"
 
-        last_step_end = [t0]
-
-        def step_done(name: str) -> None:  # the batch's steps, then the whole batch
-            now = time.perf_counter()
-            if name == "batch":
-                batch_ended.append(now)
-            else:  # from the previous step's end (the first: the global guess included; a failed
-                # attempt's time goes with the step after it)
-                self.batch_steps_s[name] = self.batch_steps_s.get(name, 0.0) + now - last_step_end[0]
-            last_step_end[0] = now
+        def step_done(name: str) -> None:
+            marks.append((name, time.perf_counter()))
             self.memory.phase_ended(name)
 
         result = self.slam.finish(step_done)
         end = time.perf_counter()
-        split = batch_ended[0] if batch_ended else end
-        self.timer.add("optimize", split - t0)
-        if batch_ended:
-            self.timer.add("imu_edges", end - split)  # the IMU factors as edges (no IMU chain: about 0)
+        # each step from the previous one's end (the first: the global guess included; a failed
+        # attempt's time goes with the step after it)
+        self.batch_steps_s = {name: at - before for (_, before), (name, at) in zip(marks, marks[1:])
+                              if name != "batch"}
+        batch_end = next((at for name, at in marks if name == "batch"), None)  # None without a pose graph
+        self.timer.add("optimize", (batch_end or end) - t0)
+        if batch_end is not None:
+            self.timer.add("imu_edges", end - batch_end)  # the IMU factors as edges (no IMU chain: about 0)
         return result
 
     def write_graph(self, result: SlamResult) -> None:
