@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import argparse
 import json
+from dataclasses import dataclass
 from pathlib import Path
 
 import gtsam
@@ -28,11 +29,12 @@ from rich.console import Console
 from rich.table import Table
 
 from slam_app.datasets.kitti_raw import T_camrect_imu, imu_clock_offset, read_imu_noise, read_imu_table
-from slam_app.datasets.tracks import read_gtsam_stereo_factors
+from slam_app.datasets.tracks import StereoTrackRecording, read_gtsam_stereo_factors
 from slam_app.evaluation import ate
 from slam_app.imu.gyro_alignment import align_gyro, with_measured_gyro_noise
 from slam_app.imu.preintegration import combined_params
 from slam_app.trajectory import Trajectory, format_tum, read_kitti_poses
+from slam_app.types import ImuBatch, ImuNoise
 from slam_app.vio.stereo_smoother import first_covered_frame, smooth_stereo
 
 REPO = Path(__file__).resolve().parents[1]
@@ -40,30 +42,53 @@ DATA = REPO.parent / "shared" / "data" / "kitti00_imu_gps_gt"
 GTSAM_DATA = Path(gtsam.__file__).parent / "Data"
 
 
+@dataclass(frozen=True)
+class Kitti00Stereo:
+    recording: StereoTrackRecording
+    stamps: np.ndarray  # KITTI 00 times.txt, s, per frame number
+    reference: Trajectory  # the official GT (cam0)
+    imu: ImuBatch  # on the camera clock by the README's offset
+    noise: ImuNoise  # the data sheet's
+    T_imu_cam: np.ndarray
+    readme_offset_s: float
+    first_imu_frame: int  # index into recording.frames: the first one the IMU covers
+
+
+def load_kitti00() -> Kitti00Stereo:
+    """gtsam's KITTI 00 stereo tracks with the shared data's IMU, calibration and GT."""
+    recording = read_gtsam_stereo_factors(GTSAM_DATA / "VO_stereo_factors00.txt", GTSAM_DATA / "VO_calibration00.txt")
+    stamps = np.loadtxt(DATA / "KITTI_00_gt_times.txt")
+    raw_calib = DATA / "calib_2011_10_03_imu_velo_cam.txt"
+    offset = imu_clock_offset(raw_calib)
+    imu = read_imu_table(DATA / "KittiEquivBiasedImu.txt", time_offset_s=offset)
+    return Kitti00Stereo(recording, stamps, Trajectory(stamps, read_kitti_poses(DATA / "KITTI_00_gt.txt")), imu,
+                         read_imu_noise(DATA / "KittiEquivBiasedImu_metadata.txt"),
+                         np.linalg.inv(T_camrect_imu(raw_calib, DATA / "calib_odometry_seq00.txt")), offset,
+                         first_covered_frame(recording, stamps, imu))
+
+
+def _pair(result) -> tuple[Trajectory, float]:
+    return result.trajectory, result.seconds_per_keyframe
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, required=True)
     args = parser.parse_args()
-    recording = read_gtsam_stereo_factors(GTSAM_DATA / "VO_stereo_factors00.txt", GTSAM_DATA / "VO_calibration00.txt")
-    stamps = np.loadtxt(DATA / "KITTI_00_gt_times.txt")
-    reference = Trajectory(stamps, read_kitti_poses(DATA / "KITTI_00_gt.txt"))
-    raw_calib = DATA / "calib_2011_10_03_imu_velo_cam.txt"
-    offset = imu_clock_offset(raw_calib)
-    imu = read_imu_table(DATA / "KittiEquivBiasedImu.txt", time_offset_s=offset)
-    noise = read_imu_noise(DATA / "KittiEquivBiasedImu_metadata.txt")
-    T_imu_cam = np.linalg.inv(T_camrect_imu(raw_calib, DATA / "calib_odometry_seq00.txt"))
-    params = combined_params(noise)
-    k0 = first_covered_frame(recording, stamps, imu)
+    data = load_kitti00()
+    recording, stamps, reference, imu, noise, T_imu_cam = (data.recording, data.stamps, data.reference, data.imu,
+                                                          data.noise, data.T_imu_cam)
+    offset, params, k0 = data.readme_offset_s, combined_params(noise), data.first_imu_frame
     all_frames = list(range(len(recording.frames)))
     covered = all_frames[k0:]
-    vo_all, vo_all_time = smooth_stereo(recording, stamps, all_frames, None, None, None)
-    vo, vo_time = smooth_stereo(recording, stamps, covered, None, None, None)
-    vio, vio_time = smooth_stereo(recording, stamps, covered, imu, T_imu_cam, params)
+    vo_all, vo_all_time = _pair(smooth_stereo(recording, stamps, all_frames, None, None, None))
+    vo, vo_time = _pair(smooth_stereo(recording, stamps, covered, None, None, None))
+    vio, vio_time = _pair(smooth_stereo(recording, stamps, covered, imu, T_imu_cam, params))
     alignment = align_gyro(vo, imu, T_imu_cam[:3, :3])
     imu_aligned = imu.shifted(alignment.offset_s)
     calibrated_noise = with_measured_gyro_noise(noise, alignment)
-    vio_cal, vio_cal_time = smooth_stereo(recording, stamps, covered, imu_aligned, T_imu_cam,
-                                          combined_params(calibrated_noise))
+    vio_cal, vio_cal_time = _pair(smooth_stereo(recording, stamps, covered, imu_aligned, T_imu_cam,
+                                                combined_params(calibrated_noise)))
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "vo_tum.txt").write_text(format_tum(vo_all))
     (args.out / "vio_tum.txt").write_text(format_tum(vio))

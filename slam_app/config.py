@@ -338,6 +338,27 @@ class CameraConfig(_Strict):
         "None = estimate it from the tracks (PnP consistency of near and far points, no reference needed)")
 
 
+class VioConfig(_Strict):
+    """The smoother behind stereo VO and mono VIO (recordings without lidar)."""
+
+    backend: Literal["full", "fixed_lag"] = Field(
+        "full", description="full: iSAM2 over every keyframe; fixed_lag: gtsam's incremental fixed-lag smoother "
+        "over the last lag_s seconds (bounded per-frame latency, no whole-history refinement)")
+    lag_s: float | None = Field(None, gt=0, description="fixed-lag window in seconds; None: 4 s for mono VIO, "
+                                "0.5 s for stereo")
+    marginalise_step_s: float | None = Field(
+        None, ge=0, description="fixed lag: marginalise this many seconds of keyframes at a time (one long update "
+        "a step, short ones between); 0: every keyframe; None: 1 s (at most a quarter of the window) for mono "
+        "VIO, 0 for stereo")
+
+    @model_validator(mode="after")
+    def _step_inside_window(self) -> VioConfig:
+        if self.lag_s is not None and self.marginalise_step_s is not None and self.marginalise_step_s >= self.lag_s:
+            raise ValueError(f"vio.marginalise_step_s ({self.marginalise_step_s}) must be shorter than vio.lag_s "
+                             f"({self.lag_s})")
+        return self
+
+
 class MapConfig(_Strict):
     voxel_size: float = Field(0.2, gt=0, description="voxel of the global map.ply (m)")
 
@@ -430,6 +451,7 @@ class SlamConfig(_Strict):
     graph: GraphConfig = GraphConfig()
     loop: LoopConfig = LoopConfig()
     camera: CameraConfig = CameraConfig()
+    vio: VioConfig = VioConfig()
     map: MapConfig = MapConfig()
     localize: LocalizeConfig = LocalizeConfig()
     gps_ins: GpsInsConfig = GpsInsConfig()

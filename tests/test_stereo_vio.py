@@ -144,13 +144,13 @@ def test_calibrated_stereo_vio_beats_vo_on_real_kitti00(shared_data):
     frames = list(range(k0, len(recording.frames)))
     T_imu_cam = np.linalg.inv(T_camrect_imu(folder / "calib_2011_10_03_imu_velo_cam.txt",
                                             folder / "calib_odometry_seq00.txt"))
-    vo, _ = smooth_stereo(recording, stamps, frames, None, None, None)
+    vo = smooth_stereo(recording, stamps, frames, None, None, None).trajectory
     alignment = align_gyro(vo, imu, T_imu_cam[:3, :3])
     assert -0.01 < alignment.offset_s < 0.03
     noise = read_imu_noise(folder / "KittiEquivBiasedImu_metadata.txt")
     assert alignment.gyro_noise_density > 3 * noise.gyro_noise_density  # the data sheet is over-confident here
-    vio, _ = smooth_stereo(recording, stamps, frames, imu.shifted(alignment.offset_s), T_imu_cam,
-                           combined_params(with_measured_gyro_noise(noise, alignment)))
+    vio = smooth_stereo(recording, stamps, frames, imu.shifted(alignment.offset_s), T_imu_cam,
+                        combined_params(with_measured_gyro_noise(noise, alignment))).trajectory
     vo_ate = ate(vo, reference, "se3", max_diff=0.005).stats.rmse
     vio_ate = ate(vio, reference, "se3", max_diff=0.005).stats.rmse
     assert len(vio) == len(vo) == len(frames)

@@ -23,10 +23,10 @@ from slam_app.pipelines.lifecycle import run_lifecycle
 from slam_app.session import RunDirectory
 from slam_app.trajectory import Trajectory
 from slam_app.types import CameraFrame, ImuBatch, StereoCalibration
-from slam_app.vio.estimator import CameraRig, VioEstimator, VioOptions
+from slam_app.vio.estimator import CameraRig, VioEstimator, VioOptions, backend_summary
 from slam_app.vio.mono_vo import mono_vo
 from slam_app.vio.stereo import apply_disparity_offset, estimate_disparity_offset
-from slam_app.vio.stereo_smoother import smooth_stereo
+from slam_app.vio.stereo_smoother import smooth_stereo, stereo_options
 from slam_app.vio.tracking import FeatureTracker, TrackerOptions, camera_matrix, undistort_normalized
 
 log = logging.getLogger(__name__)
@@ -143,11 +143,16 @@ class VisualMappingJob:
             extra["stereo_disparity_offset_px"] = offset
             recording = StereoTrackRecording(stereo_calibration,
                                              list(enumerate(apply_disparity_offset(observations, offset))))
-            trajectory, _ = smooth_stereo(recording, stamp_array, list(range(len(observations))), None, None, None,
-                                          config.camera.measurement_sigma_px)
-            return trajectory, "se3", extra
+            vio = config.vio
+            options = stereo_options(False, vio.backend, 0.5 if vio.lag_s is None else vio.lag_s,
+                                     vio.marginalise_step_s or 0.0)
+            result = smooth_stereo(recording, stamp_array, list(range(len(observations))), None, None, None,
+                                   config.camera.measurement_sigma_px, options)
+            extra["vio"] = backend_summary(result.estimator, result.latency_s)
+            return result.trajectory, "se3", extra
         if self.mode == "mono_vio":
-            trajectory, estimator = _mono_vio(dataset, observations, stamp_array, self.calibration)
+            trajectory, estimator = _mono_vio(dataset, observations, stamp_array, self.calibration, config)
+            extra["vio"] = backend_summary(estimator)
             # the smoother as a pose graph (T_world_imu nodes): imu and vio edges per keyframe step
             edges = estimator.export_edges()
             graph_json_text, graph_g2o_text = trajectory_graph_texts(trajectory, edges)
@@ -174,7 +179,7 @@ def run_visual(dataset: Dataset, config: SlamConfig, run: RunDirectory, start: i
     return run_lifecycle(lambda: VisualMappingJob(dataset, config, run, start, max_frames, on_frame), config, run)
 
 
-def _mono_vio(dataset: Dataset, observations: list[dict], stamps: np.ndarray, calibration
+def _mono_vio(dataset: Dataset, observations: list[dict], stamps: np.ndarray, calibration, config: SlamConfig
               ) -> tuple[Trajectory, VioEstimator]:
     """cam0 tracks (undistorted to normalised coordinates) + IMU in the smart-factor smoother;
     attitude and gyro bias from the static start. Returns T_world_imu."""
@@ -185,7 +190,12 @@ def _mono_vio(dataset: Dataset, observations: list[dict], stamps: np.ndarray, ca
     T_base_imu = dataset.calibration.T_base_imu if dataset.calibration.T_base_imu is not None else np.eye(4)
     T_imu_cam = np.linalg.inv(T_base_imu) @ calibration.T_base_cam
     rig = CameraRig.mono(gtsam.Cal3_S2(1.0, 1.0, 0.0, 0.0, 0.0), T_imu_cam, sigma=1.0 / fx)
-    estimator = VioEstimator(combined_params(dataset.calibration.imu_noise), rig, VioOptions(keyframe_every=1))
+    vio = config.vio
+    lag_s = 4.0 if vio.lag_s is None else vio.lag_s
+    options = VioOptions(keyframe_every=1, backend=vio.backend, lag_s=lag_s,
+                         marginalise_step_s=min(1.0, lag_s / 4) if vio.marginalise_step_s is None
+                         else vio.marginalise_step_s)
+    estimator = VioEstimator(combined_params(dataset.calibration.imu_noise), rig, options)
     estimator.initialize(float(stamps[0]), init.T_world_imu(), np.zeros(3), init.bias())
     for stamp, frame in zip(stamps[1:], observations[1:]):
         if not frame:

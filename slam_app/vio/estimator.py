@@ -1,5 +1,7 @@
 """Keyframe visual-inertial smoother: CombinedImuFactor between keyframes and structureless
-(smart) projection factors for feature tracks, in iSAM2 over the whole history.
+(smart) projection factors for feature tracks, in iSAM2 over the whole history
+(``backend="full"``) or gtsam's incremental fixed-lag smoother over the last ``lag_s`` seconds
+(``backend="fixed_lag"``, see ``slam_app.vio.smoothers``).
 
 Input is feature tracks per frame, so that recorded tracks and a camera front-end go through
 the same door: landmark id -> ``(u, v)`` for a mono rig (normalised or pixel coordinates, as
@@ -9,6 +11,18 @@ both cameras of the rig (gtsam's Python wrapper has no smart *stereo* factor; th
 triangulates from both views and stays structureless). A track's smart factor enters
 iSAM2 once it has ``min_track_keyframes`` observations and is replaced (remove + add) at every
 keyframe that sees it again; a track longer than ``max_track_keyframes`` starts over.
+
+The fixed-lag window cannot marginalise smart factors (``slam_app.vio.smoothers``). Just before
+a keyframe leaves it, each smart factor on that keyframe either becomes an explicit landmark
+with one projection factor per observation (``window_tracks="landmarks"``,
+``slam_app.vio.landmarks``: then marginalised with the keyframes, nothing the camera saw is
+lost) or is rebuilt without the leaving keyframes (``"trim"``: those observations are dropped).
+A smart factor whose point does not triangulate at that moment (degenerate, an outlier) is
+trimmed in either mode. With the IMU, the window does not slide until the newest velocity is
+determined (``observable_velocity_sigma``): at a static start, vision has no parallax and
+marginalising then would freeze an unobservable state.
+
+Each keyframe's latency (``add_frame`` called -> its pose estimated) is in ``latency_seconds``.
 """
 
 from __future__ import annotations
@@ -24,6 +38,8 @@ from gtsam.symbol_shorthand import B, V, X
 from slam_app.graph import Edge, imu_edges, marginal_edges, velocity_bias_covariances
 from slam_app.imu.preintegration import bias_prior_noise, preintegrate
 from slam_app.types import ImuBatch
+from slam_app.vio.landmarks import LandmarkFactors
+from slam_app.vio.smoothers import FixedLagSmoother, FullSmoother, Smoother
 
 log = logging.getLogger(__name__)
 
@@ -46,7 +62,26 @@ class VioOptions:
     # that Cholesky calls indeterminate on EuRoC mono; with stereo rig factors (HESSIAN mode) it
     # is the other way round when the IMU is on (KITTI 00): measured, see bench/vio_kitti_stereo.py
     factorization: str = "QR"
-    final_batch: bool = False  # batch LM over the whole graph at the end
+    final_batch: bool = False  # batch LM over the whole graph at the end (full backend only)
+    backend: str = "full"  # "full": iSAM2 over every keyframe; "fixed_lag": the last lag_s seconds
+    lag_s: float = 2.0  # fixed-lag window (seconds of keyframes kept)
+    marginalise_step_s: float = 0.0  # fixed lag: marginalise this many seconds at a time (0: every keyframe)
+    # fixed lag: a smart factor about to lose its first keyframe becomes a landmark with projection
+    # factors ("landmarks": marginalised with the keyframes, nothing lost; for mono tracks) or
+    # drops its observations of the keyframes leaving ("trim": cheaper where a track has depth
+    # from each observation, a stereo rig, and many tracks make landmark marginals dense)
+    window_tracks: str = "landmarks"
+    # fixed lag with the IMU: nothing is marginalised until the newest velocity's marginal sigma
+    # (m/s, each axis) is below this, i.e. until vision has made the state observable
+    observable_velocity_sigma: float = 0.02
+
+    def __post_init__(self) -> None:
+        if self.backend not in ("full", "fixed_lag"):
+            raise ValueError(f"unknown VIO backend {self.backend!r}: full or fixed_lag")
+        if self.window_tracks not in ("landmarks", "trim"):
+            raise ValueError(f"unknown window_tracks {self.window_tracks!r}: landmarks or trim")
+        if self.backend == "fixed_lag" and self.final_batch:
+            raise ValueError("final_batch needs the whole graph: it is for the full backend")
 
 
 @dataclass(frozen=True, eq=False)
@@ -76,14 +111,15 @@ class CameraRig:
         return len(self.T_body_cams) == 2
 
 
-@dataclass
+@dataclass(eq=False)
 class _Track:
     observations: list[tuple[int, np.ndarray]] = field(default_factory=list)
     factor_index: int | None = None  # slot of its smart factor in iSAM2, once added
+    key: int | None = None  # fixed lag: its landmark, once the smart factor became one
 
 
 class VioEstimator:
-    """Full smoother over keyframes X(k) (T_world_imu), V(k), B(k)."""
+    """Smoother over keyframes X(k) (T_world_imu), V(k), B(k): every keyframe, or a window."""
 
     def __init__(self, imu_params: gtsam.PreintegrationCombinedParams, rig: CameraRig,
                  options: VioOptions | None = None) -> None:
@@ -112,11 +148,27 @@ class VioEstimator:
         isam_params = gtsam.ISAM2Params()
         isam_params.setRelinearizeThreshold(0.01)
         isam_params.setFactorization(self.options.factorization)
-        self.isam = gtsam.ISAM2(isam_params)
+        self.smoother: Smoother
+        if self.options.backend == "fixed_lag":
+            self.smoother = FixedLagSmoother(isam_params, self.options.lag_s, self.options.marginalise_step_s)
+            self.smoother.hold(self.options.use_imu)
+        else:
+            self.smoother = FullSmoother(isam_params)
         self.tracks: dict[int, _Track] = {}
+        self._ended: list[_Track] = []  # fixed lag: ended tracks whose smart factor is in the window
+        self._landmarks = LandmarkFactors(rig, prior_sigma_m=self.options.landmark_distance_threshold_m)
         self.stamps: list[float] = []
         self.frame_count = 0
-        self.update_seconds: list[float] = []
+        self.update_seconds: list[float] = []  # per keyframe: the smoother's update and its pose
+        self.latency_seconds: list[float] = []  # per keyframe: add_frame called -> its pose out
+        # fixed lag: per keyframe, its pose's 6x6 marginal covariance (gtsam's rotation, then
+        # translation) when it was last the window's oldest state
+        self.oldest_pose_covariances: dict[int, np.ndarray] = {}
+        self.marginal_seconds = 0.0  # spent on those marginals (after each keyframe's pose is out)
+        self._first_kept = 0  # fixed lag: the window's oldest keyframe
+        self.observable_from: int | None = None  # fixed lag: the keyframe from which the window slid
+        self.dropped_observations = 0  # fixed lag: observations taken off factors at the window's end
+        self._states: dict[int, tuple[gtsam.Pose3, np.ndarray | None, gtsam.imuBias.ConstantBias | None]] = {}
         self._state: gtsam.NavState | None = None
         self._previous_pose: gtsam.Pose3 | None = None  # keyframe before the last (constant velocity)
         self._bias = gtsam.imuBias.ConstantBias()
@@ -138,10 +190,11 @@ class VioEstimator:
             graph.add(gtsam.PriorFactorConstantBias(B(0), bias, bias_prior_noise()))
             values.insert(V(0), velocity)
             values.insert(B(0), bias)
-        self.isam.update(graph, values)
+        self.smoother.update(graph, values, {key: stamp for key in values.keys()}, [])
         self.stamps = [stamp]
         self._state = gtsam.NavState(pose, velocity)
         self._bias = bias
+        self._states[0] = (pose, velocity, bias) if self.options.use_imu else (pose, None, None)
 
     def add_frame(self, stamp: float, observations: dict[int, tuple[float, ...]], imu: ImuBatch | None,
                   T_prev_body_guess: np.ndarray | None = None) -> bool:
@@ -150,6 +203,7 @@ class VioEstimator:
         ``T_prev_body_guess`` (optional) is a motion guess from the previous keyframe's body frame
         to this one (e.g. stereo PnP); it replaces the IMU prediction as the initial value.
         Without a guess and without the IMU the prediction is constant velocity."""
+        received = time.perf_counter()
         self.frame_count += 1
         if (self.frame_count - 1) % self.options.keyframe_every != 0 or stamp <= self.stamps[-1]:
             return False
@@ -182,43 +236,143 @@ class VioEstimator:
             # guess fixes monocular gauge and scale numerically only
             graph.add(gtsam.PriorFactorPose3(X(k), predicted.pose(),
                                              gtsam.noiseModel.Diagonal.Sigmas(np.array([1.0] * 3 + [10.0] * 3))))
+        first_kept = self.smoother.first_kept(self.stamps, stamp)
+        if first_kept > 0 and k - first_kept + 1 < max(self.options.min_track_keyframes, 2):
+            raise ValueError(f"the fixed-lag window of {self.options.lag_s} s would hold {k - first_kept + 1} "
+                             f"keyframe(s) at {stamp:.3f} s (the last keyframe was at {self.stamps[-1]:.3f} s): "
+                             f"at least {max(self.options.min_track_keyframes, 2)} are needed")
         self.stamps.append(stamp)
         remove: list[int] = []
-        emitted: list[_Track] = []
+        emitted: list[tuple[_Track, int]] = []  # smart factors added, with their place in graph
+        new_stamps: dict[int, float] = {}
+        if first_kept > self._first_kept:
+            self._record_states(range(self._first_kept, first_kept))
+            self._first_kept = first_kept
         if self.options.use_vision:
             for landmark in list(self.tracks):  # tracks that ended: their last factor stays as it is
                 if landmark not in observations:
-                    del self.tracks[landmark]
+                    track = self.tracks.pop(landmark)
+                    if self.smoother.marginalises and track.factor_index is not None:
+                        self._ended.append(track)
+            if first_kept > 0:
+                self._leave_window(first_kept, stamp, graph, values, new_stamps, remove, emitted)
             for landmark, uv in observations.items():
                 track = self.tracks.setdefault(landmark, _Track())
+                if track.key is not None:  # a landmark already: one more projection factor
+                    graph.add(self._landmarks.factor(k, track.key, np.asarray(uv, float)))
+                    new_stamps[track.key] = stamp
+                    continue
                 track.observations.append((k, np.asarray(uv, float)))
                 if len(track.observations) >= self.options.min_track_keyframes:
                     # replace the track's smart factor with one holding every observation so far
                     if track.factor_index is not None:
                         remove.append(track.factor_index)
+                    emitted.append((track, graph.size()))
                     self._emit(track, graph)
-                    emitted.append(track)
                 if len(track.observations) >= self.options.max_track_keyframes:
                     del self.tracks[landmark]  # start a new track for this landmark
+                    if self.smoother.marginalises:
+                        self._ended.append(track)
         started = time.perf_counter()
-        result = self.isam.update(graph, values, remove)
-        new_indices = list(result.getNewFactorsIndices())
-        offset = graph.size() - len(emitted)  # smart factors were added after the IMU / prior factors
-        for i, track in enumerate(emitted):
-            track.factor_index = new_indices[offset + i]
-        estimate = self.isam.calculateEstimate()
-        self.update_seconds.append(time.perf_counter() - started)
+        new_stamps.update({key: stamp for key in values.keys() if key not in new_stamps})
+        new_indices = self.smoother.update(graph, values, new_stamps, remove)
+        for track, place in emitted:
+            track.factor_index = new_indices[place]
+        pose = self.smoother.pose(X(k))
         self._previous_pose = self._state.pose()
         if self.options.use_imu:
-            self._state = gtsam.NavState(estimate.atPose3(X(k)), estimate.atVector(V(k)))
-            self._bias = estimate.atConstantBias(B(k))
+            self._state = gtsam.NavState(pose, self.smoother.vector(V(k)))
+            self._bias = self.smoother.bias(B(k))
         else:
-            self._state = gtsam.NavState(estimate.atPose3(X(k)), predicted.velocity())
+            self._state = gtsam.NavState(pose, predicted.velocity())
+        done = time.perf_counter()
+        self.update_seconds.append(done - started)
+        self.latency_seconds.append(done - received)
+        if self.smoother.marginalises:
+            self._record_oldest_marginal(first_kept)
+            if self.smoother.holding:
+                self._release_when_observable(k)
         return True
 
-    def _emit(self, track: _Track, graph: gtsam.NonlinearFactorGraph) -> None:
-        if len(track.observations) < self.options.min_track_keyframes:
+    @property
+    def landmarks_made(self) -> int:
+        """Fixed lag: smart factors turned into landmarks so far."""
+        return self._landmarks.made
+
+    def _release_when_observable(self, k: int) -> None:
+        """Fixed lag: the window starts sliding once the newest velocity is determined."""
+        sigma = np.sqrt(np.diag(self.smoother.marginal_covariance(V(k))))
+        if sigma.max() < self.options.observable_velocity_sigma:
+            log.info("fixed-lag VIO: state observable at keyframe %d (%.2f s, velocity sigma %.3f m/s): "
+                     "the window slides from here", k, self.stamps[-1] - self.stamps[0], sigma.max())
+            self.observable_from = k
+            self.smoother.hold(False)
+
+    def _leave_window(self, first_kept: int, stamp: float, graph: gtsam.NonlinearFactorGraph,
+                      values: gtsam.Values, stamps: dict[int, float], remove: list[int],
+                      emitted: list[tuple[_Track, int]]) -> None:
+        """Before the keyframes ahead of ``first_kept`` are marginalised by this update: every
+        smart factor on one of them becomes a landmark at its triangulated point, with one
+        projection factor per observation (``slam_app.vio.landmarks``); a smart factor whose
+        point does not triangulate (degenerate, an outlier, behind a camera) loses the old
+        observations instead, and an ended track left with too few is dropped."""
+        window = gtsam.Values()  # the poses the smart factors' points are triangulated from
+        ended, self._ended = self._ended, []
+        for track in [*self.tracks.values(), *ended]:
+            if track.key is not None or track.observations[0][0] >= first_kept:
+                if track.key is None and track.factor_index is not None and track in ended:
+                    self._ended.append(track)  # wholly inside the window
+                continue
+            point = None
+            if track.factor_index is not None and self.options.window_tracks == "landmarks":
+                factor = self.smoother.factors().at(track.factor_index)
+                for key in factor.keys():
+                    if not window.exists(key):
+                        window.insert(key, self.smoother.pose(key))
+                triangulated = factor.point(window)
+                point = triangulated.get() if triangulated.valid() else None
+            if track.factor_index is not None:
+                remove.append(track.factor_index)
+                track.factor_index = None
+            if point is not None:
+                track.key = self._landmarks.new_key()
+                values.insert(track.key, point)
+                graph.add(self._landmarks.weak_prior(track.key, point))
+                last = track.observations[-1][0]
+                stamps[track.key] = max(self.stamps[last], self.stamps[first_kept])
+                for j, uv in track.observations:
+                    graph.add(self._landmarks.factor(j, track.key, uv))
+                track.observations = []
+                continue
+            kept = [(j, uv) for j, uv in track.observations if j >= first_kept]
+            self.dropped_observations += len(track.observations) - len(kept)
+            track.observations = kept
+            if track in ended and len(kept) >= self.options.min_track_keyframes:
+                emitted.append((track, graph.size()))
+                self._emit(track, graph)
+                self._ended.append(track)
+
+    def _record_states(self, keyframes: range) -> None:
+        """Keeps these keyframes' current state: called for the ones this update will
+        marginalise (their fixed-lag smoothed estimate) and, at the end, for the window's."""
+        for j in keyframes:
+            self._states[j] = (self.smoother.pose(X(j)),
+                               self.smoother.vector(V(j)) if self.options.use_imu else None,
+                               self.smoother.bias(B(j)) if self.options.use_imu else None)
+
+    def _record_oldest_marginal(self, first_kept: int) -> None:
+        """The pose marginal of the window's oldest state, once per state (when it became the
+        oldest: with a marginalisation step, once a step)."""
+        if first_kept in self.oldest_pose_covariances:
             return
+        started = time.perf_counter()
+        try:
+            self.oldest_pose_covariances[first_kept] = np.asarray(self.smoother.marginal_covariance(X(first_kept)))
+        except RuntimeError as exc:  # indeterminate: leave it out
+            log.debug("no marginal for keyframe %d: %s", first_kept, str(exc).strip().splitlines()[0])
+        self.marginal_seconds += time.perf_counter() - started
+
+    def _emit(self, track: _Track, graph: gtsam.NonlinearFactorGraph) -> None:
         if self.rig.is_stereo:
             factor = gtsam.SmartProjectionRigFactorPinholePoseCal3_S2(self.noise, self._camera_set, self.smart_params)
             for k, (u_left, u_right, v) in track.observations:
@@ -235,9 +389,11 @@ class VioEstimator:
         """Returns keyframe stamps (N,) and T_world_imu (N, 4, 4); with ``final_batch`` the
         iSAM2 estimate is refined by batch Levenberg-Marquardt over the whole graph (iSAM2 takes
         one Gauss-Newton step per keyframe)."""
-        self.isam.update()
-        estimate = self.isam.calculateEstimate()
-        factors = self.isam.getFactorsUnsafe()
+        if self.smoother.marginalises:
+            return self._finish_window()
+        self.smoother.update(gtsam.NonlinearFactorGraph(), gtsam.Values(), {}, [])
+        estimate = self.smoother.estimate()
+        factors = self.smoother.factors()
         graph = gtsam.NonlinearFactorGraph()
         for i in range(factors.size()):
             if factors.exists(i):
@@ -256,16 +412,35 @@ class VioEstimator:
         poses = np.stack([estimate.atPose3(X(k)).matrix() for k in range(len(self.stamps))])
         return np.asarray(self.stamps), poses
 
+    def _finish_window(self) -> tuple[np.ndarray, np.ndarray]:
+        """Fixed lag: each keyframe's last estimate while in the window (the window at the end
+        included); ``final_estimate`` holds them, ``final_graph`` stays None (the factors of
+        marginalised keyframes are gone)."""
+        k = len(self.stamps) - 1
+        self._record_states(range(self._first_kept, k + 1))
+        estimate = gtsam.Values()
+        for j, (pose, velocity, bias) in sorted(self._states.items()):
+            estimate.insert(X(j), pose)
+            if velocity is not None:
+                estimate.insert(V(j), velocity)
+                estimate.insert(B(j), bias)
+        self.final_estimate = estimate
+        poses = np.stack([self._states[j][0].matrix() for j in range(k + 1)])
+        return np.asarray(self.stamps), poses
+
     def export_edges(self) -> list[Edge]:
         """After ``finish``: the smoother as pose-graph edges between consecutive keyframes
         (T_world_imu nodes): kind ``imu`` (each IMU factor's predicted motion from the estimated
         state, with the preintegration noise and the velocity / bias marginals) and kind ``vio``
         (the estimated motion with the information of the whole smoother's joint marginal). When
-        gtsam cannot compute the marginals: imu edges with the preintegration noise only, no vio
-        edges, a warning."""
+        gtsam cannot compute the marginals, and with the fixed-lag backend: imu edges with the
+        preintegration noise only, no vio edges (a warning where the marginals failed)."""
         if self.final_estimate is None:
             raise RuntimeError("export_edges() needs finish() first")
         estimate = self.final_estimate
+        if self.final_graph is None:  # fixed lag: no joint marginals of marginalised keyframes
+            log.info("fixed-lag VIO: imu edges with the preintegration noise only, no vio edges")
+            return imu_edges(self._imu_steps, estimate, {})
         pairs = [(k - 1, k) for k in range(1, len(self.stamps))]
         try:
             marginals = gtsam.Marginals(self.final_graph, estimate)
@@ -276,3 +451,23 @@ class VioEstimator:
                         str(exc).strip().splitlines()[0])
             covariances, vio = {}, []
         return imu_edges(self._imu_steps, estimate, covariances) + vio
+
+
+def backend_summary(estimator: VioEstimator, latency_s: np.ndarray | None = None) -> dict:
+    """metrics.json's ``vio``: the backend, its window and each keyframe's latency in ms
+    (``latency_s``, else the estimator's own: tracks in -> pose out)."""
+    latency = 1e3 * np.asarray(estimator.latency_seconds if latency_s is None else latency_s, float)
+    options = estimator.options
+    summary: dict = {"backend": options.backend, "keyframes": len(estimator.stamps)}
+    if latency.size:
+        summary["latency_ms"] = {"median": round(float(np.median(latency)), 2),
+                                 "p95": round(float(np.percentile(latency, 95)), 2),
+                                 "max": round(float(latency.max()), 2)}
+    if estimator.smoother.marginalises:
+        sigmas = [float(np.sqrt(np.trace(c[3:, 3:]) / 3)) for c in estimator.oldest_pose_covariances.values()]
+        summary.update({
+            "lag_s": options.lag_s, "marginalise_step_s": options.marginalise_step_s,
+            "window_tracks": options.window_tracks, "sliding_from_keyframe": estimator.observable_from,
+            "landmarks": estimator.landmarks_made, "dropped_observations": estimator.dropped_observations,
+            "oldest_state_position_sigma_m_median": round(float(np.median(sigmas)), 4) if sigmas else None})
+    return summary

@@ -4,6 +4,7 @@ motion, a PnP motion guess per frame, the iSAM2 smoother of ``slam_app.vio.estim
 from __future__ import annotations
 
 import time
+from dataclasses import dataclass
 
 import gtsam
 import numpy as np
@@ -19,12 +20,25 @@ from slam_app.vio.stereo import motion_guess
 INIT_FRAMES = 5  # frames whose stereo motion gives the initial velocity and acceleration
 
 
-def stereo_options(use_imu: bool) -> VioOptions:
+@dataclass(frozen=True)
+class SmoothedStereo:
+    trajectory: Trajectory  # T_world_cam0 per keyframe
+    seconds_per_keyframe: float
+    latency_s: np.ndarray  # per keyframe after the first
+    estimator: VioEstimator
+
+
+def stereo_options(use_imu: bool, backend: str = "full", lag_s: float = 2.0,
+                   marginalise_step_s: float = 0.0) -> VioOptions:
     """Car-scale settings in pixels; the factorization is the one that does not call the graph
-    indeterminate in each mode on KITTI 00 (QR without IMU, Cholesky with it: measured)."""
+    indeterminate in each mode on KITTI 00 (QR without IMU, Cholesky with it: measured). In the
+    fixed-lag window the tracks are trimmed without the IMU (each stereo observation has its
+    depth) and become landmarks with it: trimmed, the IMU window was indeterminate after 16
+    keyframes on KITTI 00 with either factorization (bench/vio_backends.py)."""
     return VioOptions(use_imu=use_imu, keyframe_every=1, min_track_keyframes=2, landmark_distance_threshold_m=80.0,
                       outlier_threshold=5.0, rank_tolerance=1.0, velocity_prior_sigma=1.0,
-                      factorization="CHOLESKY" if use_imu else "QR")
+                      factorization="CHOLESKY" if use_imu else "QR", backend=backend, lag_s=lag_s,
+                      marginalise_step_s=marginalise_step_s, window_tracks="landmarks" if use_imu else "trim")
 
 
 def initial_motion(recording: StereoTrackRecording, stamps: np.ndarray, frames: list[int]
@@ -59,9 +73,11 @@ def first_covered_frame(recording: StereoTrackRecording, stamps: np.ndarray, imu
 def smooth_stereo(recording: StereoTrackRecording, stamps: np.ndarray, frames: list[int],
                   imu: ImuBatch | None, T_imu_cam: np.ndarray | None,
                   imu_params: gtsam.PreintegrationCombinedParams | None,
-                  measurement_sigma_px: float = 1.0) -> tuple[Trajectory, float]:
+                  measurement_sigma_px: float = 1.0, options: VioOptions | None = None
+                  ) -> SmoothedStereo:
     """Smooth ``frames`` (indices into ``recording.frames``; ``stamps[frame number]`` is its time,
-    s). Returns the left-camera poses ``T_world_cam0`` and the seconds per keyframe.
+    s). Returns the left-camera poses ``T_world_cam0``, the seconds per keyframe (the final step
+    included) and each keyframe's latency (tracks in -> pose out, the PnP guess included).
 
     Without ``imu`` the world is the first camera frame; with it the world is gravity-aligned (z
     up, yaw of the first IMU pose 0): roll and pitch from the specific force minus the visual
@@ -74,7 +90,7 @@ def smooth_stereo(recording: StereoTrackRecording, stamps: np.ndarray, frames: l
         raise ValueError("an IMU needs T_imu_cam and imu_params")
     T_body_cam = np.asarray(T_imu_cam, float) if use_imu else np.eye(4)
     rig = CameraRig.stereo(K, c.baseline, T_body_cam, sigma=measurement_sigma_px)
-    estimator = VioEstimator(imu_params, rig, stereo_options(use_imu))
+    estimator = VioEstimator(imu_params, rig, options or stereo_options(use_imu))
     velocity_cam0, accel_cam0 = initial_motion(recording, stamps, frames)
     T_world_body = np.eye(4)
     if use_imu:
@@ -89,12 +105,17 @@ def smooth_stereo(recording: StereoTrackRecording, stamps: np.ndarray, frames: l
     estimator.initialize(float(stamps[previous[0]]), T_world_body, velocity_world, gtsam.imuBias.ConstantBias())
     started = time.perf_counter()
     T_cam_body = np.linalg.inv(T_body_cam)
+    latency: list[float] = []
     for index in frames[1:]:
         frame = recording.frames[index]
+        received = time.perf_counter()
         T_cam_step = motion_guess(c, previous[1], frame[1])
         guess = None if T_cam_step is None else T_body_cam @ T_cam_step @ T_cam_body
-        estimator.add_frame(float(stamps[frame[0]]), frame[1], imu, guess)
+        guessed = time.perf_counter()
+        if estimator.add_frame(float(stamps[frame[0]]), frame[1], imu, guess):
+            latency.append(guessed - received + estimator.latency_seconds[-1])
         previous = frame
     keyframe_stamps, T_world_bodies = estimator.finish()
     per_keyframe = (time.perf_counter() - started) / max(len(keyframe_stamps) - 1, 1)
-    return Trajectory(keyframe_stamps, T_world_bodies @ T_body_cam), per_keyframe
+    return SmoothedStereo(Trajectory(keyframe_stamps, T_world_bodies @ T_body_cam), per_keyframe,
+                          np.asarray(latency), estimator)

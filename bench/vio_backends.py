@@ -1,0 +1,126 @@
+"""The VIO backends side by side on real tracks: the full smoother (iSAM2 over every keyframe)
+and the fixed-lag smoother (gtsam's IncrementalFixedLagSmoother), SE3 ATE and per-keyframe
+latency (tracks in -> pose out; for stereo the PnP motion guess included).
+
+    python bench/vio_backends.py [--out bench/results] [--lags 2,4,8] [--stereo-lags 0.5,1]
+
+Rows, each recording with every backend in one run:
+- eqvio: EuRoC V1_01, 30 s of real mono tracks + IMU (gtsam's eqvio_processed_30s.csv, the data
+  of bench/vio_eqvio.py), against vicon2gt; fixed lag at each of ``--lags`` (marginalised a
+  second at a time, the default for mono VIO) and at the first lag marginalising every keyframe.
+- KITTI 00 frames 17-153: gtsam's real stereo tracks (bench/vio_kitti_stereo.py), vision only
+  and with the real IMU (the clock offset and gyro noise measured against the VO, as that bench
+  does), against the official GT; fixed lag at each of ``--stereo-lags``.
+Prints one table and writes ``vio_backends_<stamp>.json``. The error-state EKF backend the issue
+names is not built: no row.
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+from pathlib import Path
+
+import gtsam
+from bench_json import write_results
+from rich.console import Console
+from rich.table import Table
+from vio_eqvio import DATA as SHARED
+from vio_eqvio import run as run_eqvio
+from vio_kitti_stereo import load_kitti00
+
+from slam_app.config import DatasetConfig
+from slam_app.datasets import open_dataset
+from slam_app.datasets.tracks import read_eqvio_csv
+from slam_app.evaluation import ate
+from slam_app.imu.gyro_alignment import align_gyro, with_measured_gyro_noise
+from slam_app.imu.preintegration import combined_params
+from slam_app.vio.estimator import VioOptions, backend_summary
+from slam_app.vio.stereo_smoother import smooth_stereo, stereo_options
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+def _row(recording: str, name: str, trajectory, reference, summary: dict, seconds_per_keyframe: float,
+         wall_s: float) -> dict:
+    result = ate(trajectory, reference, "se3", max_diff=0.005)
+    return {"recording": recording, "backend": name, "ate_rmse_m": result.stats.rmse, "ate_max_m": result.stats.max,
+            "ms_per_keyframe": 1e3 * seconds_per_keyframe, "wall_s": wall_s, **summary}
+
+
+def eqvio_rows(lags: list[float]) -> list[dict]:
+    recording = read_eqvio_csv(Path(gtsam.__file__).parent / "Data" / "eqvio_processed_30s.csv")
+    euroc = open_dataset(SHARED / "euroc_v101_micro",
+                         DatasetConfig(gt_path=str(SHARED / "euroc_v101_micro" / "groundtruth_vicon2gt.csv")))
+    noise = euroc.calibration.imu_noise
+    variants = {"full": VioOptions()}
+    for lag in lags:
+        variants[f"fixed_lag {lag:g} s"] = VioOptions(backend="fixed_lag", lag_s=lag, marginalise_step_s=1.0)
+    variants[f"fixed_lag {lags[0]:g} s, every keyframe"] = VioOptions(backend="fixed_lag", lag_s=lags[0])
+    rows = []
+    for name, options in variants.items():
+        started = time.perf_counter()
+        trajectory, per_keyframe, estimator = run_eqvio(recording, noise, options)
+        rows.append(_row("eqvio mono VIO", name, trajectory, euroc.ground_truth, backend_summary(estimator),
+                         per_keyframe, time.perf_counter() - started))
+        Console().print(f"{rows[-1]['recording']}, {name}: ATE {rows[-1]['ate_rmse_m']:.4f} m")
+    return rows
+
+
+def kitti_rows(lags: list[float]) -> list[dict]:
+    data = load_kitti00()
+    frames = list(range(len(data.recording.frames)))[data.first_imu_frame:]
+    vo = smooth_stereo(data.recording, data.stamps, frames, None, None, None).trajectory
+    alignment = align_gyro(vo, data.imu, data.T_imu_cam[:3, :3])
+    imu = data.imu.shifted(alignment.offset_s)
+    params = combined_params(with_measured_gyro_noise(data.noise, alignment))
+    rows = []
+    for label, use_imu in (("KITTI 00 stereo VO", False), ("KITTI 00 stereo VIO", True)):
+        variants = {"full": stereo_options(use_imu)}
+        for lag in lags:
+            variants[f"fixed_lag {lag:g} s"] = stereo_options(use_imu, "fixed_lag", lag)
+        for name, options in variants.items():
+            started = time.perf_counter()
+            try:
+                result = smooth_stereo(data.recording, data.stamps, frames, imu if use_imu else None,
+                                       data.T_imu_cam if use_imu else None, params if use_imu else None,
+                                       options=options)
+            except RuntimeError as exc:  # gtsam: indeterminate system; a finding, reported
+                rows.append({"recording": label, "backend": name, "error": str(exc).strip().splitlines()[0]})
+                Console().print(f"{label}, {name}: failed: {rows[-1]['error']}")
+                continue
+            rows.append(_row(label, name, result.trajectory, data.reference,
+                             backend_summary(result.estimator, result.latency_s), result.seconds_per_keyframe,
+                             time.perf_counter() - started))
+            Console().print(f"{label}, {name}: ATE {rows[-1]['ate_rmse_m']:.4f} m")
+    return rows
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", type=Path, default=REPO / "bench" / "results")
+    parser.add_argument("--lags", default="2,4,8", help="fixed-lag windows (s) for the mono VIO")
+    parser.add_argument("--stereo-lags", default="0.5,1", help="fixed-lag windows (s) for KITTI 00 stereo")
+    args = parser.parse_args()
+    rows = eqvio_rows([float(x) for x in args.lags.split(",")])
+    rows += kitti_rows([float(x) for x in args.stereo_lags.split(",")])
+    table = Table(title="VIO backends on real tracks (SE3 ATE; latency = tracks in -> pose out)")
+    for column in ("recording", "backend", "ATE m", "latency ms median / p95 / max", "ms / keyframe",
+                   "keyframes", "landmarks", "sliding from"):
+        table.add_column(column)
+    for row in rows:
+        if "error" in row:
+            table.add_row(row["recording"], row["backend"], "failed", row["error"][:60], "", "", "", "")
+            continue
+        latency = row.get("latency_ms", {})
+        table.add_row(row["recording"], row["backend"], f"{row['ate_rmse_m']:.4f}",
+                      f"{latency.get('median', 0):.1f} / {latency.get('p95', 0):.1f} / {latency.get('max', 0):.1f}",
+                      f"{row['ms_per_keyframe']:.1f}", str(row["keyframes"]), str(row.get("landmarks", "")),
+                      str(row.get("sliding_from_keyframe", "")))
+    Console(width=170).print(table)
+    path = write_results(args.out, "vio_backends", {"rows": rows})
+    Console().print(f"wrote {path}")
+
+
+if __name__ == "__main__":
+    main()
