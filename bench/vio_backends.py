@@ -3,14 +3,17 @@ and the fixed-lag smoother (gtsam's IncrementalFixedLagSmoother), SE3 ATE and pe
 latency (tracks in -> pose out; for stereo the PnP motion guess included).
 
     python bench/vio_backends.py [--out bench/results] [--lags 2,4,8] [--stereo-lags 0.5,1]
+                                 [--recordings eqvio,kitti00]
 
 Rows, each recording with every backend in one run:
 - eqvio: EuRoC V1_01, 30 s of real mono tracks + IMU (gtsam's eqvio_processed_30s.csv, the data
   of bench/vio_eqvio.py), against vicon2gt; fixed lag at each of ``--lags`` (marginalised a
-  second at a time, the default for mono VIO) and at the first lag marginalising every keyframe.
+  second at a time, the default for mono VIO), at the first lag marginalising every keyframe and
+  at the second sliding from the first keyframe (not waiting for the state to be observable).
 - KITTI 00 frames 17-153: gtsam's real stereo tracks (bench/vio_kitti_stereo.py), vision only
   and with the real IMU (the clock offset and gyro noise measured against the VO, as that bench
-  does), against the official GT; fixed lag at each of ``--stereo-lags``.
+  does), against the official GT; fixed lag at each of ``--stereo-lags``, and with the IMU at the
+  last one with the tracks trimmed instead of turned into landmarks.
 Prints one table and writes ``vio_backends_<stamp>.json``. The error-state EKF backend the issue
 names is not built: no row.
 """
@@ -22,6 +25,7 @@ import time
 from pathlib import Path
 
 import gtsam
+import numpy as np
 from bench_json import write_results
 from rich.console import Console
 from rich.table import Table
@@ -44,8 +48,11 @@ REPO = Path(__file__).resolve().parents[1]
 def _row(recording: str, name: str, trajectory, reference, summary: dict, seconds_per_keyframe: float,
          wall_s: float) -> dict:
     result = ate(trajectory, reference, "se3", max_diff=0.005)
-    return {"recording": recording, "backend": name, "ate_rmse_m": result.stats.rmse, "ate_max_m": result.stats.max,
-            "ms_per_keyframe": 1e3 * seconds_per_keyframe, "wall_s": wall_s, **summary}
+    errors = np.asarray(result.errors)
+    tenths = [float(np.sqrt(np.mean(part**2))) for part in np.array_split(errors, 10)]
+    return {"recording": recording, "variant": name, "ate_rmse_m": result.stats.rmse, "ate_max_m": result.stats.max,
+            "ate_rmse_by_tenth_m": tenths, "ms_per_keyframe": 1e3 * seconds_per_keyframe, "wall_s": wall_s,
+            **summary}
 
 
 def eqvio_rows(lags: list[float]) -> list[dict]:
@@ -56,7 +63,10 @@ def eqvio_rows(lags: list[float]) -> list[dict]:
     variants = {"full": VioOptions()}
     for lag in lags:
         variants[f"fixed_lag {lag:g} s"] = VioOptions(backend="fixed_lag", lag_s=lag, marginalise_step_s=1.0)
-    variants[f"fixed_lag {lags[0]:g} s, every keyframe"] = VioOptions(backend="fixed_lag", lag_s=lags[0])
+    variants[f"fixed_lag {lags[0]:g} s, every keyframe"] = VioOptions(backend="fixed_lag", lag_s=lags[0],
+                                                                  marginalise_step_s=0.0)
+    variants[f"fixed_lag {lags[1]:g} s, sliding from the start"] = VioOptions(
+        backend="fixed_lag", lag_s=lags[1], marginalise_step_s=1.0, observable_velocity_sigma=float("inf"))
     rows = []
     for name, options in variants.items():
         started = time.perf_counter()
@@ -79,6 +89,10 @@ def kitti_rows(lags: list[float]) -> list[dict]:
         variants = {"full": stereo_options(use_imu)}
         for lag in lags:
             variants[f"fixed_lag {lag:g} s"] = stereo_options(use_imu, "fixed_lag", lag)
+        if use_imu:  # with the IMU the tracks become landmarks; trimmed instead:
+            trimmed = stereo_options(use_imu, "fixed_lag", lags[-1])
+            trimmed.window_tracks = "trim"
+            variants[f"fixed_lag {lags[-1]:g} s, tracks trimmed"] = trimmed
         for name, options in variants.items():
             started = time.perf_counter()
             try:
@@ -86,7 +100,7 @@ def kitti_rows(lags: list[float]) -> list[dict]:
                                        data.T_imu_cam if use_imu else None, params if use_imu else None,
                                        options=options)
             except RuntimeError as exc:  # gtsam: indeterminate system; a finding, reported
-                rows.append({"recording": label, "backend": name, "error": str(exc).strip().splitlines()[0]})
+                rows.append({"recording": label, "variant": name, "error": str(exc).strip().splitlines()[0]})
                 Console().print(f"{label}, {name}: failed: {rows[-1]['error']}")
                 continue
             rows.append(_row(label, name, result.trajectory, data.reference,
@@ -101,19 +115,28 @@ def main() -> None:
     parser.add_argument("--out", type=Path, default=REPO / "bench" / "results")
     parser.add_argument("--lags", default="2,4,8", help="fixed-lag windows (s) for the mono VIO")
     parser.add_argument("--stereo-lags", default="0.5,1", help="fixed-lag windows (s) for KITTI 00 stereo")
+    parser.add_argument("--recordings", default="eqvio,kitti00", help="which rows: eqvio, kitti00 or both")
     args = parser.parse_args()
-    rows = eqvio_rows([float(x) for x in args.lags.split(",")])
-    rows += kitti_rows([float(x) for x in args.stereo_lags.split(",")])
+    chosen = set(args.recordings.split(","))
+    if not chosen or chosen - {"eqvio", "kitti00"}:
+        parser.error(f"--recordings takes eqvio and / or kitti00, not {args.recordings!r}")
+    lags = [float(x) for x in args.lags.split(",")]
+    if len(lags) < 2:
+        parser.error("--lags needs at least two windows")
+    rows = eqvio_rows(lags) if "eqvio" in chosen else []
+    rows += kitti_rows([float(x) for x in args.stereo_lags.split(",")]) if "kitti00" in chosen else []
     table = Table(title="VIO backends on real tracks (SE3 ATE; latency = tracks in -> pose out)")
-    for column in ("recording", "backend", "ATE m", "latency ms median / p95 / max", "ms / keyframe",
-                   "keyframes", "landmarks", "sliding from"):
+    for column in ("recording", "variant", "ATE m", "ATE first / last tenth", "latency ms median / p95 / max",
+                   "ms / keyframe", "keyframes", "landmarks", "sliding from"):
         table.add_column(column)
     for row in rows:
         if "error" in row:
-            table.add_row(row["recording"], row["backend"], "failed", row["error"][:60], "", "", "", "")
+            table.add_row(row["recording"], row["variant"], "failed", row["error"][:60], "", "", "", "", "")
             continue
         latency = row.get("latency_ms", {})
-        table.add_row(row["recording"], row["backend"], f"{row['ate_rmse_m']:.4f}",
+        tenths = row["ate_rmse_by_tenth_m"]
+        table.add_row(row["recording"], row["variant"], f"{row['ate_rmse_m']:.4f}",
+                      f"{tenths[0]:.3f} / {tenths[-1]:.3f}",
                       f"{latency.get('median', 0):.1f} / {latency.get('p95', 0):.1f} / {latency.get('max', 0):.1f}",
                       f"{row['ms_per_keyframe']:.1f}", str(row["keyframes"]), str(row.get("landmarks", "")),
                       str(row.get("sliding_from_keyframe", "")))

@@ -351,11 +351,20 @@ class VioConfig(_Strict):
         "a step, short ones between); 0: every keyframe; None: 1 s (at most a quarter of the window) for mono "
         "VIO, 0 for stereo")
 
+    def window(self, rig: Literal["mono", "stereo"]) -> tuple[float, float]:
+        """(lag_s, marginalise_step_s) for a rig, the defaults filled in."""
+        lag_s = self.lag_s if self.lag_s is not None else (4.0 if rig == "mono" else 0.5)
+        if self.marginalise_step_s is not None:
+            return lag_s, self.marginalise_step_s
+        return lag_s, min(1.0, lag_s / 4) if rig == "mono" else 0.0
+
     @model_validator(mode="after")
     def _step_inside_window(self) -> VioConfig:
-        if self.lag_s is not None and self.marginalise_step_s is not None and self.marginalise_step_s >= self.lag_s:
-            raise ValueError(f"vio.marginalise_step_s ({self.marginalise_step_s}) must be shorter than vio.lag_s "
-                             f"({self.lag_s})")
+        for rig in ("mono", "stereo"):
+            lag_s, step_s = self.window(rig)
+            if step_s >= lag_s:
+                raise ValueError(f"vio.marginalise_step_s ({step_s}) must be shorter than the window "
+                                 f"(vio.lag_s: {lag_s} for {rig} cameras)")
         return self
 
 

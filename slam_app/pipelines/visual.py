@@ -143,9 +143,7 @@ class VisualMappingJob:
             extra["stereo_disparity_offset_px"] = offset
             recording = StereoTrackRecording(stereo_calibration,
                                              list(enumerate(apply_disparity_offset(observations, offset))))
-            vio = config.vio
-            options = stereo_options(False, vio.backend, 0.5 if vio.lag_s is None else vio.lag_s,
-                                     vio.marginalise_step_s or 0.0)
+            options = stereo_options(False, config.vio.backend, *config.vio.window("stereo"))
             result = smooth_stereo(recording, stamp_array, list(range(len(observations))), None, None, None,
                                    config.camera.measurement_sigma_px, options)
             extra["vio"] = backend_summary(result.estimator, result.latency_s)
@@ -190,11 +188,8 @@ def _mono_vio(dataset: Dataset, observations: list[dict], stamps: np.ndarray, ca
     T_base_imu = dataset.calibration.T_base_imu if dataset.calibration.T_base_imu is not None else np.eye(4)
     T_imu_cam = np.linalg.inv(T_base_imu) @ calibration.T_base_cam
     rig = CameraRig.mono(gtsam.Cal3_S2(1.0, 1.0, 0.0, 0.0, 0.0), T_imu_cam, sigma=1.0 / fx)
-    vio = config.vio
-    lag_s = 4.0 if vio.lag_s is None else vio.lag_s
-    options = VioOptions(keyframe_every=1, backend=vio.backend, lag_s=lag_s,
-                         marginalise_step_s=min(1.0, lag_s / 4) if vio.marginalise_step_s is None
-                         else vio.marginalise_step_s)
+    lag_s, step_s = config.vio.window("mono")
+    options = VioOptions(keyframe_every=1, backend=config.vio.backend, lag_s=lag_s, marginalise_step_s=step_s)
     estimator = VioEstimator(combined_params(dataset.calibration.imu_noise), rig, options)
     estimator.initialize(float(stamps[0]), init.T_world_imu(), np.zeros(3), init.bias())
     for stamp, frame in zip(stamps[1:], observations[1:]):

@@ -64,8 +64,8 @@ class VioOptions:
     factorization: str = "QR"
     final_batch: bool = False  # batch LM over the whole graph at the end (full backend only)
     backend: str = "full"  # "full": iSAM2 over every keyframe; "fixed_lag": the last lag_s seconds
-    lag_s: float = 2.0  # fixed-lag window (seconds of keyframes kept)
-    marginalise_step_s: float = 0.0  # fixed lag: marginalise this many seconds at a time (0: every keyframe)
+    lag_s: float = 4.0  # fixed-lag window (seconds of keyframes kept)
+    marginalise_step_s: float = 1.0  # fixed lag: marginalise this many seconds at a time (0: every keyframe)
     # fixed lag: a smart factor about to lose its first keyframe becomes a landmark with projection
     # factors ("landmarks": marginalised with the keyframes, nothing lost; for mono tracks) or
     # drops its observations of the keyframes leaving ("trim": cheaper where a track has depth
@@ -151,7 +151,8 @@ class VioEstimator:
         self.smoother: Smoother
         if self.options.backend == "fixed_lag":
             self.smoother = FixedLagSmoother(isam_params, self.options.lag_s, self.options.marginalise_step_s)
-            self.smoother.hold(self.options.use_imu)
+            if self.options.use_imu:
+                self.smoother.hold()
         else:
             self.smoother = FullSmoother(isam_params)
         self.tracks: dict[int, _Track] = {}
@@ -162,11 +163,16 @@ class VioEstimator:
         self.update_seconds: list[float] = []  # per keyframe: the smoother's update and its pose
         self.latency_seconds: list[float] = []  # per keyframe: add_frame called -> its pose out
         # fixed lag: per keyframe, its pose's 6x6 marginal covariance (gtsam's rotation, then
-        # translation) when it was last the window's oldest state
+        # translation) when it first became the window's oldest state
         self.oldest_pose_covariances: dict[int, np.ndarray] = {}
-        self.marginal_seconds = 0.0  # spent on those marginals (after each keyframe's pose is out)
+        # spent on those marginals and on the held start's velocity marginals (after each
+        # keyframe's pose is out: not in latency_seconds)
+        self.marginal_seconds = 0.0
         self._first_kept = 0  # fixed lag: the window's oldest keyframe
-        self.observable_from: int | None = None  # fixed lag: the keyframe from which the window slid
+        # fixed lag: the keyframe from which the window slides (0 without the IMU: no wait); None
+        # while the state is not yet observable
+        self.sliding_from: int | None = None if self.options.use_imu else 0
+        self.window_keyframes_max = 1  # fixed lag: the most keyframes the window held after an update
         self.dropped_observations = 0  # fixed lag: observations taken off factors at the window's end
         self._states: dict[int, tuple[gtsam.Pose3, np.ndarray | None, gtsam.imuBias.ConstantBias | None]] = {}
         self._state: gtsam.NavState | None = None
@@ -210,6 +216,11 @@ class VioEstimator:
         if imu is None and self.options.use_imu:
             raise ValueError("use_imu is set but no IMU samples were given")
         k = len(self.stamps)
+        first_kept = self.smoother.first_kept(self.stamps, stamp)
+        if first_kept > 0 and k - first_kept + 1 < max(self.options.min_track_keyframes, 2):
+            raise ValueError(f"the fixed-lag window of {self.options.lag_s} s would hold {k - first_kept + 1} "
+                             f"keyframe(s) at {stamp:.3f} s (the last keyframe was at {self.stamps[-1]:.3f} s): "
+                             f"at least {max(self.options.min_track_keyframes, 2)} are needed")
         graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
         pim = preintegrate(imu, self.stamps[-1], stamp, self._bias, self.params) if imu is not None else None
         if T_prev_body_guess is not None:
@@ -236,11 +247,6 @@ class VioEstimator:
             # guess fixes monocular gauge and scale numerically only
             graph.add(gtsam.PriorFactorPose3(X(k), predicted.pose(),
                                              gtsam.noiseModel.Diagonal.Sigmas(np.array([1.0] * 3 + [10.0] * 3))))
-        first_kept = self.smoother.first_kept(self.stamps, stamp)
-        if first_kept > 0 and k - first_kept + 1 < max(self.options.min_track_keyframes, 2):
-            raise ValueError(f"the fixed-lag window of {self.options.lag_s} s would hold {k - first_kept + 1} "
-                             f"keyframe(s) at {stamp:.3f} s (the last keyframe was at {self.stamps[-1]:.3f} s): "
-                             f"at least {max(self.options.min_track_keyframes, 2)} are needed")
         self.stamps.append(stamp)
         remove: list[int] = []
         emitted: list[tuple[_Track, int]] = []  # smart factors added, with their place in graph
@@ -255,7 +261,7 @@ class VioEstimator:
                     if self.smoother.marginalises and track.factor_index is not None:
                         self._ended.append(track)
             if first_kept > 0:
-                self._leave_window(first_kept, stamp, graph, values, new_stamps, remove, emitted)
+                self._leave_window(first_kept, graph, values, new_stamps, remove, emitted)
             for landmark, uv in observations.items():
                 track = self.tracks.setdefault(landmark, _Track())
                 if track.key is not None:  # a landmark already: one more projection factor
@@ -289,10 +295,21 @@ class VioEstimator:
         self.update_seconds.append(done - started)
         self.latency_seconds.append(done - received)
         if self.smoother.marginalises:
+            self.window_keyframes_max = max(self.window_keyframes_max, k - first_kept + 1)
             self._record_oldest_marginal(first_kept)
             if self.smoother.holding:
                 self._release_when_observable(k)
         return True
+
+    def window_keyframes(self) -> range:
+        """The keyframes the smoother holds now (all of them for the full backend)."""
+        return range(self._first_kept, len(self.stamps))
+
+    def smart_factor_slots(self) -> list[int]:
+        """The smoother's factor slots that hold this estimator's smart factors (live tracks and,
+        with the fixed lag, ended tracks whose factor is still in the window)."""
+        tracks = [*self.tracks.values(), *self._ended]
+        return sorted(t.factor_index for t in tracks if t.factor_index is not None)
 
     @property
     def landmarks_made(self) -> int:
@@ -301,56 +318,72 @@ class VioEstimator:
 
     def _release_when_observable(self, k: int) -> None:
         """Fixed lag: the window starts sliding once the newest velocity is determined."""
-        sigma = np.sqrt(np.diag(self.smoother.marginal_covariance(V(k))))
-        if sigma.max() < self.options.observable_velocity_sigma:
+        started = time.perf_counter()
+        try:
+            sigma = float(np.sqrt(np.diag(self.smoother.marginal_covariance(V(k)))).max())
+        except RuntimeError as exc:  # indeterminate: not determined yet
+            log.debug("no velocity marginal at keyframe %d: %s", k, str(exc).strip().splitlines()[0])
+            sigma = float("inf")
+        self.marginal_seconds += time.perf_counter() - started
+        if sigma < self.options.observable_velocity_sigma:
             log.info("fixed-lag VIO: state observable at keyframe %d (%.2f s, velocity sigma %.3f m/s): "
-                     "the window slides from here", k, self.stamps[-1] - self.stamps[0], sigma.max())
-            self.observable_from = k
-            self.smoother.hold(False)
+                     "the window slides from here", k, self.stamps[-1] - self.stamps[0], sigma)
+            self.sliding_from = k
+            self.smoother.release()
 
-    def _leave_window(self, first_kept: int, stamp: float, graph: gtsam.NonlinearFactorGraph,
-                      values: gtsam.Values, stamps: dict[int, float], remove: list[int],
-                      emitted: list[tuple[_Track, int]]) -> None:
-        """Before the keyframes ahead of ``first_kept`` are marginalised by this update: every
-        smart factor on one of them becomes a landmark at its triangulated point, with one
-        projection factor per observation (``slam_app.vio.landmarks``); a smart factor whose
-        point does not triangulate (degenerate, an outlier, behind a camera) loses the old
-        observations instead, and an ended track left with too few is dropped."""
+    def _leave_window(self, first_kept: int, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
+                      stamps: dict[int, float], remove: list[int], emitted: list[tuple[_Track, int]]) -> None:
+        """Before the keyframes ahead of ``first_kept`` are marginalised by this update, every
+        smart factor on one of them is removed. With ``window_tracks="landmarks"`` its track
+        becomes a landmark at the factor's triangulated point, one projection factor per
+        observation (``slam_app.vio.landmarks``), stamped with its last observation's keyframe
+        or, for an ended track, the window's oldest kept one. Otherwise (``"trim"``, or a point
+        that does not triangulate: degenerate, an outlier, behind a camera) the track keeps
+        only its observations in the window: a live one is re-added with its new observation,
+        an ended one now, if it has enough left. A track too short for a factor is trimmed too."""
+        factors = self.smoother.factors()
         window = gtsam.Values()  # the poses the smart factors' points are triangulated from
+        for track in self.tracks.values():
+            if track.key is None and track.observations[0][0] < first_kept:
+                self._take_off_window(track, first_kept, factors, window, graph, values, stamps, remove)
         ended, self._ended = self._ended, []
-        for track in [*self.tracks.values(), *ended]:
-            if track.key is not None or track.observations[0][0] >= first_kept:
-                if track.key is None and track.factor_index is not None and track in ended:
-                    self._ended.append(track)  # wholly inside the window
-                continue
-            point = None
-            if track.factor_index is not None and self.options.window_tracks == "landmarks":
-                factor = self.smoother.factors().at(track.factor_index)
+        for track in ended:
+            if track.observations[0][0] >= first_kept:
+                self._ended.append(track)  # wholly inside the window
+            elif (not self._take_off_window(track, first_kept, factors, window, graph, values, stamps, remove)
+                  and len(track.observations) >= self.options.min_track_keyframes):
+                emitted.append((track, graph.size()))
+                self._emit(track, graph)
+                self._ended.append(track)
+
+    def _take_off_window(self, track: _Track, first_kept: int, factors: gtsam.NonlinearFactorGraph,
+                         window: gtsam.Values, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values,
+                         stamps: dict[int, float], remove: list[int]) -> bool:
+        """One track of ``_leave_window``; True when it became a landmark, False when trimmed."""
+        point = None
+        if track.factor_index is not None:
+            if self.options.window_tracks == "landmarks":
+                factor = factors.at(track.factor_index)
                 for key in factor.keys():
                     if not window.exists(key):
                         window.insert(key, self.smoother.pose(key))
                 triangulated = factor.point(window)
                 point = triangulated.get() if triangulated.valid() else None
-            if track.factor_index is not None:
-                remove.append(track.factor_index)
-                track.factor_index = None
-            if point is not None:
-                track.key = self._landmarks.new_key()
-                values.insert(track.key, point)
-                graph.add(self._landmarks.weak_prior(track.key, point))
-                last = track.observations[-1][0]
-                stamps[track.key] = max(self.stamps[last], self.stamps[first_kept])
-                for j, uv in track.observations:
-                    graph.add(self._landmarks.factor(j, track.key, uv))
-                track.observations = []
-                continue
+            remove.append(track.factor_index)
+            track.factor_index = None
+        if point is None:
             kept = [(j, uv) for j, uv in track.observations if j >= first_kept]
             self.dropped_observations += len(track.observations) - len(kept)
             track.observations = kept
-            if track in ended and len(kept) >= self.options.min_track_keyframes:
-                emitted.append((track, graph.size()))
-                self._emit(track, graph)
-                self._ended.append(track)
+            return False
+        track.key = self._landmarks.new_key()
+        values.insert(track.key, point)
+        graph.add(self._landmarks.weak_prior(track.key, point))
+        stamps[track.key] = max(self.stamps[track.observations[-1][0]], self.stamps[first_kept])
+        for j, uv in track.observations:
+            graph.add(self._landmarks.factor(j, track.key, uv))
+        track.observations = []
+        return True
 
     def _record_states(self, keyframes: range) -> None:
         """Keeps these keyframes' current state: called for the ones this update will
@@ -386,9 +419,10 @@ class VioEstimator:
         graph.add(factor)
 
     def finish(self) -> tuple[np.ndarray, np.ndarray]:
-        """Returns keyframe stamps (N,) and T_world_imu (N, 4, 4); with ``final_batch`` the
-        iSAM2 estimate is refined by batch Levenberg-Marquardt over the whole graph (iSAM2 takes
-        one Gauss-Newton step per keyframe)."""
+        """Returns keyframe stamps (N,) and T_world_imu (N, 4, 4). Full backend: the iSAM2
+        estimate, with ``final_batch`` refined by batch Levenberg-Marquardt over the whole graph
+        (iSAM2 takes one Gauss-Newton step per keyframe). Fixed lag: each keyframe's estimate
+        just before it was marginalised (the window at the end: its final estimate)."""
         if self.smoother.marginalises:
             return self._finish_window()
         self.smoother.update(gtsam.NonlinearFactorGraph(), gtsam.Values(), {}, [])
@@ -467,7 +501,8 @@ def backend_summary(estimator: VioEstimator, latency_s: np.ndarray | None = None
         sigmas = [float(np.sqrt(np.trace(c[3:, 3:]) / 3)) for c in estimator.oldest_pose_covariances.values()]
         summary.update({
             "lag_s": options.lag_s, "marginalise_step_s": options.marginalise_step_s,
-            "window_tracks": options.window_tracks, "sliding_from_keyframe": estimator.observable_from,
+            "window_tracks": options.window_tracks, "sliding_from_keyframe": estimator.sliding_from,
+            "window_keyframes_max": estimator.window_keyframes_max,
             "landmarks": estimator.landmarks_made, "dropped_observations": estimator.dropped_observations,
             "oldest_state_position_sigma_m_median": round(float(np.median(sigmas)), 4) if sigmas else None})
     return summary

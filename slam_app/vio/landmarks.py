@@ -8,7 +8,9 @@ factor while all its keyframes are in the window, where the smart factor's own t
 and outlier checks keep a badly placed point out of the estimate, and turns into a landmark
 with the smart factor's point just before its first keyframe leaves the window. The landmark's
 factors are then marginalised with the keyframes, and the landmark once its last observation
-has left the window: what the camera saw stays in the estimate.
+(for a track that had already ended, the window's oldest keyframe when it turned) has left the
+window: what the camera saw of it stays in the estimate. (A track still too short for a
+factor loses its observations that leave.)
 """
 
 from __future__ import annotations

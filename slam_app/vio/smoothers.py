@@ -3,7 +3,7 @@
 
 Both take one update per keyframe (new factors, new values with their stamps, factor slots to
 remove) and answer the current estimate. The fixed-lag smoother marginalises every variable
-older than ``newest stamp - lag_s`` at the end of each update (with ``step_s``, a step's worth
+older than ``newest stamp - lag_s`` at the end of each update (with ``marginalise_step_s``, a step's worth
 at a time); ``first_kept`` says which keyframes an update will marginalise, so that the caller
 can take its smart factors off them first: gtsam's smart factors cannot be marginalised (the
 variable index asserts, gtsam issue 1976).
@@ -20,6 +20,7 @@ import numpy as np
 
 class Smoother(Protocol):
     marginalises: bool  # whether updates marginalise old variables
+    holding: bool  # whether marginalising is held back for now
 
     def update(self, graph: gtsam.NonlinearFactorGraph, values: gtsam.Values, stamps: dict[int, float],
                remove: list[int]) -> list[int]:
@@ -38,6 +39,8 @@ class Smoother(Protocol):
     def factors(self) -> gtsam.NonlinearFactorGraph:
         """The factors the smoother holds (removed slots are empty)."""
 
+    def marginal_covariance(self, key: int) -> np.ndarray: ...
+
     def first_kept(self, stamps: list[float], stamp: float) -> int:
         """Of the keyframes at ``stamps`` (ascending), the index of the first one an update at
         ``stamp`` keeps (the ones before it are marginalised by that update)."""
@@ -47,9 +50,13 @@ class FullSmoother:
     """iSAM2 over every keyframe: nothing is marginalised."""
 
     marginalises = False
+    holding = False
 
     def __init__(self, params: gtsam.ISAM2Params) -> None:
         self.isam = gtsam.ISAM2(params)
+
+    def marginal_covariance(self, key):
+        return self.isam.marginalCovariance(key)
 
     def update(self, graph, values, stamps, remove):
         return list(self.isam.update(graph, values, remove).getNewFactorsIndices())
@@ -78,19 +85,27 @@ class FixedLagSmoother:
 
     marginalises = True
 
-    def __init__(self, params: gtsam.ISAM2Params, lag_s: float, step_s: float = 0.0) -> None:
-        if not lag_s > 0 or not 0 <= step_s < lag_s:
-            raise ValueError(f"the fixed-lag window must be positive and longer than its marginalisation step, "
-                             f"not {lag_s!r} s and {step_s!r} s")
-        self.lag_s, self.step_s = lag_s, step_s
+    def __init__(self, params: gtsam.ISAM2Params, lag_s: float, marginalise_step_s: float = 0.0) -> None:
+        if not lag_s > 0 or not 0 <= marginalise_step_s < lag_s:
+            raise ValueError(f"the fixed-lag window (lag_s {lag_s!r} s) must be positive and longer than its "
+                             f"marginalisation step (marginalise_step_s {marginalise_step_s!r} s)")
+        self.lag_s, self.step_s = lag_s, marginalise_step_s
         self.holding = False
         self.smoother = gtsam.IncrementalFixedLagSmoother(lag_s, params)
 
-    def hold(self, holding: bool) -> None:
-        """While holding, nothing is marginalised (the window grows): for the start, until the
+    def hold(self) -> None:
+        """Marginalise nothing until ``release`` (the window grows): for the start, until the
         state is observable."""
-        self.holding = holding
-        self.smoother.setSmootherLag(1e12 if holding else self.lag_s)
+        self.holding = True
+        self.smoother.setSmootherLag(1e12)
+
+    def release(self) -> None:
+        self.holding = False
+        self.smoother.setSmootherLag(self.lag_s)
+
+    def held_stamps(self) -> dict[int, float]:
+        """Key -> the stamp the smoother has for it (a step's start with a step), every key held."""
+        return dict(self.smoother.timestamps())
 
     def _epoch(self, stamp: float) -> float:
         """The stamp the smoother is given: with a step, the start of the step it falls in, so

@@ -28,7 +28,7 @@ class SmoothedStereo:
     estimator: VioEstimator
 
 
-def stereo_options(use_imu: bool, backend: str = "full", lag_s: float = 2.0,
+def stereo_options(use_imu: bool, backend: str = "full", lag_s: float = 0.5,
                    marginalise_step_s: float = 0.0) -> VioOptions:
     """Car-scale settings in pixels; the factorization is the one that does not call the graph
     indeterminate in each mode on KITTI 00 (QR without IMU, Cholesky with it: measured). In the
