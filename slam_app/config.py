@@ -331,6 +331,9 @@ class CameraConfig(_Strict):
     fb_threshold_px: float = Field(1.0, gt=0, description="forward-backward KLT check")
     ransac_threshold_px: float = Field(1.0, gt=0, description="essential-matrix RANSAC")
     use_imu: bool = Field(True, description="visual-inertial when the recording has an IMU")
+    height_m: float | None = Field(
+        None, gt=0, description="the camera's height above the ground (m): monocular VO without an IMU takes its "
+        "metric scale from the ground plane below the horizon (KITTI: 1.65); None: up to scale")
     stereo: bool = Field(True, description="use a rectified right camera when there is one")
     measurement_sigma_px: float = Field(1.0, gt=0)
     stereo_disparity_offset_px: float | None = Field(

@@ -11,7 +11,8 @@ from slam_app.datasets import open_dataset
 from slam_app.errors import InputError
 from slam_app.evaluation import ate
 from slam_app.types import CameraFrame
-from slam_app.vio.mono_vo import mono_vo
+from slam_app.vio.ground_scale import ground_height, scale_from_heights, scaled
+from slam_app.vio.mono_vo import mono_vo, mono_vo_ground
 from slam_app.vio.tracking import (
     FeatureTracker,
     TrackerOptions,
@@ -124,6 +125,49 @@ def test_euroc_map_runs_vio_from_the_cli(shared_data, tmp_path):
     assert steps >= 30 and kinds.count("imu") == kinds.count("vio") == steps
     assert metrics["graph_edges"] == {"imu": steps, "vio": steps}
     assert (out / "graph.g2o").read_text().count("EDGE_SE3:QUAT") == 2 * steps
+
+
+def test_ground_height_of_a_known_plane():
+    """Points on a road 1.65 m below the camera, pitched 4 deg, with clutter above the horizon and
+    off the plane: the height is the plane's distance, to the noise."""
+    rng = np.random.default_rng(5)
+    pitch = np.radians(4.0)
+    normal = np.array([0.0, np.cos(pitch), np.sin(pitch)])  # camera frame, y down
+    x, z = rng.uniform(-6, 6, 300), rng.uniform(4, 30, 300)
+    y = (1.65 - normal[2] * z) / normal[1]  # on the plane n.p = 1.65
+    road = np.column_stack([x, y, z]) + rng.normal(0, 0.01, (300, 3))
+    clutter = np.column_stack([rng.uniform(-6, 6, 150), rng.uniform(-3, 1.0, 150), rng.uniform(4, 30, 150)])
+    height = ground_height(np.vstack([road, clutter]), np.random.default_rng(0))
+    assert height == pytest.approx(1.65, abs=0.01)
+    assert ground_height(clutter[clutter[:, 1] < 0], np.random.default_rng(0)) is None  # nothing below the horizon
+    with pytest.raises(ValueError, match="no frame pair held a ground plane"):
+        scale_from_heights(np.full(5, np.nan), 1.65)
+
+
+def test_kitti07_scale_from_the_camera_height(kitti07):
+    """AFIT's known-height scale on real KITTI 07 images: within 5 % of the true scale (the
+    Sim3 alignment's), and the metric trajectory's SE3 ATE close to the Sim3 one."""
+    dataset, K, observations = kitti07
+    trajectory, heights = mono_vo_ground(observations, dataset.stamps, K)
+    assert trajectory.poses == pytest.approx(mono_vo(observations, dataset.stamps, K).poses)
+    sim3 = ate(trajectory, dataset.ground_truth, "sim3", max_diff=0.01)
+    ground = scale_from_heights(heights, 1.65)
+    assert ground.frames_with_ground > 100
+    assert abs(ground.scale / sim3.scale - 1) < 0.05
+    metric = ate(scaled(trajectory, ground.scale), dataset.ground_truth, "se3", max_diff=0.01)
+    assert metric.stats.rmse < 2.0 * sim3.stats.rmse + 0.5
+
+
+def test_kitti07_metric_mono_vo_from_the_cli(shared_data, tmp_path):
+    config = tmp_path / "height.yaml"
+    config.write_text("camera:\n  height_m: 1.65\n")
+    out = tmp_path / "k07"
+    result = run_cli("map", shared_data / "kitti07_mono_160", "--out", out, "--config", config)
+    assert result.returncode == 0, result.stderr
+    metrics = json.loads((out / "metrics.json").read_text())
+    assert metrics["pipeline"] == "mono_vo" and metrics["evaluation"]["ate"]["alignment"] == "se3"
+    assert metrics["ground_scale"]["frame_pairs_with_ground"] > 100
+    assert metrics["evaluation"]["ate"]["rmse"] < 3.0
 
 
 def test_orb_mode_tracks(kitti07):

@@ -24,7 +24,8 @@ from slam_app.session import RunDirectory
 from slam_app.trajectory import Trajectory
 from slam_app.types import CameraFrame, ImuBatch, StereoCalibration
 from slam_app.vio.estimator import CameraRig, VioEstimator, VioOptions, backend_summary
-from slam_app.vio.mono_vo import mono_vo
+from slam_app.vio.ground_scale import scale_from_heights, scaled
+from slam_app.vio.mono_vo import mono_vo_ground
 from slam_app.vio.stereo import apply_disparity_offset, estimate_disparity_offset
 from slam_app.vio.stereo_smoother import smooth_stereo, stereo_options
 from slam_app.vio.tracking import FeatureTracker, TrackerOptions, camera_matrix, undistort_normalized
@@ -158,7 +159,20 @@ class VisualMappingJob:
             self.run.write_text("graph.g2o", graph_g2o_text)
             extra["graph_edges"] = {kind: sum(e.kind == kind for e in edges) for kind in ("imu", "vio")}
             return trajectory, "se3", extra
-        return mono_vo(observations, stamp_array, self.K, config.camera.ransac_threshold_px), "sim3", extra
+        trajectory, heights = mono_vo_ground(observations, stamp_array, self.K, config.camera.ransac_threshold_px)
+        if config.camera.height_m is None:
+            return trajectory, "sim3", extra
+        try:
+            ground = scale_from_heights(heights, config.camera.height_m)
+        except ValueError as exc:
+            raise InputError(self.dataset.path, str(exc)) from exc
+        log.info("monocular scale from the camera height (%.2f m): %.4f m per VO unit, %d of %d frame pairs "
+                 "with a ground plane", config.camera.height_m, ground.scale, ground.frames_with_ground,
+                 ground.frame_pairs)
+        extra["ground_scale"] = {"camera_height_m": config.camera.height_m, "m_per_vo_unit": ground.scale,
+                                 "frame_pairs_with_ground": ground.frames_with_ground,
+                                 "frame_pairs": ground.frame_pairs, "height_spread": ground.height_spread}
+        return scaled(trajectory, ground.scale), "se3", extra
 
     def write_partial(self) -> None:
         """Nothing is estimated before the end: tracks alone are not written."""

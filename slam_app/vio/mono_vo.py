@@ -1,6 +1,8 @@
 """Monocular visual odometry from feature tracks: two-view geometry per frame pair (essential
 matrix, refined), the translation scale carried from pair to pair by the depths of the points
-both pairs triangulate in their shared frame. Up to one global scale (the first step is 1)."""
+both pairs triangulate in their shared frame. Up to one global scale (the first step is 1);
+``mono_vo_ground`` also gives, per pair, the camera's height above the ground plane in the VO's
+units (``slam_app.vio.ground_scale``), from which a known camera height gives metres."""
 
 from __future__ import annotations
 
@@ -9,6 +11,7 @@ import logging
 import numpy as np
 
 from slam_app.trajectory import Trajectory
+from slam_app.vio.ground_scale import ground_height
 from slam_app.vio.tracking import essential_ransac
 
 log = logging.getLogger(__name__)
@@ -17,7 +20,15 @@ log = logging.getLogger(__name__)
 def mono_vo(observations: list[dict[int, tuple[float, float]]], stamps: np.ndarray, K: np.ndarray,
             threshold_px: float = 1.0, min_common: int = 8) -> Trajectory:
     """``T_world_cam`` per frame (world = first camera frame, the first step has unit length)."""
+    return mono_vo_ground(observations, stamps, K, threshold_px, min_common)[0]
+
+
+def mono_vo_ground(observations: list[dict[int, tuple[float, float]]], stamps: np.ndarray, K: np.ndarray,
+                   threshold_px: float = 1.0, min_common: int = 8, seed: int = 0) -> tuple[Trajectory, np.ndarray]:
+    """``mono_vo``'s trajectory and, per frame pair (k-1, k), the height of camera k-1 above the
+    ground plane its triangulated points hold, in the trajectory's units (NaN: no plane)."""
     poses = [np.eye(4)]
+    heights = np.full(max(len(observations) - 1, 0), np.nan)
     scale = 1.0
     depth_in_previous: dict[int, float] = {}  # this pair's points, depth in its first frame, absolute units
     for k in range(1, len(observations)):
@@ -32,6 +43,7 @@ def mono_vo(observations: list[dict[int, tuple[float, float]]], stamps: np.ndarr
             poses.append(poses[-1] @ step)
             depth_in_previous = {}
             continue
+        height_unit = ground_height(pose.points_a, np.random.default_rng(seed + k))  # unit baseline
         ids = np.array(common)[pose.inliers]
         depth_unit = pose.points_a[:, 2]  # frame k-1, unit baseline
         if k > 1:
@@ -40,10 +52,12 @@ def mono_vo(observations: list[dict[int, tuple[float, float]]], stamps: np.ndarr
                 scale = float(np.median(ratios))
             else:
                 log.warning("frame %d: %d points to carry the scale; keeping the previous one", k, len(ratios))
+        if height_unit is not None:  # in the trajectory's units: this pair's scale
+            heights[k - 1] = height_unit * scale
         T_b_a = np.eye(4)
         T_b_a[:3, :3] = pose.R_b_a
         T_b_a[:3, 3] = scale * pose.t_b_a
         poses.append(poses[-1] @ np.linalg.inv(T_b_a))
         points_b = (pose.points_a * scale) @ pose.R_b_a.T + scale * pose.t_b_a  # frame k, absolute
         depth_in_previous = {int(i): float(z) for i, z in zip(ids, points_b[:, 2]) if z > 0}
-    return Trajectory(np.asarray(stamps, float)[:len(poses)], np.stack(poses))
+    return Trajectory(np.asarray(stamps, float)[:len(poses)], np.stack(poses)), heights
