@@ -50,20 +50,26 @@ def frontend_row(mode: str, camera_height_m: float, folder: str = "kitti07_mono_
     for k in range(1, len(observations)):
         common = [i for i in observations[k] if i in observations[k - 1]]
         carried.append(len(common))
-        relative = essential_ransac(np.array([observations[k - 1][i] for i in common]),
-                                    np.array([observations[k][i] for i in common]), K, 1.0, seed=k)
+        relative = essential_ransac(np.array([observations[k - 1][i] for i in common]).reshape(-1, 2),
+                                    np.array([observations[k][i] for i in common]).reshape(-1, 2), K, 1.0, seed=k)
+        if relative is None:  # no two-view geometry: counted, not an error figure
+            errors.append(np.nan)
+            continue
         R_gt = (np.linalg.inv(poses[k]) @ poses[k - 1])[:3, :3]
         errors.append(np.degrees(Rotation.from_matrix(relative.R_b_a.T @ R_gt).magnitude()))
     trajectory, heights = mono_vo_ground(observations, dataset.stamps, K)
     sim3 = ate(trajectory, dataset.ground_truth, "sim3", max_diff=0.01)
-    ground = scale_from_heights(heights, camera_height_m)
+    # min_pairs=1: the bench reports a scale from however few pairs (the pipeline needs 10)
+    ground = scale_from_heights(heights, camera_height_m, min_pairs=1, min_fraction=0.0)
     metric = ate(scaled(trajectory, ground.scale), dataset.ground_truth, "se3", max_diff=0.01)
-    return {"recording": folder, "front_end": mode, "rotation_error_median_deg": float(np.median(errors)),
-            "rotation_error_max_deg": float(np.max(errors)), "tracks_carried_median": float(np.median(carried)),
+    return {"recording": folder, "front_end": mode, "rotation_error_median_deg": float(np.nanmedian(errors)),
+            "rotation_error_max_deg": float(np.nanmax(errors)), "pairs_without_geometry": int(np.isnan(errors).sum()),
+            "tracks_carried_median": float(np.median(carried)),
             "sim3_ate_m": sim3.stats.rmse, "true_scale": float(sim3.scale), "height_scale": ground.scale,
             "height_scale_error": ground.scale / float(sim3.scale) - 1.0,
             "median_height_scale_error": ground.median_scale / float(sim3.scale) - 1.0,
             "frame_pairs_with_ground": ground.frames_with_ground, "frame_pairs": ground.frame_pairs,
+            "heights_in_true_metres": [float(h) for h in heights * float(sim3.scale)],
             "height_se3_ate_m": metric.stats.rmse, "tracking_ms_per_frame": ms_per_frame}
 
 

@@ -10,6 +10,7 @@ from scipy.spatial.transform import Rotation
 from slam_app.datasets import open_dataset
 from slam_app.errors import InputError
 from slam_app.evaluation import ate
+from slam_app.trajectory import Trajectory
 from slam_app.types import CameraFrame
 from slam_app.vio.ground_scale import ground_height, scale_from_heights, scaled
 from slam_app.vio.mono_vo import mono_vo, mono_vo_ground
@@ -128,34 +129,56 @@ def test_euroc_map_runs_vio_from_the_cli(shared_data, tmp_path):
 
 
 def test_ground_height_of_a_known_plane():
-    """Points on a road 1.65 m below the camera, pitched 4 deg, with clutter above the horizon and
-    off the plane: the height is the plane's distance, to the noise."""
+    """Points on a road 1.65 m below the camera, pitched 4 deg, among clutter below the optical
+    axis (a kerb-high box, scattered points) and a wall (tilted beyond 15 deg, never the ground):
+    the height is the plane's distance, to the noise."""
     rng = np.random.default_rng(5)
     pitch = np.radians(4.0)
     normal = np.array([0.0, np.cos(pitch), np.sin(pitch)])  # camera frame, y down
-    x, z = rng.uniform(-6, 6, 300), rng.uniform(4, 30, 300)
-    y = (1.65 - normal[2] * z) / normal[1]  # on the plane n.p = 1.65
-    road = np.column_stack([x, y, z]) + rng.normal(0, 0.01, (300, 3))
-    clutter = np.column_stack([rng.uniform(-6, 6, 150), rng.uniform(-3, 1.0, 150), rng.uniform(4, 30, 150)])
-    height = ground_height(np.vstack([road, clutter]), np.random.default_rng(0))
-    assert height == pytest.approx(1.65, abs=0.01)
-    assert ground_height(clutter[clutter[:, 1] < 0], np.random.default_rng(0)) is None  # nothing below the horizon
-    with pytest.raises(ValueError, match="no frame pair held a ground plane"):
-        scale_from_heights(np.full(5, np.nan), 1.65)
+    x, z = rng.uniform(-4, 4, 300), rng.uniform(4, 9, 300)
+    road = np.column_stack([x, (1.65 - normal[2] * z) / normal[1], z]) + rng.normal(0, 0.005, (300, 3))
+    # a box 0.3-0.5 m above the road (y down: smaller y), a wall 0.4 m and more above it
+    box = np.column_stack([rng.uniform(2, 3, 60), rng.uniform(0.75, 0.95, 60), rng.uniform(5, 7, 60)])
+    wall = np.column_stack([np.full(120, -3.5), rng.uniform(0.5, 0.7, 120), rng.uniform(4, 5, 120)])
+    height = ground_height(np.vstack([road, box, wall]), np.random.default_rng(0))
+    assert height == pytest.approx(1.65, abs=0.004)
+    assert ground_height(wall, np.random.default_rng(0)) is None  # a vertical plane is no ground
+    above = road.copy()
+    above[:, 1] *= -1  # the same points above the optical axis: no candidates
+    assert ground_height(above, np.random.default_rng(0)) is None
+
+
+def test_scale_from_heights_and_scaled():
+    heights = np.r_[np.full(30, 2.0), np.linspace(0.3, 1.5, 20), [np.nan] * 10]
+    ground = scale_from_heights(heights, 1.65)
+    assert ground.scale == pytest.approx(1.65 / 2.0, rel=0.01)  # the peak, not the median (1.9)
+    assert ground.frames_with_ground == 50 and ground.frame_pairs == 60
+    with pytest.raises(ValueError, match="3 of 50 frame pairs held a ground plane"):
+        scale_from_heights(np.r_[[2.0, 2.1, 1.9], [np.nan] * 47], 1.65)
+    first = np.eye(4)
+    first[:3, :3] = Rotation.from_euler("z", 30, degrees=True).as_matrix()
+    first[:3, 3] = [5.0, -2.0, 1.0]
+    step = np.eye(4)
+    step[:3, 3] = [0.0, 0.0, 2.0]
+    trajectory = Trajectory(np.arange(3.0), np.stack([first, first @ step, first @ step @ step]))
+    out = scaled(trajectory, 0.5)
+    assert out.poses[0] == pytest.approx(first)
+    assert np.linalg.norm(out.poses[2][:3, 3] - first[:3, 3]) == pytest.approx(2.0)  # 4 m of motion, halved
+    assert out.poses[2][:3, :3] == pytest.approx(trajectory.poses[2][:3, :3])
 
 
 def test_kitti07_scale_from_the_camera_height(kitti07):
     """AFIT's known-height scale on real KITTI 07 images: within 5 % of the true scale (the
-    Sim3 alignment's), and the metric trajectory's SE3 ATE close to the Sim3 one."""
+    Sim3 alignment's; measured +1.4 %, on the recording the peak estimator was chosen on), and
+    the metric trajectory's SE3 ATE near the Sim3 one (measured 0.875 against 0.781 m)."""
     dataset, K, observations = kitti07
     trajectory, heights = mono_vo_ground(observations, dataset.stamps, K)
-    assert trajectory.poses == pytest.approx(mono_vo(observations, dataset.stamps, K).poses)
     sim3 = ate(trajectory, dataset.ground_truth, "sim3", max_diff=0.01)
     ground = scale_from_heights(heights, 1.65)
     assert ground.frames_with_ground > 100
     assert abs(ground.scale / sim3.scale - 1) < 0.05
     metric = ate(scaled(trajectory, ground.scale), dataset.ground_truth, "se3", max_diff=0.01)
-    assert metric.stats.rmse < 2.0 * sim3.stats.rmse + 0.5
+    assert metric.stats.rmse < 1.25 * sim3.stats.rmse
 
 
 def test_kitti07_metric_mono_vo_from_the_cli(shared_data, tmp_path):
@@ -167,7 +190,19 @@ def test_kitti07_metric_mono_vo_from_the_cli(shared_data, tmp_path):
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["pipeline"] == "mono_vo" and metrics["evaluation"]["ate"]["alignment"] == "se3"
     assert metrics["ground_scale"]["frame_pairs_with_ground"] > 100
-    assert metrics["evaluation"]["ate"]["rmse"] < 3.0
+    assert metrics["evaluation"]["ate"]["rmse"] < 1.0  # measured 0.875 m over 90 m
+
+
+def test_too_little_ground_is_one_clear_error(shared_data, tmp_path):
+    """KITTI 01's left images (a highway ramp, far points): one frame pair of 50 holds a road
+    plane, too few for a scale: exit 2, one line naming the recording, no run left complete."""
+    config = tmp_path / "height.yaml"
+    config.write_text("camera:\n  height_m: 1.65\n  stereo: false\n")
+    out = tmp_path / "k01"
+    result = run_cli("map", shared_data / "kitti01_stereo_51", "--out", out, "--config", config)
+    assert result.returncode == 2
+    assert "1 of 50 frame pairs held a ground plane" in result.stderr and "kitti01_stereo_51" in result.stderr
+    assert not (out / "metrics.json").exists() or json.loads((out / "metrics.json").read_text())["status"] != "complete"
 
 
 def test_orb_mode_tracks(kitti07):

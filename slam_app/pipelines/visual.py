@@ -132,6 +132,9 @@ class VisualMappingJob:
         dataset, config, observations = self.dataset, self.config, self.observations
         stamp_array = np.asarray(self.stamps)
         extra: dict = {}
+        if config.camera.height_m is not None and self.mode != "mono_vo":
+            log.warning("camera.height_m is for monocular VO without an IMU; %s has its scale and ignores it",
+                        self.mode)
         if self.mode == "stereo_vo":
             c0, c1 = dataset.calibration.cameras["cam0"], dataset.calibration.cameras["cam1"]
             fx, fy, cx, cy = c0.intrinsics
@@ -170,8 +173,10 @@ class VisualMappingJob:
                  "with a ground plane", config.camera.height_m, ground.scale, ground.frames_with_ground,
                  ground.frame_pairs)
         extra["ground_scale"] = {"camera_height_m": config.camera.height_m, "m_per_vo_unit": ground.scale,
+                                 "m_per_vo_unit_from_median": ground.median_scale,
                                  "frame_pairs_with_ground": ground.frames_with_ground,
-                                 "frame_pairs": ground.frame_pairs, "height_spread": ground.height_spread}
+                                 "frame_pairs": ground.frame_pairs,
+                                 "height_iqr_over_peak": ground.height_iqr_over_peak}
         return scaled(trajectory, ground.scale), "se3", extra
 
     def write_partial(self) -> None:

@@ -1,12 +1,14 @@
 """Metric scale for monocular VO from a known camera height above the ground, as the AFIT
 comparison does on KITTI (the camera is 1.65 m above the road): per frame pair, the points the
-pair triangulates below the horizon, the dominant plane among them (RANSAC, its normal near the
-camera's down axis), the camera centre's distance to it in the VO's units; the scale is the
-known height over the most common of those distances (the peak of their density, in log
-space): planes fitted to kerbs, car bodies or too few road points scatter, mostly low, while
-the road's distances agree.
+pair triangulates below the optical axis, the dominant plane among them (RANSAC, its normal near
+the camera's down axis), the camera centre's distance to it in the VO's units; the scale is the
+known height over the most common of those distances (the peak of their density, in log space)
+rather than their median.
 
-Chosen on KITTI 07 (bench/vo_frontends.py): the median of the distances was 17 % short there.
+The peak was chosen on KITTI 07 (bench/vo_frontends.py), where the median height is about 15 %
+short (the scale from it 17 % long); the one other drive here has too few pairs with a plane to
+check it. One scale for the whole run: where the VO's own scale jumps (too few points to carry
+it, a frame without two-view geometry), the heights on either side disagree.
 """
 
 from __future__ import annotations
@@ -24,7 +26,7 @@ class GroundScale:
     median_scale: float  # the same from their median (for comparison)
     frames_with_ground: int  # frame pairs whose points held a ground plane
     frame_pairs: int
-    height_spread: float  # interquartile range of the heights over their peak
+    height_iqr_over_peak: float  # interquartile range of the heights over their peak (unitless)
 
 
 def ground_height(points_cam: np.ndarray, rng: np.random.Generator, below_horizon: float = 0.1,
@@ -62,16 +64,21 @@ def ground_height(points_cam: np.ndarray, rng: np.random.Generator, below_horizo
     return float(abs(normal @ centroid))
 
 
-def scale_from_heights(heights: np.ndarray, camera_height_m: float, bandwidth: float = 0.05) -> GroundScale:
+def scale_from_heights(heights: np.ndarray, camera_height_m: float, bandwidth: float = 0.05,
+                       min_pairs: int = 10, min_fraction: float = 0.2) -> GroundScale:
     """The scale from per-pair heights (NaN where a pair had no plane): the known height over
-    the peak of the heights' density (Gaussian kernel of ``bandwidth`` in log height, i.e. 5 %)."""
-    valid = np.asarray(heights, float)
-    valid = valid[np.isfinite(valid) & (valid > 0)]
-    if not valid.size:
-        raise ValueError("no frame pair held a ground plane below the horizon: no scale from the camera height")
+    the peak of the heights' density (Gaussian kernel of ``bandwidth`` in log height, i.e. 5 %).
+    ValueError when fewer than ``min_pairs`` pairs, or ``min_fraction`` of them, held a plane."""
+    heights = np.asarray(heights, float)
+    valid = heights[np.isfinite(heights) & (heights > 0)]
+    if valid.size < max(min_pairs, min_fraction * heights.size):
+        raise ValueError(f"{valid.size} of {heights.size} frame pairs held a ground plane below the optical axis "
+                         f"(at least {max(min_pairs, int(np.ceil(min_fraction * heights.size)))} are needed): "
+                         f"no scale from the camera height")
     log_heights = np.log(valid)
     grid = np.linspace(log_heights.min(), log_heights.max(), 2000)
-    density = np.exp(-0.5 * ((grid[:, None] - log_heights[None, :]) / bandwidth) ** 2).sum(axis=1)
+    density = np.concatenate([np.exp(-0.5 * ((part[:, None] - log_heights[None, :]) / bandwidth) ** 2).sum(axis=1)
+                              for part in np.array_split(grid, 20)])  # 100 grid points at a time
     peak = float(np.exp(grid[int(np.argmax(density))]))
     q1, q3 = np.percentile(valid, [25, 75])
     return GroundScale(camera_height_m / peak, camera_height_m / float(np.median(valid)), int(valid.size),
@@ -79,7 +86,8 @@ def scale_from_heights(heights: np.ndarray, camera_height_m: float, bandwidth: f
 
 
 def scaled(trajectory: Trajectory, scale: float) -> Trajectory:
-    """The trajectory with every translation times ``scale`` (poses relative to the first)."""
+    """The trajectory scaled about its first pose: each pose's motion from the first pose has its
+    translation times ``scale``; the first pose stays where it is."""
     T_first = np.linalg.inv(trajectory.poses[0])
     poses = np.einsum("ij,njk->nik", T_first, trajectory.poses)
     poses[:, :3, 3] *= scale
