@@ -33,6 +33,13 @@ def run_cli(*args: str, timeout: float = 600) -> subprocess.CompletedProcess:
                           text=True, timeout=timeout, env={**os.environ, "COLUMNS": "200"})
 
 
+def map_with_config(data: Path, out: Path, config_yaml: str) -> subprocess.CompletedProcess:
+    """``slam-app map DATA --out OUT --config`` with ``config_yaml`` written beside ``out``."""
+    config = out.parent / f"{out.name}_config.yaml"
+    config.write_text(config_yaml)
+    return run_cli("map", data, "--out", out, "--config", config)
+
+
 def scan_room(beams: int = 32, columns: int = 1800, position: np.ndarray | None = None,
               half_extents: np.ndarray = ROOM) -> tuple[np.ndarray, np.ndarray]:
     """Exact ray casting from ``position`` (default the centre) inside an axis-aligned box room:

@@ -24,7 +24,7 @@ from slam_app.vio.tracking import (
     klt_track,
     stereo_match_calibrated,
 )
-from tests.helpers import run_cli
+from tests.helpers import map_with_config, run_cli
 
 
 @pytest.fixture(scope="module")
@@ -182,10 +182,8 @@ def test_kitti07_scale_from_the_camera_height(kitti07):
 
 
 def test_kitti07_metric_mono_vo_from_the_cli(shared_data, tmp_path):
-    config = tmp_path / "height.yaml"
-    config.write_text("camera:\n  height_m: 1.65\n")
     out = tmp_path / "k07"
-    result = run_cli("map", shared_data / "kitti07_mono_160", "--out", out, "--config", config)
+    result = map_with_config(shared_data / "kitti07_mono_160", out, "camera:\n  height_m: 1.65\n")
     assert result.returncode == 0, result.stderr
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["pipeline"] == "mono_vo" and metrics["evaluation"]["ate"]["alignment"] == "se3"
@@ -196,10 +194,8 @@ def test_kitti07_metric_mono_vo_from_the_cli(shared_data, tmp_path):
 def test_too_little_ground_is_one_clear_error(shared_data, tmp_path):
     """KITTI 01's left images (a highway ramp, far points): one frame pair of 50 holds a road
     plane, too few for a scale: exit 2, one line naming the recording, no run left complete."""
-    config = tmp_path / "height.yaml"
-    config.write_text("camera:\n  height_m: 1.65\n  stereo: false\n")
     out = tmp_path / "k01"
-    result = run_cli("map", shared_data / "kitti01_stereo_51", "--out", out, "--config", config)
+    result = map_with_config(shared_data / "kitti01_stereo_51", out, "camera:\n  height_m: 1.65\n  stereo: false\n")
     assert result.returncode == 2
     assert "1 of 50 frame pairs held a ground plane" in result.stderr and "kitti01_stereo_51" in result.stderr
     assert not (out / "metrics.json").exists() or json.loads((out / "metrics.json").read_text())["status"] != "complete"

@@ -19,7 +19,7 @@ from slam_app.trajectory import Trajectory, read_kitti_poses
 from slam_app.vio.estimator import CameraRig, VioEstimator, VioOptions, backend_summary
 from slam_app.vio.smoothers import FixedLagSmoother
 from slam_app.vio.stereo_smoother import smooth_stereo, stereo_options
-from tests.helpers import run_cli
+from tests.helpers import map_with_config
 
 GTSAM_DATA = Path(gtsam.__file__).parent / "Data"
 
@@ -140,10 +140,8 @@ def test_fixed_lag_stereo_vo_on_real_kitti00(shared_data):
 
 
 def test_fixed_lag_from_the_cli(shared_data, tmp_path):
-    config = tmp_path / "fixed_lag.yaml"
-    config.write_text("vio:\n  backend: fixed_lag\n")
     out = tmp_path / "k01"
-    result = run_cli("map", shared_data / "kitti01_stereo_51", "--out", out, "--config", config)
+    result = map_with_config(shared_data / "kitti01_stereo_51", out, "vio:\n  backend: fixed_lag\n")
     assert result.returncode == 0, result.stderr
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["vio"]["backend"] == "fixed_lag" and metrics["vio"]["lag_s"] == 0.5

@@ -46,32 +46,39 @@ class Smoother(Protocol):
         ``stamp`` keeps (the ones before it are marginalised by that update)."""
 
 
-class FullSmoother:
+class _Estimates:
+    """The estimate's accessors, the same on gtsam's ISAM2 and IncrementalFixedLagSmoother
+    (``self._core``)."""
+
+    _core: gtsam.ISAM2 | gtsam.IncrementalFixedLagSmoother
+
+    def estimate(self) -> gtsam.Values:
+        return self._core.calculateEstimate()
+
+    def pose(self, key: int) -> gtsam.Pose3:
+        return self._core.calculateEstimatePose3(key)
+
+    def vector(self, key: int) -> np.ndarray:
+        return self._core.calculateEstimateVector(key)
+
+    def bias(self, key: int) -> gtsam.imuBias.ConstantBias:
+        return self._core.calculateEstimateConstantBias(key)
+
+    def marginal_covariance(self, key: int) -> np.ndarray:
+        return self._core.marginalCovariance(key)
+
+
+class FullSmoother(_Estimates):
     """iSAM2 over every keyframe: nothing is marginalised."""
 
     marginalises = False
     holding = False
 
     def __init__(self, params: gtsam.ISAM2Params) -> None:
-        self.isam = gtsam.ISAM2(params)
-
-    def marginal_covariance(self, key):
-        return self.isam.marginalCovariance(key)
+        self.isam = self._core = gtsam.ISAM2(params)
 
     def update(self, graph, values, stamps, remove):
         return list(self.isam.update(graph, values, remove).getNewFactorsIndices())
-
-    def estimate(self):
-        return self.isam.calculateEstimate()
-
-    def pose(self, key):
-        return self.isam.calculateEstimatePose3(key)
-
-    def vector(self, key):
-        return self.isam.calculateEstimateVector(key)
-
-    def bias(self, key):
-        return self.isam.calculateEstimateConstantBias(key)
 
     def factors(self):
         return self.isam.getFactorsUnsafe()
@@ -80,7 +87,7 @@ class FullSmoother:
         return 0
 
 
-class FixedLagSmoother:
+class FixedLagSmoother(_Estimates):
     """gtsam's ``IncrementalFixedLagSmoother`` (iSAM2 inside) keeping ``lag_s`` seconds."""
 
     marginalises = True
@@ -91,7 +98,7 @@ class FixedLagSmoother:
                              f"marginalisation step (marginalise_step_s {marginalise_step_s!r} s)")
         self.lag_s, self.step_s = lag_s, marginalise_step_s
         self.holding = False
-        self.smoother = gtsam.IncrementalFixedLagSmoother(lag_s, params)
+        self.smoother = self._core = gtsam.IncrementalFixedLagSmoother(lag_s, params)
 
     def hold(self) -> None:
         """Marginalise nothing until ``release`` (the window grows): for the start, until the
@@ -116,23 +123,8 @@ class FixedLagSmoother:
         self.smoother.update(graph, values, {key: self._epoch(t) for key, t in stamps.items()}, remove)
         return list(self.smoother.getISAM2Result().getNewFactorsIndices())
 
-    def estimate(self):
-        return self.smoother.calculateEstimate()
-
-    def pose(self, key):
-        return self.smoother.calculateEstimatePose3(key)
-
-    def vector(self, key):
-        return self.smoother.calculateEstimateVector(key)
-
-    def bias(self, key):
-        return self.smoother.calculateEstimateConstantBias(key)
-
     def factors(self):
         return self.smoother.getFactors()
-
-    def marginal_covariance(self, key: int):
-        return self.smoother.marginalCovariance(key)
 
     def first_kept(self, stamps, stamp):
         if self.holding:
