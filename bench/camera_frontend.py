@@ -9,14 +9,13 @@ from __future__ import annotations
 
 import argparse
 import tempfile
-import time
 from pathlib import Path
 
 import numpy as np
 from bench_json import write_results
 from rich.console import Console
 from rich.table import Table
-from scipy.spatial.transform import Rotation
+from vo_frontends import rotation_errors_deg, tracked
 
 from slam_app.config import load_config
 from slam_app.datasets import open_dataset
@@ -24,30 +23,18 @@ from slam_app.evaluation import ate
 from slam_app.pipelines.visual import run_visual
 from slam_app.session import RunDirectory
 from slam_app.vio.mono_vo import mono_vo
-from slam_app.vio.tracking import FeatureTracker, TrackerOptions, camera_matrix, essential_ransac
 
 REPO = Path(__file__).resolve().parents[1]
 DATA = REPO.parent / "shared" / "data"
 
 
 def rotation_errors(mode: str) -> dict:
-    dataset = open_dataset(DATA / "kitti07_mono_160")
-    K = camera_matrix(dataset.calibration.cameras["cam0"])
-    tracker = FeatureTracker(K, TrackerOptions(mode=mode))
-    start = time.perf_counter()
-    observations = [tracker.step(frame.image()) for frame in dataset.stream()]
-    ms_per_frame = 1e3 * (time.perf_counter() - start) / len(observations)
-    poses = dataset.ground_truth.poses
-    errors = []
-    for k in range(1, len(observations)):
-        common = [i for i in observations[k] if i in observations[k - 1]]
-        relative = essential_ransac(np.array([observations[k - 1][i] for i in common]),
-                                    np.array([observations[k][i] for i in common]), K, 1.0, seed=k)
-        R_gt = (np.linalg.inv(poses[k]) @ poses[k - 1])[:3, :3]
-        errors.append(np.degrees(Rotation.from_matrix(relative.R_b_a.T @ R_gt).magnitude()))
+    dataset, K, observations, ms_per_frame = tracked(mode)
+    errors, _ = rotation_errors_deg(observations, K, dataset.ground_truth.poses)
     mono = ate(mono_vo(observations, dataset.stamps, K), dataset.ground_truth, "sim3", max_diff=0.01)
-    return {"rotation_error_median_deg": float(np.median(errors)), "rotation_error_max_deg": float(np.max(errors)),
-            "mono_sim3_ate_m": mono.stats.rmse, "tracking_ms_per_frame": ms_per_frame}
+    return {"rotation_error_median_deg": float(np.nanmedian(errors)),
+            "rotation_error_max_deg": float(np.nanmax(errors)), "mono_sim3_ate_m": mono.stats.rmse,
+            "tracking_ms_per_frame": ms_per_frame}
 
 
 def mapped(folder: str, workdir: Path, **camera) -> dict:

@@ -37,15 +37,20 @@ REPO = Path(__file__).resolve().parents[1]
 DATA = REPO.parent / "shared" / "data"
 
 
-def frontend_row(mode: str, camera_height_m: float, folder: str = "kitti07_mono_160") -> dict:
+def tracked(mode: str, folder: str = "kitti07_mono_160"):
+    """(dataset, K, cam0 tracks per frame, tracking ms per frame) of a KITTI image folder."""
     dataset = open_dataset(DATA / folder)
     K = camera_matrix(dataset.calibration.cameras["cam0"])
     tracker = FeatureTracker(K, TrackerOptions(mode=mode))
     images = [frame.image() for frame in dataset.stream() if frame.cam_id == "cam0"]
     started = time.perf_counter()
     observations = [tracker.step(image) for image in images]
-    ms_per_frame = 1e3 * (time.perf_counter() - started) / len(observations)
-    poses = dataset.ground_truth.poses
+    return dataset, K, observations, 1e3 * (time.perf_counter() - started) / len(observations)
+
+
+def rotation_errors_deg(observations: list[dict], K: np.ndarray, poses: np.ndarray) -> tuple[np.ndarray, list[int]]:
+    """Per frame pair: the essential matrix's rotation (on the pair's common tracks) against the
+    GT's, deg (NaN: no two-view geometry); and the common tracks' count."""
     errors, carried = [], []
     for k in range(1, len(observations)):
         common = [i for i in observations[k] if i in observations[k - 1]]
@@ -57,6 +62,12 @@ def frontend_row(mode: str, camera_height_m: float, folder: str = "kitti07_mono_
             continue
         R_gt = (np.linalg.inv(poses[k]) @ poses[k - 1])[:3, :3]
         errors.append(np.degrees(Rotation.from_matrix(relative.R_b_a.T @ R_gt).magnitude()))
+    return np.asarray(errors), carried
+
+
+def frontend_row(mode: str, camera_height_m: float, folder: str = "kitti07_mono_160") -> dict:
+    dataset, K, observations, ms_per_frame = tracked(mode, folder)
+    errors, carried = rotation_errors_deg(observations, K, dataset.ground_truth.poses)
     trajectory, heights = mono_vo_ground(observations, dataset.stamps, K)
     sim3 = ate(trajectory, dataset.ground_truth, "sim3", max_diff=0.01)
     # min_pairs=1: the bench reports a scale from however few pairs (the pipeline needs 10)

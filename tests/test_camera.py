@@ -169,8 +169,8 @@ def test_scale_from_heights_and_scaled():
 
 def test_kitti07_scale_from_the_camera_height(kitti07):
     """AFIT's known-height scale on real KITTI 07 images: within 5 % of the true scale (the
-    Sim3 alignment's; measured +1.4 %, on the recording the peak estimator was chosen on), and
-    the metric trajectory's SE3 ATE near the Sim3 one (measured 0.875 against 0.781 m)."""
+    Sim3 alignment's; measured +1.9 %, on the recording the peak estimator was chosen on), and
+    the metric trajectory's SE3 ATE near the Sim3 one (measured 0.957 against 0.781 m)."""
     dataset, K, observations = kitti07
     trajectory, heights = mono_vo_ground(observations, dataset.stamps, K)
     sim3 = ate(trajectory, dataset.ground_truth, "sim3", max_diff=0.01)
@@ -188,7 +188,7 @@ def test_kitti07_metric_mono_vo_from_the_cli(shared_data, tmp_path):
     metrics = json.loads((out / "metrics.json").read_text())
     assert metrics["pipeline"] == "mono_vo" and metrics["evaluation"]["ate"]["alignment"] == "se3"
     assert metrics["ground_scale"]["frame_pairs_with_ground"] > 100
-    assert metrics["evaluation"]["ate"]["rmse"] < 1.0  # measured 0.875 m over 90 m
+    assert metrics["evaluation"]["ate"]["rmse"] < 1.0  # measured 0.957 m over 90 m
 
 
 def test_too_little_ground_is_one_clear_error(shared_data, tmp_path):

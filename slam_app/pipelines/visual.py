@@ -25,7 +25,7 @@ from slam_app.trajectory import Trajectory
 from slam_app.types import CameraFrame, ImuBatch, StereoCalibration
 from slam_app.vio.estimator import CameraRig, VioEstimator, VioOptions, backend_summary
 from slam_app.vio.ground_scale import scale_from_heights, scaled
-from slam_app.vio.mono_vo import mono_vo_ground
+from slam_app.vio.mono_vo import mono_vo, mono_vo_ground
 from slam_app.vio.stereo import apply_disparity_offset, estimate_disparity_offset
 from slam_app.vio.stereo_smoother import smooth_stereo, stereo_options
 from slam_app.vio.tracking import FeatureTracker, TrackerOptions, camera_matrix, undistort_normalized
@@ -162,9 +162,9 @@ class VisualMappingJob:
             self.run.write_text("graph.g2o", graph_g2o_text)
             extra["graph_edges"] = {kind: sum(e.kind == kind for e in edges) for kind in ("imu", "vio")}
             return trajectory, "se3", extra
-        trajectory, heights = mono_vo_ground(observations, stamp_array, self.K, config.camera.ransac_threshold_px)
         if config.camera.height_m is None:
-            return trajectory, "sim3", extra
+            return mono_vo(observations, stamp_array, self.K, config.camera.ransac_threshold_px), "sim3", extra
+        trajectory, heights = mono_vo_ground(observations, stamp_array, self.K, config.camera.ransac_threshold_px)
         try:
             ground = scale_from_heights(heights, config.camera.height_m)
         except ValueError as exc:

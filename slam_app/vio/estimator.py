@@ -110,6 +110,11 @@ class CameraRig:
     def is_stereo(self) -> bool:
         return len(self.T_body_cams) == 2
 
+    @property
+    def baseline_m(self) -> float:
+        """A rectified stereo pair's baseline: the right camera along the left one's x."""
+        return float((np.linalg.inv(self.T_body_cams[0]) @ self.T_body_cams[1])[0, 3])
+
 
 @dataclass(eq=False)
 class _Track:
@@ -160,7 +165,6 @@ class VioEstimator:
         self._landmarks = LandmarkFactors(rig, prior_sigma_m=self.options.landmark_distance_threshold_m)
         self.stamps: list[float] = []
         self.frame_count = 0
-        self.update_seconds: list[float] = []  # per keyframe: the smoother's update and its pose
         self.latency_seconds: list[float] = []  # per keyframe: add_frame called -> its pose out
         # fixed lag: per keyframe, its pose's 6x6 marginal covariance (gtsam's rotation, then
         # translation) when it first became the window's oldest state
@@ -174,7 +178,7 @@ class VioEstimator:
         self.sliding_from: int | None = None if self.options.use_imu else 0
         self.window_keyframes_max = 1  # fixed lag: the most keyframes the window held after an update
         self.dropped_observations = 0  # fixed lag: observations taken off factors at the window's end
-        self._states: dict[int, tuple[gtsam.Pose3, np.ndarray | None, gtsam.imuBias.ConstantBias | None]] = {}
+        self._smoothed = gtsam.Values()  # fixed lag: X / V / B of each keyframe as it left the window
         self._state: gtsam.NavState | None = None
         self._previous_pose: gtsam.Pose3 | None = None  # keyframe before the last (constant velocity)
         self._bias = gtsam.imuBias.ConstantBias()
@@ -200,7 +204,6 @@ class VioEstimator:
         self.stamps = [stamp]
         self._state = gtsam.NavState(pose, velocity)
         self._bias = bias
-        self._states[0] = (pose, velocity, bias) if self.options.use_imu else (pose, None, None)
 
     def add_frame(self, stamp: float, observations: dict[int, tuple[float, ...]], imu: ImuBatch | None,
                   T_prev_body_guess: np.ndarray | None = None) -> bool:
@@ -279,7 +282,6 @@ class VioEstimator:
                     del self.tracks[landmark]  # start a new track for this landmark
                     if self.smoother.marginalises:
                         self._ended.append(track)
-        started = time.perf_counter()
         new_stamps.update({key: stamp for key in values.keys() if key not in new_stamps})
         new_indices = self.smoother.update(graph, values, new_stamps, remove)
         for track, place in emitted:
@@ -291,9 +293,7 @@ class VioEstimator:
             self._bias = self.smoother.bias(B(k))
         else:
             self._state = gtsam.NavState(pose, predicted.velocity())
-        done = time.perf_counter()
-        self.update_seconds.append(done - started)
-        self.latency_seconds.append(done - received)
+        self.latency_seconds.append(time.perf_counter() - received)
         if self.smoother.marginalises:
             self.window_keyframes_max = max(self.window_keyframes_max, k - first_kept + 1)
             self._record_oldest_marginal(first_kept)
@@ -318,13 +318,8 @@ class VioEstimator:
 
     def _release_when_observable(self, k: int) -> None:
         """Fixed lag: the window starts sliding once the newest velocity is determined."""
-        started = time.perf_counter()
-        try:
-            sigma = float(np.sqrt(np.diag(self.smoother.marginal_covariance(V(k)))).max())
-        except RuntimeError as exc:  # indeterminate: not determined yet
-            log.debug("no velocity marginal at keyframe %d: %s", k, str(exc).strip().splitlines()[0])
-            sigma = float("inf")
-        self.marginal_seconds += time.perf_counter() - started
+        covariance = self._timed_marginal(V(k))  # None: indeterminate, not determined yet
+        sigma = float("inf") if covariance is None else float(np.sqrt(np.diag(covariance)).max())
         if sigma < self.options.observable_velocity_sigma:
             log.info("fixed-lag VIO: state observable at keyframe %d (%.2f s, velocity sigma %.3f m/s): "
                      "the window slides from here", k, self.stamps[-1] - self.stamps[0], sigma)
@@ -389,21 +384,31 @@ class VioEstimator:
         """Keeps these keyframes' current state: called for the ones this update will
         marginalise (their fixed-lag smoothed estimate) and, at the end, for the window's."""
         for j in keyframes:
-            self._states[j] = (self.smoother.pose(X(j)),
-                               self.smoother.vector(V(j)) if self.options.use_imu else None,
-                               self.smoother.bias(B(j)) if self.options.use_imu else None)
+            self._smoothed.insert_or_assign(X(j), self.smoother.pose(X(j)))
+            if self.options.use_imu:
+                self._smoothed.insert_or_assign(V(j), self.smoother.vector(V(j)))
+                self._smoothed.insert_or_assign(B(j), self.smoother.bias(B(j)))
 
     def _record_oldest_marginal(self, first_kept: int) -> None:
         """The pose marginal of the window's oldest state, once per state (when it became the
         oldest: with a marginalisation step, once a step)."""
         if first_kept in self.oldest_pose_covariances:
             return
+        covariance = self._timed_marginal(X(first_kept))
+        if covariance is not None:  # None: indeterminate, left out
+            self.oldest_pose_covariances[first_kept] = covariance
+
+    def _timed_marginal(self, key: int) -> np.ndarray | None:
+        """The smoother's marginal covariance of ``key`` (None where gtsam calls it
+        indeterminate), its time added to ``marginal_seconds``."""
         started = time.perf_counter()
         try:
-            self.oldest_pose_covariances[first_kept] = np.asarray(self.smoother.marginal_covariance(X(first_kept)))
-        except RuntimeError as exc:  # indeterminate: leave it out
-            log.debug("no marginal for keyframe %d: %s", first_kept, str(exc).strip().splitlines()[0])
-        self.marginal_seconds += time.perf_counter() - started
+            return np.asarray(self.smoother.marginal_covariance(key))
+        except RuntimeError as exc:
+            log.debug("no marginal for %s: %s", gtsam.DefaultKeyFormatter(key), str(exc).strip().splitlines()[0])
+            return None
+        finally:
+            self.marginal_seconds += time.perf_counter() - started
 
     def _emit(self, track: _Track, graph: gtsam.NonlinearFactorGraph) -> None:
         if self.rig.is_stereo:
@@ -452,14 +457,8 @@ class VioEstimator:
         marginalised keyframes are gone)."""
         k = len(self.stamps) - 1
         self._record_states(range(self._first_kept, k + 1))
-        estimate = gtsam.Values()
-        for j, (pose, velocity, bias) in sorted(self._states.items()):
-            estimate.insert(X(j), pose)
-            if velocity is not None:
-                estimate.insert(V(j), velocity)
-                estimate.insert(B(j), bias)
-        self.final_estimate = estimate
-        poses = np.stack([self._states[j][0].matrix() for j in range(k + 1)])
+        self.final_estimate = self._smoothed
+        poses = np.stack([self._smoothed.atPose3(X(j)).matrix() for j in range(k + 1)])
         return np.asarray(self.stamps), poses
 
     def export_edges(self) -> list[Edge]:

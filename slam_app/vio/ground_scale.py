@@ -43,18 +43,18 @@ def ground_height(points_cam: np.ndarray, rng: np.random.Generator, below_horizo
         return None
     threshold = inlier_fraction_of_depth * float(np.median(points[:, 2]))
     cos_tilt = np.cos(np.radians(max_tilt_deg))
-    best: np.ndarray | None = None
-    for _ in range(iterations):
-        a, b, c = points[rng.choice(len(points), 3, replace=False)]
-        normal = np.cross(b - a, c - a)
-        length = np.linalg.norm(normal)
-        if length == 0 or abs(normal[1]) < cos_tilt * length:
-            continue
-        normal /= length
-        inliers = np.abs((points - a) @ normal) < threshold
-        if best is None or inliers.sum() > best.sum():
-            best = inliers
-    if best is None or best.sum() < min_inliers:
+    # every iteration's three points at once (distinct within each sample)
+    samples = points[np.argsort(rng.random((iterations, len(points))), axis=1)[:, :3]]  # (iterations, 3, 3)
+    normals = np.cross(samples[:, 1] - samples[:, 0], samples[:, 2] - samples[:, 0])
+    lengths = np.linalg.norm(normals, axis=1)
+    level = (lengths > 0) & (np.abs(normals[:, 1]) >= cos_tilt * lengths)
+    if not level.any():
+        return None
+    normals = normals[level] / lengths[level, None]
+    distances = np.abs(points @ normals.T - np.einsum("ij,ij->i", samples[level, 0], normals))  # (n, planes)
+    counts = (distances < threshold).sum(axis=0)
+    best = distances[:, int(np.argmax(counts))] < threshold  # the first of the most supported
+    if best.sum() < min_inliers:
         return None
     on_plane = points[best]
     centroid = on_plane.mean(axis=0)

@@ -3,7 +3,7 @@ per observation (mono: ``GenericProjectionFactor``; stereo: ``GenericStereoFacto
 Huber kernel.
 
 gtsam's fixed-lag smoother cannot marginalise structureless smart factors (the variable index
-asserts, gtsam issue 1976; in a release build the marginal is wrong). So a track stays a smart
+asserts, gtsam issue 1976). So a track stays a smart
 factor while all its keyframes are in the window, where the smart factor's own triangulation
 and outlier checks keep a badly placed point out of the estimate, and turns into a landmark
 with the smart factor's point just before its first keyframe leaves the window. The landmark's
@@ -35,8 +35,8 @@ class LandmarkFactors:
         huber = gtsam.noiseModel.mEstimator.Huber.Create(huber_k)
         self.noise = gtsam.noiseModel.Robust.Create(huber, gtsam.noiseModel.Isotropic.Sigma(dim, rig.measurement_sigma))
         if rig.is_stereo:
-            baseline = float((np.linalg.inv(T_body_cam0) @ np.asarray(rig.T_body_cams[1], float))[0, 3])
-            self.K_stereo = gtsam.Cal3_S2Stereo(rig.K.fx(), rig.K.fy(), rig.K.skew(), rig.K.px(), rig.K.py(), baseline)
+            self.K_stereo = gtsam.Cal3_S2Stereo(rig.K.fx(), rig.K.fy(), rig.K.skew(), rig.K.px(), rig.K.py(),
+                                                rig.baseline_m)
         self.made = 0  # landmarks made so far
         # a mono landmark seen with little parallax is nearly free along its ray: a weak prior
         # keeps the window's system determinate

@@ -20,13 +20,19 @@ log = logging.getLogger(__name__)
 def mono_vo(observations: list[dict[int, tuple[float, float]]], stamps: np.ndarray, K: np.ndarray,
             threshold_px: float = 1.0, min_common: int = 8) -> Trajectory:
     """``T_world_cam`` per frame (world = first camera frame, the first step has unit length)."""
-    return mono_vo_ground(observations, stamps, K, threshold_px, min_common)[0]
+    return _mono_vo(observations, stamps, K, threshold_px, min_common, None)[0]
 
 
 def mono_vo_ground(observations: list[dict[int, tuple[float, float]]], stamps: np.ndarray, K: np.ndarray,
                    threshold_px: float = 1.0, min_common: int = 8, seed: int = 0) -> tuple[Trajectory, np.ndarray]:
     """``mono_vo``'s trajectory and, per frame pair (k-1, k), the height of camera k-1 above the
     ground plane its triangulated points hold, in the trajectory's units (NaN: no plane)."""
+    return _mono_vo(observations, stamps, K, threshold_px, min_common, seed)
+
+
+def _mono_vo(observations, stamps, K, threshold_px: float, min_common: int, ground_seed: int | None
+             ) -> tuple[Trajectory, np.ndarray]:
+    """The VO; with ``ground_seed``, also each pair's ground height (else all NaN)."""
     poses = [np.eye(4)]
     heights = np.full(max(len(observations) - 1, 0), np.nan)
     scale = 1.0
@@ -43,7 +49,8 @@ def mono_vo_ground(observations: list[dict[int, tuple[float, float]]], stamps: n
             poses.append(poses[-1] @ step)
             depth_in_previous = {}
             continue
-        height_unit = ground_height(pose.points_a, np.random.default_rng(seed + k))  # unit baseline
+        height_unit = None if ground_seed is None else \
+            ground_height(pose.points_a, np.random.default_rng(ground_seed + k))  # unit baseline
         ids = np.array(common)[pose.inliers]
         depth_unit = pose.points_a[:, 2]  # frame k-1, unit baseline
         if k > 1:

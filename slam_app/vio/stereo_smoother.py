@@ -33,8 +33,8 @@ def stereo_options(use_imu: bool, backend: str = "full", lag_s: float = 0.5,
     """Car-scale settings in pixels; the factorization is the one that does not call the graph
     indeterminate in each mode on KITTI 00 (QR without IMU, Cholesky with it: measured). In the
     fixed-lag window the tracks are trimmed without the IMU (each stereo observation has its
-    depth) and become landmarks with it: trimmed, the IMU window was indeterminate after 16
-    keyframes on KITTI 00 with either factorization (bench/vio_backends.py)."""
+    depth) and become landmarks with it: trimmed, gtsam called the IMU window's system
+    indeterminate on KITTI 00 (bench/vio_backends.py's failed row)."""
     return VioOptions(use_imu=use_imu, keyframe_every=1, min_track_keyframes=2, landmark_distance_threshold_m=80.0,
                       outlier_threshold=5.0, rank_tolerance=1.0, velocity_prior_sigma=1.0,
                       factorization="CHOLESKY" if use_imu else "QR", backend=backend, lag_s=lag_s,
