@@ -39,8 +39,8 @@ def run(recording, noise, options: VioOptions) -> tuple[Trajectory, float, VioEs
     init = static_init(imu, "eqvio imu")
     rig = CameraRig.mono(gtsam.Cal3_S2(1.0, 1.0, 0.0, 0.0, 0.0), recording.T_imu_cam, recording.measurement_sigma)
     estimator = VioEstimator(combined_params(noise), rig, options)
-    first_stamp = recording.frames[0][0]
-    estimator.initialize(first_stamp, init.T_world_imu(), np.zeros(3), init.bias())
+    first_stamp, first_observations = recording.frames[0]
+    estimator.initialize(first_stamp, init.T_world_imu(), np.zeros(3), init.bias(), first_observations)
     started = time.perf_counter()
     for stamp, observations in recording.frames[1:]:
         estimator.add_frame(stamp, observations, imu)

@@ -67,7 +67,7 @@ def _eqvio_estimator(shared_data, options: VioOptions):
     init = static_init(recording.imu, "eqvio imu")
     rig = CameraRig.mono(gtsam.Cal3_S2(1.0, 1.0, 0.0, 0.0, 0.0), recording.T_imu_cam, recording.measurement_sigma)
     estimator = VioEstimator(combined_params(euroc.calibration.imu_noise), rig, options)
-    estimator.initialize(recording.frames[0][0], init.T_world_imu(), np.zeros(3), init.bias())
+    estimator.initialize(recording.frames[0][0], init.T_world_imu(), np.zeros(3), init.bias(), recording.frames[0][1])
     return recording, euroc, estimator
 
 

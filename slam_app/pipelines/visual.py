@@ -210,12 +210,15 @@ def _mono_vio(dataset: Dataset, observations: list[dict], stamps: np.ndarray, ca
     lag_s, step_s = config.vio.window("mono")
     options = VioOptions(keyframe_every=1, backend=config.vio.backend, lag_s=lag_s, marginalise_step_s=step_s)
     estimator = VioEstimator(combined_params(dataset.calibration.imu_noise), rig, options)
-    estimator.initialize(float(stamps[0]), init.T_world_imu(), np.zeros(3), init.bias())
-    for stamp, frame in zip(stamps[1:], observations[1:]):
+    def normalised(frame: dict[int, tuple[float, float]]) -> dict[int, tuple[float, ...]]:
         if not frame:
-            continue
+            return {}
         ids = list(frame)
-        normalised = undistort_normalized(np.array([frame[i] for i in ids]), calibration)
-        estimator.add_frame(float(stamp), {i: tuple(p) for i, p in zip(ids, normalised)}, imu)
+        return {i: tuple(p) for i, p in zip(ids, undistort_normalized(np.array([frame[i] for i in ids]), calibration))}
+
+    estimator.initialize(float(stamps[0]), init.T_world_imu(), np.zeros(3), init.bias(), normalised(observations[0]))
+    for stamp, frame in zip(stamps[1:], observations[1:]):
+        if frame:
+            estimator.add_frame(float(stamp), normalised(frame), imu)
     keyframe_stamps, poses = estimator.finish()
     return Trajectory(keyframe_stamps, poses), estimator

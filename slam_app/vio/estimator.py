@@ -187,7 +187,9 @@ class VioEstimator:
         self.final_estimate: gtsam.Values | None = None
 
     def initialize(self, stamp: float, T_world_imu: np.ndarray, velocity: np.ndarray,
-                   bias: gtsam.imuBias.ConstantBias) -> None:
+                   bias: gtsam.imuBias.ConstantBias, observations: dict[int, tuple[float, ...]] | None = None) -> None:
+        """Keyframe 0 at ``stamp`` with its prior; ``observations``: the first frame's tracks,
+        which join the smart factors of the frames that see the same landmarks."""
         graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
         rot, trans = self.options.pose_prior_sigmas
         pose = gtsam.Pose3(T_world_imu)
@@ -201,6 +203,9 @@ class VioEstimator:
             values.insert(V(0), velocity)
             values.insert(B(0), bias)
         self.smoother.update(graph, values, {key: stamp for key in values.keys()}, [])
+        if self.options.use_vision:
+            for landmark, uv in (observations or {}).items():
+                self.tracks[landmark] = _Track([(0, np.asarray(uv, float))])
         self.stamps = [stamp]
         self._state = gtsam.NavState(pose, velocity)
         self._bias = bias

@@ -31,13 +31,15 @@ class SmoothedStereo:
 def stereo_options(use_imu: bool, backend: str = "full", lag_s: float = 0.5,
                    marginalise_step_s: float = 0.0) -> VioOptions:
     """Car-scale settings in pixels; the factorization is the one that does not call the graph
-    indeterminate in each mode on KITTI 00 (QR without IMU, Cholesky with it: measured). In the
-    fixed-lag window the tracks are trimmed without the IMU (each stereo observation has its
-    depth) and become landmarks with it: trimmed, gtsam called the IMU window's system
+    indeterminate in each mode on KITTI 00: Cholesky, except QR for the fixed-lag window without
+    the IMU (measured; the full VO gives the same estimate either way, 10x faster with Cholesky).
+    In the fixed-lag window the tracks are trimmed without the IMU (each stereo observation has
+    its depth) and become landmarks with it: trimmed, gtsam called the IMU window's system
     indeterminate on KITTI 00 (bench/vio_backends.py's failed row)."""
     return VioOptions(use_imu=use_imu, keyframe_every=1, min_track_keyframes=2, landmark_distance_threshold_m=80.0,
                       outlier_threshold=5.0, rank_tolerance=1.0, velocity_prior_sigma=1.0,
-                      factorization="CHOLESKY" if use_imu else "QR", backend=backend, lag_s=lag_s,
+                      factorization="QR" if backend == "fixed_lag" and not use_imu else "CHOLESKY",
+                      backend=backend, lag_s=lag_s,
                       marginalise_step_s=marginalise_step_s, window_tracks="landmarks" if use_imu else "trim")
 
 
@@ -102,7 +104,8 @@ def smooth_stereo(recording: StereoTrackRecording, stamps: np.ndarray, frames: l
         T_world_body[:3, :3] = rotation_aligning(up_body, np.array([0.0, 0.0, 1.0]))
     velocity_world = T_world_body[:3, :3] @ T_body_cam[:3, :3] @ velocity_cam0
     previous = recording.frames[frames[0]]
-    estimator.initialize(float(stamps[previous[0]]), T_world_body, velocity_world, gtsam.imuBias.ConstantBias())
+    estimator.initialize(float(stamps[previous[0]]), T_world_body, velocity_world, gtsam.imuBias.ConstantBias(),
+                         previous[1])
     started = time.perf_counter()
     T_cam_body = np.linalg.inv(T_body_cam)
     latency: list[float] = []
