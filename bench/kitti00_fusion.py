@@ -92,15 +92,16 @@ def run_gtsam_example(gps_skip: int) -> tuple[Trajectory, float]:
     return trajectory, 1000.0 * seconds / len(keys)
 
 
-def _manifest_with(folder: Path) -> Path:
-    """The shipped lidar manifest with absolute paths (derived at bench time, in ``folder``)."""
-    source = REPO / "examples" / "kitti00_lidar_imu_gps.yaml"
+def manifest_with(folder: Path, name: str = "kitti00_lidar_imu_gps.yaml") -> Path:
+    """A shipped manifest of ``examples/`` with absolute paths (derived at bench time, in
+    ``folder``); ``gtsam_data:`` paths stay as they are."""
+    source = REPO / "examples" / name
     data = yaml.safe_load(source.read_text())
-    for section in ("lidar", "imu", "gps", "ground_truth"):
-        for key in ("path", "stamps", "noise_file"):
-            if key in data[section]:
+    for section in ("lidar", "imu", "gps", "camera", "ground_truth"):
+        for key in ("path", "stamps", "noise_file", "calibration"):
+            if key in data.get(section, {}) and not data[section][key].startswith("gtsam_data:"):
                 data[section][key] = str((source.parent / data[section][key]).resolve())
-    path = folder / "kitti00_lidar_imu_gps.yaml"
+    path = folder / name
     path.write_text(yaml.safe_dump(data))
     return path
 
@@ -136,7 +137,7 @@ def lidar_rows(console: Console) -> dict:
     rows: dict[str, dict] = {}
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp)
-        manifest = _manifest_with(folder)
+        manifest = manifest_with(folder)
         metrics = {name: map_lidar(manifest, folder / f"run{i}", settings)
                    for i, (name, settings, _) in enumerate(LIDAR_RUNS)}
     alignment = metrics["lidar only"]["lidar_imu_alignment"]
@@ -202,7 +203,7 @@ def bag_rows(console: Console) -> dict:
     rows: dict[str, dict] = {}
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp)
-        drive = open_dataset(_manifest_with(folder))
+        drive = open_dataset(manifest_with(folder))
         R_mount = Rotation.from_rotvec(np.radians(20.0) * np.array([0.0, 0.6, 0.8])).as_matrix()
         inside = (drive.imu.stamps > 1.0) & (drive.imu.stamps < 10.5)
         imu = ImuBatch(drive.imu.stamps[inside], drive.imu.gyro[inside] @ R_mount.T,
@@ -301,7 +302,7 @@ def diagnosis_rows(console: Console) -> dict:
     rows: dict[str, dict] = {}
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp)
-        manifest = _manifest_with(folder)
+        manifest = manifest_with(folder)
         for i, (name, settings) in enumerate(variants.items()):
             config = load_config(settings=settings)
             dataset = open_dataset(manifest, config.dataset)

@@ -31,11 +31,11 @@ from rich.table import Table
 from slam_app.datasets.kitti_raw import T_camrect_imu, imu_clock_offset, read_imu_noise, read_imu_table
 from slam_app.datasets.tracks import StereoTrackRecording, read_gtsam_stereo_factors
 from slam_app.evaluation import ate
-from slam_app.imu.gyro_alignment import align_gyro, with_measured_gyro_noise
+from slam_app.imu.gyro_alignment import GyroAlignment, align_gyro, with_measured_gyro_noise
 from slam_app.imu.preintegration import combined_params
 from slam_app.trajectory import Trajectory, format_tum, read_kitti_poses
 from slam_app.types import ImuBatch, ImuNoise
-from slam_app.vio.stereo_smoother import first_covered_frame, smooth_stereo
+from slam_app.vio.stereo_smoother import SmoothedStereo, first_covered_frame, smooth_stereo
 
 REPO = Path(__file__).resolve().parents[1]
 DATA = REPO.parent / "shared" / "data" / "kitti00_imu_gps_gt"
@@ -67,6 +67,23 @@ def load_kitti00() -> Kitti00Stereo:
                          first_covered_frame(recording, stamps, imu))
 
 
+@dataclass(frozen=True)
+class CalibratedVio:
+    result: SmoothedStereo
+    alignment: GyroAlignment  # the gyro against the VO's rotations
+    noise: ImuNoise  # the data sheet's, the gyro's white noise measured
+
+
+def calibrated_vio(data: Kitti00Stereo, frames: list[int], vo: Trajectory) -> CalibratedVio:
+    """Stereo VIO over ``frames`` with the camera-IMU offset and the gyro's effective noise
+    measured against ``vo`` (the VO's own rotations; no ground truth is used)."""
+    alignment = align_gyro(vo, data.imu, data.T_imu_cam[:3, :3])
+    noise = with_measured_gyro_noise(data.noise, alignment)
+    result = smooth_stereo(data.recording, data.stamps, frames, data.imu.shifted(alignment.offset_s), data.T_imu_cam,
+                           combined_params(noise))
+    return CalibratedVio(result, alignment, noise)
+
+
 def _pair(result) -> tuple[Trajectory, float]:
     return result.trajectory, result.seconds_per_keyframe
 
@@ -84,11 +101,9 @@ def main() -> None:
     vo_all, vo_all_time = _pair(smooth_stereo(recording, stamps, all_frames, None, None, None))
     vo, vo_time = _pair(smooth_stereo(recording, stamps, covered, None, None, None))
     vio, vio_time = _pair(smooth_stereo(recording, stamps, covered, imu, T_imu_cam, params))
-    alignment = align_gyro(vo, imu, T_imu_cam[:3, :3])
-    imu_aligned = imu.shifted(alignment.offset_s)
-    calibrated_noise = with_measured_gyro_noise(noise, alignment)
-    vio_cal, vio_cal_time = _pair(smooth_stereo(recording, stamps, covered, imu_aligned, T_imu_cam,
-                                                combined_params(calibrated_noise)))
+    calibrated = calibrated_vio(data, covered, vo)
+    alignment, calibrated_noise = calibrated.alignment, calibrated.noise
+    vio_cal, vio_cal_time = _pair(calibrated.result)
     args.out.mkdir(parents=True, exist_ok=True)
     (args.out / "vo_tum.txt").write_text(format_tum(vo_all))
     (args.out / "vio_tum.txt").write_text(format_tum(vio))

@@ -302,6 +302,24 @@ class GraphWithImuConfig(GraphSolverConfig):
                                      "factors use them; metrics.json imu_noise")
 
 
+class GraphCameraConfig(_Strict):
+    """Camera edges in the lidar graph: before mapping, a vision-only stereo smoother (full, iSAM2)
+    runs over the camera frames of the mapped span; each keyframe's edge to the one before is
+    that smoother's motion between the camera frames at the two stamps (its steps between
+    consecutive frames composed, each with the covariance of their joint marginal)."""
+
+    edges: Literal["weak_lidar", "every_keyframe"] = Field(
+        "weak_lidar", description="weak_lidar: a camera edge only for the keyframe steps the lidar holds weakly (a "
+        "frame gap in the step, or its registration degenerate: weak_lidar_ratio); every_keyframe: one for every "
+        "step")
+    weak_lidar_ratio: float = Field(0.2, gt=0, lt=1, description="a keyframe step's lidar registration is degenerate "
+                                    "where its worst-held direction of translation (the smallest eigenvalue of its "
+                                    "information) is below this share of the last 10 steps' median")
+    stamp_tolerance_s: float = Field(0.005, ge=0, description="a keyframe gets a camera edge only where a camera "
+                                     "frame lies this close to its stamp (s)")
+    max_span_s: float = Field(10.0, gt=0, description="no camera edge between keyframes farther apart than this (s)")
+
+
 class GraphConfig(_Strict):
     """The keyframe pose graph (iSAM2 while mapping, a batch optimisation at the end)."""
 
@@ -312,6 +330,10 @@ class GraphConfig(_Strict):
                               "batch is solved again with a position factor per fix (on the keyframe before it, "
                               "carried there by the lidar odometry; a Huber kernel, the georeference fit's gate) "
                               "and the odometry world's pose in the GPS frame; metrics.json graph.gps")
+    camera_factors: bool = Field(True, description="with a stereo camera stream (recorded tracks) and its place "
+                                 "relative to the lidar: the camera's motion between consecutive keyframes as edges "
+                                 "(kind camera; graph.camera)")
+    camera: GraphCameraConfig = GraphCameraConfig()
     initialization: Initialization = Field(
         Initialization.auto, description="where the final batch starts: file = the iSAM2 estimate; chordal / shonan "
         "= a global guess from the pose edges alone; auto = the chordal guess when its error is lower")

@@ -23,6 +23,7 @@ from slam_app.loop.submap import submap_points
 from slam_app.loop.verify import VerifyParams, verify_loop
 from slam_app.trajectory import Trajectory
 from slam_app.types import Keyframe
+from slam_app.vio.camera_edges import CameraMotion
 
 log = logging.getLogger(__name__)
 
@@ -51,14 +52,21 @@ class KeyframeBackend:
                  odometry_correspondence_m: float,
                  imu: LidarImu | None = None, initialization: Initialization = Initialization.auto,
                  gnc_inlier_probability: float = 0.99, imu_gravity_window_s: float = 10.0,
-                 imu_measure_gyro: bool = True, gps: GpsLink | None = None) -> None:
+                 imu_measure_gyro: bool = True, gps: GpsLink | None = None,
+                 camera: CameraMotion | None = None, camera_every_keyframe: bool = False,
+                 weak_lidar_ratio: float = 0.2) -> None:
         """``solver``: how odometry edges are weighed and the graph solved (``graph.lidar_only``
         or ``graph.with_imu``); ``scans``: the keyframes' points (the caller adds each keyframe's
         before ``add_keyframe``); ``imu``: add IMU factors between keyframes (the chain starts once
         the keyframes it covers span ``imu_gravity_window_s``, with the gyro measured against
         them when ``imu_measure_gyro``: ``ImuChain``); ``initialization``: where the
         final batch starts (``PoseGraph.global_guess``); ``gps``: the final batch is solved
-        again with GPS factors (``graph/gps_factors.py``) and ``T_gps_world``."""
+        again with GPS factors (``graph/gps_factors.py``) and ``T_gps_world``; ``camera``: a
+        keyframe whose step the lidar holds weakly (``weak_lidar``: a frame gap in it, or a
+        registration whose worst-held translation is below ``weak_lidar_ratio`` of the recent
+        median), or every keyframe with ``camera_every_keyframe``, gets a ``camera`` edge to the
+        one before where the camera saw that step (``CameraMotion.edge``; ``camera_steps_missed``
+        lists the steps it did not)."""
         self.config = config
         self.initialization_choice = initialization
         self.initialization: dict = {}
@@ -76,6 +84,13 @@ class KeyframeBackend:
                           if imu is not None else None)
         self.odometry_correspondence_m = odometry_correspondence_m
         self.gps = gps
+        self.camera = camera
+        self.camera_every_keyframe = camera_every_keyframe
+        self.weak_lidar_ratio = weak_lidar_ratio
+        self.camera_steps_missed: list[int] = []  # keyframes that wanted a camera edge and got none
+        self.camera_steps: list[int] = []  # keyframes with a camera edge to the one before
+        self.weak_lidar: dict[int, dict] = {}  # keyframe -> why its step's lidar edge is weak
+        self._translation_strength: list[float] = []  # the odometry edges' worst-held translation information
         self.gps_summary: dict | None = None
         self.T_gps_world: np.ndarray | None = None
         self.scans = scans
@@ -106,9 +121,9 @@ class KeyframeBackend:
         if self.config.enabled:
             self.places.replace(0, self._submap(0, self.config.submap_keyframes - 1, 0))
 
-    def add_keyframe(self, keyframe: Keyframe) -> list[Edge]:
-        """Add a keyframe (its odometry edge, IMU factor, loop search); returns the loop edges
-        accepted with it."""
+    def add_keyframe(self, keyframe: Keyframe, lidar_gap: bool = False) -> list[Edge]:
+        """Add a keyframe (its odometry edge, camera edge, IMU factor, loop search); returns the
+        loop edges accepted with it. ``lidar_gap``: scans are missing since the last keyframe."""
         k = keyframe.id
         accepted: list[Edge] = []
         self.keyframes.append(keyframe)
@@ -124,6 +139,9 @@ class KeyframeBackend:
             self.graph.add_edge(Edge(k - 1, k, "odometry", T_prev_k, quality.information,
                                      robust=self.odometry_robust, robust_param=self.odometry_robust_param,
                                      info={"fitness": quality.fitness, "inlier_rmse": quality.inlier_rmse}))
+            weak = self._weak_lidar(k, quality.information, lidar_gap)
+            if self.camera is not None and (self.camera_every_keyframe or weak):
+                self._add_camera_edge(previous, keyframe)
         if self.imu_chain is not None:
             self.imu_chain.add(self.keyframes)
         if self.config.enabled:
@@ -137,6 +155,30 @@ class KeyframeBackend:
                         break
         self.graph.update()
         return [edge for edge in accepted if edge.accepted]  # a solver failure may have dropped it
+
+    def _weak_lidar(self, k: int, information: np.ndarray, lidar_gap: bool) -> bool:
+        """Whether keyframe k's odometry edge holds its step weakly (recorded in ``weak_lidar``
+        with the worst-held direction, lidar frame)."""
+        values, vectors = np.linalg.eigh(information[3:, 3:])
+        recent = self._translation_strength[-10:]
+        self._translation_strength.append(float(values[0]))
+        degenerate = len(recent) >= 3 and values[0] < self.weak_lidar_ratio * float(np.median(recent))
+        if not (lidar_gap or degenerate):
+            return False
+        self.weak_lidar[k] = {"reason": "frame gap" if lidar_gap else "degenerate",
+                              "direction": np.round(vectors[:, 0], 3).tolist(),
+                              "strength_of_median": round(float(values[0]) / float(np.median(recent)), 3)
+                              if recent else None}
+        return True
+
+    def _add_camera_edge(self, previous: Keyframe, keyframe: Keyframe) -> None:
+        seen = self.camera.edge(previous.stamp, keyframe.stamp)
+        if seen is None:
+            self.camera_steps_missed.append(keyframe.id)
+            return
+        T_prev_k, information = seen
+        self.graph.add_edge(Edge(previous.id, keyframe.id, "camera", T_prev_k, information))
+        self.camera_steps.append(keyframe.id)
 
     def _candidates(self, k: int) -> list[Candidate]:
         return self.places.candidates(k, self._keyframe_positions(k), self.graph.pose)

@@ -34,6 +34,7 @@ from slam_app.loop.descriptors import scan_context, scan_context_params
 from slam_app.pointcloud import as_stored, transformed, voxel_downsample
 from slam_app.trajectory import Trajectory
 from slam_app.types import ImuBatch, Keyframe, LidarScan
+from slam_app.vio.camera_edges import CameraMotion
 
 #: Older keyframe scans read back and kept in RAM (loop candidates revisit their neighbours).
 KEYFRAME_SCANS_CACHED = 64
@@ -80,18 +81,24 @@ class LidarSlam:
     ``imu``: the IMU's calibration and samples, when the recording has both; its factors go into
     the graph with ``graph.imu_factors``, its rotation seeds the odometry with
     ``lidar.imu_prediction``. Samples must arrive (``add_imu``) before the scans they span: a
-    keyframe step they do not cover gets no IMU factor.
+    keyframe step they do not cover gets no IMU factor. ``camera``: the camera's motion, as edges
+    between keyframes and as the odometry's start after a frame gap (``graph.camera_factors``).
     """
 
     _gap_scans = 0  # scans whose motion guess was scaled (a class default: checkpoints from before it)
     _imu_deskewed = 0  # scans deskewed with the IMU's rotation (the same)
+    _camera_guesses = 0  # scans after a frame gap that started from the camera's motion (the same)
+    camera: CameraMotion | None = None  # (the same)
+    _gap_since_keyframe = False  # a frame gap since the last keyframe (the same)
     # (time, pose) of the frame the last two registrations measured, for IMU deskewing (the same)
     _registered_frames: tuple = ()
     _registered_frame: tuple | None = None  # the one ``register`` made, until ``commit`` keeps it
 
-    def __init__(self, config: SlamConfig, imu: LidarImu | None = None, gps: GpsLink | None = None) -> None:
+    def __init__(self, config: SlamConfig, imu: LidarImu | None = None, gps: GpsLink | None = None,
+                 camera: CameraMotion | None = None) -> None:
         self.config = config
         self.imu = imu
+        self.camera = camera if config.graph.enabled and config.graph.camera_factors else None
         # the newest keyframes' scans for the odometry edge and the place descriptor's submap
         self.scans = KeyframeScans(newest_held=config.loop.submap_keyframes + 1, cached=KEYFRAME_SCANS_CACHED)
         self.odometry = make_odometry(config.lidar)
@@ -105,7 +112,9 @@ class LidarSlam:
                                            config.graph.initialization, config.graph.gnc_inlier_probability,
                                            config.graph.with_imu.gravity_window_s,
                                            config.graph.with_imu.measure_gyro,
-                                           gps if config.graph.gps_factors else None)
+                                           gps if config.graph.gps_factors else None,
+                                           self.camera, config.graph.camera.edges == "every_keyframe",
+                                           config.graph.camera.weak_lidar_ratio)
         self._stamps: list[float] = []
         self._poses: list[np.ndarray] = []
         self._keyframes: list[Keyframe] = []
@@ -169,9 +178,14 @@ class LidarSlam:
         # scan with point times, which KISS-ICP and GenZ-ICP deskew with that same motion (a
         # sweep still lasts one period)
         deskewed = self.config.lidar.deskew and scan.times is not None
-        scale = gap_scale(self._stamps, scan.stamp) if self.config.lidar.gap_scaled_guess and not deskewed else None
+        gap = gap_scale(self._stamps, scan.stamp)
+        scale = gap if self.config.lidar.gap_scaled_guess and not deskewed else None
         if scale is not None:
             self.odometry.set_motion_guess(scaled_motion(guess, scale))
+            changed = True
+        by_camera = self._camera_gap_guess(scan.stamp, deskewed) if gap is not None else None
+        if by_camera is not None:
+            self.odometry.set_motion_guess(by_camera)
             changed = True
         if (self.imu is not None and self.config.lidar.imu_prediction and self._stamps
                 and self.config.lidar.odometry in (OdometryKind.kiss, OdometryKind.genz)):  # LOAM / hybrid: their own
@@ -183,6 +197,8 @@ class LidarSlam:
                 self.odometry.set_motion_guess(guess)
             raise
         self._gap_scans += scale is not None
+        self._camera_guesses += by_camera is not None
+        self._gap_since_keyframe = self._gap_since_keyframe or (gap is not None and gap > 1)
         registered = (step.stamp, step.T_world_lidar)
         if by_imu is not None:  # the pose and points carried back from the sweep's middle to the stamp
             self._imu_deskewed += 1
@@ -213,7 +229,8 @@ class LidarSlam:
             self.scans.add(keyframe.id, keyframe.points)
             self._keyframes.append(replace(keyframe, points=None))
             if self.backend is not None:
-                loops = self.backend.add_keyframe(self._keyframes[-1])
+                loops = self.backend.add_keyframe(self._keyframes[-1], self._gap_since_keyframe)
+            self._gap_since_keyframe = False
         self._keyframe_of_scan.append(len(self._keyframes) - 1)
         return SlamStep(scan.index, registration.stamp, registration.T_world_lidar, registration.deskewed,
                         keyframe, loops, first_again)
@@ -262,6 +279,7 @@ class LidarSlam:
     def summary(self) -> dict:
         """The odometry's, the loops' and the graph's counters (for metrics.json)."""
         data = {"odometry": {**self.odometry.summary(), "gap_scaled_guesses": self._gap_scans,
+                             "camera_gap_guesses": self._camera_guesses,
                              "imu_deskewed": self._imu_deskewed}}
         if self.backend is not None:
             graph = self.backend.graph
@@ -275,6 +293,11 @@ class LidarSlam:
                 data["graph"]["final_batch_start"] = self.backend.initialization
             if self.backend.gps_summary is not None:
                 data["graph"]["gps"] = self.backend.gps_summary
+            data["graph"]["weak_lidar_steps"] = {str(k): v for k, v in self.backend.weak_lidar.items()}
+            if self.backend.camera is not None:
+                data["graph"]["camera"] = {
+                    "edges": self.config.graph.camera.edges, "steps": self.backend.camera_steps,
+                    "steps_missed": self.backend.camera_steps_missed}
             chain = self.backend.imu_chain
             if chain is not None:
                 data["graph"]["imu_factors"] = chain.factors
@@ -350,6 +373,19 @@ class LidarSlam:
         (t_a, T_a), (t_b, T_b) = self._registered_frames
         velocity = self._poses[-1][:3, :3].T @ (T_b[:3, 3] - T_a[:3, 3]) / max(t_b - t_a, 1e-3)
         return imu_deskewed(scan, self.imu.imu, R_lidar_imu, velocity, bias, offset)
+
+    def _camera_gap_guess(self, stamp: float, deskewed: bool) -> np.ndarray | None:
+        """For a scan after a frame gap (the lidar stopped, scans were dropped), or the one after
+        it, the camera's motion over
+        the step, where it saw it: the odometry starts there instead of from a constant velocity
+        carried across the gap. Not for KISS-ICP / GenZ-ICP on scans with point times, which
+        deskew one sweep with the guess's motion."""
+        if self.camera is None:
+            return None
+        if deskewed and self.config.lidar.odometry in (OdometryKind.kiss, OdometryKind.genz):
+            return None
+        seen = self.camera.edge(self._stamps[-1], stamp)
+        return None if seen is None else seen[0]
 
     def _seed_rotation_from_imu(self, t0: float, t1: float) -> bool:
         """Replace the odometry's rotation guess over [t0, t1] by the gyro's (bias from the pose

@@ -12,6 +12,7 @@ from typing import ClassVar, Union
 import numpy as np
 
 from slam_app.config import DatasetConfig
+from slam_app.datasets.tracks import StereoTrackStream
 from slam_app.errors import InputError, ScanError
 from slam_app.trajectory import Trajectory
 from slam_app.types import Calibration, CameraFrame, GpsFixes, ImuBatch, LidarScan
@@ -30,7 +31,8 @@ class Dataset(ABC):
     lidar data sets, ``T_world_base`` (base = IMU) or ``T_world_cam0`` for camera ones;
     ``ground_truth_frame`` says which) and ``ground_truth_source`` (where it came from);
     ``nominal_stamps`` is True when the scan stamps are frame index x a nominal period;
-    ``streams_imu`` is True when IMU samples come through :meth:`stream` instead (a bag).
+    ``streams_imu`` is True when IMU samples come through :meth:`stream` instead (a bag);
+    ``stereo_tracks`` a stereo camera as recorded tracks (the manifest's camera stream).
     A scan that cannot be read comes out of :meth:`stream` as a ScanError record, so that
     the caller decides whether to skip it.
     """
@@ -49,6 +51,7 @@ class Dataset(ABC):
         self.ground_truth_source: str | None = None
         self.nominal_stamps = False
         self.streams_imu = False
+        self.stereo_tracks: StereoTrackStream | None = None
 
     @classmethod
     @abstractmethod

@@ -18,7 +18,16 @@
       clock_offset_s: 46534.988
       lever_arm_m: [0, 0, 0]       # the antenna in the IMU frame
       sigma_m: 0.3                 # each fix's noise, per axis
+    camera:                        # a rectified stereo pair as recorded tracks
+      format: gtsam_stereo_factors # gtsam's VO_stereo_factors: frame landmark uL uR v [X Y Z]
+      path: gtsam_data:VO_stereo_factors00.txt   # gtsam_data: = the installed gtsam's Data folder
+      calibration: gtsam_data:VO_calibration00.txt  # fx fy skew cx cy baseline
+      stamps: times.txt            # one stamp per frame number (line n = frame n)
+      clock_offset_s: 0.0
+      sigma_px: 1.0                # an observation's noise
     T_imu_lidar: [[...], ...]      # 4x4, the lidar in the IMU frame
+    T_imu_camera: [[...], ...]     # 4x4, the left camera in the IMU frame (the base frame: with no
+                                   # IMU, the frame T_imu_lidar places the lidar in)
     ground_truth:
       path: poses.txt
       format: kitti                # kitti (12 columns, with stamps:) | tum
@@ -50,6 +59,7 @@ from slam_app.datasets.euroc import read_imu_csv
 from slam_app.datasets.gps_table import read_gps_table
 from slam_app.datasets.kitti_raw import read_imu_noise, read_imu_table
 from slam_app.datasets.rosbag import read_imu_topic
+from slam_app.datasets.tracks import StereoTrackStream, read_gtsam_stereo_factors
 from slam_app.errors import InputError
 from slam_app.trajectory import Trajectory, read_trajectory
 from slam_app.types import MEMS_DATASHEET_NOISE, Calibration, ImuBatch, ImuNoise, LidarScan
@@ -57,6 +67,7 @@ from slam_app.types import MEMS_DATASHEET_NOISE, Calibration, ImuBatch, ImuNoise
 log = logging.getLogger(__name__)
 
 MARKER = "slam_app_recording"
+GTSAM_DATA = "gtsam_data:"  # a path prefix: the installed gtsam's Data folder
 
 
 class _Strict(BaseModel):
@@ -111,6 +122,13 @@ class GpsStream(_Stream):
     sigma_m: float | None = Field(None, gt=0, description="a fix's noise per axis (m); None: gps_ins.gps_sigma_m")
 
 
+class CameraStream(_Stream):
+    format: Literal["gtsam_stereo_factors"]
+    calibration: str = Field(description="gtsam's VO_calibration layout: fx fy skew cx cy baseline")
+    stamps: str = Field(description="one stamp per frame number (line n = frame n)")
+    sigma_px: float = Field(1.0, gt=0, description="an observation's noise (px)")
+
+
 class GroundTruthSpec(_Stream):
     format: Literal["kitti", "tum"]
     stamps: str | None = None
@@ -125,10 +143,12 @@ class ManifestSpec(_Strict):
     lidar: LidarStream | None = None
     imu: ImuStream | None = None
     gps: GpsStream | None = None
+    camera: CameraStream | None = None
     T_imu_lidar: list[list[float]] | None = None
+    T_imu_camera: list[list[float]] | None = None
     ground_truth: GroundTruthSpec | None = None
 
-    _rigid = field_validator("T_imu_lidar")(classmethod(lambda cls, v: _rigid(v)))
+    _rigid = field_validator("T_imu_lidar", "T_imu_camera")(classmethod(lambda cls, v: _rigid(v)))
 
 
 def read_manifest_spec(path: Path) -> ManifestSpec:
@@ -153,7 +173,8 @@ def read_manifest_spec(path: Path) -> ManifestSpec:
 class ManifestDataset(Dataset):
     name = "manifest"
     description = ("recording manifest (.yaml with 'slam_app_recording: 1'): a lidar loader's path, IMU and GPS "
-                   "files, stamps, clock offsets, T_imu_lidar, IMU noise, lever arm, ground truth; one clock")
+                   "files, stereo camera tracks, stamps, clock offsets, T_imu_lidar, T_imu_camera, IMU noise, "
+                   "lever arm, ground truth; one clock")
 
     @classmethod
     def accepts(cls, path: Path) -> bool:
@@ -172,8 +193,15 @@ class ManifestDataset(Dataset):
         spec = self.spec
         if spec.gps is not None and spec.imu is None:
             raise InputError(self.path, "gps: GPS fixes need an imu stream to fuse with")
+        if spec.camera is not None and spec.lidar is None:
+            raise InputError(self.path, "camera: a camera stream is fused with a lidar stream (add lidar:)")
         if spec.lidar is None and spec.imu is None:
             raise InputError(self.path, "names neither a lidar nor an IMU stream")
+        if spec.camera is not None and spec.T_imu_camera is None:
+            raise InputError(self.path, "T_imu_camera: needed with a camera stream")
+        if spec.camera is not None and spec.imu is None and spec.T_imu_lidar is None:
+            raise InputError(self.path, "T_imu_lidar: needed with a camera stream (with T_imu_camera it places "
+                                        "the camera relative to the lidar)")
         self.lidar: Dataset | None = None
         self.scan_stamps: np.ndarray | None = None
         self.lidar_offset_s = 0.0
@@ -187,6 +215,8 @@ class ManifestDataset(Dataset):
             self.gps = read_gps_table(gps_path, spec.gps.clock_offset_s)
             if len(self.gps) < 2:
                 raise InputError(gps_path, f"{len(self.gps)} GPS fix: at least 2 are needed")
+        if spec.camera is not None:
+            self.stereo_tracks = self._read_camera(spec.camera, np.asarray(spec.T_imu_camera, dtype=np.float64))
         T_imu_lidar = None if spec.T_imu_lidar is None else np.asarray(spec.T_imu_lidar, dtype=np.float64)
         if self.lidar is not None and self.imu is not None and T_imu_lidar is None:
             raise InputError(self.path, "T_imu_lidar: needed with both a lidar and an IMU stream")
@@ -210,6 +240,29 @@ class ManifestDataset(Dataset):
         if not path.exists():
             raise InputError(self.path, f"{key}: {path} does not exist")
         return path
+
+    def _data_file(self, value: str, key: str) -> Path:
+        """:meth:`_file`, where ``gtsam_data:NAME`` names a file of the installed gtsam's Data folder."""
+        if not value.startswith(GTSAM_DATA):
+            return self._file(value, key)
+        import gtsam  # (only for this)
+
+        path = Path(gtsam.__file__).parent / "Data" / value[len(GTSAM_DATA):]
+        if not path.is_file():
+            raise InputError(self.path, f"{key}: {path} (in the installed gtsam's Data folder) does not exist")
+        return path
+
+    def _read_camera(self, stream: CameraStream, T_imu_camera: np.ndarray) -> StereoTrackStream:
+        tracks_path = self._data_file(stream.path, "camera.path")
+        recording = read_gtsam_stereo_factors(tracks_path, self._data_file(stream.calibration, "camera.calibration"))
+        stamps_path = self._data_file(stream.stamps, "camera.stamps")
+        stamps = read_stamp_list(stamps_path)
+        last = recording.frames[-1][0]
+        if recording.frames[0][0] < 0 or stamps.shape[0] <= last:
+            raise InputError(stamps_path, f"{stamps.shape[0]} stamps, but the tracks reach frame {last}")
+        check_increasing(stamps, stamps_path)
+        return StereoTrackStream(recording, stamps - stream.clock_offset_s, T_imu_camera, stream.sigma_px,
+                                 str(tracks_path))
 
     def _open_lidar(self, stream: LidarStream) -> None:
         from slam_app.datasets import open_dataset  # (the registry imports this module)
@@ -268,6 +321,9 @@ class ManifestDataset(Dataset):
             ranges["imu"] = (float(self.imu.stamps[0]), float(self.imu.stamps[-1]))
         if self.gps is not None:
             ranges["gps"] = (float(self.gps.stamps[0]), float(self.gps.stamps[-1]))
+        if self.stereo_tracks is not None:
+            frames = self.stereo_tracks.frame_stamps()
+            ranges["camera"] = (float(frames[0]), float(frames[-1]))
         return ranges
 
     def _check_overlap(self) -> None:
@@ -335,6 +391,7 @@ class ManifestDataset(Dataset):
     def summary(self) -> dict:
         info = super().summary()
         info.update(imu_samples=0 if self.imu is None else len(self.imu), gps_fixes=0 if self.gps is None
-                    else len(self.gps), time_ranges_s=self._time_ranges(),
+                    else len(self.gps), camera_frames=0 if self.stereo_tracks is None
+                    else len(self.stereo_tracks.recording.frames), time_ranges_s=self._time_ranges(),
                     lidar=None if self.lidar is None else self.lidar.summary())
         return info

@@ -1,6 +1,7 @@
 """The simulator's sequence folder (``slam_app.sim``): ``lidar/`` (scan folder with per-point
 times and ``poses.txt``), ``mav0/imu0`` (EuRoC-style IMU, its clock 1 s ahead as ``sim.json``
-says) and ``sim.json`` (``T_body_lidar``; the IMU is the body). Lidar + IMU on one clock."""
+says), ``cam/`` (stereo observations of the town's landmarks, the stereo tracks) and
+``sim.json`` (``T_body_lidar``; the IMU is the body). Lidar + IMU + stereo on one clock."""
 
 from __future__ import annotations
 
@@ -14,13 +15,14 @@ from slam_app.config import DatasetConfig
 from slam_app.datasets.base import Dataset, StreamItem
 from slam_app.datasets.euroc import EurocDataset
 from slam_app.datasets.scan_folder import ScanFolderDataset
+from slam_app.datasets.tracks import StereoTrackStream, read_sim_stereo
 from slam_app.errors import InputError
 from slam_app.types import Calibration
 
 
 class SimDataset(Dataset):
     name = "sim"
-    description = "slam_app simulator sequence: lidar/ scans + mav0/imu0 IMU + sim.json"
+    description = "slam_app simulator sequence: lidar/ scans + mav0/imu0 IMU + cam/ stereo tracks + sim.json"
 
     @classmethod
     def accepts(cls, path: Path) -> bool:
@@ -43,6 +45,10 @@ class SimDataset(Dataset):
         self.imu = raw.shifted(offset_s)
         self.calibration = Calibration(T_base_lidar=T_body_lidar, T_base_imu=np.eye(4),
                                        imu_noise=imu_source.calibration.imu_noise, source=str(meta_path))
+        if (self.path / "cam").is_dir():
+            recording, stamps, T_body_cam0, sigma_px = read_sim_stereo(self.path / "cam")
+            self.stereo_tracks = StereoTrackStream(recording, stamps, T_body_cam0, sigma_px,
+                                                   str(self.path / "cam" / "observations.csv"))
         self.ground_truth = self.lidar.ground_truth
         self.ground_truth_source = self.lidar.ground_truth_source
 
@@ -57,5 +63,6 @@ class SimDataset(Dataset):
 
     def summary(self) -> dict:
         info = super().summary()
-        info.update(imu_samples=len(self.imu), lidar=self.lidar.summary())
+        info.update(imu_samples=len(self.imu), lidar=self.lidar.summary(),
+                    camera_frames=0 if self.stereo_tracks is None else len(self.stereo_tracks.recording.frames))
         return info

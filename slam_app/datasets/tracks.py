@@ -1,4 +1,6 @@
-"""Recorded feature tracks + IMU: the gtsam EqVIO replay CSV (``eqvio_processed_30s.csv``)."""
+"""Recorded feature tracks: the gtsam EqVIO replay CSV (``eqvio_processed_30s.csv``, + IMU) and
+gtsam's rectified stereo tracks (``VO_stereo_factors00.txt``), the latter as a recording's camera
+stream (``StereoTrackStream``)."""
 
 from __future__ import annotations
 
@@ -95,3 +97,56 @@ def read_gtsam_stereo_factors(factors_path: str | Path, calibration_path: str | 
         frames.setdefault(int(frame), {})[int(landmark)] = (float(u_left), float(u_right), float(v))
     calibration = StereoCalibration(*(float(v) for v in values))
     return StereoTrackRecording(calibration, [(k, frames[k]) for k in sorted(frames)])
+
+
+@dataclass(frozen=True, eq=False)
+class StereoTrackStream:
+    """A recording's stereo camera as tracks: ``recording``'s frames, each frame number's stamp on
+    the recording's clock (``stamps[frame number]``), the left camera in the base frame
+    ``T_base_cam`` (the IMU's, where there is one) and the pixel noise of an observation."""
+
+    recording: StereoTrackRecording
+    stamps: np.ndarray
+    T_base_cam: np.ndarray
+    sigma_px: float
+    source: str
+
+    def frame_stamps(self) -> np.ndarray:
+        return self.stamps[[frame for frame, _ in self.recording.frames]]
+
+
+def read_sim_stereo(cam_dir: str | Path, sigma_px: float | None = None) -> tuple[StereoTrackRecording, np.ndarray,
+                                                                                  np.ndarray, float]:
+    """The simulator's stereo observations (``cam/observations.csv``: frame, stamp, landmark,
+    u0, v0, u1, v1 px; ``cam/calibration.yaml``): the recording (v from the left image), each
+    frame number's stamp, ``T_body_cam0`` and the pixel noise (``sigma_px``, else the file's)."""
+    import yaml  # (only for this)
+
+    cam_dir = Path(cam_dir)
+    observations_path, calibration_path = cam_dir / "observations.csv", cam_dir / "calibration.yaml"
+    for path in (observations_path, calibration_path):
+        if not path.is_file():
+            raise InputError(path, "file not found")
+    try:
+        calib = yaml.safe_load(calibration_path.read_text())
+        fx, fy, cx, cy = (float(v) for v in calib["intrinsics"])
+        calibration = StereoCalibration(fx, fy, 0.0, cx, cy, float(calib["baseline_m"]))
+        T_body_cam0 = np.asarray(calib["T_body_cam0"], dtype=np.float64).reshape(4, 4)
+        noise = float(calib["pixel_noise"])
+    except (yaml.YAMLError, KeyError, TypeError, ValueError) as exc:
+        raise InputError(calibration_path, f"not a simulator stereo calibration: {exc}") from None
+    try:
+        rows = np.loadtxt(observations_path, delimiter=",", comments="#", ndmin=2)
+    except ValueError as exc:
+        raise InputError(observations_path, f"not a numeric table: {str(exc).splitlines()[0]}") from None
+    if rows.shape[0] == 0 or rows.shape[1] != 7 or not np.isfinite(rows).all():
+        raise InputError(observations_path, "expected finite rows 'frame,stamp,landmark,u0,v0,u1,v1'")
+    numbers = rows[:, 0].astype(np.int64)
+    stamps = np.full(int(numbers.max()) + 1, np.nan)
+    stamps[numbers] = rows[:, 1]
+    frames: dict[int, dict[int, tuple[float, float, float]]] = {}
+    for frame, landmark, u_left, v_left, u_right in zip(numbers.tolist(), rows[:, 2].astype(np.int64).tolist(),
+                                                        rows[:, 3].tolist(), rows[:, 4].tolist(), rows[:, 5].tolist()):
+        frames.setdefault(frame, {})[landmark] = (u_left, u_right, v_left)
+    return (StereoTrackRecording(calibration, [(k, frames[k]) for k in sorted(frames)]), stamps, T_body_cam0,
+            noise if sigma_px is None else sigma_px)

@@ -20,7 +20,7 @@ from slam_app.graph.initialization import InitializationError, chordal, shonan
 
 log = logging.getLogger(__name__)
 
-EDGE_KINDS = ("odometry", "loop", "imu", "vio", "inter_session")
+EDGE_KINDS = ("odometry", "loop", "imu", "vio", "camera", "inter_session")
 #: Edge kinds that may be wrong (place recognition): GNC decides them, a solver failure drops them.
 UNCERTAIN_KINDS = ("loop", "inter_session")
 INDETERMINATE = "Indeterminate linear system"  # in the message of the error gtsam raises for one

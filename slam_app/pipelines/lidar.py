@@ -43,6 +43,7 @@ from slam_app.pipelines.profile import ProfiledConfig, profile_config
 from slam_app.session import CHECKPOINT, RunDirectory
 from slam_app.trajectory import Trajectory
 from slam_app.types import MEMS_DATASHEET_NOISE, ImuBatch, LidarScan
+from slam_app.vio.camera_edges import CameraOdometry, stereo_camera_motion
 
 log = logging.getLogger(__name__)
 #: The largest share of the run's time that checkpoints may take (see ``maybe_checkpoint``).
@@ -101,6 +102,30 @@ def gps_link(dataset: Dataset, default_sigma_m: float) -> GpsLink | None:
     T_lidar_base = np.linalg.inv(calibration.T_base_lidar)
     return GpsLink(dataset.gps, T_lidar_base[:3, :3] @ lever + T_lidar_base[:3, 3],
                    calibration.gps_sigma_m or default_sigma_m)
+
+
+def camera_odometry(dataset: Dataset, config: SlamConfig, start: int, max_frames: int | None
+                    ) -> CameraOdometry | None:
+    """The recording's stereo camera as motion edges for the lidar graph (``graph.camera_factors``):
+    stereo VO over the camera frames of the scans to be mapped (``start`` / ``max_frames``; all
+    of them where the scan stamps are not known ahead), else None."""
+    tracks, calibration = dataset.stereo_tracks, dataset.calibration
+    if tracks is None or not (config.graph.enabled and config.graph.camera_factors):
+        return None
+    if calibration is None or calibration.T_base_lidar is None:
+        raise InputError(dataset.path, "the camera stream needs the lidar's place in the base frame (T_imu_lidar)")
+    scan_stamps = dataset.lidar_stamps()
+    if scan_stamps is None:
+        first_s, last_s = -np.inf, np.inf
+    else:
+        mapped = scan_stamps[start:None if max_frames is None else start + max_frames]
+        first_s, last_s = float(mapped[0]), float(mapped[-1])
+    settings = config.graph.camera
+    made = stereo_camera_motion(tracks, np.linalg.inv(calibration.T_base_lidar), first_s, last_s,
+                                settings.stamp_tolerance_s, settings.max_span_s)
+    log.info("camera: stereo VO over %d frames (%.1f s)", made.summary["frames"],
+             made.summary["smoother_s"] + made.summary["edges_s"])
+    return made
 
 
 def calibrated_imu_link(dataset: Dataset, config: SlamConfig) -> tuple[LidarImu | None, dict | None]:
@@ -195,6 +220,7 @@ class LidarMappingJob:
         self.imu_unused: str | None = None  # why streamed IMU records went unused, once seen
         self.imu_disordered = 0  # streamed IMU samples dropped for going back in time
         self.imu_noise: dict | None = None  # where the IMU factors' noise came from
+        self.camera: dict | None = None  # the camera's stereo VO, for metrics.json
         self.scans_seen = 0
         self.resumed: list[dict] = []
         self.timer = StageTimer()
@@ -204,7 +230,15 @@ class LidarMappingJob:
         saved = run.read_checkpoint() if resume else None
         if saved is None:
             link, self.imu_noise = calibrated_imu_link(dataset, config)
-            self.slam = LidarSlam(config, link, gps_link(dataset, config.gps_ins.gps_sigma_m))
+            camera = camera_odometry(dataset, config, start, max_frames)
+            self.camera = None if camera is None else camera.summary
+            if camera is not None:
+                # the camera VO's own estimate of the lidar's poses, in its first lidar frame
+                T_lidar_cam = np.linalg.inv(dataset.calibration.T_base_lidar) @ dataset.stereo_tracks.T_base_cam
+                run.write_trajectory(camera.trajectory.transformed(T_lidar_cam, np.linalg.inv(T_lidar_cam)),
+                                     prefix="camera_vo")
+            self.slam = LidarSlam(config, link, gps_link(dataset, config.gps_ins.gps_sigma_m),
+                                  None if camera is None else camera.motion)
             if resume:
                 log.warning("%s: no checkpoint was written; mapping again from the first scan", run.path)
                 run.rewind(0, 0)
@@ -224,7 +258,7 @@ class LidarMappingJob:
         if self.slam.config != self.config:
             raise InputError(self.run.path / "config.yaml", "differs from the configuration of the checkpoint")
         for name in ("scans_seen", "scan_indices", "register_ms", "keyframe_ms", "skipped", "deskewed_scans",
-                     "other_records", "resumed", "imu_noise", "imu_disordered"):
+                     "other_records", "resumed", "imu_noise", "imu_disordered", "camera"):
             setattr(self, name, progress[name])
         self.timer.total_s.update(progress["stage_s"])
         self.started -= progress["wall_s"]
@@ -239,6 +273,7 @@ class LidarMappingJob:
                 "register_ms": self.register_ms, "keyframe_ms": self.keyframe_ms, "skipped": self.skipped,
                 "deskewed_scans": self.deskewed_scans,
                 "other_records": self.other_records, "resumed": self.resumed, "imu_noise": self.imu_noise,
+                "camera": self.camera,
                 "imu_disordered": self.imu_disordered,
                 "stage_s": dict(self.timer.total_s),
                 "wall_s": time.perf_counter() - self.started}
@@ -526,6 +561,7 @@ class LidarMappingJob:
             "skipped_scans": self.skipped,
             "resumed": self.resumed,
             "imu_noise": self.imu_noise,
+            "camera": self.camera,
             "wall_time_s": wall,
             "odometry": summary["odometry"],
             "scans_per_s": processed / loop_time if loop_time > 0 else None,

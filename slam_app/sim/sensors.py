@@ -124,7 +124,7 @@ class StereoModel:
     fy: float = 458.0
     cx: float = 376.0
     cy: float = 240.0
-    baseline_m: float = 0.11
+    baseline_m: float = 0.54  # a car's stereo rig (KITTI's)
     rate_hz: float = 10.0
     max_range_m: float = 60.0
     pixel_noise: float = 0.5

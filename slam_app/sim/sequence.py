@@ -43,14 +43,18 @@ class SimConfig:
     imu: ImuModel = field(default_factory=ImuModel)
     stereo: StereoModel = field(default_factory=StereoModel)
     lidar_offset_m: tuple[float, float, float] = (0.3, 0.0, 0.4)  # lidar in the body (= IMU) frame
+    # (start, end) s: the lidar's scans stamped in it are not written (a lidar that stopped); the
+    # other sensors and every random draw as without it
+    lidar_blackout_s: tuple[float, float] | None = None
 
     def key(self) -> str:
         """Hash of the parameters; the parameters added later are left out at their defaults,
         so that sequences made before them keep their key."""
         params = asdict(self)
         params["duration_s"] = float(params["duration_s"])  # 400 and 400.0: one sequence
-        if params["world_seed"] is None:
-            del params["world_seed"]
+        for name in ("world_seed", "lidar_blackout_s"):
+            if params[name] is None:
+                del params[name]
         for name, default in (("start_s", 0.0), ("direction", 1)):
             if params["road"][name] == default:
                 del params["road"][name]
@@ -100,13 +104,16 @@ def generate(config: SimConfig, out: Path, on_scan: Callable[[int, int], None] |
     (tmp / "lidar" / "scans").mkdir(parents=True)
     T_body_lidar = config.T_body_lidar()
     stamps = np.arange(0.0, config.duration_s, 1.0 / config.lidar.rate_hz)
+    blackout = config.lidar_blackout_s
+    written = np.ones(len(stamps), bool) if blackout is None else ~((stamps >= blackout[0]) & (stamps < blackout[1]))
     for index, stamp in enumerate(stamps):
         points, times = simulate_scan(world, config.road, T_body_lidar, float(stamp), config.lidar, rng)
         intensity = np.clip(20 + 5 * points[:, 2], 0, 255)
-        write_pcd(tmp / "lidar" / "scans" / f"{index:06d}.pcd", points, intensity, times)
+        if written[index]:
+            write_pcd(tmp / "lidar" / "scans" / f"{index:06d}.pcd", points, intensity, times)
         if on_scan is not None:
             on_scan(index + 1, len(stamps))
-    (tmp / "lidar" / "times.txt").write_text("".join(f"{s:.9f}\n" for s in stamps))
+    (tmp / "lidar" / "times.txt").write_text("".join(f"{s:.9f}\n" for s in stamps[written]))
     T_world_lidar = config.road.T_world_body(stamps) @ T_body_lidar
     T_lidar0_world = np.linalg.inv(T_world_lidar[0])
     (tmp / "lidar" / "poses.txt").write_text(format_tum(Trajectory(stamps, T_lidar0_world @ T_world_lidar)))
@@ -138,7 +145,7 @@ def generate(config: SimConfig, out: Path, on_scan: Callable[[int, int], None] |
     _write_stereo(tmp, world, config, rng)
     meta = {"format_version": FORMAT_VERSION, "key": config.key(), "config": asdict(config),
             "T_body_lidar": T_body_lidar.tolist(), "imu_time_offset_ns": 1_000_000_000,
-            "scans": int(len(stamps)), "landmarks": int(len(world.landmarks)),
+            "scans": int(written.sum()), "landmarks": int(len(world.landmarks)),
             "path_length_m": float(np.linalg.norm(np.diff(T_world_lidar[:, :3, 3], axis=0), axis=1).sum()),
             "frames": {"lidar/poses.txt": "T_lidar0_lidar (TUM, scan stamps)",
                        "mav0/state_groundtruth_estimate0": "T_world_body, world gravity-aligned z up"}}

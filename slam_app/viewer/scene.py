@@ -13,6 +13,7 @@ EDGE_COLORS: dict[str, tuple[int, int, int]] = {
     "loop_rejected": (230, 50, 50),
     "imu": (250, 170, 30),
     "vio": (190, 90, 230),
+    "camera": (230, 90, 170),
     "inter_session": (0, 220, 220),
     "inter_session_rejected": (230, 50, 50),
 }

@@ -1,0 +1,240 @@
+"""Lidar, IMU and stereo camera in one pose graph: real KITTI 00 (frames 14-100, where the IMU
+has no gap) against the official GT in the lidar frame, and the simulator with the lidar stopped
+for 3 s.
+
+    python bench/one_graph.py [--out bench/results] [--part kitti|sim|all]
+
+KITTI rows: the lidar alone; lidar + IMU (IMU deskewing and IMU factors); the stereo camera
+alone, as VO (the run's own ``camera_vo_tum.txt``: the vision-only smoother whose motion becomes
+the camera edges) and as VIO (``bench/vio_kitti_stereo.py``'s calibrated stereo VIO, from frame
+17, the first the IMU covers); lidar (+ IMU) + a camera edge for every keyframe step; and the
+defaults (``graph.camera.edges: weak_lidar``: camera edges only where the lidar holds a step
+weakly). The mapping rows are ``slam-app map examples/kitti00_lidar_imu_stereo.yaml --start 14``
+with the kitti preset's per-point times (constant-velocity deskewing), no GPS, and the IMU's
+gravity window at 5 s (8.6 s of IMU here, under the default 10 s).
+
+KITTI columns: SE3 and Sim3 ATE (and the Sim3 scale: the factor that stretches the estimate onto
+the GT), RPE over one frame (translation, rotation), and ``camera - lidar``: the camera edges
+against the same steps' lidar odometry edges, with no reference: the RMS of their rotation
+difference per axis (lidar frame: x forward, y left, z up) and the mean NEES per degree of
+freedom of the difference under the two edges' own covariances (1 where the information is
+right).
+
+Simulator rows (``SimConfig(duration_s=30, lidar_blackout_s=(15, 18))``: no scans from 15 to 18 s,
+every other sensor and random draw as without it; and the same drive without the blackout):
+SE3 ATE, the aligned position error of the first pose after the blackout, the error of the
+motion across it, the keyframe steps the run found weak (reason, worst-held direction) and the
+scans whose registration started from the camera's motion.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+from pathlib import Path
+
+import gtsam
+import numpy as np
+import yaml
+from bench_json import write_results
+from kitti00_fusion import manifest_with
+from rich.console import Console
+from rich.table import Table
+from vio_kitti_stereo import calibrated_vio, load_kitti00
+
+from slam_app.config import load_config
+from slam_app.datasets import open_dataset
+from slam_app.evaluation import ate, evaluate
+from slam_app.pipelines.plan import create_run, plan_mapping, run_plan
+from slam_app.sim.sequence import SimConfig, cached_sequence
+from slam_app.trajectory import Trajectory, read_tum
+from slam_app.vio.stereo_smoother import smooth_stereo
+
+EXAMPLE = "kitti00_lidar_imu_stereo.yaml"
+_BASE = {"graph.gps_factors": False, "lidar.sweep_times.enabled": True}
+_NO_IMU = {"graph.imu_factors": False, "lidar.imu_deskew": False}
+_IMU = {"graph.with_imu.gravity_window_s": 5.0}
+_NO_CAMERA = {"graph.camera_factors": False}
+_EVERY = {"graph.camera.edges": "every_keyframe"}
+MAP_RUNS = [
+    ("lidar only", {**_BASE, **_NO_IMU, **_NO_CAMERA}),
+    ("lidar + IMU", {**_BASE, **_IMU, **_NO_CAMERA}),
+    ("lidar + stereo, every keyframe", {**_BASE, **_NO_IMU, **_EVERY}),
+    ("lidar + IMU + stereo, every keyframe", {**_BASE, **_IMU, **_EVERY}),
+    ("lidar + IMU + stereo (one graph, defaults)", {**_BASE, **_IMU}),
+]
+ONE_GRAPH = "lidar + IMU + stereo (one graph, defaults)"
+# the simulator: 30 s of the town loop with the lidar stopped for 3 s, and without
+BLACKOUT_S = (15.0, 18.0)
+SIM_RUNS = [
+    ("lidar only", {**_NO_IMU, **_NO_CAMERA}),
+    ("lidar + IMU", _NO_CAMERA),
+    ("lidar + stereo", _NO_IMU),
+    ("lidar + stereo, every keyframe", {**_NO_IMU, **_EVERY}),
+    ("lidar + IMU + stereo (one graph, defaults)", {}),
+]
+MAX_DIFF_S = 0.05  # half KITTI's frame period
+
+
+def camera_against_lidar(graph: dict) -> dict:
+    """The camera edges against the lidar odometry edges of the same keyframe steps."""
+    odometry = {(e["from"], e["to"]): e for e in graph["edges"] if e["kind"] == "odometry"}
+    differences, nees = [], []
+    for edge in graph["edges"]:
+        lidar = odometry.get((edge["from"], edge["to"])) if edge["kind"] == "camera" else None
+        if lidar is None:
+            continue
+        T_lidar_camera = np.linalg.inv(np.asarray(lidar["T_from_to"])) @ np.asarray(edge["T_from_to"])
+        xi = gtsam.Pose3.Logmap(gtsam.Pose3(T_lidar_camera))
+        covariance = np.linalg.inv(edge["information_rot_trans"]) + np.linalg.inv(lidar["information_rot_trans"])
+        differences.append(xi)
+        nees.append(float(xi @ np.linalg.solve(covariance, xi)) / 6)
+    if not differences:
+        return {}
+    d = np.asarray(differences)
+    return {"edges": len(d), "rotation_rms_mrad": (1e3 * np.sqrt((d[:, :3] ** 2).mean(axis=0))).tolist(),
+            "translation_rms_mm": (1e3 * np.sqrt((d[:, 3:] ** 2).mean(axis=0))).tolist(),
+            "nees_per_dof_mean": float(np.mean(nees)), "nees_per_dof_median": float(np.median(nees))}
+
+
+def row(trajectory: Trajectory, reference: Trajectory) -> dict:
+    result = evaluate(trajectory, reference, max_diff=MAX_DIFF_S)
+    sim3 = ate(trajectory, reference, "sim3", max_diff=MAX_DIFF_S)
+    return {"ate_rmse_m": result["ate"]["rmse"], "ate_sim3_rmse_m": sim3.stats.rmse, "sim3_scale": sim3.scale,
+            "rpe_trans_rmse_m": result["rpe"]["translation_m"]["rmse"],
+            "rpe_rot_rmse_deg": result["rpe"]["rotation_deg"]["rmse"], "poses": len(trajectory)}
+
+
+def map_run(data: Path, out: Path, settings: dict, start: int = 0) -> dict:
+    """``slam-app map DATA [--start N]`` with ``settings`` through the library; metrics.json."""
+    config = load_config(settings=settings)
+    dataset = open_dataset(data, config.dataset)
+    plan = plan_mapping(dataset, config, start=start)
+    return run_plan(plan, dataset, create_run(data, out, plan, start=start), start=start)
+
+
+def kitti_rows(folder: Path) -> dict[str, dict]:
+    rows: dict[str, dict] = {}
+    manifest = manifest_with(folder, EXAMPLE)
+    for i, (name, settings) in enumerate(MAP_RUNS):
+        out = folder / f"kitti{i}"
+        metrics = map_run(manifest, out, settings, start=14)
+        reference = read_tum(out / "groundtruth_tum.txt")
+        rows[name] = {**row(read_tum(out / "trajectory_tum.txt"), reference),
+                      "scans_per_s": metrics["scans_per_s"], "edges": metrics["graph"]["edges"],
+                      "imu_factors": metrics["graph"].get("imu_factors", 0), "camera": metrics.get("camera"),
+                      "camera_steps": metrics["graph"].get("camera"),
+                      "weak_lidar_steps": metrics["graph"]["weak_lidar_steps"]}
+        if metrics["graph"]["edges"].get("camera"):
+            rows[name]["camera_vs_lidar"] = camera_against_lidar(json.loads((out / "graph.json").read_text()))
+        if metrics.get("camera") is not None and "stereo VO alone" not in rows:
+            rows["stereo VO alone"] = {**row(read_tum(out / "camera_vo_tum.txt"), reference),
+                                       "ms_per_keyframe": metrics["camera"]["ms_per_keyframe"]}
+    spec = yaml.safe_load(manifest.read_text())
+    T_cam_lidar = np.linalg.inv(spec["T_imu_camera"]) @ np.asarray(spec["T_imu_lidar"])
+    data = load_kitti00()
+    vio_frames = [i for i, (frame, _) in enumerate(data.recording.frames)
+                  if i >= data.first_imu_frame and frame <= 100]
+    vo = smooth_stereo(data.recording, data.stamps, vio_frames, None, None, None).trajectory  # for the gyro
+    vio = calibrated_vio(data, vio_frames, vo).result
+    rows["stereo VIO alone (from frame 17)"] = {**row(vio.trajectory.transformed(None, T_cam_lidar), reference),
+                                                "ms_per_keyframe": 1e3 * vio.seconds_per_keyframe}
+    return rows
+
+
+def blackout_errors(trajectory: Trajectory, reference: Trajectory) -> dict:
+    """The SE3-aligned position error of the first pose after the blackout, and the error of
+    the motion across it (the last pose before to the first after, against the reference's)."""
+    result = ate(trajectory, reference, "se3", max_diff=0.01)
+    errors = np.linalg.norm(result.estimate_aligned - result.reference_positions, axis=1)
+    after = int(np.searchsorted(trajectory.stamps, BLACKOUT_S[1] - 1e-6))
+    before = after - 1
+
+    def at(stamp: float) -> np.ndarray:
+        return reference.poses[int(np.argmin(np.abs(reference.stamps - stamp)))]
+
+    moved = np.linalg.inv(trajectory.poses[before]) @ trajectory.poses[after]
+    truth = np.linalg.inv(at(trajectory.stamps[before])) @ at(trajectory.stamps[after])
+    return {"error_after_m": float(errors[after]), "step_error_m": float(np.linalg.norm(moved[:3, 3] - truth[:3, 3])),
+            "gap_s": float(trajectory.stamps[after] - trajectory.stamps[before])}
+
+
+def sim_rows(folder: Path) -> dict[str, dict]:
+    rows: dict[str, dict] = {}
+    for label, config in (("blackout", SimConfig(duration_s=30.0, lidar_blackout_s=BLACKOUT_S)),
+                          ("no blackout", SimConfig(duration_s=30.0))):
+        sequence = cached_sequence(config)
+        for i, (name, settings) in enumerate(SIM_RUNS):
+            out = folder / f"sim_{label.replace(' ', '_')}{i}"
+            metrics = map_run(sequence, out, settings)
+            trajectory, reference = read_tum(out / "trajectory_tum.txt"), read_tum(out / "groundtruth_tum.txt")
+            entry = {"ate_rmse_m": metrics["evaluation"]["ate"]["rmse"], "edges": metrics["graph"]["edges"],
+                     "weak_lidar_steps": metrics["graph"]["weak_lidar_steps"],
+                     "camera_gap_guesses": metrics["odometry"]["camera_gap_guesses"]}
+            if label == "blackout":
+                entry.update(blackout_errors(trajectory, reference))
+            rows[f"{label}: {name}"] = entry
+    return rows
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--out", type=Path, default=Path(__file__).parent / "results")
+    parser.add_argument("--part", choices=("kitti", "sim", "all"), default="all")
+    args = parser.parse_args()
+    console = Console(width=170)
+    results: dict = {"checks": {}}
+    with tempfile.TemporaryDirectory() as tmp:
+        if args.part in ("kitti", "all"):
+            results["kitti"] = kitti_rows(Path(tmp))
+        if args.part in ("sim", "all"):
+            results["sim"] = sim_rows(Path(tmp))
+    if "kitti" in results:
+        rows = results["kitti"]
+        order = ["lidar only", "lidar + IMU", "stereo VO alone", "stereo VIO alone (from frame 17)",
+                 *[name for name, _ in MAP_RUNS[2:]]]
+        table = Table(title="KITTI 00 frames 14-100: lidar, IMU and stereo camera; official GT in the lidar frame")
+        for column in ("run", "ATE SE3 m", "ATE Sim3 m", "Sim3 scale", "RPE trans m", "RPE rot deg", "edges",
+                       "camera - lidar rot rms mrad (x y z)", "camera - lidar NEES/dof"):
+            table.add_column(column)
+        for name in order:
+            r = rows[name]
+            versus = r.get("camera_vs_lidar") or {}
+            table.add_row(name, f"{r['ate_rmse_m']:.4f}", f"{r['ate_sim3_rmse_m']:.4f}", f"{r['sim3_scale']:.4f}",
+                          f"{r['rpe_trans_rmse_m']:.4f}", f"{r['rpe_rot_rmse_deg']:.4f}",
+                          " ".join(f"{k} {v}" for k, v in r.get("edges", {}).items()),
+                          " ".join(f"{v:.2f}" for v in versus.get("rotation_rms_mrad", [])),
+                          f"{versus['nees_per_dof_mean']:.2f}" if versus else "")
+        console.print(table)
+        best_name = min((n for n in order if n != ONE_GRAPH), key=lambda n: rows[n]["ate_rmse_m"])
+        one, best = rows[ONE_GRAPH]["ate_rmse_m"], rows[best_name]["ate_rmse_m"]
+        results["checks"][f"KITTI: the one graph's SE3 ATE no worse than the best other row ({best_name})"] = \
+            bool(one <= best)
+    if "sim" in results:
+        rows = results["sim"]
+        start_s, end_s = BLACKOUT_S
+        table = Table(title=f"Simulator, 30 s of the town loop, the lidar stopped {start_s:g}-{end_s:g} s (exact GT)")
+        for column in ("run", "ATE SE3 m", "error after the blackout m", "motion across it, error m", "edges",
+                       "weak lidar steps", "camera guesses"):
+            table.add_column(column)
+        for name, r in rows.items():
+            weak = ", ".join(f"{k}: {v['reason']} {v['direction']}" for k, v in r["weak_lidar_steps"].items())
+            table.add_row(name, f"{r['ate_rmse_m']:.4f}",
+                          f"{r['error_after_m']:.3f}" if "error_after_m" in r else "",
+                          f"{r['step_error_m']:.3f}" if "step_error_m" in r else "",
+                          " ".join(f"{k} {v}" for k, v in r["edges"].items()), weak, str(r["camera_gap_guesses"]))
+        console.print(table)
+        after = {name.removeprefix("blackout: "): r["error_after_m"] for name, r in rows.items()
+                 if name.startswith("blackout: ")}
+        results["checks"].update({
+            "sim: the one graph bridges the blackout (error after it below 0.5 m)": bool(after[ONE_GRAPH] < 0.5),
+            "sim: the lidar alone fails or jumps there (error after it above 0.5 m)": bool(after["lidar only"] > 0.5),
+            "sim: lidar + stereo bridges it without the IMU": bool(after["lidar + stereo"] < 0.5)})
+    for name, ok in results["checks"].items():
+        console.print(f"{'pass' if ok else 'FAIL'}: {name}")
+    write_results(args.out, "one_graph", results)
+
+
+if __name__ == "__main__":
+    main()

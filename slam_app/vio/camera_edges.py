@@ -1,0 +1,125 @@
+"""The camera's motion as relative-pose edges for the lidar pose graph: a stereo VO smoother's
+estimate between consecutive frames, each with the covariance of their joint marginal, moved
+into the lidar frame and composed between the frames at two keyframes' stamps. Built once from
+a finished smoother (``camera_motion``); the lidar back-end asks for the edge between two
+keyframe stamps (``CameraMotion.edge``). Plain arrays, so that a checkpoint of the core pickles
+it."""
+
+from __future__ import annotations
+
+import logging
+import time
+from dataclasses import dataclass, replace
+
+import gtsam
+import numpy as np
+
+from slam_app.datasets.tracks import StereoTrackStream
+from slam_app.errors import InputError
+from slam_app.graph import marginal_edges
+from slam_app.trajectory import Trajectory
+from slam_app.vio.estimator import VioEstimator
+from slam_app.vio.stereo_smoother import INIT_FRAMES, smooth_stereo, stereo_options
+
+log = logging.getLogger(__name__)
+
+
+@dataclass(frozen=True, eq=False)
+class CameraMotion:
+    """``stamps``: the camera keyframes' stamps (recording clock). ``T_step[i]`` and
+    ``covariance_step[i]``: the lidar's motion from camera keyframe i to i + 1 as the camera saw
+    it, and its 6x6 covariance (gtsam order: rotation, translation; right tangent) from the
+    smoother's joint marginal of the two. A lidar stamp is matched to the camera keyframe within
+    ``stamp_tolerance_s`` of it; keyframes more than ``max_span_s`` apart get no edge."""
+
+    stamps: np.ndarray  # (N,)
+    T_step: np.ndarray  # (N - 1, 4, 4)
+    covariance_step: np.ndarray  # (N - 1, 6, 6)
+    stamp_tolerance_s: float
+    max_span_s: float
+
+    def frame_at(self, stamp: float) -> int | None:
+        """The camera keyframe within the tolerance of ``stamp``, else None."""
+        i = int(np.searchsorted(self.stamps, stamp))
+        near = [j for j in (i - 1, i) if 0 <= j < len(self.stamps)]
+        best = min(near, key=lambda j: abs(self.stamps[j] - stamp), default=None)
+        if best is None or abs(self.stamps[best] - stamp) > self.stamp_tolerance_s:
+            return None
+        return best
+
+    def edge(self, stamp_a: float, stamp_b: float) -> tuple[np.ndarray, np.ndarray] | None:
+        """``T_lidar_a_lidar_b`` and its 6x6 information between the lidar poses at the two
+        stamps, or None where either has no camera keyframe, ``b`` is not after ``a`` or they lie
+        more than ``max_span_s`` apart. The steps between are composed as independent (their
+        correlation in the smoother left out: adjacent steps share a pose, so it is negative, and
+        the composed covariance errs large)."""
+        a, b = self.frame_at(stamp_a), self.frame_at(stamp_b)
+        if a is None or b is None or b <= a or self.stamps[b] - self.stamps[a] > self.max_span_s:
+            return None
+        T_a_b, covariance = self.T_step[a], self.covariance_step[a]
+        for T_step, step_covariance in zip(self.T_step[a + 1:b], self.covariance_step[a + 1:b]):
+            # T exp(xi) T_s exp(xi_s) = T T_s exp(Ad(T_s^-1) xi) exp(xi_s)
+            to_new = gtsam.Pose3(T_step).inverse().AdjointMap()
+            covariance = to_new @ covariance @ to_new.T + step_covariance
+            T_a_b = T_a_b @ T_step
+        return T_a_b, np.linalg.inv(0.5 * (covariance + covariance.T))
+
+
+def camera_motion(estimator: VioEstimator, T_lidar_cam: np.ndarray, stamp_tolerance_s: float,
+                  max_span_s: float) -> CameraMotion:
+    """From a finished vision-only smoother (its body frame is the left camera, full backend):
+    each step between consecutive keyframes, its estimated motion with the covariance of the two
+    poses' joint marginal (``marginal_edges`` over the whole smoother), both moved into the lidar
+    frame (``T_lidar_cam``: the camera in the lidar frame). Raises RuntimeError where gtsam cannot
+    compute the marginals."""
+    graph, estimate = estimator.final_graph, estimator.final_estimate
+    if graph is None or estimate is None:
+        raise ValueError("camera_motion needs a finished full smoother (no joint marginals of a fixed-lag one)")
+    stamps = np.asarray(estimator.stamps, dtype=np.float64)
+    pairs = [(i, i + 1) for i in range(len(stamps) - 1)]
+    edges = marginal_edges(gtsam.Marginals(graph, estimate), estimate, pairs, "camera")
+    T_cam_lidar = np.linalg.inv(T_lidar_cam)
+    to_lidar = gtsam.Pose3(T_lidar_cam).AdjointMap()  # xi_lidar = Ad(T_lidar_cam) xi_cam
+    T_step = np.stack([T_lidar_cam @ edge.T_i_j @ T_cam_lidar for edge in edges])
+    covariance = np.stack([to_lidar @ np.linalg.inv(edge.information) @ to_lidar.T for edge in edges])
+    return CameraMotion(stamps, T_step, covariance, stamp_tolerance_s, max_span_s)
+
+
+@dataclass(frozen=True)
+class CameraOdometry:
+    """The camera's motion for the lidar graph and what made it, for metrics.json."""
+
+    motion: CameraMotion
+    trajectory: Trajectory  # T_world_cam0 per camera keyframe (the first camera frame's world)
+    summary: dict
+
+
+def stereo_camera_motion(tracks: StereoTrackStream, T_lidar_base: np.ndarray, first_s: float, last_s: float,
+                         stamp_tolerance_s: float, max_span_s: float) -> CameraOdometry:
+    """Stereo VO (vision only, the full smoother of ``smooth_stereo``) over the frames of
+    ``tracks`` stamped within [first_s, last_s] (the lidar's span, widened by the tolerance), as a
+    :class:`CameraMotion` in the lidar frame (``T_lidar_base``: the base frame, in which
+    ``tracks.T_base_cam`` places the camera, in the lidar frame). InputError when fewer than
+    ``INIT_FRAMES + 1`` frames lie in the span or the first ones do not initialise."""
+    frame_stamps = tracks.frame_stamps()
+    low, high = first_s - stamp_tolerance_s, last_s + stamp_tolerance_s
+    inside = np.flatnonzero((frame_stamps >= low) & (frame_stamps <= high))
+    if inside.size <= INIT_FRAMES:
+        raise InputError(tracks.source, f"{inside.size} camera frames between {first_s:.3f} and {last_s:.3f} s "
+                                        f"(the lidar's span): at least {INIT_FRAMES + 1} are needed")
+    started = time.perf_counter()
+    options = stereo_options(False)  # Cholesky; QR where gtsam calls that system indeterminate
+    try:
+        smoothed = smooth_stereo(tracks.recording, tracks.stamps, inside.tolist(), None, None, None,
+                                 measurement_sigma_px=tracks.sigma_px, options=options)
+    except RuntimeError as exc:
+        log.info("camera VO with Cholesky failed (%s); again with QR", str(exc).strip().splitlines()[0])
+        options = replace(options, factorization="QR")
+        smoothed = smooth_stereo(tracks.recording, tracks.stamps, inside.tolist(), None, None, None,
+                                 measurement_sigma_px=tracks.sigma_px, options=options)
+    smoothed_s = time.perf_counter() - started
+    motion = camera_motion(smoothed.estimator, T_lidar_base @ tracks.T_base_cam, stamp_tolerance_s, max_span_s)
+    summary = {"source": tracks.source, "frames": int(inside.size), "keyframes": len(motion.stamps),
+               "smoother_s": round(smoothed_s, 3), "edges_s": round(time.perf_counter() - started - smoothed_s, 3),
+               "ms_per_keyframe": round(1e3 * smoothed.seconds_per_keyframe, 2), "factorization": options.factorization}
+    return CameraOdometry(motion, smoothed.trajectory, summary)

@@ -1,0 +1,265 @@
+"""A stereo camera in the lidar pose graph: the manifest's camera stream, the camera's motion as
+edges between keyframes (exact on noise-free tracks, its information moved between frames
+without changing what it says), and on the real KITTI 00 drive: lidar, IMU and stereo in one
+graph, the camera edges consistent with the lidar's by their own covariances."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import gtsam
+import numpy as np
+import pytest
+import yaml
+from gtsam.symbol_shorthand import X
+from scipy.spatial.transform import Rotation
+
+from slam_app.config import DatasetConfig
+from slam_app.datasets.manifest import ManifestDataset
+from slam_app.datasets.tracks import StereoTrackRecording
+from slam_app.errors import InputError
+from slam_app.types import StereoCalibration
+from slam_app.vio.camera_edges import CameraMotion, camera_motion
+from slam_app.vio.stereo_smoother import smooth_stereo
+from tests.helpers import example_manifest, run_cli, scan_room, write_pcd
+
+CALIBRATION = StereoCalibration(700.0, 700.0, 0.0, 600.0, 180.0, 0.54)
+PERIOD_S = 0.1
+
+
+def _T_world_cam(k: int) -> np.ndarray:
+    """A camera driving forward (its z) at 10 m/s, turning slowly and pitching a little."""
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_euler("yx", [0.01 * k, 0.002 * k]).as_matrix()
+    T[:3, 3] = [0.05 * k, 0.01 * k, 1.0 * k]
+    return T
+
+
+def _tracks(frames: int = 12, seed: int = 3) -> StereoTrackRecording:
+    """Noise-free rectified stereo observations (u_left, u_right, v) of fixed landmarks."""
+    rng = np.random.default_rng(seed)
+    landmarks = np.column_stack([rng.uniform(-20, 20, 600), rng.uniform(-4, 3, 600), rng.uniform(18, 70, 600)])
+    c = CALIBRATION
+    out = []
+    for k in range(frames):
+        T = np.linalg.inv(_T_world_cam(k))
+        p = landmarks @ T[:3, :3].T + T[:3, 3]
+        u_left, u_right, v = c.fx * p[:, 0] / p[:, 2] + c.cx, c.fx * (p[:, 0] - c.baseline) / p[:, 2] + c.cx, \
+            c.fy * p[:, 1] / p[:, 2] + c.cy
+        seen = (p[:, 2] > 1) & (u_right > 0) & (u_left < 1242) & (v > 0) & (v < 375)
+        out.append((k, {int(i): (float(u_left[i]), float(u_right[i]), float(v[i])) for i in np.flatnonzero(seen)}))
+    return StereoTrackRecording(c, out)
+
+
+def _T_lidar_cam() -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_euler("zyx", [-90.0, 1.5, -90.0], degrees=True).as_matrix()
+    T[:3, 3] = [0.27, -0.08, -0.4]
+    return T
+
+
+@pytest.fixture(scope="module")
+def smoothed():
+    recording = _tracks()
+    stamps = PERIOD_S * np.arange(len(recording.frames))
+    return smooth_stereo(recording, stamps, list(range(len(recording.frames))), None, None, None)
+
+
+def test_camera_edges_are_the_lidars_true_motion_on_noise_free_tracks(smoothed):
+    T_lidar_cam = _T_lidar_cam()
+    motion = camera_motion(smoothed.estimator, T_lidar_cam, stamp_tolerance_s=0.005, max_span_s=0.35)
+    for a, b in ((0, 1), (4, 7), (10, 11)):
+        T_a_b, information = motion.edge(a * PERIOD_S + 0.003, b * PERIOD_S - 0.002)
+        T_cam = np.linalg.inv(_T_world_cam(a)) @ _T_world_cam(b)
+        np.testing.assert_allclose(T_a_b, T_lidar_cam @ T_cam @ np.linalg.inv(T_lidar_cam), atol=1e-4)
+        assert np.linalg.eigvalsh(information).min() > 0
+    assert motion.edge(0.0, 0.4) is None  # 0.4 s apart: past max_span_s
+    assert motion.edge(0.0, 0.15) is None  # no camera frame within 5 ms of 0.15 s
+    assert motion.edge(0.3, 0.2) is None  # backwards
+
+
+def test_composed_steps_have_the_covariance_of_a_chain_of_independent_steps():
+    """Over several steps the edge's covariance is what gtsam's marginals give for a chain of
+    between factors with the steps' covariances (exact at the estimate for such a chain)."""
+    rng = np.random.default_rng(1)
+    steps, covariances = [], []
+    for _ in range(4):
+        T = np.eye(4)
+        T[:3, :3] = Rotation.from_rotvec(rng.normal(scale=0.1, size=3)).as_matrix()
+        T[:3, 3] = rng.normal(size=3)
+        A = rng.normal(size=(6, 6))
+        steps.append(T)
+        covariances.append(1e-4 * (A @ A.T + np.eye(6)))
+    motion = CameraMotion(np.arange(5.0), np.stack(steps), np.stack(covariances), 0.01, 10.0)
+    graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
+    graph.add(gtsam.PriorFactorPose3(X(0), gtsam.Pose3(), gtsam.noiseModel.Isotropic.Sigma(6, 1e-9)))
+    T_world = np.eye(4)
+    values.insert(X(0), gtsam.Pose3(T_world))
+    for k, (T, covariance) in enumerate(zip(steps, covariances)):
+        noise = gtsam.noiseModel.Gaussian.Covariance(covariance)
+        graph.add(gtsam.BetweenFactorPose3(X(k), X(k + 1), gtsam.Pose3(T), noise))
+        T_world = T_world @ T
+        values.insert(X(k + 1), gtsam.Pose3(T_world))
+    T_1_4, information = motion.edge(1.0, 4.0)
+    np.testing.assert_allclose(T_1_4, steps[1] @ steps[2] @ steps[3], atol=1e-12)
+    joint = gtsam.Marginals(graph, values).jointMarginalCovariance(gtsam.KeyVector([X(1), X(4)]))
+    A = np.hstack([-gtsam.Pose3(T_1_4).inverse().AdjointMap(), np.eye(6)])
+    blocks = np.block([[joint.at(X(1), X(1)), joint.at(X(1), X(4))], [joint.at(X(4), X(1)), joint.at(X(4), X(4))]])
+    np.testing.assert_allclose(np.linalg.inv(information), A @ blocks @ A.T, rtol=1e-6, atol=1e-12)
+
+
+def test_the_information_says_the_same_in_either_frame(smoothed):
+    """A motion error has the same Mahalanobis length whether written in the camera's tangent or,
+    moved by the adjoint, in the lidar's: the information is transported, not re-estimated."""
+    T_lidar_cam = _T_lidar_cam()
+    in_camera = camera_motion(smoothed.estimator, np.eye(4), 0.005, 0.35)
+    in_lidar = camera_motion(smoothed.estimator, T_lidar_cam, 0.005, 0.35)
+    adjoint = gtsam.Pose3(T_lidar_cam).AdjointMap()
+    rng = np.random.default_rng(0)
+    _, information_camera = in_camera.edge(0.5, 0.7)
+    _, information_lidar = in_lidar.edge(0.5, 0.7)
+    for xi_camera in rng.normal(scale=1e-3, size=(5, 6)):
+        xi_lidar = adjoint @ xi_camera
+        assert xi_lidar @ information_lidar @ xi_lidar == pytest.approx(xi_camera @ information_camera @ xi_camera,
+                                                                          rel=1e-6)
+
+
+def _camera_manifest(folder: Path, **changes) -> Path:
+    """A lidar folder of three scans and gtsam-format stereo tracks of 12 frames, on one clock."""
+    (folder / "scans").mkdir(exist_ok=True)
+    for i in range(3):
+        points, _ = scan_room(beams=8, columns=180)
+        write_pcd(folder / "scans" / f"{i:06d}.pcd", [("x", "<f4", points[:, 0]), ("y", "<f4", points[:, 1]),
+                                                      ("z", "<f4", points[:, 2])], "binary")
+    (folder / "scans" / "times.txt").write_text("".join(f"{100.0 + 0.1 * i}\n" for i in range(3)))
+    recording = _tracks()
+    rows = [(k, i, *obs, 0.0, 0.0, 0.0) for k, frame in recording.frames for i, obs in frame.items()]
+    np.savetxt(folder / "tracks.txt", np.asarray(rows), fmt="%.6f")
+    c = CALIBRATION
+    (folder / "calib.txt").write_text(f"{c.fx} {c.fy} {c.skew} {c.cx} {c.cy} {c.baseline}\n")
+    (folder / "times.txt").write_text("".join(f"{200.0 + 0.1 * k}\n" for k in range(12)))
+    data = {"slam_app_recording": 1, "lidar": {"path": "scans", "clock_offset_s": 100.0},
+            "camera": {"format": "gtsam_stereo_factors", "path": "tracks.txt", "calibration": "calib.txt",
+                       "stamps": "times.txt", "clock_offset_s": 200.0},
+            "T_imu_lidar": np.eye(4).tolist(), "T_imu_camera": _T_lidar_cam().tolist()}
+    for key, value in changes.items():
+        section, _, field = key.partition("__")
+        if field:
+            data[section][field] = value
+        elif value is None:
+            data.pop(section)
+        else:
+            data[section] = value
+    path = folder / "recording.yaml"
+    path.write_text(yaml.safe_dump(data))
+    return path
+
+
+def test_the_camera_stream_lands_on_the_recordings_clock(tmp_path):
+    dataset = ManifestDataset(_camera_manifest(tmp_path), DatasetConfig())
+    tracks = dataset.stereo_tracks
+    np.testing.assert_allclose(tracks.frame_stamps(), 0.1 * np.arange(12), atol=1e-9)
+    np.testing.assert_allclose(tracks.T_base_cam, _T_lidar_cam())
+    assert tracks.recording.calibration == CALIBRATION and tracks.sigma_px == 1.0
+    assert dataset.summary()["camera_frames"] == 12
+
+
+@pytest.mark.parametrize(("changes", "message"), [
+    ({"camera__sigma": 2.0}, "camera.sigma: unknown key"),
+    ({"camera__path": "nope.txt"}, "camera.path:"),
+    ({"camera__path": "gtsam_data:nope.txt"}, "in the installed gtsam's Data folder"),
+    ({"T_imu_camera": None}, "T_imu_camera: needed with a camera stream"),
+    ({"lidar": None}, "a camera stream is fused with a lidar stream"),
+    ({"camera__clock_offset_s": 150.0}, "do not overlap on the recording's clock"),
+])
+def test_a_bad_camera_stream_is_one_line_naming_the_file_and_key(tmp_path, changes, message):
+    path = _camera_manifest(tmp_path, **changes)
+    with pytest.raises(InputError, match=message) as caught:
+        ManifestDataset(path, DatasetConfig())
+    assert str(path) in str(caught.value) and "\n" not in str(caught.value)
+
+
+def test_too_few_stamps_for_the_tracks_name_the_stamps_file(tmp_path):
+    path = _camera_manifest(tmp_path)
+    (tmp_path / "times.txt").write_text("".join(f"{200.0 + 0.1 * k}\n" for k in range(8)))
+    with pytest.raises(InputError, match="8 stamps, but the tracks reach frame 11") as caught:
+        ManifestDataset(path, DatasetConfig())
+    assert str(tmp_path / "times.txt") in str(caught.value)
+
+
+@pytest.mark.data
+def test_kitti00_lidar_imu_and_stereo_map_in_one_graph(shared_data, tmp_path):
+    """KITTI 00 frames 14-100 with the HDL-64, the real IMU and gtsam's stereo tracks: every
+    keyframe step the camera saw gets a camera edge, and those edges agree with the lidar's
+    (no reference) as their covariances say."""
+    out = tmp_path / "run"
+    manifest = example_manifest("kitti00_lidar_imu_stereo.yaml", shared_data, tmp_path)
+    config = tmp_path / "config.yaml"
+    config.write_text("graph:\n  gps_factors: false\n  camera:\n    edges: every_keyframe\n"
+                      "  with_imu:\n    gravity_window_s: 5.0\nlidar:\n  sweep_times:\n    enabled: true\n")
+    result = run_cli("map", manifest, "--out", out, "--start", 14, "--config", config)
+    assert result.returncode == 0, result.stderr[-3000:]
+    metrics = json.loads((out / "metrics.json").read_text())
+    graph = json.loads((out / "graph.json").read_text())
+    keyframes = metrics["frames"]["keyframes"]
+    edges = metrics["graph"]["edges"]
+    camera = metrics["graph"]["camera"]
+    assert edges["camera"] == len(camera["steps"]) == keyframes - 1 - len(camera["steps_missed"])
+    assert edges["camera"] >= 0.9 * (keyframes - 1)
+    assert metrics["graph"]["imu_factors"] > 0.8 * (keyframes - 1)
+    assert metrics["camera"]["frames"] >= 80
+    odometry = {(e["from"], e["to"]): e for e in graph["edges"] if e["kind"] == "odometry"}
+    nees = []
+    for edge in (e for e in graph["edges"] if e["kind"] == "camera"):
+        lidar = odometry[(edge["from"], edge["to"])]
+        xi = gtsam.Pose3.Logmap(gtsam.Pose3(np.linalg.inv(lidar["T_from_to"]) @ np.asarray(edge["T_from_to"])))
+        covariance = np.linalg.inv(edge["information_rot_trans"]) + np.linalg.inv(lidar["information_rot_trans"])
+        nees.append(xi @ np.linalg.solve(covariance, xi) / 6)
+    assert 0.5 < np.mean(nees) < 2.0, np.mean(nees)
+    camera_only = np.loadtxt(out / "camera_vo_tum.txt")
+    assert camera_only.shape[0] == metrics["camera"]["keyframes"]
+    # the camera edges move the ATE against the GT from the lidar's 0.14 m to 0.21 m
+    # (bench/one_graph.py: the GT is 0.5-0.9 % longer than both sensors say, the camera more so)
+    assert metrics["evaluation"]["ate"]["rmse"] < 0.25
+
+
+@pytest.fixture(scope="module")
+def blackout_sequence() -> Path:
+    from slam_app.sim.sequence import SimConfig, cached_sequence
+
+    return cached_sequence(SimConfig(duration_s=30.0, lidar_blackout_s=(15.0, 18.0)))
+
+
+@pytest.mark.sim
+@pytest.mark.parametrize("camera", [True, False])
+def test_the_camera_carries_the_lidar_across_a_3_s_blackout(blackout_sequence, tmp_path, camera):
+    """The simulator's lidar stops for 3 s (no IMU used): with the camera the scan after the gap
+    starts from the camera's motion and its keyframe step gets a camera edge, and the run names
+    that step and why; without the camera the same drive falls apart there."""
+    out = tmp_path / "run"
+    config = tmp_path / "config.yaml"
+    config.write_text(f"graph:\n  imu_factors: false\n  camera_factors: {str(camera).lower()}\n"
+                      "lidar:\n  imu_deskew: false\n")
+    result = run_cli("map", blackout_sequence, "--out", out, "--config", config)
+    assert result.returncode == 0, result.stderr[-3000:]
+    metrics = json.loads((out / "metrics.json").read_text())
+    trajectory, reference = np.loadtxt(out / "trajectory_tum.txt"), np.loadtxt(out / "groundtruth_tum.txt")
+    after = int(np.searchsorted(trajectory[:, 0], 18.0 - 1e-6))
+    assert trajectory[after, 0] - trajectory[after - 1, 0] == pytest.approx(3.1)
+    truth = {round(t, 3): row for t, row in zip(reference[:, 0], reference)}
+
+    def moved(rows: np.ndarray, a: int, b: int) -> float:  # distance between two poses
+        return float(np.linalg.norm(rows[b, 1:4] - rows[a, 1:4]))
+
+    step_error = abs(moved(trajectory, after - 1, after) - moved(np.stack([truth[round(t, 3)] for t in
+                                                                           trajectory[[after - 1, after], 0]]), 0, 1))
+    weak = metrics["graph"]["weak_lidar_steps"]
+    assert [v["reason"] for v in weak.values()] == ["frame gap"]
+    if camera:
+        assert metrics["odometry"]["camera_gap_guesses"] >= 1
+        assert metrics["graph"]["camera"]["steps"] == [int(k) for k in weak]
+        assert step_error < 0.05 and metrics["evaluation"]["ate"]["rmse"] < 0.01  # 0.0031 m (bench/one_graph.py)
+    else:
+        assert metrics["camera"] is None and metrics["odometry"]["camera_gap_guesses"] == 0
+        assert step_error > 1.0 or metrics["evaluation"]["ate"]["rmse"] > 0.5  # 7.26 m ATE (the same bench)
