@@ -355,6 +355,28 @@ def merge_command(
     console.print(table)
 
 
+#: The demo maps the simulator's lidar and stereo camera; its IMU is left out: on this simulator the
+#: lidar alone is near exact and the IMU factors cost ATE (0.005 -> 0.015 m over the demo's drive,
+#: README "Lidar, IMU and a stereo camera in one graph"), and IMU deskewing doubles the time.
+DEMO_SETTINGS = {"graph.imu_factors": False, "lidar.imu_deskew": False}
+
+
+def _sensors_used(metrics: dict) -> str:
+    """One line: which of the recording's sensors the run used, and for what."""
+    parts = [f"lidar ({metrics['odometry']['kind']} odometry, {metrics.get('loops', {}).get('accepted', 0)} loops)"]
+    graph = metrics.get("graph", {})
+    camera = metrics.get("camera")
+    if camera is not None:
+        edges = graph.get("edges", {}).get("camera", 0)
+        parts.append(f"stereo camera (VO over {camera['frames']} frames; {edges} camera edges where the lidar held a "
+                     f"step weakly, {metrics['odometry'].get('camera_gap_guesses', 0)} gap guesses)")
+    if graph.get("imu_factors"):
+        parts.append(f"IMU ({graph['imu_factors']} factors)")
+    elif metrics["dataset"].get("imu_samples"):
+        parts.append("IMU not used (graph.imu_factors off)")
+    return "; ".join(parts)
+
+
 @app.command("demo")
 def demo_command(
     out: Path = typer.Option(Path("runs/demo"), "--out", "-o", help="run directory (replaced if it is a run)"),
@@ -377,7 +399,8 @@ def demo_command(
         sequence = cached_sequence(sim_config, cache_dir,
                                    on_scan=lambda n, total: progress.update(task, completed=n, total=total))
     err_console.print(f"sequence: {sequence}")
-    metrics = _map(sequence / "lidar", out, load_config(), overwrite=True)
+    metrics = _map(sequence, out, load_config(settings=DEMO_SETTINGS), overwrite=True)
+    Console().print(f"sensors: {_sensors_used(metrics)}")
     loops = metrics.get("loops", {})
     Console().print(f"loops: {loops.get('accepted', 0)} accepted of {loops.get('candidates', 0)} candidates; "
                     f"ATE {metrics['evaluation']['ate']['rmse']:.3f} m against the simulator's ground truth "

@@ -36,7 +36,7 @@ from slam_app.trajectory import Trajectory, read_tum
 from slam_app.types import Keyframe
 
 log = logging.getLogger(__name__)
-POSE_EDGE_KINDS = ("odometry", "loop", "imu")
+POSE_EDGE_KINDS = ("odometry", "loop", "imu", "camera")
 
 @dataclass(frozen=True, eq=False)
 class SessionRun:
