@@ -368,8 +368,12 @@ def _sensors_used(metrics: dict) -> str:
     camera = metrics.get("camera")
     if camera is not None:
         edges = graph.get("edges", {}).get("camera", 0)
-        parts.append(f"stereo camera (VO over {camera['frames']} frames; {edges} camera edges where the lidar held a "
-                     f"step weakly, {metrics['odometry'].get('camera_gap_guesses', 0)} gap guesses)")
+        if "unused" in camera:
+            parts.append(f"stereo camera not used ({camera['unused']})")
+        else:
+            parts.append(f"stereo camera (VO over {camera['frames']} frames; {edges} camera edges "
+                         f"({graph.get('camera', {}).get('edges')}), "
+                         f"{metrics['odometry'].get('camera_gap_guesses', 0)} odometry starts after a frame gap)")
     if graph.get("imu_factors"):
         parts.append(f"IMU ({graph['imu_factors']} factors)")
     elif metrics["dataset"].get("imu_samples"):

@@ -304,9 +304,10 @@ class GraphWithImuConfig(GraphSolverConfig):
 
 class GraphCameraConfig(_Strict):
     """Camera edges in the lidar graph: before mapping, a vision-only stereo smoother (full, iSAM2)
-    runs over the camera frames of the mapped span; each keyframe's edge to the one before is
-    that smoother's motion between the camera frames at the two stamps (its steps between
-    consecutive frames composed, each with the covariance of their joint marginal)."""
+    runs over the camera frames of the mapped span; a keyframe's camera edge (see ``edges``) to
+    the one before is that smoother's motion between the camera frames at the two stamps (its
+    steps between consecutive frames composed, each with the covariance of their joint
+    marginal)."""
 
     edges: Literal["weak_lidar", "every_keyframe"] = Field(
         "weak_lidar", description="weak_lidar: a camera edge only for the keyframe steps the lidar holds weakly (a "
@@ -331,8 +332,9 @@ class GraphConfig(_Strict):
                               "carried there by the lidar odometry; a Huber kernel, the georeference fit's gate) "
                               "and the odometry world's pose in the GPS frame; metrics.json graph.gps")
     camera_factors: bool = Field(True, description="with a stereo camera stream (recorded tracks) and its place "
-                                 "relative to the lidar: the camera's motion between consecutive keyframes as edges "
-                                 "(kind camera; graph.camera)")
+                                 "relative to the lidar: the camera's motion between keyframes as edges (kind camera; "
+                                 "graph.camera), and, for a scan after a frame gap, the odometry's start (not for "
+                                 "kiss / genz on scans with point times: they deskew the sweep with that motion)")
     camera: GraphCameraConfig = GraphCameraConfig()
     initialization: Initialization = Field(
         Initialization.auto, description="where the final batch starts: file = the iSAM2 estimate; chordal / shonan "

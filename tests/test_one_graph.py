@@ -125,6 +125,76 @@ def test_the_information_says_the_same_in_either_frame(smoothed):
                                                                           rel=1e-6)
 
 
+def test_the_first_frames_tracks_join_the_smart_factors(smoothed):
+    """Keyframe 0's observations are in the smoother's vision factors, not only its prior (they
+    were dropped before: the first step hung on a weak pose prior)."""
+    graph = smoothed.estimator.final_graph
+    vision = [graph.at(i) for i in range(graph.size()) if graph.exists(i)
+              and not isinstance(graph.at(i), gtsam.PriorFactorPose3)]
+    assert sum(X(0) in factor.keys() for factor in vision) > 100
+
+
+def _box(half_x: float, half_y: float, height: float, walls_at_ends: bool, step: float = 0.2) -> np.ndarray:
+    """Points on a box's floor, ceiling and side walls (and its end walls), x along its length."""
+    x = np.arange(-half_x, half_x, step)
+    y = np.arange(-half_y, half_y, step)
+    z = np.arange(0.0, height, step)
+    sides = [np.column_stack([a.ravel(), np.full(a.size, w), b.ravel()]) for w in (-half_y, half_y)
+             for a, b in [np.meshgrid(x, z)]]
+    flats = [np.column_stack([a.ravel(), b.ravel(), np.full(a.size, h)]) for h in (0.0, height)
+             for a, b in [np.meshgrid(x, y)]]
+    ends = [np.column_stack([np.full(a.size, w), a.ravel(), b.ravel()]) for w in (-half_x, half_x)
+            for a, b in [np.meshgrid(y, z)]] if walls_at_ends else []
+    return np.vstack(sides + flats + ends)
+
+
+def test_a_corridor_holds_no_translation_along_its_axis():
+    """The point-to-plane hold the back-end uses to find weak lidar steps: in a featureless
+    corridor the worst-held direction is its axis and it is held far less than in a room."""
+    from slam_app.lidar.last_scan import LastScan
+
+    T_step = np.eye(4)
+    T_step[:3, 3] = [0.3, 0.0, 0.0]
+    corridor, room = _box(30.0, 2.0, 3.0, False), _box(6.0, 2.0, 3.0, True)
+    held = {}
+    for name, points in (("corridor", corridor), ("room", room)):
+        moved = points - T_step[:3, 3]  # the same surfaces seen from 0.3 m further on
+        held[name] = LastScan(points, np.eye(4)).hold(moved, T_step, 0.5)
+    strength, direction = held["corridor"]
+    assert abs(direction[0]) > 0.99
+    assert strength < 0.05 * held["room"][0]
+
+
+def test_a_bad_simulator_stereo_file_names_it(tmp_path):
+    from slam_app.datasets.tracks import read_sim_stereo
+
+    (tmp_path / "calibration.yaml").write_text(yaml.safe_dump({"intrinsics": [458, 458, 376, 240], "baseline_m": 0.54,
+                                                              "T_body_cam0": np.eye(4).tolist(), "pixel_noise": 0.5}))
+    (tmp_path / "observations.csv").write_text("#frame,stamp,landmark,u0,v0,u1,v1\n0,0.0,3,1.0,2.0,nan,2.0\n")
+    with pytest.raises(InputError, match="expected finite rows") as caught:
+        read_sim_stereo(tmp_path)
+    assert str(tmp_path / "observations.csv") in str(caught.value)
+    (tmp_path / "calibration.yaml").write_text("intrinsics: [1, 2]\n")
+    with pytest.raises(InputError, match="not a simulator stereo calibration"):
+        read_sim_stereo(tmp_path)
+
+
+@pytest.mark.sim
+def test_the_simulators_stereo_observations_are_its_camera_stream(tmp_path):
+    from slam_app.datasets import open_dataset
+    from slam_app.sim.sensors import StereoModel
+    from slam_app.sim.sequence import SimConfig, generate
+
+    folder = generate(SimConfig(duration_s=2.0), tmp_path / "s")
+    tracks = open_dataset(folder).stereo_tracks
+    np.testing.assert_allclose(tracks.T_base_cam, StereoModel().T_body_cam(0))
+    np.testing.assert_allclose(tracks.frame_stamps(), 0.1 * np.arange(20), atol=1e-9)
+    rows = np.loadtxt(folder / "cam" / "observations.csv", delimiter=",", comments="#")
+    frame, _, landmark, u0, v0, u1, _ = rows[0]
+    assert dict(tracks.recording.frames)[int(frame)][int(landmark)] == pytest.approx((u0, u1, v0))
+    assert sum(len(f) for _, f in tracks.recording.frames) == len(rows)
+
+
 def _camera_manifest(folder: Path, **changes) -> Path:
     """A lidar folder of three scans and gtsam-format stereo tracks of 12 frames, on one clock."""
     (folder / "scans").mkdir(exist_ok=True)

@@ -17,6 +17,7 @@ from slam_app.graph.gps_factors import T_GPS_WORLD, GpsLink, gps_factors
 from slam_app.graph.imu_factors import ImuChain, LidarImu
 from slam_app.graph.pose_graph import Edge, PoseGraph
 from slam_app.lidar.information import registration_information
+from slam_app.lidar.last_scan import LastScan
 from slam_app.loop.descriptors import scan_context_params
 from slam_app.loop.search import Candidate, PlaceDatabase
 from slam_app.loop.submap import submap_points
@@ -48,6 +49,11 @@ class LoopStats:
 class KeyframeBackend:
     """Owns the pose graph and the place database; called once per keyframe."""
 
+    # class defaults: a checkpoint written before the camera came loads without them
+    camera: CameraMotion | None = None
+    camera_every_keyframe = False
+    weak_lidar_ratio = 0.2
+
     def __init__(self, config: LoopConfig, solver: GraphSolverConfig, scans: KeyframeScans,
                  odometry_correspondence_m: float,
                  imu: LidarImu | None = None, initialization: Initialization = Initialization.auto,
@@ -62,9 +68,9 @@ class KeyframeBackend:
         them when ``imu_measure_gyro``: ``ImuChain``); ``initialization``: where the
         final batch starts (``PoseGraph.global_guess``); ``gps``: the final batch is solved
         again with GPS factors (``graph/gps_factors.py``) and ``T_gps_world``; ``camera``: a
-        keyframe whose step the lidar holds weakly (``weak_lidar``: a frame gap in it, or a
-        registration whose worst-held translation is below ``weak_lidar_ratio`` of the recent
-        median), or every keyframe with ``camera_every_keyframe``, gets a ``camera`` edge to the
+        keyframe whose step the lidar holds weakly (``_weak_lidar``: a frame gap in it, or a
+        point-to-plane registration whose worst-held translation is below ``weak_lidar_ratio``
+        of the recent median), or every keyframe with ``camera_every_keyframe``, gets a ``camera`` edge to the
         one before where the camera saw that step (``CameraMotion.edge``; ``camera_steps_missed``
         lists the steps it did not)."""
         self.config = config
@@ -89,8 +95,8 @@ class KeyframeBackend:
         self.weak_lidar_ratio = weak_lidar_ratio
         self.camera_steps_missed: list[int] = []  # keyframes that wanted a camera edge and got none
         self.camera_steps: list[int] = []  # keyframes with a camera edge to the one before
-        self.weak_lidar: dict[int, dict] = {}  # keyframe -> why its step's lidar edge is weak
-        self._translation_strength: list[float] = []  # the odometry edges' worst-held translation information
+        self.weak_lidar: dict[int, dict] = {}  # keyframe -> why the lidar holds its step weakly
+        self._translation_strength: list[float] = []  # each step's worst-held translation (LastScan.hold)
         self.gps_summary: dict | None = None
         self.T_gps_world: np.ndarray | None = None
         self.scans = scans
@@ -106,6 +112,11 @@ class KeyframeBackend:
         self._positions_read_at = -10**9  # the keyframe of the last full read
         self.stats = LoopStats()
         self.path_length = 0.0
+
+    def __setstate__(self, state: dict) -> None:
+        """A checkpoint from before the camera: its lists start empty."""
+        self.__dict__.update({"camera_steps_missed": [], "camera_steps": [], "weak_lidar": {},
+                              "_translation_strength": [], **state})
 
     def _submap(self, center: int, before: int, after: int) -> np.ndarray:
         """Keyframe scans around ``center`` in its lidar frame (odometry poses: locally consistent)."""
@@ -139,7 +150,7 @@ class KeyframeBackend:
             self.graph.add_edge(Edge(k - 1, k, "odometry", T_prev_k, quality.information,
                                      robust=self.odometry_robust, robust_param=self.odometry_robust_param,
                                      info={"fitness": quality.fitness, "inlier_rmse": quality.inlier_rmse}))
-            weak = self._weak_lidar(k, quality.information, lidar_gap)
+            weak = self._weak_lidar(k, lidar_gap)
             if self.camera is not None and (self.camera_every_keyframe or weak):
                 self._add_camera_edge(previous, keyframe)
         if self.imu_chain is not None:
@@ -156,19 +167,26 @@ class KeyframeBackend:
         self.graph.update()
         return [edge for edge in accepted if edge.accepted]  # a solver failure may have dropped it
 
-    def _weak_lidar(self, k: int, information: np.ndarray, lidar_gap: bool) -> bool:
-        """Whether keyframe k's odometry edge holds its step weakly (recorded in ``weak_lidar``
-        with the worst-held direction, lidar frame)."""
-        values, vectors = np.linalg.eigh(information[3:, 3:])
-        recent = self._translation_strength[-10:]
-        self._translation_strength.append(float(values[0]))
-        degenerate = len(recent) >= 3 and values[0] < self.weak_lidar_ratio * float(np.median(recent))
-        if not (lidar_gap or degenerate):
+    def _weak_lidar(self, k: int, lidar_gap: bool) -> bool:
+        """Whether keyframe k's step is held weakly by the lidar (recorded in ``weak_lidar``): a
+        frame gap in it, or, where a camera could stand in (``camera``, not at every keyframe
+        anyway), a registration whose worst-held direction of translation (the point-to-plane
+        Hessian against the last keyframe's scan, ``LastScan.hold``) holds less than
+        ``weak_lidar_ratio`` of the last 10 steps' median."""
+        if lidar_gap:
+            self.weak_lidar[k] = {"reason": "frame gap"}
+            return True
+        if self.camera is None or self.camera_every_keyframe:
             return False
-        self.weak_lidar[k] = {"reason": "frame gap" if lidar_gap else "degenerate",
-                              "direction": np.round(vectors[:, 0], 3).tolist(),
-                              "strength_of_median": round(float(values[0]) / float(np.median(recent)), 3)
-                              if recent else None}
+        T_prev_k = np.linalg.inv(self.keyframes[k - 1].T_world_lidar) @ self.keyframes[k].T_world_lidar
+        strength, direction = LastScan(self.scans.points(k - 1), np.eye(4)).hold(
+            self.scans.points(k), T_prev_k, self.odometry_correspondence_m)
+        recent = self._translation_strength[-10:]
+        self._translation_strength.append(strength)
+        if len(recent) < 3 or strength >= self.weak_lidar_ratio * float(np.median(recent)):
+            return False
+        self.weak_lidar[k] = {"reason": "degenerate", "of_recent_median": round(strength / float(np.median(recent)), 3),
+                              "direction": None if direction is None else np.round(direction, 3).tolist()}
         return True
 
     def _add_camera_edge(self, previous: Keyframe, keyframe: Keyframe) -> None:

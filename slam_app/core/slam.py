@@ -376,10 +376,9 @@ class LidarSlam:
 
     def _camera_gap_guess(self, stamp: float, deskewed: bool) -> np.ndarray | None:
         """For a scan after a frame gap (the lidar stopped, scans were dropped), or the one after
-        it, the camera's motion over
-        the step, where it saw it: the odometry starts there instead of from a constant velocity
-        carried across the gap. Not for KISS-ICP / GenZ-ICP on scans with point times, which
-        deskew one sweep with the guess's motion."""
+        it, the camera's motion over the step, where it saw it: the odometry starts there instead
+        of from a constant velocity carried across the gap. Not for KISS-ICP / GenZ-ICP on scans
+        with point times, which deskew one sweep with the guess's motion."""
         if self.camera is None:
             return None
         if deskewed and self.config.lidar.odometry in (OdometryKind.kiss, OdometryKind.genz):

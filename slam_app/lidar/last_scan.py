@@ -19,7 +19,7 @@ from scipy.spatial import cKDTree
 
 from slam_app.lidar.loam.eigen3 import eigenvector
 from slam_app.lidar.loam.registration import neighbourhoods
-from slam_app.lidar.self_check import Registered, SelfCheck, other_starts, weakest_translation
+from slam_app.lidar.self_check import Registered, SelfCheck, other_starts, translation_hold, weakest_translation
 from slam_app.pointcloud import transformed
 
 NEIGHBOURS = 5  # of each match in the last scan, for its normal
@@ -40,15 +40,29 @@ class LastScan:
 
     def measure(self, source: np.ndarray, T_world_lidar: np.ndarray, distance: float) -> Registered:
         """``source`` (lidar frame) registered at ``T_world_lidar``, as the self-check sees it."""
+        matches, hessian = self._point_to_plane(source, T_world_lidar, distance)
+        share = matches / max(len(source), 1)
+        weakest = 0.0 if hessian is None else weakest_translation(hessian, matches)
+        return Registered(np.array(T_world_lidar), share, weakest)
+
+    def hold(self, source: np.ndarray, T_world_lidar: np.ndarray, distance: float) -> tuple[float, np.ndarray | None]:
+        """How well the registration holds its worst-held direction of translation (per match,
+        ``weakest_translation``) and that direction in the world frame (None: nothing held)."""
+        matches, hessian = self._point_to_plane(source, T_world_lidar, distance)
+        return (0.0, None) if hessian is None else translation_hold(hessian, matches)
+
+    def _point_to_plane(self, source: np.ndarray, T_world_lidar: np.ndarray, distance: float
+                        ) -> tuple[int, np.ndarray | None]:
+        """The matches within ``distance`` and the point-to-plane Hessian (rotation first, world
+        frame) over the held ones; None with fewer than three held."""
         world = transformed(source, T_world_lidar)
         held, _, covariance, values, gaps = neighbourhoods(self.tree, self.tree.data, world, NEIGHBOURS, distance)
         matches = int(np.isfinite(gaps[:, 0]).sum())
-        share = matches / max(len(world), 1)
         if held.sum() < 3:  # held: every neighbour near, a neighbourhood to take a normal from
-            return Registered(np.array(T_world_lidar), share, 0.0)
+            return matches, None
         normals = eigenvector(covariance, values[:, 0])
         J = np.concatenate([np.cross(world[held], normals), normals], axis=1)  # rotation first
-        return Registered(np.array(T_world_lidar), share, weakest_translation(J.T @ J, matches))
+        return matches, J.T @ J
 
 
 def checked_against_last_scan(check: SelfCheck, last: LastScan, source: np.ndarray, scan_points: np.ndarray,

@@ -66,10 +66,16 @@ def weakest_translation(hessian: np.ndarray, matches: int) -> float:
     """The smallest eigenvalue of the translation information per match: the Schur complement
     of the rotation block of the 6x6 registration Hessian (rotation first), so that a direction
     held only through the rotation counts as held. How well the worst-held direction is held."""
+    return translation_hold(hessian, matches)[0]
+
+
+def translation_hold(hessian: np.ndarray, matches: int) -> tuple[float, np.ndarray]:
+    """``weakest_translation`` and its direction (a unit vector in the Hessian's frame)."""
     H = hessian / max(matches, 1)
     rotation = H[:3, :3] + 1e-12 * np.eye(3)
     schur = H[3:, 3:] - H[3:, :3] @ np.linalg.solve(rotation, H[:3, 3:])
-    return float(np.linalg.eigvalsh(schur)[0])
+    values, vectors = np.linalg.eigh(schur)
+    return float(values[0]), vectors[:, 0]
 
 
 def motion_jump(T_predicted: np.ndarray, T_correction: np.ndarray, relative: float) -> bool:

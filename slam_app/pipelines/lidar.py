@@ -43,7 +43,7 @@ from slam_app.pipelines.profile import ProfiledConfig, profile_config
 from slam_app.session import CHECKPOINT, RunDirectory
 from slam_app.trajectory import Trajectory
 from slam_app.types import MEMS_DATASHEET_NOISE, ImuBatch, LidarScan
-from slam_app.vio.camera_edges import CameraOdometry, stereo_camera_motion
+from slam_app.vio.camera_edges import CameraOdometry, CameraUnusable, stereo_camera_motion
 
 log = logging.getLogger(__name__)
 #: The largest share of the run's time that checkpoints may take (see ``maybe_checkpoint``).
@@ -105,27 +105,30 @@ def gps_link(dataset: Dataset, default_sigma_m: float) -> GpsLink | None:
 
 
 def camera_odometry(dataset: Dataset, config: SlamConfig, start: int, max_frames: int | None
-                    ) -> CameraOdometry | None:
-    """The recording's stereo camera as motion edges for the lidar graph (``graph.camera_factors``):
+                    ) -> tuple[CameraOdometry | None, dict | None]:
+    """The recording's stereo camera as motion for the lidar graph (``graph.camera_factors``):
     stereo VO over the camera frames of the scans to be mapped (``start`` / ``max_frames``; all
-    of them where the scan stamps are not known ahead), else None."""
+    of them where the scan stamps are not known ahead), and what it did for metrics.json; (None,
+    None) without a camera, (None, why) where its VO cannot run (a warning: the lidar maps
+    without it)."""
     tracks, calibration = dataset.stereo_tracks, dataset.calibration
     if tracks is None or not (config.graph.enabled and config.graph.camera_factors):
-        return None
+        return None, None
     if calibration is None or calibration.T_base_lidar is None:
         raise InputError(dataset.path, "the camera stream needs the lidar's place in the base frame (T_imu_lidar)")
     scan_stamps = dataset.lidar_stamps()
-    if scan_stamps is None:
-        first_s, last_s = -np.inf, np.inf
-    else:
-        mapped = scan_stamps[start:None if max_frames is None else start + max_frames]
-        first_s, last_s = float(mapped[0]), float(mapped[-1])
+    mapped = None if scan_stamps is None else scan_stamps[start:None if max_frames is None else start + max_frames]
+    first_s, last_s = (-np.inf, np.inf) if mapped is None or not mapped.size else (float(mapped[0]), float(mapped[-1]))
     settings = config.graph.camera
-    made = stereo_camera_motion(tracks, np.linalg.inv(calibration.T_base_lidar), first_s, last_s,
-                                settings.stamp_tolerance_s, settings.max_span_s)
+    try:
+        made = stereo_camera_motion(tracks, np.linalg.inv(calibration.T_base_lidar), first_s, last_s,
+                                    settings.stamp_tolerance_s, settings.max_span_s)
+    except CameraUnusable as exc:  # the lidar maps without it
+        log.warning("%s: mapping without the camera: %s", tracks.source, exc)
+        return None, {"source": tracks.source, "unused": str(exc)}
     log.info("camera: stereo VO over %d frames (%.1f s)", made.summary["frames"],
              made.summary["smoother_s"] + made.summary["edges_s"])
-    return made
+    return made, made.summary
 
 
 def calibrated_imu_link(dataset: Dataset, config: SlamConfig) -> tuple[LidarImu | None, dict | None]:
@@ -230,8 +233,7 @@ class LidarMappingJob:
         saved = run.read_checkpoint() if resume else None
         if saved is None:
             link, self.imu_noise = calibrated_imu_link(dataset, config)
-            camera = camera_odometry(dataset, config, start, max_frames)
-            self.camera = None if camera is None else camera.summary
+            camera, self.camera = camera_odometry(dataset, config, start, max_frames)
             if camera is not None:
                 # the camera VO's own estimate of the lidar's poses, in its first lidar frame
                 T_lidar_cam = np.linalg.inv(dataset.calibration.T_base_lidar) @ dataset.stereo_tracks.T_base_cam
@@ -258,8 +260,9 @@ class LidarMappingJob:
         if self.slam.config != self.config:
             raise InputError(self.run.path / "config.yaml", "differs from the configuration of the checkpoint")
         for name in ("scans_seen", "scan_indices", "register_ms", "keyframe_ms", "skipped", "deskewed_scans",
-                     "other_records", "resumed", "imu_noise", "imu_disordered", "camera"):
+                     "other_records", "resumed", "imu_noise", "imu_disordered"):
             setattr(self, name, progress[name])
+        self.camera = progress.get("camera")  # (a checkpoint from before the camera has none)
         self.timer.total_s.update(progress["stage_s"])
         self.started -= progress["wall_s"]
         self.run.rewind(len(self.slam.poses), len(self.slam.keyframes))

@@ -16,10 +16,9 @@ import numpy as np
 
 from slam_app.datasets.tracks import StereoTrackStream
 from slam_app.errors import InputError
-from slam_app.graph import marginal_edges
 from slam_app.trajectory import Trajectory
-from slam_app.vio.estimator import VioEstimator
-from slam_app.vio.stereo_smoother import INIT_FRAMES, smooth_stereo, stereo_options
+from slam_app.vio.estimator import VioEstimator, VioOptions
+from slam_app.vio.stereo_smoother import INIT_FRAMES, SmoothedStereo, smooth_stereo, stereo_options
 
 log = logging.getLogger(__name__)
 
@@ -50,9 +49,8 @@ class CameraMotion:
     def edge(self, stamp_a: float, stamp_b: float) -> tuple[np.ndarray, np.ndarray] | None:
         """``T_lidar_a_lidar_b`` and its 6x6 information between the lidar poses at the two
         stamps, or None where either has no camera keyframe, ``b`` is not after ``a`` or they lie
-        more than ``max_span_s`` apart. The steps between are composed as independent (their
-        correlation in the smoother left out: adjacent steps share a pose, so it is negative, and
-        the composed covariance errs large)."""
+        more than ``max_span_s`` apart. The steps between are composed as independent: their
+        correlation in the smoother (landmarks seen over several steps) is left out, unmeasured."""
         a, b = self.frame_at(stamp_a), self.frame_at(stamp_b)
         if a is None or b is None or b <= a or self.stamps[b] - self.stamps[a] > self.max_span_s:
             return None
@@ -65,19 +63,24 @@ class CameraMotion:
         return T_a_b, np.linalg.inv(0.5 * (covariance + covariance.T))
 
 
+class CameraUnusable(Exception):
+    """The camera's VO cannot give the lidar graph its motion (too few frames in the span, no
+    initialisation, a system gtsam cannot solve); the lidar maps without it."""
+
+
 def camera_motion(estimator: VioEstimator, T_lidar_cam: np.ndarray, stamp_tolerance_s: float,
                   max_span_s: float) -> CameraMotion:
     """From a finished vision-only smoother (its body frame is the left camera, full backend):
-    each step between consecutive keyframes, its estimated motion with the covariance of the two
-    poses' joint marginal (``marginal_edges`` over the whole smoother), both moved into the lidar
-    frame (``T_lidar_cam``: the camera in the lidar frame). Raises RuntimeError where gtsam cannot
-    compute the marginals."""
-    graph, estimate = estimator.final_graph, estimator.final_estimate
-    if graph is None or estimate is None:
-        raise ValueError("camera_motion needs a finished full smoother (no joint marginals of a fixed-lag one)")
+    each step between consecutive keyframes as its ``vio`` edge (``VioEstimator.export_edges``:
+    the estimated motion with the information of the two poses' joint marginal), moved into the
+    lidar frame (``T_lidar_cam``: the camera in the lidar frame). CameraUnusable where gtsam
+    could not compute the marginals."""
+    if estimator.smoother.marginalises:
+        raise ValueError("camera_motion needs the full smoother (no joint marginals of a fixed-lag one)")
+    edges = [edge for edge in estimator.export_edges() if edge.kind == "vio"]
     stamps = np.asarray(estimator.stamps, dtype=np.float64)
-    pairs = [(i, i + 1) for i in range(len(stamps) - 1)]
-    edges = marginal_edges(gtsam.Marginals(graph, estimate), estimate, pairs, "camera")
+    if len(edges) != len(stamps) - 1 or not edges:
+        raise CameraUnusable("the VO smoother's joint marginals could not be computed")
     T_cam_lidar = np.linalg.inv(T_lidar_cam)
     to_lidar = gtsam.Pose3(T_lidar_cam).AdjointMap()  # xi_lidar = Ad(T_lidar_cam) xi_cam
     T_step = np.stack([T_lidar_cam @ edge.T_i_j @ T_cam_lidar for edge in edges])
@@ -99,27 +102,41 @@ def stereo_camera_motion(tracks: StereoTrackStream, T_lidar_base: np.ndarray, fi
     """Stereo VO (vision only, the full smoother of ``smooth_stereo``) over the frames of
     ``tracks`` stamped within [first_s, last_s] (the lidar's span, widened by the tolerance), as a
     :class:`CameraMotion` in the lidar frame (``T_lidar_base``: the base frame, in which
-    ``tracks.T_base_cam`` places the camera, in the lidar frame). InputError when fewer than
-    ``INIT_FRAMES + 1`` frames lie in the span or the first ones do not initialise."""
+    ``tracks.T_base_cam`` places the camera, in the lidar frame). CameraUnusable when fewer than
+    ``INIT_FRAMES + 1`` frames lie in the span, the first ones do not initialise or gtsam cannot
+    solve the VO."""
     frame_stamps = tracks.frame_stamps()
     low, high = first_s - stamp_tolerance_s, last_s + stamp_tolerance_s
-    inside = np.flatnonzero((frame_stamps >= low) & (frame_stamps <= high))
-    if inside.size <= INIT_FRAMES:
-        raise InputError(tracks.source, f"{inside.size} camera frames between {first_s:.3f} and {last_s:.3f} s "
-                                        f"(the lidar's span): at least {INIT_FRAMES + 1} are needed")
+    inside = np.flatnonzero((frame_stamps >= low) & (frame_stamps <= high)).tolist()
+    if len(inside) <= INIT_FRAMES:
+        raise CameraUnusable(f"{len(inside)} camera frames between {first_s:.3f} and {last_s:.3f} s (the lidar's "
+                             f"span): at least {INIT_FRAMES + 1} are needed")
     started = time.perf_counter()
     options = stereo_options(False)  # Cholesky; QR where gtsam calls that system indeterminate
+
+    def smoothed_with(options: VioOptions) -> SmoothedStereo:
+        try:
+            return smooth_stereo(tracks.recording, tracks.stamps, inside, None, None, None,
+                                 measurement_sigma_px=tracks.sigma_px, options=options)
+        except InputError as exc:  # too few stereo inliers to initialise
+            raise CameraUnusable(str(exc)) from None
+
     try:
-        smoothed = smooth_stereo(tracks.recording, tracks.stamps, inside.tolist(), None, None, None,
-                                 measurement_sigma_px=tracks.sigma_px, options=options)
+        smoothed = smoothed_with(options)
     except RuntimeError as exc:
-        log.info("camera VO with Cholesky failed (%s); again with QR", str(exc).strip().splitlines()[0])
+        if "Indeterminate" not in str(exc):
+            raise
+        log.info("camera VO with Cholesky: gtsam calls the system indeterminate; again with QR")
         options = replace(options, factorization="QR")
-        smoothed = smooth_stereo(tracks.recording, tracks.stamps, inside.tolist(), None, None, None,
-                                 measurement_sigma_px=tracks.sigma_px, options=options)
+        try:
+            smoothed = smoothed_with(options)
+        except RuntimeError as again:
+            if "Indeterminate" not in str(again):
+                raise
+            raise CameraUnusable("gtsam calls the VO's system indeterminate (Cholesky and QR)") from None
     smoothed_s = time.perf_counter() - started
     motion = camera_motion(smoothed.estimator, T_lidar_base @ tracks.T_base_cam, stamp_tolerance_s, max_span_s)
-    summary = {"source": tracks.source, "frames": int(inside.size), "keyframes": len(motion.stamps),
+    summary = {"source": tracks.source, "frames": len(inside), "keyframes": len(motion.stamps),
                "smoother_s": round(smoothed_s, 3), "edges_s": round(time.perf_counter() - started - smoothed_s, 3),
                "ms_per_keyframe": round(1e3 * smoothed.seconds_per_keyframe, 2), "factorization": options.factorization}
     return CameraOdometry(motion, smoothed.trajectory, summary)
