@@ -37,7 +37,7 @@ from pathlib import Path
 import gtsam
 import numpy as np
 import yaml
-from bench_json import write_results
+from bench_json import results_path, write_results
 from kitti00_fusion import manifest_with
 from rich.console import Console
 from rich.table import Table
@@ -185,11 +185,14 @@ def main() -> None:
     args = parser.parse_args()
     console = Console(width=170)
     results: dict = {"checks": {}}
+    path = results_path(args.out, "one_graph")
     with tempfile.TemporaryDirectory() as tmp:
         if args.part in ("kitti", "all"):
             results["kitti"] = kitti_rows(Path(tmp))
+            write_results(args.out, "one_graph", results, path)  # a stopped run keeps its rows
         if args.part in ("sim", "all"):
             results["sim"] = sim_rows(Path(tmp))
+            write_results(args.out, "one_graph", results, path)
     if "kitti" in results:
         rows = results["kitti"]
         order = ["lidar only", "lidar + IMU", "stereo VO alone", "stereo VIO alone (from frame 17)",
@@ -219,7 +222,7 @@ def main() -> None:
                        "weak lidar steps", "camera guesses"):
             table.add_column(column)
         for name, r in rows.items():
-            weak = ", ".join(f"{k}: {v['reason']} {v['direction']}" for k, v in r["weak_lidar_steps"].items())
+            weak = ", ".join(f"{k}: {v['reason']} {v.get('direction') or ''}" for k, v in r["weak_lidar_steps"].items())
             table.add_row(name, f"{r['ate_rmse_m']:.4f}",
                           f"{r['error_after_m']:.3f}" if "error_after_m" in r else "",
                           f"{r['step_error_m']:.3f}" if "step_error_m" in r else "",
@@ -233,7 +236,8 @@ def main() -> None:
             "sim: lidar + stereo bridges it without the IMU": bool(after["lidar + stereo"] < 0.5)})
     for name, ok in results["checks"].items():
         console.print(f"{'pass' if ok else 'FAIL'}: {name}")
-    write_results(args.out, "one_graph", results)
+    write_results(args.out, "one_graph", results, path)
+    console.print(f"wrote {path}")
 
 
 if __name__ == "__main__":
