@@ -356,8 +356,8 @@ def merge_command(
 
 
 #: The demo maps the simulator's lidar and stereo camera; its IMU is left out: on this simulator the
-#: lidar alone is near exact and the IMU factors cost ATE (0.005 -> 0.015 m over the demo's drive,
-#: README "Lidar, IMU and a stereo camera in one graph"), and IMU deskewing doubles the time.
+#: lidar alone is near exact and the IMU factors cost ATE (0.0028 -> 0.0164 m over 30 s of the
+#: drive, bench/one_graph.py), and IMU deskewing is slow on its 60,000-point scans.
 DEMO_SETTINGS = {"graph.imu_factors": False, "lidar.imu_deskew": False}
 
 

@@ -61,6 +61,14 @@ def test_kitti00_lidar_imu_offset_against_the_lidar_odometry(shared_data, tmp_pa
     # GPS factors in the final batch: all 8 fixes, none gated, the antenna within 0.3 m of them
     assert metrics["graph"]["gps"]["factors"] == 8 and metrics["graph"]["gps"]["gated"] == 0, metrics["graph"]
     assert metrics["graph"]["gps"]["residual_rms_m"] < 0.3
+    # graph.json holds them: from its nodes, T_gps_world and each fix, the residual the run reports
+    graph = json.loads((out / "graph.json").read_text())
+    nodes = {node["id"]: np.asarray(node["T_world_node"]) for node in graph["nodes"]}
+    T_gps_world = np.asarray(graph["gps"]["T_gps_world"])
+    residual = [np.linalg.norm((T_gps_world @ nodes[f["node"]] @ [*f["antenna_in_node_m"], 1.0])[:3]
+                               - f["position_gps_m"]) for f in graph["gps"]["factors"]]
+    assert len(residual) == 8
+    assert np.sqrt(np.mean(np.square(residual))) == pytest.approx(metrics["graph"]["gps"]["residual_rms_m"], abs=1e-6)
     # against the lidar alone (no IMU or GPS factors), official GT: the ATE no worse than 5 %
     # and the rotation error between frames lower (0.1880 against 0.1801 m and 0.0721 against
     # 0.0749 deg with the IMU alone: python bench/kitti00_fusion.py --part lidar)

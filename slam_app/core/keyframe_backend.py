@@ -13,7 +13,7 @@ import numpy as np
 from slam_app.choices import Factorization, Initialization, RobustKernel
 from slam_app.config import GraphSolverConfig, LoopConfig
 from slam_app.core.keyframe_scans import KeyframeScans
-from slam_app.graph.gps_factors import T_GPS_WORLD, GpsLink, gps_factors
+from slam_app.graph.gps_factors import T_GPS_WORLD, GpsFixFactor, GpsLink, gps_factors
 from slam_app.graph.imu_factors import ImuChain, LidarImu
 from slam_app.graph.pose_graph import Edge, PoseGraph
 from slam_app.lidar.information import registration_information
@@ -50,6 +50,7 @@ class KeyframeBackend:
     """Owns the pose graph and the place database; called once per keyframe."""
 
     # class defaults: a checkpoint written before the camera came loads without them
+    gps_fixes: list[GpsFixFactor] = []  # (never appended to: replaced in the final batch)
     camera: CameraMotion | None = None
     camera_every_keyframe = False
     weak_lidar_ratio = 0.2
@@ -90,6 +91,7 @@ class KeyframeBackend:
                           if imu is not None else None)
         self.odometry_correspondence_m = odometry_correspondence_m
         self.gps = gps
+        self.gps_fixes: list[GpsFixFactor] = []  # the final batch's GPS factors, what each says
         self.camera = camera
         self.camera_every_keyframe = camera_every_keyframe
         self.weak_lidar_ratio = weak_lidar_ratio
@@ -278,6 +280,7 @@ class KeyframeBackend:
             return poses
         for n, factor in enumerate(made.factors):
             self.graph.add_factor("gps", factor, {} if n else {T_GPS_WORLD: gtsam.Pose3(made.T_gps_world)})
+        self.gps_fixes = made.fixes
         poses = self.graph.optimize_batch(self.solver.final_iterations, step_done)
         self.T_gps_world = self.graph.extra_value(T_GPS_WORLD).matrix()
         values = self.graph.values()

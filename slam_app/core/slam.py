@@ -20,7 +20,7 @@ from slam_app.config import SlamConfig
 from slam_app.core.keyframe_backend import KeyframeBackend
 from slam_app.core.keyframe_scans import KeyframeScans
 from slam_app.errors import InputError, ScanError
-from slam_app.graph.gps_factors import GpsLink
+from slam_app.graph.gps_factors import GpsFixFactor, GpsLink
 from slam_app.graph.imu_factors import LidarImu
 from slam_app.graph.pose_graph import Edge, PoseGraph
 from slam_app.imu.preintegration import integrate_rotation
@@ -62,7 +62,7 @@ class SlamResult:
     """The end of a run: the odometry and the optimised (per scan, corrected with its keyframe)
     trajectories, the optimised keyframe poses, the pose graph (None when ``graph.enabled`` is
     off), the IMU factors as ``imu`` edges and, when GPS factors were in the final batch, the
-    odometry world's pose in the GPS frame they estimated with it."""
+    odometry world's pose in the GPS frame they estimated with it and what each factor says."""
 
     odometry: Trajectory
     trajectory: Trajectory
@@ -70,6 +70,7 @@ class SlamResult:
     graph: PoseGraph | None
     imu_edges: list[Edge]
     T_gps_world: np.ndarray | None = None
+    gps_fixes: list[GpsFixFactor] = field(default_factory=list)  # the GPS factors, what each says
 
 
 class LidarSlam:
@@ -263,7 +264,7 @@ class LidarSlam:
         chain = self.backend.imu_chain
         imu_edges = chain.export_edges() if chain is not None else []
         return SlamResult(odometry, corrected, keyframe_poses, self.backend.graph, imu_edges,
-                          self.backend.T_gps_world)
+                          self.backend.T_gps_world, self.backend.gps_fixes)
 
     def place_descriptors(self) -> np.ndarray:
         """One Scan Context descriptor per keyframe (K, rings, sectors): the loop search's (of

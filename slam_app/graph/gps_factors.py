@@ -24,6 +24,7 @@ from slam_app.trajectory import Trajectory
 from slam_app.types import GpsFixes
 
 T_GPS_WORLD = G(0)
+HUBER_K = 1.345  # the fix factors' Huber kernel, in sigmas
 
 
 @dataclass(frozen=True, eq=False)
@@ -55,18 +56,30 @@ def fix_factor(i: int, z: np.ndarray, lever: np.ndarray, noise: gtsam.noiseModel
 
 
 @dataclass(frozen=True)
+class GpsFixFactor:
+    """What one GPS factor says, for graph.json: the fix (GPS frame, m) ties the antenna, at
+    ``antenna_in_node`` in keyframe ``node``'s lidar frame, through ``T_gps_world``."""
+
+    node: int
+    position_gps: np.ndarray
+    antenna_in_node: np.ndarray
+
+
+@dataclass(frozen=True)
 class GpsFactors:
-    """The factors, the initial ``T_gps_world`` (the rigid fit) and the fixes used / gated (indices)."""
+    """The factors (and ``fixes``, what each says), the initial ``T_gps_world`` (the rigid fit)
+    and the fixes used / gated (indices)."""
 
     factors: list[gtsam.CustomFactor]
     T_gps_world: np.ndarray
     used: np.ndarray
     gated: np.ndarray
+    fixes: list[GpsFixFactor]
 
 
 def gps_factors(keyframe_stamps: np.ndarray, node_ids: list[int], T_odometry_keyframes: np.ndarray,
                 T_estimate_keyframes: np.ndarray, odometry: Trajectory, link: GpsLink,
-                huber_k: float = 1.345) -> GpsFactors:
+                huber_k: float = HUBER_K) -> GpsFactors:
     """Factors for the fixes inside the keyframes' span (``keyframe_stamps`` increasing, one per
     node; their odometry poses and their current estimates, ``T_world_lidar``), each on the
     keyframe before it, carried there by ``odometry`` (every scan's odometry pose). Raises
@@ -87,6 +100,7 @@ def gps_factors(keyframe_stamps: np.ndarray, node_ids: list[int], T_odometry_key
     placed = fit_antenna_track(antenna, fixes.positions[inside], inside, link.sigma_m)
     noise = gtsam.noiseModel.Robust.Create(gtsam.noiseModel.mEstimator.Huber.Create(huber_k),
                                            gtsam.noiseModel.Isotropic.Sigma(3, link.sigma_m))
-    factors = [fix_factor(node_ids[keyframe[n]], fixes.positions[inside[n]], levers[n], noise)
-               for n in np.searchsorted(inside, placed.used)]
-    return GpsFactors(factors, placed.T_gps_world, placed.used, placed.gated)
+    kept = [GpsFixFactor(node_ids[keyframe[n]], fixes.positions[inside[n]], levers[n])
+            for n in np.searchsorted(inside, placed.used)]
+    factors = [fix_factor(fix.node, fix.position_gps, fix.antenna_in_node, noise) for fix in kept]
+    return GpsFactors(factors, placed.T_gps_world, placed.used, placed.gated, kept)

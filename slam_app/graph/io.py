@@ -12,6 +12,7 @@ from pathlib import Path
 import gtsam
 import numpy as np
 
+from slam_app.graph.gps_factors import HUBER_K, GpsFixFactor
 from slam_app.graph.pose_graph import Edge
 from slam_app.jsonio import to_json
 from slam_app.trajectory import Trajectory, tum_rows_from_poses
@@ -73,9 +74,10 @@ def values_to_poses(values: gtsam.Values) -> dict[int, np.ndarray]:
 
 
 def graph_json(poses: dict[int, np.ndarray], stamps: dict[int, float], edges: list[Edge],
-               rejected: list[Edge] = ()) -> dict:
+               rejected: list[Edge] = (), gps: dict | None = None) -> dict:
     """JSON-ready graph: nodes with stamps and poses, edges with kind, information (rotation
-    first), kernel and whether they are in the optimised graph."""
+    first), kernel and whether they are in the optimised graph; ``gps`` (``gps_json``): the
+    final batch's GPS position factors, which are on one node each, not edges."""
     def edge_dict(edge: Edge) -> dict:
         return {"from": edge.i, "to": edge.j, "kind": edge.kind, "accepted": edge.accepted,
                 "T_from_to": edge.T_i_j.tolist(), "information_rot_trans": edge.information.tolist(),
@@ -87,7 +89,18 @@ def graph_json(poses: dict[int, np.ndarray], stamps: dict[int, float], edges: li
         "information_order": "rotation (3), translation (3)",
         "nodes": [{"id": i, "stamp": stamps.get(i), "T_world_node": poses[i].tolist()} for i in sorted(poses)],
         "edges": [edge_dict(e) for e in edges] + [edge_dict(e) for e in rejected],
+        **({"gps": gps} if gps is not None else {}),
     }
+
+
+def gps_json(fixes: list[GpsFixFactor], T_gps_world: np.ndarray, sigma_m: float, huber_k: float = HUBER_K) -> dict:
+    """The GPS factors for graph.json: ``T_gps_world`` (the odometry world in the GPS frame, a
+    variable of the batch: its estimate), each fix's node, its position in the GPS frame and the
+    antenna in the node's lidar frame; an isotropic ``sigma_m`` with a Huber kernel."""
+    return {"T_gps_world": np.asarray(T_gps_world).tolist(), "sigma_m": sigma_m, "robust_kernel": "huber",
+            "robust_param": huber_k,
+            "factors": [{"node": fix.node, "position_gps_m": np.asarray(fix.position_gps).tolist(),
+                         "antenna_in_node_m": np.asarray(fix.antenna_in_node).tolist()} for fix in fixes]}
 
 
 def trajectory_graph_texts(trajectory: Trajectory, edges: list[Edge]) -> tuple[str, str]:

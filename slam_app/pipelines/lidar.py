@@ -28,7 +28,7 @@ from slam_app.graph.georeference import georeference
 from slam_app.graph.gps_factors import GpsLink
 from slam_app.graph.gps_ins import calibrate_bias_walk
 from slam_app.graph.imu_factors import LidarImu
-from slam_app.graph.io import format_g2o, graph_json
+from slam_app.graph.io import format_g2o, gps_json, graph_json
 from slam_app.graph.pose_graph import Edge
 from slam_app.imu.lidar_imu_alignment import align_over_gap_free_span
 from slam_app.imu.samples import ImuSamples
@@ -495,16 +495,20 @@ class LidarMappingJob:
 
     def write_graph(self, result: SlamResult) -> None:
         """graph.g2o (the lidar graph) and graph.json (also the IMU factors as kind ``imu``
-        edges: the g2o file has no field to tell the kinds apart), the optimised trajectory and
-        keyframe poses."""
+        edges, the g2o file having no field to tell the kinds apart, and the GPS factors), the
+        optimised trajectory and keyframe poses."""
         if result.graph is None:
             return
         t0 = time.perf_counter()
         graph = result.graph
         stamps = {k.id: k.stamp for k in self.slam.keyframes}
         self.run.write_text("graph.g2o", format_g2o(result.keyframe_poses, graph.edges))
+        gps = None
+        if result.gps_fixes:
+            link = gps_link(self.dataset, self.config.gps_ins.gps_sigma_m)
+            gps = gps_json(result.gps_fixes, result.T_gps_world, link.sigma_m)
         self.run.write_text("graph.json", to_json(graph_json(result.keyframe_poses, stamps,
-                                                             graph.edges + result.imu_edges, graph.rejected)))
+                                                             graph.edges + result.imu_edges, graph.rejected, gps)))
         self.run.write_trajectory(result.trajectory)
         self.run.rewrite_keyframe_poses(result.keyframe_poses)
         self.timer.add("optimize", time.perf_counter() - t0)
