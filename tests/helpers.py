@@ -27,6 +27,24 @@ def example_manifest(name: str, shared_data: Path, folder: Path) -> Path:
     return out
 
 
+def write_manifest(folder: Path, data: dict, changes: dict) -> Path:
+    """``data`` as ``folder/recording.yaml`` after ``changes``: ``section__key=value`` sets a key,
+    ``section=None`` drops a section, ``section=value`` replaces it."""
+    import yaml
+
+    for key, value in changes.items():
+        section, _, field = key.partition("__")
+        if field:
+            data[section][field] = value
+        elif value is None:
+            data.pop(section)
+        else:
+            data[section] = value
+    path = folder / "recording.yaml"
+    path.write_text(yaml.safe_dump(data))
+    return path
+
+
 def run_cli(*args: str, timeout: float = 600) -> subprocess.CompletedProcess:
     """Run ``slam-app`` in a fresh interpreter (exit codes, aborts and tracebacks are real)."""
     return subprocess.run([sys.executable, "-m", "slam_app.cli", *map(str, args)], capture_output=True,

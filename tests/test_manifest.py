@@ -8,14 +8,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import yaml
 
 from slam_app.config import DatasetConfig
 from slam_app.datasets import open_dataset
 from slam_app.datasets.kitti_calib import load_ground_truth
 from slam_app.datasets.manifest import ManifestDataset
 from slam_app.errors import InputError
-from tests.helpers import example_manifest, run_cli
+from tests.helpers import example_manifest, run_cli, write_manifest
 
 
 def _streams(folder: Path, imu_start: float = 100.0, gps_start: float = 100.0) -> None:
@@ -35,17 +34,7 @@ def _manifest(folder: Path, **changes) -> Path:
                     "noise": {"gyro_noise_density": 1e-4, "gyro_random_walk": 1e-5, "accel_noise_density": 1e-3,
                               "accel_random_walk": 1e-4}},
             "gps": {"path": "gps.txt", "clock_offset_s": 100.0}}
-    for key, value in changes.items():
-        section, _, field = key.partition("__")
-        if field:
-            data[section][field] = value
-        elif value is None:
-            data.pop(section)
-        else:
-            data[section] = value
-    path = folder / "recording.yaml"
-    path.write_text(yaml.safe_dump(data))
-    return path
+    return write_manifest(folder, data, changes)
 
 
 def test_streams_land_on_the_recordings_clock(tmp_path):

@@ -22,7 +22,7 @@ from slam_app.errors import InputError
 from slam_app.types import StereoCalibration
 from slam_app.vio.camera_edges import CameraMotion, camera_motion
 from slam_app.vio.stereo_smoother import smooth_stereo
-from tests.helpers import example_manifest, run_cli, scan_room, write_pcd
+from tests.helpers import example_manifest, run_cli, scan_room, write_manifest, write_pcd
 
 CALIBRATION = StereoCalibration(700.0, 700.0, 0.0, 600.0, 180.0, 0.54)
 PERIOD_S = 0.1
@@ -213,17 +213,7 @@ def _camera_manifest(folder: Path, **changes) -> Path:
             "camera": {"format": "gtsam_stereo_factors", "path": "tracks.txt", "calibration": "calib.txt",
                        "stamps": "times.txt", "clock_offset_s": 200.0},
             "T_imu_lidar": np.eye(4).tolist(), "T_imu_camera": _T_lidar_cam().tolist()}
-    for key, value in changes.items():
-        section, _, field = key.partition("__")
-        if field:
-            data[section][field] = value
-        elif value is None:
-            data.pop(section)
-        else:
-            data[section] = value
-    path = folder / "recording.yaml"
-    path.write_text(yaml.safe_dump(data))
-    return path
+    return write_manifest(folder, data, changes)
 
 
 def test_the_camera_stream_lands_on_the_recordings_clock(tmp_path):
