@@ -23,8 +23,10 @@ right).
 Simulator rows (``SimConfig(duration_s=30, lidar_blackout_s=(15, 18))``: no scans from 15 to 18 s,
 every other sensor and random draw as without it; and the same drive without the blackout):
 SE3 ATE, the aligned position error of the first pose after the blackout, the error of the
-motion across it, the keyframe steps the run found weak (reason, worst-held direction) and the
-scans whose registration started from the camera's motion.
+motion across it, the keyframe steps the run found weak (reason, worst-held direction), the
+scans whose registration started from the camera's motion, and (without the blackout) per edge
+kind the mean NEES per degree of freedom of the exact truth's relative motion under the edges'
+information.
 """
 
 from __future__ import annotations
@@ -160,6 +162,24 @@ def blackout_errors(trajectory: Trajectory, reference: Trajectory) -> dict:
             "gap_s": float(trajectory.stamps[after] - trajectory.stamps[before])}
 
 
+def nees_against_truth(graph: dict, reference: Trajectory) -> dict[str, float]:
+    """Per edge kind, the mean NEES per degree of freedom of the truth's relative motion under
+    each edge's information (1 where the information is right)."""
+    stamps = {node["id"]: node["stamp"] for node in graph["nodes"]}
+
+    def truth(stamp: float) -> np.ndarray:
+        return reference.poses[int(np.argmin(np.abs(reference.stamps - stamp)))]
+
+    out: dict[str, list[float]] = {}
+    for edge in graph["edges"]:
+        if not edge.get("accepted", True):
+            continue
+        T_true = np.linalg.inv(truth(stamps[edge["from"]])) @ truth(stamps[edge["to"]])
+        xi = gtsam.Pose3.Logmap(gtsam.Pose3(np.linalg.inv(T_true) @ np.asarray(edge["T_from_to"])))
+        out.setdefault(edge["kind"], []).append(float(xi @ np.asarray(edge["information_rot_trans"]) @ xi) / 6)
+    return {kind: float(np.mean(values)) for kind, values in out.items()}
+
+
 def sim_rows(folder: Path) -> dict[str, dict]:
     rows: dict[str, dict] = {}
     for label, config in (("blackout", SimConfig(duration_s=30.0, lidar_blackout_s=BLACKOUT_S)),
@@ -174,6 +194,9 @@ def sim_rows(folder: Path) -> dict[str, dict]:
                      "camera_gap_guesses": metrics["odometry"]["camera_gap_guesses"]}
             if label == "blackout":
                 entry.update(blackout_errors(trajectory, reference))
+            else:
+                entry["nees_per_dof_against_truth"] = nees_against_truth(
+                    json.loads((out / "graph.json").read_text()), reference)
             rows[f"{label}: {name}"] = entry
     return rows
 
@@ -219,14 +242,15 @@ def main() -> None:
         start_s, end_s = BLACKOUT_S
         table = Table(title=f"Simulator, 30 s of the town loop, the lidar stopped {start_s:g}-{end_s:g} s (exact GT)")
         for column in ("run", "ATE SE3 m", "error after the blackout m", "motion across it, error m", "edges",
-                       "weak lidar steps", "camera guesses"):
+                       "weak lidar steps", "camera guesses", "edges' NEES/dof against the truth"):
             table.add_column(column)
         for name, r in rows.items():
             weak = ", ".join(f"{k}: {v['reason']} {v.get('direction') or ''}" for k, v in r["weak_lidar_steps"].items())
             table.add_row(name, f"{r['ate_rmse_m']:.4f}",
                           f"{r['error_after_m']:.3f}" if "error_after_m" in r else "",
                           f"{r['step_error_m']:.3f}" if "step_error_m" in r else "",
-                          " ".join(f"{k} {v}" for k, v in r["edges"].items()), weak, str(r["camera_gap_guesses"]))
+                          " ".join(f"{k} {v}" for k, v in r["edges"].items()), weak, str(r["camera_gap_guesses"]),
+                          " ".join(f"{k} {v:.2f}" for k, v in r.get("nees_per_dof_against_truth", {}).items()))
         console.print(table)
         after = {name.removeprefix("blackout: "): r["error_after_m"] for name, r in rows.items()
                  if name.startswith("blackout: ")}
