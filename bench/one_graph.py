@@ -132,7 +132,7 @@ def kitti_rows(folder: Path) -> dict[str, dict]:
             rows[name]["camera_vs_lidar"] = camera_against_lidar(json.loads((out / "graph.json").read_text()))
         if metrics.get("camera") is not None and "stereo VO alone" not in rows:
             rows["stereo VO alone"] = {**row(read_tum(out / "camera_vo_tum.txt"), reference),
-                                       "ms_per_keyframe": metrics["camera"]["ms_per_keyframe"]}
+                                       "ms_per_keyframe": metrics["camera"]["segments"][0]["ms_per_keyframe"]}
     spec = yaml.safe_load(manifest.read_text())
     T_cam_lidar = np.linalg.inv(spec["T_imu_camera"]) @ np.asarray(spec["T_imu_lidar"])
     data = load_kitti00()

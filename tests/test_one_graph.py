@@ -79,6 +79,25 @@ def test_camera_edges_are_the_lidars_true_motion_on_noise_free_tracks(smoothed):
     assert motion.edge(0.3, 0.2) is None  # backwards
 
 
+def test_where_the_tracks_are_lost_each_stretch_gets_its_own_vo_and_no_edge_spans_the_break():
+    """Frames 6-11 see the same landmarks under new ids (the tracks were lost at frame 6): two
+    stretches, each exact within itself, and no camera edge across the break."""
+    from slam_app.datasets.tracks import StereoTrackStream
+    from slam_app.vio.camera_edges import stereo_camera_motion
+
+    recording = _tracks()
+    renamed = [(k, {(i + 10_000 if k >= 6 else i): obs for i, obs in frame.items()}) for k, frame in recording.frames]
+    tracks = StereoTrackStream(StereoTrackRecording(recording.calibration, renamed), PERIOD_S * np.arange(12),
+                               np.eye(4), 1.0, "tracks.txt")
+    made = stereo_camera_motion(tracks, np.eye(4), 0.0, 1.1, 0.005, 10.0)
+    assert [(segment["first_s"], segment["frames"]) for segment in made.summary["segments"]] == \
+        [(0.0, 6), (pytest.approx(0.6), 6)]
+    assert made.motion.edge(0.5, 0.6) is None and made.motion.edge(0.2, 0.9) is None
+    for a, b in ((1, 4), (6, 9)):
+        T_a_b, _ = made.motion.edge(a * PERIOD_S, b * PERIOD_S)
+        np.testing.assert_allclose(T_a_b, np.linalg.inv(_T_world_cam(a)) @ _T_world_cam(b), atol=1e-4)
+
+
 def test_composed_steps_have_the_covariance_of_a_chain_of_independent_steps():
     """Over several steps the edge's covariance is what gtsam's marginals give for a chain of
     between factors with the steps' covariances (exact at the estimate for such a chain)."""

@@ -126,8 +126,8 @@ def camera_odometry(dataset: Dataset, config: SlamConfig, start: int, max_frames
     except CameraUnusable as exc:  # the lidar maps without it
         log.warning("%s: mapping without the camera: %s", tracks.source, exc)
         return None, {"source": tracks.source, "unused": str(exc)}
-    log.info("camera: stereo VO over %d frames (%.1f s)", made.summary["frames"],
-             made.summary["smoother_s"] + made.summary["edges_s"])
+    log.info("camera: stereo VO over %d frames in %d stretch(es) (%.1f s)", made.summary["frames"],
+             len(made.summary["segments"]), made.summary["seconds"])
     return made, made.summary
 
 

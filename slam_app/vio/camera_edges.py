@@ -17,10 +17,12 @@ import numpy as np
 from slam_app.datasets.tracks import StereoTrackStream
 from slam_app.errors import InputError
 from slam_app.trajectory import Trajectory
-from slam_app.vio.estimator import VioEstimator, VioOptions
+from slam_app.vio.estimator import VioEstimator
 from slam_app.vio.stereo_smoother import INIT_FRAMES, SmoothedStereo, smooth_stereo, stereo_options
 
 log = logging.getLogger(__name__)
+#: Consecutive frames sharing fewer landmarks than this: the tracks were lost (a new VO stretch).
+MIN_SHARED_TRACKS = 10
 
 
 @dataclass(frozen=True, eq=False)
@@ -28,8 +30,9 @@ class CameraMotion:
     """``stamps``: the camera keyframes' stamps (recording clock). ``T_step[i]`` and
     ``covariance_step[i]``: the lidar's motion from camera keyframe i to i + 1 as the camera saw
     it, and its 6x6 covariance (gtsam order: rotation, translation; right tangent) from the
-    smoother's joint marginal of the two. A lidar stamp is matched to the camera keyframe within
-    ``stamp_tolerance_s`` of it; keyframes more than ``max_span_s`` apart get no edge."""
+    smoother's joint marginal of the two (NaN where the tracks were lost between them). A lidar
+    stamp is matched to the camera keyframe within ``stamp_tolerance_s`` of it; keyframes more
+    than ``max_span_s`` apart get no edge."""
 
     stamps: np.ndarray  # (N,)
     T_step: np.ndarray  # (N - 1, 4, 4)
@@ -53,6 +56,8 @@ class CameraMotion:
         correlation in the smoother (landmarks seen over several steps) is left out, unmeasured."""
         a, b = self.frame_at(stamp_a), self.frame_at(stamp_b)
         if a is None or b is None or b <= a or self.stamps[b] - self.stamps[a] > self.max_span_s:
+            return None
+        if not np.isfinite(self.T_step[a:b]).all():  # the tracks were lost in between
             return None
         T_a_b, covariance = self.T_step[a], self.covariance_step[a]
         for T_step, step_covariance in zip(self.T_step[a + 1:b], self.covariance_step[a + 1:b]):
@@ -97,46 +102,85 @@ class CameraOdometry:
     summary: dict
 
 
+def track_segments(frames: list[dict[int, tuple[float, ...]]], min_shared: int = MIN_SHARED_TRACKS
+                   ) -> list[tuple[int, int]]:
+    """[start, stop) index ranges of ``frames`` (each a frame's observations) between the places
+    where consecutive frames share fewer than ``min_shared`` landmarks (the tracks were lost)."""
+    breaks = [k for k in range(1, len(frames)) if len(frames[k].keys() & frames[k - 1].keys()) < min_shared]
+    edges = [0, *breaks, len(frames)]
+    return list(zip(edges[:-1], edges[1:]))
+
+
+def _smoothed(tracks: StereoTrackStream, frames: list[int]) -> tuple[SmoothedStereo, str]:
+    """The VO over ``frames`` (indices into ``tracks.recording.frames``) and its factorization:
+    Cholesky, QR where gtsam calls that system indeterminate. CameraUnusable where neither
+    solves or the first frames do not initialise."""
+    options = stereo_options(False)
+    for factorization in ("CHOLESKY", "QR"):
+        try:
+            result = smooth_stereo(tracks.recording, tracks.stamps, frames, None, None, None,
+                                   measurement_sigma_px=tracks.sigma_px,
+                                   options=replace(options, factorization=factorization))
+            return result, factorization
+        except InputError as exc:  # too few stereo inliers to initialise
+            raise CameraUnusable(str(exc)) from None
+        except RuntimeError as exc:
+            if "Indeterminate" not in str(exc):
+                raise
+            log.info("camera VO with %s: gtsam calls the system indeterminate", factorization)
+    raise CameraUnusable("gtsam calls the VO's system indeterminate (Cholesky and QR)")
+
+
 def stereo_camera_motion(tracks: StereoTrackStream, T_lidar_base: np.ndarray, first_s: float, last_s: float,
                          stamp_tolerance_s: float, max_span_s: float) -> CameraOdometry:
     """Stereo VO (vision only, the full smoother of ``smooth_stereo``) over the frames of
     ``tracks`` stamped within [first_s, last_s] (the lidar's span, widened by the tolerance), as a
     :class:`CameraMotion` in the lidar frame (``T_lidar_base``: the base frame, in which
-    ``tracks.T_base_cam`` places the camera, in the lidar frame). CameraUnusable when fewer than
-    ``INIT_FRAMES + 1`` frames lie in the span, the first ones do not initialise or gtsam cannot
-    solve the VO."""
+    ``tracks.T_base_cam`` places the camera, in the lidar frame). Where the tracks were lost
+    (``track_segments``) each stretch gets its own VO, and no edge spans the break; a stretch
+    too short to initialise or that gtsam cannot solve is left out (``summary["segments"]``).
+    The trajectory is the longest stretch's. CameraUnusable when no stretch is left."""
     frame_stamps = tracks.frame_stamps()
     low, high = first_s - stamp_tolerance_s, last_s + stamp_tolerance_s
     inside = np.flatnonzero((frame_stamps >= low) & (frame_stamps <= high)).tolist()
-    if len(inside) <= INIT_FRAMES:
-        raise CameraUnusable(f"{len(inside)} camera frames between {first_s:.3f} and {last_s:.3f} s (the lidar's "
-                             f"span): at least {INIT_FRAMES + 1} are needed")
     started = time.perf_counter()
-    options = stereo_options(False)  # Cholesky; QR where gtsam calls that system indeterminate
-
-    def smoothed_with(options: VioOptions) -> SmoothedStereo:
+    observations = [tracks.recording.frames[i][1] for i in inside]
+    motions, segments, best = [], [], None
+    for begin, end in track_segments(observations):
+        frames = inside[begin:end]
+        entry = {"first_s": float(frame_stamps[frames[0]]), "last_s": float(frame_stamps[frames[-1]]),
+                 "frames": len(frames)}
+        segments.append(entry)
+        if len(frames) <= INIT_FRAMES:
+            entry["unused"] = f"fewer than {INIT_FRAMES + 1} frames"
+            continue
         try:
-            return smooth_stereo(tracks.recording, tracks.stamps, inside, None, None, None,
-                                 measurement_sigma_px=tracks.sigma_px, options=options)
-        except InputError as exc:  # too few stereo inliers to initialise
-            raise CameraUnusable(str(exc)) from None
-
-    try:
-        smoothed = smoothed_with(options)
-    except RuntimeError as exc:
-        if "Indeterminate" not in str(exc):
-            raise
-        log.info("camera VO with Cholesky: gtsam calls the system indeterminate; again with QR")
-        options = replace(options, factorization="QR")
-        try:
-            smoothed = smoothed_with(options)
-        except RuntimeError as again:
-            if "Indeterminate" not in str(again):
-                raise
-            raise CameraUnusable("gtsam calls the VO's system indeterminate (Cholesky and QR)") from None
-    smoothed_s = time.perf_counter() - started
-    motion = camera_motion(smoothed.estimator, T_lidar_base @ tracks.T_base_cam, stamp_tolerance_s, max_span_s)
+            smoothed, entry["factorization"] = _smoothed(tracks, frames)
+            motions.append(camera_motion(smoothed.estimator, T_lidar_base @ tracks.T_base_cam, stamp_tolerance_s,
+                                         max_span_s))
+        except CameraUnusable as exc:
+            entry["unused"] = str(exc)
+            continue
+        entry["ms_per_keyframe"] = round(1e3 * smoothed.seconds_per_keyframe, 2)
+        if best is None or len(frames) > len(best.trajectory):
+            best = smoothed
+    if not motions:
+        reasons = "; ".join(f"{e['first_s']:.3f}-{e['last_s']:.3f} s: {e['unused']}" for e in segments) or "none"
+        raise CameraUnusable(f"{len(inside)} camera frames between {first_s:.3f} and {last_s:.3f} s (the lidar's "
+                             f"span), no stretch the VO could use ({reasons})")
+    motion = joined(motions)
     summary = {"source": tracks.source, "frames": len(inside), "keyframes": len(motion.stamps),
-               "smoother_s": round(smoothed_s, 3), "edges_s": round(time.perf_counter() - started - smoothed_s, 3),
-               "ms_per_keyframe": round(1e3 * smoothed.seconds_per_keyframe, 2), "factorization": options.factorization}
-    return CameraOdometry(motion, smoothed.trajectory, summary)
+               "seconds": round(time.perf_counter() - started, 3), "segments": segments}
+    return CameraOdometry(motion, best.trajectory, summary)
+
+
+def joined(motions: list[CameraMotion]) -> CameraMotion:
+    """Consecutive stretches' motions as one, with a break (no step) between each two."""
+    first = motions[0]
+    broken_T, broken_covariance = np.full((1, 4, 4), np.nan), np.full((1, 6, 6), np.nan)
+    T_step, covariance = [first.T_step], [first.covariance_step]
+    for motion in motions[1:]:
+        T_step += [broken_T, motion.T_step]
+        covariance += [broken_covariance, motion.covariance_step]
+    return CameraMotion(np.concatenate([m.stamps for m in motions]), np.concatenate(T_step),
+                        np.concatenate(covariance), first.stamp_tolerance_s, first.max_span_s)
