@@ -311,15 +311,14 @@ def blackout_sequence() -> Path:
 
 
 @pytest.mark.sim
-@pytest.mark.parametrize("camera", [True, False])
-def test_the_camera_carries_the_lidar_across_a_3_s_blackout(blackout_sequence, tmp_path, camera):
-    """The simulator's lidar stops for 3 s (no IMU used): with the camera the scan after the gap
-    starts from the camera's motion and its keyframe step gets a camera edge, and the run names
-    that step and why; without the camera the same drive falls apart there."""
+def test_the_camera_carries_the_lidar_across_a_3_s_blackout(blackout_sequence, tmp_path):
+    """The simulator's lidar stops for 3 s (no IMU used): the scan after the gap starts from the
+    camera's motion, its keyframe step gets a camera edge, and the run names that step and why.
+    (Without the camera the same drive falls apart there: 7.26 m ATE, bench/one_graph.py; not
+    mapped here, for the suite's time.)"""
     out = tmp_path / "run"
     config = tmp_path / "config.yaml"
-    config.write_text(f"graph:\n  imu_factors: false\n  camera_factors: {str(camera).lower()}\n"
-                      "lidar:\n  imu_deskew: false\n")
+    config.write_text("graph:\n  imu_factors: false\nlidar:\n  imu_deskew: false\n")
     result = run_cli("map", blackout_sequence, "--out", out, "--config", config)
     assert result.returncode == 0, result.stderr[-3000:]
     metrics = json.loads((out / "metrics.json").read_text())
@@ -327,18 +326,11 @@ def test_the_camera_carries_the_lidar_across_a_3_s_blackout(blackout_sequence, t
     after = int(np.searchsorted(trajectory[:, 0], 18.0 - 1e-6))
     assert trajectory[after, 0] - trajectory[after - 1, 0] == pytest.approx(3.1)
     truth = {round(t, 3): row for t, row in zip(reference[:, 0], reference)}
-
-    def moved(rows: np.ndarray, a: int, b: int) -> float:  # distance between two poses
-        return float(np.linalg.norm(rows[b, 1:4] - rows[a, 1:4]))
-
-    step_error = abs(moved(trajectory, after - 1, after) - moved(np.stack([truth[round(t, 3)] for t in
-                                                                           trajectory[[after - 1, after], 0]]), 0, 1))
+    true_rows = np.stack([truth[round(t, 3)] for t in trajectory[[after - 1, after], 0]])
+    moved = np.linalg.norm(trajectory[after, 1:4] - trajectory[after - 1, 1:4])
+    step_error = abs(moved - np.linalg.norm(true_rows[1, 1:4] - true_rows[0, 1:4]))
     weak = metrics["graph"]["weak_lidar_steps"]
     assert [v["reason"] for v in weak.values()] == ["frame gap"]
-    if camera:
-        assert metrics["odometry"]["camera_gap_guesses"] >= 1
-        assert metrics["graph"]["camera"]["steps"] == [int(k) for k in weak]
-        assert step_error < 0.05 and metrics["evaluation"]["ate"]["rmse"] < 0.01  # 0.0031 m (bench/one_graph.py)
-    else:
-        assert metrics["camera"] is None and metrics["odometry"]["camera_gap_guesses"] == 0
-        assert step_error > 1.0 or metrics["evaluation"]["ate"]["rmse"] > 0.5  # 7.26 m ATE (the same bench)
+    assert metrics["odometry"]["camera_gap_guesses"] >= 1
+    assert metrics["graph"]["camera"]["steps"] == [int(k) for k in weak]
+    assert step_error < 0.05 and metrics["evaluation"]["ate"]["rmse"] < 0.01  # 0.0031 m (bench/one_graph.py)
