@@ -4,6 +4,7 @@ loops (Scan Context candidates, ICP verification)."""
 from __future__ import annotations
 
 import logging
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
@@ -28,6 +29,8 @@ from slam_app.vio.camera_edges import CameraMotion
 
 log = logging.getLogger(__name__)
 
+#: Keyframe steps whose median is the "recent" one of a weak lidar step.
+WEAK_LIDAR_HISTORY = 10
 #: Keyframes between full reads of the graph's estimate for the radius search (the newest
 #: keyframes' positions are read one by one in between; a full read costs the whole graph).
 POSITIONS_FULL_READ_KEYFRAMES = 25
@@ -96,9 +99,9 @@ class KeyframeBackend:
         self.camera_every_keyframe = camera_every_keyframe
         self.weak_lidar_ratio = weak_lidar_ratio
         self.camera_steps_missed: list[int] = []  # keyframes that wanted a camera edge and got none
-        self.camera_steps: list[int] = []  # keyframes with a camera edge to the one before
         self.weak_lidar: dict[int, dict] = {}  # keyframe -> why the lidar holds its step weakly
-        self._translation_strength: list[float] = []  # each step's worst-held translation (LastScan.hold)
+        # the last steps' worst-held translation (LastScan.hold), the "recent median"'s
+        self._translation_strength: deque[float] = deque(maxlen=WEAK_LIDAR_HISTORY)
         self.gps_summary: dict | None = None
         self.T_gps_world: np.ndarray | None = None
         self.scans = scans
@@ -117,8 +120,8 @@ class KeyframeBackend:
 
     def __setstate__(self, state: dict) -> None:
         """A checkpoint from before the camera: its lists start empty."""
-        self.__dict__.update({"camera_steps_missed": [], "camera_steps": [], "weak_lidar": {},
-                              "_translation_strength": [], **state})
+        self.__dict__.update({"camera_steps_missed": [], "weak_lidar": {},
+                              "_translation_strength": deque(maxlen=WEAK_LIDAR_HISTORY), **state})
 
     def _submap(self, center: int, before: int, after: int) -> np.ndarray:
         """Keyframe scans around ``center`` in its lidar frame (odometry poses: locally consistent)."""
@@ -145,14 +148,15 @@ class KeyframeBackend:
         else:
             previous = self.keyframes[k - 1]
             T_prev_k = np.linalg.inv(previous.T_world_lidar) @ keyframe.T_world_lidar
-            quality = registration_information(self.scans.points(k), self.scans.points(k - 1), T_prev_k,
+            last = LastScan(self.scans.points(k - 1), np.eye(4))  # its k-d tree serves both below
+            quality = registration_information(self.scans.points(k), last.tree, T_prev_k,
                                                self.odometry_correspondence_m, self.odometry_effective_points)
             self.path_length += float(np.linalg.norm(T_prev_k[:3, 3]))
             self.graph.add_node(k, keyframe.stamp, self.graph.predict(T_prev_k, k - 1))
             self.graph.add_edge(Edge(k - 1, k, "odometry", T_prev_k, quality.information,
                                      robust=self.odometry_robust, robust_param=self.odometry_robust_param,
                                      info={"fitness": quality.fitness, "inlier_rmse": quality.inlier_rmse}))
-            weak = self._weak_lidar(k, lidar_gap)
+            weak = self._weak_lidar(k, lidar_gap, last, T_prev_k)
             if self.camera is not None and (self.camera_every_keyframe or weak):
                 self._add_camera_edge(previous, keyframe)
         if self.imu_chain is not None:
@@ -169,21 +173,19 @@ class KeyframeBackend:
         self.graph.update()
         return [edge for edge in accepted if edge.accepted]  # a solver failure may have dropped it
 
-    def _weak_lidar(self, k: int, lidar_gap: bool) -> bool:
+    def _weak_lidar(self, k: int, lidar_gap: bool, last: LastScan, T_prev_k: np.ndarray) -> bool:
         """Whether keyframe k's step is held weakly by the lidar (recorded in ``weak_lidar``): a
         frame gap in it, or, where a camera could stand in (``camera``, not at every keyframe
         anyway), a registration whose worst-held direction of translation (the point-to-plane
-        Hessian against the last keyframe's scan, ``LastScan.hold``) holds less than
+        Hessian against the last keyframe's scan ``last``, ``LastScan.hold``) holds less than
         ``weak_lidar_ratio`` of the last 10 steps' median."""
         if lidar_gap:
             self.weak_lidar[k] = {"reason": "frame gap"}
             return True
         if self.camera is None or self.camera_every_keyframe:
             return False
-        T_prev_k = np.linalg.inv(self.keyframes[k - 1].T_world_lidar) @ self.keyframes[k].T_world_lidar
-        strength, direction = LastScan(self.scans.points(k - 1), np.eye(4)).hold(
-            self.scans.points(k), T_prev_k, self.odometry_correspondence_m)
-        recent = self._translation_strength[-10:]
+        strength, direction = last.hold(self.scans.points(k), T_prev_k, self.odometry_correspondence_m)
+        recent = list(self._translation_strength)
         self._translation_strength.append(strength)
         if len(recent) < 3 or strength >= self.weak_lidar_ratio * float(np.median(recent)):
             return False
@@ -198,7 +200,6 @@ class KeyframeBackend:
             return
         T_prev_k, information = seen
         self.graph.add_edge(Edge(previous.id, keyframe.id, "camera", T_prev_k, information))
-        self.camera_steps.append(keyframe.id)
 
     def _candidates(self, k: int) -> list[Candidate]:
         return self.places.candidates(k, self._keyframe_positions(k), self.graph.pose)

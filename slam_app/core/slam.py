@@ -297,7 +297,8 @@ class LidarSlam:
             data["graph"]["weak_lidar_steps"] = {str(k): v for k, v in self.backend.weak_lidar.items()}
             if self.backend.camera is not None:
                 data["graph"]["camera"] = {
-                    "edges": self.config.graph.camera.edges, "steps": self.backend.camera_steps,
+                    "edges": self.config.graph.camera.edges,
+                    "steps": [edge.j for edge in graph.edges if edge.kind == "camera"],
                     "steps_missed": self.backend.camera_steps_missed}
             chain = self.backend.imu_chain
             if chain is not None:

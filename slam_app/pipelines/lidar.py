@@ -236,9 +236,7 @@ class LidarMappingJob:
             camera, self.camera = camera_odometry(dataset, config, start, max_frames)
             if camera is not None:
                 # the camera VO's own estimate of the lidar's poses, in its first lidar frame
-                T_lidar_cam = np.linalg.inv(dataset.calibration.T_base_lidar) @ dataset.stereo_tracks.T_base_cam
-                run.write_trajectory(camera.trajectory.transformed(T_lidar_cam, np.linalg.inv(T_lidar_cam)),
-                                     prefix="camera_vo")
+                run.write_trajectory(camera.trajectory, prefix="camera_vo")
             self.slam = LidarSlam(config, link, gps_link(dataset, config.gps_ins.gps_sigma_m),
                                   None if camera is None else camera.motion)
             if resume:

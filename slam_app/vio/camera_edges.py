@@ -98,7 +98,7 @@ class CameraOdometry:
     """The camera's motion for the lidar graph and what made it, for metrics.json."""
 
     motion: CameraMotion
-    trajectory: Trajectory  # T_world_cam0 per camera keyframe (the first camera frame's world)
+    trajectory: Trajectory  # the lidar's poses as the camera saw them, in their first pose's frame
     summary: dict
 
 
@@ -139,11 +139,13 @@ def stereo_camera_motion(tracks: StereoTrackStream, T_lidar_base: np.ndarray, fi
     ``tracks.T_base_cam`` places the camera, in the lidar frame). Where the tracks were lost
     (``track_segments``) each stretch gets its own VO, and no edge spans the break; a stretch
     too short to initialise or that gtsam cannot solve is left out (``summary["segments"]``).
-    The trajectory is the longest stretch's. CameraUnusable when no stretch is left."""
+    The trajectory (the lidar's poses as the VO saw them) is the longest stretch's. CameraUnusable
+    when no stretch is left."""
     frame_stamps = tracks.frame_stamps()
     low, high = first_s - stamp_tolerance_s, last_s + stamp_tolerance_s
     inside = np.flatnonzero((frame_stamps >= low) & (frame_stamps <= high)).tolist()
     started = time.perf_counter()
+    T_lidar_cam = T_lidar_base @ tracks.T_base_cam
     observations = [tracks.recording.frames[i][1] for i in inside]
     motions, segments, best = [], [], None
     for begin, end in track_segments(observations):
@@ -156,8 +158,7 @@ def stereo_camera_motion(tracks: StereoTrackStream, T_lidar_base: np.ndarray, fi
             continue
         try:
             smoothed, entry["factorization"] = _smoothed(tracks, frames)
-            motions.append(camera_motion(smoothed.estimator, T_lidar_base @ tracks.T_base_cam, stamp_tolerance_s,
-                                         max_span_s))
+            motions.append(camera_motion(smoothed.estimator, T_lidar_cam, stamp_tolerance_s, max_span_s))
         except CameraUnusable as exc:
             entry["unused"] = str(exc)
             continue
@@ -171,7 +172,7 @@ def stereo_camera_motion(tracks: StereoTrackStream, T_lidar_base: np.ndarray, fi
     motion = joined(motions)
     summary = {"source": tracks.source, "frames": len(inside), "keyframes": len(motion.stamps),
                "seconds": round(time.perf_counter() - started, 3), "segments": segments}
-    return CameraOdometry(motion, best.trajectory, summary)
+    return CameraOdometry(motion, best.trajectory.transformed(T_lidar_cam, np.linalg.inv(T_lidar_cam)), summary)
 
 
 def joined(motions: list[CameraMotion]) -> CameraMotion:
