@@ -2,7 +2,7 @@
 has no gap) against the official GT in the lidar frame, and the simulator with the lidar stopped
 for 3 s.
 
-    python bench/one_graph.py [--out bench/results] [--part kitti|sim|all]
+    python bench/one_graph.py [--out bench/results] [--part kitti|sim|tunnel|all]
 
 KITTI rows: the lidar alone; lidar + IMU (IMU deskewing and IMU factors); the stereo camera
 alone, as VO (the run's own ``camera_vo_tum.txt``: the vision-only smoother whose motion becomes
@@ -27,6 +27,13 @@ motion across it, the keyframe steps the run found weak (reason, worst-held dire
 scans whose registration started from the camera's motion, and (without the blackout) per edge
 kind the mean NEES per degree of freedom of the exact truth's relative motion under the edges'
 information.
+
+Tunnel rows (``tunnel_drive()``: the simulator's stadium road, 10 s on its half circle and then a
+170 m featureless tunnel on its straight, 21 s inside, 6 s after; exact truth): SE3 ATE over every
+scan and over the keyframes (graph.json's optimised nodes, aligned on all of them), the
+keyframes' error over the tunnel stretch and at its exit, how many keyframe steps inside the
+tunnel the run found degenerate, and how close the worst-held direction it reported is to the
+step's true direction of travel (the tunnel's axis): the smallest |cos| over the degenerate steps.
 """
 
 from __future__ import annotations
@@ -47,9 +54,9 @@ from vio_kitti_stereo import calibrated_vio, load_kitti00
 
 from slam_app.config import load_config
 from slam_app.datasets import open_dataset
-from slam_app.evaluation import ate, evaluate
+from slam_app.evaluation import associate, ate, evaluate
 from slam_app.pipelines.plan import create_run, plan_mapping, run_plan
-from slam_app.sim.sequence import SimConfig, cached_sequence
+from slam_app.sim.sequence import SimConfig, cached_sequence, tunnel_drive
 from slam_app.trajectory import Trajectory, read_tum
 from slam_app.vio.stereo_smoother import smooth_stereo
 
@@ -201,10 +208,70 @@ def sim_rows(folder: Path) -> dict[str, dict]:
     return rows
 
 
+TUNNEL_RUNS = [
+    ("lidar only", {**_NO_IMU, **_NO_CAMERA}),
+    ("lidar + IMU", _NO_CAMERA),
+    ("lidar + stereo", _NO_IMU),
+    ("lidar + IMU + stereo (one graph, defaults)", {}),
+]
+
+
+def keyframe_errors(graph: dict, reference: Trajectory) -> tuple[np.ndarray, np.ndarray]:
+    """The keyframes' stamps and SE3-aligned position errors (graph.json's optimised nodes)."""
+    stamps = np.array([node["stamp"] for node in graph["nodes"]])
+    poses = np.array([node["T_world_node"] for node in graph["nodes"]])
+    result = ate(Trajectory(stamps, poses), reference, "se3", max_diff=0.01)
+    i, _ = associate(stamps, reference.stamps, 0.01)
+    return stamps[i], result.errors
+
+
+def direction_agreement(graph: dict, weak: dict, reference: Trajectory) -> list[float]:
+    """Per degenerate step, |cos| of the angle between the worst-held direction the run reported
+    (keyframe k-1's frame) and the step's true direction of travel in that frame."""
+    stamps = {node["id"]: node["stamp"] for node in graph["nodes"]}
+
+    def truth(stamp: float) -> np.ndarray:
+        return reference.poses[int(np.argmin(np.abs(reference.stamps - stamp)))]
+
+    out = []
+    for k, step in weak.items():
+        if step["reason"] != "degenerate" or step.get("direction") is None:
+            continue
+        moved = (np.linalg.inv(truth(stamps[int(k) - 1])) @ truth(stamps[int(k)]))[:3, 3]
+        out.append(float(abs(np.dot(step["direction"], moved)) / (np.linalg.norm(moved) + 1e-12)))
+    return out
+
+
+def tunnel_rows(folder: Path) -> dict:
+    config, (entry_s, exit_s) = tunnel_drive()
+    sequence = cached_sequence(config)
+    rows: dict = {"tunnel_s": [entry_s, exit_s], "runs": {}}
+    for i, (name, settings) in enumerate(TUNNEL_RUNS):
+        out = folder / f"tunnel{i}"
+        metrics = map_run(sequence, out, settings)
+        graph, reference = json.loads((out / "graph.json").read_text()), read_tum(out / "groundtruth_tum.txt")
+        stamps, errors = keyframe_errors(graph, reference)
+        inside = (stamps >= entry_s) & (stamps <= exit_s)
+        weak = metrics["graph"]["weak_lidar_steps"]
+        inside_ids = [node["id"] for node in graph["nodes"] if entry_s <= node["stamp"] <= exit_s]
+        cosines = direction_agreement(graph, weak, reference)
+        rows["runs"][name] = {
+            "ate_rmse_m": metrics["evaluation"]["ate"]["rmse"],
+            "keyframe_ate_m": float(np.sqrt(np.mean(errors**2))),
+            "tunnel_keyframe_ate_m": float(np.sqrt(np.mean(errors[inside] ** 2))),
+            "exit_error_m": float(errors[np.flatnonzero(inside)[-1]]),
+            "keyframes": len(stamps), "tunnel_keyframes": int(inside.sum()),
+            "tunnel_steps_degenerate": sum(weak.get(str(k), {}).get("reason") == "degenerate" for k in inside_ids),
+            "degenerate_steps": sum(v["reason"] == "degenerate" for v in weak.values()),
+            "direction_cos_min": min(cosines) if cosines else None,
+            "edges": metrics["graph"]["edges"], "scans_per_s": metrics["scans_per_s"]}
+    return rows
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, default=Path(__file__).parent / "results")
-    parser.add_argument("--part", choices=("kitti", "sim", "all"), default="all")
+    parser.add_argument("--part", choices=("kitti", "sim", "tunnel", "all"), default="all")
     args = parser.parse_args()
     console = Console(width=170)
     results: dict = {"checks": {}}
@@ -215,6 +282,9 @@ def main() -> None:
             write_results(args.out, "one_graph", results, path)  # a stopped run keeps its rows
         if args.part in ("sim", "all"):
             results["sim"] = sim_rows(Path(tmp))
+            write_results(args.out, "one_graph", results, path)
+        if args.part in ("tunnel", "all"):
+            results["tunnel"] = tunnel_rows(Path(tmp))
             write_results(args.out, "one_graph", results, path)
     if "kitti" in results:
         rows = results["kitti"]
@@ -258,6 +328,27 @@ def main() -> None:
             "sim: the one graph bridges the blackout (error after it below 0.5 m)": bool(after[ONE_GRAPH] < 0.5),
             "sim: the lidar alone fails or jumps there (error after it above 0.5 m)": bool(after["lidar only"] > 0.5),
             "sim: lidar + stereo bridges it without the IMU": bool(after["lidar + stereo"] < 0.5)})
+    if "tunnel" in results:
+        entry_s, exit_s = results["tunnel"]["tunnel_s"]
+        rows = results["tunnel"]["runs"]
+        table = Table(title=f"Simulator, a 170 m featureless tunnel on a straight, {entry_s:g}-{exit_s:g} s (exact GT)")
+        for column in ("run", "ATE SE3 m (scans)", "keyframe ATE m", "tunnel keyframes ATE m", "error at the exit m",
+                       "keyframes (in the tunnel)", "tunnel steps degenerate", "direction |cos| min", "edges"):
+            table.add_column(column)
+        for name, r in rows.items():
+            cos = r["direction_cos_min"]
+            table.add_row(name, f"{r['ate_rmse_m']:.3f}", f"{r['keyframe_ate_m']:.3f}",
+                          f"{r['tunnel_keyframe_ate_m']:.3f}", f"{r['exit_error_m']:.3f}",
+                          f"{r['keyframes']} ({r['tunnel_keyframes']})",
+                          str(r["tunnel_steps_degenerate"]), "" if cos is None else f"{cos:.4f}",
+                          " ".join(f"{k} {v}" for k, v in r["edges"].items()))
+        console.print(table)
+        one, imu = rows[ONE_GRAPH]["tunnel_keyframe_ate_m"], rows["lidar + IMU"]["tunnel_keyframe_ate_m"]
+        cosines = [r["direction_cos_min"] for r in rows.values() if r["direction_cos_min"] is not None]
+        results["checks"].update({
+            "tunnel: the one graph beats lidar + IMU over the tunnel keyframes": bool(one < imu),
+            "tunnel: every run reports degenerate steps there, along the axis (|cos| >= cos 10 deg)": bool(
+                len(cosines) == len(rows) and min(cosines) >= np.cos(np.radians(10.0)))})
     for name, ok in results["checks"].items():
         console.print(f"{'pass' if ok else 'FAIL'}: {name}")
     write_results(args.out, "one_graph", results, path)

@@ -311,11 +311,8 @@ class GraphCameraConfig(_Strict):
 
     edges: Literal["weak_lidar", "every_keyframe"] = Field(
         "weak_lidar", description="weak_lidar: a camera edge only for the keyframe steps the lidar holds weakly (a "
-        "frame gap in the step, or its registration degenerate: weak_lidar_ratio); every_keyframe: one for every "
+        "frame gap in the step, or its registration degenerate: graph.weak_lidar_ratio); every_keyframe: one for every "
         "step")
-    weak_lidar_ratio: float = Field(0.2, gt=0, lt=1, description="a keyframe step's lidar registration is degenerate "
-                                    "where its worst-held direction of translation (the smallest eigenvalue of its "
-                                    "information) is below this share of the last 10 steps' median")
     stamp_tolerance_s: float = Field(0.005, ge=0, description="a keyframe gets a camera edge only where a camera "
                                      "frame lies this close to its stamp (s)")
     max_span_s: float = Field(10.0, gt=0, description="no camera edge between keyframes farther apart than this (s)")
@@ -336,6 +333,11 @@ class GraphConfig(_Strict):
                                  "graph.camera), and, for a scan after a frame gap, the odometry's start (not for "
                                  "kiss / genz on scans with point times: they deskew the sweep with that motion)")
     camera: GraphCameraConfig = GraphCameraConfig()
+    weak_lidar_ratio: float = Field(
+        0.2, gt=0, lt=1, description="a keyframe step's lidar registration is degenerate where its worst-held "
+        "direction of translation (point-to-plane, against the last keyframe's scan) holds less than this share of "
+        "the median of the last 100 steps that were not: the odometry edge then keeps almost none of its information "
+        "along that direction (the IMU and camera carry it), and metrics.json graph.weak_lidar_steps names it")
     initialization: Initialization = Field(
         Initialization.auto, description="where the final batch starts: file = the iSAM2 estimate; chordal / shonan "
         "= a global guess from the pose edges alone; auto = the chordal guess when its error is lower")

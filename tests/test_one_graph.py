@@ -19,6 +19,9 @@ from slam_app.config import DatasetConfig
 from slam_app.datasets.manifest import ManifestDataset
 from slam_app.datasets.tracks import StereoTrackRecording
 from slam_app.errors import InputError
+from slam_app.evaluation import ate
+from slam_app.lidar.information import registration_information, with_direction_scaled, with_translation_along
+from slam_app.trajectory import Trajectory, read_tum
 from slam_app.types import StereoCalibration
 from slam_app.vio.camera_edges import CameraMotion, camera_motion
 from slam_app.vio.stereo_smoother import smooth_stereo
@@ -184,6 +187,37 @@ def test_a_corridor_holds_no_translation_along_its_axis():
     assert strength < 0.05 * held["room"][0]
 
 
+def test_an_edge_keeps_a_share_of_what_it_says_along_a_direction_and_all_it_weighs_apart_from_it():
+    """A degenerate step's odometry information: along the direction it keeps ``share``; a
+    motion the information weighs independently of that direction keeps all of it; at share 0
+    an error along the direction costs nothing and pulls on nothing else."""
+    rng = np.random.default_rng(5)
+    points = np.column_stack([rng.uniform(5, 30, 500), rng.uniform(-10, 4, 500), rng.uniform(-2, 3, 500)])
+    information = registration_information(points, points, np.eye(4), 1.0).information
+    direction = np.array([0.9, 0.3, 0.1])
+    e = np.concatenate([np.zeros(3), direction / np.linalg.norm(direction)])
+    for share in (0.0, 1e-4, 0.3):
+        scaled = with_direction_scaled(information, direction, share)
+        assert e @ scaled @ e == pytest.approx(share * (e @ information @ e), rel=1e-9, abs=1e-6)
+        v = rng.normal(size=6)
+        v -= (v @ information @ e) / (e @ information @ e) * e  # weighed apart from e
+        np.testing.assert_allclose(scaled @ v, information @ v, rtol=1e-9, atol=1e-6)
+        assert np.linalg.eigvalsh(scaled).min() > -1e-9 * np.linalg.eigvalsh(information).max()
+    np.testing.assert_allclose(with_direction_scaled(information, direction, 0.0) @ e, 0.0, atol=1e-6)
+
+
+def test_a_step_takes_its_translation_along_a_direction_from_another_sensor_and_keeps_the_rest():
+    rng = np.random.default_rng(6)
+    T_lidar, T_camera = np.eye(4), np.eye(4)
+    T_lidar[:3, :3] = Rotation.from_rotvec(rng.normal(scale=0.1, size=3)).as_matrix()
+    T_lidar[:3, 3], T_camera[:3, 3] = [0.1, 0.02, 0.0], [0.8, -0.05, 0.01]
+    direction = np.array([1.0, 0.1, 0.0])
+    out = with_translation_along(T_lidar, T_camera, direction)
+    np.testing.assert_array_equal(out[:3, :3], T_lidar[:3, :3])
+    assert np.dot(out[:3, 3] - T_camera[:3, 3], direction) == pytest.approx(0.0, abs=1e-12)
+    np.testing.assert_allclose(np.cross(out[:3, 3] - T_lidar[:3, 3], direction), 0.0, atol=1e-12)
+
+
 def test_a_bad_simulator_stereo_file_names_it(tmp_path):
     from slam_app.datasets.tracks import read_sim_stereo
 
@@ -334,3 +368,54 @@ def test_the_camera_carries_the_lidar_across_a_3_s_blackout(blackout_sequence, t
     assert metrics["odometry"]["camera_gap_guesses"] >= 1
     assert metrics["graph"]["camera"]["steps"] == [int(k) for k in weak]
     assert step_error < 0.05 and metrics["evaluation"]["ate"]["rmse"] < 0.01  # 0.0031 m (bench/one_graph.py)
+
+
+@pytest.fixture(scope="module")
+def tunnel_sequence() -> tuple[Path, tuple[float, float]]:
+    from slam_app.sim.sequence import cached_sequence, tunnel_drive
+
+    config, (entry_s, exit_s) = tunnel_drive(tunnel_m=100.0, before_s=10.0, after_s=3.0)
+    return cached_sequence(config), (entry_s, exit_s)
+
+
+@pytest.mark.sim
+def test_in_a_featureless_tunnel_the_camera_carries_the_axis_the_lidar_cannot_hold(tunnel_sequence, tmp_path):
+    """The simulator's straight 100 m tunnel (no IMU used): the run finds the keyframe steps in it
+    degenerate along the direction of travel, makes every scan there a keyframe, takes the motion
+    along the axis from the camera, closes no loop from or to them, and keeps the keyframes there
+    within 0.1 m of the truth (the 170 m tunnel of bench/one_graph.py: 0.024 m; the lidar alone
+    42.8 m, lidar + IMU 0.187 m)."""
+    folder, (entry_s, exit_s) = tunnel_sequence
+    out = tmp_path / "run"
+    config = tmp_path / "config.yaml"
+    config.write_text("graph:\n  imu_factors: false\nlidar:\n  imu_deskew: false\n")
+    result = run_cli("map", folder, "--out", out, "--config", config)
+    assert result.returncode == 0, result.stderr[-3000:]
+    metrics = json.loads((out / "metrics.json").read_text())
+    graph = json.loads((out / "graph.json").read_text())
+    reference = read_tum(out / "groundtruth_tum.txt")
+    stamp = {node["id"]: node["stamp"] for node in graph["nodes"]}
+
+    def truth(k: int) -> np.ndarray:
+        return reference.poses[int(np.argmin(np.abs(reference.stamps - stamp[k])))]
+
+    weak = {int(k): v for k, v in metrics["graph"]["weak_lidar_steps"].items()}
+    degenerate = sorted(k for k, v in weak.items() if v["reason"] == "degenerate")
+    # 40 m in, the portal behind has left the lidar's view (it finds the steps weak from 22 m);
+    # they hold again 16 m before the exit
+    inside = [k for k in stamp if entry_s + 5.0 <= stamp[k] <= exit_s - 2.0]
+    assert all(entry_s <= stamp[k] <= exit_s + 1.0 for k in weak)
+    assert inside and set(inside) <= set(degenerate)
+    for k in degenerate:  # the direction it reports is the tunnel's axis, the way it drives
+        travel = (np.linalg.inv(truth(k - 1)) @ truth(k))[:3, 3]
+        assert abs(np.dot(weak[k]["direction"], travel)) / np.linalg.norm(travel) > np.cos(np.radians(10.0))
+        assert weak[k]["along_from"] == "camera"
+        if k - 1 in degenerate:  # after a degenerate step every scan is a keyframe
+            assert stamp[k] - stamp[k - 1] == pytest.approx(0.1, abs=1e-6)
+    assert metrics["odometry"]["degenerate_guesses"] >= len(degenerate) - 1
+    assert set(degenerate) <= set(metrics["graph"]["camera"]["steps"])
+    assert not any(e["kind"] == "loop" and ({e["from"], e["to"]} & set(degenerate)) for e in graph["edges"])
+    keyframes = Trajectory(np.array(list(stamp.values())), np.array([node["T_world_node"] for node in graph["nodes"]]))
+    result = ate(keyframes, reference, "se3")
+    in_tunnel = (keyframes.stamps >= entry_s) & (keyframes.stamps <= exit_s)
+    assert np.sqrt(np.mean(result.errors[in_tunnel] ** 2)) < 0.1

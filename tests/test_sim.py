@@ -13,7 +13,7 @@ from slam_app.config import DatasetConfig
 from slam_app.datasets import open_dataset
 from slam_app.sim.sensors import ImuModel, simulate_imu
 from slam_app.sim.sequence import SimConfig, cached_sequence, generate
-from slam_app.sim.world import RoadLoop
+from slam_app.sim.world import RoadLoop, StadiumRoad
 from slam_app.trajectory import read_tum
 from tests.helpers import edge_chi2, run_cli
 
@@ -72,8 +72,26 @@ def _integrate_windows(imu: dict, road: RoadLoop, with_bias: bool) -> np.ndarray
     return np.asarray(errors)
 
 
-def test_imu_integrates_to_the_true_trajectory():
-    road = RoadLoop()
+def test_the_stadium_road_is_closed_at_constant_speed_and_its_derivatives_are_exact():
+    """Straights and half circles: the velocity and acceleration the IMU is made from are the
+    position's derivatives (the acceleration jumps where a straight meets a half circle)."""
+    road = StadiumRoad(start_s=-3.0)
+    t = np.linspace(0.0, road.period_s, 20001)
+    position, velocity = road.position(t), road.velocity(t)
+    np.testing.assert_allclose(position[0], position[-1], atol=1e-9)
+    np.testing.assert_allclose(np.linalg.norm(velocity, axis=1), road.speed_mps, rtol=1e-12)
+    dt = t[1] - t[0]
+    # central differences, exact but beside the four joins (where the curvature jumps)
+    np.testing.assert_allclose(np.gradient(position, dt, axis=0)[1:-1], velocity[1:-1], atol=2e-3)
+    assert (np.linalg.norm(np.gradient(position, dt, axis=0) - velocity, axis=1)[1:-1] < 1e-5).mean() > 0.999
+    acceleration = np.gradient(velocity, dt, axis=0)[1:-1]
+    assert (np.linalg.norm(acceleration - road.acceleration(t)[1:-1], axis=1) < 1e-3).mean() > 0.999
+    lateral = np.linalg.norm(road.acceleration(t), axis=1)
+    assert set(np.round(lateral, 9)) == {0.0, round(road.speed_mps**2 / road.radius_m, 9)}
+
+
+@pytest.mark.parametrize("road", [RoadLoop(), StadiumRoad()], ids=["town", "stadium"])
+def test_imu_integrates_to_the_true_trajectory(road):
     model = ImuModel()
     clean = simulate_imu(road, np.eye(3), 40.0, model, np.random.default_rng(0), noise=False)
     assert np.max(_integrate_windows(clean, road, with_bias=False)) < 5e-3  # only discretisation error

@@ -17,7 +17,7 @@ from slam_app.core.keyframe_scans import KeyframeScans
 from slam_app.graph.gps_factors import T_GPS_WORLD, GpsFixFactor, GpsLink, gps_factors
 from slam_app.graph.imu_factors import ImuChain, LidarImu
 from slam_app.graph.pose_graph import Edge, PoseGraph
-from slam_app.lidar.information import registration_information
+from slam_app.lidar.information import registration_information, with_direction_scaled, with_translation_along
 from slam_app.lidar.last_scan import LastScan
 from slam_app.loop.descriptors import scan_context_params
 from slam_app.loop.search import Candidate, PlaceDatabase
@@ -29,8 +29,19 @@ from slam_app.vio.camera_edges import CameraMotion
 
 log = logging.getLogger(__name__)
 
-#: Keyframe steps whose median is the "recent" one of a weak lidar step.
-WEAK_LIDAR_HISTORY = 10
+#: Well-held keyframe steps whose median is the "recent" one of a weak lidar step: long enough
+#: that a gradual entry into a tunnel (the simulator's: its hold falls tenfold over some 20
+#: keyframes) does not carry the reference down with it.
+WEAK_LIDAR_HISTORY = 100
+#: Share of its information an odometry edge keeps along the direction a degenerate step's
+#: registration holds weakly: almost none, so that the IMU and camera carry that direction; the
+#: rest keeps a lidar-only graph solvable there (the odometry's value stands where nothing else
+#: says otherwise).
+DEGENERATE_INFORMATION_SHARE = 1e-4
+#: Once a step is degenerate the next ones are too until their hold is back above this many
+#: times ``weak_lidar_ratio`` of the recent median (hysteresis: inside the simulator's tunnel
+#: the hold wanders between 0.05 and 0.19 of the town's).
+DEGENERATE_EXIT_FACTOR = 2.5
 #: Keyframes between full reads of the graph's estimate for the radius search (the newest
 #: keyframes' positions are read one by one in between; a full read costs the whole graph).
 POSITIONS_FULL_READ_KEYFRAMES = 25
@@ -71,12 +82,14 @@ class KeyframeBackend:
         the keyframes it covers span ``imu_gravity_window_s``, with the gyro measured against
         them when ``imu_measure_gyro``: ``ImuChain``); ``initialization``: where the
         final batch starts (``PoseGraph.global_guess``); ``gps``: the final batch is solved
-        again with GPS factors (``graph/gps_factors.py``) and ``T_gps_world``; ``camera``: a
-        keyframe whose step the lidar holds weakly (``_weak_lidar``: a frame gap in it, or a
-        point-to-plane registration whose worst-held translation is below ``weak_lidar_ratio``
-        of the recent median), or every keyframe with ``camera_every_keyframe``, gets a ``camera`` edge to the
-        one before where the camera saw that step (``CameraMotion.edge``; ``camera_steps_missed``
-        lists the steps it did not)."""
+        again with GPS factors (``graph/gps_factors.py``) and ``T_gps_world``. A keyframe step the
+        lidar holds weakly (``_weak_lidar``: a frame gap in it, or a point-to-plane registration
+        whose worst-held translation is below ``weak_lidar_ratio`` of the recent median) is
+        recorded in ``weak_lidar``; a degenerate one's odometry edge keeps
+        ``DEGENERATE_INFORMATION_SHARE`` of its information along that direction. ``camera``:
+        such a step, or every one with ``camera_every_keyframe``, gets a ``camera`` edge to the
+        keyframe before where the camera saw that step (``CameraMotion.edge``;
+        ``camera_steps_missed`` lists the steps it did not)."""
         self.config = config
         self.initialization_choice = initialization
         self.initialization: dict = {}
@@ -149,21 +162,37 @@ class KeyframeBackend:
             previous = self.keyframes[k - 1]
             T_prev_k = np.linalg.inv(previous.T_world_lidar) @ keyframe.T_world_lidar
             last = LastScan(self.scans.points(k - 1), np.eye(4))  # its k-d tree serves both below
+            weak, degenerate = self._weak_lidar(k, lidar_gap, last, T_prev_k)
+            camera_step = (self._camera_step(previous, keyframe)
+                           if self.camera is not None and (self.camera_every_keyframe or weak) else None)
             quality = registration_information(self.scans.points(k), last.tree, T_prev_k,
                                                self.odometry_correspondence_m, self.odometry_effective_points)
-            self.path_length += float(np.linalg.norm(T_prev_k[:3, 3]))
-            self.graph.add_node(k, keyframe.stamp, self.graph.predict(T_prev_k, k - 1))
-            self.graph.add_edge(Edge(k - 1, k, "odometry", T_prev_k, quality.information,
+            information, T_measured = quality.information, T_prev_k
+            if degenerate is not None:
+                # the lidar's motion along that direction is not a measurement: it keeps almost no
+                # information there, and takes its value there from the camera or the IMU (a
+                # residual of a metre along it would still turn the solution through the pose's
+                # log map); the edge's tangent is keyframe k's frame, the direction k-1's
+                other, source = self._other_step(camera_step, k)
+                if other is not None:
+                    T_measured = with_translation_along(T_prev_k, other, degenerate)
+                    self.weak_lidar[k]["along_from"] = source
+                information = with_direction_scaled(information, T_measured[:3, :3].T @ degenerate,
+                                                    DEGENERATE_INFORMATION_SHARE)
+            self.path_length += float(np.linalg.norm(T_measured[:3, 3]))
+            self.graph.add_node(k, keyframe.stamp, self.graph.predict(T_measured, k - 1))
+            self.graph.add_edge(Edge(k - 1, k, "odometry", T_measured, information,
                                      robust=self.odometry_robust, robust_param=self.odometry_robust_param,
                                      info={"fitness": quality.fitness, "inlier_rmse": quality.inlier_rmse}))
-            weak = self._weak_lidar(k, lidar_gap, last, T_prev_k)
-            if self.camera is not None and (self.camera_every_keyframe or weak):
-                self._add_camera_edge(previous, keyframe)
+            if camera_step is not None:
+                self.graph.add_edge(Edge(k - 1, k, "camera", *camera_step))
         if self.imu_chain is not None:
             self.imu_chain.add(self.keyframes)
         if self.config.enabled:
             self.places.add(self._submap(k, self.config.submap_keyframes - 1, 0), self.path_length)
-            if k - self._last_loop_keyframe > self.config.cooldown_keyframes:
+            # no loop search from or to a degenerate keyframe: where the lidar cannot hold its own
+            # motion along a direction, ICP cannot tell the place from its neighbours along it
+            if k - self._last_loop_keyframe > self.config.cooldown_keyframes and not self._degenerate(k):
                 for candidate in self._candidates(k):
                     edge = self._try_loop(candidate)
                     if edge.accepted:
@@ -173,36 +202,76 @@ class KeyframeBackend:
         self.graph.update()
         return [edge for edge in accepted if edge.accepted]  # a solver failure may have dropped it
 
-    def _weak_lidar(self, k: int, lidar_gap: bool, last: LastScan, T_prev_k: np.ndarray) -> bool:
-        """Whether keyframe k's step is held weakly by the lidar (recorded in ``weak_lidar``): a
-        frame gap in it, or, where a camera could stand in (``camera``, not at every keyframe
-        anyway), a registration whose worst-held direction of translation (the point-to-plane
-        Hessian against the last keyframe's scan ``last``, ``LastScan.hold``) holds less than
-        ``weak_lidar_ratio`` of the last 10 steps' median."""
+    @property
+    def lidar_degenerate(self) -> bool:
+        """Whether the newest keyframe's step was a degenerate registration (``weak_lidar``)."""
+        return self._degenerate(len(self.keyframes) - 1)
+
+    def _degenerate(self, k: int) -> bool:
+        return self.weak_lidar.get(k, {}).get("reason") == "degenerate"
+
+    def _weak_lidar(self, k: int, lidar_gap: bool, last: LastScan, T_prev_k: np.ndarray
+                    ) -> tuple[bool, np.ndarray | None]:
+        """Whether keyframe k's step is held weakly by the lidar (recorded in ``weak_lidar``),
+        and, for a degenerate registration, the direction it does not hold (a unit vector in
+        keyframe k-1's frame). The worst-held direction of translation (the point-to-plane Hessian
+        against the last keyframe's scan ``last``, ``LastScan.hold``) is measured against the
+        median of the last ``WEAK_LIDAR_HISTORY`` steps that were neither (a tunnel's steps do
+        not become its reference). Degenerate: below ``weak_lidar_ratio`` of it, or below
+        ``DEGENERATE_EXIT_FACTOR`` times that after a degenerate step. Weak: a frame gap in the
+        step, or a hold below ``DEGENERATE_EXIT_FACTOR * weak_lidar_ratio`` (a tunnel's entrance
+        and exit: the registration goes wrong before its geometry is gone)."""
         if lidar_gap:
             self.weak_lidar[k] = {"reason": "frame gap"}
-            return True
-        if self.camera is None or self.camera_every_keyframe:
-            return False
+            return True, None
         strength, direction = last.hold(self.scans.points(k), T_prev_k, self.odometry_correspondence_m)
         recent = list(self._translation_strength)
-        self._translation_strength.append(strength)
-        if len(recent) < 3 or strength >= self.weak_lidar_ratio * float(np.median(recent)):
-            return False
-        self.weak_lidar[k] = {"reason": "degenerate", "of_recent_median": round(strength / float(np.median(recent)), 3),
+        if len(recent) < 3:
+            self._translation_strength.append(strength)
+            return False, None
+        of_median = strength / float(np.median(recent))
+        weak_below = min(self.weak_lidar_ratio * DEGENERATE_EXIT_FACTOR, 1.0)
+        if of_median >= weak_below:
+            self._translation_strength.append(strength)
+            return False, None
+        degenerate = direction is not None and (of_median < self.weak_lidar_ratio or self._degenerate(k - 1))
+        self.weak_lidar[k] = {"reason": "degenerate" if degenerate else "weak", "of_recent_median": round(of_median, 3),
                               "direction": None if direction is None else np.round(direction, 3).tolist()}
-        return True
+        return True, direction if degenerate else None
 
-    def _add_camera_edge(self, previous: Keyframe, keyframe: Keyframe) -> None:
+    def _camera_step(self, previous: Keyframe, keyframe: Keyframe) -> tuple[np.ndarray, np.ndarray] | None:
+        """The camera's motion between two keyframes and its information (None where it did not
+        see the step: ``camera_steps_missed``)."""
         seen = self.camera.edge(previous.stamp, keyframe.stamp)
         if seen is None:
             self.camera_steps_missed.append(keyframe.id)
-            return
-        T_prev_k, information = seen
-        self.graph.add_edge(Edge(previous.id, keyframe.id, "camera", T_prev_k, information))
+        return seen
+
+    def _other_step(self, camera_step: tuple[np.ndarray, np.ndarray] | None, k: int
+                    ) -> tuple[np.ndarray | None, str | None]:
+        """Keyframe k's step as another sensor measures it: the camera's, else the IMU's
+        prediction from the graph's estimate of k-1; (None, None) without either."""
+        if camera_step is not None:
+            return camera_step[0], "camera"
+        if self.imu_chain is not None:
+            predicted = self.imu_chain.predicted_motion(self.keyframes[k - 1], self.keyframes[k].stamp)
+            if predicted is not None:
+                return predicted, "imu"
+        return None, None
+
+    def motion_since_newest(self, stamp: float) -> np.ndarray | None:
+        """The lidar's motion from the newest keyframe to ``stamp`` as the camera (else the IMU,
+        from the graph's estimate) measures it; None where neither does."""
+        newest = self.keyframes[-1]
+        if self.camera is not None:
+            seen = self.camera.edge(newest.stamp, stamp)
+            if seen is not None:
+                return seen[0]
+        return None if self.imu_chain is None else self.imu_chain.predicted_motion(newest, stamp)
 
     def _candidates(self, k: int) -> list[Candidate]:
-        return self.places.candidates(k, self._keyframe_positions(k), self.graph.pose)
+        candidates = self.places.candidates(k, self._keyframe_positions(k), self.graph.pose)
+        return [candidate for candidate in candidates if not self._degenerate(candidate.old)]
 
     def _keyframe_positions(self, k: int) -> np.ndarray:
         """Positions of keyframes 0..k in the graph's estimate (k: not solved yet, its

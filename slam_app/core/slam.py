@@ -89,6 +89,7 @@ class LidarSlam:
     _gap_scans = 0  # scans whose motion guess was scaled (a class default: checkpoints from before it)
     _imu_deskewed = 0  # scans deskewed with the IMU's rotation (the same)
     _camera_guesses = 0  # scans after a frame gap that started from the camera's motion (the same)
+    _degenerate_guesses = 0  # scans in a degenerate stretch that started from the camera's / IMU's motion (the same)
     camera: CameraMotion | None = None  # (the same)
     _gap_since_keyframe = False  # a frame gap since the last keyframe (the same)
     # (time, pose) of the frame the last two registrations measured, for IMU deskewing (the same)
@@ -115,7 +116,7 @@ class LidarSlam:
                                            config.graph.with_imu.measure_gyro,
                                            gps if config.graph.gps_factors else None,
                                            self.camera, config.graph.camera.edges == "every_keyframe",
-                                           config.graph.camera.weak_lidar_ratio)
+                                           config.graph.weak_lidar_ratio)
         self._stamps: list[float] = []
         self._poses: list[np.ndarray] = []
         self._keyframes: list[Keyframe] = []
@@ -188,6 +189,13 @@ class LidarSlam:
         if by_camera is not None:
             self.odometry.set_motion_guess(by_camera)
             changed = True
+        # while the lidar is degenerate (every scan a keyframe) its constant velocity is its own
+        # wrong motion: the camera's or IMU's over this one sweep replaces it
+        by_others = (self.backend.motion_since_newest(scan.stamp)
+                     if gap is None and self.backend is not None and self.backend.lidar_degenerate else None)
+        if by_others is not None:
+            self.odometry.set_motion_guess(by_others)
+            changed = True
         if (self.imu is not None and self.config.lidar.imu_prediction and self._stamps
                 and self.config.lidar.odometry in (OdometryKind.kiss, OdometryKind.genz)):  # LOAM / hybrid: their own
             changed = self._seed_rotation_from_imu(self._stamps[-1], scan.stamp) or changed
@@ -199,6 +207,7 @@ class LidarSlam:
             raise
         self._gap_scans += scale is not None
         self._camera_guesses += by_camera is not None
+        self._degenerate_guesses += by_others is not None
         self._gap_since_keyframe = self._gap_since_keyframe or (gap is not None and gap > 1)
         registered = (step.stamp, step.T_world_lidar)
         if by_imu is not None:  # the pose and points carried back from the sweep's middle to the stamp
@@ -224,7 +233,10 @@ class LidarSlam:
             first_again = self._first_keyframe_again(registration.first_scan_again)
         keyframe = None
         loops: list[Edge] = []
-        if self.selector.is_keyframe(registration.T_world_lidar):
+        # while the lidar is degenerate its odometry's motion cannot space the keyframes: every
+        # scan is one, so that the IMU and camera carry each step
+        degenerate = self.backend is not None and self.backend.lidar_degenerate
+        if self.selector.is_keyframe(registration.T_world_lidar, every_scan=degenerate):
             keyframe = Keyframe(len(self._keyframes), scan.index, registration.stamp, registration.T_world_lidar,
                                 self._keyframe_points(registration))
             self.scans.add(keyframe.id, keyframe.points)
@@ -281,6 +293,7 @@ class LidarSlam:
         """The odometry's, the loops' and the graph's counters (for metrics.json)."""
         data = {"odometry": {**self.odometry.summary(), "gap_scaled_guesses": self._gap_scans,
                              "camera_gap_guesses": self._camera_guesses,
+                             "degenerate_guesses": self._degenerate_guesses,
                              "imu_deskewed": self._imu_deskewed}}
         if self.backend is not None:
             graph = self.backend.graph

@@ -151,6 +151,21 @@ class ImuChain:
         """The bias estimate of the newest keyframe in the chain (the chain must have started)."""
         return self.graph.extra_value(B(self._linked - 1))
 
+    def predicted_motion(self, keyframe: Keyframe, stamp: float) -> np.ndarray | None:
+        """The lidar's pose at ``stamp`` in ``keyframe``'s frame as the IMU predicts it from the
+        graph's estimate of that keyframe (pose, velocity, bias) and the samples in between; None
+        before the chain has linked the keyframe, or where the samples do not cover the span."""
+        if self.params is None or self._linked <= keyframe.id or keyframe.id < self.first:
+            return None
+        t0, t1 = keyframe.stamp + self.clock_offset_s, stamp + self.clock_offset_s
+        if not covered_without_gap(self.link.imu.stamps, t0, t1, self.max_gap_s):
+            return None
+        bias = self.graph.extra_value(B(keyframe.id))
+        T_world_keyframe = self.graph.pose(keyframe.id)
+        state = gtsam.NavState(gtsam.Pose3(T_world_keyframe), np.asarray(self.graph.extra_value(V(keyframe.id))))
+        predicted = preintegrate(self.link.imu, t0, t1, bias, self.params).predict(state, bias)
+        return np.linalg.inv(T_world_keyframe) @ predicted.pose().matrix()
+
     def _make_params(self, gravity: np.ndarray) -> gtsam.PreintegrationCombinedParams:
         params = combined_params(self.noise, gravity_vector=gravity)
         params.setBodyPSensor(gtsam.Pose3(self.T_lidar_imu))

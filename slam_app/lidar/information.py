@@ -71,3 +71,26 @@ def registration_information(
     sigma = max(rmse, min_sigma)
     information = H / n * effective_points / sigma**2
     return RegistrationQuality(0.5 * (information + information.T), n / len(source), rmse, n)
+
+
+def with_direction_scaled(information: np.ndarray, direction: np.ndarray, share: float) -> np.ndarray:
+    """``information`` (6x6, rotation first) keeping ``share`` of what it says about a motion
+    along the translation ``direction`` (3, in its tangent's frame) and all it says about the
+    motions it weighs independently of that one (``v`` with ``v^T I e = 0``):
+    ``I - (1 - share) I e e^T I / (e^T I e)``. The coupling goes with it: an error along the
+    direction then pulls no rotation with it (scaling the translation alone would, where the
+    points are not centred on the sensor)."""
+    e = np.zeros(6)
+    e[3:] = direction / np.linalg.norm(direction)
+    along = information @ e
+    scaled = information - (1.0 - share) * np.outer(along, along) / float(e @ along)
+    return 0.5 * (scaled + scaled.T)
+
+
+def with_translation_along(T_a_b: np.ndarray, T_a_b_other: np.ndarray, direction: np.ndarray) -> np.ndarray:
+    """``T_a_b`` (4x4) with its translation along ``direction`` (3, frame a) taken from
+    ``T_a_b_other``; its rotation and its translation across the direction stay."""
+    d = direction / np.linalg.norm(direction)
+    out = np.array(T_a_b, dtype=np.float64)
+    out[:3, 3] += float(np.dot(T_a_b_other[:3, 3] - T_a_b[:3, 3], d)) * d
+    return out

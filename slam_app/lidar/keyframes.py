@@ -19,8 +19,10 @@ class KeyframeSelector:
         self.angle_deg = angle_deg
         self._T_world_last: np.ndarray | None = None
 
-    def is_keyframe(self, T_world_lidar: np.ndarray) -> bool:
-        if self._T_world_last is None:
+    def is_keyframe(self, T_world_lidar: np.ndarray, every_scan: bool = False) -> bool:
+        """Whether this pose is a keyframe; ``every_scan``: it is (the odometry's motion is not
+        to be trusted to space them)."""
+        if self._T_world_last is None or every_scan:
             self._T_world_last = T_world_lidar.copy()
             return True
         T_last_current = np.linalg.inv(self._T_world_last) @ T_world_lidar

@@ -9,7 +9,7 @@ from dataclasses import dataclass
 import numpy as np
 import open3d as o3d
 
-from slam_app.sim.world import RoadLoop, World
+from slam_app.sim.world import Road, World
 
 GRAVITY = 9.81
 
@@ -69,7 +69,7 @@ def lidar_directions(model: LidarModel) -> tuple[np.ndarray, np.ndarray]:
     return dirs, azimuth
 
 
-def simulate_scan(world: World, road: RoadLoop, T_body_lidar: np.ndarray, stamp: float, model: LidarModel,
+def simulate_scan(world: World, road: Road, T_body_lidar: np.ndarray, stamp: float, model: LidarModel,
                   rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
     """One sweep starting at ``stamp``: points in the lidar frame at each point's firing time
     (as a real lidar reports them) and per-point times relative to ``stamp`` (s)."""
@@ -90,7 +90,7 @@ def simulate_scan(world: World, road: RoadLoop, T_body_lidar: np.ndarray, stamp:
     return points, times.astype(np.float64)
 
 
-def simulate_imu(road: RoadLoop, T_body_imu_rotation: np.ndarray, duration_s: float, model: ImuModel,
+def simulate_imu(road: Road, T_body_imu_rotation: np.ndarray, duration_s: float, model: ImuModel,
                  rng: np.random.Generator, noise: bool = True) -> dict[str, np.ndarray]:
     """Gyro (rad/s) and specific force (m/s^2, gravity included: +9.81 up at rest) in the IMU
     frame at ``rate_hz``, with white noise and a random-walk bias; also the true biases."""

@@ -26,7 +26,7 @@ from slam_app.sim.sensors import (
     simulate_imu,
     simulate_scan,
 )
-from slam_app.sim.world import RoadLoop, build_world
+from slam_app.sim.world import Road, RoadLoop, StadiumRoad, build_world
 from slam_app.trajectory import Trajectory, format_tum
 
 log = logging.getLogger(__name__)
@@ -38,7 +38,7 @@ class SimConfig:
     seed: int = 0  # sensor noise and dropout (and the town, unless world_seed is set)
     world_seed: int | None = None  # the town; None = seed. Two drives of one town: same world_seed
     duration_s: float = 95.0  # one lap of the road loop (80 s) and 15 s more over the start
-    road: RoadLoop = field(default_factory=RoadLoop)
+    road: Road = field(default_factory=RoadLoop)  # RoadLoop (the town) or StadiumRoad (straights)
     lidar: LidarModel = field(default_factory=LidarModel)
     imu: ImuModel = field(default_factory=ImuModel)
     stereo: StereoModel = field(default_factory=StereoModel)
@@ -46,18 +46,23 @@ class SimConfig:
     # (start, end) s: the lidar's scans stamped in it are not written (a lidar that stopped); the
     # other sensors and every random draw as without it
     lidar_blackout_s: tuple[float, float] | None = None
+    # (start, end) path parameters (s of the forward drive): the road runs through a featureless
+    # tunnel there (world.build_world)
+    tunnel_s: tuple[float, float] | None = None
 
     def key(self) -> str:
         """Hash of the parameters; the parameters added later are left out at their defaults,
         so that sequences made before them keep their key."""
         params = asdict(self)
         params["duration_s"] = float(params["duration_s"])  # 400 and 400.0: one sequence
-        for name in ("world_seed", "lidar_blackout_s"):
+        for name in ("world_seed", "lidar_blackout_s", "tunnel_s"):
             if params[name] is None:
                 del params[name]
         for name, default in (("start_s", 0.0), ("direction", 1)):
             if params["road"][name] == default:
                 del params["road"][name]
+        if not isinstance(self.road, RoadLoop):  # the town's road came first: its key holds no shape
+            params["road"]["shape"] = type(self.road).__name__
         if params["lidar"]["pattern"] == "spinning":  # the solid-state pattern came later
             for name in ("pattern", "fov_deg", "rosette_points", "prism_hz"):
                 del params["lidar"][name]
@@ -68,6 +73,24 @@ class SimConfig:
         T = np.eye(4)
         T[:3, 3] = self.lidar_offset_m
         return T
+
+
+#: Where on the stadium's first straight a tunnel starts (m), and the least straight left after it.
+TUNNEL_ENTRY_M = 15.0
+
+
+def tunnel_drive(tunnel_m: float = 170.0, before_s: float = 10.0, after_s: float = 6.0,
+                 seed: int = 0) -> tuple[SimConfig, tuple[float, float]]:
+    """A drive on the ``StadiumRoad`` through a featureless tunnel ``tunnel_m`` long on its first
+    straight, from ``before_s`` before the entrance (on the half circle before it) to ``after_s``
+    after the exit; and the drive's times at the entrance and the exit (s)."""
+    road = StadiumRoad()
+    if TUNNEL_ENTRY_M + tunnel_m > road.straight_m - TUNNEL_ENTRY_M:
+        raise ValueError(f"a {tunnel_m} m tunnel does not fit the {road.straight_m} m straight")
+    entry_u, exit_u = TUNNEL_ENTRY_M / road.speed_mps, (TUNNEL_ENTRY_M + tunnel_m) / road.speed_mps
+    config = SimConfig(seed=seed, duration_s=before_s + (exit_u - entry_u) + after_s,
+                       road=StadiumRoad(start_s=entry_u - before_s), tunnel_s=(entry_u, exit_u))
+    return config, (before_s, before_s + exit_u - entry_u)
 
 
 def default_cache_dir() -> Path:
@@ -98,7 +121,8 @@ def _euroc_yaml(imu: ImuModel) -> str:
 def generate(config: SimConfig, out: Path, on_scan: Callable[[int, int], None] | None = None) -> Path:
     """Simulate and write the sequence into ``out`` (written beside it, then renamed)."""
     rng = np.random.default_rng(config.seed)
-    world = build_world(config.road, config.seed if config.world_seed is None else config.world_seed)
+    world = build_world(config.road, config.seed if config.world_seed is None else config.world_seed,
+                        config.tunnel_s)
     tmp = out.with_name(f".{out.name}.tmp{os.getpid()}")
     shutil.rmtree(tmp, ignore_errors=True)
     (tmp / "lidar" / "scans").mkdir(parents=True)
