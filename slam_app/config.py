@@ -311,8 +311,8 @@ class GraphCameraConfig(_Strict):
 
     edges: Literal["weak_lidar", "every_keyframe"] = Field(
         "weak_lidar", description="weak_lidar: a camera edge only for the keyframe steps the lidar holds weakly (a "
-        "frame gap in the step, or its registration degenerate: graph.weak_lidar_ratio); every_keyframe: one for every "
-        "step")
+        "frame gap in the step, or its registration weak or degenerate: graph.weak_lidar_ratio); every_keyframe: one "
+        "for every step")
     stamp_tolerance_s: float = Field(0.005, ge=0, description="a keyframe gets a camera edge only where a camera "
                                      "frame lies this close to its stamp (s)")
     max_span_s: float = Field(10.0, gt=0, description="no camera edge between keyframes farther apart than this (s)")
@@ -336,8 +336,10 @@ class GraphConfig(_Strict):
     weak_lidar_ratio: float = Field(
         0.2, gt=0, lt=1, description="a keyframe step's lidar registration is degenerate where its worst-held "
         "direction of translation (point-to-plane, against the last keyframe's scan) holds less than this share of "
-        "the median of the last 100 steps that were not: the odometry edge then keeps almost none of its information "
-        "along that direction (the IMU and camera carry it), and metrics.json graph.weak_lidar_steps names it")
+        "the median of the last 100 steps that held (after a degenerate step: 2.5 times this), weak below 2.5 times "
+        "this; a weak step gets a camera edge; a degenerate one's odometry edge keeps almost none of its information "
+        "along that direction and takes its translation there from the camera or the IMU, every scan is then a "
+        "keyframe (with a camera or IMU) and no loop is searched from or to it; metrics.json graph.weak_lidar_steps")
     initialization: Initialization = Field(
         Initialization.auto, description="where the final batch starts: file = the iSAM2 estimate; chordal / shonan "
         "= a global guess from the pose edges alone; auto = the chordal guess when its error is lower")
@@ -513,6 +515,7 @@ MOVED_KEYS: dict[str, str] = {
     "lidar.loam.self_check": "lidar.self_check.enabled",
     "lidar.loam.self_check_inlier_drop": "lidar.self_check.inlier_drop",
     "lidar.loam.self_check_jump": "lidar.self_check.jump",
+    "graph.camera.weak_lidar_ratio": "graph.weak_lidar_ratio",
 }
 
 

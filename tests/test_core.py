@@ -193,6 +193,8 @@ def test_config_names_moved_keys_and_round_trips(tmp_path):
         load_config(tmp_path / "check.yaml")
     # an earlier run's config.yaml (localize's base) is read with its moved keys in their new place
     assert load_config(base=tmp_path / "check.yaml").lidar.self_check.jump == 2.0
+    (tmp_path / "ratio.yaml").write_text("graph:\n  camera:\n    weak_lidar_ratio: 0.3\n")
+    assert load_config(base=tmp_path / "ratio.yaml").graph.weak_lidar_ratio == 0.3
     (tmp_path / "flush.yaml").write_text("run:\n  flush_interval_s: 1.0\n")
     with pytest.raises(InputError, match="run.flush_interval_s is gone: .* run.checkpoint_interval_s"):
         load_config(tmp_path / "flush.yaml")

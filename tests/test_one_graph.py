@@ -218,6 +218,36 @@ def test_a_step_takes_its_translation_along_a_direction_from_another_sensor_and_
     np.testing.assert_allclose(np.cross(out[:3, 3] - T_lidar[:3, 3], direction), 0.0, atol=1e-12)
 
 
+def test_a_corridor_steps_odometry_edge_says_nothing_along_the_axis_in_the_edges_own_frame():
+    """Four steps in a room, then two in a featureless corridor, the last keyframe turned by
+    30 deg: the back-end calls that step degenerate along the corridor's axis and its odometry
+    edge (tangent in the turned keyframe's frame) keeps almost nothing along the axis as seen
+    from there, and all it said across it."""
+    from slam_app.config import load_config
+    from slam_app.core.keyframe_backend import KeyframeBackend
+    from slam_app.core.keyframe_scans import KeyframeScans
+    from slam_app.types import Keyframe
+
+    config = load_config(settings={"loop.enabled": False})
+    scans = KeyframeScans(newest_held=8, cached=0)  # the caller adds each keyframe's points
+    backend = KeyframeBackend(config.loop, config.graph.lidar_only, scans, 0.5)
+    room, corridor = _box(6.0, 2.0, 3.0, True), _box(30.0, 2.0, 3.0, False)
+    for k in range(7):
+        T_world_lidar = np.eye(4)
+        T_world_lidar[:3, 3] = [0.3 * k, 0.0, 1.0]
+        if k == 6:
+            T_world_lidar[:3, :3] = Rotation.from_euler("z", 30.0, degrees=True).as_matrix()
+        world = room if k < 5 else corridor
+        points = (world - T_world_lidar[:3, 3]) @ T_world_lidar[:3, :3]  # in the lidar frame
+        scans.add(k, points)
+        backend.add_keyframe(Keyframe(k, k, 0.1 * k, T_world_lidar, None))
+    assert backend.weak_lidar[6]["reason"] == "degenerate"
+    information = next(e.information for e in backend.graph.edges if (e.i, e.j) == (5, 6) and e.kind == "odometry")
+    R_world_6 = Rotation.from_euler("z", 30.0, degrees=True).as_matrix()
+    along, across = (np.concatenate([np.zeros(3), R_world_6.T @ axis]) for axis in np.eye(3)[:2])
+    assert along @ information @ along < 1e-3 * (across @ information @ across)
+
+
 def test_a_bad_simulator_stereo_file_names_it(tmp_path):
     from slam_app.datasets.tracks import read_sim_stereo
 
@@ -378,17 +408,28 @@ def tunnel_sequence() -> tuple[Path, tuple[float, float]]:
     return cached_sequence(config), (entry_s, exit_s)
 
 
+#: the other sensor, the config that maps with it and the lidar, and the keyframes' error bound
+#: over the 100 m tunnel (measured 0.069 m with the IMU; the 170 m tunnel of bench/one_graph.py:
+#: camera 0.024 m, IMU 0.181 m, the lidar alone 42.8 m)
+TUNNEL_SENSORS = {
+    "camera": ("graph:\n  imu_factors: false\nlidar:\n  imu_deskew: false\n", 0.1),
+    "imu": ("graph:\n  camera_factors: false\nlidar:\n  imu_deskew: false\n", 0.15),
+}
+
+
 @pytest.mark.sim
-def test_in_a_featureless_tunnel_the_camera_carries_the_axis_the_lidar_cannot_hold(tunnel_sequence, tmp_path):
-    """The simulator's straight 100 m tunnel (no IMU used): the run finds the keyframe steps in it
-    degenerate along the direction of travel, makes every scan there a keyframe, takes the motion
-    along the axis from the camera, closes no loop from or to them, and keeps the keyframes there
-    within 0.1 m of the truth (the 170 m tunnel of bench/one_graph.py: 0.024 m; the lidar alone
-    42.8 m, lidar + IMU 0.187 m)."""
+@pytest.mark.parametrize("sensor", sorted(TUNNEL_SENSORS))
+def test_in_a_featureless_tunnel_another_sensor_carries_the_axis_the_lidar_cannot_hold(tunnel_sequence, sensor,
+                                                                                       tmp_path):
+    """The simulator's straight 100 m tunnel, mapped with the lidar and the camera or the IMU:
+    the run finds the keyframe steps in it degenerate along the direction of travel, makes every
+    scan there a keyframe, takes the motion along the axis from the other sensor, closes no loop
+    from or to them, and keeps the keyframes there near the truth."""
+    settings, bound_m = TUNNEL_SENSORS[sensor]
     folder, (entry_s, exit_s) = tunnel_sequence
     out = tmp_path / "run"
     config = tmp_path / "config.yaml"
-    config.write_text("graph:\n  imu_factors: false\nlidar:\n  imu_deskew: false\n")
+    config.write_text(settings)
     result = run_cli("map", folder, "--out", out, "--config", config)
     assert result.returncode == 0, result.stderr[-3000:]
     metrics = json.loads((out / "metrics.json").read_text())
@@ -409,13 +450,15 @@ def test_in_a_featureless_tunnel_the_camera_carries_the_axis_the_lidar_cannot_ho
     for k in degenerate:  # the direction it reports is the tunnel's axis, the way it drives
         travel = (np.linalg.inv(truth(k - 1)) @ truth(k))[:3, 3]
         assert abs(np.dot(weak[k]["direction"], travel)) / np.linalg.norm(travel) > np.cos(np.radians(10.0))
-        assert weak[k]["along_from"] == "camera"
+        assert weak[k]["along_from"] == sensor
         if k - 1 in degenerate:  # after a degenerate step every scan is a keyframe
             assert stamp[k] - stamp[k - 1] == pytest.approx(0.1, abs=1e-6)
     assert metrics["odometry"]["degenerate_guesses"] >= len(degenerate) - 1
-    assert set(degenerate) <= set(metrics["graph"]["camera"]["steps"])
+    assert metrics["graph"]["lidar_hold"]["degenerate"] == len(degenerate)
+    if sensor == "camera":
+        assert set(degenerate) <= set(metrics["graph"]["camera"]["steps"])
     assert not any(e["kind"] == "loop" and ({e["from"], e["to"]} & set(degenerate)) for e in graph["edges"])
     keyframes = Trajectory(np.array(list(stamp.values())), np.array([node["T_world_node"] for node in graph["nodes"]]))
     result = ate(keyframes, reference, "se3")
     in_tunnel = (keyframes.stamps >= entry_s) & (keyframes.stamps <= exit_s)
-    assert np.sqrt(np.mean(result.errors[in_tunnel] ** 2)) < 0.1
+    assert np.sqrt(np.mean(result.errors[in_tunnel] ** 2)) < bound_m

@@ -72,6 +72,14 @@ def _integrate_windows(imu: dict, road: RoadLoop, with_bias: bool) -> np.ndarray
     return np.asarray(errors)
 
 
+def test_the_towns_sequences_keep_their_keys():
+    """The cache and every recorded figure name the town's drives by these keys: a new road,
+    tunnel or sensor option must leave them as they are."""
+    assert SimConfig().key() == "88d621606a5e41d4"
+    assert SimConfig(duration_s=30.0).key() == "d97a7540863908a0"
+    assert SimConfig(duration_s=30.0, lidar_blackout_s=(15.0, 18.0)).key() != SimConfig(duration_s=30.0).key()
+
+
 def test_the_stadium_road_is_closed_at_constant_speed_and_its_derivatives_are_exact():
     """Straights and half circles: the velocity and acceleration the IMU is made from are the
     position's derivatives (the acceleration jumps where a straight meets a half circle)."""

@@ -40,7 +40,7 @@ WEAK_LIDAR_HISTORY = 100
 DEGENERATE_INFORMATION_SHARE = 1e-4
 #: Once a step is degenerate the next ones are too until their hold is back above this many
 #: times ``weak_lidar_ratio`` of the recent median (hysteresis: inside the simulator's tunnel
-#: the hold wanders between 0.05 and 0.19 of the town's).
+#: the hold wanders between 0.03 and 0.19 of the town's, bench/lidar_hold.py).
 DEGENERATE_EXIT_FACTOR = 2.5
 #: Keyframes between full reads of the graph's estimate for the radius search (the newest
 #: keyframes' positions are read one by one in between; a full read costs the whole graph).
@@ -113,6 +113,7 @@ class KeyframeBackend:
         self.weak_lidar_ratio = weak_lidar_ratio
         self.camera_steps_missed: list[int] = []  # keyframes that wanted a camera edge and got none
         self.weak_lidar: dict[int, dict] = {}  # keyframe -> why the lidar holds its step weakly
+        self.hold_shares: list[float] = []  # every measured step's hold over the recent median
         # the last steps' worst-held translation (LastScan.hold), the "recent median"'s
         self._translation_strength: deque[float] = deque(maxlen=WEAK_LIDAR_HISTORY)
         self.gps_summary: dict | None = None
@@ -133,8 +134,9 @@ class KeyframeBackend:
 
     def __setstate__(self, state: dict) -> None:
         """A checkpoint from before the camera: its lists start empty."""
-        self.__dict__.update({"camera_steps_missed": [], "weak_lidar": {},
-                              "_translation_strength": deque(maxlen=WEAK_LIDAR_HISTORY), **state})
+        self.__dict__.update({"camera_steps_missed": [], "weak_lidar": {}, "hold_shares": [], **state})
+        # a checkpoint's reference may be from when it held fewer steps
+        self._translation_strength = deque(state.get("_translation_strength", ()), maxlen=WEAK_LIDAR_HISTORY)
 
     def _submap(self, center: int, before: int, after: int) -> np.ndarray:
         """Keyframe scans around ``center`` in its lidar frame (odometry poses: locally consistent)."""
@@ -162,22 +164,22 @@ class KeyframeBackend:
             previous = self.keyframes[k - 1]
             T_prev_k = np.linalg.inv(previous.T_world_lidar) @ keyframe.T_world_lidar
             last = LastScan(self.scans.points(k - 1), np.eye(4))  # its k-d tree serves both below
-            weak, degenerate = self._weak_lidar(k, lidar_gap, last, T_prev_k)
+            weak, unheld_direction = self._weak_lidar(k, lidar_gap, last, T_prev_k)
             camera_step = (self._camera_step(previous, keyframe)
                            if self.camera is not None and (self.camera_every_keyframe or weak) else None)
             quality = registration_information(self.scans.points(k), last.tree, T_prev_k,
                                                self.odometry_correspondence_m, self.odometry_effective_points)
             information, T_measured = quality.information, T_prev_k
-            if degenerate is not None:
+            if unheld_direction is not None:
                 # the lidar's motion along that direction is not a measurement: it keeps almost no
                 # information there, and takes its value there from the camera or the IMU (a
                 # residual of a metre along it would still turn the solution through the pose's
                 # log map); the edge's tangent is keyframe k's frame, the direction k-1's
-                other, source = self._other_step(camera_step, k)
+                other, source = self._step_from_camera_or_imu(camera_step, k)
                 if other is not None:
-                    T_measured = with_translation_along(T_prev_k, other, degenerate)
+                    T_measured = with_translation_along(T_prev_k, other, unheld_direction)
                     self.weak_lidar[k]["along_from"] = source
-                information = with_direction_scaled(information, T_measured[:3, :3].T @ degenerate,
+                information = with_direction_scaled(information, T_measured[:3, :3].T @ unheld_direction,
                                                     DEGENERATE_INFORMATION_SHARE)
             self.path_length += float(np.linalg.norm(T_measured[:3, 3]))
             self.graph.add_node(k, keyframe.stamp, self.graph.predict(T_measured, k - 1))
@@ -207,6 +209,11 @@ class KeyframeBackend:
         """Whether the newest keyframe's step was a degenerate registration (``weak_lidar``)."""
         return self._degenerate(len(self.keyframes) - 1)
 
+    @property
+    def carries_degenerate_steps(self) -> bool:
+        """Whether a sensor beside the lidar (camera, IMU) can measure a degenerate step."""
+        return self.camera is not None or self.imu_chain is not None
+
     def _degenerate(self, k: int) -> bool:
         return self.weak_lidar.get(k, {}).get("reason") == "degenerate"
 
@@ -226,10 +233,12 @@ class KeyframeBackend:
             return True, None
         strength, direction = last.hold(self.scans.points(k), T_prev_k, self.odometry_correspondence_m)
         recent = list(self._translation_strength)
-        if len(recent) < 3:
+        median = float(np.median(recent)) if len(recent) >= 3 else 0.0
+        if median <= 0.0:  # no reference yet (or none that held anything)
             self._translation_strength.append(strength)
             return False, None
-        of_median = strength / float(np.median(recent))
+        of_median = strength / median
+        self.hold_shares.append(of_median)
         weak_below = min(self.weak_lidar_ratio * DEGENERATE_EXIT_FACTOR, 1.0)
         if of_median >= weak_below:
             self._translation_strength.append(strength)
@@ -239,6 +248,18 @@ class KeyframeBackend:
                               "direction": None if direction is None else np.round(direction, 3).tolist()}
         return True, direction if degenerate else None
 
+    def hold_summary(self) -> dict:
+        """How the keyframe steps held against the recent median (``_weak_lidar``): the share's
+        smallest, 5th percentile and median, and the weak / degenerate step counts."""
+        reasons = [step["reason"] for step in self.weak_lidar.values()]
+        shares = np.asarray(self.hold_shares)
+        quantiles = {} if not shares.size else {"min": round(float(shares.min()), 4),
+                                                "p5": round(float(np.percentile(shares, 5)), 4),
+                                                "median": round(float(np.median(shares)), 4)}
+        return {"steps_measured": int(shares.size), "share_of_recent_median": quantiles,
+                "weak": reasons.count("weak"), "degenerate": reasons.count("degenerate"),
+                "frame_gaps": reasons.count("frame gap")}
+
     def _camera_step(self, previous: Keyframe, keyframe: Keyframe) -> tuple[np.ndarray, np.ndarray] | None:
         """The camera's motion between two keyframes and its information (None where it did not
         see the step: ``camera_steps_missed``)."""
@@ -247,7 +268,7 @@ class KeyframeBackend:
             self.camera_steps_missed.append(keyframe.id)
         return seen
 
-    def _other_step(self, camera_step: tuple[np.ndarray, np.ndarray] | None, k: int
+    def _step_from_camera_or_imu(self, camera_step: tuple[np.ndarray, np.ndarray] | None, k: int
                     ) -> tuple[np.ndarray | None, str | None]:
         """Keyframe k's step as another sensor measures it: the camera's, else the IMU's
         prediction from the graph's estimate of k-1; (None, None) without either."""

@@ -234,8 +234,9 @@ class LidarSlam:
         keyframe = None
         loops: list[Edge] = []
         # while the lidar is degenerate its odometry's motion cannot space the keyframes: every
-        # scan is one, so that the IMU and camera carry each step
-        degenerate = self.backend is not None and self.backend.lidar_degenerate
+        # scan is one, so that the IMU and camera carry each step (without them: as before)
+        degenerate = (self.backend is not None and self.backend.lidar_degenerate
+                      and self.backend.carries_degenerate_steps)
         if self.selector.is_keyframe(registration.T_world_lidar, every_scan=degenerate):
             keyframe = Keyframe(len(self._keyframes), scan.index, registration.stamp, registration.T_world_lidar,
                                 self._keyframe_points(registration))
@@ -308,6 +309,7 @@ class LidarSlam:
             if self.backend.gps_summary is not None:
                 data["graph"]["gps"] = self.backend.gps_summary
             data["graph"]["weak_lidar_steps"] = {str(k): v for k, v in self.backend.weak_lidar.items()}
+            data["graph"]["lidar_hold"] = self.backend.hold_summary()
             if self.backend.camera is not None:
                 data["graph"]["camera"] = {
                     "edges": self.config.graph.camera.edges,
