@@ -336,7 +336,8 @@ class GraphConfig(_Strict):
     weak_lidar_ratio: float = Field(
         0.2, gt=0, lt=1, description="a keyframe step's lidar registration is degenerate where its worst-held "
         "direction of translation (point-to-plane, against the last keyframe's scan) holds less than this share of "
-        "the median of the last 100 steps that held (after a degenerate step: 2.5 times this), weak below 2.5 times "
+        "the median of the last 100 steps that held (the last 100 steps once none held for 60 s; after a degenerate "
+        "step: 2.5 times this), weak below 2.5 times "
         "this; a weak step gets a camera edge; a degenerate one's odometry edge keeps almost none of its information "
         "along that direction and takes its translation there from the camera or the IMU, every scan is then a "
         "keyframe (with a camera or IMU) and no loop is searched from or to it; metrics.json graph.weak_lidar_steps")

@@ -248,6 +248,32 @@ def test_a_corridor_steps_odometry_edge_says_nothing_along_the_axis_in_the_edges
     assert along @ information @ along < 1e-3 * (across @ information @ across)
 
 
+def test_a_lasting_change_of_surroundings_becomes_the_holds_reference_after_a_minute():
+    """Four steps in a room, then a corridor for 70 s: its steps are degenerate against the room,
+    until no step has held for a minute (WEAK_LIDAR_REFERENCE_AGE_S): then the corridor's own steps
+    are the reference, and they hold against it (the surroundings changed for good)."""
+    from slam_app.config import load_config
+    from slam_app.core.keyframe_backend import WEAK_LIDAR_REFERENCE_AGE_S, KeyframeBackend
+    from slam_app.core.keyframe_scans import KeyframeScans
+    from slam_app.types import Keyframe
+
+    config = load_config(settings={"loop.enabled": False})
+    scans = KeyframeScans(newest_held=2, cached=0)
+    backend = KeyframeBackend(config.loop, config.graph.lidar_only, scans, 0.5)
+    room, corridor = _box(6.0, 2.0, 3.0, True), _box(30.0, 2.0, 3.0, False)
+    stamps = np.arange(75.0)  # a keyframe a second
+    for k, stamp in enumerate(stamps):
+        T_world_lidar = np.eye(4)
+        T_world_lidar[:3, 3] = [0.2 * k - 7.0 if k >= 5 else 0.3 * k, 0.0, 1.0]
+        scans.add(k, ((room if k < 5 else corridor) - T_world_lidar[:3, 3]) @ T_world_lidar[:3, :3])
+        backend.add_keyframe(Keyframe(k, k, float(stamp), T_world_lidar, None))
+    degenerate = sorted(k for k, v in backend.weak_lidar.items() if v["reason"] == "degenerate")
+    last_held = 4  # the room's last step
+    assert degenerate and degenerate[0] <= 6
+    assert max(degenerate) == last_held + WEAK_LIDAR_REFERENCE_AGE_S  # the step a minute on is held again
+    assert not [k for k in backend.weak_lidar if k > max(degenerate) + 1]
+
+
 def test_a_bad_simulator_stereo_file_names_it(tmp_path):
     from slam_app.datasets.tracks import read_sim_stereo
 

@@ -33,6 +33,11 @@ log = logging.getLogger(__name__)
 #: that a gradual entry into a tunnel (the simulator's: its hold falls tenfold over some 20
 #: keyframes) does not carry the reference down with it.
 WEAK_LIDAR_HISTORY = 100
+#: Once no step has held for this long (s of recording), the surroundings have changed for good
+#: (a bare highway after a town, not a tunnel): the last ``WEAK_LIDAR_HISTORY`` steps, weak or
+#: not, become the reference. Longer than the simulator's 170 m tunnel (21 s at 8 m/s); a tunnel
+#: driven for longer stops being called degenerate after it.
+WEAK_LIDAR_REFERENCE_AGE_S = 60.0
 #: Share of its information an odometry edge keeps along the direction a degenerate step's
 #: registration holds weakly: almost none, so that the IMU and camera carry that direction; the
 #: rest keeps a lidar-only graph solvable there (the odometry's value stands where nothing else
@@ -114,8 +119,11 @@ class KeyframeBackend:
         self.camera_steps_missed: list[int] = []  # keyframes that wanted a camera edge and got none
         self.weak_lidar: dict[int, dict] = {}  # keyframe -> why the lidar holds its step weakly
         self.hold_shares: list[float] = []  # every measured step's hold over the recent median
-        # the last steps' worst-held translation (LastScan.hold), the "recent median"'s
+        # the last steps' worst-held translation (LastScan.hold), the "recent median"'s: those that
+        # held, and all of them (the reference once none has held for WEAK_LIDAR_REFERENCE_AGE_S)
         self._translation_strength: deque[float] = deque(maxlen=WEAK_LIDAR_HISTORY)
+        self._every_strength: deque[float] = deque(maxlen=WEAK_LIDAR_HISTORY)
+        self._last_held_stamp: float | None = None
         self.gps_summary: dict | None = None
         self.T_gps_world: np.ndarray | None = None
         self.scans = scans
@@ -135,8 +143,11 @@ class KeyframeBackend:
     def __setstate__(self, state: dict) -> None:
         """A checkpoint from before the camera: its lists start empty."""
         self.__dict__.update({"camera_steps_missed": [], "weak_lidar": {}, "hold_shares": [], **state})
-        # a checkpoint's reference may be from when it held fewer steps
+        # a checkpoint's reference may be from when it held fewer steps, or had no age limit
         self._translation_strength = deque(state.get("_translation_strength", ()), maxlen=WEAK_LIDAR_HISTORY)
+        self._every_strength = deque(state.get("_every_strength", self._translation_strength),
+                                     maxlen=WEAK_LIDAR_HISTORY)
+        self._last_held_stamp = state.get("_last_held_stamp")
 
     def _submap(self, center: int, before: int, after: int) -> np.ndarray:
         """Keyframe scans around ``center`` in its lidar frame (odometry poses: locally consistent)."""
@@ -224,7 +235,8 @@ class KeyframeBackend:
         keyframe k-1's frame). The worst-held direction of translation (the point-to-plane Hessian
         against the last keyframe's scan ``last``, ``LastScan.hold``) is measured against the
         median of the last ``WEAK_LIDAR_HISTORY`` steps that were neither (a tunnel's steps do
-        not become its reference). Degenerate: below ``weak_lidar_ratio`` of it, or below
+        not become its reference; after ``WEAK_LIDAR_REFERENCE_AGE_S`` without one, the last steps
+        whatever they were). Degenerate: below ``weak_lidar_ratio`` of it, or below
         ``DEGENERATE_EXIT_FACTOR`` times that after a degenerate step. Weak: a frame gap in the
         step, or a hold below ``DEGENERATE_EXIT_FACTOR * weak_lidar_ratio`` (a tunnel's entrance
         and exit: the registration goes wrong before its geometry is gone)."""
@@ -232,16 +244,22 @@ class KeyframeBackend:
             self.weak_lidar[k] = {"reason": "frame gap"}
             return True, None
         strength, direction = last.hold(self.scans.points(k), T_prev_k, self.odometry_correspondence_m)
+        stamp = self.keyframes[k].stamp
+        if self._last_held_stamp is not None and stamp - self._last_held_stamp > WEAK_LIDAR_REFERENCE_AGE_S:
+            self._translation_strength = deque(self._every_strength, maxlen=WEAK_LIDAR_HISTORY)
+            log.info("keyframe %d: no lidar step held for %.0f s; the last %d steps are the hold's reference now",
+                     k, stamp - self._last_held_stamp, len(self._translation_strength))
+            self._last_held_stamp = stamp
+        self._every_strength.append(strength)
         recent = list(self._translation_strength)
         median = float(np.median(recent)) if len(recent) >= 3 else 0.0
-        if median <= 0.0:  # no reference yet (or none that held anything)
-            self._translation_strength.append(strength)
-            return False, None
-        of_median = strength / median
-        self.hold_shares.append(of_median)
+        of_median = strength / median if median > 0.0 else 1.0  # no reference yet: it holds
+        if median > 0.0:
+            self.hold_shares.append(of_median)
         weak_below = min(self.weak_lidar_ratio * DEGENERATE_EXIT_FACTOR, 1.0)
         if of_median >= weak_below:
             self._translation_strength.append(strength)
+            self._last_held_stamp = stamp
             return False, None
         degenerate = direction is not None and (of_median < self.weak_lidar_ratio or self._degenerate(k - 1))
         self.weak_lidar[k] = {"reason": "degenerate" if degenerate else "weak", "of_recent_median": round(of_median, 3),
