@@ -183,9 +183,9 @@ class KeyframeBackend:
             information, T_measured = quality.information, T_prev_k
             if unheld_direction is not None:
                 # the lidar's motion along that direction is not a measurement: it keeps almost no
-                # information there, and takes its value there from the camera or the IMU (a
-                # residual of a metre along it would still turn the solution through the pose's
-                # log map); the edge's tangent is keyframe k's frame, the direction k-1's
+                # information there, and takes its value there from the camera or the IMU (the
+                # odometry's own wrong motion left there would still turn the solution through the
+                # pose's log map); the edge's tangent is keyframe k's frame, the direction k-1's
                 other, source = self._step_from_camera_or_imu(camera_step, k)
                 if other is not None:
                     T_measured = with_translation_along(T_prev_k, other, unheld_direction)
