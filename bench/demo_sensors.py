@@ -13,13 +13,11 @@ import tempfile
 from pathlib import Path
 
 from bench_json import write_results
+from one_graph import map_run
 from rich.console import Console
 from rich.table import Table
 
 from slam_app.cli import DEMO_SETTINGS
-from slam_app.config import load_config
-from slam_app.datasets import open_dataset
-from slam_app.pipelines.plan import create_run, plan_mapping, run_plan
 from slam_app.sim.sequence import SimConfig, cached_sequence
 
 
@@ -36,10 +34,7 @@ def main() -> None:
     rows = {}
     with tempfile.TemporaryDirectory() as tmp:
         for i, (name, settings) in enumerate(runs.items()):
-            config = load_config(settings=settings)
-            dataset = open_dataset(sequence, config.dataset)
-            plan = plan_mapping(dataset, config)
-            metrics = run_plan(plan, dataset, create_run(sequence, Path(tmp) / f"run{i}", plan))
+            metrics = map_run(sequence, Path(tmp) / f"run{i}", settings)
             rows[name] = {"settings": settings, "ate_rmse_m": metrics["evaluation"]["ate"]["rmse"],
                           "loops": metrics["loops"]["accepted"], "edges": metrics["graph"]["edges"],
                           "imu_factors": metrics["graph"].get("imu_factors", 0),

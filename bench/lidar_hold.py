@@ -17,25 +17,21 @@ import tempfile
 from pathlib import Path
 
 from bench_json import write_results
+from one_graph import _NO_CAMERA, _NO_IMU, map_run
 from rich.console import Console
 from rich.table import Table
 
-from slam_app.config import load_config
-from slam_app.datasets import open_dataset
-from slam_app.pipelines.plan import create_run, plan_mapping, run_plan
 from slam_app.sim.sequence import SimConfig, cached_sequence, tunnel_drive
 
 DATA = Path(__file__).resolve().parents[2] / "shared" / "data"
-LIDAR_ONLY = {"graph.imu_factors": False, "lidar.imu_deskew": False, "graph.camera_factors": False}
 
 
 def recordings() -> list[tuple[str, Path, str | None, dict]]:
     """(name, data, preset, settings) per row; the simulator's sequences are made on first use."""
     return [("kitti_hdl64_101", DATA / "kitti_hdl64_101", None, {}),
             ("livox_avia_hku_loop", DATA / "livox_avia_hku_loop", "livox", {}),
-            ("simulator town, 95 s", cached_sequence(SimConfig()), None, LIDAR_ONLY),
-            ("simulator tunnel, 170 m", cached_sequence(tunnel_drive()[0]), None,
-             {"graph.imu_factors": False, "lidar.imu_deskew": False})]
+            ("simulator town, 95 s", cached_sequence(SimConfig()), None, {**_NO_IMU, **_NO_CAMERA}),
+            ("simulator tunnel, 170 m", cached_sequence(tunnel_drive()[0]), None, _NO_IMU)]
 
 
 def main() -> None:
@@ -45,10 +41,7 @@ def main() -> None:
     rows = {}
     with tempfile.TemporaryDirectory() as tmp:
         for i, (name, data, preset, settings) in enumerate(recordings()):
-            config = load_config(preset=preset, settings=settings)
-            dataset = open_dataset(data, config.dataset)
-            plan = plan_mapping(dataset, config)
-            metrics = run_plan(plan, dataset, create_run(data, Path(tmp) / f"run{i}", plan))
+            metrics = map_run(data, Path(tmp) / f"run{i}", settings, preset=preset)
             rows[name] = {"preset": preset, "settings": settings, "keyframes": metrics["graph"]["nodes"],
                           **metrics["graph"]["lidar_hold"],
                           "ate_rmse_m": (metrics.get("evaluation") or {}).get("ate", {}).get("rmse")}

@@ -47,6 +47,7 @@ import gtsam
 import numpy as np
 import yaml
 from bench_json import results_path, write_results
+from edge_consistency import edge_chi2
 from kitti00_fusion import manifest_with
 from rich.console import Console
 from rich.table import Table
@@ -115,9 +116,10 @@ def row(trajectory: Trajectory, reference: Trajectory) -> dict:
             "rpe_rot_rmse_deg": result["rpe"]["rotation_deg"]["rmse"], "poses": len(trajectory)}
 
 
-def map_run(data: Path, out: Path, settings: dict, start: int = 0) -> dict:
-    """``slam-app map DATA [--start N]`` with ``settings`` through the library; metrics.json."""
-    config = load_config(settings=settings)
+def map_run(data: Path, out: Path, settings: dict, start: int = 0, preset: str | None = None) -> dict:
+    """``slam-app map DATA [--start N] [--preset P]`` with ``settings`` through the library;
+    metrics.json."""
+    config = load_config(preset=preset, settings=settings)
     dataset = open_dataset(data, config.dataset)
     plan = plan_mapping(dataset, config, start=start)
     return run_plan(plan, dataset, create_run(data, out, plan, start=start), start=start)
@@ -138,8 +140,10 @@ def kitti_rows(folder: Path) -> dict[str, dict]:
         if metrics["graph"]["edges"].get("camera"):
             rows[name]["camera_vs_lidar"] = camera_against_lidar(json.loads((out / "graph.json").read_text()))
         if metrics.get("camera") is not None and "stereo VO alone" not in rows:
+            timed = [segment["ms_per_keyframe"] for segment in metrics["camera"]["segments"]
+                     if "ms_per_keyframe" in segment]  # a stretch too short for a VO has none
             rows["stereo VO alone"] = {**row(read_tum(out / "camera_vo_tum.txt"), reference),
-                                       "ms_per_keyframe": metrics["camera"]["segments"][0]["ms_per_keyframe"]}
+                                       "ms_per_keyframe": timed[0] if timed else None}
     spec = yaml.safe_load(manifest.read_text())
     T_cam_lidar = np.linalg.inv(spec["T_imu_camera"]) @ np.asarray(spec["T_imu_lidar"])
     data = load_kitti00()
@@ -171,20 +175,9 @@ def blackout_errors(trajectory: Trajectory, reference: Trajectory) -> dict:
 
 def nees_against_truth(graph: dict, reference: Trajectory) -> dict[str, float]:
     """Per edge kind, the mean NEES per degree of freedom of the truth's relative motion under
-    each edge's information (1 where the information is right)."""
-    stamps = {node["id"]: node["stamp"] for node in graph["nodes"]}
-
-    def truth(stamp: float) -> np.ndarray:
-        return reference.poses[int(np.argmin(np.abs(reference.stamps - stamp)))]
-
-    out: dict[str, list[float]] = {}
-    for edge in graph["edges"]:
-        if not edge.get("accepted", True):
-            continue
-        T_true = np.linalg.inv(truth(stamps[edge["from"]])) @ truth(stamps[edge["to"]])
-        xi = gtsam.Pose3.Logmap(gtsam.Pose3(np.linalg.inv(T_true) @ np.asarray(edge["T_from_to"])))
-        out.setdefault(edge["kind"], []).append(float(xi @ np.asarray(edge["information_rot_trans"]) @ xi) / 6)
-    return {kind: float(np.mean(values)) for kind, values in out.items()}
+    each edge's information (1 where the information is right): ``edge_chi2`` / 6."""
+    kinds = sorted({edge["kind"] for edge in graph["edges"] if edge.get("accepted", True)})
+    return {kind: float(np.mean(edge_chi2(graph, reference.stamps, reference.poses, kind))) / 6 for kind in kinds}
 
 
 def sim_rows(folder: Path) -> dict[str, dict]:
@@ -216,13 +209,15 @@ TUNNEL_RUNS = [
 ]
 
 
-def keyframe_errors(graph: dict, reference: Trajectory) -> tuple[np.ndarray, np.ndarray]:
-    """The keyframes' stamps and SE3-aligned position errors (graph.json's optimised nodes)."""
+def keyframe_errors(graph: dict, reference: Trajectory) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The keyframes' ids, stamps and SE3-aligned position errors (graph.json's optimised
+    nodes), for those the reference has a pose at."""
+    ids = np.array([node["id"] for node in graph["nodes"]])
     stamps = np.array([node["stamp"] for node in graph["nodes"]])
     poses = np.array([node["T_world_node"] for node in graph["nodes"]])
     result = ate(Trajectory(stamps, poses), reference, "se3", max_diff=0.01)
     i, _ = associate(stamps, reference.stamps, 0.01)
-    return stamps[i], result.errors
+    return ids[i], stamps[i], result.errors
 
 
 def direction_agreement(graph: dict, weak: dict, reference: Trajectory) -> list[float]:
@@ -250,10 +245,9 @@ def tunnel_rows(folder: Path) -> dict:
         out = folder / f"tunnel{i}"
         metrics = map_run(sequence, out, settings)
         graph, reference = json.loads((out / "graph.json").read_text()), read_tum(out / "groundtruth_tum.txt")
-        stamps, errors = keyframe_errors(graph, reference)
+        ids, stamps, errors = keyframe_errors(graph, reference)
         inside = (stamps >= entry_s) & (stamps <= exit_s)
         weak = metrics["graph"]["weak_lidar_steps"]
-        inside_ids = [node["id"] for node in graph["nodes"] if entry_s <= node["stamp"] <= exit_s]
         cosines = direction_agreement(graph, weak, reference)
         rows["runs"][name] = {
             "ate_rmse_m": metrics["evaluation"]["ate"]["rmse"],
@@ -261,8 +255,9 @@ def tunnel_rows(folder: Path) -> dict:
             "tunnel_keyframe_ate_m": float(np.sqrt(np.mean(errors[inside] ** 2))),
             "exit_error_m": float(errors[np.flatnonzero(inside)[-1]]),
             "keyframes": len(stamps), "tunnel_keyframes": int(inside.sum()),
-            "tunnel_steps_degenerate": sum(weak.get(str(k), {}).get("reason") == "degenerate" for k in inside_ids),
-            "degenerate_steps": sum(v["reason"] == "degenerate" for v in weak.values()),
+            "tunnel_steps_degenerate": sum(weak.get(str(k), {}).get("reason") == "degenerate"
+                                           for k in ids[inside]),
+            "degenerate_steps": metrics["graph"]["lidar_hold"]["degenerate"],
             "direction_cos_min": min(cosines) if cosines else None,
             "edges": metrics["graph"]["edges"], "scans_per_s": metrics["scans_per_s"]}
     return rows

@@ -25,7 +25,7 @@ from slam_app.trajectory import Trajectory, read_tum
 from slam_app.types import StereoCalibration
 from slam_app.vio.camera_edges import CameraMotion, camera_motion
 from slam_app.vio.stereo_smoother import smooth_stereo
-from tests.helpers import example_manifest, run_cli, scan_room, write_manifest, write_pcd
+from tests.helpers import example_manifest, map_with_config, run_cli, scan_room, write_manifest, write_pcd
 
 CALIBRATION = StereoCalibration(700.0, 700.0, 0.0, 600.0, 180.0, 0.54)
 PERIOD_S = 0.1
@@ -407,9 +407,7 @@ def test_the_camera_carries_the_lidar_across_a_3_s_blackout(blackout_sequence, t
     (Without the camera the same drive falls apart there: 7.26 m ATE, bench/one_graph.py; not
     mapped here, for the suite's time.)"""
     out = tmp_path / "run"
-    config = tmp_path / "config.yaml"
-    config.write_text("graph:\n  imu_factors: false\nlidar:\n  imu_deskew: false\n")
-    result = run_cli("map", blackout_sequence, "--out", out, "--config", config)
+    result = map_with_config(blackout_sequence, out, "graph:\n  imu_factors: false\nlidar:\n  imu_deskew: false\n")
     assert result.returncode == 0, result.stderr[-3000:]
     metrics = json.loads((out / "metrics.json").read_text())
     trajectory, reference = np.loadtxt(out / "trajectory_tum.txt"), np.loadtxt(out / "groundtruth_tum.txt")
@@ -454,9 +452,7 @@ def test_in_a_featureless_tunnel_another_sensor_carries_the_axis_the_lidar_canno
     settings, bound_m = TUNNEL_SENSORS[sensor]
     folder, (entry_s, exit_s) = tunnel_sequence
     out = tmp_path / "run"
-    config = tmp_path / "config.yaml"
-    config.write_text(settings)
-    result = run_cli("map", folder, "--out", out, "--config", config)
+    result = map_with_config(folder, out, settings)
     assert result.returncode == 0, result.stderr[-3000:]
     metrics = json.loads((out / "metrics.json").read_text())
     graph = json.loads((out / "graph.json").read_text())

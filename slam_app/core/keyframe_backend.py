@@ -186,7 +186,8 @@ class KeyframeBackend:
                 # information there, and takes its value there from the camera or the IMU (the
                 # odometry's own wrong motion left there would still turn the solution through the
                 # pose's log map); the edge's tangent is keyframe k's frame, the direction k-1's
-                other, source = self._step_from_camera_or_imu(camera_step, k)
+                other, source = ((camera_step[0], "camera") if camera_step is not None
+                                 else self._motion_by_others(previous, keyframe.stamp))
                 if other is not None:
                     T_measured = with_translation_along(T_prev_k, other, unheld_direction)
                     self.weak_lidar[k]["along_from"] = source
@@ -286,27 +287,24 @@ class KeyframeBackend:
             self.camera_steps_missed.append(keyframe.id)
         return seen
 
-    def _step_from_camera_or_imu(self, camera_step: tuple[np.ndarray, np.ndarray] | None, k: int
-                    ) -> tuple[np.ndarray | None, str | None]:
-        """Keyframe k's step as another sensor measures it: the camera's, else the IMU's
-        prediction from the graph's estimate of k-1; (None, None) without either."""
-        if camera_step is not None:
-            return camera_step[0], "camera"
+    def _motion_by_others(self, keyframe: Keyframe, stamp: float) -> tuple[np.ndarray | None, str | None]:
+        """The lidar's motion from ``keyframe`` to ``stamp`` as the camera measures it, else as the
+        IMU predicts it from the graph's estimate of the keyframe; and which did ((None, None):
+        neither)."""
+        if self.camera is not None:
+            seen = self.camera.edge(keyframe.stamp, stamp)
+            if seen is not None:
+                return seen[0], "camera"
         if self.imu_chain is not None:
-            predicted = self.imu_chain.predicted_motion(self.keyframes[k - 1], self.keyframes[k].stamp)
+            predicted = self.imu_chain.predicted_motion(keyframe, stamp)
             if predicted is not None:
                 return predicted, "imu"
         return None, None
 
     def motion_since_newest(self, stamp: float) -> np.ndarray | None:
-        """The lidar's motion from the newest keyframe to ``stamp`` as the camera (else the IMU,
-        from the graph's estimate) measures it; None where neither does."""
-        newest = self.keyframes[-1]
-        if self.camera is not None:
-            seen = self.camera.edge(newest.stamp, stamp)
-            if seen is not None:
-                return seen[0]
-        return None if self.imu_chain is None else self.imu_chain.predicted_motion(newest, stamp)
+        """The lidar's motion from the newest keyframe to ``stamp`` as the camera or the IMU
+        measures it (``_motion_by_others``); None where neither does."""
+        return self._motion_by_others(self.keyframes[-1], stamp)[0]
 
     def _candidates(self, k: int) -> list[Candidate]:
         candidates = self.places.candidates(k, self._keyframe_positions(k), self.graph.pose)
