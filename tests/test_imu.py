@@ -86,3 +86,71 @@ def test_rotations_over_many_intervals_at_once_follow_the_samples_zero_order_hol
         np.testing.assert_allclose(together[k], reference(t0[k], t1[k]), rtol=0, atol=1e-12)
     np.testing.assert_array_equal(together[5], np.eye(3))
     np.testing.assert_allclose(integrate_rotation(imu, 1.0, 2.0, bias), reference(1.0, 2.0), rtol=0, atol=1e-12)
+
+
+def _road_imu_factor_errors(lever_arm_correction: bool) -> np.ndarray:
+    """Chi-square of CombinedImuFactors at the true states of the simulator's town road, noise-free
+    IMU at the body, the graph's body at the lidar 0.5 m away from it (its ``lidar_offset_m``)."""
+    from gtsam.symbol_shorthand import B, V, X
+
+    from slam_app.sim.sensors import ImuModel, simulate_imu
+    from slam_app.sim.sequence import SimConfig
+    from slam_app.types import ImuNoise
+
+    config = SimConfig()
+    road, model = config.road, ImuModel()
+    samples = simulate_imu(road, np.eye(3), 60.0, model, np.random.default_rng(0), noise=False)
+    imu = ImuBatch(samples["stamps"], samples["gyro"], samples["accel"])
+    T_body_lidar = config.T_body_lidar()
+    params = combined_params(ImuNoise(model.gyro_noise_density, model.gyro_random_walk, model.accel_noise_density,
+                                      model.accel_random_walk), gravity_vector=np.array([0.0, 0.0, -9.81]))
+    params.setBodyPSensor(gtsam.Pose3(np.linalg.inv(T_body_lidar)))
+    stamps = np.arange(1.0, 55.0, 0.3)
+    T_world_body = road.T_world_body(stamps)
+    T_world_lidar = T_world_body @ T_body_lidar
+    omega = np.zeros((len(stamps), 3))
+    omega[:, 2] = road.yaw_rate(stamps)
+    v_lidar = road.velocity(stamps) + np.cross(omega, T_world_body[:, :3, :3] @ T_body_lidar[:3, 3])
+    zero = gtsam.imuBias.ConstantBias()
+    chi2 = []
+    for k in range(len(stamps) - 1):
+        pim = preintegrate(imu, stamps[k], stamps[k + 1], zero, params,
+                           lever_arm=T_body_lidar[:3, 3] if lever_arm_correction else None)
+        factor = gtsam.CombinedImuFactor(X(0), V(0), X(1), V(1), B(0), B(1), pim)
+        values = gtsam.Values()
+        for j, key in ((k, 0), (k + 1, 1)):
+            values.insert(X(key), gtsam.Pose3(T_world_lidar[j]))
+            values.insert(V(key), v_lidar[j])
+            values.insert(B(key), zero)
+        chi2.append(2 * factor.error(values))
+    return np.asarray(chi2)
+
+
+def test_preintegration_at_a_lever_arm_carries_the_tangential_acceleration():
+    """gtsam's body_P_sensor moves the specific force to the body with the centripetal term
+    only: where the road's turns begin and end (yaw acceleration) the factor at the true states
+    is then several sigmas off. With the tangential term the noise-free IMU fits the truth."""
+    without = _road_imu_factor_errors(False)
+    with_term = _road_imu_factor_errors(True)
+    assert without.max() > 15.0  # (22 at the onset of a turn, 0.22 with the term)
+    assert with_term.max() < 0.5 and with_term.mean() < 0.05
+
+
+def test_angular_acceleration_of_a_ramped_rate_and_its_ends():
+    """A yaw rate ramping at 0.4 rad/s^2 then constant: the estimate is the ramp inside either
+    stretch, at the first and the last sample too (one-sided there)."""
+    from slam_app.imu.preintegration import angular_acceleration
+
+    stamps = np.arange(0.0, 2.0, 0.005)
+    rate = np.where(stamps < 1.0, 0.4 * stamps, 0.4)
+    gyro = np.column_stack([np.zeros_like(stamps), np.zeros_like(stamps), rate])
+    imu = ImuBatch(stamps, gyro, np.zeros_like(gyro))
+    indices = np.arange(len(stamps))
+    alpha = angular_acceleration(imu, indices)
+    ramp, flat = stamps < 0.9, stamps > 1.1
+    np.testing.assert_allclose(alpha[ramp, 2], 0.4, atol=1e-9)
+    np.testing.assert_allclose(alpha[flat, 2], 0.0, atol=1e-9)
+    np.testing.assert_allclose(alpha[:, :2], 0.0)
+    # the same samples asked for in pieces give the same estimates
+    pieces = [angular_acceleration(imu, indices[:7]), angular_acceleration(imu, indices[7:])]
+    np.testing.assert_allclose(np.vstack(pieces), alpha)

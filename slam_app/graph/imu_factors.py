@@ -4,8 +4,9 @@ per keyframe.
 
 Frames: the graph's poses are ``T_world_lidar`` in the odometry world (the first lidar frame,
 not gravity-aligned). gtsam's preintegration takes the IMU's pose in the body (= lidar) frame
-(``body_P_sensor``) and the gravity vector in that world, estimated from the specific force of
-the first half second.
+(``body_P_sensor``; it moves the specific force to the lidar with the centripetal term, the
+preintegration here adds the tangential one) and the gravity vector in that world, fitted to the
+first keyframes' positions (:func:`gravity_from_positions`).
 """
 
 from __future__ import annotations
@@ -147,6 +148,12 @@ class ImuChain:
                  "applied" if applied else "reported", self.noise.gyro_noise_density, sheet)
         return True
 
+    @property
+    def lever_arm(self) -> np.ndarray:
+        """The lidar's origin in the IMU frame (m): the preintegration adds the tangential
+        acceleration there that gtsam's ``body_P_sensor`` leaves out."""
+        return np.linalg.inv(self.T_lidar_imu)[:3, 3]
+
     def latest_bias(self) -> gtsam.imuBias.ConstantBias:
         """The bias estimate of the newest keyframe in the chain (the chain must have started)."""
         return self.graph.extra_value(B(self._linked - 1))
@@ -163,7 +170,8 @@ class ImuChain:
         bias = self.graph.extra_value(B(keyframe.id))
         T_world_keyframe = self.graph.pose(keyframe.id)
         state = gtsam.NavState(gtsam.Pose3(T_world_keyframe), np.asarray(self.graph.extra_value(V(keyframe.id))))
-        predicted = preintegrate(self.link.imu, t0, t1, bias, self.params).predict(state, bias)
+        pim = preintegrate(self.link.imu, t0, t1, bias, self.params, lever_arm=self.lever_arm)
+        predicted = pim.predict(state, bias)
         return np.linalg.inv(T_world_keyframe) @ predicted.pose().matrix()
 
     def _make_params(self, gravity: np.ndarray) -> gtsam.PreintegrationCombinedParams:
@@ -272,7 +280,7 @@ class ImuChain:
             self.graph.add_factor("imu_gap", gtsam.PriorFactorVector(
                 V(k), velocity, gtsam.noiseModel.Isotropic.Sigma(3, self.velocity_prior_sigma)), {})
             return
-        pim = preintegrate(imu, t0, t1, bias, self.params)
+        pim = preintegrate(imu, t0, t1, bias, self.params, lever_arm=self.lever_arm)
         factor = gtsam.CombinedImuFactor(X(k - 1), V(k - 1), X(k), V(k), B(k - 1), B(k), pim)
         self.graph.add_factor("imu", factor, {V(k): velocity, B(k): bias})
         self.steps.append((k - 1, k, pim))

@@ -137,15 +137,60 @@ def held_samples(imu: ImuBatch, t0: float, t1: float) -> Iterator[tuple[int, flo
         i += 1
 
 
+#: Each side's window of :func:`angular_acceleration` (s).
+ANGULAR_ACCELERATION_WINDOW_S = 0.05
+
+
+def angular_acceleration(imu: ImuBatch, indices: np.ndarray, window_s: float = ANGULAR_ACCELERATION_WINDOW_S
+                         ) -> np.ndarray:
+    """(len(indices), 3) rad/s^2 at those samples, IMU frame: the mean gyro of the samples in
+    the ``window_s`` after a sample less that of the ``window_s`` before it, over the time
+    between their mean stamps (one side only at the ends of the samples). Summed over a run of
+    samples it telescopes to the difference of the window-averaged rates at its two ends, so the
+    gyro's white noise enters only there, divided by the square root of the window's samples."""
+    n = len(imu)
+    indices = np.asarray(indices, dtype=np.int64)
+    if n < 2 or not len(indices):
+        return np.zeros((len(indices), 3))
+    half = max(int(round(window_s / float(np.median(np.diff(imu.stamps))))), 1)
+    lo, hi = max(int(indices.min()) - half, 0), min(int(indices.max()) + half + 1, n)
+    gyro = np.vstack([np.zeros(3), np.cumsum(imu.gyro[lo:hi], axis=0)])
+    stamps = np.concatenate([[0.0], np.cumsum(imu.stamps[lo:hi] - imu.stamps[lo])])
+    local, held = indices - lo, hi - lo
+    # each side's window; at the first (last) sample the sample itself stands for the side before (after) it
+    before_start, before_end = np.maximum(local - half, 0), np.maximum(local, 1)
+    after_start, after_end = np.where(local + 1 < held, local + 1, local), np.minimum(local + half + 1, held)
+    count_before, count_after = before_end - before_start, after_end - after_start
+    rate_before = (gyro[before_end] - gyro[before_start]) / count_before[:, None]
+    rate_after = (gyro[after_end] - gyro[after_start]) / count_after[:, None]
+    time_before = (stamps[before_end] - stamps[before_start]) / count_before
+    time_after = (stamps[after_end] - stamps[after_start]) / count_after
+    span = time_after - time_before
+    return np.where(span[:, None] > 0, (rate_after - rate_before) / np.where(span > 0, span, 1.0)[:, None], 0.0)
+
+
 def preintegrate(imu: ImuBatch, t0: float, t1: float, bias: gtsam.imuBias.ConstantBias,
                  params: gtsam.PreintegrationCombinedParams,
-                 into: gtsam.PreintegratedCombinedMeasurements | None = None
-                 ) -> gtsam.PreintegratedCombinedMeasurements:
+                 into: gtsam.PreintegratedCombinedMeasurements | None = None,
+                 lever_arm: np.ndarray | None = None) -> gtsam.PreintegratedCombinedMeasurements:
     """Preintegrate the samples between ``t0`` and ``t1`` (:func:`held_samples`), into a new
-    measurement or on into ``into`` (which then spans from its own start to ``t1``)."""
+    measurement or on into ``into`` (which then spans from its own start to ``t1``).
+
+    ``lever_arm``: the body's origin in the IMU frame (m), for ``params`` whose
+    ``body_P_sensor`` puts the IMU away from the body. gtsam moves the specific force to the
+    body with the centripetal term only; this adds the tangential one, ``alpha x lever_arm``
+    (:func:`angular_acceleration`), which a turn's onset or end makes as large as the
+    accelerometer's noise over a keyframe step."""
     pim = gtsam.PreintegratedCombinedMeasurements(params, bias) if into is None else into
-    for i, dt in held_samples(imu, t0, t1):
-        pim.integrateMeasurement(imu.accel[i], imu.gyro[i], dt)
+    pieces = list(held_samples(imu, t0, t1))
+    if not pieces:
+        return pim
+    indices = np.fromiter((i for i, _ in pieces), dtype=np.int64, count=len(pieces))
+    accel = imu.accel[indices]
+    if lever_arm is not None:
+        accel = accel + np.cross(angular_acceleration(imu, indices), np.asarray(lever_arm, dtype=np.float64))
+    for (i, dt), a in zip(pieces, accel):
+        pim.integrateMeasurement(a, imu.gyro[i], dt)
     return pim
 
 
