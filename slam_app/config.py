@@ -373,9 +373,12 @@ class CameraConfig(_Strict):
 class VioConfig(_Strict):
     """The smoother behind stereo VO and mono VIO (recordings without lidar)."""
 
-    backend: Literal["full", "fixed_lag"] = Field(
+    backend: Literal["full", "fixed_lag", "ekf"] = Field(
         "full", description="full: iSAM2 over every keyframe; fixed_lag: gtsam's incremental fixed-lag smoother "
-        "over the last lag_s seconds (bounded per-frame latency, no whole-history refinement)")
+        "over the last lag_s seconds (bounded per-frame latency, no whole-history refinement); ekf: an error-state "
+        "EKF with camera-pose clones (MSCKF: the IMU predicts, each ended track updates; needs the IMU)")
+    ekf_clones: int = Field(11, ge=3, description="ekf: camera-pose clones in the filter's window (the newest "
+                            "included)")
     lag_s: float | None = Field(None, gt=0, description="fixed-lag window in seconds; None: 4 s for mono VIO, "
                                 "0.5 s for stereo")
     marginalise_step_s: float | None = Field(

@@ -26,6 +26,7 @@ from slam_app.types import CameraFrame, ImuBatch, StereoCalibration
 from slam_app.vio.estimator import CameraRig, VioEstimator, VioOptions, backend_summary
 from slam_app.vio.ground_scale import scale_from_heights, scaled
 from slam_app.vio.mono_vo import mono_vo, mono_vo_ground
+from slam_app.vio.msckf import MsckfEstimator, MsckfOptions, msckf_summary
 from slam_app.vio.stereo import apply_disparity_offset, estimate_disparity_offset
 from slam_app.vio.stereo_smoother import smooth_stereo, stereo_options
 from slam_app.vio.tracking import FeatureTracker, TrackerOptions, camera_matrix, undistort_normalized
@@ -135,6 +136,9 @@ class VisualMappingJob:
         if config.camera.height_m is not None and self.mode != "mono_vo":
             log.warning("camera.height_m is for monocular VO without an IMU; %s has its scale and ignores it",
                         self.mode)
+        if self.mode == "stereo_vo" and config.vio.backend == "ekf":
+            raise InputError(self.dataset.path, "vio.backend ekf: the filter's prediction is the IMU's, and this "
+                                                "recording's stereo VO has no IMU (full or fixed_lag)")
         if self.mode == "stereo_vo":
             c0, c1 = dataset.calibration.cameras["cam0"], dataset.calibration.cameras["cam1"]
             fx, fy, cx, cy = c0.intrinsics
@@ -154,6 +158,9 @@ class VisualMappingJob:
             return result.trajectory, "se3", extra
         if self.mode == "mono_vio":
             trajectory, estimator = _mono_vio(dataset, observations, stamp_array, self.calibration, config)
+            if isinstance(estimator, MsckfEstimator):  # a filter: no graph behind its estimate
+                extra["vio"] = msckf_summary(estimator)
+                return trajectory, "se3", extra
             extra["vio"] = backend_summary(estimator)
             # the smoother as a pose graph (T_world_imu nodes): imu and vio edges per keyframe step
             edges = estimator.export_edges()
@@ -197,9 +204,10 @@ def run_visual(dataset: Dataset, config: SlamConfig, run: RunDirectory, start: i
 
 
 def _mono_vio(dataset: Dataset, observations: list[dict], stamps: np.ndarray, calibration, config: SlamConfig
-              ) -> tuple[Trajectory, VioEstimator]:
-    """cam0 tracks (undistorted to normalised coordinates) + IMU in the smart-factor smoother;
-    attitude and gyro bias from the static start. Returns T_world_imu."""
+              ) -> tuple[Trajectory, VioEstimator | MsckfEstimator]:
+    """cam0 tracks (undistorted to normalised coordinates) + IMU in the smart-factor smoother,
+    or the error-state EKF (``vio.backend: ekf``); attitude and gyro bias from the static start.
+    Returns T_world_imu (the smoother's keyframes, or the filter's estimate at every frame)."""
     imu: ImuBatch = dataset.imu
     check_imu(imu, str(dataset.path))
     init = static_init(imu, str(dataset.path))
@@ -208,8 +216,11 @@ def _mono_vio(dataset: Dataset, observations: list[dict], stamps: np.ndarray, ca
     T_imu_cam = np.linalg.inv(T_base_imu) @ calibration.T_base_cam
     rig = CameraRig.mono(gtsam.Cal3_S2(1.0, 1.0, 0.0, 0.0, 0.0), T_imu_cam, sigma=1.0 / fx)
     lag_s, step_s = config.vio.window("mono")
-    options = VioOptions(keyframe_every=1, backend=config.vio.backend, lag_s=lag_s, marginalise_step_s=step_s)
-    estimator = VioEstimator(combined_params(dataset.calibration.imu_noise), rig, options)
+    options = VioOptions(keyframe_every=1, backend="full" if config.vio.backend == "ekf" else config.vio.backend,
+                         lag_s=lag_s, marginalise_step_s=step_s)
+    params = combined_params(dataset.calibration.imu_noise)
+    estimator = (MsckfEstimator(params, rig, MsckfOptions(max_clones=config.vio.ekf_clones))
+                 if config.vio.backend == "ekf" else VioEstimator(params, rig, options))
     def normalised(frame: dict[int, tuple[float, float]]) -> dict[int, tuple[float, ...]]:
         if not frame:
             return {}

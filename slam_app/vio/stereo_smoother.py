@@ -1,5 +1,6 @@
 """Stereo VO / VIO over recorded stereo tracks: initialisation from the first frames' stereo
-motion, a PnP motion guess per frame, the iSAM2 smoother of ``slam_app.vio.estimator``."""
+motion, a PnP motion guess per frame, the iSAM2 smoother of ``slam_app.vio.estimator`` or (with
+the IMU) the error-state EKF of ``slam_app.vio.msckf``."""
 
 from __future__ import annotations
 
@@ -15,6 +16,7 @@ from slam_app.imu.preintegration import check_imu, rotation_aligning
 from slam_app.trajectory import Trajectory
 from slam_app.types import ImuBatch
 from slam_app.vio.estimator import CameraRig, VioEstimator, VioOptions
+from slam_app.vio.msckf import MsckfEstimator, MsckfOptions
 from slam_app.vio.stereo import motion_guess
 
 INIT_FRAMES = 5  # frames whose stereo motion gives the initial velocity and acceleration
@@ -25,7 +27,7 @@ class SmoothedStereo:
     trajectory: Trajectory  # T_world_cam0 per keyframe
     seconds_per_keyframe: float
     latency_s: np.ndarray  # per keyframe after the first
-    estimator: VioEstimator
+    estimator: VioEstimator | MsckfEstimator
 
 
 def stereo_options(use_imu: bool, backend: str = "full", lag_s: float = 0.5,
@@ -75,8 +77,8 @@ def first_covered_frame(recording: StereoTrackRecording, stamps: np.ndarray, imu
 def smooth_stereo(recording: StereoTrackRecording, stamps: np.ndarray, frames: list[int],
                   imu: ImuBatch | None, T_imu_cam: np.ndarray | None,
                   imu_params: gtsam.PreintegrationCombinedParams | None,
-                  measurement_sigma_px: float = 1.0, options: VioOptions | None = None
-                  ) -> SmoothedStereo:
+                  measurement_sigma_px: float = 1.0, options: VioOptions | None = None,
+                  ekf: MsckfOptions | None = None) -> SmoothedStereo:
     """Smooth ``frames`` (indices into ``recording.frames``; ``stamps[frame number]`` is its time,
     s). Returns the left-camera poses ``T_world_cam0``, the seconds per keyframe (the final step
     included) and each keyframe's latency (tracks in -> pose out, the PnP guess included).
@@ -84,7 +86,8 @@ def smooth_stereo(recording: StereoTrackRecording, stamps: np.ndarray, frames: l
     Without ``imu`` the world is the first camera frame; with it the world is gravity-aligned (z
     up, yaw of the first IMU pose 0): roll and pitch from the specific force minus the visual
     acceleration over the first frames (a car rarely starts still), velocity from the visual
-    motion. The IMU must cover every interval (see ``first_covered_frame``)."""
+    motion. The IMU must cover every interval (see ``first_covered_frame``). ``ekf``: the
+    error-state EKF (:class:`MsckfEstimator`, it needs the IMU) instead of the smoother."""
     c = recording.calibration
     K = gtsam.Cal3_S2(c.fx, c.fy, c.skew, c.cx, c.cy)
     use_imu = imu is not None
@@ -92,7 +95,10 @@ def smooth_stereo(recording: StereoTrackRecording, stamps: np.ndarray, frames: l
         raise ValueError("an IMU needs T_imu_cam and imu_params")
     T_body_cam = np.asarray(T_imu_cam, float) if use_imu else np.eye(4)
     rig = CameraRig.stereo(K, c.baseline, T_body_cam, sigma=measurement_sigma_px)
-    estimator = VioEstimator(imu_params, rig, options or stereo_options(use_imu))
+    if ekf is not None and not use_imu:
+        raise ValueError("the EKF needs an IMU: its prediction is the IMU's")
+    estimator = (MsckfEstimator(imu_params, rig, ekf) if ekf is not None
+                 else VioEstimator(imu_params, rig, options or stereo_options(use_imu)))
     velocity_cam0, accel_cam0 = initial_motion(recording, stamps, frames)
     T_world_body = np.eye(4)
     if use_imu:
