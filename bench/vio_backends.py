@@ -14,8 +14,12 @@ Rows, each recording with every backend in one run:
   and with the real IMU (the clock offset and gyro noise measured against the VO, as that bench
   does), against the official GT; fixed lag at each of ``--stereo-lags``, and with the IMU at the
   last one with the tracks trimmed instead of turned into landmarks.
-Prints one table and writes ``vio_backends_<stamp>.json``. The error-state EKF backend the issue
-names is not built: no row.
+- The error-state EKF (MSCKF, ``vio.backend: ekf``) on both: on eqvio with its default window
+  (11 clones), with 20 clones, and with 10 % of the observations moved by 30 px (the gate and
+  the per-observation outlier drop, counted); on KITTI 00 stereo with the IMU (a filter needs it).
+  Its latency is per camera frame (every frame is estimated), its ATE over every frame's filtered
+  pose (a filter does not revise the past).
+Prints one table and writes ``vio_backends_<stamp>.json``.
 """
 
 from __future__ import annotations
@@ -38,8 +42,10 @@ from slam_app.datasets import open_dataset
 from slam_app.datasets.tracks import read_eqvio_csv
 from slam_app.evaluation import ate
 from slam_app.imu.gyro_alignment import align_gyro, with_measured_gyro_noise
-from slam_app.imu.preintegration import combined_params
-from slam_app.vio.estimator import VioOptions, backend_summary
+from slam_app.imu.preintegration import combined_params, static_init
+from slam_app.trajectory import Trajectory
+from slam_app.vio.estimator import CameraRig, VioOptions, backend_summary
+from slam_app.vio.msckf import MsckfEstimator, MsckfOptions, msckf_summary
 from slam_app.vio.stereo_smoother import smooth_stereo, stereo_options
 
 REPO = Path(__file__).resolve().parents[1]
@@ -53,6 +59,41 @@ def _row(recording: str, name: str, trajectory, reference, summary: dict, second
     return {"recording": recording, "variant": name, "ate_rmse_m": result.stats.rmse, "ate_max_m": result.stats.max,
             "ate_rmse_by_tenth_m": tenths, "ms_per_keyframe": 1e3 * seconds_per_keyframe, "wall_s": wall_s,
             **summary}
+
+
+EUROC_FX_PX = 458.0  # cam0's focal length: the eqvio tracks are normalised
+
+
+def eqvio_ekf(recording, noise, options: MsckfOptions, outlier_share: float = 0.0, seed: int = 7
+              ) -> tuple[Trajectory, float, MsckfEstimator, int]:
+    """The filter over the eqvio tracks (start as ``vio_eqvio.run``: the static start's attitude
+    and gyro bias); ``outlier_share`` of the observations moved by 30 px in a random direction
+    (seeded). Returns the trajectory, seconds per frame, the filter and the observations moved."""
+    init = static_init(recording.imu, "eqvio imu")
+    rig = CameraRig.mono(gtsam.Cal3_S2(1.0, 1.0, 0.0, 0.0, 0.0), recording.T_imu_cam, recording.measurement_sigma)
+    estimator = MsckfEstimator(combined_params(noise), rig, options)
+    estimator.initialize(recording.frames[0][0], init.T_world_imu(), np.zeros(3), init.bias(), recording.frames[0][1])
+    rng = np.random.default_rng(seed)
+    moved = 0
+    started = time.perf_counter()
+    for stamp, observations in recording.frames[1:]:
+        if outlier_share:
+            observations = dict(observations)
+            for landmark, (u, v) in list(observations.items()):
+                if rng.random() < outlier_share:
+                    angle = rng.uniform(0, 2 * np.pi)
+                    observations[landmark] = (u + 30 / EUROC_FX_PX * np.cos(angle),
+                                              v + 30 / EUROC_FX_PX * np.sin(angle))
+                    moved += 1
+        estimator.add_frame(stamp, observations, recording.imu)
+    per_frame = (time.perf_counter() - started) / max(len(recording.frames) - 1, 1)
+    stamps, poses = estimator.finish()
+    return Trajectory(stamps, poses), per_frame, estimator, moved
+
+
+def _ekf_summary(estimator: MsckfEstimator) -> dict:
+    summary = msckf_summary(estimator)
+    return {**summary, "keyframes": summary["frames"]}
 
 
 def eqvio_rows(lags: list[float]) -> list[dict]:
@@ -74,6 +115,13 @@ def eqvio_rows(lags: list[float]) -> list[dict]:
         rows.append(_row("eqvio mono VIO", name, trajectory, euroc.ground_truth, backend_summary(estimator),
                          per_keyframe, time.perf_counter() - started))
         Console().print(f"{rows[-1]['recording']}, {name}: ATE {rows[-1]['ate_rmse_m']:.4f} m")
+    for name, options, share in (("ekf", MsckfOptions(), 0.0), ("ekf, 20 clones", MsckfOptions(max_clones=20), 0.0),
+                                 ("ekf, 10 % of observations moved 30 px", MsckfOptions(), 0.1)):
+        started = time.perf_counter()
+        trajectory, per_frame, estimator, moved = eqvio_ekf(recording, noise, options, share)
+        rows.append({**_row("eqvio mono VIO", name, trajectory, euroc.ground_truth, _ekf_summary(estimator),
+                            per_frame, time.perf_counter() - started), "observations_moved": moved})
+        Console().print(f"eqvio mono VIO, {name}: ATE {rows[-1]['ate_rmse_m']:.4f} m")
     return rows
 
 
@@ -107,6 +155,12 @@ def kitti_rows(lags: list[float]) -> list[dict]:
                              backend_summary(result.estimator, result.latency_s), result.seconds_per_keyframe,
                              time.perf_counter() - started))
             Console().print(f"{label}, {name}: ATE {rows[-1]['ate_rmse_m']:.4f} m")
+    started = time.perf_counter()
+    result = smooth_stereo(data.recording, data.stamps, frames, imu, data.T_imu_cam, params, ekf=MsckfOptions())
+    summary = _ekf_summary(result.estimator)  # its latency: the PnP guess is not needed, so the filter's own
+    rows.append(_row("KITTI 00 stereo VIO", "ekf", result.trajectory, data.reference, summary,
+                     result.seconds_per_keyframe, time.perf_counter() - started))
+    Console().print(f"KITTI 00 stereo VIO, ekf: ATE {rows[-1]['ate_rmse_m']:.4f} m")
     return rows
 
 
@@ -127,11 +181,11 @@ def main() -> None:
     rows += kitti_rows([float(x) for x in args.stereo_lags.split(",")]) if "kitti00" in chosen else []
     table = Table(title="VIO backends on real tracks (SE3 ATE; latency = tracks in -> pose out)")
     for column in ("recording", "variant", "ATE m", "ATE first / last tenth", "latency ms median / p95 / max",
-                   "ms / keyframe", "keyframes", "landmarks", "sliding from"):
+                   "ms / keyframe", "keyframes", "landmarks", "sliding from", "EKF tracks used / gated / obs dropped"):
         table.add_column(column)
     for row in rows:
         if "error" in row:
-            table.add_row(row["recording"], row["variant"], "failed", row["error"][:60], "", "", "", "", "")
+            table.add_row(row["recording"], row["variant"], "failed", row["error"][:60], "", "", "", "", "", "")
             continue
         latency = row.get("latency_ms", {})
         tenths = row["ate_rmse_by_tenth_m"]
@@ -139,7 +193,9 @@ def main() -> None:
                       f"{tenths[0]:.3f} / {tenths[-1]:.3f}",
                       f"{latency.get('median', 0):.1f} / {latency.get('p95', 0):.1f} / {latency.get('max', 0):.1f}",
                       f"{row['ms_per_keyframe']:.1f}", str(row["keyframes"]), str(row.get("landmarks", "")),
-                      str(row.get("sliding_from_keyframe", "")))
+                      str(row.get("sliding_from_keyframe", "")),
+                      f"{row['tracks_used']} / {row['tracks_rejected']} / {row['observations_dropped']}"
+                      if row.get("backend") == "ekf" else "")
     Console(width=170).print(table)
     path = write_results(args.out, "vio_backends", {"rows": rows})
     Console().print(f"wrote {path}")
