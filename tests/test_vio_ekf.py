@@ -140,3 +140,49 @@ def test_the_filter_from_the_cli(shared_data, tmp_path):
     assert not (out / "graph.json").exists()
     refused = map_with_config(shared_data / "kitti01_stereo_51", tmp_path / "k01", "vio:\n  backend: ekf\n")
     assert refused.returncode == 2 and "vio.backend ekf" in refused.stderr
+
+
+def test_an_interval_inside_an_imu_gap_is_not_covered():
+    """The zero-order hold integrates from the sample at or before t0 to the first at or after
+    t1: a step shorter than the gap that falls inside it would hold one stale sample over it."""
+    from slam_app.imu.samples import covered_without_gap
+
+    stamps = np.concatenate([np.arange(0.0, 1.0, 0.01), np.arange(2.0, 3.0, 0.01)])  # no samples in 1-2 s
+    assert covered_without_gap(stamps, 0.2, 0.9, 0.1)
+    assert not covered_without_gap(stamps, 1.4, 1.45, 0.1)  # 50 ms, all of it inside the gap
+    assert not covered_without_gap(stamps, 0.95, 2.05, 0.1)
+    assert not covered_without_gap(stamps, 2.5, 3.5, 0.1)  # past the last sample
+    assert covered_without_gap(stamps, 0.5, 0.5, 0.1)
+
+
+def test_the_camera_carries_an_imu_gap_on_real_euroc_tracks(shared_data):
+    """1 s of the eqvio IMU removed 15 s in (moving): the smoother makes no IMU factor over the
+    steps it spans and the filter predicts them without the IMU; the tracks carry both (measured:
+    0.035 and 0.033 m, clean 0.039 and 0.060 m; holding the last sample over the gap, as before,
+    gave 29 m), and each lists the steps."""
+    from dataclasses import replace
+
+    from slam_app.vio.estimator import VioEstimator, VioOptions, backend_summary
+
+    recording = read_eqvio_csv(GTSAM_DATA / "eqvio_processed_30s.csv")
+    euroc = open_dataset(shared_data / "euroc_v101_micro",
+                         DatasetConfig(gt_path=str(shared_data / "euroc_v101_micro" / "groundtruth_vicon2gt.csv")))
+    imu = recording.imu
+    start = imu.stamps[0] + 15.0
+    kept = ~((imu.stamps >= start) & (imu.stamps < start + 1.0))
+    recording = replace(recording, imu=ImuBatch(imu.stamps[kept], imu.gyro[kept], imu.accel[kept]))
+    init = static_init(recording.imu, "eqvio imu")
+    rig = CameraRig.mono(gtsam.Cal3_S2(1.0, 1.0, 0.0, 0.0, 0.0), recording.T_imu_cam, recording.measurement_sigma)
+    params = combined_params(euroc.calibration.imu_noise)
+    for estimator in (VioEstimator(params, rig, VioOptions()), MsckfEstimator(params, rig)):
+        estimator.initialize(recording.frames[0][0], init.T_world_imu(), np.zeros(3), init.bias(),
+                             recording.frames[0][1])
+        for stamp, observations in recording.frames[1:]:
+            estimator.add_frame(stamp, observations, recording.imu)
+        stamps, poses = estimator.finish()
+        assert ate(Trajectory(stamps, poses), euroc.ground_truth, "se3", max_diff=0.005).stats.rmse <= 0.06
+        if isinstance(estimator, MsckfEstimator):
+            gap = np.asarray(estimator.stamps)[msckf_summary(estimator)["imu_gap_frames"]]
+        else:
+            gap = stamps[backend_summary(estimator)["imu_gap_keyframes"]]
+        assert start - 0.1 <= gap.min() and gap.max() <= start + 1.1 and len(gap) >= 9

@@ -319,6 +319,7 @@ class LidarSlam:
             if chain is not None:
                 data["graph"]["imu_factors"] = chain.factors
                 data["graph"]["imu_steps_without_imu"] = chain.skipped
+                data["graph"]["imu_gap_keyframes"] = list(chain.gap_keyframes)  # the lidar carried these steps
                 if chain.params is not None and self._keyframes:
                     bias = chain.latest_bias()
                     data["graph"]["imu"] = {

@@ -88,8 +88,14 @@ class ImuChain:
         self._first_velocity: np.ndarray | None = None  # the lidar's, odometry world, from the gravity fit
         self.factors = 0
         self.skipped = 0
+        self.gap_keyframes: list[int] = []  # keyframes whose step from the one before the IMU did not cover
         self._linked = 0  # keyframes already in the IMU chain
         self.steps: list[tuple[int, int, gtsam.PreintegratedCombinedMeasurements]] = []
+
+    def __setstate__(self, state: dict) -> None:
+        """A checkpoint of a run that predates the gap list carries its count only."""
+        self.__dict__.update(state)
+        self.__dict__.setdefault("gap_keyframes", [])
 
     def _gravity(self, keyframes: list[Keyframe]) -> GravityFit:
         t0, t1 = keyframes[0].stamp, keyframes[-1].stamp
@@ -272,6 +278,7 @@ class ImuChain:
         if not covered_without_gap(imu.stamps, t0, t1, self.max_gap_s):
             # no IMU over the step: keep the chain (velocity and bias random walk) without it
             self.skipped += 1
+            self.gap_keyframes.append(k)
             log.warning("keyframes %d-%d: IMU does not cover %.3f-%.3f s; no IMU factor", k - 1, k,
                         previous.stamp, current.stamp)
             self.graph.add_factor("imu_gap", gtsam.BetweenFactorConstantBias(

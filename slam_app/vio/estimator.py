@@ -37,6 +37,7 @@ from gtsam.symbol_shorthand import B, V, X
 
 from slam_app.graph import Edge, imu_edges, marginal_edges, velocity_bias_covariances
 from slam_app.imu.preintegration import bias_prior_noise, preintegrate
+from slam_app.imu.samples import covered_without_gap
 from slam_app.types import ImuBatch
 from slam_app.vio.landmarks import LandmarkFactors
 from slam_app.vio.smoothers import FixedLagSmoother, FullSmoother, Smoother
@@ -57,6 +58,10 @@ class VioOptions:
     # declares almost every track degenerate in normalised coordinates
     rank_tolerance: float = 1e-4
     velocity_prior_sigma: float = 0.1
+    # an IMU gap longer than this (s) inside a keyframe step: no IMU factor there, the camera
+    # carries the step (the biases random-walk across it, the velocity held by gap_velocity_sigma)
+    max_imu_gap_s: float = 0.1
+    gap_velocity_sigma: float = 1.0  # m/s: the prior on the velocity after an IMU gap (constant velocity)
     pose_prior_sigmas: tuple[float, float] = (1e-3, 1e-3)  # rad, m
     # iSAM2 factorization. QR copes with the IMU chain's bias random-walk information (~1e10)
     # that Cholesky calls indeterminate on EuRoC mono; with stereo rig factors (HESSIAN mode) it
@@ -183,6 +188,7 @@ class VioEstimator:
         self._previous_pose: gtsam.Pose3 | None = None  # keyframe before the last (constant velocity)
         self._bias = gtsam.imuBias.ConstantBias()
         self._imu_steps: list[tuple[int, int, gtsam.PreintegratedCombinedMeasurements]] = []
+        self.imu_gap_keyframes: list[int] = []  # keyframes whose step from the one before had no IMU factor
         self.final_graph: gtsam.NonlinearFactorGraph | None = None  # set by finish()
         self.final_estimate: gtsam.Values | None = None
 
@@ -230,7 +236,10 @@ class VioEstimator:
                              f"keyframe(s) at {stamp:.3f} s (the last keyframe was at {self.stamps[-1]:.3f} s): "
                              f"at least {max(self.options.min_track_keyframes, 2)} are needed")
         graph, values = gtsam.NonlinearFactorGraph(), gtsam.Values()
-        pim = preintegrate(imu, self.stamps[-1], stamp, self._bias, self.params) if imu is not None else None
+        imu_gap = (imu is not None and self.options.use_imu
+                   and not covered_without_gap(imu.stamps, self.stamps[-1], stamp, self.options.max_imu_gap_s))
+        pim = (preintegrate(imu, self.stamps[-1], stamp, self._bias, self.params)
+               if imu is not None and not imu_gap else None)
         if T_prev_body_guess is not None:
             pose_guess = self._state.pose().compose(gtsam.Pose3(T_prev_body_guess))
             velocity_guess = (pose_guess.translation() - self._state.pose().translation()) / (stamp - self.stamps[-1])
@@ -245,7 +254,11 @@ class VioEstimator:
             step = gtsam.Pose3() if self._previous_pose is None else self._previous_pose.between(self._state.pose())
             predicted = gtsam.NavState(self._state.pose().compose(step), self._state.velocity())
         values.insert(X(k), predicted.pose())
-        if self.options.use_imu:
+        if imu_gap:
+            values.insert(V(k), predicted.velocity())
+            values.insert(B(k), self._bias)
+            self._bridge_imu_gap(graph, k, stamp - self.stamps[-1], predicted)
+        elif self.options.use_imu:
             values.insert(V(k), predicted.velocity())
             values.insert(B(k), self._bias)
             graph.add(gtsam.CombinedImuFactor(X(k - 1), V(k - 1), X(k), V(k), B(k - 1), B(k), pim))
@@ -305,6 +318,22 @@ class VioEstimator:
             if self.smoother.holding:
                 self._release_when_observable(k)
         return True
+
+    def _bridge_imu_gap(self, graph: gtsam.NonlinearFactorGraph, k: int, dt: float, predicted: gtsam.NavState
+                        ) -> None:
+        """Keyframe step ``k - 1 -> k`` without IMU factor (a gap in the samples): the biases
+        random-walk over it as the IMU's densities say, the velocity gets a weak prior at the
+        constant-velocity guess and the pose the vision-only ablation's very weak one; the
+        camera's tracks carry the step."""
+        walk = np.sqrt(dt) * np.concatenate([np.sqrt(np.diag(self.params.getBiasAccCovariance())),
+                                             np.sqrt(np.diag(self.params.getBiasOmegaCovariance()))])
+        graph.add(gtsam.BetweenFactorConstantBias(B(k - 1), B(k), gtsam.imuBias.ConstantBias(),
+                                                  gtsam.noiseModel.Diagonal.Sigmas(walk)))
+        graph.add(gtsam.PriorFactorVector(V(k), predicted.velocity(),
+                                          gtsam.noiseModel.Isotropic.Sigma(3, self.options.gap_velocity_sigma)))
+        graph.add(gtsam.PriorFactorPose3(X(k), predicted.pose(),
+                                         gtsam.noiseModel.Diagonal.Sigmas(np.array([1.0] * 3 + [10.0] * 3))))
+        self.imu_gap_keyframes.append(k)
 
     def window_keyframes(self) -> range:
         """The keyframes the smoother holds now (all of them for the full backend)."""
@@ -497,6 +526,8 @@ def backend_summary(estimator: VioEstimator, latency_s: np.ndarray | None = None
     latency = 1e3 * np.asarray(estimator.latency_seconds if latency_s is None else latency_s, float)
     options = estimator.options
     summary: dict = {"backend": options.backend, "keyframes": len(estimator.stamps)}
+    if options.use_imu:  # the keyframes the camera carried from the one before, the IMU having a gap there
+        summary["imu_gap_keyframes"] = list(estimator.imu_gap_keyframes)
     if latency.size:
         summary["latency_ms"] = {"median": round(float(np.median(latency)), 2),
                                  "p95": round(float(np.percentile(latency, 95)), 2),

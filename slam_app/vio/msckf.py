@@ -34,6 +34,7 @@ from scipy.spatial.transform import Rotation
 from scipy.stats import chi2
 
 from slam_app.imu.preintegration import held_samples
+from slam_app.imu.samples import covered_without_gap
 from slam_app.types import ImuBatch
 from slam_app.vio.estimator import CameraRig
 
@@ -85,6 +86,9 @@ class MsckfOptions:
     static_disparity_sigmas: float = 0.5  # the tracks' median motion since the last frame below this many
     static_gyro_rad_s: float = 0.02  # measurement sigmas, and every gyro sample below this rate: standing still
     zero_velocity_sigma: float = 0.01  # m/s: the velocity measurement standing still makes
+    max_imu_gap_s: float = 0.1  # a longer gap between samples: the frame interval is predicted without the IMU
+    gap_accel_sigma: float = 2.0  # m/s^2/sqrt(Hz): the unknown acceleration while the IMU is missing
+    gap_gyro_sigma: float = 0.2  # rad/s/sqrt(Hz): the unknown rotation rate while the IMU is missing
     velocity_sigma: float = 0.1  # m/s, the first velocity's
     pose_sigmas: tuple[float, float] = (1e-3, 1e-3)  # rad, m: the first pose's
     bias_sigmas: tuple[float, float] = (2e-3, 0.1)  # rad/s, m/s^2: the first biases'
@@ -137,6 +141,7 @@ class MsckfEstimator:
         self.untriangulated = 0  # tracks whose point did not triangulate (too little parallax, behind a camera)
         self.zero_velocity_updates = 0  # frames that found the platform standing still
         self.observations_dropped = 0  # single observations a track's triangulation found to be outliers
+        self.imu_gap_frames: list[int] = []  # frames predicted without the IMU (a gap in its samples)
 
     # -- set-up ------------------------------------------------------------------------------
 
@@ -192,6 +197,9 @@ class MsckfEstimator:
     # -- prediction ----------------------------------------------------------------------------
 
     def _predict(self, imu: ImuBatch, t0: float, t1: float) -> None:
+        if not covered_without_gap(imu.stamps, t0, t1, self.options.max_imu_gap_s):
+            self._coast(t1 - t0)
+            return
         Phi = np.eye(IMU_DIM)
         Q = np.zeros((IMU_DIM, IMU_DIM))
         for i, dt in held_samples(imu, t0, t1):
@@ -224,6 +232,24 @@ class MsckfEstimator:
         P[:IMU_DIM, IMU_DIM:] = Phi @ P[:IMU_DIM, IMU_DIM:]
         P[IMU_DIM:, :IMU_DIM] = P[:IMU_DIM, IMU_DIM:].T
         self.P = 0.5 * (P + P.T)
+
+    def _coast(self, dt: float) -> None:
+        """A frame interval the IMU does not cover (a gap in its samples): constant velocity and
+        attitude, their uncertainty growing at ``gap_accel_sigma`` / ``gap_gyro_sigma`` and the
+        biases' at their random walks; the camera's updates carry the state across."""
+        o = self.options
+        Phi = np.eye(IMU_DIM)
+        Phi[3:6, 6:9] = np.eye(3) * dt
+        Q = np.diag(np.concatenate([[o.gap_gyro_sigma**2 * dt] * 3, [o.gap_accel_sigma**2 * dt**3 / 3] * 3,
+                                    [o.gap_accel_sigma**2 * dt] * 3, [self.gyro_walk_variance * dt] * 3,
+                                    [self.accel_walk_variance * dt] * 3]))
+        self.p = self.p + self.v * dt
+        P = self.P
+        P[:IMU_DIM, :IMU_DIM] = Phi @ P[:IMU_DIM, :IMU_DIM] @ Phi.T + Q
+        P[:IMU_DIM, IMU_DIM:] = Phi @ P[:IMU_DIM, IMU_DIM:]
+        P[IMU_DIM:, :IMU_DIM] = P[:IMU_DIM, IMU_DIM:].T
+        self.P = 0.5 * (P + P.T)
+        self.imu_gap_frames.append(len(self.stamps))
 
     # -- the window ------------------------------------------------------------------------------
 
@@ -435,6 +461,7 @@ def msckf_summary(estimator: MsckfEstimator) -> dict:
             "tracks_not_triangulated": estimator.untriangulated,
             "observations_dropped": estimator.observations_dropped,
             "zero_velocity_updates": estimator.zero_velocity_updates,
+            "imu_gap_frames": list(estimator.imu_gap_frames),
             "latency_ms": {"median": round(float(np.median(latency_ms)), 2),
                            "p95": round(float(np.percentile(latency_ms, 95)), 2),
                            "max": round(float(latency_ms.max()), 2)} if len(latency_ms) else None}
