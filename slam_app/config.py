@@ -380,7 +380,7 @@ class VioConfig(_Strict):
     ekf_clones: int = Field(11, ge=3, description="ekf: camera-pose clones in the filter's window (the newest "
                             "included)")
     lag_s: float | None = Field(None, gt=0, description="fixed-lag window in seconds; None: 4 s for mono VIO, "
-                                "0.5 s for stereo")
+                                "0.5 s for stereo (fixed_lag only, as is marginalise_step_s)")
     marginalise_step_s: float | None = Field(
         None, ge=0, description="fixed lag: marginalise this many seconds of keyframes at a time (one long update "
         "a step, short ones between); 0: every keyframe; None: 1 s (at most a quarter of the window) for mono "

@@ -93,6 +93,8 @@ def _road_imu_factor_errors(lever_arm_correction: bool) -> np.ndarray:
     IMU at the body, the graph's body at the lidar 0.5 m away from it (its ``lidar_offset_m``)."""
     from gtsam.symbol_shorthand import B, V, X
 
+    from slam_app.graph.imu_factors import ImuChain, LidarImu
+    from slam_app.graph.pose_graph import PoseGraph
     from slam_app.sim.sensors import ImuModel, simulate_imu
     from slam_app.sim.sequence import SimConfig
     from slam_app.types import ImuNoise
@@ -112,10 +114,12 @@ def _road_imu_factor_errors(lever_arm_correction: bool) -> np.ndarray:
     omega[:, 2] = road.yaw_rate(stamps)
     v_lidar = road.velocity(stamps) + np.cross(omega, T_world_body[:, :3, :3] @ T_body_lidar[:3, 3])
     zero = gtsam.imuBias.ConstantBias()
+    # the lidar chain's own lever arm (the IMU sits at the body's origin: T_lidar_imu = T_body_lidar^-1)
+    chain = ImuChain(LidarImu(ImuNoise(1e-3, 1e-4, 1e-2, 1e-3), np.linalg.inv(T_body_lidar)), PoseGraph())
     chi2 = []
     for k in range(len(stamps) - 1):
         pim = preintegrate(imu, stamps[k], stamps[k + 1], zero, params,
-                           lever_arm=T_body_lidar[:3, 3] if lever_arm_correction else None)
+                           lever_arm=chain.lever_arm if lever_arm_correction else None)
         factor = gtsam.CombinedImuFactor(X(0), V(0), X(1), V(1), B(0), B(1), pim)
         values = gtsam.Values()
         for j, key in ((k, 0), (k + 1, 1)):

@@ -41,7 +41,9 @@ def _imu(keep) -> ImuBatch:
 @pytest.mark.parametrize(("keep", "first_stamp", "skipped"), [
     (lambda t: t >= 3.2, 3.5, 0),  # the IMU starts after the lidar
     (lambda t: (t < 2.0) | (t >= 3.05), 3.5, 0),  # a gap of 1.05 s before the chain could start
-    (lambda t: (t < 6.0) | (t >= 7.05), 0.0, 2),  # a gap once it has: two steps without IMU factors
+    # a gap once it has: three steps without IMU factors (7.0-7.5 s would hold the 5.995 s sample
+    # over its first 50 ms)
+    (lambda t: (t < 6.0) | (t >= 7.05), 0.0, 3),
 ])
 def test_the_chain_starts_at_the_first_keyframe_the_imu_covers(keep, first_stamp, skipped):
     chain, keyframes = _chain_over(_imu(keep))

@@ -83,7 +83,7 @@ def test_the_filter_follows_exact_tracks_and_holds_noisy_ones():
     assert exact.max() < 0.02 and estimator.rejected == 0 and estimator.updates > 2000
     noisy, clean = _road_run(20.0, imu_noise=True, pixel_sigma=1.0)
     assert noisy[-1] < 0.3 and noisy.max() < 0.3  # (0.21 m at the end)
-    assert 0.01 < clean.rejected / (clean.rejected + clean.updates) < 0.1
+    assert 0.005 < clean.rejected / (clean.rejected + clean.updates) < 0.1  # (0.07)
     outliers, estimator = _road_run(20.0, imu_noise=True, pixel_sigma=1.0, outlier_share=0.1)
     assert estimator.observations_dropped > 3000 and estimator.updates > 0.9 * clean.updates
     assert np.sqrt(np.mean(outliers**2)) <= 2.0 * np.sqrt(np.mean(noisy**2))

@@ -152,7 +152,9 @@ def angular_acceleration(imu: ImuBatch, indices: np.ndarray, window_s: float = A
     indices = np.asarray(indices, dtype=np.int64)
     if n < 2 or not len(indices):
         return np.zeros((len(indices), 3))
-    half = max(int(round(window_s / float(np.median(np.diff(imu.stamps))))), 1)
+    around = imu.stamps[max(int(indices.min()) - 1, 0):min(int(indices.max()) + 2, n)]
+    spacing = float(np.median(np.diff(around))) if len(around) > 1 else float(np.median(np.diff(imu.stamps)))
+    half = max(int(round(window_s / spacing)), 1)
     lo, hi = max(int(indices.min()) - half, 0), min(int(indices.max()) + half + 1, n)
     gyro = np.vstack([np.zeros(3), np.cumsum(imu.gyro[lo:hi], axis=0)])
     stamps = np.concatenate([[0.0], np.cumsum(imu.stamps[lo:hi] - imu.stamps[lo])])

@@ -79,12 +79,12 @@ def gap_free_since(stamps: np.ndarray, t_end: float, max_gap_s: float) -> float 
 
 
 def covered_without_gap(stamps: np.ndarray, t0: float, t1: float, max_gap_s: float) -> bool:
-    """Whether samples at ``stamps`` span ``[t0, t1]`` with no gap over ``max_gap_s``: the
-    samples from the one at or before ``t0`` to the first at or after ``t1`` (those the
-    zero-order hold integrates) are no farther apart, so an interval shorter than the gap that
-    falls inside it is not covered either."""
-    first = int(np.searchsorted(stamps, t0, side="right")) - 1
-    last = int(np.searchsorted(stamps, t1, side="left"))
-    if first < 0 or last >= stamps.size:
+    """Whether samples at ``stamps`` span ``[t0, t1]`` with no gap over ``max_gap_s``: under the
+    zero-order hold each moment of the interval takes the latest sample at or before it, and none
+    of those may be older than ``max_gap_s`` (the one holding at ``t0`` counted from its own
+    stamp, so an interval shorter than a gap that falls inside it is not covered either)."""
+    first = int(np.searchsorted(stamps, t0, side="right")) - 1  # the sample holding at t0
+    if first < 0 or stamps[-1] < t1:
         return False
-    return last <= first or bool(np.diff(stamps[first:last + 1]).max() <= max_gap_s)
+    held = stamps[first:max(int(np.searchsorted(stamps, t1, side="left")), first + 1)]
+    return bool(np.diff(np.concatenate([held, [t1]])).max() <= max_gap_s)

@@ -51,7 +51,8 @@ def imu_deskewed(scan: LidarScan, imu: ImuBatch, R_lidar_imu: np.ndarray, v_lida
     # knots: the sweep's start and every sample inside it; between knots the rotation turns at
     # the rate of the sample held there (zero-order hold, as ``integrate_rotation``): the
     # rotation at each knot is the one before it times that piece's turn
-    inside = imu.stamps[(imu.stamps > stamp + t_first) & (imu.stamps < stamp + t_last)] - stamp
+    inside = imu.stamps[np.searchsorted(imu.stamps, stamp + t_first, side="right"):
+                        np.searchsorted(imu.stamps, stamp + t_last, side="left")] - stamp
     knots = np.concatenate([[t_first], inside])
     held = np.maximum(np.searchsorted(imu.stamps, stamp + knots, side="right") - 1, 0)
     bias = np.zeros(3) if gyro_bias is None else np.asarray(gyro_bias, dtype=np.float64)

@@ -64,6 +64,23 @@ def _projection_jacobians(pc: np.ndarray) -> np.ndarray:
     return J
 
 
+def _sample_noise(dt: float, rotation_variance: float, accel_variance: float, position_share: float,
+                  gyro_walk_variance: float, accel_walk_variance: float) -> np.ndarray:
+    """(15, 15) noise one interval ``dt`` adds to the IMU error state, from continuous densities
+    (variances per second): the attitude's; the velocity's and position's from one unknown
+    acceleration, with their covariance ``accel_variance dt^2 / 2`` and the position's variance
+    ``position_share`` of ``accel_variance dt^3`` (1/4 under one sample's zero-order hold, 1/3 for
+    an acceleration white over the interval); the biases' random walks."""
+    Q = np.zeros((IMU_DIM, IMU_DIM))
+    Q[0:3, 0:3] = np.eye(3) * rotation_variance * dt
+    Q[3:6, 3:6] = np.eye(3) * position_share * accel_variance * dt**3
+    Q[6:9, 6:9] = np.eye(3) * accel_variance * dt
+    Q[3:6, 6:9] = Q[6:9, 3:6] = np.eye(3) * 0.5 * accel_variance * dt**2
+    Q[9:12, 9:12] = np.eye(3) * gyro_walk_variance * dt
+    Q[12:15, 12:15] = np.eye(3) * accel_walk_variance * dt
+    return Q
+
+
 @lru_cache(maxsize=256)
 def _chi2_quantile(probability: float, dof: int) -> float:
     return float(chi2.ppf(probability, dof))
@@ -83,9 +100,11 @@ class MsckfOptions:
     min_depth_m: float = 0.2  # a triangulated point nearer than this to any of its cameras is rejected
     max_depth_m: float = 60.0  # ... or farther
     triangulation_iterations: int = 5
-    static_disparity_sigmas: float = 0.5  # the tracks' median motion since the last frame below this many
-    static_gyro_rad_s: float = 0.02  # measurement sigmas, and every gyro sample below this rate: standing still
-    zero_velocity_sigma: float = 0.01  # m/s: the velocity measurement standing still makes
+    # standing still: the tracks' median motion since the last frame under this many measurement sigmas ...
+    static_disparity_sigmas: float = 0.5
+    # ... and every gyro sample since, less its bias, under this rate (rad/s) or 5 of its per-sample sigmas
+    static_gyro_rad_s: float = 0.02
+    zero_velocity_sigma: float = 0.01  # m/s: the velocity measurement standing still makes (chi-square gated)
     max_imu_gap_s: float = 0.1  # a longer gap between samples: the frame interval is predicted without the IMU
     gap_accel_sigma: float = 2.0  # m/s^2/sqrt(Hz): the unknown acceleration while the IMU is missing
     gap_gyro_sigma: float = 0.2  # rad/s/sqrt(Hz): the unknown rotation rate while the IMU is missing
@@ -142,6 +161,8 @@ class MsckfEstimator:
         self.zero_velocity_updates = 0  # frames that found the platform standing still
         self.observations_dropped = 0  # single observations a track's triangulation found to be outliers
         self.imu_gap_frames: list[int] = []  # frames predicted without the IMU (a gap in its samples)
+        self.zero_velocity_rejected = 0  # standing-still detections the velocity's own estimate refuted
+        self.tracks_worn_out = 0  # tracks left with too few frames once their outlier observations were dropped
 
     # -- set-up ------------------------------------------------------------------------------
 
@@ -171,6 +192,8 @@ class MsckfEstimator:
         started = time.perf_counter()
         if self.stamp is None:
             raise RuntimeError("initialize the filter first")
+        if stamp <= self.stamp:  # (as the smoother: a frame not after the last one is not estimated)
+            return False
         previous_stamp = self.stamp
         self._predict(imu, self.stamp, float(stamp))
         self.stamp = float(stamp)
@@ -216,14 +239,9 @@ class MsckfEstimator:
             F[3:6, 12:15] = -0.5 * R * dt * dt
             F[6:9, 0:3] = -Ra * dt
             F[6:9, 12:15] = -R * dt
-            G = np.zeros(IMU_DIM)
-            G[0:3] = self.gyro_variance * dt
-            G[3:6] = 0.25 * self.accel_variance * dt**3
-            G[6:9] = self.accel_variance * dt
-            G[9:12] = self.gyro_walk_variance * dt
-            G[12:15] = self.accel_walk_variance * dt
             Phi = F @ Phi
-            Q = F @ Q @ F.T + np.diag(G)
+            Q = F @ Q @ F.T + _sample_noise(dt, self.gyro_variance, self.accel_variance, 0.25,
+                                            self.gyro_walk_variance, self.accel_walk_variance)
             self.p = self.p + self.v * dt + 0.5 * world_accel * dt * dt
             self.v = self.v + world_accel * dt
             self.R = R @ _exp(omega * dt)
@@ -240,9 +258,8 @@ class MsckfEstimator:
         o = self.options
         Phi = np.eye(IMU_DIM)
         Phi[3:6, 6:9] = np.eye(3) * dt
-        Q = np.diag(np.concatenate([[o.gap_gyro_sigma**2 * dt] * 3, [o.gap_accel_sigma**2 * dt**3 / 3] * 3,
-                                    [o.gap_accel_sigma**2 * dt] * 3, [self.gyro_walk_variance * dt] * 3,
-                                    [self.accel_walk_variance * dt] * 3]))
+        Q = _sample_noise(dt, o.gap_gyro_sigma**2, o.gap_accel_sigma**2, 1.0 / 3.0,
+                          self.gyro_walk_variance, self.accel_walk_variance)
         self.p = self.p + self.v * dt
         P = self.P
         P[:IMU_DIM, :IMU_DIM] = Phi @ P[:IMU_DIM, :IMU_DIM] @ Phi.T + Q
@@ -268,9 +285,9 @@ class MsckfEstimator:
     def _drop_oldest_clone(self) -> None:
         keep = np.r_[0:IMU_DIM, IMU_DIM + CLONE_DIM:self.P.shape[0]]
         self.P = self.P[np.ix_(keep, keep)]
-        leaving = self.clones.pop(0).stamp
-        for track in self.tracks.values():
-            track.observations = [o for o in track.observations if o[0] != leaving]
+        # no track is left with an observation there: a track holds consecutive frames (one
+        # not seen ends), and those that began at the leaving clone made their update already
+        self.clones.pop(0)
 
     def _observe(self, observations: dict[int, tuple[float, ...]]) -> None:
         stamp = self.clones[-1].stamp
@@ -301,7 +318,11 @@ class MsckfEstimator:
         less its bias, turned slower than ``static_gyro_rad_s`` at every sample in between."""
         o = self.options
         samples = [i for i, _ in held_samples(imu, since, self.stamp)]
-        if not samples or np.linalg.norm(imu.gyro[samples] - self.bg, axis=1).max() >= o.static_gyro_rad_s:
+        if not samples:
+            return False
+        spacing = np.diff(imu.stamps[samples[0]:samples[-1] + 1])
+        sample_sigma = np.sqrt(self.gyro_variance / float(np.median(spacing))) if spacing.size else 0.0
+        if np.linalg.norm(imu.gyro[samples] - self.bg, axis=1).max() >= max(o.static_gyro_rad_s, 5 * sample_sigma):
             return False
         moved = []
         for landmark, measurement in observations.items():
@@ -318,6 +339,9 @@ class MsckfEstimator:
         H[:, 6:9] = np.eye(3)
         variance = self.options.zero_velocity_sigma**2
         S = H @ self.P @ H.T + variance * np.eye(3)
+        if float(self.v @ np.linalg.solve(S, self.v)) > _chi2_quantile(self.options.gate_probability, 3):
+            self.zero_velocity_rejected += 1  # the filter is sure it moves: slow motion, not standing still
+            return
         K = np.linalg.solve(S, H @ self.P).T
         I_KH = np.eye(self.P.shape[0]) - K @ H
         self.P = I_KH @ self.P @ I_KH.T + variance * K @ K.T
@@ -376,8 +400,10 @@ class MsckfEstimator:
         beyond ``outlier_sigmas`` from the point is dropped (the worst first) and the point
         triangulated again."""
         o = self.options
+        dropped = False
         while True:
             if len({stamp for stamp, _, _ in track.observations}) < o.min_track_frames:
+                self.tracks_worn_out += dropped
                 return None
             clones, R_world_cam, p_world_cam, xy = self._views(track)
             point = self._triangulate(R_world_cam, p_world_cam, xy)
@@ -391,6 +417,7 @@ class MsckfEstimator:
                 break
             del track.observations[worst]  # one bad observation (a tracker's slip) need not cost the track
             self.observations_dropped += 1
+            dropped = True
         m = len(track.observations)
         R_world_imu = np.stack([self.clones[k].R_world_imu for k in clones])
         p_world_imu = np.stack([self.clones[k].p_world_imu for k in clones])
@@ -460,6 +487,8 @@ def msckf_summary(estimator: MsckfEstimator) -> dict:
             "tracks_used": estimator.updates, "tracks_rejected": estimator.rejected,
             "tracks_not_triangulated": estimator.untriangulated,
             "observations_dropped": estimator.observations_dropped,
+            "tracks_worn_out_by_outliers": estimator.tracks_worn_out,
+            "zero_velocity_rejected": estimator.zero_velocity_rejected,
             "zero_velocity_updates": estimator.zero_velocity_updates,
             "imu_gap_frames": list(estimator.imu_gap_frames),
             "latency_ms": {"median": round(float(np.median(latency_ms)), 2),
