@@ -26,7 +26,9 @@ SE3 ATE, the aligned position error of the first pose after the blackout, the er
 motion across it, the keyframe steps the run found weak (reason, worst-held direction), the
 scans whose registration started from the camera's motion, and (without the blackout) per edge
 kind the mean NEES per degree of freedom of the exact truth's relative motion under the edges'
-information.
+information. And the same 30 s with the IMU stopped over those 3 s instead
+(``SimConfig(imu_gap_s=(15, 18))``), lidar + IMU and the one graph: the error after the gap and
+the keyframe steps the run lists as without IMU factor (``metrics.json graph.imu_gap_keyframes``).
 
 Tunnel rows (``tunnel_drive()``: the simulator's stadium road, 10 s on its half circle and then a
 170 m featureless tunnel on its straight, 21 s inside, 6 s after; exact truth): SE3 ATE over every
@@ -84,6 +86,8 @@ SIM_RUNS = [
     ("lidar + stereo, every keyframe", {**_NO_IMU, **_EVERY}),
     ("lidar + IMU + stereo (one graph, defaults)", {}),
 ]
+# the same 30 s with the IMU stopped over those 3 s instead (the lidar and camera go on)
+IMU_GAP_RUNS = [("lidar + IMU", _NO_CAMERA), ("lidar + IMU + stereo (one graph, defaults)", {})]
 MAX_DIFF_S = 0.05  # half KITTI's frame period
 
 
@@ -182,10 +186,11 @@ def nees_against_truth(graph: dict, reference: Trajectory) -> dict[str, float]:
 
 def sim_rows(folder: Path) -> dict[str, dict]:
     rows: dict[str, dict] = {}
-    for label, config in (("blackout", SimConfig(duration_s=30.0, lidar_blackout_s=BLACKOUT_S)),
-                          ("no blackout", SimConfig(duration_s=30.0))):
+    for label, config, runs in (("blackout", SimConfig(duration_s=30.0, lidar_blackout_s=BLACKOUT_S), SIM_RUNS),
+                                ("no blackout", SimConfig(duration_s=30.0), SIM_RUNS),
+                                ("IMU gap", SimConfig(duration_s=30.0, imu_gap_s=BLACKOUT_S), IMU_GAP_RUNS)):
         sequence = cached_sequence(config)
-        for i, (name, settings) in enumerate(SIM_RUNS):
+        for i, (name, settings) in enumerate(runs):
             out = folder / f"sim_{label.replace(' ', '_')}{i}"
             metrics = map_run(sequence, out, settings)
             trajectory, reference = read_tum(out / "trajectory_tum.txt"), read_tum(out / "groundtruth_tum.txt")
@@ -194,6 +199,12 @@ def sim_rows(folder: Path) -> dict[str, dict]:
                      "camera_gap_guesses": metrics["odometry"]["camera_gap_guesses"]}
             if label == "blackout":
                 entry.update(blackout_errors(trajectory, reference))
+            elif label == "IMU gap":
+                gap = metrics["graph"]["imu_gap_keyframes"]
+                stamps = {node["id"]: node["stamp"] for node in json.loads((out / "graph.json").read_text())["nodes"]}
+                entry.update(blackout_errors(trajectory, reference), imu_gap_keyframes=len(gap),
+                             imu_gap_from_s=min(stamps[k - 1] for k in gap) if gap else None,
+                             imu_gap_to_s=max(stamps[k] for k in gap) if gap else None)
             else:
                 entry["nees_per_dof_against_truth"] = nees_against_truth(
                     json.loads((out / "graph.json").read_text()), reference)
@@ -305,24 +316,33 @@ def main() -> None:
     if "sim" in results:
         rows = results["sim"]
         start_s, end_s = BLACKOUT_S
-        table = Table(title=f"Simulator, 30 s of the town loop, the lidar stopped {start_s:g}-{end_s:g} s (exact GT)")
-        for column in ("run", "ATE SE3 m", "error after the blackout m", "motion across it, error m", "edges",
-                       "weak lidar steps", "camera guesses", "edges' NEES/dof against the truth"):
+        table = Table(title=f"Simulator, 30 s of the town loop, the lidar (or the IMU) stopped {start_s:g}-{end_s:g} s "
+                            "(exact GT)")
+        for column in ("run", "ATE SE3 m", "error after the gap m", "motion across it, error m", "edges",
+                       "weak lidar steps", "camera guesses", "IMU gap keyframes (s)",
+                       "edges' NEES/dof against the truth"):
             table.add_column(column)
         for name, r in rows.items():
             weak = ", ".join(f"{k}: {v['reason']} {v.get('direction') or ''}" for k, v in r["weak_lidar_steps"].items())
+            gap = (f"{r['imu_gap_keyframes']} ({r['imu_gap_from_s']:.1f}-{r['imu_gap_to_s']:.1f})"
+                   if r.get("imu_gap_keyframes") else "")
             table.add_row(name, f"{r['ate_rmse_m']:.4f}",
                           f"{r['error_after_m']:.3f}" if "error_after_m" in r else "",
                           f"{r['step_error_m']:.3f}" if "step_error_m" in r else "",
                           " ".join(f"{k} {v}" for k, v in r["edges"].items()), weak, str(r["camera_gap_guesses"]),
-                          " ".join(f"{k} {v:.2f}" for k, v in r.get("nees_per_dof_against_truth", {}).items()))
+                          gap, " ".join(f"{k} {v:.2f}" for k, v in r.get("nees_per_dof_against_truth", {}).items()))
         console.print(table)
+        gap_rows = [r for name, r in rows.items() if name.startswith("IMU gap: ")]
         after = {name.removeprefix("blackout: "): r["error_after_m"] for name, r in rows.items()
                  if name.startswith("blackout: ")}
         results["checks"].update({
             "sim: the one graph bridges the blackout (error after it below 0.5 m)": bool(after[ONE_GRAPH] < 0.5),
             "sim: the lidar alone fails or jumps there (error after it above 0.5 m)": bool(after["lidar only"] > 0.5),
-            "sim: lidar + stereo bridges it without the IMU": bool(after["lidar + stereo"] < 0.5)})
+            "sim: lidar + stereo bridges it without the IMU": bool(after["lidar + stereo"] < 0.5),
+            "sim: an IMU gap of the same 3 s is carried (error after it below 0.5 m) and listed, its keyframe steps "
+            "within it": bool(gap_rows) and all(
+                r["error_after_m"] < 0.5 and r["imu_gap_keyframes"] > 0 and start_s - 0.5 <= r["imu_gap_from_s"]
+                and r["imu_gap_to_s"] <= end_s + 0.5 for r in gap_rows)})
     if "tunnel" in results:
         entry_s, exit_s = results["tunnel"]["tunnel_s"]
         rows = results["tunnel"]["runs"]

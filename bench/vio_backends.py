@@ -19,6 +19,8 @@ Rows, each recording with every backend in one run:
   the per-observation outlier drop, counted); on KITTI 00 stereo with the IMU (a filter needs it).
   Its latency is per camera frame (every frame is estimated), its ATE over every frame's filtered
   pose (a filter does not revise the past).
+- eqvio with 1 s of its IMU removed, 15 s in (moving): the full smoother and the EKF, the camera
+  carrying the steps the IMU does not cover (``imu_gap_keyframes`` / ``imu_gap_frames``).
 Prints one table and writes ``vio_backends_<stamp>.json``.
 """
 
@@ -26,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import gtsam
@@ -44,6 +47,7 @@ from slam_app.evaluation import ate
 from slam_app.imu.gyro_alignment import align_gyro, with_measured_gyro_noise
 from slam_app.imu.preintegration import combined_params, static_init
 from slam_app.trajectory import Trajectory
+from slam_app.types import ImuBatch
 from slam_app.vio.estimator import CameraRig, VioOptions, backend_summary
 from slam_app.vio.msckf import MsckfEstimator, MsckfOptions, msckf_summary
 from slam_app.vio.stereo_smoother import smooth_stereo, stereo_options
@@ -122,7 +126,34 @@ def eqvio_rows(lags: list[float]) -> list[dict]:
         rows.append({**_row("eqvio mono VIO", name, trajectory, euroc.ground_truth, _ekf_summary(estimator),
                             per_frame, time.perf_counter() - started), "observations_moved": moved})
         Console().print(f"eqvio mono VIO, {name}: ATE {rows[-1]['ate_rmse_m']:.4f} m")
+    gapped = without_imu(recording, IMU_GAP_FROM_START_S)
+    started = time.perf_counter()
+    trajectory, per_keyframe, estimator = run_eqvio(gapped, noise, VioOptions())
+    summary = backend_summary(estimator)
+    rows.append(_row("eqvio mono VIO", f"full, IMU gap {_gap_label()}", trajectory, euroc.ground_truth,
+                     summary, per_keyframe, time.perf_counter() - started))
+    started = time.perf_counter()
+    trajectory, per_frame, estimator, _ = eqvio_ekf(gapped, noise, MsckfOptions())
+    rows.append(_row("eqvio mono VIO", f"ekf, IMU gap {_gap_label()}", trajectory, euroc.ground_truth,
+                     _ekf_summary(estimator), per_frame, time.perf_counter() - started))
+    for row in rows[-2:]:
+        Console().print(f"eqvio mono VIO, {row['variant']}: ATE {row['ate_rmse_m']:.4f} m")
     return rows
+
+
+IMU_GAP_FROM_START_S = (15.0, 16.0)  # seconds after the first IMU sample: the platform is moving
+
+
+def _gap_label() -> str:
+    return f"{IMU_GAP_FROM_START_S[0]:g}-{IMU_GAP_FROM_START_S[1]:g} s"
+
+
+def without_imu(recording, span_s: tuple[float, float]):
+    """The recording with its IMU samples from ``span_s`` (s after the first sample) removed."""
+    imu = recording.imu
+    t0, t1 = imu.stamps[0] + span_s[0], imu.stamps[0] + span_s[1]
+    kept = ~((imu.stamps >= t0) & (imu.stamps < t1))
+    return replace(recording, imu=ImuBatch(imu.stamps[kept], imu.gyro[kept], imu.accel[kept]))
 
 
 def kitti_rows(lags: list[float]) -> list[dict]:

@@ -49,13 +49,16 @@ class SimConfig:
     # (start, end) path parameters (s of the forward drive): the road runs through a featureless
     # tunnel there (world.build_world)
     tunnel_s: tuple[float, float] | None = None
+    # (start, end) s: the IMU's samples in it are not written (an IMU that stopped); every random
+    # draw as without it
+    imu_gap_s: tuple[float, float] | None = None
 
     def key(self) -> str:
         """Hash of the parameters; the parameters added later are left out at their defaults,
         so that sequences made before them keep their key."""
         params = asdict(self)
         params["duration_s"] = float(params["duration_s"])  # 400 and 400.0: one sequence
-        for name in ("world_seed", "lidar_blackout_s", "tunnel_s"):
+        for name in ("world_seed", "lidar_blackout_s", "tunnel_s", "imu_gap_s"):
             if params[name] is None:
                 del params[name]
         for name, default in (("start_s", 0.0), ("direction", 1)):
@@ -146,10 +149,12 @@ def generate(config: SimConfig, out: Path, on_scan: Callable[[int, int], None] |
     imu_dir.mkdir(parents=True)
     ns = np.round(imu["stamps"] * 1e9).astype(np.int64) + 1_000_000_000  # EuRoC-style positive ns
     rows = np.column_stack([imu["gyro"], imu["accel"]])
+    gap = config.imu_gap_s
+    recorded = np.ones(len(ns), bool) if gap is None else ~((imu["stamps"] >= gap[0]) & (imu["stamps"] < gap[1]))
     with open(imu_dir / "data.csv", "w") as handle:
         handle.write("#timestamp [ns],w_RS_S_x [rad s^-1],w_RS_S_y [rad s^-1],w_RS_S_z [rad s^-1],"
                      "a_RS_S_x [m s^-2],a_RS_S_y [m s^-2],a_RS_S_z [m s^-2]\n")
-        for stamp_ns, row in zip(ns, rows):
+        for stamp_ns, row in zip(ns[recorded], rows[recorded]):
             handle.write(f"{stamp_ns}," + ",".join(f"{v:.12g}" for v in row) + "\n")
     (imu_dir / "sensor.yaml").write_text(_euroc_yaml(config.imu))
     gt_dir = tmp / "mav0" / "state_groundtruth_estimate0"
