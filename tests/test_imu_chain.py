@@ -49,6 +49,8 @@ def test_the_chain_starts_at_the_first_keyframe_the_imu_covers(keep, first_stamp
     chain, keyframes = _chain_over(_imu(keep))
     assert chain.first is not None and keyframes[chain.first].stamp == pytest.approx(first_stamp)
     assert chain.skipped == skipped and chain.factors == len(keyframes) - 1 - chain.first - skipped
+    assert len(chain.gap_keyframes) == skipped  # each listed: the steps 6.0-6.5, 6.5-7.0, 7.0-7.5 s
+    assert all(6.0 < keyframes[k].stamp <= 7.5 for k in chain.gap_keyframes)
     assert np.allclose(chain.gravity_world, [0.0, 0.0, -9.81], atol=0.05)
 
 

@@ -30,7 +30,6 @@ from functools import lru_cache
 
 import gtsam
 import numpy as np
-from scipy.spatial.transform import Rotation
 from scipy.stats import chi2
 
 from slam_app.imu.preintegration import held_samples
@@ -87,7 +86,12 @@ def _chi2_quantile(probability: float, dof: int) -> float:
 
 
 def _exp(phi: np.ndarray) -> np.ndarray:
-    return Rotation.from_rotvec(phi).as_matrix()
+    """SO(3) exponential (Rodrigues; its series near zero)."""
+    angle = float(np.sqrt(phi @ phi))
+    K = _skew(phi)
+    if angle < 1e-8:
+        return np.eye(3) + K + 0.5 * K @ K
+    return np.eye(3) + np.sin(angle) / angle * K + (1.0 - np.cos(angle)) / angle**2 * K @ K
 
 
 @dataclass
