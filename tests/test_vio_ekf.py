@@ -123,7 +123,7 @@ def test_the_filter_on_real_euroc_tracks_and_their_gross_outliers(shared_data):
     assert summary["frames"] == 601 and summary["zero_velocity_updates"] > 5 and summary["tracks_used"] > 500
     corrupted, estimator, moved = _eqvio(shared_data, outlier_share=0.1)
     assert corrupted <= 1.1 * clean
-    assert estimator.observations_dropped > 0.5 * moved  # (1138 of 1950; the rest in tracks too short to use)
+    assert estimator.observations_dropped > 0.5 * moved  # (1138 of 1312; the rest in tracks too short to use)
     assert estimator.updates > 0.9 * summary["tracks_used"]
 
 
