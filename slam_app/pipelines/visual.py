@@ -215,12 +215,14 @@ def _mono_vio(dataset: Dataset, observations: list[dict], stamps: np.ndarray, ca
     T_base_imu = dataset.calibration.T_base_imu if dataset.calibration.T_base_imu is not None else np.eye(4)
     T_imu_cam = np.linalg.inv(T_base_imu) @ calibration.T_base_cam
     rig = CameraRig.mono(gtsam.Cal3_S2(1.0, 1.0, 0.0, 0.0, 0.0), T_imu_cam, sigma=1.0 / fx)
-    lag_s, step_s = config.vio.window("mono")
-    options = VioOptions(keyframe_every=1, backend="full" if config.vio.backend == "ekf" else config.vio.backend,
-                         lag_s=lag_s, marginalise_step_s=step_s)
     params = combined_params(dataset.calibration.imu_noise)
-    estimator = (MsckfEstimator(params, rig, MsckfOptions(max_clones=config.vio.ekf_clones))
-                 if config.vio.backend == "ekf" else VioEstimator(params, rig, options))
+    if config.vio.backend == "ekf":
+        estimator: VioEstimator | MsckfEstimator = MsckfEstimator(params, rig,
+                                                                  MsckfOptions(max_clones=config.vio.ekf_clones))
+    else:
+        lag_s, step_s = config.vio.window("mono")
+        estimator = VioEstimator(params, rig, VioOptions(keyframe_every=1, backend=config.vio.backend, lag_s=lag_s,
+                                                         marginalise_step_s=step_s))
     def normalised(frame: dict[int, tuple[float, float]]) -> dict[int, tuple[float, ...]]:
         if not frame:
             return {}
