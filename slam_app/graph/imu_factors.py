@@ -25,7 +25,7 @@ from slam_app.graph.pose_graph import Edge, PoseGraph
 from slam_app.imu.gravity import GravityFit, gravity_from_positions
 from slam_app.imu.gyro_alignment import align_gyro
 from slam_app.imu.lidar_imu_alignment import align_lidar_imu, hand_eye_rotation
-from slam_app.imu.preintegration import bias_prior_noise, combined_params, preintegrate
+from slam_app.imu.preintegration import bias_prior_noise, bias_walk_noise, combined_params, preintegrate
 from slam_app.imu.samples import ImuSamples, covered_without_gap, gap_free_since
 from slam_app.trajectory import Trajectory
 from slam_app.types import ImuBatch, ImuNoise, Keyframe
@@ -87,15 +87,19 @@ class ImuChain:
         self.gravity_world: np.ndarray | None = None
         self._first_velocity: np.ndarray | None = None  # the lidar's, odometry world, from the gravity fit
         self.factors = 0
-        self.skipped = 0
         self.gap_keyframes: list[int] = []  # keyframes whose step from the one before the IMU did not cover
         self._linked = 0  # keyframes already in the IMU chain
         self.steps: list[tuple[int, int, gtsam.PreintegratedCombinedMeasurements]] = []
 
     def __setstate__(self, state: dict) -> None:
-        """A checkpoint of a run that predates the gap list carries its count only."""
-        self.__dict__.update(state)
-        self.__dict__.setdefault("gap_keyframes", [])
+        """A checkpoint of a run that predates the gap list carries its count only (not kept)."""
+        state = {key: value for key, value in state.items() if key != "skipped"}
+        self.__dict__.update({"gap_keyframes": [], **state})
+
+    @property
+    def skipped(self) -> int:
+        """Keyframe steps the IMU did not cover (no IMU factor)."""
+        return len(self.gap_keyframes)
 
     def _gravity(self, keyframes: list[Keyframe]) -> GravityFit:
         t0, t1 = keyframes[0].stamp, keyframes[-1].stamp
@@ -277,12 +281,11 @@ class ImuChain:
         velocity = (self.graph.pose(k)[:3, 3] - self.graph.pose(k - 1)[:3, 3]) / dt
         if not covered_without_gap(imu.stamps, t0, t1, self.max_gap_s):
             # no IMU over the step: keep the chain (velocity and bias random walk) without it
-            self.skipped += 1
             self.gap_keyframes.append(k)
             log.warning("keyframes %d-%d: IMU does not cover %.3f-%.3f s; no IMU factor", k - 1, k,
                         previous.stamp, current.stamp)
             self.graph.add_factor("imu_gap", gtsam.BetweenFactorConstantBias(
-                B(k - 1), B(k), gtsam.imuBias.ConstantBias(), gtsam.noiseModel.Isotropic.Sigma(6, 0.01)),
+                B(k - 1), B(k), gtsam.imuBias.ConstantBias(), bias_walk_noise(self.params, dt)),
                 {B(k): bias, V(k): velocity})
             self.graph.add_factor("imu_gap", gtsam.PriorFactorVector(
                 V(k), velocity, gtsam.noiseModel.Isotropic.Sigma(3, self.velocity_prior_sigma)), {})

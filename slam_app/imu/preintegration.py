@@ -43,6 +43,14 @@ def bias_prior_noise(gyro_sigma: float = 2e-3, accel_sigma: float = 0.1) -> gtsa
     return gtsam.noiseModel.Diagonal.Sigmas(np.array([accel_sigma] * 3 + [gyro_sigma] * 3))
 
 
+def bias_walk_noise(params: gtsam.PreintegrationCombinedParams, dt: float) -> gtsam.noiseModel.Diagonal:
+    """How far the biases random-walk over ``dt`` seconds at ``params``' densities (accel first,
+    as gtsam's ConstantBias orders it): the tie between two biases with no IMU factor between."""
+    sigmas = np.concatenate([np.sqrt(np.diag(params.getBiasAccCovariance())),
+                             np.sqrt(np.diag(params.getBiasOmegaCovariance()))])
+    return gtsam.noiseModel.Diagonal.Sigmas(np.sqrt(max(dt, 0.0)) * sigmas)
+
+
 def check_imu(imu: ImuBatch, source: str, max_gap_s: float = 0.1) -> list[tuple[float, float]]:
     """Raise InputError on samples out of order or repeated; return the gaps longer than
     ``max_gap_s`` as (start stamp, length s), each logged (preintegration bridges them, but
@@ -152,8 +160,8 @@ def angular_acceleration(imu: ImuBatch, indices: np.ndarray, window_s: float = A
     indices = np.asarray(indices, dtype=np.int64)
     if n < 2 or not len(indices):
         return np.zeros((len(indices), 3))
-    around = imu.stamps[max(int(indices.min()) - 1, 0):min(int(indices.max()) + 2, n)]
-    spacing = float(np.median(np.diff(around))) if len(around) > 1 else float(np.median(np.diff(imu.stamps)))
+    around = imu.stamps[max(int(indices.min()) - 1, 0):min(int(indices.max()) + 2, n)]  # two samples at least
+    spacing = float(np.median(np.diff(around)))
     half = max(int(round(window_s / spacing)), 1)
     lo, hi = max(int(indices.min()) - half, 0), min(int(indices.max()) + half + 1, n)
     gyro = np.vstack([np.zeros(3), np.cumsum(imu.gyro[lo:hi], axis=0)])

@@ -36,13 +36,18 @@ import numpy as np
 from gtsam.symbol_shorthand import B, V, X
 
 from slam_app.graph import Edge, imu_edges, marginal_edges, velocity_bias_covariances
-from slam_app.imu.preintegration import bias_prior_noise, preintegrate
+from slam_app.imu.preintegration import bias_prior_noise, bias_walk_noise, preintegrate
 from slam_app.imu.samples import covered_without_gap
 from slam_app.types import ImuBatch
 from slam_app.vio.landmarks import LandmarkFactors
 from slam_app.vio.smoothers import FixedLagSmoother, FullSmoother, Smoother
 
 log = logging.getLogger(__name__)
+
+
+def _very_weak_pose_prior(k: int, pose: gtsam.Pose3) -> gtsam.PriorFactorPose3:
+    """1 rad, 10 m at ``pose``: keyframe ``k`` numerically determined where only vision ties it."""
+    return gtsam.PriorFactorPose3(X(k), pose, gtsam.noiseModel.Diagonal.Sigmas(np.array([1.0] * 3 + [10.0] * 3)))
 
 
 @dataclass
@@ -264,10 +269,9 @@ class VioEstimator:
             graph.add(gtsam.CombinedImuFactor(X(k - 1), V(k - 1), X(k), V(k), B(k - 1), B(k), pim))
             self._imu_steps.append((k - 1, k, pim))
         else:
-            # vision only (poses only): a very weak pose prior (10 m, 1 rad) at the predicted
-            # guess fixes monocular gauge and scale numerically only
-            graph.add(gtsam.PriorFactorPose3(X(k), predicted.pose(),
-                                             gtsam.noiseModel.Diagonal.Sigmas(np.array([1.0] * 3 + [10.0] * 3))))
+            # vision only (poses only): a very weak pose prior at the predicted guess fixes
+            # monocular gauge and scale numerically only
+            graph.add(_very_weak_pose_prior(k, predicted.pose()))
         self.stamps.append(stamp)
         remove: list[int] = []
         emitted: list[tuple[_Track, int]] = []  # smart factors added, with their place in graph
@@ -325,14 +329,11 @@ class VioEstimator:
         random-walk over it as the IMU's densities say, the velocity gets a weak prior at the
         constant-velocity guess and the pose the vision-only ablation's very weak one; the
         camera's tracks carry the step."""
-        walk = np.sqrt(dt) * np.concatenate([np.sqrt(np.diag(self.params.getBiasAccCovariance())),
-                                             np.sqrt(np.diag(self.params.getBiasOmegaCovariance()))])
         graph.add(gtsam.BetweenFactorConstantBias(B(k - 1), B(k), gtsam.imuBias.ConstantBias(),
-                                                  gtsam.noiseModel.Diagonal.Sigmas(walk)))
+                                                  bias_walk_noise(self.params, dt)))
         graph.add(gtsam.PriorFactorVector(V(k), predicted.velocity(),
                                           gtsam.noiseModel.Isotropic.Sigma(3, self.options.gap_velocity_sigma)))
-        graph.add(gtsam.PriorFactorPose3(X(k), predicted.pose(),
-                                         gtsam.noiseModel.Diagonal.Sigmas(np.array([1.0] * 3 + [10.0] * 3))))
+        graph.add(_very_weak_pose_prior(k, predicted.pose()))
         self.imu_gap_keyframes.append(k)
 
     def window_keyframes(self) -> range:
@@ -520,18 +521,25 @@ class VioEstimator:
         return imu_edges(self._imu_steps, estimate, covariances) + vio
 
 
+def latency_summary_ms(latency_s) -> dict | None:
+    """Median, p95 and max of per-frame latencies given in seconds, in ms (None: none)."""
+    latency = 1e3 * np.asarray(latency_s, dtype=np.float64)
+    if not latency.size:
+        return None
+    return {"median": round(float(np.median(latency)), 2), "p95": round(float(np.percentile(latency, 95)), 2),
+            "max": round(float(latency.max()), 2)}
+
+
 def backend_summary(estimator: VioEstimator, latency_s: np.ndarray | None = None) -> dict:
     """metrics.json's ``vio``: the backend, its window and each keyframe's latency in ms
     (``latency_s``, else the estimator's own: tracks in -> pose out)."""
-    latency = 1e3 * np.asarray(estimator.latency_seconds if latency_s is None else latency_s, float)
     options = estimator.options
     summary: dict = {"backend": options.backend, "keyframes": len(estimator.stamps)}
     if options.use_imu:  # the keyframes the camera carried from the one before, the IMU having a gap there
         summary["imu_gap_keyframes"] = list(estimator.imu_gap_keyframes)
-    if latency.size:
-        summary["latency_ms"] = {"median": round(float(np.median(latency)), 2),
-                                 "p95": round(float(np.percentile(latency, 95)), 2),
-                                 "max": round(float(latency.max()), 2)}
+    latency = latency_summary_ms(estimator.latency_seconds if latency_s is None else latency_s)
+    if latency is not None:
+        summary["latency_ms"] = latency
     if estimator.smoother.marginalises:
         sigmas = [float(np.sqrt(np.trace(c[3:, 3:]) / 3)) for c in estimator.oldest_pose_covariances.values()]
         summary.update({

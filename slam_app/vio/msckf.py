@@ -35,7 +35,7 @@ from scipy.stats import chi2
 from slam_app.imu.preintegration import held_samples
 from slam_app.imu.samples import covered_without_gap
 from slam_app.types import ImuBatch
-from slam_app.vio.estimator import CameraRig
+from slam_app.vio.estimator import CameraRig, latency_summary_ms
 
 IMU_DIM = 15
 CLONE_DIM = 6
@@ -183,7 +183,7 @@ class MsckfEstimator:
         self.P = np.diag(sigmas**2)
         self.stamp = float(stamp)
         self._add_clone(self.stamp)
-        self._observe(observations)
+        self._observe({landmark: self._normalised(measurement) for landmark, measurement in observations.items()})
         self._record(self.stamp)
 
     # -- per frame ---------------------------------------------------------------------------
@@ -199,13 +199,14 @@ class MsckfEstimator:
         if stamp <= self.stamp:  # (as the smoother: a frame not after the last one is not estimated)
             return False
         previous_stamp = self.stamp
-        self._predict(imu, self.stamp, float(stamp))
+        held = self._predict(imu, self.stamp, float(stamp))
         self.stamp = float(stamp)
         self._add_clone(self.stamp)
         ended = [i for i in self.tracks if i not in observations]
-        if self._standing_still(observations, imu, previous_stamp):
+        normalised = {landmark: self._normalised(measurement) for landmark, measurement in observations.items()}
+        if self._standing_still(normalised, imu, held, previous_stamp):
             self._zero_velocity_update()
-        self._observe(observations)
+        self._observe(normalised)
         leaving = self.clones[0].stamp if len(self.clones) > self.options.max_clones else None
         if leaving is not None:
             ended += [i for i, t in self.tracks.items() if i not in ended and t.observations[0][0] == leaving]
@@ -223,13 +224,16 @@ class MsckfEstimator:
 
     # -- prediction ----------------------------------------------------------------------------
 
-    def _predict(self, imu: ImuBatch, t0: float, t1: float) -> None:
+    def _predict(self, imu: ImuBatch, t0: float, t1: float) -> list[int]:
+        """Propagate the state and covariance from ``t0`` to ``t1``; the samples held over it
+        (none where the IMU does not cover it: ``_coast``)."""
         if not covered_without_gap(imu.stamps, t0, t1, self.options.max_imu_gap_s):
             self._coast(t1 - t0)
-            return
+            return []
         Phi = np.eye(IMU_DIM)
         Q = np.zeros((IMU_DIM, IMU_DIM))
-        for i, dt in held_samples(imu, t0, t1):
+        held = list(held_samples(imu, t0, t1))
+        for i, dt in held:
             omega = imu.gyro[i] - self.bg
             accel = imu.accel[i] - self.ba
             R = self.R
@@ -249,6 +253,11 @@ class MsckfEstimator:
             self.p = self.p + self.v * dt + 0.5 * world_accel * dt * dt
             self.v = self.v + world_accel * dt
             self.R = R @ _exp(omega * dt)
+        self._propagate_covariance(Phi, Q)
+        return [i for i, _ in held]
+
+    def _propagate_covariance(self, Phi: np.ndarray, Q: np.ndarray) -> None:
+        """``P`` after the IMU state's transition ``Phi`` and noise ``Q`` (the clones stand still)."""
         P = self.P
         P[:IMU_DIM, :IMU_DIM] = Phi @ P[:IMU_DIM, :IMU_DIM] @ Phi.T + Q
         P[:IMU_DIM, IMU_DIM:] = Phi @ P[:IMU_DIM, IMU_DIM:]
@@ -265,11 +274,7 @@ class MsckfEstimator:
         Q = _sample_noise(dt, o.gap_gyro_sigma**2, o.gap_accel_sigma**2, 1.0 / 3.0,
                           self.gyro_walk_variance, self.accel_walk_variance)
         self.p = self.p + self.v * dt
-        P = self.P
-        P[:IMU_DIM, :IMU_DIM] = Phi @ P[:IMU_DIM, :IMU_DIM] @ Phi.T + Q
-        P[:IMU_DIM, IMU_DIM:] = Phi @ P[:IMU_DIM, IMU_DIM:]
-        P[IMU_DIM:, :IMU_DIM] = P[:IMU_DIM, IMU_DIM:].T
-        self.P = 0.5 * (P + P.T)
+        self._propagate_covariance(Phi, Q)
         self.imu_gap_frames.append(len(self.stamps))
 
     # -- the window ------------------------------------------------------------------------------
@@ -293,11 +298,12 @@ class MsckfEstimator:
         # not seen ends), and those that began at the leaving clone made their update already
         self.clones.pop(0)
 
-    def _observe(self, observations: dict[int, tuple[float, ...]]) -> None:
+    def _observe(self, normalised: dict[int, list[np.ndarray]]) -> None:
+        """The newest clone's observations (``_normalised``, per camera) onto their tracks."""
         stamp = self.clones[-1].stamp
-        for landmark, measurement in observations.items():
+        for landmark, views in normalised.items():
             track = self.tracks.setdefault(landmark, _Track())
-            for camera, xy in enumerate(self._normalised(measurement)):
+            for camera, xy in enumerate(views):
                 track.observations.append((stamp, camera, xy))
 
     def _normalised(self, measurement: tuple[float, ...]) -> list[np.ndarray]:
@@ -316,12 +322,13 @@ class MsckfEstimator:
 
     # -- update ----------------------------------------------------------------------------------
 
-    def _standing_still(self, observations: dict[int, tuple[float, ...]], imu: ImuBatch, since: float) -> bool:
+    def _standing_still(self, normalised: dict[int, list[np.ndarray]], imu: ImuBatch, samples: list[int],
+                        since: float) -> bool:
         """Whether the tracks seen in the last frame and this one moved less than
         ``static_disparity_sigmas`` measurement sigmas (median, the first camera) and the gyro,
-        less its bias, turned slower than ``static_gyro_rad_s`` at every sample in between."""
+        less its bias, turned slower than ``static_gyro_rad_s`` (or 5 of its per-sample sigmas)
+        at every sample ``samples`` held in between."""
         o = self.options
-        samples = [i for i, _ in held_samples(imu, since, self.stamp)]
         if not samples:
             return False
         spacing = np.diff(imu.stamps[samples[0]:samples[-1] + 1])
@@ -329,12 +336,12 @@ class MsckfEstimator:
         if np.linalg.norm(imu.gyro[samples] - self.bg, axis=1).max() >= max(o.static_gyro_rad_s, 5 * sample_sigma):
             return False
         moved = []
-        for landmark, measurement in observations.items():
+        for landmark, views in normalised.items():
             track = self.tracks.get(landmark)
             if track is None or track.observations[-1][0] != since:
                 continue
             last = next(xy for stamp, camera, xy in reversed(track.observations) if camera == 0)
-            moved.append(np.linalg.norm(self._normalised(measurement)[0] - last))
+            moved.append(np.linalg.norm(views[0] - last))
         return len(moved) >= 10 and float(np.median(moved)) < o.static_disparity_sigmas * self.sigma_normalised
 
     def _zero_velocity_update(self) -> None:
@@ -346,12 +353,8 @@ class MsckfEstimator:
         if float(self.v @ np.linalg.solve(S, self.v)) > _chi2_quantile(self.options.gate_probability, 3):
             self.zero_velocity_rejected += 1  # the filter is sure it moves: slow motion, not standing still
             return
-        K = np.linalg.solve(S, H @ self.P).T
-        I_KH = np.eye(self.P.shape[0]) - K @ H
-        self.P = I_KH @ self.P @ I_KH.T + variance * K @ K.T
-        self.P = 0.5 * (self.P + self.P.T)
+        self._correct(-self.v, H, variance, S)
         self.zero_velocity_updates += 1
-        self._inject(K @ -self.v)
 
     def _views(self, track: _Track) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Per observation (m): its clone's index, the camera's ``R_world_cam`` (m, 3, 3) and
@@ -463,13 +466,19 @@ class MsckfEstimator:
         if H.shape[0] > H.shape[1]:  # compress: the same information in as many rows as the state
             Q, T = np.linalg.qr(H, mode="reduced")
             r, H = Q.T @ r, T
-        S = H @ self.P @ H.T + noise * np.eye(len(r))
+        self._correct(r, H, noise)
+
+    def _correct(self, r: np.ndarray, H: np.ndarray, variance: float, S: np.ndarray | None = None) -> None:
+        """The EKF update by residual ``r`` with Jacobian ``H`` and isotropic measurement
+        ``variance`` (``S``: its innovation covariance, when the caller has it): Joseph form,
+        then the correction injected into the state and the clones."""
+        if S is None:
+            S = H @ self.P @ H.T + variance * np.eye(len(r))
         K = np.linalg.solve(S, H @ self.P).T
-        dx = K @ r
         I_KH = np.eye(self.P.shape[0]) - K @ H
-        self.P = I_KH @ self.P @ I_KH.T + noise * K @ K.T
+        self.P = I_KH @ self.P @ I_KH.T + variance * K @ K.T
         self.P = 0.5 * (self.P + self.P.T)
-        self._inject(dx)
+        self._inject(K @ r)
 
     def _inject(self, dx: np.ndarray) -> None:
         self.R = self.R @ _exp(dx[0:3])
@@ -486,7 +495,6 @@ class MsckfEstimator:
 def msckf_summary(estimator: MsckfEstimator) -> dict:
     """metrics.json's ``vio`` entries for the filter: tracks used, gated out and not
     triangulated; per-frame latency (measurement in -> pose out)."""
-    latency_ms = 1e3 * np.asarray(estimator.latency_seconds)
     return {"backend": "ekf", "frames": len(estimator.stamps), "max_clones": estimator.options.max_clones,
             "tracks_used": estimator.updates, "tracks_rejected": estimator.rejected,
             "tracks_not_triangulated": estimator.untriangulated,
@@ -495,6 +503,4 @@ def msckf_summary(estimator: MsckfEstimator) -> dict:
             "zero_velocity_rejected": estimator.zero_velocity_rejected,
             "zero_velocity_updates": estimator.zero_velocity_updates,
             "imu_gap_frames": list(estimator.imu_gap_frames),
-            "latency_ms": {"median": round(float(np.median(latency_ms)), 2),
-                           "p95": round(float(np.percentile(latency_ms, 95)), 2),
-                           "max": round(float(latency_ms.max()), 2)} if len(latency_ms) else None}
+            "latency_ms": latency_summary_ms(estimator.latency_seconds)}
